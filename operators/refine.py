@@ -38,6 +38,9 @@ in both (the forearm re-solve; tests/operators/test_image_agreement.py). The def
   wrist and MediaPipe Pose's wrist disagree by 0.20-0.50 hand sizes on these clips (benchmarks/realvideo.py,
   pose_wrist_vs_hand_wrist_hand_sizes: 0.37 / 0.20, 0.37, 0.50), so no wrist can sit on both.
 `shoulders_elbows` is the option for image-faithful hands (e.g. for rendering over the video).
+`arms` (operators/arm_fit.py) frees the collars too (the shoulder joints move), takes all 16 of the hand estimator's
+hand landmarks as targets and, under the perspective camera, the root's position, the camera's scale and one focal
+length per video, solved by batched Levenberg-Marquardt; the same forearm re-solve keeps the wrists exact.
 """
 from __future__ import annotations
 
@@ -50,7 +53,14 @@ import pyarrow as pa
 import torch
 from tamaththul3d.kinematics.fk import forward_kinematics
 from tamaththul3d.kinematics.rotations import rotvec_to_rotmat
-from tamaththul3d.kinematics.skeleton import L_ELBOW, L_SHOULDER, L_WRIST, R_ELBOW, R_SHOULDER, R_WRIST
+from tamaththul3d.kinematics.skeleton import (
+    L_ELBOW,
+    L_SHOULDER,
+    L_WRIST,
+    R_ELBOW,
+    R_SHOULDER,
+    R_WRIST,
+)
 
 from tamaththul3d import schemas
 from tamaththul3d.settings import opt
@@ -71,6 +81,7 @@ from .align import (
     rest_joints_of,
     wrist_glob_rotmats,
 )
+from .arm_fit import shoulder_swing_twist_angles
 from .base import GeometryOperator, OperatorContext
 from .camera import CameraModel, project, table_camera
 from .tables import check_same_keys
@@ -80,10 +91,17 @@ from .tables import check_same_keys
 @dataclass(frozen=True)
 class RefineConfig:
     enabled: bool = opt(True, "run the 2D refinement")
-    joints: Literal["shoulders", "shoulders_elbows"] = opt(
+    joints: Literal["shoulders", "shoulders_elbows", "arms"] = opt(
         "shoulders", "joints the 2D refinement optimises: `shoulders` (the paper's: shoulders only, pose keypoints of "
-                     "shoulders, elbows, wrists) or `shoulders_elbows` (shoulders and elbows, with the hand "
-                     "estimator's 2D wrist and knuckles as targets too; operators/refine.py)")
+                     "shoulders, elbows, wrists), `shoulders_elbows` (shoulders and elbows, with the hand "
+                     "estimator's 2D wrist and knuckles as targets too; operators/refine.py) or `arms` (collars, "
+                     "shoulders, elbows, the camera's scale and the root's position per frame, the focal length per "
+                     "video under a perspective camera, with the hand estimator's 16 hand landmarks as targets; "
+                     "operators/arm_fit.py)")
+    arms_iterations: int = opt(8, "arms: Levenberg-Marquardt iterations (converged in 5 on the shared clips and the "
+                                  "synthetic round trip; operators/arm_fit.py)", min=0, max=1000)
+    estimate_focal: bool = opt(True, "arms + body.camera = perspective: estimate one focal length per video (prior: "
+                                     "the body table's, from body.fov_deg)")
     weight_hand_2d: float = opt(1.0, "shoulders_elbows: weight of each hand-estimator target (wrist, 4 knuckles; "
                                      "times the hand score) relative to a pose keypoint", min=0)
     iterations: int = opt(50, "Adam iterations", min=0, max=10000)
@@ -107,8 +125,8 @@ SUPERVISED_SMPLX = (L_SHOULDER, R_SHOULDER, L_ELBOW, R_ELBOW, L_WRIST, R_WRIST)
 SUPERVISED_MEDIAPIPE = (11, 12, 13, 14, 15, 16)
 _SHOULDER_BODY_IDX = (L_SHOULDER - 1, R_SHOULDER - 1)
 _ELBOW_BODY_IDX = (L_ELBOW - 1, R_ELBOW - 1)
-RefineJoints = Literal["shoulders", "shoulders_elbows"]
-REFINE_JOINTS: tuple[str, ...] = ("shoulders", "shoulders_elbows")
+RefineJoints = Literal["shoulders", "shoulders_elbows", "arms"]
+REFINE_JOINTS: tuple[str, ...] = ("shoulders", "shoulders_elbows", "arms")
 #: Hand-estimator 2D targets of `shoulders_elbows`: MediaPipe hand landmarks (wrist, index / middle / ring / pinky
 #: MCP) and the SMPL-X joints at the same places (wrist, index1, middle1, ring1, pinky1), per side. The knuckles
 #: hang from the wrist alone, so their positions follow from the wrist's position and global rotation (the hand
@@ -134,10 +152,12 @@ class RefineSettings:
     weight_hand_2d: float = 1.0
     min_hand_score: float = 0.3
     camera: CameraModel = "weak_perspective"
+    estimate_focal: bool = True
+    arms_iterations: int = 8
 
     @classmethod
     def from_config(cls, r: RefineConfig, align: AlignConfig | None = None,
-                    camera: CameraModel = "weak_perspective") -> "RefineSettings":
+                    camera: CameraModel = "weak_perspective") -> RefineSettings:
         """The [refine] section, plus align's forearm method, twist limit and hand score threshold (the re-solve
         and the hand targets use them) and the run's camera model ([body] camera)."""
         align = align if align is not None else AlignConfig()
@@ -147,7 +167,8 @@ class RefineSettings:
                    shoulder_swing_limit_deg=r.shoulder_swing_limit_deg,
                    shoulder_twist_limit_deg=r.shoulder_twist_limit_deg, method=align.forearm,
                    forearm_twist_limit_deg=align.forearm_twist_limit_deg, joints=r.joints,
-                   weight_hand_2d=r.weight_hand_2d, min_hand_score=align.min_hand_score, camera=camera)
+                   weight_hand_2d=r.weight_hand_2d, min_hand_score=align.min_hand_score, camera=camera,
+                   estimate_focal=r.estimate_focal, arms_iterations=r.arms_iterations)
 
 
 def arm_points(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints: torch.Tensor,
@@ -185,27 +206,6 @@ def supervision(keypoints: pa.Table, body_valid: np.ndarray, cam: np.ndarray, mi
     usable = (np.isfinite(kp).all(-1) & np.isfinite(conf) & (conf >= min_conf)
               & (detected & body_valid & finite_rows(cam) & (cam[:, 0] > 0))[:, None])
     return np.where(usable[..., None], kp, 0.0), np.where(usable, conf, 0.0)
-
-
-def shoulder_swing_twist_angles(rotvecs: torch.Tensor, axes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Swing angle [0, pi] and signed twist angle of rotations given as rotation vectors, about unit `axes`.
-
-    rotvecs, axes: (..., 3). Straight from the quaternion q = (v, w) = (sin(a/2) u, cos(a/2)) with w >= 0:
-    twist = 2 atan2(v.f, w) and, since the swing's scalar part is sqrt(w^2 + (v.f)^2),
-    swing = 2 atan2(|v - (v.f) f|, sqrt(w^2 + (v.f)^2)). Cheaper than a matrix swing-twist inside the Adam loop,
-    and equal to `kinematics.rotations.swing_twist`'s split (tested). Gradients are finite at the identity.
-    """
-    angle = torch.linalg.vector_norm(rotvecs, dim=-1, keepdim=True)
-    # sin(a/2)/a = sinc(a / (2 pi)) / 2 with torch.sinc(x) = sin(pi x)/(pi x), smooth at 0.
-    v = rotvecs * (0.5 * torch.sinc(angle / (2 * math.pi)))
-    w = torch.cos(0.5 * angle)[..., 0]
-    sign = torch.where(w < 0, -1.0, 1.0).to(w.dtype)      # |a| > pi: use -q (same rotation) so that w >= 0
-    v, w = v * sign[..., None], w * sign
-    along = (v * axes).sum(-1)
-    perp = torch.linalg.vector_norm(v - along[..., None] * axes, dim=-1)
-    twist = 2.0 * torch.atan2(along, w)
-    swing = 2.0 * torch.atan2(perp, torch.sqrt(w * w + along * along))
-    return swing, twist
 
 
 def _limits_and_prior(theta_sh: torch.Tensor, theta_el: torch.Tensor | None, upper_axis: torch.Tensor,
@@ -440,6 +440,11 @@ def refine_tables(aligned: pa.Table, keypoints: pa.Table, body_model: Any, setti
     targets = wrist_glob_rotmats(go, torch.from_numpy(params["body_pose"]))
     if settings.joints == "shoulders":
         body_pose = refine_shoulders(params, rest, cam, kp, conf, settings, vposer, focal, principal)
+    elif settings.joints == "arms":
+        body_pose, cam, focal = _refine_arms(aligned, hands, params, rest, cam, focal, principal, kp, conf,
+                                             body_model, settings)
+        transl_t, cam_t = torch.from_numpy(params["transl"]), torch.from_numpy(cam)
+        focal_t = torch.from_numpy(focal)
     else:
         hand_targets, hand_weights = hand_supervision(hands, aligned, cam, settings.min_hand_score)
         body_pose = refine_shoulders_elbows(params, rest, cam, kp, conf, hand_targets, hand_weights,
@@ -454,12 +459,52 @@ def refine_tables(aligned: pa.Table, keypoints: pa.Table, body_model: Any, setti
                                       principal_t, settings.camera)
     out: dict[str, Any] = {name: aligned.column(name) for name in aligned.schema.names}
     out["body_pose"] = body_pose_t.numpy().astype(np.float32)
+    if settings.joints == "arms":
+        out["transl"] = params["transl"].astype(np.float32)
+        out["camera_weak_perspective"] = cam.astype(np.float32)
+        if settings.camera == "perspective":
+            out["camera_focal_px"] = focal.astype(np.float32)
     for k, side in enumerate(SIDES):
         out[f"{side}_wrist_twist_rad"] = twist[:, k].numpy().astype(np.float32)
     for name, err in (("reproj_error_initial_px", err_initial), ("reproj_error_px", err_final)):
         e = err.numpy()
         out[name] = pa.array(e.astype(np.float32), type=pa.float32(), mask=~np.isfinite(e))
     return out
+
+
+def _refine_arms(aligned: pa.Table, hands: pa.Table | None, params: dict[str, np.ndarray], rest: np.ndarray,
+                 cam: np.ndarray, focal: np.ndarray, principal: np.ndarray, kp: np.ndarray, conf: np.ndarray,
+                 body_model: Any, settings: RefineSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`refine.joints = "arms"` (operators/arm_fit.py). Updates params["transl"] in place; returns (body_pose
+    (N, 21, 3), cam (N, 3) with the fitted scale, focal (N, 2) px)."""
+    from .arm_fit import ArmFitWeights, fit_arm_chains, hand_offsets, hand_targets
+    from .image_agreement import table_joints
+
+    hand_uv, hand_w = hand_targets(hands, aligned, settings.min_hand_score)
+    ok = finite_rows(cam) & (cam[:, 0] > 0)
+    hand_w = np.where(ok[:, None], hand_w, 0.0)
+    offsets = hand_offsets(table_joints(aligned, body_model))
+    videos = aligned.column("video_id").to_numpy(zero_copy_only=False)
+    _, groups = np.unique(videos, return_inverse=True)
+    f = focal[:, 0]
+    focal0 = np.array([np.median(f[groups == g]) for g in range(int(groups.max()) + 1)]) if len(f) else np.ones(0)
+    weights = ArmFitWeights(hand=settings.weight_hand_2d, reg=settings.weight_reg,
+                            joint_limits=settings.weight_joint_limits,
+                            shoulder_swing_limit_deg=settings.shoulder_swing_limit_deg,
+                            shoulder_twist_limit_deg=settings.shoulder_twist_limit_deg,
+                            iterations=settings.arms_iterations,
+                            estimate_focal=settings.estimate_focal)
+    fit = fit_arm_chains(torch.from_numpy(params["global_orient"]), torch.from_numpy(params["body_pose"]),
+                         torch.from_numpy(rest), torch.from_numpy(params["transl"]),
+                         torch.from_numpy(np.where(ok, cam[:, 0], 1.0)),
+                         torch.from_numpy(np.ascontiguousarray(principal if settings.camera == "perspective"
+                                                               else cam[:, 1:])),
+                         torch.from_numpy(f), settings.camera, kp, conf, hand_uv, hand_w, offsets, groups, focal0,
+                         weights)
+    params["transl"] = fit["transl"]
+    cam = cam.copy()
+    cam[ok, 0] = fit["scale"][ok]
+    return fit["body_pose"], cam, np.stack([fit["focal"], fit["focal"]], -1)
 
 
 class RefineOperator(GeometryOperator):
@@ -482,7 +527,7 @@ class RefineOperator(GeometryOperator):
         self.vposer_checkpoint = config.vposer_checkpoint
 
     @classmethod
-    def from_run_config(cls, run_config: Any) -> "RefineOperator":
+    def from_run_config(cls, run_config: Any) -> RefineOperator:
         return cls(run_config.refine, OperatorContext.of(run_config), align=run_config.align,
                    camera=run_config.body.camera)
 
@@ -500,7 +545,8 @@ class RefineOperator(GeometryOperator):
                 "learning_rate": self.settings.learning_rate, "vposer": self.vposer_checkpoint or None}
 
     def compute(self, inputs: dict[str, pa.Table]) -> dict[str, Any]:
-        settings = self.settings if self.enabled else RefineSettings(**{**self.settings.__dict__, "iterations": 0})
+        settings = self.settings if self.enabled else RefineSettings(**{**self.settings.__dict__, "iterations": 0,
+                                                                           "arms_iterations": 0})
         hands = inputs.get("hands")
         if hands is not None:
             check_same_keys(inputs["aligned"], hands, "aligned", "hands")

@@ -59,7 +59,12 @@ import numpy as np
 import pyarrow as pa
 import torch
 from scipy.linalg import solveh_banded
-from tamaththul3d.kinematics.rotations import rotmat_to_6d, rotmat_to_rotvec, rotvec_to_rotmat, sixd_to_rotmat
+from tamaththul3d.kinematics.rotations import (
+    rotmat_to_6d,
+    rotmat_to_rotvec,
+    rotvec_to_rotmat,
+    sixd_to_rotmat,
+)
 
 from tamaththul3d import schemas
 from tamaththul3d.settings import opt
@@ -153,12 +158,14 @@ class SmoothSettings:
     camera: str = "weak_perspective"
     min_keypoint_confidence: float = 0.3
     hand_targets: bool = False
+    #: `refine.joints = "arms"`: the hand targets are the hand estimator's 16 hand landmarks (operators/arm_fit.py).
+    full_hand_targets: bool = False
     weight_hand_2d: float = 1.0
     min_hand_score: float = 0.3
 
     @classmethod
-    def from_config(cls, s: SmoothConfig, align: AlignConfig | None = None, refine: "RefineConfig | None" = None,
-                    camera: str = "weak_perspective") -> "SmoothSettings":
+    def from_config(cls, s: SmoothConfig, align: AlignConfig | None = None, refine: RefineConfig | None = None,
+                    camera: str = "weak_perspective") -> SmoothSettings:
         """The [smooth] section, plus align's forearm method, twist limit and hand score threshold (the forearm
         re-solve), refine's 2D targets (the image pass re-uses them) and the run's camera model ([body] camera)."""
         from .refine import RefineConfig
@@ -172,7 +179,8 @@ class SmoothSettings:
                    method=align.forearm, forearm_twist_limit_deg=align.forearm_twist_limit_deg,
                    image_pass_iterations=s.image_pass_iterations if s.image_pass else 0,
                    image_pass_temporal_scale=s.image_pass_temporal_scale, camera=camera,
-                   min_keypoint_confidence=r.min_keypoint_confidence, hand_targets=r.joints == "shoulders_elbows",
+                   min_keypoint_confidence=r.min_keypoint_confidence, hand_targets=r.joints in ("shoulders_elbows", "arms"),
+                   full_hand_targets=r.joints == "arms",
                    weight_hand_2d=r.weight_hand_2d, min_hand_score=align.min_hand_score)
 
     @property
@@ -462,8 +470,16 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
                                  schemas.column_to_numpy(refined, "camera_weak_perspective", np.float64)), axis=1)
     transl_cam = whittaker_smooth(transl_cam, w["translation"], shard_seg, lam["translation"])
     if settings.image_pass_iterations > 0 and keypoints is not None:
+        offsets = None
+        if settings.full_hand_targets:
+            from .arm_fit import hand_offsets
+            rotmats = body_model.full_pose_rotmats(
+                global_orient, body_pose.reshape(n, 63), None,
+                torch.from_numpy(out["left_hand_pose"].astype(np.float64).reshape(n, 45)),
+                torch.from_numpy(out["right_hand_pose"].astype(np.float64).reshape(n, 45)))
+            offsets = hand_offsets(body_model.joints_forward(rotmats, rest)[1].numpy())
         body_pose, twist = _image_pass(refined, keypoints, hands, settings, global_orient, body_pose, rest,
-                                       transl_cam, wrist_targets, axes, use, shard_seg, lam["body"])
+                                       transl_cam, wrist_targets, axes, use, shard_seg, lam["body"], offsets)
 
     out["global_orient"] = global_orient.numpy().astype(np.float32)
     out["body_pose"] = body_pose.numpy().astype(np.float32)
@@ -485,8 +501,9 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
 def _image_pass(refined: pa.Table, keypoints: pa.Table, hands: pa.Table | None, settings: SmoothSettings,
                 global_orient: torch.Tensor, body_pose: torch.Tensor, rest: torch.Tensor, transl_cam: np.ndarray,
                 wrist_targets: torch.Tensor, axes: torch.Tensor, use: torch.Tensor, shard_seg: np.ndarray,
-                lambdas: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-    """The final image-consistency pass on the smoothed arms, then the forearms re-solved for the smoothed wrists."""
+                lambdas: np.ndarray, hand_offsets: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The final image-consistency pass on the smoothed arms, then the forearms re-solved for the smoothed wrists.
+    hand_offsets: (N, 2, 16, 3) m with `full_hand_targets` (the smoothed hands' joints from their wrists)."""
     from .camera import table_camera
     from .refine import hand_supervision, supervision
     from .smooth_image import image_consistency_pass
@@ -494,13 +511,19 @@ def _image_pass(refined: pa.Table, keypoints: pa.Table, hands: pa.Table | None, 
     valid = refined.column("body_valid").to_numpy(zero_copy_only=False).astype(bool)
     cam = transl_cam[:, 3:]
     kp, conf = supervision(keypoints, valid, cam, settings.min_keypoint_confidence)
-    hand_t, hand_w = hand_supervision(hands if settings.hand_targets else None, refined, cam, settings.min_hand_score)
+    if settings.full_hand_targets:
+        from .arm_fit import hand_targets
+        hand_t, hand_w = hand_targets(hands, refined, settings.min_hand_score)
+        hand_w = np.where((np.isfinite(cam).all(-1) & (cam[:, 0] > 0))[:, None], hand_w, 0.0)
+    else:
+        hand_t, hand_w = hand_supervision(hands if settings.hand_targets else None, refined, cam,
+                                          settings.min_hand_score)
     body_pose = image_consistency_pass(global_orient, body_pose, rest, torch.from_numpy(transl_cam[:, :3]),
                                        torch.from_numpy(cam), kp, conf, hand_t, hand_w, wrist_targets, shard_seg,
                                        lambdas, settings.weight_hand_2d, settings.image_pass_iterations,
                                        settings.image_pass_temporal_scale, *(torch.from_numpy(a) for a in
                                                                             table_camera(refined)[1:]),
-                                       settings.camera)
+                                       settings.camera, hand_offsets)
     return realign_forearms(global_orient, body_pose, wrist_targets, axes, use, settings.method,
                             math.radians(settings.forearm_twist_limit_deg))
 
@@ -520,14 +543,14 @@ class SmoothOperator(GeometryOperator):
     config_section = "smooth"
 
     def __init__(self, config: SmoothConfig, context: OperatorContext | None = None, *,
-                 align: AlignConfig | None = None, refine: "RefineConfig | None" = None,
+                 align: AlignConfig | None = None, refine: RefineConfig | None = None,
                  camera: str = "weak_perspective"):
         super().__init__(config, context)
         self.settings = SmoothSettings.from_config(config, align, refine, camera)
         self.enabled = bool(config.enabled)
 
     @classmethod
-    def from_run_config(cls, run_config: Any) -> "SmoothOperator":
+    def from_run_config(cls, run_config: Any) -> SmoothOperator:
         return cls(run_config.smooth, OperatorContext.of(run_config), align=run_config.align,
                    refine=run_config.refine, camera=run_config.body.camera)
 

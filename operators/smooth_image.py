@@ -12,8 +12,9 @@ joint POSITIONS, instead of on each rotation:
       + w_reg |theta - theta_smoothed|^2
 
 - data: the pose keypoints of shoulders, elbows, wrists (confidence >= refine.min_keypoint_confidence) and, with
-  `refine.joints = "shoulders_elbows"`, the hand estimator's wrist and knuckles (times refine.weight_hand_2d) -
-  the same targets and weights as the refinement (`refine.supervision`, `refine.hand_supervision`);
+  `refine.joints = "shoulders_elbows"`, the hand estimator's wrist and knuckles (times refine.weight_hand_2d),
+  with `refine.joints = "arms"` its 16 hand landmarks (`arm_fit.hand_targets`) - the same targets and weights as
+  the refinement (`refine.supervision`, `refine.hand_supervision`);
 - temporal: the smoother's own body weights (smooth.weight_velocity / acceleration / jerk) times
   `smooth.image_pass_temporal_scale` (default 0.1); difference windows that cross a segment (cut or video
   boundary) are left out, as in the smoother. Against a data weight c ~ 1, l3 = 10 x 0.1 = 1 puts the -3 dB point
@@ -35,16 +36,21 @@ Only the shoulders' and elbows' local rotations change; everything else is the s
 """
 from __future__ import annotations
 
-
 import numpy as np
 import torch
-
 from tamaththul3d.kinematics.fk import forward_kinematics
 from tamaththul3d.kinematics.rotations import rotvec_to_rotmat
 
+from .align import (
+    ARM_SLOTS,
+    ARM_TREE_JOINTS,
+    ARM_TREE_PARENTS,
+    SIDES,
+    arm_rest_bones,
+    local_arm_rotmats,
+)
 from .camera import CameraModel, project
-from .align import ARM_SLOTS, ARM_TREE_JOINTS, ARM_TREE_PARENTS, SIDES, arm_rest_bones, local_arm_rotmats
-from .refine import HAND_TARGET_JOINTS, _ELBOW_BODY_IDX, _SHOULDER_BODY_IDX
+from .refine import _ELBOW_BODY_IDX, _SHOULDER_BODY_IDX, HAND_TARGET_JOINTS
 
 IMAGE_PASS_ITERATIONS = 50
 IMAGE_PASS_LR = 1e-2
@@ -67,7 +73,8 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
                            segment: np.ndarray, lambdas: np.ndarray, weight_hand_2d: float,
                            iterations: int = IMAGE_PASS_ITERATIONS, temporal_scale: float = 1.0,
                            focal: torch.Tensor | None = None, principal: torch.Tensor | None = None,
-                           camera: CameraModel = "weak_perspective") -> torch.Tensor:
+                           camera: CameraModel = "weak_perspective",
+                           hand_offsets: np.ndarray | None = None) -> torch.Tensor:
     """Re-fit the shoulders' and elbows' local rotations of all frames to the 2D evidence (module docstring).
 
     global_orient (N, 3), body_pose (N, 21, 3) radians (the smoother's output, float64); rest_joints (N, 55, 3) m;
@@ -75,6 +82,9 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
     `refine.supervision` (SUPERVISED order); hand_targets (N, 2, 5, 2) px and hand_weights (N, 2) from
     `refine.hand_supervision`; wrist_glob (N, 2, 3, 3) the wrists' (smoothed) global rotations; segment (N,) int
     smoothing segments (one id per (video, segment) of the shard); lambdas (3,) velocity, acceleration, jerk.
+    hand_offsets: (N, 2, K, 3) m, camera frame: the hand points' offsets from the wrist, when hand_targets are
+    (N, 2, K, 2) other than the wrist and knuckles (`refine.joints = "arms"`: the 16 hand joints,
+    `arm_fit.hand_offsets`); None: the wrist and knuckles from the rest pose and wrist_glob.
     Returns body_pose (N, 21, 3) float64 with new shoulder and elbow rotations (the forearm re-solve is the
     caller's).
     """
@@ -90,15 +100,24 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
     shoulder_pos = (joints[:, list(ARM_SLOTS["shoulder"])] + transl[:, None]).to(loop)
     bones = arm_rest_bones(rest_joints)
     upper_arm, forearm = bones["upper_arm"].to(loop), bones["forearm"].to(loop)
-    offsets = torch.stack([rest_joints[:, list(HAND_TARGET_JOINTS[s])] - rest_joints[:, HAND_TARGET_JOINTS[s][0], None]
-                           for s in SIDES], dim=1)                                    # (N, 2, 5, 3) wrist frame
-    hand_off = torch.einsum("nsij,nsmj->nsmi", wrist_glob, offsets).to(loop)          # camera frame, fixed
+    if hand_offsets is None:
+        offsets = torch.stack([rest_joints[:, list(HAND_TARGET_JOINTS[s])]
+                               - rest_joints[:, HAND_TARGET_JOINTS[s][0], None] for s in SIDES], dim=1)  # wrist frame
+        hand_off = torch.einsum("nsij,nsmj->nsmi", wrist_glob, offsets).to(loop)      # (N, 2, 5, 3) camera, fixed
+    else:
+        hand_off = torch.from_numpy(np.asarray(hand_offsets)).to(loop)                # (N, 2, K, 3) camera, fixed
+    k_hand = hand_off.shape[2]
+    hand_l = torch.from_numpy(hand_targets).to(loop)
+    if hand_offsets is not None and camera != "perspective":
+        from .arm_fit import (
+            hand_targets_at_scale,  # the same targets as the `arms` refinement
+        )
+        hand_l = hand_targets_at_scale(hand_l, hand_off, cam[:, 0].to(loop))
     cam_l = cam.to(loop)
     focal_l = (torch.ones(n, 2) if focal is None else focal).to(loop)
     principal_l = (cam[:, 1:] if principal is None else principal).to(loop)
     inv_s2 = 1.0 / cam_l[:, :1].clamp_min(1e-6) ** 2
     kp_l, conf_l = torch.from_numpy(keypoints_2d).to(loop), conf_t.to(loop)
-    hand_l = torch.from_numpy(hand_targets).to(loop)
     w_pose = conf_l * inv_s2                                                           # (N, 6)
     w_hand = weight_hand_2d * hand_w.to(loop) * inv_s2                                 # (N, 2)
     seg = torch.from_numpy(np.asarray(segment))
@@ -117,8 +136,9 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
         wrist_pos = elbow_pos + (elbow_glob @ forearm[..., None])[..., 0]
         arm = torch.cat((shoulder_pos, elbow_pos, wrist_pos), dim=1)                  # SUPERVISED order (N, 6, 3)
         data = (w_pose * ((project(arm, cam_l, focal_l, principal_l, camera) - kp_l) ** 2).sum(-1)).sum()
-        hand_pts = wrist_pos[:, :, None] + hand_off                                     # (N, 2, 5, 3)
-        hand_uv = project(hand_pts.reshape(n, 10, 3), cam_l, focal_l, principal_l, camera).reshape(n, 2, 5, 2)
+        hand_pts = wrist_pos[:, :, None] + hand_off                                     # (N, 2, K, 3)
+        hand_uv = project(hand_pts.reshape(n, 2 * k_hand, 3), cam_l, focal_l, principal_l,
+                          camera).reshape(n, 2, k_hand, 2)
         data = data + (w_hand * ((hand_uv - hand_l) ** 2).sum((-1, -2))).sum()
         moving = torch.cat((elbow_pos[:, :, None], hand_pts), dim=2)                   # (N, 2, 6, 3)
         temporal = sum(l * (_differences(moving, seg, k + 1) ** 2).sum() for k, l in enumerate(lam) if l > 0

@@ -1,0 +1,511 @@
+"""The arm-chain fit of `refine.joints = "arms"` (issue 9): the whole arm and the camera put on the 2D evidence.
+
+The paper's refinement frees the shoulders only; `shoulders_elbows` frees the elbows too. Neither can move the
+SHOULDER JOINTS (their positions hang from the collars and the camera), nor make the avatar's hand the size the
+image shows it. Measured on the shared clips (benchmarks/realvideo.py, refine table): the shoulders stay 3-8 px off
+their keypoints, and on the close-range selfie clip the avatar's hand is 38 px long where the hand estimator sees
+86 px, because a weak-perspective camera draws a hand 0.3 m in front of the torso at the torso's scale. This fit
+frees what those errors need, for all frames of a shard at once (independent except for the focal length):
+
+    collars, shoulders, elbows: (N, 2, 3) local rotations   -> the shoulder joints move (collars), the arms aim
+    `perspective` only: shift (N, 2) m, log s (N,)          -> the root's lateral position (transl x, y) and the
+                                                               camera's scale s = f / transl_z (px/m at the root)
+    `perspective` only: log f, one per video                -> the focal length, i.e. the depth relief: at fixed
+                                                               s the root's image does not move, only how much
+                                                               nearer points grow (the hands)
+
+    L = sum_j c_j rho(pi(p_j) - k_j) / s                    pose shoulders, elbows, wrists (confidence c_j)
+      + w_hand sum_side c_side sum_m rho(pi(q_m) - h_m) / s  the hand estimator's 16 hand landmarks (wrist + 15
+                                                             finger joints, MANO order), c_side its score
+      + w_reg (|d theta_sh|^2 + |d theta_el|^2) + w_collar |d theta_collar|^2      (d: from the aligned pose)
+      + w_scale (d log s)^2 + w_focal ((log f - log f0) / sigma_f)^2 + depth guard + the shoulders' joint limits
+
+rho(e) = sqrt(|e|^2 + eps^2) - eps (Charbonnier, eps = 1 px): the paper's L1 beyond a pixel, smooth at 0.
+q_m = wrist + o_m: the hand's joints hang from the wrist with the camera-frame offsets o_m of the aligned table
+(its wrist GLOBAL rotation and finger pose, both kept: the forearm is re-solved for that rotation afterwards), so
+the hand moves rigidly with the wrist and the fit places it. Under `perspective` its 2D size is its depth: the
+hand estimator's hand size pulls the hand to the depth it was seen at, which the arm must reach, and across a
+video that is what tells the focal length. Under `weak_perspective` a hand is drawn at the root's scale whatever
+its depth, so the camera is not freed and the landmarks are first scaled about their wrist to the avatar hand's
+own 2D size (`hand_targets_at_scale`): the hand is placed and turned as seen, not dragged by a size it cannot
+have. Every term is in metres at the signer (pixels / s), so no weight depends on resolution or distance.
+
+Constants (chosen from anatomy and units, not on the shared clips):
+- w_hand = 1: each detected 2D point counts once, by its detector's confidence (a pose keypoint by its
+  visibility, a hand landmark by the hand score); the hand then decides where the hand is (16 points on a crop
+  at 4-8x the pose model's resolution) and the pose keypoints where the arm is;
+- w_reg = 1 per rad^2 (as refine: 0.1 rad costs as much as 1 cm of 2D residual); w_collar = 4: the collar bone
+  (~0.15 m) moves the shoulder 1.5 cm per 0.1 rad, and the collar's range is a quarter of the shoulder's;
+- w_scale = 1: a 10 % change of the camera's scale costs as much as 1 cm of 2D residual;
+- the focal prior: log f0 from `body.fov_deg` (a phone's 69.4 degrees), sigma_f = FOCAL_LOG_SIGMA = 0.5 (a factor
+  of 1.65: 46-98 degrees at 1 sigma), w_focal = 1;
+- the depth guard keeps every arm joint at least MIN_FIT_DEPTH_M = 0.15 m in front of the camera.
+Solved by batched Levenberg-Marquardt (`_ChainProblem`): closed-form Jacobians, one small normal-equation block per
+frame, the focal length eliminated per video by its Schur complement; `iterations` steps (5 converge on the shared
+clips and on the synthetic round trips of tests/operators/test_arm_fit.py).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+import torch
+from tamaththul3d.kinematics.fk import forward_kinematics
+from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
+
+from tamaththul3d import schemas
+
+from .align import (
+    ARM_SLOTS,
+    ARM_TREE_JOINTS,
+    ARM_TREE_PARENTS,
+    SIDES,
+    arm_rest_bones,
+    local_arm_rotmats,
+)
+from .camera import CameraModel, project
+from .image_agreement import HAND_JOINTS, MANO_FROM_MEDIAPIPE
+
+FOCAL_LOG_SIGMA = 0.5
+MIN_FIT_DEPTH_M = 0.15
+#: The data term's smooth core (px): below it the residual counts quadratically (`_robust_px`).
+ROBUST_EPS_PX = 1.0
+#: Body-pose indices (0-based into body_pose (21, 3)) of the collars, shoulders, elbows (left, right).
+COLLAR_IDX = (12, 13)
+SHOULDER_IDX = (15, 16)
+ELBOW_IDX = (17, 18)
+
+
+@dataclass(frozen=True)
+class ArmFitWeights:
+    hand: float = 1.0
+    reg: float = 1.0
+    collar: float = 4.0
+    scale: float = 1.0
+    focal: float = 1.0
+    joint_limits: float = 10.0
+    shoulder_swing_limit_deg: float = 150.0
+    shoulder_twist_limit_deg: float = 90.0
+    iterations: int = 8
+    estimate_focal: bool = True
+
+
+def hand_targets(hands: pa.Table | None, aligned: pa.Table, min_score: float) -> tuple[np.ndarray, np.ndarray]:
+    """(targets (N, 2, 16, 2) px, weights (N, 2)): the hand estimator's 2D landmarks of the 16 hand joints (MANO
+    order, `image_agreement.MANO_FROM_MEDIAPIPE`), where the final hand came from the hand estimator, its score is
+    at least `min_score` and all landmarks are finite (weight = the score); elsewhere 0."""
+    n = aligned.num_rows
+    targets, weights = np.zeros((n, 2, 16, 2)), np.zeros((n, 2))
+    if hands is None:
+        return targets, weights
+    for k, side in enumerate(SIDES):
+        lm = schemas.column_to_numpy(hands, f"{side}_keypoints_2d", np.float64)[:, list(MANO_FROM_MEDIAPIPE)]
+        score = np.nan_to_num(hands.column(f"{side}_score").to_numpy(zero_copy_only=False).astype(np.float64))
+        used = aligned.column(f"{side}_hand_source").to_numpy(zero_copy_only=False) == "hand_estimator"
+        ok = used & (score >= min_score) & np.isfinite(lm).all((-1, -2))
+        targets[ok, k] = lm[ok]
+        weights[ok, k] = score[ok]
+    return targets, weights
+
+
+def hand_offsets(joints: np.ndarray) -> np.ndarray:
+    """(N, 2, 16, 3) metres, camera frame: the 16 hand joints (HAND_JOINTS) minus the wrist, from posed joints
+    (N, 55, 3). They depend only on the wrist's global rotation and the finger pose, which the fit keeps."""
+    return np.stack([joints[:, list(HAND_JOINTS[s])] - joints[:, HAND_JOINTS[s][0], None] for s in SIDES], axis=1)
+
+
+def hand_targets_at_scale(hand_uv: torch.Tensor, hand_off: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """Weak perspective only: the hand landmarks (..., 2, K, 2) px scaled about their wrist (landmark 0) to the
+    avatar hand's own 2D size, the 2D Procrustes scale of its projected offsets hand_off (..., 2, K, 3) m at the
+    camera scale `scale` (...,) px/m onto the landmarks (clamped to [1/4, 4]).
+
+    Weak perspective draws every joint at the root's scale, so a hand nearer the camera than the torso (the
+    close-range case: 2.3x on shared/selfie_signing) is drawn smaller than it is seen, and no placement fixes that.
+    Matched to the scaled landmarks, the hand is put where its wrist was seen and turned as it was seen, the camera
+    keeps the torso's scale, and the arm is not dragged towards the fingers of a hand drawn too small.
+    """
+    proj = hand_off[..., :2] * scale[..., None, None, None]
+    a = proj - proj.mean(-2, keepdim=True)
+    b = hand_uv - hand_uv.mean(-2, keepdim=True)
+    ratio = torch.sqrt((a * a).sum((-1, -2)) / (b * b).sum((-1, -2)).clamp_min(1e-12)).clamp(0.25, 4.0)
+    wrist_uv = hand_uv[..., :1, :]
+    return wrist_uv + (hand_uv - wrist_uv) * ratio[..., None, None]
+
+
+def shoulder_swing_twist_angles(rotvecs: torch.Tensor, axes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Swing angle [0, pi] and signed twist angle of rotations given as rotation vectors, about unit `axes`.
+
+    rotvecs, axes: (..., 3). Straight from the quaternion q = (v, w) = (sin(a/2) u, cos(a/2)) with w >= 0:
+    twist = 2 atan2(v.f, w) and, since the swing's scalar part is sqrt(w^2 + (v.f)^2),
+    swing = 2 atan2(|v - (v.f) f|, sqrt(w^2 + (v.f)^2)). Cheaper than a matrix swing-twist inside the Adam loop,
+    and equal to `kinematics.rotations.swing_twist`'s split (tested). Gradients are finite at the identity.
+    """
+    angle = torch.linalg.vector_norm(rotvecs, dim=-1, keepdim=True)
+    # sin(a/2)/a = sinc(a / (2 pi)) / 2 with torch.sinc(x) = sin(pi x)/(pi x), smooth at 0.
+    v = rotvecs * (0.5 * torch.sinc(angle / (2 * math.pi)))
+    w = torch.cos(0.5 * angle)[..., 0]
+    sign = torch.where(w < 0, -1.0, 1.0).to(w.dtype)      # |a| > pi: use -q (same rotation) so that w >= 0
+    v, w = v * sign[..., None], w * sign
+    along = (v * axes).sum(-1)
+    perp = torch.linalg.vector_norm(v - along[..., None] * axes, dim=-1)
+    twist = 2.0 * torch.atan2(along, w)
+    swing = 2.0 * torch.atan2(perp, torch.sqrt(w * w + along * along))
+    return swing, twist
+
+
+def _robust_px(residual: torch.Tensor) -> torch.Tensor:
+    """Per-point robust distance (...,) px of 2D residuals (..., 2): the Charbonnier sqrt(|r|^2 + eps^2) - eps with
+    eps = ROBUST_EPS_PX, i.e. L1-like (the paper's) beyond a pixel, so an outlier pulls with a bounded force, and
+    smooth near 0, so Gauss-Newton steps converge onto exact targets instead of chattering about the L1 kink."""
+    return torch.sqrt((residual * residual).sum(-1) + ROBUST_EPS_PX ** 2) - ROBUST_EPS_PX
+
+
+def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints: torch.Tensor,
+                   transl: torch.Tensor, scale: torch.Tensor, principal: torch.Tensor, focal: torch.Tensor,
+                   camera: CameraModel, pose_uv: np.ndarray, pose_w: np.ndarray, hand_uv: np.ndarray,
+                   hand_w: np.ndarray, hand_off: np.ndarray, groups: np.ndarray, focal0: np.ndarray,
+                   weights: ArmFitWeights) -> dict[str, np.ndarray]:
+    """Fit collars, shoulders, elbows, camera scale and root shift of every frame (module docstring).
+
+    global_orient (N, 3), body_pose (N, 21, 3) radians; rest_joints (N, 55, 3) m; transl (N, 3) m; scale (N,) px/m
+    (the weak camera's s); principal (N, 2) px: the weak camera's (tx, ty) / the pinhole's centre (u = s (x +
+    transl_x) + tx under weak perspective); focal (N,) px; camera: the run's model; pose_uv (N, 6, 2) px and pose_w
+    (N, 6) (refine.SUPERVISED order: shoulders, elbows, wrists; weight 0 = unused); hand_uv (N, 2, 16, 2) px,
+    hand_w (N, 2) (`hand_targets`); hand_off (N, 2, 16, 3) m (`hand_offsets`); groups (N,) int: frames of one video
+    share one focal length; focal0 (G,) px: each group's prior focal length.
+    Returns float64 arrays: body_pose (N, 21, 3), transl (N, 3) (transl_z = f / s), scale (N,), focal (N,).
+    Frames without any target keep everything but the focal length's depth (transl_z = f / s) exactly.
+    """
+    n = body_pose.shape[0]
+    groups = np.asarray(groups, dtype=np.int64)
+    num_groups = int(groups.max()) + 1 if n else 0
+    pose_w_t, hand_w_t = torch.from_numpy(pose_w), torch.from_numpy(hand_w)
+    active = ((pose_w_t > 0).sum(-1) >= 2) | (hand_w_t.sum(-1) > 0)
+    body_out = body_pose.clone()
+    transl_out, scale_out, focal_out = transl.clone(), scale.clone(), focal.clone()
+    estimate_focal = weights.estimate_focal and camera == "perspective"
+    if weights.iterations == 0 or not bool(active.any()):
+        return {"body_pose": body_out.numpy(), "transl": transl_out.numpy(), "scale": scale_out.numpy(),
+                "focal": focal_out.numpy()}
+    idx = torch.nonzero(active)[:, 0]
+    # float64: the normal equations of a 21-parameter block are poorly scaled in float32 (px vs radians).
+    loop = torch.float32
+    go, bp, rest, tr = global_orient[idx], body_pose[idx], rest_joints[idx], transl[idx]
+    local = local_arm_rotmats(go, bp)
+    glob, joints = forward_kinematics(local, rest[:, list(ARM_TREE_JOINTS)], ARM_TREE_PARENTS)
+    spine3 = ARM_TREE_JOINTS.index(9)
+    spine3_glob = glob[:, spine3, None].to(loop)                                         # (n, 1, 3, 3)
+    collar_slots, shoulder_slots = list(ARM_SLOTS["collar"]), list(ARM_SLOTS["shoulder"])
+    collar_pos = joints[:, collar_slots].to(loop)                                        # (n, 2, 3), fixed
+    tree_rest = rest[:, list(ARM_TREE_JOINTS)]
+    collar_bone = (tree_rest[:, shoulder_slots] - tree_rest[:, collar_slots]).to(loop)   # collar -> shoulder, rest
+    bones = arm_rest_bones(rest)
+    upper_arm, forearm = bones["upper_arm"].to(loop), bones["forearm"].to(loop)
+    upper_axis = upper_arm / torch.linalg.vector_norm(upper_arm, dim=-1, keepdim=True)
+    theta_c0, theta_s0, theta_e0 = (bp[:, list(i)].to(loop) for i in (COLLAR_IDX, SHOULDER_IDX, ELBOW_IDX))
+    log_s0 = torch.log(scale[idx].clamp_min(1e-6)).to(loop)
+    grp = torch.from_numpy(groups)[idx]
+    log_f0 = torch.log(torch.from_numpy(np.asarray(focal0, np.float64))).to(loop)
+    # Start at each video's mean focal length; the prior pulls towards focal0.
+    log_focal = np.log(np.maximum(focal.detach().double().numpy(), 1e-6))
+    start = np.bincount(groups, log_focal, num_groups) / np.maximum(np.bincount(groups, None, num_groups), 1)
+    log_f = torch.from_numpy(start).to(loop)
+    tr_xy0, centre = tr[:, :2].to(loop), principal[idx].to(loop)
+    pose_uv_t, pose_wl = torch.from_numpy(pose_uv)[idx].to(loop), pose_w_t[idx].to(loop)
+    hand_uv_t, hand_wl = torch.from_numpy(hand_uv)[idx].to(loop), hand_w_t[idx].to(loop)
+    hand_off_t = torch.from_numpy(hand_off)[idx].to(loop)
+    if camera != "perspective":
+        hand_uv_t = hand_targets_at_scale(hand_uv_t, hand_off_t, torch.exp(log_s0))
+    m = len(idx)
+    state = _ChainState(rotvec_to_rotmat(torch.cat((theta_c0, theta_s0, theta_e0), dim=1)).contiguous(),
+                        torch.zeros(m, 2, dtype=loop), log_s0.clone(), log_f.clone())
+    problem = _ChainProblem(spine3_glob[:, 0], collar_pos, collar_bone, upper_arm, forearm, upper_axis, hand_off_t,
+                            tr_xy0, centre, grp, camera, estimate_focal,
+                            torch.cat((pose_uv_t.reshape(m, 3, 2, 2).transpose(1, 2), hand_uv_t), dim=2),
+                            torch.cat((pose_wl.reshape(m, 3, 2).transpose(1, 2),
+                                       weights.hand * hand_wl[..., None].expand(m, 2, 16)), dim=2),
+                            torch.cat((theta_c0, theta_s0, theta_e0), dim=1), log_s0, log_f0, weights)
+    state = problem.solve(state, num_groups)
+    rotvecs = rotmat_to_rotvec(state.local)                                             # (m, 6, 3)
+    theta_c, theta_s, theta_e = rotvecs[:, 0:2], rotvecs[:, 2:4], rotvecs[:, 4:6]
+    log_s, shift, log_f = state.log_s, state.shift, state.log_f
+    fitted = bp.clone()
+    for slots, theta in ((COLLAR_IDX, theta_c), (SHOULDER_IDX, theta_s), (ELBOW_IDX, theta_e)):
+        fitted[:, list(slots)] = theta.detach().to(fitted.dtype)
+    body_out[idx] = fitted
+    scale_out[idx] = torch.exp(log_s).to(scale_out.dtype)
+    transl_out[idx, :2] = (tr_xy0 + shift).to(transl_out.dtype)
+    f_all = torch.exp(log_f).to(focal_out.dtype)[torch.from_numpy(groups)] if estimate_focal else focal_out
+    focal_out = f_all.clone()
+    transl_out[:, 2] = focal_out / scale_out
+    return {"body_pose": body_out.numpy(), "transl": transl_out.numpy(), "scale": scale_out.numpy(),
+            "focal": focal_out.numpy()}
+
+
+@dataclass(frozen=True)
+class _ChainState:
+    """The free variables: local rotations (m, 6, 3, 3) of (collar L, R, shoulder L, R, elbow L, R); the root's
+    shift (m, 2) m, log s (m,) (perspective only); log f (G,) per video (perspective + estimate_focal only)."""
+    local: torch.Tensor
+    shift: torch.Tensor
+    log_s: torch.Tensor
+    log_f: torch.Tensor
+
+
+def _cross_rows(levers: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """d(row . (delta x lever)) / d delta = lever x row: levers (..., 3), rows (..., R, 3) -> (..., R, 3).
+    Written out by components (several times faster than torch.linalg.cross on these small trailing axes)."""
+    l0, l1, l2 = (levers[..., None, k] for k in range(3))
+    r0, r1, r2 = rows.unbind(-1)
+    return torch.stack((l1 * r2 - l2 * r1, l2 * r0 - l0 * r2, l0 * r1 - l1 * r0), dim=-1)
+
+
+class _ChainProblem:
+    """The arm-chain objective of `fit_arm_chains` and its batched Levenberg-Marquardt solver.
+
+    Rotations are updated on the manifold: a step perturbs each joint's GLOBAL rotation by exp(delta) (world frame),
+    which turns every point below it about the joint, d p = delta x (p - p_joint), so the Jacobians are closed-form
+    cross products; the hand's points move with the wrist (their camera-frame offsets are fixed, the wrist's global
+    rotation being kept by the forearm re-solve). The 2D data term is the Charbonnier sum of c / s sqrt(|e|^2 +
+    eps^2) - eps, minimised by iteratively reweighted Gauss-Newton; priors are quadratic in the local rotation
+    vectors (their Jacobian taken as the parent's rotation transposed, exact to first order at small steps); the
+    focal length of each video is eliminated by the Schur complement of the per-frame blocks (bundle adjustment).
+    A step is kept only where it lowers the objective: per frame, or per video when the focal length couples them.
+    Points are side-major, (m, 2, 19, .): per side shoulder, elbow, wrist, then the 16 hand joints.
+    """
+
+    LEVEL = torch.tensor([0, 1, 2] + [2] * 16)   # 0: moved by the collar; 1: + the shoulder; 2: + the elbow
+    GUARD = math.sqrt(200.0)                      # depth guard: 100 relu(d_min - z)^2 written as 0.5 r^2
+
+    def __init__(self, spine3_glob, collar_pos, collar_bone, upper_arm, forearm, upper_axis, hand_off, root_xy,
+                 centre, groups, camera, estimate_focal, targets, data_weights, theta0, log_s0, log_f0,
+                 weights: ArmFitWeights):
+        self.spine3, self.collar_pos, self.collar_bone = spine3_glob, collar_pos, collar_bone
+        self.upper_arm, self.forearm, self.upper_axis, self.hand_off = upper_arm, forearm, upper_axis, hand_off
+        self.root_xy, self.centre, self.groups = root_xy, centre, groups
+        self.persp, self.estimate_focal = camera == "perspective", estimate_focal
+        self.camera = camera
+        self.targets, self.data_weights, self.theta0 = targets, data_weights, theta0.reshape(-1, 18)
+        self.log_s0, self.log_f0, self.weights = log_s0, log_f0, weights
+        self.num_free = 18 + (3 if self.persp else 0)
+        self.level_masks = [(self.LEVEL >= j).to(theta0.dtype)[None, None, :, None, None] for j in range(3)]
+
+    # ---- forward --------------------------------------------------------------------------------------------
+    def forward(self, st: _ChainState) -> dict[str, torch.Tensor]:
+        m = st.local.shape[0]
+        collar_g = self.spine3[:, None] @ st.local[:, 0:2]
+        shoulder_g = collar_g @ st.local[:, 2:4]
+        elbow_g = shoulder_g @ st.local[:, 4:6]
+        shoulder = self.collar_pos + (collar_g @ self.collar_bone[..., None])[..., 0]          # (m, 2, 3)
+        elbow = shoulder + (shoulder_g @ self.upper_arm[..., None])[..., 0]
+        wrist = elbow + (elbow_g @ self.forearm[..., None])[..., 0]
+        s, f = torch.exp(st.log_s), torch.exp(st.log_f)[self.groups]
+        root = torch.cat((self.root_xy + st.shift, (f / s)[:, None]), dim=-1)
+        arm = torch.stack((shoulder, elbow, wrist), dim=2)                                    # (m, 2, 3, 3)
+        anchors = torch.cat((arm, wrist[:, :, None].expand(m, 2, 16, 3)), dim=2)             # (m, 2, 19, 3)
+        points = torch.cat((arm, wrist[:, :, None] + self.hand_off), dim=2) + root[:, None, None]
+        cam = torch.cat((s[:, None], self.centre), dim=-1)
+        uv = project(points.reshape(m, 38, 3), cam, torch.stack((f, f), -1), self.centre,
+                     self.camera).reshape(m, 2, 19, 2)
+        pivots = torch.stack((self.collar_pos, shoulder, elbow), dim=1)                      # (m, 3, 2, 3)
+        return {"collar_g": collar_g, "shoulder_g": shoulder_g, "pivots": pivots, "anchors": anchors,
+                "points": points, "uv": uv, "s": s, "f": f}
+
+    def rotvecs(self, st: _ChainState) -> torch.Tensor:
+        """(m, 18) the local rotation vectors, slot-major (collar L, R, shoulder L, R, elbow L, R)."""
+        return rotmat_to_rotvec(st.local).reshape(-1, 18)
+
+    def _limits(self, theta_s: torch.Tensor) -> torch.Tensor:
+        w = self.weights
+        swing, twist = shoulder_swing_twist_angles(theta_s.reshape(-1, 2, 3), self.upper_axis)
+        return math.sqrt(2 * w.joint_limits) * torch.cat(
+            (torch.relu(swing - math.radians(w.shoulder_swing_limit_deg)),
+             torch.relu(twist.abs() - math.radians(w.shoulder_twist_limit_deg))), dim=1)
+
+    def _prior_scales(self, dtype: torch.dtype) -> torch.Tensor:
+        w = self.weights
+        return torch.tensor([math.sqrt(2 * w.collar)] * 6 + [math.sqrt(2 * w.reg)] * 12, dtype=dtype)
+
+    def frame_costs(self, st: _ChainState) -> torch.Tensor:
+        """The objective of each frame (m,): robust 2D data + priors + the depth guard (not the focal prior)."""
+        out = self.forward(st)
+        err = out["uv"] - self.targets
+        w = self.data_weights / out["s"][:, None, None]
+        cost = (w * (torch.sqrt((err * err).sum(-1) + ROBUST_EPS_PX ** 2) - ROBUST_EPS_PX)).sum((-1, -2))
+        theta = self.rotvecs(st)
+        cost = cost + 0.5 * ((self._prior_scales(theta.dtype) * (theta - self.theta0)) ** 2).sum(-1)
+        if self.persp:
+            cost = cost + self.weights.scale * (st.log_s - self.log_s0) ** 2
+            cost = cost + 0.5 * ((self.GUARD * torch.relu(MIN_FIT_DEPTH_M - out["points"][..., 2])) ** 2).sum((-1, -2))
+        if self.weights.joint_limits > 0:
+            cost = cost + 0.5 * (self._limits(theta[:, 6:12]) ** 2).sum(-1)
+        return cost
+
+    # ---- linearisation --------------------------------------------------------------------------------------
+    def normal_equations(self, st: _ChainState) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None,
+                                                         torch.Tensor | None, torch.Tensor | None]:
+        """Gauss-Newton normal equations of the IRLS surrogate at st, assembled per side without a dense Jacobian:
+        (H (m, P, P), g (m, P), H_xf (m, P), H_ff (m,), g_f (m,)); the last three only with the focal length.
+
+        Parameters, side-major: left collar, shoulder, elbow (world-frame rotation steps, 9), the same right (9),
+        then under perspective the root's shift (2) and log s (1). Each 2D point contributes w J^T J with J its
+        (2, 9 + c) Jacobian over its own side's rotations and the c camera parameters (shift, log s, log f)."""
+        out = self.forward(st)
+        m, dtype = st.local.shape[0], st.local.dtype
+        pts, uv, s, f = out["points"], out["uv"], out["s"], out["f"]
+        err = uv - self.targets                                                           # (m, 2, 19, 2)
+        irls = (self.data_weights / s[:, None, None]) / torch.sqrt((err * err).sum(-1) + ROBUST_EPS_PX ** 2)
+        if self.persp:
+            z = pts[..., 2].clamp_min(1e-6)
+            fz = f[:, None, None] / z
+            zero = torch.zeros_like(z)
+            rows = torch.stack((torch.stack((fz, zero, -fz * pts[..., 0] / z), -1),
+                                torch.stack((zero, fz, -fz * pts[..., 1] / z), -1)), -2)   # du/dp (m, 2, 19, 2, 3)
+        else:
+            rows = torch.zeros(m, 2, 19, 2, 3, dtype=dtype)
+            rows[..., 0, 0] = s[:, None, None]
+            rows[..., 1, 1] = s[:, None, None]
+        cols = []
+        for joint in range(3):                       # collar, shoulder, elbow: the only loop, over the tree
+            lever = out["anchors"] - out["pivots"][:, joint][:, :, None]                   # (m, 2, 19, 3)
+            cols.append(_cross_rows(lever, rows) * self.level_masks[joint])               # (m, 2, 19, 2, 3)
+        if self.persp:
+            cols += [rows[..., :2], (rows[..., 2] * (-(f / s))[:, None, None, None])[..., None]]
+        if self.estimate_focal:
+            cols.append(((uv - self.centre[:, None, None]) + rows[..., 2] * (f / s)[:, None, None, None])[..., None])
+        jac = torch.cat(cols, dim=-1).reshape(m, 2, 38, -1)                              # (m, side, 2K, 9 + c)
+        nc = jac.shape[-1] - 9
+        jw = jac * irls.repeat_interleave(2, dim=2)[..., None]
+        hs = jw.transpose(-1, -2) @ jac                                                   # (m, 2, 9 + c, 9 + c)
+        gs = (jw.transpose(-1, -2) @ err.reshape(m, 2, 38, 1))[..., 0]                   # (m, 2, 9 + c)
+        zero = torch.zeros(m, 9, 9, dtype=dtype)
+        if nc:
+            h = torch.cat((torch.cat((hs[:, 0, :9, :9], zero, hs[:, 0, :9, 9:]), dim=2),
+                           torch.cat((zero, hs[:, 1, :9, :9], hs[:, 1, :9, 9:]), dim=2),
+                           torch.cat((hs[:, 0, 9:, :9], hs[:, 1, 9:, :9], hs[:, 0, 9:, 9:] + hs[:, 1, 9:, 9:]), dim=2)),
+                          dim=1)
+            g = torch.cat((gs[:, 0, :9], gs[:, 1, :9], gs[:, 0, 9:] + gs[:, 1, 9:]), dim=1)
+        else:
+            h = torch.cat((torch.cat((hs[:, 0], zero), dim=2), torch.cat((zero, hs[:, 1]), dim=2)), dim=1)
+            g = gs.reshape(m, 18)
+        # Priors on the local rotation vectors: d theta / d delta = parent^T (first order), so J^T J = scale^2 I
+        # and J^T r = scale parent r, per joint and side.
+        w = self.weights
+        theta = self.rotvecs(st)
+        parents = torch.stack((self.spine3[:, None].expand(m, 2, 3, 3), out["collar_g"], out["shoulder_g"]),
+                              dim=2)                                                      # (m, side, joint, 3, 3)
+        scales = self._prior_scales(dtype).reshape(3, 2, 3).transpose(0, 1)              # (side, joint, 3)
+        r_prior = (scales[None] * (theta - self.theta0).reshape(m, 3, 2, 3).transpose(1, 2))  # (m, 2, 3, 3)
+        g_prior = (scales[None] * (parents @ r_prior[..., None])[..., 0]).reshape(m, 18)
+        diag = torch.zeros(m, h.shape[1], dtype=dtype)
+        diag[:, :18] = (scales ** 2).reshape(18)
+        g = g.clone()
+        g[:, :18] += g_prior
+        if self.persp:
+            diag[:, 20] += 2 * w.scale
+            g[:, 20] += 2 * w.scale * (st.log_s - self.log_s0)
+        h = h + torch.diag_embed(diag)
+        if w.joint_limits > 0:
+            theta_s = theta[:, 6:12].detach().requires_grad_(True)
+            with torch.enable_grad():
+                lim = self._limits(theta_s)                                               # (m, 4)
+                if bool((lim > 0).any()):
+                    jl = torch.stack([torch.autograd.grad(lim[:, row].sum(), theta_s, retain_graph=row < 3)[0]
+                                      for row in range(4)], dim=1)                        # (m, 4, 6)
+                    for side in range(2):
+                        c0 = 9 * side + 3
+                        j_side = jl[..., 3 * side:3 * side + 3] @ parents[:, side, 1].transpose(-1, -2)
+                        h[:, c0:c0 + 3, c0:c0 + 3] += j_side.transpose(1, 2) @ j_side
+                        g[:, c0:c0 + 3] += (j_side.transpose(1, 2) @ lim.detach()[..., None])[..., 0]
+        if self.persp:
+            depth = pts[..., 2]
+            active = depth < MIN_FIT_DEPTH_M
+            if bool(active.any()):
+                ez = torch.zeros_like(rows[..., :1, :])
+                ez[..., 0, 2] = 1.0
+                jz = [(_cross_rows(out["anchors"] - out["pivots"][:, j][:, :, None], ez)
+                       * self.level_masks[j])[..., 0, :] for j in range(3)]
+                jz += [torch.zeros(m, 2, 19, 2, dtype=dtype), (-(f / s))[:, None, None, None].expand(m, 2, 19, 1)]
+                if self.estimate_focal:
+                    jz.append((f / s)[:, None, None, None].expand(m, 2, 19, 1))
+                jz = torch.cat(jz, dim=-1) * (-self.GUARD * active.to(dtype))[..., None]   # (m, 2, 19, 9 + c)
+                rz = self.GUARD * torch.relu(MIN_FIT_DEPTH_M - depth)
+                hz = jz.transpose(-1, -2) @ jz                                            # (m, 2, 9 + c, 9 + c)
+                gz = (jz.transpose(-1, -2) @ rz[..., None])[..., 0]
+                for side in range(2):
+                    ix = torch.tensor(list(range(9 * side, 9 * side + 9)) + list(range(18, 18 + nc)))
+                    h[:, ix[:, None], ix[None, :]] += hz[:, side]
+                    g[:, ix] += gz[:, side]
+        p = self.num_free                                   # log f, when estimated, is index p (the last)
+        if self.estimate_focal:
+            return h[:, :p, :p], g[:, :p], h[:, :p, p], h[:, p, p], g[:, p]
+        return h, g, None, None, None
+
+    def step(self, st: _ChainState, delta: torch.Tensor, delta_f: torch.Tensor) -> _ChainState:
+        """Apply a step: per joint exp(delta) on the left of its global rotation (children keep their locals)."""
+        m = st.local.shape[0]
+        # delta is side-major (L collar, shoulder, elbow, R ...); the slots are joint-major (collar L, R, ...).
+        turn = rotvec_to_rotmat(delta[:, :18].reshape(m, 2, 3, 3).transpose(1, 2).reshape(m, 6, 3))
+        collar_g = self.spine3[:, None] @ st.local[:, 0:2]
+        shoulder_g = collar_g @ st.local[:, 2:4]
+        elbow_g = shoulder_g @ st.local[:, 4:6]
+        tc, ts, te = turn[:, 0:2], turn[:, 2:4], turn[:, 4:6]
+        collar_n = tc @ collar_g
+        shoulder_n = ts @ tc @ shoulder_g
+        elbow_n = te @ ts @ tc @ elbow_g
+        local = torch.cat((self.spine3[:, None].transpose(-1, -2) @ collar_n,
+                           collar_n.transpose(-1, -2) @ shoulder_n,
+                           shoulder_n.transpose(-1, -2) @ elbow_n), dim=1)
+        shift, log_s = st.shift, st.log_s
+        if self.persp:
+            shift, log_s = shift + delta[:, 18:20], log_s + delta[:, 20]
+        return _ChainState(local, shift, log_s, st.log_f + delta_f)
+
+    def solve(self, st: _ChainState, num_groups: int) -> _ChainState:
+        w = self.weights
+        m = st.local.shape[0]
+        lm_groups = self.groups if self.estimate_focal else torch.arange(m)
+        num_lm = num_groups if self.estimate_focal else m
+        prior_f = 2.0 * w.focal / FOCAL_LOG_SIGMA ** 2          # focal prior 0.5 prior_f (log f - log f0)^2
+        dtype = st.local.dtype
+        eye = torch.eye(self.num_free, dtype=dtype)
+
+        def totals(state: _ChainState, costs: torch.Tensor) -> torch.Tensor:
+            t = torch.zeros(num_lm, dtype=dtype).index_add_(0, lm_groups, costs)
+            return t + 0.5 * prior_f * (state.log_f - self.log_f0) ** 2 if self.estimate_focal else t
+
+        def group_sum(values: torch.Tensor) -> torch.Tensor:
+            return torch.zeros(num_lm, dtype=dtype).index_add_(0, lm_groups, values)
+
+        costs = self.frame_costs(st)
+        total = totals(st, costs)
+        damping = torch.full((num_lm,), 1e-3, dtype=dtype)
+        for _ in range(w.iterations):          # LM iterations, every frame and video in one batched step
+            hxx, grad, hxf, hff, gf = self.normal_equations(st)
+            a = hxx + damping[lm_groups][:, None, None] * torch.diagonal(hxx, dim1=1, dim2=2).diag_embed() \
+                + 1e-9 * eye
+            if hxf is not None:
+                solved = torch.linalg.solve(a, torch.stack((grad, hxf), -1))
+                a_g, a_b = solved[..., 0], solved[..., 1]
+                schur = group_sum(hff - (hxf * a_b).sum(-1)) + prior_f
+                rhs = group_sum(gf - (hxf * a_g).sum(-1)) + prior_f * (st.log_f - self.log_f0)
+                delta_f = -rhs / (schur * (1.0 + damping))
+                delta = -(a_g + a_b * delta_f[self.groups][:, None])
+            else:
+                delta = -torch.linalg.solve(a, grad[..., None])[..., 0]
+                delta_f = torch.zeros_like(st.log_f)
+            cand = self.step(st, delta, delta_f)
+            cand_costs = self.frame_costs(cand)
+            cand_total = totals(cand, cand_costs)
+            better = cand_total < total
+            keep = better[lm_groups]
+            st = _ChainState(torch.where(keep[:, None, None, None], cand.local, st.local),
+                             torch.where(keep[:, None], cand.shift, st.shift),
+                             torch.where(keep, cand.log_s, st.log_s),
+                             torch.where(better, cand.log_f, st.log_f) if self.estimate_focal else st.log_f)
+            costs = torch.where(keep, cand_costs, costs)
+            total = torch.where(better, cand_total, total)
+            damping = torch.where(better, damping * 0.3, damping * 10.0).clamp(1e-8, 1e8)
+        return st

@@ -1,0 +1,205 @@
+"""Issue 9: the arm-chain fit of `refine.joints = "arms"` (operators/arm_fit.py) on exactly known synthetic inputs:
+known pose and camera -> projections -> fit -> recovered, under both cameras, float32 and float64 inputs."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from geometry_cases import (
+    SIDES,
+    aligned_wrist_glob,
+    make_keypoints,
+    run_operator,
+    table_arm_points,
+    true_arm_points,
+)
+from tamaththul3d.kinematics.rotations import geodesic_distance
+from tamaththul3d.operators import align as al
+from tamaththul3d.operators import arm_fit as af
+from tamaththul3d.operators import refine as rf
+from tamaththul3d.operators.camera import project
+from test_image_agreement import _hand_landmarks, _perturbed_case, _truth_joints
+
+from tamaththul3d import schemas
+
+
+def _scene(body_model, n=30, seed=0, depth=0.9):
+    """A signer at `depth` m with random arm poses; (params, rest, truth joints (N, 55, 3) camera frame)."""
+    rng = np.random.default_rng(seed)
+    go = np.array([math.pi, 0.0, 0.0]) + rng.normal(0, 0.05, (n, 3))
+    bp = rng.normal(0, 0.1, (n, 21, 3))
+    bp[:, [15, 16]] += rng.normal(0, 0.5, (n, 2, 3))
+    bp[:, [17, 18]] += rng.normal(0, 0.5, (n, 2, 3))
+    # Arms reaching towards the camera (flexed at the shoulder about x): hands nearer than the torso.
+    bp[:, 15, 0] -= 0.8
+    bp[:, 16, 0] -= 0.8
+    betas = np.zeros((n, 10))
+    transl = np.array([0.0, 0.3, depth]) + rng.normal(0, 0.01, (n, 3))
+    rest = al.rest_joints_of(body_model, betas)
+    rotmats = body_model.full_pose_rotmats(torch.from_numpy(go), torch.from_numpy(bp.reshape(n, 63)))
+    _, joints = body_model.joints_forward(rotmats, torch.from_numpy(rest), torch.from_numpy(transl))
+    return {"global_orient": go, "body_pose": bp, "transl": transl}, rest, joints.numpy()
+
+
+def _targets(joints, camera, scale, focal, centre):
+    """Pose (N, 6, 2) and hand (N, 2, 16, 2) px of the true joints through a known camera."""
+    n = len(joints)
+    cam = torch.from_numpy(np.column_stack([scale, np.tile(centre, (n, 1))]))
+    f = torch.from_numpy(np.tile([focal, focal], (n, 1)).astype(np.float64))
+    c = torch.from_numpy(np.tile(centre, (n, 1)).astype(np.float64))
+    uv = project(torch.from_numpy(joints), cam, f, c, camera).numpy()
+    pose = uv[:, list(rf.SUPERVISED_SMPLX)]
+    hand = np.stack([uv[:, list(af.HAND_JOINTS[s])] for s in SIDES], axis=1)
+    return pose, hand
+
+
+def _fit(params, rest, joints, camera, scale, focal0, pose_uv, hand_uv, dtype, **weights):
+    n = len(rest)
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(dtype)
+    transl = params["transl"].copy()
+    transl[:, 2] = focal0 / scale
+    return af.fit_arm_chains(
+        t(params["global_orient"]), t(params["body_pose"]), t(rest), t(transl), t(scale),
+        t(np.tile([320.0, 240.0], (n, 1))), t(np.full(n, focal0)), camera, pose_uv, np.full((n, 6), 0.9), hand_uv,
+        np.full((n, 2), 0.9), af.hand_offsets(joints), np.zeros(n, np.int64), np.array([focal0]),
+        af.ArmFitWeights(**{"iterations": 200, **weights}))
+
+
+def _perturb(params, seed, collar=0.1, shoulder=0.2, elbow=0.25):
+    rng = np.random.default_rng(seed)
+    out = {k: v.copy() for k, v in params.items()}
+    n = len(out["body_pose"])
+    out["body_pose"][:, list(af.COLLAR_IDX)] += rng.normal(0, collar, (n, 2, 3))
+    out["body_pose"][:, list(af.SHOULDER_IDX)] += rng.normal(0, shoulder, (n, 2, 3))
+    out["body_pose"][:, list(af.ELBOW_IDX)] += rng.normal(0, elbow, (n, 2, 3))
+    return out
+
+
+def _reprojection(body_model, body_pose, params, rest, transl, camera, scale, focal, pose_uv, hand_uv):
+    """Mean px error of the fitted chain against the targets (the hand hung from the fitted wrist)."""
+    n = len(rest)
+    rotmats = body_model.full_pose_rotmats(torch.from_numpy(params["global_orient"]),
+                                           torch.from_numpy(np.asarray(body_pose, np.float64).reshape(n, 63)))
+    _, joints = body_model.joints_forward(rotmats, torch.from_numpy(rest), torch.from_numpy(transl))
+    pose, hand = _targets(joints.numpy(), camera, scale, focal, np.array([320.0, 240.0]))
+    return (float(np.linalg.norm(pose - pose_uv, axis=-1).mean()),
+            float(np.linalg.norm(hand[..., :1, :] - hand_uv[..., :1, :], axis=-1).mean()))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_weak_perspective_fit_recovers_the_arms_in_the_image(body_model, dtype):
+    params, rest, joints = _scene(body_model)
+    scale, focal = np.full(len(rest), 600.0), 540.0
+    pose_uv, hand_uv = _targets(joints, "weak_perspective", scale, focal, np.array([320.0, 240.0]))
+    start = _perturb(params, seed=1)
+    before = _reprojection(body_model, start["body_pose"], params, rest, params["transl"], "weak_perspective",
+                           scale, focal, pose_uv, hand_uv)
+    fit = _fit(start, rest, joints, "weak_perspective", scale, focal, pose_uv, hand_uv, dtype, reg=0.01,
+               collar=0.04)
+    after = _reprojection(body_model, fit["body_pose"], params, rest, fit["transl"], "weak_perspective",
+                          fit["scale"], focal, pose_uv, hand_uv)
+    assert after[0] < 0.15 * before[0] and after[0] < 2.0, (before, after)
+    assert after[1] < 0.15 * before[1] and after[1] < 2.0, (before, after)
+    # Weak perspective: the camera keeps the torso's scale and the root does not move.
+    np.testing.assert_allclose(fit["scale"], scale, rtol=1e-6)
+    np.testing.assert_allclose(fit["transl"][:, :2], params["transl"][:, :2], atol=1e-6)
+    # Only collars, shoulders and elbows change.
+    changed = np.flatnonzero(np.abs(fit["body_pose"] - start["body_pose"]).max(axis=(0, 2)) > 1e-7)
+    assert set(changed) <= set(af.COLLAR_IDX + af.SHOULDER_IDX + af.ELBOW_IDX), changed
+
+
+def test_perspective_fit_estimates_the_focal_length_from_the_hands(body_model):
+    """Hands 0.3-0.5 m nearer than the torso, seen through a 420 px pinhole; the fit starts at 700 px (the torso
+    alone cannot tell: at fixed s px/m the root's image does not depend on f) and the hands' 2D sizes pull it
+    back to the truth."""
+    params, rest, joints = _scene(body_model, n=40, depth=0.8)
+    f_true, f0 = 420.0, 700.0
+    z = params["transl"][:, 2]
+    scale = f_true / z
+    pose_uv, hand_uv = _targets(joints, "perspective", scale, f_true, np.array([320.0, 240.0]))
+    fit = _fit(params, rest, joints, "perspective", scale, f0, pose_uv, hand_uv, torch.float64, focal=0.01)
+    err_before, err_after = abs(math.log(f0 / f_true)), abs(math.log(float(fit["focal"][0]) / f_true))
+    assert err_after < 0.25 * err_before, (fit["focal"][0], f_true)
+    np.testing.assert_allclose(fit["transl"][:, 2], fit["focal"] / fit["scale"], rtol=1e-6)
+    assert np.ptp(fit["focal"]) == 0.0  # one focal length per video
+
+
+def test_frames_without_targets_keep_their_pose_and_camera(body_model):
+    params, rest, joints = _scene(body_model, n=6)
+    n, scale = len(rest), np.full(6, 600.0)
+    pose_uv, hand_uv = _targets(joints, "weak_perspective", scale, 540.0, np.array([320.0, 240.0]))
+    start = _perturb(params, seed=2)
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a))
+    pose_w = np.full((n, 6), 0.9)
+    hand_w = np.full((n, 2), 0.9)
+    pose_w[:3] = 0.0
+    hand_w[:3] = 0.0
+    transl = start["transl"].copy()
+    transl[:, 2] = 540.0 / scale
+    fit = af.fit_arm_chains(t(start["global_orient"]), t(start["body_pose"]), t(rest), t(transl), t(scale),
+                            t(np.tile([320.0, 240.0], (n, 1))), t(np.full(n, 540.0)), "weak_perspective", pose_uv,
+                            pose_w, hand_uv, hand_w, af.hand_offsets(joints), np.zeros(n, np.int64),
+                            np.array([540.0]), af.ArmFitWeights(iterations=20))
+    np.testing.assert_array_equal(fit["body_pose"][:3], start["body_pose"][:3])
+    np.testing.assert_array_equal(fit["transl"][:3], transl[:3])
+    assert np.abs(fit["body_pose"][3:] - start["body_pose"][3:]).max() > 1e-4
+
+
+def test_hand_targets_at_scale_undo_a_nearer_hand():
+    """Landmarks of the avatar's own hand drawn 2.3x larger about its wrist (a hand nearer the camera) are scaled
+    back exactly onto the avatar's projection."""
+    g = torch.Generator().manual_seed(0)
+    off = torch.randn(5, 2, 16, 3, generator=g, dtype=torch.float64) * 0.04
+    off[..., 0, :] = 0.0
+    scale = torch.full((5,), 700.0, dtype=torch.float64)
+    wrist_uv = torch.randn(5, 2, 1, 2, generator=g, dtype=torch.float64) * 50 + 300
+    avatar = wrist_uv + off[..., :2] * 700.0
+    seen = wrist_uv + 2.3 * off[..., :2] * 700.0
+    torch.testing.assert_close(af.hand_targets_at_scale(seen, off, scale), avatar)
+
+
+@pytest.mark.parametrize("method", al.FOREARM_METHODS)
+def test_arms_refinement_keeps_the_wrist_and_puts_the_hand_on_the_hand(body_model, method):
+    """Through the operator: the hand estimator's landmarks pull the hand onto the image, the wrists keep the
+    hand estimator's global rotation exactly (< 1e-5 rad) and the wrist twist stays zero (swing_twist)."""
+    aligned, hands, truth = _perturbed_case(body_model)
+    keypoints = make_keypoints(truth, noise_px=0.5)
+    joints = _truth_joints(truth, body_model)
+    inputs = {"aligned": aligned, "keypoints": keypoints, "hands": hands}
+    out = {j: run_operator(rf.RefineOperator, body_model, inputs,
+                           refine={"joints": j, "iterations": 200, "weight_reg": 0.05},
+                           align={"forearm": method, "forearm_twist_limit_deg": 180.0})
+           for j in ("shoulders", "arms")}
+    from tamaththul3d.operators import image_agreement as ia
+
+    def hand_px(table):
+        uv = ia.project_points(ia.table_joints(table, body_model), table)
+        return float(np.mean([np.linalg.norm(uv[:, list(ia.HAND_JOINTS[s])]
+                                             - _hand_landmarks(joints, s)[:, list(ia.MANO_FROM_MEDIAPIPE)],
+                                             axis=-1).mean() for s in SIDES]))
+
+    assert hand_px(out["arms"]) < 0.3 * hand_px(aligned), (hand_px(aligned), hand_px(out["arms"]))
+    assert hand_px(out["arms"]) < 0.6 * hand_px(out["shoulders"])
+    err = geodesic_distance(torch.from_numpy(aligned_wrist_glob(out["arms"])), torch.from_numpy(truth["target"]))
+    assert float(err.max()) < 1e-5
+    if method == "swing_twist":
+        twist = np.stack([out["arms"].column(f"{s}_wrist_twist_rad").to_numpy() for s in SIDES], 1)
+        assert np.abs(twist).max() < 1e-4
+    xy = lambda t: np.linalg.norm(table_arm_points(t, truth)[:, 2:, :2] - true_arm_points(truth)[:, 2:, :2],
+                                  axis=-1).mean()
+    assert xy(out["arms"]) < 0.5 * xy(aligned), (xy(aligned), xy(out["arms"]))
+    np.testing.assert_array_equal(schemas.column_to_numpy(out["arms"], "right_hand_pose"),
+                                  schemas.column_to_numpy(aligned, "right_hand_pose"))
+
+
+def test_arms_refinement_without_hands_uses_the_pose_keypoints_only(body_model):
+    aligned, _, truth = _perturbed_case(body_model, n=20, seed=7)
+    keypoints = make_keypoints(truth, noise_px=0.5)
+    out = run_operator(rf.RefineOperator, body_model, {"aligned": aligned, "keypoints": keypoints},
+                       refine={"joints": "arms", "iterations": 200})
+    assert np.isfinite(schemas.column_to_numpy(out, "body_pose")).all()
+    before = schemas.column_to_numpy(out, "reproj_error_initial_px").mean()
+    after = schemas.column_to_numpy(out, "reproj_error_px").mean()
+    assert after < 0.5 * before, (before, after)
