@@ -34,13 +34,14 @@ class BodyConfig:
     batch_size: int = opt(16, "inference batch", min=1)
     providers: list[str] = opt([], "ONNX Runtime providers in order; empty: CUDA if present, else CPU")
     intra_op_threads: int = opt(0, "ONNX Runtime threads per operator (0: its default, one per core)", min=0)
-    image_plane_weight: float = opt(0.75, "mediapipe backend: how far each pose world landmark's x, y moves towards "
+    image_plane_weight: float = opt(0.7, "mediapipe backend: how far each pose world landmark's x, y moves towards "
                                           "its 2D landmark before the IK (0: world landmarks as they are; see "
                                           "operators/backends/body_ik.py for the measured trade-off)", min=0, max=1)
     camera: Literal["weak_perspective", "perspective"] = opt(
-        "weak_perspective", "the run's camera (operators/camera.py): `weak_perspective` (the paper's: u = s x + tx) "
-                            "or `perspective` (pinhole u = f x / z + cx with camera_focal_px / camera_principal_px); "
-                            "every stage fits and projects with it")
+        "perspective", "the run's camera (operators/camera.py): `perspective` (default: pinhole u = f x / z + cx with "
+                       "camera_focal_px / camera_principal_px; with refine.joints = arms the focal length is "
+                       "estimated per video) or `weak_perspective` (the paper's: u = s x + tx); every stage fits "
+                       "and projects with it")
     fov_deg: float = opt(69.4, "field of view (degrees) along the image's longer side, for the focal length when the "
                                "body estimator gives none: f = max(W, H) / (2 tan(fov / 2)); default: a phone main "
                                "camera (26 mm full-frame equivalent)", min=1, max=170)

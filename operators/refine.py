@@ -92,13 +92,13 @@ from .tables import check_same_keys
 class RefineConfig:
     enabled: bool = opt(True, "run the 2D refinement")
     joints: Literal["shoulders", "shoulders_elbows", "arms"] = opt(
-        "shoulders", "joints the 2D refinement optimises: `shoulders` (the paper's: shoulders only, pose keypoints of "
+        "arms", "joints the 2D refinement optimises: `shoulders` (the paper's: shoulders only, pose keypoints of "
                      "shoulders, elbows, wrists), `shoulders_elbows` (shoulders and elbows, with the hand "
                      "estimator's 2D wrist and knuckles as targets too; operators/refine.py) or `arms` (collars, "
                      "shoulders, elbows, the camera's scale and the root's position per frame, the focal length per "
                      "video under a perspective camera, with the hand estimator's 16 hand landmarks as targets; "
                      "operators/arm_fit.py)")
-    arms_iterations: int = opt(8, "arms: Levenberg-Marquardt iterations (converged in 5 on the shared clips and the "
+    arms_iterations: int = opt(6, "arms: Levenberg-Marquardt iterations (converged in 5 on the shared clips and the "
                                   "synthetic round trip; operators/arm_fit.py)", min=0, max=1000)
     estimate_focal: bool = opt(True, "arms + body.camera = perspective: estimate one focal length per video (prior: "
                                      "the body table's, from body.fov_deg)")
@@ -153,7 +153,7 @@ class RefineSettings:
     min_hand_score: float = 0.3
     camera: CameraModel = "weak_perspective"
     estimate_focal: bool = True
-    arms_iterations: int = 8
+    arms_iterations: int = 6
 
     @classmethod
     def from_config(cls, r: RefineConfig, align: AlignConfig | None = None,

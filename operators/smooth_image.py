@@ -55,6 +55,8 @@ from .refine import _ELBOW_BODY_IDX, _SHOULDER_BODY_IDX, HAND_TARGET_JOINTS
 IMAGE_PASS_ITERATIONS = 50
 IMAGE_PASS_LR = 1e-2
 IMAGE_PASS_REG = 1e-3
+#: With the 16 hand joints as targets (MANO order), the ones the temporal terms follow: wrist and 4 knuckles.
+TEMPORAL_HAND = (0, 1, 4, 7, 10)
 _STENCILS = {1: (-1.0, 1.0), 2: (1.0, -2.0, 1.0), 3: (-1.0, 3.0, -3.0, 1.0)}
 
 
@@ -140,7 +142,11 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
         hand_uv = project(hand_pts.reshape(n, 2 * k_hand, 3), cam_l, focal_l, principal_l,
                           camera).reshape(n, 2, k_hand, 2)
         data = data + (w_hand * ((hand_uv - hand_l) ** 2).sum((-1, -2))).sum()
-        moving = torch.cat((elbow_pos[:, :, None], hand_pts), dim=2)                   # (N, 2, 6, 3)
+        # The temporal terms on the elbow, the wrist and the four knuckles (MANO order 0, 1, 4, 7, 10 when the
+        # 16 hand joints are targets): the hand's points move rigidly with the wrist here, so more of them
+        # would only weigh the same motion more (and cost a third of the pass).
+        moving = torch.cat((elbow_pos[:, :, None], hand_pts if k_hand <= 5 else hand_pts[:, :, list(TEMPORAL_HAND)]),
+                           dim=2)                                                       # (N, 2, 6, 3)
         temporal = sum(l * (_differences(moving, seg, k + 1) ** 2).sum() for k, l in enumerate(lam) if l > 0
                        and n > k + 1)
         reg = IMAGE_PASS_REG * (((theta_sh - theta_sh0) ** 2).sum() + ((theta_el - theta_el0) ** 2).sum())

@@ -19,8 +19,12 @@ signer's still gets the signer's directions. Vectorised over frames; the only lo
    smoothed arm reprojection, % of box height):
        weight 0:    13 / 16 / 16 mm,  3.1 / 2.9 / 3.7 %
        weight 0.5:  17 / 18 / 18 mm,  2.4 / 2.5 / 3.0 %
-       weight 0.75: 20 / 20 / 21 mm,  2.3 / 2.4 / 2.8 %   <- default: both within their floors (30 mm, 3 %)
+       weight 0.75: 20 / 20 / 21 mm,  2.3 / 2.4 / 2.8 %   (the default until the perspective default, below)
        weight 1:    24 / 22 / 24 mm,  2.2 / 2.4 / 2.8 %
+   Under the perspective camera (the default since refine.joints = "arms"; back-projection along each landmark's
+   ray through the nominal body.fov_deg focal) the same clips give 24.0 / 21.7 / 30.3 mm at 0.75 and
+   22.7 / 20.8 / 28.5 mm at 0.7, the final image agreement unchanged within 0.6 px (benchmarks/realvideo.py), so
+   the default is 0.7: within the 30 mm floor under both cameras. Chosen on the shared clips, as 0.75 was.
 1. Pelvis (global_orient): the torso frame x = hip line (subject's left minus right; the shoulder line when the hips
    are unseen, as in most signing videos), y = hips midpoint -> shoulders midpoint, z = x cross y, mapped from the
    same frame built on the model's rest joints.
@@ -112,7 +116,7 @@ SCORE_LANDMARKS = tuple(range(23))
 
 #: How far the landmarks' image-plane positions move from MediaPipe's world landmarks towards its 2D landmarks
 #: before the IK (step 0; 0 = world landmarks only). See the module docstring for the measured trade-off.
-IMAGE_PLANE_WEIGHT = 0.75
+IMAGE_PLANE_WEIGHT = 0.7
 
 ARMS = {  # side: (collar, shoulder, elbow, wrist, index1, pinky1) SMPL-X; (shoulder, elbow, wrist, index, pinky) MP
     "left": ((L_COLLAR, L_SHOULDER, L_ELBOW, L_WRIST, L_INDEX1, L_PINKY1),

@@ -147,8 +147,12 @@ def make_detections(n: int, boxes: np.ndarray | None = None, video_ids=None) -> 
 
 
 def run_operator(cls, body_model, inputs: dict, **sections) -> pa.Table:
-    """Run a geometry operator with the test body model and config overrides {section: {key: value}}."""
-    op = cls.from_run_config(Config().replace(**sections) if sections else Config())
+    """Run a geometry operator with the test body model and config overrides {section: {key: value}}.
+
+    The cases here are observed through the weak-perspective CAMERA, so that is the run's camera unless a test
+    names another (`body={"camera": ...}`)."""
+    sections = {"body": {"camera": "weak_perspective"}, **sections}
+    op = cls.from_run_config(Config().replace(**sections))
     op._heavy_body_model = body_model
     op._heavy_vposer = None  # read by refine only
     op._identity = op.identity()

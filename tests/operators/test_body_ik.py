@@ -189,7 +189,9 @@ def test_operator_end_to_end_camera_and_invalid_frames(body_model, standin_model
     idx = np.arange(T, dtype=np.int32)
     frames = FrameBatch("synthetic_signer", idx, idx / 30.0, np.zeros((T, 1, 1, 3), np.uint8), W, H)
     kp = keypoints_table(frames, kp2d.numpy(), np.ones((T, 33)), world.numpy(), detected)
-    cfg = Config().replace(body_model={"path": str(standin_model_dir), "allow_standin": False})
+    # The landmarks are a weak-perspective image: the test names that camera (the default is the pinhole).
+    cfg = Config().replace(body_model={"path": str(standin_model_dir), "allow_standin": False},
+                           body={"camera": "weak_perspective"})
     op = BodyOperator.from_run_config(cfg)
     table = op({"keypoints": kp, "detections": detections_table(frames)}, frames)
     assert table.num_rows == T
@@ -284,7 +286,8 @@ def test_operator_estimates_one_shape_per_video_from_its_frames(body_model, stan
     kp2d = 256.0 * world[..., :2] + torch.tensor([W / 2, H / 2], dtype=torch.float64)
     conf = np.ones((T, 33))
     conf[:, [MP["l_ear"], MP["r_ear"], 0]] = 0.0  # no head points here: head at rest, not part of this test
-    op = BodyOperator.from_run_config(Config().replace(body_model={"path": str(standin_model_dir), "allow_standin": False}))
+    op = BodyOperator.from_run_config(Config().replace(body_model={"path": str(standin_model_dir), "allow_standin": False},
+                                                       body={"camera": "weak_perspective"}))
     tables = []
     for video, half in (("a", slice(0, 8)), ("a", slice(8, 16)), ("b", slice(0, 8))):
         idx = np.arange(T, dtype=np.int32)[half]

@@ -22,7 +22,6 @@ import pytest
 import torch
 
 from tamaththul3d import schemas
-from tamaththul3d.kinematics.rotations import project_weak_perspective
 
 SHARED_VIDEOS = (Path(__file__).resolve().parents[2] / "../shared/data/videos").resolve()
 CLIPS = ("asl_house", "asl_wrong_what", "selfie_signing")
@@ -69,7 +68,11 @@ def arm_reprojection(table: pa.Table, body_model) -> np.ndarray:
     n = table.num_rows
     rotmats = body_model.full_pose_rotmats(col("global_orient"), col("body_pose").reshape(n, 63))
     _, joints = body_model.joints_forward(rotmats, body_model.rest_joints(col("betas")), col("transl"))
-    return project_weak_perspective(joints[:, list(ARM_JOINTS)], col("camera_weak_perspective")).numpy()
+    from tamaththul3d.operators.image_agreement import project_points
+    from tamaththul3d.workflow.config import Config
+
+    # The run's camera (the fixture runs the defaults).
+    return project_points(joints[:, list(ARM_JOINTS)].numpy(), table, Config().body.camera)
 
 
 def reprojection_share(table: pa.Table, keypoints: pa.Table, detections: pa.Table, body_model) -> float:

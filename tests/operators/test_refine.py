@@ -16,6 +16,12 @@ from geometry_cases import (
 )
 
 
+def run_refine(body_model, inputs, refine=None, **sections):
+    """The paper's shoulder-only refinement (`refine.joints = "shoulders"`), which this file tests."""
+    return run_operator(rf.RefineOperator, body_model, inputs, refine={"joints": "shoulders", **(refine or {})},
+                        **sections)
+
+
 def aligned_case(body_model, forearm="swing_twist", **kw):
     # The random test arms are not anatomical (elbow twists beyond 90 deg): the twist limit off, the exact case.
     body, hands, truth = make_case(body_model, **kw)
@@ -34,7 +40,7 @@ def arm_error_mm(table, truth) -> float:
 def test_refinement_corrects_perturbed_shoulders_and_keeps_the_wrist_rotation(body_model, method):
     aligned, truth = aligned_case(body_model, method, n=60, seed=1, shoulder_noise=0.2)
     keypoints = make_keypoints(truth, noise_px=1.0)
-    out = run_operator(rf.RefineOperator, body_model, {"aligned": aligned, "keypoints": keypoints},
+    out = run_refine(body_model, {"aligned": aligned, "keypoints": keypoints},
                        align={"forearm": method, "forearm_twist_limit_deg": 180.0})
     before, after = arm_error_mm(aligned, truth), arm_error_mm(out, truth)
     assert after < 0.6 * before, (before, after)
@@ -62,7 +68,7 @@ def test_output_wrist_is_the_one_the_optimiser_fitted(body_model, method):
     of the refined table are exactly where the optimiser put them (aligned elbow with the fitted shoulders)."""
     aligned, truth = aligned_case(body_model, method, n=30, seed=4, shoulder_noise=0.2)
     keypoints = make_keypoints(truth, noise_px=1.0)
-    out = run_operator(rf.RefineOperator, body_model, {"aligned": aligned, "keypoints": keypoints},
+    out = run_refine(body_model, {"aligned": aligned, "keypoints": keypoints},
                        align={"forearm": method})
     fitted = schemas.column_to_numpy(aligned, "body_pose", np.float64).copy()
     fitted[:, [15, 16]] = schemas.column_to_numpy(out, "body_pose", np.float64)[:, [15, 16]]
@@ -77,7 +83,7 @@ def test_frames_without_keypoints_keep_their_shoulders(body_model):
     detected = np.ones(10, bool)
     detected[[3, 7]] = False
     keypoints = set_column(keypoints, "pose_detected", detected)
-    out = run_operator(rf.RefineOperator, body_model, {"aligned": aligned, "keypoints": keypoints})
+    out = run_refine(body_model, {"aligned": aligned, "keypoints": keypoints})
     bp_in = schemas.column_to_numpy(aligned, "body_pose")
     bp_out = schemas.column_to_numpy(out, "body_pose")
     np.testing.assert_allclose(bp_out[[3, 7]], bp_in[[3, 7]], atol=1e-6)
@@ -114,7 +120,7 @@ def test_joint_limits_pull_an_out_of_range_shoulder_back(body_model):
 def test_zero_iterations_or_disabled_change_nothing(body_model):
     aligned, truth = aligned_case(body_model, n=5, seed=5, shoulder_noise=0.2)
     keypoints = make_keypoints(truth)
-    out = run_operator(rf.RefineOperator, body_model, {"aligned": aligned, "keypoints": keypoints},
+    out = run_refine(body_model, {"aligned": aligned, "keypoints": keypoints},
                        refine={"enabled": False})
     np.testing.assert_allclose(schemas.column_to_numpy(out, "body_pose"), schemas.column_to_numpy(aligned, "body_pose"),
                                atol=2e-6)
@@ -124,19 +130,19 @@ def test_bad_input(body_model):
     aligned, truth = aligned_case(body_model, n=5, seed=6)
     keypoints = make_keypoints(truth)
     with pytest.raises(al.TableKeyError):
-        run_operator(rf.RefineOperator, body_model, {"aligned": aligned, "keypoints": keypoints.slice(1, 4)})
+        run_refine(body_model, {"aligned": aligned, "keypoints": keypoints.slice(1, 4)})
     bad = set_column(aligned, "transl", np.full((5, 3), np.nan))
     with pytest.raises(ValueError, match="non-finite"):
-        run_operator(rf.RefineOperator, body_model, {"aligned": bad, "keypoints": keypoints})
+        run_refine(body_model, {"aligned": bad, "keypoints": keypoints})
     # NaN keypoints count as unseen, not as a silent wrong target.
     kp = schemas.column_to_numpy(keypoints, "keypoints_2d").copy()
     kp[1] = np.nan
-    out = run_operator(rf.RefineOperator, body_model,
+    out = run_refine(body_model,
                        {"aligned": aligned, "keypoints": set_column(keypoints, "keypoints_2d", kp.reshape(5, 66))})
     assert out.column("reproj_error_px").to_pylist()[1] is None
-    empty = run_operator(rf.RefineOperator, body_model, {"aligned": aligned.slice(0, 0), "keypoints": keypoints.slice(0, 0)})
+    empty = run_refine(body_model, {"aligned": aligned.slice(0, 0), "keypoints": keypoints.slice(0, 0)})
     assert empty.num_rows == 0
-    one = run_operator(rf.RefineOperator, body_model, {"aligned": aligned.slice(2, 1), "keypoints": keypoints.slice(2, 1)})
+    one = run_refine(body_model, {"aligned": aligned.slice(2, 1), "keypoints": keypoints.slice(2, 1)})
     assert one.num_rows == 1
 
 

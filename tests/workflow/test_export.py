@@ -366,7 +366,7 @@ def _evidence_tables(smooth: pa.Table, body_model, offset_px: float) -> dict[str
 
     n = smooth.num_rows
     joints = ia.table_joints(smooth, body_model)
-    uv = ia.project_points(joints, smooth) + np.array([offset_px, 0.0])
+    uv = ia.project_points(joints, smooth, Config().body.camera) + np.array([offset_px, 0.0])  # the run's
     keys = {k: smooth.column(k) for k in ("video_id", "frame_index", "timestamp_s")}
     size = {k: smooth.column(k) for k in ("image_width", "image_height")}
     kp = np.full((n, 33, 2), np.nan)

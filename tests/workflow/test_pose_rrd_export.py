@@ -16,10 +16,12 @@ from tamaththul3d.operators.backends.pose_file import read_pose_file
 from tamaththul3d.workflow.config import Config
 from tamaththul3d.workflow.release import pose_export, rrd_writer
 from tamaththul3d.workflow.release.export import export_bundle, forward_joints, smplx_parameters, write_checksums
-from tamaththul3d.workflow.release.projection import project_rows
+from tamaththul3d.workflow.release.projection import camera_arrays, project_rows
 from tamaththul3d.workflow.release.verify import verify_bundle
 
 HAVE_POSE_FORMAT = importlib.util.find_spec("pose_format") is not None
+#: The fixture run's config is the defaults, so its camera model is the default one.
+RUN_CAMERA = Config().body.camera
 
 
 def _add_keypoints_stage(run, video_id="vid000"):
@@ -72,7 +74,7 @@ def test_pose_files_round_trip_through_the_project_reader(bundle, body_model):
         row, table = _video(bundle, video_id)
         params = smplx_parameters(table)
         joints, _ = forward_joints(body_model, params)
-        uv, _ = project_rows(joints, params)
+        uv, _ = project_rows(joints, camera_arrays(table, RUN_CAMERA))
         p2, p3 = read_pose_file(bundle / row["pose_file"]), read_pose_file(bundle / row["pose3d_file"])
         for pose, fmt in ((p2, "XYC"), (p3, "XYZC")):
             assert [c for c in pose.components] == ["BODY", "LEFT_HAND", "RIGHT_HAND", "FACE"]
@@ -126,7 +128,7 @@ def test_rrd_read_back_with_the_sdk(bundle, body_model):
     assert "/world/mesh" in summary.static_entities  # the triangle indices, once
     params = smplx_parameters(table)
     joints, _ = forward_joints(body_model, params)
-    uv, _ = project_rows(joints, params)
+    uv, _ = project_rows(joints, camera_arrays(table, RUN_CAMERA))
     rows: dict[tuple[str, bool], list[dict]] = {}  # (entity, static) -> rows of all its chunks
     for chunk in RrdReader(bundle / row["rrd_file"]).stream():
         rows.setdefault((chunk.entity_path, chunk.is_static), []).extend(chunk.to_record_batch().to_pylist())
