@@ -15,13 +15,15 @@ In both, `camera_weak_perspective` is kept consistent: s = f / (pelvis depth), (
 that the paper's weak projection is the perspective one linearised at the pelvis's depth.
 
 Measured (benchmarks/realvideo.py, embedded default, final table, worst arm joint % of the signer box / hand
-joints in hand sizes; weak_perspective -> perspective): asl_house L 2.26 / 0.281 -> 4.49 / 0.817, R 2.52 / 0.289
--> 4.21 / 0.762; asl_wrong_what L 1.94 -> 2.98, R 4.12 / 0.327 -> 4.48 / 1.014; selfie_signing L 5.45 -> 3.34,
-R 4.27 / 0.960 ->
-4.86 / 1.391. Only the close-range selfie's left arm gains: the embedded body estimator's 3D comes from MediaPipe's
-world landmarks, whose depths are not metric enough for a pinhole at phone FoV (its shoulders land 19-27 px off
-on the selfie clip), so `weak_perspective` stays the default; `perspective` is for body estimators with a real
-camera (SMPLer-X's, via the onnx backend).
+joints in hand sizes). With the paper's shoulder-only refinement, weak_perspective -> perspective: asl_house L
+2.26 / 0.281 -> 4.49 / 0.817, R 2.52 / 0.289 -> 4.21 / 0.762; asl_wrong_what L 1.94 -> 2.98, R 4.12 / 0.327 ->
+4.48 / 1.014; selfie_signing L 5.45 -> 3.34, R 4.27 / 0.960 -> 4.86 / 1.391: the embedded body estimator's 3D comes
+from MediaPipe's world landmarks, and through the nominal phone focal its hands land too near the camera (drawn
+1.4-1.7x their seen size). With `refine.joints = "arms"`, which estimates one focal length per video from how large
+the hands are seen against how far the arm can reach (operators/arm_fit.py), `perspective` wins: hands 0.146 /
+0.122, 0.155, 0.279 hand sizes (weak perspective with `arms`: 0.19 / 0.17, 0.29, 0.73), and on the synthetic
+ground truth the pinhole lowers every 3D error (operators/refine.py). So `perspective` is the default;
+`weak_perspective` stays for body estimators that only give a weak camera and for the paper's setting.
 
 Every function is vectorised over frames and keeps dtype.
 """

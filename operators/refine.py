@@ -1,6 +1,7 @@
-"""refine: 2D-supervised, shoulder-only refinement (paper step 4), batched over every frame of a shard.
+"""refine: 2D-supervised refinement (paper step 4), batched over every frame of a shard.
 
-Only the two shoulders' local rotations theta (N, 2, 3) are free; everything else is fixed. Per frame
+The paper's (`refine.joints = "shoulders"`): only the two shoulders' local rotations theta (N, 2, 3) are free;
+everything else is fixed. Per frame
 
     L = w_reg |theta - theta_init|^2
       + w_2d sum_j c_j |pi(p_j) - k_j|_1 / s                     (j = shoulders, elbows, wrists)
@@ -22,25 +23,32 @@ for the new shoulder, so that wherever the hand came from the hand estimator (or
 its detections) the wrist's global rotation still equals the aligned one. Both forearm methods (`swing_twist`,
 `paper`) only turn the forearm about its own axis, so the re-solve keeps the elbow and wrist positions the
 optimiser fitted (before, `paper` re-solved the elbow's full rotation and moved the fitted wrist away again).
-`refine.joints`: `shoulders` is the paper's refinement above. `shoulders_elbows` frees the elbows too and
-adds the hand estimator's 2D wrist and four knuckles (MCPs) as targets (`refine_shoulders_elbows`), so that the
-hand is put where the hand estimator saw it; the wrist's global rotation and the zero wrist twist are kept exactly
-in both (the forearm re-solve; tests/operators/test_image_agreement.py). The default stays `shoulders`, chosen by measurement:
-- synthetic ground truth (benchmarks/integration.py, 20 x 150 frames, stand-in model; image pass off in both):
-  full-chain body PA-MPVPE 8.83 mm (shoulders) vs 10.54 mm (shoulders_elbows), smoothed arm-joint error 20.35 vs
-  24.15 mm, MPJPE 18.07 vs 21.72 mm (hands unchanged, 2.41 / 2.23 vs 2.41 / 2.24 mm): freeing the elbows fits the
-  2D noise and the weak camera's error in depth, and breaks the 5 % bound on the synthetic figures; only with the
-  shoulders perturbed by 15 degrees does it recover more (58.52 vs 67.48 mm);
-- the shared real clips (benchmarks/realvideo.py, final table, defaults otherwise): hand joints vs the hand
-  estimator's landmarks 0.173 / 0.161 (asl_house L / R), 0.211 (asl_wrong_what R), 0.706 (selfie_signing R) hand
-  sizes vs 0.281 / 0.289, 0.327, 0.960 with `shoulders`; but the worst arm joint vs the pose keypoints rises to
-  3.26 / 2.61, 4.17, 5.16 / 5.96 % of the signer box (vs 2.26 / 2.52, 4.12, 5.45 / 4.27 %): the hand estimator's
-  wrist and MediaPipe Pose's wrist disagree by 0.20-0.50 hand sizes on these clips (benchmarks/realvideo.py,
-  pose_wrist_vs_hand_wrist_hand_sizes: 0.37 / 0.20, 0.37, 0.50), so no wrist can sit on both.
-`shoulders_elbows` is the option for image-faithful hands (e.g. for rendering over the video).
-`arms` (operators/arm_fit.py) frees the collars too (the shoulder joints move), takes all 16 of the hand estimator's
-hand landmarks as targets and, under the perspective camera, the root's position, the camera's scale and one focal
-length per video, solved by batched Levenberg-Marquardt; the same forearm re-solve keeps the wrists exact.
+`refine.joints`: `shoulders` is the paper's refinement above. `shoulders_elbows` frees the elbows too and adds the
+hand estimator's 2D wrist and four knuckles (MCPs) as targets (`refine_shoulders_elbows`). `arms` (the default;
+operators/arm_fit.py) frees the collars too (the shoulder joints move), takes all 16 of the hand estimator's hand
+landmarks as targets and, under the perspective camera, the root's position, the camera's scale and one focal
+length per video, solved by batched Levenberg-Marquardt. The wrist's global rotation and the zero wrist twist are
+kept exactly in all three (the forearm re-solve; tests/operators/test_image_agreement.py, test_arm_fit.py).
+
+The default (`arms`, with body.camera = `perspective`) was chosen by measurement, both cameras and all modes run:
+- synthetic ground truth (benchmarks/integration.py, 8 x 100 frames, stand-in model, mesh stride 4), final table,
+  old default (shoulders, weak perspective) -> shoulders + perspective -> arms + weak perspective -> arms +
+  perspective (the default, with the smoother's wrist turn): body PA-MPVPE 9.92 -> 8.60 -> 10.49 -> 8.14 mm;
+  camera-frame hand error (pelvis-aligned, not Procrustes) L 30.9 -> 22.3 -> 33.7 -> 22.0 mm, R 21.5 -> 16.9 ->
+  22.5 -> 16.5 mm; MPJPE 19.96 -> 16.02 -> 21.07 -> 15.66 mm; per-hand PA-MPVPE 2.10 / 2.14 mm in all; arm joints
+  with the shoulders perturbed by 15 degrees 70.9 -> 69.3 -> 53.6 -> 58.3 mm; jitter reduction 0.987 -> 0.984;
+  chain 680 -> 944 us/frame (one thread). `arms` under weak perspective breaks the 5 % bound on the body
+  (+5.7 %): a weak camera cannot draw a hand nearer than the torso at its size, so it is offered but not the
+  default. (The synthetic body estimator reports the filming camera's focal length, so there the focal prior is
+  right; on real video it is body.fov_deg's, and `arms` estimates the focal length per video.)
+- the shared real clips (benchmarks/realvideo.py, final table, embedded default), old default -> new default:
+  hand joints vs the hand estimator's landmarks asl_house 0.280 / 0.286 -> 0.146 / 0.122, asl_wrong_what R
+  0.317 -> 0.155, selfie_signing R 0.946 -> 0.279 hand sizes (refine table: 0.129 / 0.106, 0.130, 0.237); worst
+  arm joint vs the pose keypoints asl_house 2.26 / 2.52 -> 3.28 / 3.86, asl_wrong_what 1.94 / 4.12 -> 2.10 /
+  4.39, selfie_signing 5.45 / 4.27 -> 3.31 / 4.20 % of the signer box. The hands land 1.9-3.4x closer to where
+  they were seen; the wrists move towards the hand estimator's wrist, which MediaPipe Pose's wrist disagrees with
+  by 0.20-0.50 hand sizes on these clips (pose_wrist_vs_hand_wrist_hand_sizes), hence the asl arm figures.
+None of the arm_fit constants was chosen on these clips (operators/arm_fit.py says where each comes from).
 """
 from __future__ import annotations
 
@@ -98,7 +106,7 @@ class RefineConfig:
                      "shoulders, elbows, the camera's scale and the root's position per frame, the focal length per "
                      "video under a perspective camera, with the hand estimator's 16 hand landmarks as targets; "
                      "operators/arm_fit.py)")
-    arms_iterations: int = opt(6, "arms: Levenberg-Marquardt iterations (converged in 5 on the shared clips and the "
+    arms_iterations: int = opt(5, "arms: Levenberg-Marquardt iterations (converged in 5 on the shared clips and the "
                                   "synthetic round trip; operators/arm_fit.py)", min=0, max=1000)
     estimate_focal: bool = opt(True, "arms + body.camera = perspective: estimate one focal length per video (prior: "
                                      "the body table's, from body.fov_deg)")
@@ -153,7 +161,7 @@ class RefineSettings:
     min_hand_score: float = 0.3
     camera: CameraModel = "weak_perspective"
     estimate_focal: bool = True
-    arms_iterations: int = 6
+    arms_iterations: int = 5
 
     @classmethod
     def from_config(cls, r: RefineConfig, align: AlignConfig | None = None,

@@ -518,12 +518,11 @@ def _image_pass(refined: pa.Table, keypoints: pa.Table, hands: pa.Table | None, 
     else:
         hand_t, hand_w = hand_supervision(hands if settings.hand_targets else None, refined, cam,
                                           settings.min_hand_score)
-    body_pose = image_consistency_pass(global_orient, body_pose, rest, torch.from_numpy(transl_cam[:, :3]),
-                                       torch.from_numpy(cam), kp, conf, hand_t, hand_w, wrist_targets, shard_seg,
-                                       lambdas, settings.weight_hand_2d, settings.image_pass_iterations,
-                                       settings.image_pass_temporal_scale, *(torch.from_numpy(a) for a in
-                                                                            table_camera(refined)[1:]),
-                                       settings.camera, hand_offsets)
+    body_pose, wrist_targets = image_consistency_pass(
+        global_orient, body_pose, rest, torch.from_numpy(transl_cam[:, :3]), torch.from_numpy(cam), kp, conf, hand_t,
+        hand_w, wrist_targets, shard_seg, lambdas, settings.weight_hand_2d, settings.image_pass_iterations,
+        settings.image_pass_temporal_scale, *(torch.from_numpy(a) for a in table_camera(refined)[1:]),
+        settings.camera, hand_offsets, fit_wrists=settings.full_hand_targets)
     return realign_forearms(global_orient, body_pose, wrist_targets, axes, use, settings.method,
                             math.radians(settings.forearm_twist_limit_deg))
 

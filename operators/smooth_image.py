@@ -31,7 +31,12 @@ joint POSITIONS, instead of on each rotation:
 - the wrists' smoothed GLOBAL rotations are kept (the knuckles hang from them), and the forearms are re-solved for
   them afterwards (`align.realign_forearms`), so the hand orientation, the exact wrist alignment and the zero
   wrist twist of the smoother's output all hold after this pass too.
-Only the shoulders' and elbows' local rotations change; everything else is the smoother's. Adam over all frames
+With `refine.joints = "arms"` the pass also turns each wrist's global rotation (fit_wrists): the hand estimator's
+16 landmarks pin the hand's orientation down, and the smoothed orientation had moved off them (shared clips,
+benchmarks/realvideo.py, hand joints after smoothing: asl_house 0.172 / 0.140 -> 0.146 / 0.122, asl_wrong_what R
+0.163 -> 0.155, selfie_signing R 0.359 -> 0.279 hand sizes; synthetic figures unchanged within 0.1 mm, jitter
+reduction 0.985 -> 0.984). The forearms are then re-solved for the turned wrists.
+Otherwise only the shoulders' and elbows' local rotations change; everything else is the smoother's. Adam over all frames
 (the temporal terms couple them), IMAGE_PASS_ITERATIONS steps, lr decayed linearly to a tenth.
 """
 from __future__ import annotations
@@ -55,6 +60,9 @@ from .refine import _ELBOW_BODY_IDX, _SHOULDER_BODY_IDX, HAND_TARGET_JOINTS
 IMAGE_PASS_ITERATIONS = 50
 IMAGE_PASS_LR = 1e-2
 IMAGE_PASS_REG = 1e-3
+#: fit_wrists: the prior on each wrist turn, per rad^2 (0.1 rad costs as much as one hand landmark 1 cm off, in the
+#: pass's squared metres at the signer: loose, so the 16 landmarks decide and the temporal terms smooth).
+WRIST_TURN_REG = 1e-2
 #: With the 16 hand joints as targets (MANO order), the ones the temporal terms follow: wrist and 4 knuckles.
 TEMPORAL_HAND = (0, 1, 4, 7, 10)
 _STENCILS = {1: (-1.0, 1.0), 2: (1.0, -2.0, 1.0), 3: (-1.0, 3.0, -3.0, 1.0)}
@@ -76,7 +84,8 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
                            iterations: int = IMAGE_PASS_ITERATIONS, temporal_scale: float = 1.0,
                            focal: torch.Tensor | None = None, principal: torch.Tensor | None = None,
                            camera: CameraModel = "weak_perspective",
-                           hand_offsets: np.ndarray | None = None) -> torch.Tensor:
+                           hand_offsets: np.ndarray | None = None,
+                           fit_wrists: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """Re-fit the shoulders' and elbows' local rotations of all frames to the 2D evidence (module docstring).
 
     global_orient (N, 3), body_pose (N, 21, 3) radians (the smoother's output, float64); rest_joints (N, 55, 3) m;
@@ -87,14 +96,18 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
     hand_offsets: (N, 2, K, 3) m, camera frame: the hand points' offsets from the wrist, when hand_targets are
     (N, 2, K, 2) other than the wrist and knuckles (`refine.joints = "arms"`: the 16 hand joints,
     `arm_fit.hand_offsets`); None: the wrist and knuckles from the rest pose and wrist_glob.
-    Returns body_pose (N, 21, 3) float64 with new shoulder and elbow rotations (the forearm re-solve is the
-    caller's).
+    fit_wrists: also turn each wrist's global rotation (a world-frame rotation per frame and side, the hand's
+    points turning with it about the wrist) to the hand landmarks, with the same temporal terms: the smoother's
+    wrist orientation, fitted to the image again (`refine.joints = "arms"`, whose targets pin the orientation down).
+    Returns (body_pose (N, 21, 3) float64 with new shoulder and elbow rotations, wrist_glob (N, 2, 3, 3) float64:
+    the wrists' global rotations after the pass, = the input unless fit_wrists); the forearm re-solve for them is
+    the caller's.
     """
     n = body_pose.shape[0]
     conf_t = torch.from_numpy(conf)
     hand_w = torch.from_numpy(hand_weights)
     if iterations == 0 or n == 0 or not bool((conf_t.sum() + hand_w.sum()) > 0):
-        return body_pose.clone()
+        return body_pose.clone(), wrist_glob.clone()
     local = local_arm_rotmats(global_orient, body_pose)
     glob, joints = forward_kinematics(local, rest_joints[:, list(ARM_TREE_JOINTS)], ARM_TREE_PARENTS)
     loop = torch.float32
@@ -127,7 +140,8 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
     theta_el0 = body_pose[:, list(_ELBOW_BODY_IDX)].to(loop)
     theta_sh = theta_sh0.clone().requires_grad_(True)
     theta_el = theta_el0.clone().requires_grad_(True)
-    optimiser = torch.optim.Adam([theta_sh, theta_el], lr=IMAGE_PASS_LR)
+    turn = torch.zeros(n, 2, 3, dtype=loop, requires_grad=fit_wrists)                 # world-frame wrist turns
+    optimiser = torch.optim.Adam([theta_sh, theta_el] + ([turn] if fit_wrists else []), lr=IMAGE_PASS_LR)
     schedule = torch.optim.lr_scheduler.LinearLR(optimiser, 1.0, 0.1, total_iters=max(iterations, 1))
     lam = [float(v) * temporal_scale for v in lambdas]
     for _ in range(iterations):
@@ -138,7 +152,8 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
         wrist_pos = elbow_pos + (elbow_glob @ forearm[..., None])[..., 0]
         arm = torch.cat((shoulder_pos, elbow_pos, wrist_pos), dim=1)                  # SUPERVISED order (N, 6, 3)
         data = (w_pose * ((project(arm, cam_l, focal_l, principal_l, camera) - kp_l) ** 2).sum(-1)).sum()
-        hand_pts = wrist_pos[:, :, None] + hand_off                                     # (N, 2, K, 3)
+        off = hand_off if not fit_wrists else torch.einsum("nsij,nskj->nski", rotvec_to_rotmat(turn), hand_off)
+        hand_pts = wrist_pos[:, :, None] + off                                          # (N, 2, K, 3)
         hand_uv = project(hand_pts.reshape(n, 2 * k_hand, 3), cam_l, focal_l, principal_l,
                           camera).reshape(n, 2, k_hand, 2)
         data = data + (w_hand * ((hand_uv - hand_l) ** 2).sum((-1, -2))).sum()
@@ -150,6 +165,8 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
         temporal = sum(l * (_differences(moving, seg, k + 1) ** 2).sum() for k, l in enumerate(lam) if l > 0
                        and n > k + 1)
         reg = IMAGE_PASS_REG * (((theta_sh - theta_sh0) ** 2).sum() + ((theta_el - theta_el0) ** 2).sum())
+        if fit_wrists:
+            reg = reg + WRIST_TURN_REG * (turn ** 2).sum()
         loss = data + temporal + reg
         loss.backward()
         optimiser.step()
@@ -157,4 +174,7 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
     out = body_pose.clone()
     out[:, list(_SHOULDER_BODY_IDX)] = theta_sh.detach().to(out.dtype)
     out[:, list(_ELBOW_BODY_IDX)] = theta_el.detach().to(out.dtype)
-    return out
+    wrists = wrist_glob.clone()
+    if fit_wrists:
+        wrists = rotvec_to_rotmat(turn.detach().to(wrist_glob.dtype)) @ wrist_glob
+    return out, wrists

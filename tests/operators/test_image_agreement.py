@@ -261,10 +261,12 @@ def test_image_pass_keeps_the_image_fit_and_the_wrists(body_model, synthetic_cha
                     "keypoints_conf", conf.astype(np.float32))
     hands, det = tables["hands"], tables["detections"]
     base = {"refined": refined, "detections": det}
-    plain = run_operator(sm.SmoothOperator, body_model, base)
-    passed = run_operator(sm.SmoothOperator, body_model, {**base, "keypoints": kp, "hands": hands})
+    # The pose keypoints only (refine.joints = shoulders, the paper's): the pass keeps the smoothed wrists.
+    knuckles = {"refine": {"joints": "shoulders"}}
+    plain = run_operator(sm.SmoothOperator, body_model, base, **knuckles)
+    passed = run_operator(sm.SmoothOperator, body_model, {**base, "keypoints": kp, "hands": hands}, **knuckles)
     looser = run_operator(sm.SmoothOperator, body_model, {**base, "keypoints": kp, "hands": hands},
-                          smooth={"image_pass_temporal_scale": 0.01})
+                          smooth={"image_pass_temporal_scale": 0.01}, **knuckles)
     # Elbows and wrists: the shoulders' positions follow the smoothed spine and translation, which the pass keeps.
     err = {name: np.nanmean(ia.image_agreement(t, kp, hands, det, body_model).arm_px[:, :, 1:])
            for name, t in (("refined", refined), ("plain", plain), ("passed", passed), ("looser", looser))}
@@ -289,8 +291,47 @@ def test_image_pass_keeps_the_image_fit_and_the_wrists(body_model, synthetic_cha
     assert jit["passed"] < 0.2 * jit["refined"], jit
     # Switched off, it is the plain smoother exactly.
     off = run_operator(sm.SmoothOperator, body_model, {**base, "keypoints": kp, "hands": hands},
-                       smooth={"image_pass": False})
+                       smooth={"image_pass": False}, **knuckles)
     np.testing.assert_array_equal(schemas.column_to_numpy(off, "body_pose"), schemas.column_to_numpy(plain, "body_pose"))
+
+def test_image_pass_with_the_hand_landmarks_turns_the_wrists_onto_them(body_model, synthetic_chain):
+    """refine.joints = arms (the default): the pass also turns each wrist's global rotation to the hand estimator's
+    16 landmarks, so the smoothed hands land back where the refined ones were seen; the forearms carry the turned
+    wrists exactly (zero twist) and the fingers stay the smoother's."""
+    from tamaththul3d.operators import smooth as sm
+
+    tables, refined = synthetic_chain
+    n = refined.num_rows
+    uv = ia.project_points(ia.table_joints(refined, body_model), refined)
+    kp2d = schemas.column_to_numpy(tables["keypoints"], "keypoints_2d", np.float64)
+    conf = schemas.column_to_numpy(tables["keypoints"], "keypoints_conf", np.float64)
+    hands = tables["hands"]
+    for side in SIDES:
+        kp2d[:, list(ia.ARM_LANDMARKS[side])] = uv[:, list(ia.ARM_JOINTS[side])]
+        conf[:, list(ia.ARM_LANDMARKS[side])] = 0.9
+        lm = schemas.column_to_numpy(hands, f"{side}_keypoints_2d", np.float64).reshape(n, 21, 2)
+        lm[:, list(ia.MANO_FROM_MEDIAPIPE)] = uv[:, list(ia.HAND_JOINTS[side])]
+        hands = set_column(hands, f"{side}_keypoints_2d", lm.reshape(n, 42).astype(np.float32))
+    kp = set_column(set_column(tables["keypoints"], "keypoints_2d", kp2d.reshape(n, 66).astype(np.float32)),
+                    "keypoints_conf", conf.astype(np.float32))
+    det = tables["detections"]
+    base = {"refined": refined, "detections": det}
+    plain = run_operator(sm.SmoothOperator, body_model, base)
+    passed = run_operator(sm.SmoothOperator, body_model, {**base, "keypoints": kp, "hands": hands})
+    err = {name: np.nanmean(ia.image_agreement(t, kp, hands, det, body_model).hand_px)
+           for name, t in (("refined", refined), ("plain", plain), ("passed", passed))}
+    # The fingers stay the smoother's (their share of the error remains); the wrist turn takes back the rest.
+    knuckles = run_operator(sm.SmoothOperator, body_model, {**base, "keypoints": kp, "hands": hands},
+                            refine={"joints": "shoulders_elbows"})
+    err["knuckles"] = np.nanmean(ia.image_agreement(knuckles, kp, hands, det, body_model).hand_px)
+    assert err["refined"] < 1e-3 and err["passed"] < 0.8 * err["plain"], err
+    assert err["passed"] < 0.9 * err["knuckles"], err
+    # The wrists turned (the knuckle-target pass keeps them), the forearms carry them without twist.
+    assert not np.allclose(aligned_wrist_glob(passed), aligned_wrist_glob(plain), atol=1e-3)
+    twist = np.stack([passed.column(f"{s}_wrist_twist_rad").to_numpy() for s in SIDES], 1)
+    assert np.abs(twist).max() < 1e-4
+    for name in ("global_orient", "transl", "left_hand_pose", "right_hand_pose", "betas"):
+        np.testing.assert_array_equal(schemas.column_to_numpy(passed, name), schemas.column_to_numpy(plain, name))
 
 
 # ---- unseen legs --------------------------------------------------------------------------------------------------

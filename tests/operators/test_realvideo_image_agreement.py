@@ -5,8 +5,9 @@ detections, with the embedded default, through the shard worker's own code path 
 - every arm joint (shoulders, elbows, wrists) <= 2.5 % of the signer box height on every clip;
 - issue 10: after smoothing, every arm joint's and each hand's image error within 10 % of its value after
   refinement.
-The floors are NOT all met yet (see the figures printed and the issue 9 note): those tests are strict xfails, so
-they report as XPASS-failures the day they start to hold and must then be promoted to plain tests. What already
+The floors are NOT all met yet (see the figures printed and the issue 9 note): where they fail the tests are strict
+xfails, so they report as XPASS-failures the day they start to hold and must then be promoted to plain tests (the
+hand floor holds on asl_house and is asserted plainly there). What already
 holds is asserted plainly: refinement and the smoother's image-consistency pass do not make the image agreement
 worse, and the wrists keep the hand estimator's rotation.
 """
@@ -124,9 +125,13 @@ def test_wrists_keep_the_hand_estimators_rotation(figures, clip, body_model):
         assert (twist <= np.deg2rad(45.0)).all(), side
 
 
-@pytest.mark.xfail(strict=True, reason="issue 9 floor not met yet: hand joints 0.28-0.96 hand sizes after smoothing "
-                                       "with the default refine.joints = shoulders (see the issue 9 note)")
-@pytest.mark.parametrize("clip", CLIPS)
+_HAND_FLOOR_NOT_MET = pytest.mark.xfail(
+    strict=True, reason="issue 9 floor not met yet on this clip: hand joints 0.155 (asl_wrong_what) and 0.279 "
+                        "(selfie_signing) hand sizes after smoothing with the defaults (issue 9 note)")
+
+
+@pytest.mark.parametrize("clip", [pytest.param(c, marks=() if c == "asl_house" else _HAND_FLOOR_NOT_MET)
+                                  for c in CLIPS])
 def test_floor_hand_joints_within_0_15_hand_sizes(figures, clip):
     a = figures[clip]["smooth"]
     for k in range(2):
@@ -134,8 +139,8 @@ def test_floor_hand_joints_within_0_15_hand_sizes(figures, clip):
         assert not np.isfinite(value) or value <= FLOOR_HAND_SIZES, (clip, k, value)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 9 floor not met yet on every clip (asl_house right 2.52 %, "
-                                       "asl_wrong_what right 4.1 %, selfie_signing 5.4 % / 4.3 %; issue 9 note)")
+@pytest.mark.xfail(strict=True, reason="issue 9 floor not met yet on every clip (asl_house 3.3 % / 3.9 %, "
+                                       "asl_wrong_what right 4.4 %, selfie_signing 3.3 % / 4.2 %; issue 9 note)")
 def test_floor_every_arm_joint_within_2_5_percent_of_the_box(figures):
     worst = {}
     for clip in CLIPS:
@@ -144,8 +149,8 @@ def test_floor_every_arm_joint_within_2_5_percent_of_the_box(figures):
     assert all(v <= FLOOR_ARM_SHARE for v in worst.values()), worst
 
 
-@pytest.mark.xfail(strict=True, reason="issue 10 bound not met yet everywhere (e.g. asl_house left wrist 2.4 -> "
-                                       "3.7 px, hands +27-30 %; see the issue 9 note)")
+@pytest.mark.xfail(strict=True, reason="issue 10 bound not met yet everywhere (hands +14-19 % after smoothing, "
+                                       "selfie_signing right elbow 6.5 -> 7.9 px; see the issue 9 note)")
 def test_smoothing_keeps_the_image_fit_within_10_percent(figures):
     bad = []
     for clip in CLIPS:
