@@ -92,22 +92,32 @@ class ArmFitWeights:
     estimate_focal: bool = True
 
 
-def hand_targets(hands: pa.Table | None, aligned: pa.Table, min_score: float) -> tuple[np.ndarray, np.ndarray]:
-    """(targets (N, 2, 16, 2) px, weights (N, 2)): the hand estimator's 2D landmarks of the 16 hand joints (MANO
-    order, `image_agreement.MANO_FROM_MEDIAPIPE`), where the final hand came from the hand estimator, its score is
-    at least `min_score` and all landmarks are finite (weight = the score); elsewhere 0."""
+def landmark_targets(hands: pa.Table | None, aligned: pa.Table, min_score: float, landmarks: tuple[int, ...],
+                     cam: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(targets (N, 2, K, 2) px, weights (N, 2)): the hand estimator's 2D landmarks `landmarks` (MediaPipe hand
+    indices, K of them) per side, where the final hand came from the hand estimator, its score is at least
+    `min_score`, all K landmarks are finite and (with `cam` (N, 3)) the frame has a camera (weight = the score);
+    elsewhere weight 0 and targets 0."""
     n = aligned.num_rows
-    targets, weights = np.zeros((n, 2, 16, 2)), np.zeros((n, 2))
+    targets, weights = np.zeros((n, 2, len(landmarks), 2)), np.zeros((n, 2))
     if hands is None:
         return targets, weights
+    has_camera = np.ones(n, bool) if cam is None else (np.isfinite(cam).all(-1) & (cam[:, 0] > 0))
     for k, side in enumerate(SIDES):
-        lm = schemas.column_to_numpy(hands, f"{side}_keypoints_2d", np.float64)[:, list(MANO_FROM_MEDIAPIPE)]
+        lm = schemas.column_to_numpy(hands, f"{side}_keypoints_2d", np.float64)[:, list(landmarks)]
         score = np.nan_to_num(hands.column(f"{side}_score").to_numpy(zero_copy_only=False).astype(np.float64))
         used = aligned.column(f"{side}_hand_source").to_numpy(zero_copy_only=False) == "hand_estimator"
-        ok = used & (score >= min_score) & np.isfinite(lm).all((-1, -2))
+        ok = used & (score >= min_score) & np.isfinite(lm).all((-1, -2)) & has_camera
         targets[ok, k] = lm[ok]
         weights[ok, k] = score[ok]
     return targets, weights
+
+
+def hand_targets(hands: pa.Table | None, aligned: pa.Table, min_score: float, cam: np.ndarray | None = None,
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """`landmark_targets` of the 16 hand joints (MANO order, `image_agreement.MANO_FROM_MEDIAPIPE`):
+    (N, 2, 16, 2) px and (N, 2)."""
+    return landmark_targets(hands, aligned, min_score, MANO_FROM_MEDIAPIPE, cam)
 
 
 def hand_offsets(joints: np.ndarray) -> np.ndarray:

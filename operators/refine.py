@@ -89,7 +89,7 @@ from .align import (
     rest_joints_of,
     wrist_glob_rotmats,
 )
-from .arm_fit import shoulder_swing_twist_angles
+from .arm_fit import landmark_targets, shoulder_swing_twist_angles
 from .base import GeometryOperator, OperatorContext
 from .camera import CameraModel, project, table_camera
 from .tables import check_same_keys
@@ -318,20 +318,9 @@ def hand_supervision(hands: pa.Table | None, aligned: pa.Table, cam: np.ndarray,
     """(targets (N, 2, 5, 2) px, weights (N, 2)) of the hand estimator's wrist and knuckles (HAND_TARGET_LANDMARKS).
 
     A side counts (weight = its hand score) where its final hand came from the hand estimator, the score is at
-    least `min_score` and all five landmarks are finite; elsewhere weight 0 and targets 0.
+    least `min_score`, all five landmarks are finite and the frame has a camera; elsewhere weight 0 and targets 0.
     """
-    n = aligned.num_rows
-    targets, weights = np.zeros((n, 2, 5, 2)), np.zeros((n, 2))
-    if hands is None:
-        return targets, weights
-    for k, side in enumerate(SIDES):
-        lm = schemas.column_to_numpy(hands, f"{side}_keypoints_2d", np.float64)[:, list(HAND_TARGET_LANDMARKS)]
-        score = np.nan_to_num(hands.column(f"{side}_score").to_numpy(zero_copy_only=False).astype(np.float64))
-        used = aligned.column(f"{side}_hand_source").to_numpy(zero_copy_only=False) == "hand_estimator"
-        ok = used & (score >= min_score) & np.isfinite(lm).all((-1, -2)) & finite_rows(cam) & (cam[:, 0] > 0)
-        targets[ok, k] = lm[ok]
-        weights[ok, k] = score[ok]
-    return targets, weights
+    return landmark_targets(hands, aligned, min_score, HAND_TARGET_LANDMARKS, cam)
 
 
 def refine_shoulders_elbows(params: dict[str, np.ndarray], rest_joints: np.ndarray, cam: np.ndarray,
@@ -488,9 +477,8 @@ def _refine_arms(aligned: pa.Table, hands: pa.Table | None, params: dict[str, np
     from .arm_fit import ArmFitWeights, fit_arm_chains, hand_offsets, hand_targets
     from .image_agreement import table_joints
 
-    hand_uv, hand_w = hand_targets(hands, aligned, settings.min_hand_score)
+    hand_uv, hand_w = hand_targets(hands, aligned, settings.min_hand_score, cam)
     ok = finite_rows(cam) & (cam[:, 0] > 0)
-    hand_w = np.where(ok[:, None], hand_w, 0.0)
     offsets = hand_offsets(table_joints(aligned, body_model))
     videos = aligned.column("video_id").to_numpy(zero_copy_only=False)
     _, groups = np.unique(videos, return_inverse=True)

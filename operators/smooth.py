@@ -513,8 +513,7 @@ def _image_pass(refined: pa.Table, keypoints: pa.Table, hands: pa.Table | None, 
     kp, conf = supervision(keypoints, valid, cam, settings.min_keypoint_confidence)
     if settings.full_hand_targets:
         from .arm_fit import hand_targets
-        hand_t, hand_w = hand_targets(hands, refined, settings.min_hand_score)
-        hand_w = np.where((np.isfinite(cam).all(-1) & (cam[:, 0] > 0))[:, None], hand_w, 0.0)
+        hand_t, hand_w = hand_targets(hands, refined, settings.min_hand_score, cam)
     else:
         hand_t, hand_w = hand_supervision(hands if settings.hand_targets else None, refined, cam,
                                           settings.min_hand_score)
