@@ -88,7 +88,7 @@ class ArmFitWeights:
     joint_limits: float = 10.0
     shoulder_swing_limit_deg: float = 150.0
     shoulder_twist_limit_deg: float = 90.0
-    iterations: int = 8
+    iterations: int = 5
     estimate_focal: bool = True
 
 
@@ -185,7 +185,8 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     (N, 6) (refine.SUPERVISED order: shoulders, elbows, wrists; weight 0 = unused); hand_uv (N, 2, 16, 2) px,
     hand_w (N, 2) (`hand_targets`); hand_off (N, 2, 16, 3) m (`hand_offsets`); groups (N,) int: frames of one video
     share one focal length; focal0 (G,) px: each group's prior focal length.
-    Returns float64 arrays: body_pose (N, 21, 3), transl (N, 3) (transl_z = f / s), scale (N,), focal (N,).
+    Returns arrays in the inputs' dtype: body_pose (N, 21, 3), transl (N, 3) (transl_z = f / s), scale (N,),
+    focal (N,) (each video's fitted focal length; the input where it is not estimated).
     Frames without any target keep everything but the focal length's depth (transl_z = f / s) exactly.
     """
     n = body_pose.shape[0]
@@ -200,7 +201,7 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
         return {"body_pose": body_out.numpy(), "transl": transl_out.numpy(), "scale": scale_out.numpy(),
                 "focal": focal_out.numpy()}
     idx = torch.nonzero(active)[:, 0]
-    # float64: the normal equations of a 21-parameter block are poorly scaled in float32 (px vs radians).
+    # float32: the fit converges to the same pose as in float64 (test_arm_fit.py runs both input dtypes).
     loop = torch.float32
     go, bp, rest, tr = global_orient[idx], body_pose[idx], rest_joints[idx], transl[idx]
     local = local_arm_rotmats(go, bp)
@@ -218,10 +219,7 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     log_s0 = torch.log(scale[idx].clamp_min(1e-6)).to(loop)
     grp = torch.from_numpy(groups)[idx]
     log_f0 = torch.log(torch.from_numpy(np.asarray(focal0, np.float64))).to(loop)
-    # Start at each video's mean focal length; the prior pulls towards focal0.
-    log_focal = np.log(np.maximum(focal.detach().double().numpy(), 1e-6))
-    start = np.bincount(groups, log_focal, num_groups) / np.maximum(np.bincount(groups, None, num_groups), 1)
-    log_f = torch.from_numpy(start).to(loop)
+    log_f = log_f0.clone()                                   # each video starts at its prior focal length
     tr_xy0, centre = tr[:, :2].to(loop), principal[idx].to(loop)
     pose_uv_t, pose_wl = torch.from_numpy(pose_uv)[idx].to(loop), pose_w_t[idx].to(loop)
     hand_uv_t, hand_wl = torch.from_numpy(hand_uv)[idx].to(loop), hand_w_t[idx].to(loop)
@@ -243,12 +241,12 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     log_s, shift, log_f = state.log_s, state.shift, state.log_f
     fitted = bp.clone()
     for slots, theta in ((COLLAR_IDX, theta_c), (SHOULDER_IDX, theta_s), (ELBOW_IDX, theta_e)):
-        fitted[:, list(slots)] = theta.detach().to(fitted.dtype)
+        fitted[:, list(slots)] = theta.to(fitted.dtype)
     body_out[idx] = fitted
     scale_out[idx] = torch.exp(log_s).to(scale_out.dtype)
     transl_out[idx, :2] = (tr_xy0 + shift).to(transl_out.dtype)
-    f_all = torch.exp(log_f).to(focal_out.dtype)[torch.from_numpy(groups)] if estimate_focal else focal_out
-    focal_out = f_all.clone()
+    if estimate_focal:
+        focal_out = torch.exp(log_f).to(focal_out.dtype)[torch.from_numpy(groups)]
     transl_out[:, 2] = focal_out / scale_out
     return {"body_pose": body_out.numpy(), "transl": transl_out.numpy(), "scale": scale_out.numpy(),
             "focal": focal_out.numpy()}

@@ -100,18 +100,19 @@ from .tables import check_same_keys
 class RefineConfig:
     enabled: bool = opt(True, "run the 2D refinement")
     joints: Literal["shoulders", "shoulders_elbows", "arms"] = opt(
-        "arms", "joints the 2D refinement optimises: `shoulders` (the paper's: shoulders only, pose keypoints of "
-                     "shoulders, elbows, wrists), `shoulders_elbows` (shoulders and elbows, with the hand "
-                     "estimator's 2D wrist and knuckles as targets too; operators/refine.py) or `arms` (collars, "
-                     "shoulders, elbows, the camera's scale and the root's position per frame, the focal length per "
-                     "video under a perspective camera, with the hand estimator's 16 hand landmarks as targets; "
-                     "operators/arm_fit.py)")
+        "arms", "joints the 2D refinement optimises: `arms` (default: collars, shoulders and elbows, and under a "
+                "perspective camera also the root's position and the camera's scale per frame and the focal length "
+                "per video, with the hand estimator's 16 hand landmarks as targets too; operators/arm_fit.py), "
+                "`shoulders` (the paper's: shoulders only, pose keypoints of shoulders, elbows, wrists) or "
+                "`shoulders_elbows` (shoulders and elbows, with the hand estimator's 2D wrist and knuckles as "
+                "targets too; operators/refine.py)")
     arms_iterations: int = opt(5, "arms: Levenberg-Marquardt iterations (converged in 5 on the shared clips and the "
                                   "synthetic round trip; operators/arm_fit.py)", min=0, max=1000)
     estimate_focal: bool = opt(True, "arms + body.camera = perspective: estimate one focal length per video (prior: "
                                      "the body table's, from body.fov_deg)")
-    weight_hand_2d: float = opt(1.0, "shoulders_elbows: weight of each hand-estimator target (wrist, 4 knuckles; "
-                                     "times the hand score) relative to a pose keypoint", min=0)
+    weight_hand_2d: float = opt(1.0, "shoulders_elbows and arms: weight of each hand-estimator target (wrist and 4 "
+                                     "knuckles, or the 16 hand joints; times the hand score) relative to a pose "
+                                     "keypoint", min=0)
     iterations: int = opt(50, "Adam iterations", min=0, max=10000)
     learning_rate: float = opt(1e-2, "Adam learning rate", min=0)
     weight_reg: float = opt(1.0, "regulariser towards the initial shoulder rotation", min=0)
