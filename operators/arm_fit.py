@@ -13,12 +13,15 @@ frees what those errors need, for all frames of a shard at once (independent exc
     `perspective` only: log f, one per video                -> the focal length, i.e. the depth relief: at fixed
                                                                s the root's image does not move, only how much
                                                                nearer points grow (the hands)
+    `estimate_shape`: a step on the betas, one per video    -> the lengths of the collar bones, upper arms,
+                                                               forearms and hands (and where the collars sit)
 
     L = sum_j c_j rho(pi(p_j) - k_j) / s                    pose shoulders, elbows, wrists (confidence c_j)
       + w_hand sum_side c_side sum_m rho(pi(q_m) - h_m) / s  the hand estimator's 16 hand landmarks (wrist + 15
                                                              finger joints, MANO order), c_side its score
       + w_reg (|d theta_sh|^2 + |d theta_el|^2) + w_collar |d theta_collar|^2      (d: from the aligned pose)
       + w_scale (d log s)^2 + w_focal ((log f - log f0) / sigma_f)^2 + depth guard + the shoulders' joint limits
+      + w_shape |d beta / sigma_beta|^2                        (per video)
 
 rho(e) = sqrt(|e|^2 + eps^2) - eps (Charbonnier, eps = 1 px): the paper's L1 beyond a pixel, smooth at 0.
 q_m = wrist + o_m: the hand's joints hang from the wrist with the camera-frame offsets o_m of the aligned table
@@ -30,6 +33,21 @@ its depth, so the camera is not freed and the landmarks are first scaled about t
 own 2D size (`hand_targets_at_scale`): the hand is placed and turned as seen, not dragged by a size it cannot
 have. Every term is in metres at the signer (pixels / s), so no weight depends on resolution or distance.
 
+The shape step. The body estimator's shape need not be the one the image shows: the embedded body backend fits its
+betas to MediaPipe's metric world landmarks, and on the shared clips the avatar's elbow then falls short of its
+keypoint ALONG the upper arm on five of the six clip sides (by 4-8 px at the refine stage with the hand targets
+off, 6-11 px with them; sideways by 0.4-2 px): no rotation makes a bone longer. So the betas of each video get one step d beta (all K = 10 by default), with a
+Gaussian prior of SHAPE_DELTA_SIGMA shape-space standard deviations around the estimator's and the betas clamped to
++-SHAPE_BETA_LIMIT. It is exact, not linearised: the rest joints are linear in the betas (J_shapedirs) and FK at
+fixed rotations is linear in the rest skeleton, so every bone and the collars' posed positions move linearly with
+d beta, and the hands' camera-frame offsets by `hand_offsets_shape_jacobian`. Overall size is not observable from
+one view (a larger signer farther away looks the same); the prior keeps it, the ratios the image shows move. The
+shape is fitted in a first pass on SHAPE_FRAMES_PER_VIDEO frames spread over each video (`spread_frames`; each
+standing for its share of the video's frames), with their arms and camera free too, then every frame is fitted on
+that shape: a per-video quantity needs a few views, and its K columns would double every frame's normal equations.
+On the shared clips it brings the elbows 0.4-0.7 % of the box nearer their keypoints and the shoulders 0.1-0.6 %
+(benchmarks/realvideo.py; figures in operators/refine.py).
+
 Constants (chosen from anatomy and units, not on the shared clips):
 - w_hand = 1: each detected 2D point counts once, by its detector's confidence (a pose keypoint by its
   visibility, a hand landmark by the hand score); the hand then decides where the hand is (16 points on a crop
@@ -39,7 +57,11 @@ Constants (chosen from anatomy and units, not on the shared clips):
 - w_scale = 1: a 10 % change of the camera's scale costs as much as 1 cm of 2D residual;
 - the focal prior: log f0 from `body.fov_deg` (a phone's 69.4 degrees), sigma_f = FOCAL_LOG_SIGMA = 0.5 (a factor
   of 1.65: 46-98 degrees at 1 sigma), w_focal = 1;
-- the depth guard keeps every arm joint at least MIN_FIT_DEPTH_M = 0.15 m in front of the camera.
+- the depth guard keeps every arm joint at least MIN_FIT_DEPTH_M = 0.15 m in front of the camera;
+- the shape prior: w_shape = 1, SHAPE_DELTA_SIGMA = 1 (the betas are unit-variance over the model's training
+  population: the estimator may be off by one population spread), the clamp SHAPE_BETA_LIMIT = 3 (the embedded body
+  backend's); SHAPE_FRAMES_PER_VIDEO = 16 is a cost bound (the synthetic round trip recovers the bone lengths to
+  4 mm from 16 frames).
 Solved by batched Levenberg-Marquardt (`_ChainProblem`): closed-form Jacobians, one small normal-equation block per
 frame, the focal length eliminated per video by its Schur complement; `iterations` steps (5 converge on the shared
 clips and on the synthetic round trips of tests/operators/test_arm_fit.py).
@@ -53,6 +75,7 @@ import numpy as np
 import pyarrow as pa
 import torch
 from tamaththul3d.kinematics.fk import forward_kinematics
+from tamaththul3d.kinematics.skeleton import SMPLX_PARENTS
 from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
 
 from tamaththul3d import schemas
@@ -74,6 +97,16 @@ MIN_FIT_DEPTH_M = 0.15
 ROBUST_EPS_PX = 1.0
 #: Body-pose indices (0-based into body_pose (21, 3)) of the collars, shoulders, elbows (left, right).
 COLLAR_IDX = (12, 13)
+#: The per-video shape step's prior (`estimate_shape`): a Gaussian of this many shape-space standard deviations per
+#: beta around the body estimator's betas (the betas are unit-variance over the training population, so 1 says "the
+#: estimator may be off by about one population spread"), and the clamp of the betas themselves (as the embedded
+#: body backend's: 3 standard deviations, no observation makes a monster).
+SHAPE_DELTA_SIGMA = 1.0
+#: Frames per video of the shape pass (`fit_arm_chains`), spread over the video: a cost bound (the shape's columns
+#: about double a frame's normal equations), not an accuracy one (the synthetic round trip recovers the bone lengths
+#: to 4 mm from 16 frames; tests/operators/test_arm_fit.py).
+SHAPE_FRAMES_PER_VIDEO = 16
+SHAPE_BETA_LIMIT = 3.0
 SHOULDER_IDX = (15, 16)
 ELBOW_IDX = (17, 18)
 
@@ -90,6 +123,32 @@ class ArmFitWeights:
     shoulder_twist_limit_deg: float = 90.0
     iterations: int = 5
     estimate_focal: bool = True
+    estimate_shape: bool = True
+    shape: float = 1.0
+    shape_sigma: float = SHAPE_DELTA_SIGMA
+    shape_limit: float = SHAPE_BETA_LIMIT
+
+
+def spread_frames(active: np.ndarray, groups: np.ndarray, per_group: int) -> np.ndarray:
+    """(N,) bool: at most `per_group` of each group's active frames, spread evenly over them (the first of each of
+    `per_group` equal runs of its active frames, in order); all of them where there are fewer.
+
+    active: (N,) bool; groups: (N,) int (frames of one video, in frame order)."""
+    active = np.asarray(active, bool)
+    groups = np.asarray(groups, np.int64)
+    out = np.zeros(len(active), bool)
+    idx = np.flatnonzero(active)
+    if not len(idx):
+        return out
+    order = idx[np.argsort(groups[idx], kind="stable")]
+    g = groups[order]
+    start = np.r_[True, g[1:] != g[:-1]]
+    first = np.maximum.accumulate(np.where(start, np.arange(len(order)), 0))
+    rank = np.arange(len(order)) - first
+    count = np.bincount(g, minlength=int(groups.max()) + 1)[g]
+    bins = rank * per_group // count
+    out[order] = (rank == 0) | (bins != (rank - 1) * per_group // count)
+    return out
 
 
 def landmark_targets(hands: pa.Table | None, aligned: pa.Table, min_score: float, landmarks: tuple[int, ...],
@@ -121,9 +180,36 @@ def hand_targets(hands: pa.Table | None, aligned: pa.Table, min_score: float, ca
 
 
 def hand_offsets(joints: np.ndarray) -> np.ndarray:
-    """(N, 2, 16, 3) metres, camera frame: the 16 hand joints (HAND_JOINTS) minus the wrist, from posed joints
-    (N, 55, 3). They depend only on the wrist's global rotation and the finger pose, which the fit keeps."""
+    """(N, 2, 16, 3, ...) metres, camera frame: the 16 hand joints (HAND_JOINTS) minus the wrist, from posed joints
+    (N, 55, 3, ...) (trailing axes kept: `posed_shape_jacobian`'s gives the offsets' derivative by the betas). They
+    depend only on the wrist's global rotation and the finger pose, which the fit keeps."""
     return np.stack([joints[:, list(HAND_JOINTS[s])] - joints[:, HAND_JOINTS[s][0], None] for s in SIDES], axis=1)
+
+
+def hand_offsets_shape_jacobian(glob_rotmats: torch.Tensor, shape_dirs: np.ndarray) -> np.ndarray:
+    """(N, 2, 16, 3, K) float64 m per unit beta: how the camera-frame hand offsets (`hand_offsets`) move with each
+    of K betas at fixed rotations. glob_rotmats: (N, 55, 3, 3) the posed global rotations (`joints_forward`);
+    shape_dirs: (55, 3, K) the rest joints' shape directions (`BodyModel.J_shapedirs[..., :K]`).
+
+    Exact, not linearised: the rest joints are linear in the betas and a hand joint's offset from its wrist is the
+    sum, down its finger, of each rest bone (joint - parent) turned by its parent's global rotation, so each
+    offset's derivative is the same sum over the bones' shape directions."""
+    dirs = torch.as_tensor(np.array(shape_dirs, np.float64), dtype=glob_rotmats.dtype)
+    out = []
+    for side in SIDES:
+        joints = list(HAND_JOINTS[side])                           # wrist + 15 finger joints, SMPL-X indices
+        fingers = joints[1:]
+        parents = [int(SMPLX_PARENTS[j]) for j in fingers]
+        bones = dirs[fingers] - dirs[parents]                      # (15, 3, K) rest bone directions
+        turned = glob_rotmats[:, parents] @ bones                  # (N, 15, 3, K)
+        ancestry = torch.zeros(16, 15, dtype=glob_rotmats.dtype)   # offset m = sum of the bones from wrist to m
+        for m, joint in enumerate(fingers, start=1):
+            node = joint
+            while node != joints[0]:
+                ancestry[m, fingers.index(node)] = 1.0
+                node = int(SMPLX_PARENTS[node])
+        out.append(torch.einsum("ab,nbck->nack", ancestry, turned))
+    return torch.stack(out, dim=1).numpy()
 
 
 def hand_targets_at_scale(hand_uv: torch.Tensor, hand_off: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -176,7 +262,9 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
                    transl: torch.Tensor, scale: torch.Tensor, principal: torch.Tensor, focal: torch.Tensor,
                    camera: CameraModel, pose_uv: np.ndarray, pose_w: np.ndarray, hand_uv: np.ndarray,
                    hand_w: np.ndarray, hand_off: np.ndarray, groups: np.ndarray, focal0: np.ndarray,
-                   weights: ArmFitWeights) -> dict[str, np.ndarray]:
+                   weights: ArmFitWeights, shape_dirs: torch.Tensor | None = None,
+                   hand_off_shape: np.ndarray | None = None, betas0: np.ndarray | None = None,
+                   _shape_pass: bool = False) -> dict[str, np.ndarray]:
     """Fit collars, shoulders, elbows, camera scale and root shift of every frame (module docstring).
 
     global_orient (N, 3), body_pose (N, 21, 3) radians; rest_joints (N, 55, 3) m; transl (N, 3) m; scale (N,) px/m
@@ -184,10 +272,16 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     transl_x) + tx under weak perspective); focal (N,) px; camera: the run's model; pose_uv (N, 6, 2) px and pose_w
     (N, 6) (refine.SUPERVISED order: shoulders, elbows, wrists; weight 0 = unused); hand_uv (N, 2, 16, 2) px,
     hand_w (N, 2) (`hand_targets`); hand_off (N, 2, 16, 3) m (`hand_offsets`); groups (N,) int: frames of one video
-    share one focal length; focal0 (G,) px: each group's prior focal length.
+    share one focal length (and one shape); focal0 (G,) px: each group's prior focal length.
+    With `weights.estimate_shape` and shape_dirs given, each group also gets one shape step: shape_dirs (55, 3, K)
+    m per unit beta, the rest joints' shape directions (`BodyModel.J_shapedirs[..., :K]`); hand_off_shape
+    (N, 2, 16, 3, K) m, the derivative of hand_off by the betas (`posed_shape_jacobian` through `hand_offsets`);
+    betas0 (N, K), the frames' betas (for the clamp +- weights.shape_limit on betas0 + the step).
     Returns arrays in the inputs' dtype: body_pose (N, 21, 3), transl (N, 3) (transl_z = f / s), scale (N,),
-    focal (N,) (each video's fitted focal length; the input where it is not estimated).
-    Frames without any target keep everything but the focal length's depth (transl_z = f / s) exactly.
+    focal (N,) (each video's fitted focal length; the input where it is not estimated), betas_delta (N, K) (the
+    step added to each frame's betas, one per video; zeros where not estimated, K = 0 without shape_dirs).
+    Frames without any target keep everything but the focal length's depth (transl_z = f / s) and the video's shape
+    step exactly.
     """
     n = body_pose.shape[0]
     groups = np.asarray(groups, dtype=np.int64)
@@ -197,9 +291,34 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     body_out = body_pose.clone()
     transl_out, scale_out, focal_out = transl.clone(), scale.clone(), focal.clone()
     estimate_focal = weights.estimate_focal and camera == "perspective"
+    fit_shape = weights.estimate_shape and shape_dirs is not None and hand_off_shape is not None
+    num_shape = int(shape_dirs.shape[-1]) if fit_shape else 0
+    delta_out = np.zeros((n, num_shape), dtype=body_pose.numpy().dtype)
     if weights.iterations == 0 or not bool(active.any()):
         return {"body_pose": body_out.numpy(), "transl": transl_out.numpy(), "scale": scale_out.numpy(),
-                "focal": focal_out.numpy()}
+                "focal": focal_out.numpy(), "betas_delta": delta_out}
+    if fit_shape and not _shape_pass:
+        # Two passes: the shape on SHAPE_FRAMES_PER_VIDEO frames spread over each video (with the arms and camera of
+        # those frames free too), then every frame on that shape. One shape per video is pinned by a few views of
+        # the arms, and the shape's K columns in the per-frame blocks would otherwise double the fit's cost.
+        # Each chosen frame stands for the video's active frames around it (weight = active / chosen), so that the
+        # shape's prior weighs against the whole video's evidence, as in a fit on every frame.
+        sel = spread_frames(active.numpy(), groups, SHAPE_FRAMES_PER_VIDEO)
+        num_active = np.bincount(groups, weights=active.numpy(), minlength=num_groups)
+        num_chosen = np.bincount(groups, weights=sel, minlength=num_groups)
+        stand_for = np.where(sel, num_active[groups] / np.maximum(num_chosen[groups], 1), 0.0)[:, None]
+        first = fit_arm_chains(global_orient, body_pose, rest_joints, transl, scale, principal, focal, camera,
+                               pose_uv, pose_w * stand_for, hand_uv, hand_w * stand_for, hand_off, groups, focal0,
+                               weights, shape_dirs, hand_off_shape, betas0, _shape_pass=True)
+        d = torch.from_numpy(first["betas_delta"]).to(rest_joints.dtype)                  # (N, K)
+        dirs = shape_dirs.to(rest_joints.dtype)
+        rest_shaped = rest_joints + (dirs[None] * d[:, None, None, :]).sum(-1)
+        off_shaped = hand_off + (np.asarray(hand_off_shape) * first["betas_delta"][:, None, None, None, :]).sum(-1)
+        out = fit_arm_chains(global_orient, body_pose, rest_shaped, transl, scale, principal, focal, camera,
+                             pose_uv, pose_w, hand_uv, hand_w, off_shaped.astype(hand_off.dtype), groups, focal0,
+                             weights)
+        out["betas_delta"] = first["betas_delta"]
+        return out
     idx = torch.nonzero(active)[:, 0]
     # float32: the fit converges to the same pose as in float64 (test_arm_fit.py runs both input dtypes).
     loop = torch.float32
@@ -227,14 +346,36 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     if camera != "perspective":
         hand_uv_t = hand_targets_at_scale(hand_uv_t, hand_off_t, torch.exp(log_s0))
     m = len(idx)
+    shape_terms = None
+    if fit_shape:
+        # The rest skeleton is linear in the betas and FK is linear in the rest skeleton at fixed rotations, so the
+        # collars' posed positions (rotations above them are not fitted) move by forward_kinematics of the shape
+        # directions, and each rest bone by the difference of its ends' directions: exact, not linearised.
+        dirs = shape_dirs.to(glob.dtype)[list(ARM_TREE_JOINTS)].permute(2, 0, 1)[:, None]  # (K, 1, T, 3)
+        collar_dirs = forward_kinematics(local, dirs.expand(-1, len(idx), -1, -1), ARM_TREE_PARENTS)[1]
+        bone_dirs = dirs[:, 0]                                                            # (K, T, 3)
+        elbow_slots, wrist_slots = list(ARM_SLOTS["elbow"]), list(ARM_SLOTS["wrist"])
+        shape_terms = {
+            "collar_pos": collar_dirs[:, :, collar_slots].permute(1, 2, 3, 0).to(loop),        # (m, 2, 3, K)
+            "collar_bone": (bone_dirs[:, shoulder_slots] - bone_dirs[:, collar_slots]).permute(1, 2, 0).to(loop),
+            "upper_arm": (bone_dirs[:, elbow_slots] - bone_dirs[:, shoulder_slots]).permute(1, 2, 0).to(loop),
+            "forearm": (bone_dirs[:, wrist_slots] - bone_dirs[:, elbow_slots]).permute(1, 2, 0).to(loop),
+            "hand_off": torch.from_numpy(hand_off_shape)[idx].to(loop),                         # (m, 2, 16, 3, K)
+        }
+        b0 = torch.from_numpy(np.asarray(betas0, np.float64)[:, :num_shape])
+        counts = torch.zeros(num_groups, dtype=torch.float64).index_add_(0, torch.from_numpy(groups),
+                                                                         torch.ones(n, dtype=torch.float64))
+        shape_terms["betas0"] = (torch.zeros(num_groups, num_shape, dtype=torch.float64).index_add_(
+            0, torch.from_numpy(groups), b0) / counts.clamp_min(1)[:, None]).to(loop)         # (G, K) video means
     state = _ChainState(rotvec_to_rotmat(torch.cat((theta_c0, theta_s0, theta_e0), dim=1)).contiguous(),
-                        torch.zeros(m, 2, dtype=loop), log_s0.clone(), log_f.clone())
+                        torch.zeros(m, 2, dtype=loop), log_s0.clone(), log_f.clone(),
+                        torch.zeros(num_groups, num_shape, dtype=loop))
     problem = _ChainProblem(spine3_glob[:, 0], collar_pos, collar_bone, upper_arm, forearm, upper_axis, hand_off_t,
                             tr_xy0, centre, grp, camera, estimate_focal,
                             torch.cat((pose_uv_t.reshape(m, 3, 2, 2).transpose(1, 2), hand_uv_t), dim=2),
                             torch.cat((pose_wl.reshape(m, 3, 2).transpose(1, 2),
                                        weights.hand * hand_wl[..., None].expand(m, 2, 16)), dim=2),
-                            torch.cat((theta_c0, theta_s0, theta_e0), dim=1), log_s0, log_f0, weights)
+                            torch.cat((theta_c0, theta_s0, theta_e0), dim=1), log_s0, log_f0, weights, shape_terms)
     state = problem.solve(state, num_groups)
     rotvecs = rotmat_to_rotvec(state.local)                                             # (m, 6, 3)
     theta_c, theta_s, theta_e = rotvecs[:, 0:2], rotvecs[:, 2:4], rotvecs[:, 4:6]
@@ -248,18 +389,22 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     if estimate_focal:
         focal_out = torch.exp(log_f).to(focal_out.dtype)[torch.from_numpy(groups)]
     transl_out[:, 2] = focal_out / scale_out
+    if fit_shape:
+        delta_out = state.shape.to(body_out.dtype)[torch.from_numpy(groups)].numpy()
     return {"body_pose": body_out.numpy(), "transl": transl_out.numpy(), "scale": scale_out.numpy(),
-            "focal": focal_out.numpy()}
+            "focal": focal_out.numpy(), "betas_delta": delta_out}
 
 
 @dataclass(frozen=True)
 class _ChainState:
     """The free variables: local rotations (m, 6, 3, 3) of (collar L, R, shoulder L, R, elbow L, R); the root's
-    shift (m, 2) m, log s (m,) (perspective only); log f (G,) per video (perspective + estimate_focal only)."""
+    shift (m, 2) m, log s (m,) (perspective only); log f (G,) per video (perspective + estimate_focal only); the
+    shape step (G, K) per video (estimate_shape only; K = 0 otherwise)."""
     local: torch.Tensor
     shift: torch.Tensor
     log_s: torch.Tensor
     log_f: torch.Tensor
+    shape: torch.Tensor
 
 
 def _cross_rows(levers: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
@@ -289,7 +434,7 @@ class _ChainProblem:
 
     def __init__(self, spine3_glob, collar_pos, collar_bone, upper_arm, forearm, upper_axis, hand_off, root_xy,
                  centre, groups, camera, estimate_focal, targets, data_weights, theta0, log_s0, log_f0,
-                 weights: ArmFitWeights):
+                 weights: ArmFitWeights, shape_terms: dict[str, torch.Tensor] | None = None):
         self.spine3, self.collar_pos, self.collar_bone = spine3_glob, collar_pos, collar_bone
         self.upper_arm, self.forearm, self.upper_axis, self.hand_off = upper_arm, forearm, upper_axis, hand_off
         self.root_xy, self.centre, self.groups = root_xy, centre, groups
@@ -298,28 +443,58 @@ class _ChainProblem:
         self.targets, self.data_weights, self.theta0 = targets, data_weights, theta0.reshape(-1, 18)
         self.log_s0, self.log_f0, self.weights = log_s0, log_f0, weights
         self.num_free = 18 + (3 if self.persp else 0)
+        self.shape_terms = shape_terms
+        self.num_shape = int(shape_terms["collar_bone"].shape[-1]) if shape_terms is not None else 0
+        # Per-video variables (eliminated by their Schur complement): log f, then the K shape coefficients.
+        self.num_video = int(estimate_focal) + self.num_shape
         self.level_masks = [(self.LEVEL >= j).to(theta0.dtype)[None, None, :, None, None] for j in range(3)]
 
     # ---- forward --------------------------------------------------------------------------------------------
+    def skeleton(self, st: _ChainState) -> tuple[torch.Tensor, ...]:
+        """(collar positions (m, 2, 3), collar bones, upper arms, forearms (m, 2, 3) rest, hand offsets
+        (m, 2, 16, 3)) of the state's shape: linear in the shape step, exactly (the rest skeleton is linear in the
+        betas, FK in the rest skeleton)."""
+        parts = (self.collar_pos, self.collar_bone, self.upper_arm, self.forearm, self.hand_off)
+        if not self.num_shape:
+            return parts
+        t, d = self.shape_terms, st.shape                                                  # d: (G, K)
+        # Rest bones are the same for every frame of a video: one product per video, then gathered per frame.
+        bones = [(t[name] @ d.T).permute(2, 0, 1)[self.groups] for name in ("collar_bone", "upper_arm", "forearm")]
+        d = d[self.groups]                                                                 # (m, K)
+        # Broadcast products, not matmul: batched 3 x K products are dominated by per-matrix overhead.
+        collar_pos = self.collar_pos + (t["collar_pos"] * d[:, None, None, :]).sum(-1)
+        hand_off = self.hand_off + (t["hand_off"] * d[:, None, None, None, :]).sum(-1)
+        return (collar_pos, self.collar_bone + bones[0], self.upper_arm + bones[1], self.forearm + bones[2], hand_off)
+
     def forward(self, st: _ChainState) -> dict[str, torch.Tensor]:
         m = st.local.shape[0]
+        collar_pos, collar_bone, upper_arm, forearm, hand_off = self.skeleton(st)
         collar_g = self.spine3[:, None] @ st.local[:, 0:2]
         shoulder_g = collar_g @ st.local[:, 2:4]
         elbow_g = shoulder_g @ st.local[:, 4:6]
-        shoulder = self.collar_pos + (collar_g @ self.collar_bone[..., None])[..., 0]          # (m, 2, 3)
-        elbow = shoulder + (shoulder_g @ self.upper_arm[..., None])[..., 0]
-        wrist = elbow + (elbow_g @ self.forearm[..., None])[..., 0]
+        shoulder = collar_pos + (collar_g @ collar_bone[..., None])[..., 0]                    # (m, 2, 3)
+        elbow = shoulder + (shoulder_g @ upper_arm[..., None])[..., 0]
+        wrist = elbow + (elbow_g @ forearm[..., None])[..., 0]
         s, f = torch.exp(st.log_s), torch.exp(st.log_f)[self.groups]
         root = torch.cat((self.root_xy + st.shift, (f / s)[:, None]), dim=-1)
         arm = torch.stack((shoulder, elbow, wrist), dim=2)                                    # (m, 2, 3, 3)
         anchors = torch.cat((arm, wrist[:, :, None].expand(m, 2, 16, 3)), dim=2)             # (m, 2, 19, 3)
-        points = torch.cat((arm, wrist[:, :, None] + self.hand_off), dim=2) + root[:, None, None]
+        points = torch.cat((arm, wrist[:, :, None] + hand_off), dim=2) + root[:, None, None]
         cam = torch.cat((s[:, None], self.centre), dim=-1)
         uv = project(points.reshape(m, 38, 3), cam, torch.stack((f, f), -1), self.centre,
                      self.camera).reshape(m, 2, 19, 2)
-        pivots = torch.stack((self.collar_pos, shoulder, elbow), dim=1)                      # (m, 3, 2, 3)
-        return {"collar_g": collar_g, "shoulder_g": shoulder_g, "pivots": pivots, "anchors": anchors,
-                "points": points, "uv": uv, "s": s, "f": f}
+        pivots = torch.stack((collar_pos, shoulder, elbow), dim=1)                           # (m, 3, 2, 3)
+        return {"collar_g": collar_g, "shoulder_g": shoulder_g, "elbow_g": elbow_g, "pivots": pivots,
+                "anchors": anchors, "points": points, "uv": uv, "s": s, "f": f}
+
+    def shape_jacobian(self, out: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(m, 2, 19, 3, K): d points / d shape step at the current rotations (module docstring's points)."""
+        t = self.shape_terms
+        turn = lambda rot, bone: (rot[..., None] * bone[:, None]).sum(-2)                 # (m, 2, 3, 3) x (2, 3, K)
+        shoulder = t["collar_pos"] + turn(out["collar_g"], t["collar_bone"])                 # (m, 2, 3, K)
+        elbow = shoulder + turn(out["shoulder_g"], t["upper_arm"])
+        wrist = elbow + turn(out["elbow_g"], t["forearm"])
+        return torch.cat((torch.stack((shoulder, elbow, wrist), dim=2), wrist[:, :, None] + t["hand_off"]), dim=2)
 
     def rotvecs(self, st: _ChainState) -> torch.Tensor:
         """(m, 18) the local rotation vectors, slot-major (collar L, R, shoulder L, R, elbow L, R)."""
@@ -336,31 +511,34 @@ class _ChainProblem:
         w = self.weights
         return torch.tensor([math.sqrt(2 * w.collar)] * 6 + [math.sqrt(2 * w.reg)] * 12, dtype=dtype)
 
-    def frame_costs(self, st: _ChainState) -> torch.Tensor:
-        """The objective of each frame (m,): robust 2D data + priors + the depth guard (not the focal prior)."""
+    def frame_costs(self, st: _ChainState) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The objective of each frame (m,): robust 2D data + priors + the depth guard (not the per-video priors),
+        and the forward pass it was computed from (with the local rotation vectors, "theta"), which the next
+        linearisation at the same state re-uses."""
         out = self.forward(st)
         err = out["uv"] - self.targets
         w = self.data_weights / out["s"][:, None, None]
         cost = (w * (torch.sqrt((err * err).sum(-1) + ROBUST_EPS_PX ** 2) - ROBUST_EPS_PX)).sum((-1, -2))
-        theta = self.rotvecs(st)
+        theta = out["theta"] = self.rotvecs(st)
         cost = cost + 0.5 * ((self._prior_scales(theta.dtype) * (theta - self.theta0)) ** 2).sum(-1)
         if self.persp:
             cost = cost + self.weights.scale * (st.log_s - self.log_s0) ** 2
             cost = cost + 0.5 * ((self.GUARD * torch.relu(MIN_FIT_DEPTH_M - out["points"][..., 2])) ** 2).sum((-1, -2))
         if self.weights.joint_limits > 0:
             cost = cost + 0.5 * (self._limits(theta[:, 6:12]) ** 2).sum(-1)
-        return cost
+        return cost, out
 
     # ---- linearisation --------------------------------------------------------------------------------------
-    def normal_equations(self, st: _ChainState) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None,
+    def normal_equations(self, st: _ChainState, out: dict[str, torch.Tensor]
+                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None,
                                                          torch.Tensor | None, torch.Tensor | None]:
         """Gauss-Newton normal equations of the IRLS surrogate at st, assembled per side without a dense Jacobian:
-        (H (m, P, P), g (m, P), H_xf (m, P), H_ff (m,), g_f (m,)); the last three only with the focal length.
+        (H (m, P, P), g (m, P), H_xv (m, P, Q), H_vv (m, Q, Q), g_v (m, Q)); the last three only with per-video
+        variables (Q of them: log f, then the shape step).
 
         Parameters, side-major: left collar, shoulder, elbow (world-frame rotation steps, 9), the same right (9),
         then under perspective the root's shift (2) and log s (1). Each 2D point contributes w J^T J with J its
-        (2, 9 + c) Jacobian over its own side's rotations and the c camera parameters (shift, log s, log f)."""
-        out = self.forward(st)
+        (2, 9 + c) Jacobian over its own side's rotations and the c shared parameters (shift, log s, log f, shape)."""
         m, dtype = st.local.shape[0], st.local.dtype
         pts, uv, s, f = out["points"], out["uv"], out["s"], out["f"]
         err = uv - self.targets                                                           # (m, 2, 19, 2)
@@ -383,6 +561,9 @@ class _ChainProblem:
             cols += [rows[..., :2], (rows[..., 2] * (-(f / s))[:, None, None, None])[..., None]]
         if self.estimate_focal:
             cols.append(((uv - self.centre[:, None, None]) + rows[..., 2] * (f / s)[:, None, None, None])[..., None])
+        shape_jac = self.shape_jacobian(out) if self.num_shape else None
+        if shape_jac is not None:
+            cols.append((rows[..., None] * shape_jac[..., None, :, :]).sum(-2))           # (m, 2, 19, 2, K)
         jac = torch.cat(cols, dim=-1).reshape(m, 2, 38, -1)                              # (m, side, 2K, 9 + c)
         nc = jac.shape[-1] - 9
         jw = jac * irls.repeat_interleave(2, dim=2)[..., None]
@@ -401,7 +582,7 @@ class _ChainProblem:
         # Priors on the local rotation vectors: d theta / d delta = parent^T (first order), so J^T J = scale^2 I
         # and J^T r = scale parent r, per joint and side.
         w = self.weights
-        theta = self.rotvecs(st)
+        theta = out["theta"]
         parents = torch.stack((self.spine3[:, None].expand(m, 2, 3, 3), out["collar_g"], out["shoulder_g"]),
                               dim=2)                                                      # (m, side, joint, 3, 3)
         scales = self._prior_scales(dtype).reshape(3, 2, 3).transpose(0, 1)              # (side, joint, 3)
@@ -438,6 +619,8 @@ class _ChainProblem:
                 jz += [torch.zeros(m, 2, 19, 2, dtype=dtype), (-(f / s))[:, None, None, None].expand(m, 2, 19, 1)]
                 if self.estimate_focal:
                     jz.append((f / s)[:, None, None, None].expand(m, 2, 19, 1))
+                if shape_jac is not None:
+                    jz.append(shape_jac[..., 2, :])
                 jz = torch.cat(jz, dim=-1) * (-self.GUARD * active.to(dtype))[..., None]   # (m, 2, 19, 9 + c)
                 rz = self.GUARD * torch.relu(MIN_FIT_DEPTH_M - depth)
                 hz = jz.transpose(-1, -2) @ jz                                            # (m, 2, 9 + c, 9 + c)
@@ -446,12 +629,12 @@ class _ChainProblem:
                     ix = torch.tensor(list(range(9 * side, 9 * side + 9)) + list(range(18, 18 + nc)))
                     h[:, ix[:, None], ix[None, :]] += hz[:, side]
                     g[:, ix] += gz[:, side]
-        p = self.num_free                                   # log f, when estimated, is index p (the last)
-        if self.estimate_focal:
-            return h[:, :p, :p], g[:, :p], h[:, :p, p], h[:, p, p], g[:, p]
+        p = self.num_free                                   # the per-video variables follow, from index p
+        if self.num_video:
+            return h[:, :p, :p], g[:, :p], h[:, :p, p:], h[:, p:, p:], g[:, p:]
         return h, g, None, None, None
 
-    def step(self, st: _ChainState, delta: torch.Tensor, delta_f: torch.Tensor) -> _ChainState:
+    def step(self, st: _ChainState, delta: torch.Tensor, delta_v: torch.Tensor) -> _ChainState:
         """Apply a step: per joint exp(delta) on the left of its global rotation (children keep their locals)."""
         m = st.local.shape[0]
         # delta is side-major (L collar, shoulder, elbow, R ...); the slots are joint-major (collar L, R, ...).
@@ -469,51 +652,70 @@ class _ChainProblem:
         shift, log_s = st.shift, st.log_s
         if self.persp:
             shift, log_s = shift + delta[:, 18:20], log_s + delta[:, 20]
-        return _ChainState(local, shift, log_s, st.log_f + delta_f)
+        log_f, shape = st.log_f, st.shape
+        if self.estimate_focal:
+            log_f = log_f + delta_v[:, 0]
+        if self.num_shape:
+            # Projected onto the betas' box: the video's betas (mean) + the step within +- shape_limit.
+            b0, lim = self.shape_terms["betas0"], self.weights.shape_limit
+            shape = torch.clamp(b0 + shape + delta_v[:, int(self.estimate_focal):], -lim, lim) - b0
+        return _ChainState(local, shift, log_s, log_f, shape)
 
     def solve(self, st: _ChainState, num_groups: int) -> _ChainState:
         w = self.weights
         m = st.local.shape[0]
-        lm_groups = self.groups if self.estimate_focal else torch.arange(m)
-        num_lm = num_groups if self.estimate_focal else m
-        prior_f = 2.0 * w.focal / FOCAL_LOG_SIGMA ** 2          # focal prior 0.5 prior_f (log f - log f0)^2
+        per_video = self.num_video > 0
+        lm_groups = self.groups if per_video else torch.arange(m)
+        num_lm = num_groups if per_video else m
         dtype = st.local.dtype
+        # Priors of the per-video variables, 0.5 prior (v - v0)^2: the focal length's (log f0, sigma_f) and the
+        # shape step's (0, shape_sigma), as precisions (Q,).
+        prior = torch.tensor([2.0 * w.focal / FOCAL_LOG_SIGMA ** 2] * int(self.estimate_focal)
+                             + [2.0 * w.shape / w.shape_sigma ** 2] * self.num_shape, dtype=dtype)
         eye = torch.eye(self.num_free, dtype=dtype)
+
+        def video_offset(state: _ChainState) -> torch.Tensor:
+            parts = ([(state.log_f - self.log_f0)[:, None]] if self.estimate_focal else []) + [state.shape]
+            return torch.cat(parts, dim=1)                                                # (G, Q)
 
         def totals(state: _ChainState, costs: torch.Tensor) -> torch.Tensor:
             t = torch.zeros(num_lm, dtype=dtype).index_add_(0, lm_groups, costs)
-            return t + 0.5 * prior_f * (state.log_f - self.log_f0) ** 2 if self.estimate_focal else t
+            return t + 0.5 * (prior * video_offset(state) ** 2).sum(-1) if per_video else t
 
         def group_sum(values: torch.Tensor) -> torch.Tensor:
-            return torch.zeros(num_lm, dtype=dtype).index_add_(0, lm_groups, values)
+            return torch.zeros((num_lm,) + values.shape[1:], dtype=dtype).index_add_(0, lm_groups, values)
 
-        costs = self.frame_costs(st)
+        costs, out = self.frame_costs(st)
         total = totals(st, costs)
         damping = torch.full((num_lm,), 1e-3, dtype=dtype)
         for _ in range(w.iterations):          # LM iterations, every frame and video in one batched step
-            hxx, grad, hxf, hff, gf = self.normal_equations(st)
+            hxx, grad, hxv, hvv, gv = self.normal_equations(st, out)
             a = hxx + damping[lm_groups][:, None, None] * torch.diagonal(hxx, dim1=1, dim2=2).diag_embed() \
                 + 1e-9 * eye
-            if hxf is not None:
-                solved = torch.linalg.solve(a, torch.stack((grad, hxf), -1))
-                a_g, a_b = solved[..., 0], solved[..., 1]
-                schur = group_sum(hff - (hxf * a_b).sum(-1)) + prior_f
-                rhs = group_sum(gf - (hxf * a_g).sum(-1)) + prior_f * (st.log_f - self.log_f0)
-                delta_f = -rhs / (schur * (1.0 + damping))
-                delta = -(a_g + a_b * delta_f[self.groups][:, None])
+            if hxv is not None:
+                # Bundle adjustment's Schur complement: the per-frame blocks eliminated, one (Q, Q) system per video.
+                solved = torch.linalg.solve(a, torch.cat((grad[..., None], hxv), -1))
+                a_g, a_b = solved[..., 0], solved[..., 1:]                                # (m, P), (m, P, Q)
+                schur = group_sum(hvv - hxv.transpose(-1, -2) @ a_b) + torch.diag(prior)
+                rhs = group_sum(gv - (hxv.transpose(-1, -2) @ a_g[..., None])[..., 0]) + prior * video_offset(st)
+                damped = schur + damping[:, None, None] * torch.diagonal(schur, dim1=1, dim2=2).diag_embed()
+                delta_v = -torch.linalg.solve(damped, rhs[..., None])[..., 0]              # (G, Q)
+                delta = -(a_g + (a_b @ delta_v[self.groups][..., None])[..., 0])
             else:
                 delta = -torch.linalg.solve(a, grad[..., None])[..., 0]
-                delta_f = torch.zeros_like(st.log_f)
-            cand = self.step(st, delta, delta_f)
-            cand_costs = self.frame_costs(cand)
+                delta_v = torch.zeros(st.log_f.shape[0], 0, dtype=dtype)
+            cand = self.step(st, delta, delta_v)
+            cand_costs, cand_out = self.frame_costs(cand)
             cand_total = totals(cand, cand_costs)
             better = cand_total < total
             keep = better[lm_groups]
             st = _ChainState(torch.where(keep[:, None, None, None], cand.local, st.local),
                              torch.where(keep[:, None], cand.shift, st.shift),
                              torch.where(keep, cand.log_s, st.log_s),
-                             torch.where(better, cand.log_f, st.log_f) if self.estimate_focal else st.log_f)
+                             torch.where(better, cand.log_f, st.log_f) if self.estimate_focal else st.log_f,
+                             torch.where(better[:, None], cand.shape, st.shape) if self.num_shape else st.shape)
             costs = torch.where(keep, cand_costs, costs)
+            out = {k: torch.where(keep.reshape((m,) + (1,) * (v.ndim - 1)), cand_out[k], v) for k, v in out.items()}
             total = torch.where(better, cand_total, total)
             damping = torch.where(better, damping * 0.3, damping * 10.0).clamp(1e-8, 1e8)
         return st

@@ -55,16 +55,26 @@ _PARAMS = ("global_orient", "body_pose", "jaw_pose", "left_hand_pose", "right_ha
            "transl")
 
 
+def _table_params(table: pa.Table) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(schemas.column_to_numpy(table, k, np.float64).reshape(table.num_rows, -1))
+            for k in _PARAMS}
+
+
+def table_rotmats(table: pa.Table, body_model: Any) -> torch.Tensor:
+    """(N, 55, 3, 3) float64: the local rotations of a table's full SMPL-X pose (hands_mean included)."""
+    p = _table_params(table)
+    return body_model.full_pose_rotmats(p["global_orient"], p["body_pose"], p["jaw_pose"], p["left_hand_pose"],
+                                        p["right_hand_pose"])
+
+
 def table_joints(table: pa.Table, body_model: Any) -> np.ndarray:
     """(N, 55, 3) float64 metres, camera frame (transl applied): joints-only FK of a table's SMPL-X parameters.
 
     Shape is taken with the expression as smplx does (`rest_joints(betas, expression)`).
     """
-    p = {k: torch.from_numpy(schemas.column_to_numpy(table, k, np.float64).reshape(table.num_rows, -1))
-         for k in _PARAMS}
-    rotmats = body_model.full_pose_rotmats(p["global_orient"], p["body_pose"], p["jaw_pose"], p["left_hand_pose"],
-                                           p["right_hand_pose"])
-    _, joints = body_model.joints_forward(rotmats, body_model.rest_joints(p["betas"], p["expression"]), p["transl"])
+    p = _table_params(table)
+    _, joints = body_model.joints_forward(table_rotmats(table, body_model),
+                                          body_model.rest_joints(p["betas"], p["expression"]), p["transl"])
     return joints.numpy()
 
 

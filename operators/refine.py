@@ -48,6 +48,15 @@ The default (`arms`, with body.camera = `perspective`) was chosen by measurement
   4.39, selfie_signing 5.45 / 4.27 -> 3.31 / 4.20 % of the signer box. The hands land 1.9-3.4x closer to where
   they were seen; the wrists move towards the hand estimator's wrist, which MediaPipe Pose's wrist disagrees with
   by 0.20-0.50 hand sizes on these clips (pose_wrist_vs_hand_wrist_hand_sizes), hence the asl arm figures.
+- `refine.estimate_shape` (default on, `arms` only): one step on each video's betas fitted with the arms
+  (operators/arm_fit.py, "The shape step"), because the avatar's elbows fell short of their keypoints along the
+  upper arm on five of the six clip sides. Shared clips, final table, without -> with: worst arm joint asl_house
+  3.28 / 3.86 -> 3.10 / 3.22, asl_wrong_what 2.10 / 4.39 -> 2.21 / 4.03, selfie_signing 3.31 / 4.20 -> 3.28 / 4.21
+  % of the box (elbows 0.4-0.6 % nearer on asl_house, shoulders 0.1-0.6 % on every side); hands 0.146 / 0.122,
+  0.155, 0.279 -> 0.145 / 0.120, 0.154, 0.279 hand sizes. Synthetic (benchmarks/integration.py, 20 x 150 frames,
+  mesh stride 4): body PA-MPVPE 7.65 -> 7.62 mm, per-hand PA-MPVPE unchanged (2.19 / 2.12), camera-frame hands
+  18.85 / 18.23 -> 18.78 / 18.35 mm, chain 587 -> 634 us/frame; every floor holds (on 8 x 100 frames: body 8.14 ->
+  8.13, chain 842 us/frame).
 None of the arm_fit constants was chosen on these clips (operators/arm_fit.py says where each comes from).
 """
 from __future__ import annotations
@@ -110,6 +119,10 @@ class RefineConfig:
                                   "synthetic round trip; operators/arm_fit.py)", min=0, max=1000)
     estimate_focal: bool = opt(True, "arms + body.camera = perspective: estimate one focal length per video (prior: "
                                      "the body table's, from body.fov_deg)")
+    estimate_shape: bool = opt(True, "arms: fit one body shape per video (a step on its 10 betas, prior 1 shape-space "
+                                     "standard deviation around the body estimator's, clamped to +-3) to the 2D "
+                                     "evidence, so that the avatar's upper arms, forearms and hands have the lengths "
+                                     "the image shows (operators/arm_fit.py)")
     weight_hand_2d: float = opt(1.0, "shoulders_elbows and arms: weight of each hand-estimator target (wrist and 4 "
                                      "knuckles, or the 16 hand joints; times the hand score) relative to a pose "
                                      "keypoint", min=0)
@@ -162,6 +175,7 @@ class RefineSettings:
     min_hand_score: float = 0.3
     camera: CameraModel = "weak_perspective"
     estimate_focal: bool = True
+    estimate_shape: bool = True
     arms_iterations: int = 5
 
     @classmethod
@@ -177,7 +191,8 @@ class RefineSettings:
                    shoulder_twist_limit_deg=r.shoulder_twist_limit_deg, method=align.forearm,
                    forearm_twist_limit_deg=align.forearm_twist_limit_deg, joints=r.joints,
                    weight_hand_2d=r.weight_hand_2d, min_hand_score=align.min_hand_score, camera=camera,
-                   estimate_focal=r.estimate_focal, arms_iterations=r.arms_iterations)
+                   estimate_focal=r.estimate_focal, estimate_shape=r.estimate_shape,
+                   arms_iterations=r.arms_iterations)
 
 
 def arm_points(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints: torch.Tensor,
@@ -441,6 +456,8 @@ def refine_tables(aligned: pa.Table, keypoints: pa.Table, body_model: Any, setti
     elif settings.joints == "arms":
         body_pose, cam, focal = _refine_arms(aligned, hands, params, rest, cam, focal, principal, kp, conf,
                                              body_model, settings)
+        rest = rest_joints_of(body_model, params["betas"])          # the video's fitted shape (estimate_shape)
+        rest_t = torch.from_numpy(rest)
         transl_t, cam_t = torch.from_numpy(params["transl"]), torch.from_numpy(cam)
         focal_t = torch.from_numpy(focal)
     else:
@@ -459,6 +476,7 @@ def refine_tables(aligned: pa.Table, keypoints: pa.Table, body_model: Any, setti
     out["body_pose"] = body_pose_t.numpy().astype(np.float32)
     if settings.joints == "arms":
         out["transl"] = params["transl"].astype(np.float32)
+        out["betas"] = params["betas"].astype(np.float32)
         out["camera_weak_perspective"] = cam.astype(np.float32)
         if settings.camera == "perspective":
             out["camera_focal_px"] = focal.astype(np.float32)
@@ -475,12 +493,21 @@ def _refine_arms(aligned: pa.Table, hands: pa.Table | None, params: dict[str, np
                  body_model: Any, settings: RefineSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`refine.joints = "arms"` (operators/arm_fit.py). Updates params["transl"] in place; returns (body_pose
     (N, 21, 3), cam (N, 3) with the fitted scale, focal (N, 2) px)."""
-    from .arm_fit import ArmFitWeights, fit_arm_chains, hand_offsets, hand_targets
-    from .image_agreement import table_joints
+    from .arm_fit import ArmFitWeights, fit_arm_chains, hand_offsets, hand_offsets_shape_jacobian, hand_targets
+    from .image_agreement import table_rotmats
 
     hand_uv, hand_w = hand_targets(hands, aligned, settings.min_hand_score, cam)
     ok = finite_rows(cam) & (cam[:, 0] > 0)
-    offsets = hand_offsets(table_joints(aligned, body_model))
+    # The hands as aligned: their offsets from the wrist depend only on the wrist's global rotation, the finger pose
+    # and the shape (rest joints taken with the expression, as smplx and image_agreement.table_joints do).
+    rest_expr = body_model.rest_joints(torch.from_numpy(params["betas"]), torch.from_numpy(params["expression"]))
+    glob, joints = body_model.joints_forward(table_rotmats(aligned, body_model), rest_expr)
+    offsets = hand_offsets(joints.numpy())
+    num_betas = params["betas"].shape[1]
+    shape_dirs = offsets_shape = None
+    if settings.estimate_shape:
+        dirs = np.array(body_model.J_shapedirs[..., :num_betas], np.float64)              # (55, 3, K)
+        shape_dirs, offsets_shape = torch.from_numpy(dirs), hand_offsets_shape_jacobian(glob, dirs)
     videos = aligned.column("video_id").to_numpy(zero_copy_only=False)
     _, groups = np.unique(videos, return_inverse=True)
     f = focal[:, 0]
@@ -490,15 +517,17 @@ def _refine_arms(aligned: pa.Table, hands: pa.Table | None, params: dict[str, np
                             shoulder_swing_limit_deg=settings.shoulder_swing_limit_deg,
                             shoulder_twist_limit_deg=settings.shoulder_twist_limit_deg,
                             iterations=settings.arms_iterations,
-                            estimate_focal=settings.estimate_focal)
+                            estimate_focal=settings.estimate_focal, estimate_shape=settings.estimate_shape)
     fit = fit_arm_chains(torch.from_numpy(params["global_orient"]), torch.from_numpy(params["body_pose"]),
                          torch.from_numpy(rest), torch.from_numpy(params["transl"]),
                          torch.from_numpy(np.where(ok, cam[:, 0], 1.0)),
                          torch.from_numpy(np.ascontiguousarray(principal if settings.camera == "perspective"
                                                                else cam[:, 1:])),
                          torch.from_numpy(f), settings.camera, kp, conf, hand_uv, hand_w, offsets, groups, focal0,
-                         weights)
+                         weights, shape_dirs, offsets_shape, params["betas"])
     params["transl"] = fit["transl"]
+    if settings.estimate_shape:
+        params["betas"] = params["betas"] + fit["betas_delta"]
     cam = cam.copy()
     cam[ok, 0] = fit["scale"][ok]
     return fit["body_pose"], cam, np.stack([fit["focal"], fit["focal"]], -1)
@@ -539,6 +568,8 @@ class RefineOperator(GeometryOperator):
         return {"operator": self.name, "enabled": self.enabled, "joints": self.settings.joints,
                 "camera": self.settings.camera,
                 "weight_hand_2d": self.settings.weight_hand_2d, "iterations": self.settings.iterations,
+                "arms_iterations": self.settings.arms_iterations, "estimate_focal": self.settings.estimate_focal,
+                "estimate_shape": self.settings.estimate_shape,
                 "learning_rate": self.settings.learning_rate, "vposer": self.vposer_checkpoint or None}
 
     def compute(self, inputs: dict[str, pa.Table]) -> dict[str, Any]:

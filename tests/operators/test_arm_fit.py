@@ -203,3 +203,95 @@ def test_arms_refinement_without_hands_uses_the_pose_keypoints_only(body_model):
     before = schemas.column_to_numpy(out, "reproj_error_initial_px").mean()
     after = schemas.column_to_numpy(out, "reproj_error_px").mean()
     assert after < 0.5 * before, (before, after)
+
+
+def _posed(body_model, params, betas, body_pose=None, transl=None):
+    """(glob (N, 55, 3, 3), joints (N, 55, 3)) of a scene's rotations on the rest skeleton of `betas` (N, 10)."""
+    n = len(betas)
+    pose = params["body_pose"] if body_pose is None else np.asarray(body_pose, np.float64)
+    rotmats = body_model.full_pose_rotmats(torch.from_numpy(params["global_orient"]),
+                                           torch.from_numpy(pose.reshape(n, 63)))
+    glob, joints = body_model.joints_forward(rotmats, torch.from_numpy(al.rest_joints_of(body_model, betas)),
+                                             None if transl is None else torch.from_numpy(transl))
+    return glob, joints.numpy()
+
+
+def test_hand_offsets_shape_jacobian_is_exact(body_model):
+    """The hand offsets at betas + d minus those at betas equal the shape Jacobian times d (the rest skeleton is
+    linear in the betas, FK linear in the rest skeleton at fixed rotations), against the slow route: two full
+    forward passes."""
+    params, _, _ = _scene(body_model, n=5, seed=4)
+    rng = np.random.default_rng(0)
+    betas = rng.normal(0, 0.5, (5, 10))
+    d = rng.normal(0, 0.7, 10)
+    glob, joints = _posed(body_model, params, betas)
+    jac = af.hand_offsets_shape_jacobian(glob, np.asarray(body_model.J_shapedirs[..., :10]))
+    assert jac.shape == (5, 2, 16, 3, 10)
+    slow = af.hand_offsets(_posed(body_model, params, betas + d)[1]) - af.hand_offsets(joints)
+    np.testing.assert_allclose(jac @ d, slow, atol=1e-9)
+
+
+def test_spread_frames_picks_evenly_within_each_video():
+    groups = np.repeat([0, 1, 2], [40, 5, 30])
+    active = np.ones(75, bool)
+    active[45:60] = False                                  # video 2: 15 active frames
+    sel = af.spread_frames(active, groups, 8)
+    assert sel[:40].sum() == 8 and sel[40:45].all() and sel[45:].sum() == 8
+    assert not (sel & ~active).any()
+    picked = np.flatnonzero(sel[:40])
+    assert picked[0] == 0 and np.diff(picked).min() >= 4   # spread, not clustered
+
+
+@pytest.mark.parametrize("camera", ["perspective", "weak_perspective"])
+def test_shape_step_gives_the_arms_the_lengths_the_image_shows(body_model, camera):
+    """The signer's arms 5 % longer and hands 4 % smaller than the estimator's shape says (the stand-in's betas 3
+    and 8), everything else known: without the shape step no rotation can reach the elbows and the hands; with it
+    (and a weak prior, as the other round trips weaken theirs) the arms land on the image and the fitted rest
+    skeleton has the true bone lengths (shape from 16 of the 40 frames)."""
+    n = 40
+    params, _, _ = _scene(body_model, n=n, depth=0.9)
+    true_betas = np.zeros((n, 10))
+    true_betas[:, 3], true_betas[:, 8] = 1.0, -0.7
+    joints = _posed(body_model, params, true_betas, transl=params["transl"])[1]
+    focal = 540.0
+    scale = focal / params["transl"][:, 2] if camera == "perspective" else np.full(n, 600.0)
+    pose_uv, hand_uv = _targets(joints, camera, scale, focal, np.array([320.0, 240.0]))
+    betas0 = np.zeros((n, 10))
+    glob0, joints0 = _posed(body_model, params, betas0)
+    dirs = np.array(body_model.J_shapedirs[..., :10], np.float64)
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a))
+    transl = params["transl"].copy()
+    transl[:, 2] = focal / scale
+
+    def fit(shape: bool):
+        return af.fit_arm_chains(
+            t(params["global_orient"]), t(params["body_pose"]), t(al.rest_joints_of(body_model, betas0)), t(transl),
+            t(scale), t(np.tile([320.0, 240.0], (n, 1))), t(np.full(n, focal)), camera, pose_uv,
+            np.full((n, 6), 0.9), hand_uv, np.full((n, 2), 0.9), af.hand_offsets(joints0), np.zeros(n, np.int64),
+            np.array([focal]), af.ArmFitWeights(iterations=60, reg=0.01, collar=0.04, shape=1e-3,
+                                                estimate_focal=False, estimate_shape=shape),
+            torch.from_numpy(dirs), af.hand_offsets_shape_jacobian(glob0, dirs), betas0)
+
+    def reprojection(out):
+        betas = betas0 + out["betas_delta"] if out["betas_delta"].size else betas0
+        posed = _posed(body_model, params, betas, out["body_pose"], out["transl"])[1]
+        pose, hand = _targets(posed, camera, out["scale"], focal, np.array([320.0, 240.0]))
+        return (float(np.linalg.norm(pose - pose_uv, axis=-1).mean()),
+                float(np.linalg.norm(hand - hand_uv, axis=-1).mean()), al.rest_joints_of(body_model, betas))
+
+    without, with_shape = fit(False), fit(True)
+    assert without["betas_delta"].shape == (n, 0)
+    pose_without, hand_without, _ = reprojection(without)
+    pose_with, hand_with, rest = reprojection(with_shape)
+    assert pose_with < 0.3 * pose_without and pose_with < 1.0, (pose_without, pose_with)
+    assert np.ptp(with_shape["betas_delta"], axis=0).max() == 0.0   # one shape per video
+    # Upper arms and forearms; under the pinhole the hands too (wrist -> middle1). A weak camera cannot tell a
+    # bigger hand from a nearer one, so there the hand landmarks are scaled to the avatar's hand (hand_targets_at_
+    # scale) and carry no size.
+    pairs = ((16, 18), (18, 20), (17, 19), (19, 21)) + (((20, 28), (21, 43)) if camera == "perspective" else ())
+    bones = lambda r: np.stack([np.linalg.norm(r[:, b] - r[:, a], axis=-1) for a, b in pairs], -1)
+    np.testing.assert_allclose(bones(rest), bones(al.rest_joints_of(body_model, true_betas)), atol=4e-3)
+    if camera == "perspective":
+        assert hand_with < 0.3 * hand_without and hand_with < 1.0, (hand_without, hand_with)
+    else:
+        assert hand_with < hand_without, (hand_without, hand_with)

@@ -117,7 +117,7 @@ def test_wrists_keep_the_hand_estimators_rotation(figures, clip, body_model):
 
 
 _HAND_FLOOR_NOT_MET = pytest.mark.xfail(
-    strict=True, reason="issue 9 floor not met yet on this clip: hand joints 0.155 (asl_wrong_what) and 0.279 "
+    strict=True, reason="issue 9 floor not met yet on this clip: hand joints 0.154 (asl_wrong_what) and 0.279 "
                         "(selfie_signing) hand sizes after smoothing with the defaults (issue 9 note)")
 
 
@@ -130,8 +130,8 @@ def test_floor_hand_joints_within_0_15_hand_sizes(figures, clip):
         assert not np.isfinite(value) or value <= FLOOR_HAND_SIZES, (clip, k, value)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 9 floor not met yet on every clip (asl_house 3.3 % / 3.9 %, "
-                                       "asl_wrong_what right 4.4 %, selfie_signing 3.3 % / 4.2 %; issue 9 note)")
+@pytest.mark.xfail(strict=True, reason="issue 9 floor not met yet on every clip (asl_house 3.1 % / 3.2 %, "
+                                       "asl_wrong_what right 4.0 %, selfie_signing 3.3 % / 4.2 %; issue 9 note)")
 def test_floor_every_arm_joint_within_2_5_percent_of_the_box(figures):
     worst = {}
     for clip in CLIPS:
@@ -140,8 +140,8 @@ def test_floor_every_arm_joint_within_2_5_percent_of_the_box(figures):
     assert all(v <= FLOOR_ARM_SHARE for v in worst.values()), worst
 
 
-@pytest.mark.xfail(strict=True, reason="issue 10 bound not met yet everywhere (hands +14-19 % after smoothing, "
-                                       "selfie_signing right elbow 6.5 -> 7.9 px; see the issue 9 note)")
+@pytest.mark.xfail(strict=True, reason="issue 10 bound not met yet everywhere (hands +13-20 % after smoothing, "
+                                       "selfie_signing right elbow 6.2 -> 7.8 px; see the issue 9 note)")
 def test_smoothing_keeps_the_image_fit_within_10_percent(figures):
     bad = []
     for clip in CLIPS:
