@@ -43,13 +43,19 @@ class OperatorContext:
 
     body_model: how to get the run's body model (`kinematics.body_model.body_model_for`);
     synthetic: the synthetic corpus settings, read only by the synthetic backends (they regenerate a video's
-    ground truth from it and the video id)."""
+    ground truth from it and the video id);
+    camera, fov_deg: the run's camera model and field of view ([body] camera, fov_deg; operators/camera.py), for
+    backends that fit to the image under the camera the rest of the workflow projects with (the embedded hands).
+    The defaults are [body]'s."""
     body_model: BodyModelConfig = field(default_factory=BodyModelConfig)
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
+    camera: str = "perspective"
+    fov_deg: float = 69.4
 
     @classmethod
     def of(cls, run_config: Any) -> "OperatorContext":
-        return cls(body_model=run_config.body_model, synthetic=run_config.synthetic)
+        return cls(body_model=run_config.body_model, synthetic=run_config.synthetic,
+                   camera=run_config.body.camera, fov_deg=run_config.body.fov_deg)
 
     def body_model_instance(self) -> "BodyModel":
         """The run's body model, loaded once per process and shared by every operator of the worker."""

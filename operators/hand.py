@@ -53,6 +53,10 @@ class HandConfig:
                                         "landmarks (the 3D lift kept as the articulation and as the prior); false: "
                                         "the rotation of MediaPipe's world landmarks (operators/backends/"
                                         "hand_image_fit.py)")
+    fingers_from_image: bool = opt(True, "mediapipe backend, with orient_from_image: fit the finger rotations to the "
+                                         "2D image landmarks too, with the 3D lift as their prior (it decides the "
+                                         "depth of a bend); false: the lift's finger rotations "
+                                         "(operators/backends/hand_image_fit.py)")
 
 
 CONVENTION_KEYS = tuple(schemas.REQUIRED_METADATA["hands"])   # hand_pose_convention, left_hand_mirrored

@@ -33,6 +33,22 @@ rotation puts the drawn hand off the image. Measured on the shared clips (benchm
 hand_estimator_self_agreement_hand_sizes: the hand table's own hand, best 2D scale and offset, against its own 2D
 landmarks, mean hand sizes; `--set hand.orient_from_image=false` -> default): asl_house 0.096 -> 0.079
 (left), 0.086 -> 0.075 (right); asl_wrong_what right 0.139 -> 0.120; selfie_signing right 0.252 -> 0.197.
+
+The fingers too (`[hand] fingers_from_image`, default on; `hand_image_fit.fit_hand_pose_2d`): the wrist rotation and
+the 15 finger rotations are fitted to the image landmarks together, the lift as the fingers' prior (it keeps the
+depth of a bend, which the image does not show), under the run's camera: with body.camera = perspective, the
+pinhole of body.fov_deg with a free hand position, since a hand 0.3 m from a phone spans a quarter of its distance
+in depth and a hand fitted under weak perspective is drawn distorted by the pinhole the workflow projects with
+(shared clips, selfie_signing, refine table: the avatar hand's 2D Procrustes error 0.072 hand sizes under an
+orthographic view, 0.177 under the pinhole, with the wrist alone fitted under weak perspective). Measured
+(benchmarks/realvideo.py; hand joints vs the landmarks, hand sizes; refine table, then final; `--set
+hand.fingers_from_image=false` -> default): asl_house 0.128 / 0.105 -> 0.098 / 0.079, final 0.145 / 0.120 ->
+0.125 / 0.107; asl_wrong_what 0.128 -> 0.090, final 0.154 -> 0.127; selfie_signing 0.238 -> 0.088, final 0.279 ->
+0.237. The worst arm joint moves with the hand: asl_house 3.10 / 3.22 -> 3.92 / 3.79, asl_wrong_what 2.21 / 4.03 ->
+2.00 / 4.26, selfie_signing 3.28 / 4.21 -> 2.82 / 3.39 % of the box (the prior focal length of 69.4 degrees is half
+asl_house's, 36 degrees as refine estimates it, so its hands are fitted under too strong a perspective). The
+weak-perspective diagnostic hand_estimator_self_agreement_hand_sizes (best 2D scale and offset) then reads
+0.146 / 0.112, 0.084, 0.252: it no longer measures this fit, whose camera is a pinhole.
 """
 from __future__ import annotations
 
@@ -48,8 +64,15 @@ from tamaththul3d.operators.base import FrameBatch, ModelTimer, OperatorContext,
 
 from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
 
-from .hand_image_fit import fit_hand_rotation_2d
-from .hand_ik import HandSkeleton, hand_keypoints_fk, hand_skeleton, lift_hands
+from .hand_image_fit import fit_hand_pose_2d, fit_hand_rotation_2d
+from .hand_ik import (
+    HAND21_PARENTS,
+    MEDIAPIPE_FROM_HAND21,
+    HandSkeleton,
+    hand_keypoints_fk,
+    hand_skeleton,
+    lift_hands,
+)
 from .onnx_common import affine_for_boxes, crop_patches, patch_to_image
 
 if TYPE_CHECKING:
@@ -158,6 +181,7 @@ class MediapipeHandsBackend:
         self.context = context
         self.crop_fallback = config.mediapipe_crop_fallback
         self.orient_from_image = config.orient_from_image
+        self.fingers_from_image = config.fingers_from_image
         self._heavy: dict[str, Any] = {}
 
     def __getstate__(self) -> dict[str, Any]:
@@ -190,7 +214,9 @@ class MediapipeHandsBackend:
         return {"model": f"mediapipe {mp.__version__} hands (model_complexity=1)",
                 "mode": "full-frame tracking" + (" + crop fallback" if self.crop_fallback else ""),
                 "body_model": self._heavy.get("body_model"), "hand_pose_convention": self.hand_pose_convention,
-                "left_hand_mirrored": self.left_hand_mirrored}
+                "left_hand_mirrored": self.left_hand_mirrored,
+                "from_image": ("wrist + fingers" if self.orient_from_image and self.fingers_from_image
+                               else "wrist" if self.orient_from_image else "none")}
 
     def predict(self, frames: FrameBatch, inputs: Mapping[str, "pa.Table"], stats: OperatorStats) -> dict[str, Any]:
         from tamaththul3d.operators.keypoints import rows_for_frames
@@ -208,7 +234,14 @@ class MediapipeHandsBackend:
         for i in range(n):  # MediaPipe's graph takes one image at a time, in order (tracking)
             found.append(self._frame(frames, i, kp2d[i], kp_conf[i], {s: boxes[s][i] for s in SIDES}, stats))
         # the operator adds the key columns
-        return _columns(found, frames, self._heavy["skeletons"], orient_from_image=self.orient_from_image)
+        pinhole = None
+        if self.context.camera == "perspective":
+            from tamaththul3d.operators.camera import focal_from_fov
+
+            w, h = frames.original_width, frames.original_height
+            pinhole = (focal_from_fov(w, h, self.context.fov_deg), (w / 2.0, h / 2.0))
+        return _columns(found, frames, self._heavy["skeletons"], orient_from_image=self.orient_from_image,
+                        fingers_from_image=self.fingers_from_image, pinhole=pinhole)
 
     def _frame(self, frames: FrameBatch, i: int, kp2d: np.ndarray, kp_conf: np.ndarray,
                boxes: Mapping[str, np.ndarray], stats: OperatorStats) -> dict[str, Candidate]:
@@ -242,12 +275,18 @@ class MediapipeHandsBackend:
 
 
 def _columns(found: list[dict[str, Candidate]], frames: FrameBatch,
-             skeletons: Mapping[str, HandSkeleton], orient_from_image: bool = True) -> dict[str, np.ndarray]:
+             skeletons: Mapping[str, HandSkeleton], orient_from_image: bool = True,
+             fingers_from_image: bool = True,
+             pinhole: tuple[float, tuple[float, float]] | None = None) -> dict[str, np.ndarray]:
     """The hand table's side columns from the chosen candidates; IK in one batched call per side.
 
     orient_from_image: re-fit each hand's wrist rotation to its 2D landmarks (`hand_image_fit`), the lifted
-    articulation kept; False keeps the world landmarks' rotation.
+    articulation kept; False keeps the world landmarks' rotation. fingers_from_image (with orient_from_image):
+    the finger rotations are fitted to the 2D landmarks too, the lift as their prior; pinhole (focal px, principal
+    point px): fit under the run's perspective camera (the prior focal length of body.fov_deg), else under a weak
+    camera per hand.
     """
+    fingers_from_image = fingers_from_image and orient_from_image
     n = len(found)
     out: dict[str, np.ndarray] = {}
     for side in SIDES:
@@ -265,15 +304,25 @@ def _columns(found: list[dict[str, Candidate]], frames: FrameBatch,
             world = world - world[:, :1]
             lift = lift_hands(torch.from_numpy(world), skeletons[side])
             landmarks_px = np.stack([c.landmarks_px for c in cands]) / frames.scale
-            orient = lift.global_orient
-            if orient_from_image:
+            orient, finger_pose = lift.global_orient, lift.hand_pose
+            if fingers_from_image:
+                # Wrist rotation and finger articulation fitted to the image landmarks together, the lift kept as
+                # the prior (hand_image_fit.fit_hand_pose_2d).
+                cam = {} if pinhole is None else {
+                    "focal": torch.full((len(rows),), float(pinhole[0]), dtype=torch.float64),
+                    "principal": torch.tensor([pinhole[1]], dtype=torch.float64).expand(len(rows), 2)}
+                rotmats, finger_pose, _ = fit_hand_pose_2d(
+                    torch.from_numpy(landmarks_px), rotvec_to_rotmat(orient), lift.hand_pose,
+                    skeletons[side].rest_joints, HAND21_PARENTS, MEDIAPIPE_FROM_HAND21, **cam)
+                orient = rotmat_to_rotvec(rotmats)
+            elif orient_from_image:
                 # The lifted hand in its own frame (identity wrist), then the wrist rotation that puts it on the
                 # image landmarks, starting from (and held near) the world landmarks' rotation.
                 local = hand_keypoints_fk(torch.zeros_like(orient), lift.hand_pose, skeletons[side])
                 rotmats, _ = fit_hand_rotation_2d(torch.from_numpy(landmarks_px), local, rotvec_to_rotmat(orient))
                 orient = rotmat_to_rotvec(rotmats)
             global_orient[rows] = orient.numpy()
-            hand_pose[rows] = lift.hand_pose.numpy()
+            hand_pose[rows] = finger_pose.numpy()
             kp3d[rows] = world
             kp2d[rows] = landmarks_px
             box[rows] = np.stack([c.box for c in cands]) / frames.scale

@@ -136,11 +136,13 @@ def test_lifted_rotations_reproduce_mediapipe_landmarks(runs):
     errors, stored = np.concatenate(errors), np.concatenate(stored)
     print("\nFK of lifted hands vs MediaPipe 3D landmarks, rotation aligned, mean per hand: " + "; ".join(report)
           + f"; all {errors.mean():.1f} mm; with the stored wrist rotation {stored.mean():.1f} mm")
-    # The wrist rotation is re-fitted to the 2D image landmarks (hand.orient_from_image, issue 9), so it departs
-    # from the world landmarks' by design; the ARTICULATION is the lift's and is checked with the rotation aligned.
-    # With the stored rotation the hand still lies near the world landmarks (measured 13.2 mm; under 10 mm before the
-    # image fit): the image fit turns it, it does not flip it.
-    assert stored.mean() < 20.0
+    # The wrist rotation and the fingers are re-fitted to the 2D image landmarks under the run's pinhole
+    # (hand.orient_from_image, hand.fingers_from_image, issue 9), so they depart from the world landmarks by design,
+    # the fingers held near the lift by its prior (articulation checked with the rotation aligned, below). With the
+    # stored rotation the hand still lies near the world landmarks (measured 22.1 mm; 13.2 mm with the wrist alone
+    # fitted under weak perspective; under 10 mm before any image fit): the fit turns it, it does not flip it (a
+    # flip about the hand's long axis moves the fingers by about a palm width, ~80 mm).
+    assert stored.mean() < 30.0
     # The bone DIRECTIONS are exact (test_hand_ik.py); what remains is the template's palm layout and bone lengths
     # differing from MediaPipe's hand, which one scale per hand cannot absorb. The stand-in's human finger
     # proportions (standin-v2) bring every clip under the 10 mm floor (v1's long proximal phalanges: 7.5 / 11.3 /
