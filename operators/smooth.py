@@ -29,6 +29,15 @@ published rates, not from clips: mouthings and mouth gestures follow the syllabl
 so the jaw (and the eyes, for blinks) keeps about 4 Hz; non-manual markers (brow raise/furrow, 100-300 ms onsets)
 keep 3.6 Hz, so that a 0.3 s brow raise survives (the shape's 0.97 Hz, used for the expression before, flattened it).
 
+- The fingers' weights follow each video's measured noise (`smooth.hand_noise_adaptive`, default on): the
+  lambda is a noise-to-signal variance ratio, so the finger lambdas are scaled per video and hand by
+  (sigma / smooth.hand_reference_noise_deg)^2, at most 1, sigma the hand estimator's frame-to-frame finger noise
+  (`finger_noise_deg`: the MAD of the third differences over detected runs, / sqrt(20)). The configured weights
+  were chosen on the synthetic hand estimator, whose noise is 7 degrees per component (measured back by
+  finger_noise_deg: 7.1 / 6.9); the embedded MediaPipe hands measure 2.6 / 2.7 (asl_house), 1.2
+  (asl_wrong_what) and 6.6 degrees (selfie_signing, fast signing inflating it), so their fingers are smoothed
+  0.14x / 0.03x / 0.9x as hard. The reference is the synthetic estimator's (a statement about that benchmark,
+  not chosen on the shared clips).
 - Data weights per frame and group (`frame_weights`, the solver's per-frame input; a caller can hand its own to
   `smooth_tables(..., weights=...)`): body-like groups w = body_score where the body estimator found the signer,
   else 0; hands w = hand score for hand-estimator frames, smooth.fallback_weight x the body weight for
@@ -112,6 +121,14 @@ class SmoothConfig:
                                              "weights x this (1: -3 dB 2.61 Hz at 30 fps)", min=0)
     shape_multiplier: float = opt(100.0, "derivative weights of the betas = body weights x this (100: -3 dB 0.97 Hz "
                                          "at 30 fps; the shape is constant within a segment)", min=0)
+    hand_noise_adaptive: bool = opt(True, "scale the finger joints' derivative weights per video and hand by (its "
+                                          "measured finger noise / hand_reference_noise_deg)^2, at most 1 (never "
+                                          "harder than configured): a hand estimator that jitters less is smoothed "
+                                          "less, so its handshapes are kept (operators/smooth.py finger_noise_deg)")
+    hand_reference_noise_deg: float = opt(7.0, "the finger noise (degrees per rotation-vector component, per frame) "
+                                               "at which hand_multiplier's weights hold: the synthetic hand "
+                                               "estimator's (benchmarks/integration.py), on which they were chosen",
+                                          min=0.01)
     fallback_weight: float = opt(0.3, "data weight of a hand that came from the body fallback, x the body weight "
                                       "(interpolated and missing hands have 0)", min=0, max=1)
     max_gap_s: float = opt(1.0, "a run of frames without a body longer than this (s) cuts the segment and is left "
@@ -147,6 +164,8 @@ class SmoothSettings:
     translation_multiplier: float = 1.0
     shape_multiplier: float = 100.0
     fallback_weight: float = 0.3
+    hand_noise_adaptive: bool = False
+    hand_reference_noise_deg: float = 7.0
     max_gap_s: float = 1.0
     cut_threshold: float = 0.35
     betas_cut_threshold: float = 1.5
@@ -175,6 +194,7 @@ class SmoothSettings:
                    weight_jerk=s.weight_jerk, hand_multiplier=s.hand_multiplier, jaw_multiplier=s.jaw_multiplier,
                    expression_multiplier=s.expression_multiplier, translation_multiplier=s.translation_multiplier,
                    shape_multiplier=s.shape_multiplier, fallback_weight=s.fallback_weight, max_gap_s=s.max_gap_s,
+                   hand_noise_adaptive=s.hand_noise_adaptive, hand_reference_noise_deg=s.hand_reference_noise_deg,
                    cut_threshold=s.cut_threshold, betas_cut_threshold=s.betas_cut_threshold,
                    method=align.forearm, forearm_twist_limit_deg=align.forearm_twist_limit_deg,
                    image_pass_iterations=s.image_pass_iterations if s.image_pass else 0,
@@ -198,6 +218,10 @@ class SmoothSettings:
 
 #: The least data weight of a frame whose body the estimator found (its score may be 0): still evidence.
 MIN_BODY_WEIGHT = 0.01
+#: hand_noise_adaptive: the fewest third-difference windows (runs of 4 detected frames) that measure a video's finger
+#: noise (fewer: the configured weights), and the least factor on the finger lambdas (a 10x lower noise).
+MIN_NOISE_WINDOWS = 8
+MIN_HAND_NOISE_SCALE = 0.01
 
 #: Channel groups: each has its own derivative weights (SmoothSettings.group_lambdas) and data weights per frame
 #: (frame_weights). "translation" is transl + the weak-perspective camera.
@@ -223,10 +247,12 @@ def cutoff_hz(lambdas: np.ndarray, fps: float, weight: float = 1.0) -> float:
 # The banded solver
 # ---------------------------------------------------------------------------------------------------------------
 
-def penalty_bands(segment_ids: np.ndarray, lambdas: np.ndarray) -> np.ndarray:
+def penalty_bands(segment_ids: np.ndarray, lambdas: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
     """sum_k l_k D_k^T D_k in LAPACK upper banded form (BANDWIDTH + 1, T), windows inside one segment only.
 
-    segment_ids: (T,) int, contiguous runs (equal ids mark one segment); lambdas: (3,) for orders 1, 2, 3.
+    segment_ids: (T,) int, contiguous runs (equal ids mark one segment); lambdas: (3,) for orders 1, 2, 3;
+    scale: optional (T,) > 0, a factor on every difference row starting at that frame (constant within a segment:
+    e.g. one per video, `hand_noise_scale`).
     ab[BANDWIDTH + i - j, j] = A[i, j] for i <= j (scipy.linalg.solveh_banded's layout).
     """
     n = len(segment_ids)
@@ -237,6 +263,8 @@ def penalty_bands(segment_ids: np.ndarray, lambdas: np.ndarray) -> np.ndarray:
         c = _STENCILS[order]
         # Row r of D_k spans frames r..r+k; keep it only if they all lie in one (contiguous) segment.
         valid = (segment_ids[:-order] == segment_ids[order:]).astype(np.float64) * lam
+        if scale is not None:
+            valid = valid * scale[:-order]
         rows = n - order
         for a in range(order + 1):
             for b in range(a, order + 1):
@@ -245,12 +273,13 @@ def penalty_bands(segment_ids: np.ndarray, lambdas: np.ndarray) -> np.ndarray:
 
 
 def whittaker_smooth(values: np.ndarray, weights: np.ndarray, segment_ids: np.ndarray,
-                     lambdas: np.ndarray) -> np.ndarray:
+                     lambdas: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
     """Exact multi-order Whittaker-Henderson smoothing of many channels that share weights.
 
     values: (T, C) float64 observations; NaN allowed where the weight is 0 (a frame without evidence carries no
     value). weights: (T,) data weights >= 0 (0: no evidence; the solution there is filled from the neighbours).
-    segment_ids: (T,) int, contiguous runs; lambdas: (3,) velocity, acceleration, jerk (per frame).
+    segment_ids: (T,) int, contiguous runs; lambdas: (3,) velocity, acceleration, jerk (per frame); scale: optional
+    (T,) > 0 factor on the lambdas, constant within a segment (`penalty_bands`).
     Returns (T, C) minimisers of sum_t w_t |x_t - y_t|^2 + sum_k l_k |D_k x|^2, segment by segment. A segment whose
     weighted frames cannot pin the penalty's null space (fewer than k weighted frames where l_k is the lowest
     non-zero order: constants, lines or parabolas pass the penalty free) is returned as it is.
@@ -284,7 +313,7 @@ def whittaker_smooth(values: np.ndarray, weights: np.ndarray, segment_ids: np.nd
         segment_ids = np.where(frozen, -1 - np.arange(len(w)), run)
         w = np.where(frozen, 1.0, w)
         y = np.where(frozen[:, None], values, y)
-    ab = penalty_bands(segment_ids, lambdas)
+    ab = penalty_bands(segment_ids, lambdas, None if scale is None else np.asarray(scale, np.float64))
     ab[BANDWIDTH] += w
     out = solveh_banded(ab, w[:, None] * y, lower=False, check_finite=False)
     return np.where(frozen[:, None], values, out)
@@ -389,16 +418,60 @@ def evidence_segments(segment_ids_: np.ndarray, evidence: np.ndarray, timestamps
     return (np.cumsum(change) - 1).astype(np.int64), passed
 
 
+def finger_noise_deg(hand_pose: np.ndarray, detected: np.ndarray, video_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per video: the hand estimator's finger-rotation noise (degrees per rotation-vector component), and how many
+    windows it rests on.
+
+    hand_pose: (T, 15, 3) or (T, 45) radians, finger rotations; detected: (T,) bool, frames whose hand came from
+    the hand estimator; video_ids: (T,). The robust (MAD) scale of the third differences over runs of four
+    detected frames of one video, divided by sqrt(20) (the third difference of white noise has 20 times its
+    variance); motion up to a parabola in time cancels in a third difference, so what is left is the estimator's
+    frame-to-frame noise plus the fastest real motion. Returns (sigma per frame's video (T,), windows (T,)); NaN
+    where a video has no window.
+    """
+    p = np.asarray(hand_pose, np.float64).reshape(len(detected), -1)
+    d = np.asarray(detected, bool)
+    vids = np.asarray(video_ids)
+    n = len(d)
+    sigma = np.full(n, np.nan)
+    windows = np.zeros(n, np.int64)
+    if n < 4:
+        return sigma, windows
+    ok = d[3:] & d[2:-1] & d[1:-2] & d[:-3] & (vids[3:] == vids[:-3])
+    d3 = np.abs(p[3:] - 3 * p[2:-1] + 3 * p[1:-2] - p[:-3])                       # (T - 3, C)
+    _, video_index = np.unique(vids, return_inverse=True)
+    start_video = video_index[:-3]
+    for v in np.unique(start_video[ok]):          # one robust scale per video (a loop over videos, not frames)
+        rows = ok & (start_video == v)
+        scale = 1.4826 * float(np.median(d3[rows])) / math.sqrt(20.0)
+        sigma[video_index == v] = math.degrees(scale)
+        windows[video_index == v] = int(rows.sum())
+    return sigma, windows
+
+
+def hand_noise_scale(sigma_deg: np.ndarray, windows: np.ndarray, reference_deg: float,
+                     min_windows: int = MIN_NOISE_WINDOWS) -> np.ndarray:
+    """(T,) the factor on the finger lambdas: (sigma / reference)^2, clipped to [MIN_HAND_NOISE_SCALE, 1]; 1 where
+    fewer than `min_windows` windows measured it. The smoother's lambda is a noise-to-signal variance ratio, so at a
+    fixed prior on the motion it scales with the noise variance: a hand estimator that jitters a third as much is
+    smoothed a ninth as hard (its -3 dB frequency about 1.4x higher, jerk-dominated), and one measured at the
+    reference noise as configured. Never harder than configured."""
+    ratio = np.where(np.isfinite(sigma_deg) & (windows >= min_windows), (np.nan_to_num(sigma_deg) / reference_deg) ** 2,
+                     1.0)
+    return np.clip(ratio, MIN_HAND_NOISE_SCALE, 1.0)
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Rotations
 # ---------------------------------------------------------------------------------------------------------------
 
 def smooth_rotations(rotmats: torch.Tensor, weights: np.ndarray, seg: np.ndarray, lambdas: np.ndarray,
-                     ) -> torch.Tensor:
-    """Smooth rotations (T, J, 3, 3) float64 in 6D and map back to SO(3) (Gram-Schmidt). Returns (T, J, 3, 3)."""
+                     scale: np.ndarray | None = None) -> torch.Tensor:
+    """Smooth rotations (T, J, 3, 3) float64 in 6D and map back to SO(3) (Gram-Schmidt). Returns (T, J, 3, 3).
+    scale: optional (T,) factor on the lambdas, constant within a segment (`whittaker_smooth`)."""
     t, j = rotmats.shape[:2]
     sixd = rotmat_to_6d(rotmats).reshape(t, j * 6).numpy()
-    smoothed = whittaker_smooth(sixd, weights, seg, lambdas)
+    smoothed = whittaker_smooth(sixd, weights, seg, lambdas, scale)
     return sixd_to_rotmat(torch.from_numpy(smoothed).reshape(t, j, 6))
 
 
@@ -451,8 +524,13 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
              "right": np.asarray(body_model.hands_mean_right, np.float64).reshape(15, 3)}
     for side in SIDES:
         full = torch.from_numpy(params[f"{side}_hand_pose"] + means[side])
+        scale = None
+        if settings.hand_noise_adaptive:
+            detected = refined.column(f"{side}_hand_source").to_numpy(zero_copy_only=False) == "hand_estimator"
+            scale = hand_noise_scale(*finger_noise_deg(params[f"{side}_hand_pose"], detected, vids),
+                                     settings.hand_reference_noise_deg)
         sm = rotmat_to_rotvec(smooth_rotations(rotvec_to_rotmat(full), w[f"{side}_hand"], shard_seg,
-                                               lam[f"{side}_hand"]))
+                                               lam[f"{side}_hand"], scale))
         out[f"{side}_hand_pose"] = (sm.numpy() - means[side]).astype(np.float32)
     # Wrist orientations: smoothed with the hands' weights, then the forearms re-solved to carry them.
     wrist_glob = wrist_glob_rotmats(torch.from_numpy(params["global_orient"]), torch.from_numpy(params["body_pose"]))

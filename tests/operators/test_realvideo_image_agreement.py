@@ -117,11 +117,11 @@ def test_wrists_keep_the_hand_estimators_rotation(figures, clip, body_model):
 
 
 _HAND_FLOOR_NOT_MET = pytest.mark.xfail(
-    strict=True, reason="issue 9 floor not met yet on this clip: hand joints 0.154 (asl_wrong_what) and 0.279 "
-                        "(selfie_signing) hand sizes after smoothing with the defaults (issue 9 note)")
+    strict=True, reason="issue 9 floor not met yet on this clip: hand joints 0.235 hand sizes (selfie_signing) "
+                        "after smoothing with the defaults, 0.088 after refinement (issue 9 note)")
 
 
-@pytest.mark.parametrize("clip", [pytest.param(c, marks=() if c == "asl_house" else _HAND_FLOOR_NOT_MET)
+@pytest.mark.parametrize("clip", [pytest.param(c, marks=_HAND_FLOOR_NOT_MET if c == "selfie_signing" else ())
                                   for c in CLIPS])
 def test_floor_hand_joints_within_0_15_hand_sizes(figures, clip):
     a = figures[clip]["smooth"]
@@ -130,8 +130,8 @@ def test_floor_hand_joints_within_0_15_hand_sizes(figures, clip):
         assert not np.isfinite(value) or value <= FLOOR_HAND_SIZES, (clip, k, value)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 9 floor not met yet on every clip (asl_house 3.1 % / 3.2 %, "
-                                       "asl_wrong_what right 4.0 %, selfie_signing 3.3 % / 4.2 %; issue 9 note)")
+@pytest.mark.xfail(strict=True, reason="issue 9 floor not met yet on every clip (asl_house 3.9 % / 3.8 %, "
+                                       "asl_wrong_what right 4.3 %, selfie_signing 2.8 % / 3.4 %; issue 9 note)")
 def test_floor_every_arm_joint_within_2_5_percent_of_the_box(figures):
     worst = {}
     for clip in CLIPS:
@@ -140,8 +140,8 @@ def test_floor_every_arm_joint_within_2_5_percent_of_the_box(figures):
     assert all(v <= FLOOR_ARM_SHARE for v in worst.values()), worst
 
 
-@pytest.mark.xfail(strict=True, reason="issue 10 bound not met yet everywhere (hands +13-20 % after smoothing, "
-                                       "selfie_signing right elbow 6.2 -> 7.8 px; see the issue 9 note)")
+@pytest.mark.xfail(strict=True, reason="issue 10 bound not met yet everywhere (hands +24-167 % after smoothing "
+                                       "from their refined 0.08-0.10 hand sizes; see the issue 9 note)")
 def test_smoothing_keeps_the_image_fit_within_10_percent(figures):
     bad = []
     for clip in CLIPS:

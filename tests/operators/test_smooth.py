@@ -277,3 +277,61 @@ def test_bad_input_keys_empty_one_frame(body_model):
                                                        "detections": make_detections(10).slice(3, 1)})
     np.testing.assert_allclose(schemas.column_to_numpy(one, "transl"), schemas.column_to_numpy(refined.slice(3, 1), "transl"),
                                atol=1e-6)
+
+
+def test_per_segment_lambda_scale_equals_the_dense_solution_with_scaled_rows():
+    rng = np.random.default_rng(1)
+    seg = np.repeat([0, 1, 2], [25, 15, 20])
+    y = rng.normal(size=(60, 3))
+    w = rng.uniform(0.1, 1.0, 60)
+    lambdas = np.array([0.0, 2.0, 10.0])
+    scale = np.repeat([1.0, 0.1, 0.02], [25, 15, 20])
+    out = sm.whittaker_smooth(y, w, seg, lambdas, scale)
+    for k, (a, b) in enumerate(((0, 25), (25, 40), (40, 60))):
+        part = dense_solution(y[a:b], w[a:b], seg[a:b], lambdas * scale[a])
+        np.testing.assert_allclose(out[a:b], part, atol=1e-10)
+
+
+def test_finger_noise_is_measured_through_the_motion_and_scales_the_lambdas():
+    """White noise of 2 and of 7 degrees on smooth finger motion (parabolas cancel in a third difference; a slow
+    sine nearly does): the MAD scale recovers each video's level, undetected frames and video boundaries are not
+    counted, and the lambda factor is (sigma / reference)^2, capped at 1, configured where too few windows."""
+    rng = np.random.default_rng(2)
+    t = np.arange(120) / 30.0
+    motion = 0.4 * np.sin(2 * np.pi * 0.7 * t)[:, None] + 0.1 * t[:, None] ** 2
+    pose = np.concatenate([motion + np.deg2rad(2.0) * rng.normal(size=(120, 45)),
+                           motion + np.deg2rad(7.0) * rng.normal(size=(120, 45)),
+                           motion[:10] + np.deg2rad(7.0) * rng.normal(size=(10, 45))])
+    vids = np.repeat(["a", "b", "c"], [120, 120, 10])
+    detected = np.ones(250, bool)
+    detected[30:40] = False
+    sigma, windows = sm.finger_noise_deg(pose, detected, vids)
+    assert abs(sigma[0] - 2.0) < 0.25 and abs(sigma[150] - 7.0) < 0.7, (sigma[0], sigma[150])
+    assert windows[0] == 117 - 13 and windows[150] == 117 and windows[-1] == 7
+    scale = sm.hand_noise_scale(sigma, windows, 7.0)
+    np.testing.assert_allclose(scale[0], (sigma[0] / 7.0) ** 2)
+    assert scale[150] == pytest.approx(min(1.0, (sigma[150] / 7.0) ** 2))
+    assert scale[-1] == 1.0                                    # 7 windows < MIN_NOISE_WINDOWS: as configured
+    assert sm.hand_noise_scale(np.array([0.01]), np.array([50]), 7.0)[0] == sm.MIN_HAND_NOISE_SCALE
+
+
+def test_hand_noise_adaptive_smooths_a_quiet_hand_less(body_model):
+    """Fingers moving at 2.5 Hz with 1-degree jitter: adaptive weights keep the motion, the configured ones (made
+    for 7 degrees of noise) flatten it."""
+    refined, _ = smooth_case(body_model, n=60, seed=5)
+    aligned = refined
+    rng = np.random.default_rng(5)
+    t = np.arange(60) / 30.0
+    clean = 0.3 * np.sin(2 * np.pi * 2.5 * t)[:, None] * np.ones((1, 45))      # a handshape change at 2.5 Hz
+    quiet = clean + np.deg2rad(1.0) * rng.normal(size=(60, 45))
+    for side in SIDES:
+        aligned = set_column(aligned, f"{side}_hand_pose", quiet.reshape(60, 15, 3).astype(np.float32))
+    assert (aligned.column("right_hand_source").to_numpy(zero_copy_only=False) == "hand_estimator").mean() > 0.8
+    det = make_detections(60)
+    out = {flag: run_operator(sm.SmoothOperator, body_model, {"refined": aligned, "detections": det},
+                              smooth={"hand_noise_adaptive": flag}) for flag in (True, False)}
+    err = {flag: np.abs(schemas.column_to_numpy(t, "right_hand_pose", np.float64).reshape(60, 45) - clean).mean()
+           for flag, t in out.items()}
+    raw = np.abs(quiet - clean).mean()
+    # Adaptive: the motion kept, about the noise left; configured (for 7 degrees): the 2.5 Hz motion flattened.
+    assert err[True] < 0.5 * err[False] and err[True] < 1.5 * raw, (err, raw)
