@@ -181,8 +181,8 @@ def hand_targets(hands: pa.Table | None, aligned: pa.Table, min_score: float, ca
 
 def hand_offsets(joints: np.ndarray) -> np.ndarray:
     """(N, 2, 16, 3, ...) metres, camera frame: the 16 hand joints (HAND_JOINTS) minus the wrist, from posed joints
-    (N, 55, 3, ...) (trailing axes kept: `posed_shape_jacobian`'s gives the offsets' derivative by the betas). They
-    depend only on the wrist's global rotation and the finger pose, which the fit keeps."""
+    (N, 55, 3, ...) (trailing axes kept). They depend only on the wrist's global rotation, the finger pose and the
+    shape; the fit keeps the first two (their derivative by the betas: `hand_offsets_shape_jacobian`)."""
     return np.stack([joints[:, list(HAND_JOINTS[s])] - joints[:, HAND_JOINTS[s][0], None] for s in SIDES], axis=1)
 
 
@@ -275,7 +275,7 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     share one focal length (and one shape); focal0 (G,) px: each group's prior focal length.
     With `weights.estimate_shape` and shape_dirs given, each group also gets one shape step: shape_dirs (55, 3, K)
     m per unit beta, the rest joints' shape directions (`BodyModel.J_shapedirs[..., :K]`); hand_off_shape
-    (N, 2, 16, 3, K) m, the derivative of hand_off by the betas (`posed_shape_jacobian` through `hand_offsets`);
+    (N, 2, 16, 3, K) m, the derivative of hand_off by the betas (`hand_offsets_shape_jacobian`);
     betas0 (N, K), the frames' betas (for the clamp +- weights.shape_limit on betas0 + the step).
     Returns arrays in the inputs' dtype: body_pose (N, 21, 3), transl (N, 3) (transl_z = f / s), scale (N,),
     focal (N,) (each video's fitted focal length; the input where it is not estimated), betas_delta (N, K) (the
@@ -293,6 +293,9 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     estimate_focal = weights.estimate_focal and camera == "perspective"
     fit_shape = weights.estimate_shape and shape_dirs is not None and hand_off_shape is not None
     num_shape = int(shape_dirs.shape[-1]) if fit_shape else 0
+    if fit_shape and (betas0 is None or np.shape(betas0)[0] != n or np.shape(betas0)[1] < num_shape):
+        raise ValueError(f"the shape step needs betas0 (N={n}, >= {num_shape}) with shape_dirs; got "
+                         f"{None if betas0 is None else np.shape(betas0)}")
     delta_out = np.zeros((n, num_shape), dtype=body_pose.numpy().dtype)
     if weights.iterations == 0 or not bool(active.any()):
         return {"body_pose": body_out.numpy(), "transl": transl_out.numpy(), "scale": scale_out.numpy(),

@@ -1,4 +1,6 @@
-"""refined: aligned parameters after the 2D-supervised shoulder-only refinement."""
+"""refined: aligned parameters after the 2D-supervised refinement (operators/refine.py, `refine.joints`): the paper's
+shoulders only, `shoulders_elbows`, or `arms` (the default), which also fits the collars, the root's position and the
+camera's scale per frame, and one focal length (camera_focal_px) and one body shape step (betas) per video."""
 import pyarrow as pa
 
 from . import declare
