@@ -18,6 +18,7 @@ straight line inside a gap towards the neighbours' mean), l2 towards straight li
 |---|---|---|
 | body: pelvis + 21 body joints (6D) | smooth.weight_velocity/acceleration/jerk = (0, 2, 10) | 2.61 Hz |
 | hands: 15 finger joints per side, and the wrists' global rotations (6D) | body x hand_multiplier 2 | 2.27 Hz |
+| wrists, with refine.joints = arms and the image pass (which turns them onto the 16 hand landmarks with its own temporal terms) | hand x image_pass_temporal_scale 0.1 | 3.56 Hz |
 | jaw (6D) | body x jaw_multiplier 0.1 | 4.07 Hz |
 | expression (10 coefficients) | body x expression_multiplier 1 | 2.61 Hz |
 | translation + weak-perspective camera | body x translation_multiplier 1 | 2.61 Hz |
@@ -211,8 +212,13 @@ class SmoothSettings:
         """(l1, l2, l3) per channel group (GROUPS)."""
         body = self.body_lambdas
         hand = body * self.hand_multiplier
+        wrist = hand
+        if self.full_hand_targets and self.image_pass_iterations > 0:
+            # The image pass turns the wrists onto the 16 hand landmarks with its own temporal terms (the body's
+            # weights x image_pass_temporal_scale): the wrists' smoothing is the pass's, at its scale.
+            wrist = hand * self.image_pass_temporal_scale
         return {"body": body, "jaw": body * self.jaw_multiplier, "left_hand": hand, "right_hand": hand,
-                "left_wrist": hand, "right_wrist": hand, "translation": body * self.translation_multiplier,
+                "left_wrist": wrist, "right_wrist": wrist, "translation": body * self.translation_multiplier,
                 "betas": body * self.shape_multiplier, "expression": body * self.expression_multiplier}
 
 

@@ -335,3 +335,19 @@ def test_hand_noise_adaptive_smooths_a_quiet_hand_less(body_model):
     raw = np.abs(quiet - clean).mean()
     # Adaptive: the motion kept, about the noise left; configured (for 7 degrees): the 2.5 Hz motion flattened.
     assert err[True] < 0.5 * err[False] and err[True] < 1.5 * raw, (err, raw)
+
+
+def test_wrists_take_the_image_pass_scale_when_the_pass_turns_them():
+    """refine.joints = arms with the image pass: the pass turns the wrists onto the hand landmarks with its own
+    temporal terms, so the smoother's wrist weights are the hand's x image_pass_temporal_scale; otherwise the
+    hand's."""
+    from tamaththul3d.operators.refine import RefineConfig
+
+    cfg = sm.SmoothConfig()
+    arms = sm.SmoothSettings.from_config(cfg, refine=RefineConfig(joints="arms")).group_lambdas()
+    np.testing.assert_allclose(arms["left_wrist"], arms["left_hand"] * cfg.image_pass_temporal_scale)
+    for settings in (sm.SmoothSettings.from_config(cfg, refine=RefineConfig(joints="shoulders")),
+                     sm.SmoothSettings.from_config(sm.SmoothConfig(image_pass=False),
+                                                   refine=RefineConfig(joints="arms"))):
+        lam = settings.group_lambdas()
+        np.testing.assert_array_equal(lam["right_wrist"], lam["right_hand"])
