@@ -44,7 +44,8 @@ orthographic view, 0.177 under the pinhole, with the wrist alone fitted under we
 (benchmarks/realvideo.py; hand joints vs the landmarks, hand sizes; refine table, then final; `--set
 hand.fingers_from_image=false` -> default): asl_house 0.128 / 0.105 -> 0.098 / 0.079, final 0.145 / 0.120 ->
 0.125 / 0.107; asl_wrong_what 0.128 -> 0.090, final 0.154 -> 0.127; selfie_signing 0.238 -> 0.088, final 0.279 ->
-0.237. The worst arm joint moves with the hand: asl_house 3.10 / 3.22 -> 3.92 / 3.79, asl_wrong_what 2.21 / 4.03 ->
+0.237 (final: with the smoother of that commit; its noise-adaptive finger weights and the wrists at the image
+pass's scale then bring them to 0.120 / 0.105, 0.117, 0.200). The worst arm joint moves with the hand: asl_house 3.10 / 3.22 -> 3.92 / 3.79, asl_wrong_what 2.21 / 4.03 ->
 2.00 / 4.26, selfie_signing 3.28 / 4.21 -> 2.82 / 3.39 % of the box (the prior focal length of 69.4 degrees is half
 asl_house's, 36 degrees as refine estimates it, so its hands are fitted under too strong a perspective). The
 weak-perspective diagnostic hand_estimator_self_agreement_hand_sizes (best 2D scale and offset) then reads
