@@ -47,6 +47,21 @@ def body_pose_slice(joint: int) -> slice:
     return slice((joint - 1) * 3, joint * 3)
 
 
+def descendant_mask(parents: tuple[int, ...] | np.ndarray, joints: int | None = None) -> np.ndarray:
+    """(P, joints) float64 0/1: mask[k, j] = 1 where joint k hangs below joint j in the tree, k itself included
+    (the joints whose rotation moves k). joints: the first how many joints are columns (default all P)."""
+    parents = np.asarray(parents)
+    joints = len(parents) if joints is None else joints
+    mask = np.zeros((len(parents), joints))
+    for k in range(len(parents)):        # the tree's joints (not frames)
+        node = k
+        while node >= 0:
+            if node < joints:
+                mask[k, node] = 1.0
+            node = parents[node]
+    return mask
+
+
 def depth_levels(parents: tuple[int, ...] | np.ndarray = SMPLX_PARENTS) -> list[np.ndarray]:
     """Group joints by depth in the tree: level k holds every joint whose path to the root has k edges.
 

@@ -35,18 +35,18 @@ have. Every term is in metres at the signer (pixels / s), so no weight depends o
 
 The shape step. The body estimator's shape need not be the one the image shows: the embedded body backend fits its
 betas to MediaPipe's metric world landmarks, and on the shared clips the avatar's elbow then falls short of its
-keypoint ALONG the upper arm on five of the six clip sides (by 4-8 px at the refine stage with the hand targets
-off, 6-11 px with them; sideways by 0.4-2 px): no rotation makes a bone longer. So the betas of each video get one step d beta (all K = 10 by default), with a
-Gaussian prior of SHAPE_DELTA_SIGMA shape-space standard deviations around the estimator's and the betas clamped to
-+-SHAPE_BETA_LIMIT. It is exact, not linearised: the rest joints are linear in the betas (J_shapedirs) and FK at
-fixed rotations is linear in the rest skeleton, so every bone and the collars' posed positions move linearly with
-d beta, and the hands' camera-frame offsets by `hand_offsets_shape_jacobian`. Overall size is not observable from
-one view (a larger signer farther away looks the same); the prior keeps it, the ratios the image shows move. The
-shape is fitted in a first pass on SHAPE_FRAMES_PER_VIDEO frames spread over each video (`spread_frames`; each
-standing for its share of the video's frames), with their arms and camera free too, then every frame is fitted on
-that shape: a per-video quantity needs a few views, and its K columns would double every frame's normal equations.
-On the shared clips it brings the elbows 0.4-0.7 % of the box nearer their keypoints and the shoulders 0.1-0.6 %
-(benchmarks/realvideo.py; figures in operators/refine.py).
+keypoint ALONG the upper arm on five of the six clip sides (by 4-8 px at the refine stage with the hand targets off,
+6-11 px with them; sideways by 0.4-2 px): no rotation makes a bone longer. So the betas of each video get one step d
+beta (all K = 10 by default), with a Gaussian prior of SHAPE_DELTA_SIGMA shape-space standard deviations around the
+estimator's and the betas clamped to +-SHAPE_BETA_LIMIT. It is exact, not linearised: the rest joints are linear in
+the betas (J_shapedirs) and FK at fixed rotations is linear in the rest skeleton, so every bone and the collars' posed
+positions move linearly with d beta, and the hands' camera-frame offsets by `hand_offsets_shape_jacobian`. Overall
+size is not observable from one view (a larger signer farther away looks the same); the prior keeps it, the ratios the
+image shows move. The shape is fitted in a first pass on SHAPE_FRAMES_PER_VIDEO frames spread over each video
+(`spread_frames`; each standing for its share of the video's frames), with their arms and camera free too, then every
+frame is fitted on that shape: a per-video quantity needs a few views, and its K columns would double every frame's
+normal equations. On the shared clips it brings the elbows 0.4-0.7 % of the box nearer their keypoints and the
+shoulders 0.1-0.6 % (benchmarks/realvideo.py; figures in operators/refine.py).
 
 Constants (chosen from anatomy and units, not on the shared clips):
 - w_hand = 1: each detected 2D point counts once, by its detector's confidence (a pose keypoint by its
@@ -75,7 +75,8 @@ import numpy as np
 import pyarrow as pa
 import torch
 from tamaththul3d.kinematics.fk import forward_kinematics
-from tamaththul3d.kinematics.skeleton import SMPLX_PARENTS
+from tamaththul3d.kinematics.body_model import HAND_PARENTS
+from tamaththul3d.kinematics.skeleton import descendant_mask
 from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
 
 from tamaththul3d import schemas
@@ -97,18 +98,18 @@ MIN_FIT_DEPTH_M = 0.15
 ROBUST_EPS_PX = 1.0
 #: Body-pose indices (0-based into body_pose (21, 3)) of the collars, shoulders, elbows (left, right).
 COLLAR_IDX = (12, 13)
+SHOULDER_IDX = (15, 16)
+ELBOW_IDX = (17, 18)
 #: The per-video shape step's prior (`estimate_shape`): a Gaussian of this many shape-space standard deviations per
 #: beta around the body estimator's betas (the betas are unit-variance over the training population, so 1 says "the
 #: estimator may be off by about one population spread"), and the clamp of the betas themselves (as the embedded
 #: body backend's: 3 standard deviations, no observation makes a monster).
 SHAPE_DELTA_SIGMA = 1.0
+SHAPE_BETA_LIMIT = 3.0
 #: Frames per video of the shape pass (`fit_arm_chains`), spread over the video: a cost bound (the shape's columns
 #: about double a frame's normal equations), not an accuracy one (the synthetic round trip recovers the bone lengths
 #: to 4 mm from 16 frames; tests/operators/test_arm_fit.py).
 SHAPE_FRAMES_PER_VIDEO = 16
-SHAPE_BETA_LIMIT = 3.0
-SHOULDER_IDX = (15, 16)
-ELBOW_IDX = (17, 18)
 
 
 @dataclass(frozen=True)
@@ -195,19 +196,15 @@ def hand_offsets_shape_jacobian(glob_rotmats: torch.Tensor, shape_dirs: np.ndarr
     sum, down its finger, of each rest bone (joint - parent) turned by its parent's global rotation, so each
     offset's derivative is the same sum over the bones' shape directions."""
     dirs = torch.as_tensor(np.array(shape_dirs, np.float64), dtype=glob_rotmats.dtype)
+    # Offset m is the sum of the bones of the finger joints from the wrist down to m (MANO order, the wrist's
+    # column dropped: it has no bone of its own here).
+    ancestry = torch.as_tensor(descendant_mask(HAND_PARENTS)[:, 1:], dtype=glob_rotmats.dtype)      # (16, 15)
     out = []
     for side in SIDES:
-        joints = list(HAND_JOINTS[side])                           # wrist + 15 finger joints, SMPL-X indices
-        fingers = joints[1:]
-        parents = [int(SMPLX_PARENTS[j]) for j in fingers]
+        joints = np.asarray(HAND_JOINTS[side])                     # wrist + 15 finger joints, SMPL-X indices
+        fingers, parents = list(joints[1:]), list(joints[HAND_PARENTS[1:]])
         bones = dirs[fingers] - dirs[parents]                      # (15, 3, K) rest bone directions
         turned = glob_rotmats[:, parents] @ bones                  # (N, 15, 3, K)
-        ancestry = torch.zeros(16, 15, dtype=glob_rotmats.dtype)   # offset m = sum of the bones from wrist to m
-        for m, joint in enumerate(fingers, start=1):
-            node = joint
-            while node != joints[0]:
-                ancestry[m, fingers.index(node)] = 1.0
-                node = int(SMPLX_PARENTS[node])
         out.append(torch.einsum("ab,nbck->nack", ancestry, turned))
     return torch.stack(out, dim=1).numpy()
 

@@ -456,8 +456,9 @@ def refine_tables(aligned: pa.Table, keypoints: pa.Table, body_model: Any, setti
     elif settings.joints == "arms":
         body_pose, cam, focal = _refine_arms(aligned, hands, params, rest, cam, focal, principal, kp, conf,
                                              body_model, settings)
-        rest = rest_joints_of(body_model, params["betas"])          # the video's fitted shape (estimate_shape)
-        rest_t = torch.from_numpy(rest)
+        if settings.estimate_shape:                               # the video's fitted shape
+            rest = rest_joints_of(body_model, params["betas"])
+            rest_t = torch.from_numpy(rest)
         transl_t, cam_t = torch.from_numpy(params["transl"]), torch.from_numpy(cam)
         focal_t = torch.from_numpy(focal)
     else:
@@ -491,8 +492,8 @@ def refine_tables(aligned: pa.Table, keypoints: pa.Table, body_model: Any, setti
 def _refine_arms(aligned: pa.Table, hands: pa.Table | None, params: dict[str, np.ndarray], rest: np.ndarray,
                  cam: np.ndarray, focal: np.ndarray, principal: np.ndarray, kp: np.ndarray, conf: np.ndarray,
                  body_model: Any, settings: RefineSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`refine.joints = "arms"` (operators/arm_fit.py). Updates params["transl"] in place; returns (body_pose
-    (N, 21, 3), cam (N, 3) with the fitted scale, focal (N, 2) px)."""
+    """`refine.joints = "arms"` (operators/arm_fit.py). Updates params["transl"] and (estimate_shape) params["betas"]
+    in place; returns (body_pose (N, 21, 3), cam (N, 3) with the fitted scale, focal (N, 2) px)."""
     from .arm_fit import ArmFitWeights, fit_arm_chains, hand_offsets, hand_offsets_shape_jacobian, hand_targets
     from .image_agreement import table_rotmats
 

@@ -18,7 +18,7 @@ straight line inside a gap towards the neighbours' mean), l2 towards straight li
 |---|---|---|
 | body: pelvis + 21 body joints (6D) | smooth.weight_velocity/acceleration/jerk = (0, 2, 10) | 2.61 Hz |
 | hands: 15 finger joints per side, and the wrists' global rotations (6D) | body x hand_multiplier 2 | 2.27 Hz |
-| wrists, with refine.joints = arms and the image pass (which turns them onto the 16 hand landmarks with its own temporal terms) | hand x image_pass_temporal_scale 0.1 | 3.56 Hz |
+| wrists, refine.joints = arms + image pass (it turns them) | hand x image_pass_temporal_scale 0.1 | 3.56 Hz |
 | jaw (6D) | body x jaw_multiplier 0.1 | 4.07 Hz |
 | expression (10 coefficients) | body x expression_multiplier 1 | 2.61 Hz |
 | translation + weak-perspective camera | body x translation_multiplier 1 | 2.61 Hz |
@@ -200,7 +200,8 @@ class SmoothSettings:
                    method=align.forearm, forearm_twist_limit_deg=align.forearm_twist_limit_deg,
                    image_pass_iterations=s.image_pass_iterations if s.image_pass else 0,
                    image_pass_temporal_scale=s.image_pass_temporal_scale, camera=camera,
-                   min_keypoint_confidence=r.min_keypoint_confidence, hand_targets=r.joints in ("shoulders_elbows", "arms"),
+                   min_keypoint_confidence=r.min_keypoint_confidence,
+                   hand_targets=r.joints in ("shoulders_elbows", "arms"),
                    full_hand_targets=r.joints == "arms",
                    weight_hand_2d=r.weight_hand_2d, min_hand_score=align.min_hand_score)
 
@@ -424,7 +425,8 @@ def evidence_segments(segment_ids_: np.ndarray, evidence: np.ndarray, timestamps
     return (np.cumsum(change) - 1).astype(np.int64), passed
 
 
-def finger_noise_deg(hand_pose: np.ndarray, detected: np.ndarray, video_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def finger_noise_deg(hand_pose: np.ndarray, detected: np.ndarray, video_ids: np.ndarray,
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """Per video: the hand estimator's finger-rotation noise (degrees per rotation-vector component), and how many
     windows it rests on.
 
@@ -444,7 +446,7 @@ def finger_noise_deg(hand_pose: np.ndarray, detected: np.ndarray, video_ids: np.
     if n < 4:
         return sigma, windows
     ok = d[3:] & d[2:-1] & d[1:-2] & d[:-3] & (vids[3:] == vids[:-3])
-    d3 = np.abs(p[3:] - 3 * p[2:-1] + 3 * p[1:-2] - p[:-3])                       # (T - 3, C)
+    d3 = np.abs(np.diff(p, n=3, axis=0))                                              # (T - 3, C)
     _, video_index = np.unique(vids, return_inverse=True)
     start_video = video_index[:-3]
     for v in np.unique(start_video[ok]):          # one robust scale per video (a loop over videos, not frames)

@@ -36,8 +36,8 @@ With `refine.joints = "arms"` the pass also turns each wrist's global rotation (
 benchmarks/realvideo.py, hand joints after smoothing: asl_house 0.172 / 0.140 -> 0.146 / 0.122, asl_wrong_what R
 0.163 -> 0.155, selfie_signing R 0.359 -> 0.279 hand sizes; synthetic figures unchanged within 0.1 mm, jitter
 reduction 0.985 -> 0.984). The forearms are then re-solved for the turned wrists.
-Otherwise only the shoulders' and elbows' local rotations change; everything else is the smoother's. Adam over all frames
-(the temporal terms couple them), IMAGE_PASS_ITERATIONS steps, lr decayed linearly to a tenth.
+Otherwise only the shoulders' and elbows' local rotations change; everything else is the smoother's. Adam over all
+frames (the temporal terms couple them), IMAGE_PASS_ITERATIONS steps, lr decayed linearly to a tenth.
 """
 from __future__ import annotations
 

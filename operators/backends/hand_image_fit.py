@@ -35,6 +35,7 @@ import torch
 
 from tamaththul3d.kinematics.fk import forward_kinematics
 from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
+from tamaththul3d.kinematics.skeleton import descendant_mask
 
 SIGMA_2D = 0.1
 SIGMA_ROT = 0.5
@@ -128,18 +129,6 @@ SIGMA_FINGER = 0.3
 POSE_ITERATIONS = 12
 
 
-def _descendant_mask(parents: tuple[int, ...], joints: int) -> torch.Tensor:
-    """(P, joints) 0/1: mask[k, j] = 1 where point k hangs below joint j (k itself included)."""
-    mask = torch.zeros(len(parents), joints, dtype=torch.float64)
-    for k in range(len(parents)):        # the tree's 21 points, once per call (not frames)
-        node = k
-        while node >= 0:
-            if node < joints:
-                mask[k, node] = 1.0
-            node = parents[node]
-    return mask
-
-
 def fit_hand_pose_2d(landmarks_2d: torch.Tensor, init_rotmats: torch.Tensor, init_hand_pose: torch.Tensor,
                      rest_joints: torch.Tensor, parents: tuple[int, ...], points: tuple[int, ...], *,
                      sigma_2d: float = SIGMA_2D, sigma_rot: float = SIGMA_ROT, sigma_finger: float = SIGMA_FINGER,
@@ -182,7 +171,7 @@ def fit_hand_pose_2d(landmarks_2d: torch.Tensor, init_rotmats: torch.Tensor, ini
     size = torch.linalg.vector_norm(u[:, SIZE_LANDMARKS[1]] - u[:, SIZE_LANDMARKS[0]], dim=-1).clamp_min(1e-6)
     w2d = 1.0 / (sigma_2d * size)
     idx = list(points)
-    below = _descendant_mask(parents, 16)[idx]                                     # (K, 16)
+    below = torch.from_numpy(descendant_mask(parents, 16)[idx])                    # (K, 16)
     finger_parents = [parents[j] for j in range(1, 16)]
     tips = torch.eye(3, dtype=f64).expand(n, num_tree - 16, 3, 3)
 

@@ -35,21 +35,21 @@ landmarks, mean hand sizes; `--set hand.orient_from_image=false` -> default): as
 (left), 0.086 -> 0.075 (right); asl_wrong_what right 0.139 -> 0.120; selfie_signing right 0.252 -> 0.197.
 
 The fingers too (`[hand] fingers_from_image`, default on; `hand_image_fit.fit_hand_pose_2d`): the wrist rotation and
-the 15 finger rotations are fitted to the image landmarks together, the lift as the fingers' prior (it keeps the
-depth of a bend, which the image does not show), under the run's camera: with body.camera = perspective, the
-pinhole of body.fov_deg with a free hand position, since a hand 0.3 m from a phone spans a quarter of its distance
-in depth and a hand fitted under weak perspective is drawn distorted by the pinhole the workflow projects with
-(shared clips, selfie_signing, refine table: the avatar hand's 2D Procrustes error 0.072 hand sizes under an
-orthographic view, 0.177 under the pinhole, with the wrist alone fitted under weak perspective). Measured
-(benchmarks/realvideo.py; hand joints vs the landmarks, hand sizes; refine table, then final; `--set
-hand.fingers_from_image=false` -> default): asl_house 0.128 / 0.105 -> 0.098 / 0.079, final 0.145 / 0.120 ->
-0.125 / 0.107; asl_wrong_what 0.128 -> 0.090, final 0.154 -> 0.127; selfie_signing 0.238 -> 0.088, final 0.279 ->
-0.237 (final: with the smoother of that commit; its noise-adaptive finger weights and the wrists at the image
-pass's scale then bring them to 0.120 / 0.105, 0.117, 0.200). The worst arm joint moves with the hand: asl_house 3.10 / 3.22 -> 3.92 / 3.79, asl_wrong_what 2.21 / 4.03 ->
+the 15 finger rotations are fitted to the image landmarks together, the lift as the fingers' prior (it keeps the depth
+of a bend, which the image does not show), under the run's camera: with body.camera = perspective, the pinhole of
+body.fov_deg with a free hand position, since a hand 0.3 m from a phone spans a quarter of its distance in depth and a
+hand fitted under weak perspective is drawn distorted by the pinhole the workflow projects with (shared clips,
+selfie_signing, refine table: the avatar hand's 2D Procrustes error 0.072 hand sizes under an orthographic view, 0.177
+under the pinhole, with the wrist alone fitted under weak perspective). Measured (benchmarks/realvideo.py; hand joints
+vs the landmarks, hand sizes; refine table, then final; `--set hand.fingers_from_image=false` -> default): asl_house
+0.128 / 0.105 -> 0.098 / 0.079, final 0.145 / 0.120 -> 0.125 / 0.107; asl_wrong_what 0.128 -> 0.090, final 0.154 ->
+0.127; selfie_signing 0.238 -> 0.088, final 0.279 -> 0.237 (final: with the smoother of that commit; its
+noise-adaptive finger weights and the wrists at the image pass's scale then bring them to 0.120 / 0.105, 0.117,
+0.200). The worst arm joint moves with the hand: asl_house 3.10 / 3.22 -> 3.92 / 3.79, asl_wrong_what 2.21 / 4.03 ->
 2.00 / 4.26, selfie_signing 3.28 / 4.21 -> 2.82 / 3.39 % of the box (the prior focal length of 69.4 degrees is half
 asl_house's, 36 degrees as refine estimates it, so its hands are fitted under too strong a perspective). The
-weak-perspective diagnostic hand_estimator_self_agreement_hand_sizes (best 2D scale and offset) then reads
-0.146 / 0.112, 0.084, 0.252: it no longer measures this fit, whose camera is a pinhole.
+weak-perspective diagnostic hand_estimator_self_agreement_hand_sizes (best 2D scale and offset) then reads 0.146 /
+0.112, 0.084, 0.252: it no longer measures this fit, whose camera is a pinhole.
 """
 from __future__ import annotations
 

@@ -286,8 +286,8 @@ def test_operator_estimates_one_shape_per_video_from_its_frames(body_model, stan
     kp2d = 256.0 * world[..., :2] + torch.tensor([W / 2, H / 2], dtype=torch.float64)
     conf = np.ones((T, 33))
     conf[:, [MP["l_ear"], MP["r_ear"], 0]] = 0.0  # no head points here: head at rest, not part of this test
-    op = BodyOperator.from_run_config(Config().replace(body_model={"path": str(standin_model_dir), "allow_standin": False},
-                                                       body={"camera": "weak_perspective"}))
+    op = BodyOperator.from_run_config(Config().replace(
+        body_model={"path": str(standin_model_dir), "allow_standin": False}, body={"camera": "weak_perspective"}))
     tables = []
     for video, half in (("a", slice(0, 8)), ("a", slice(8, 16)), ("b", slice(0, 8))):
         idx = np.arange(T, dtype=np.int32)[half]
