@@ -16,11 +16,27 @@ import roma
 import torch
 
 __all__ = [
-    "rotvec_to_rotmat", "rotmat_to_rotvec", "rotvec_to_quat", "quat_to_rotvec", "quat_to_rotmat", "rotmat_to_quat",
-    "rotmat_to_6d", "sixd_to_rotmat", "quat_continuous", "swing_twist", "twist_angle", "projection_twist_angle",
-    "geodesic_interpolate", "mirror_rotvec",
-    "mirror_rotmat", "mirror_points", "geodesic_distance", "project_weak_perspective", "project_perspective",
-    "procrustes", "is_rotation_matrix",
+    "geodesic_distance",
+    "geodesic_interpolate",
+    "is_rotation_matrix",
+    "mirror_points",
+    "mirror_rotmat",
+    "mirror_rotvec",
+    "procrustes",
+    "project_perspective",
+    "project_weak_perspective",
+    "projection_twist_angle",
+    "quat_continuous",
+    "quat_to_rotmat",
+    "quat_to_rotvec",
+    "rotmat_to_6d",
+    "rotmat_to_quat",
+    "rotmat_to_rotvec",
+    "rotvec_to_quat",
+    "rotvec_to_rotmat",
+    "sixd_to_rotmat",
+    "swing_twist",
+    "twist_angle",
 ]
 
 
@@ -84,6 +100,30 @@ def rotvec_to_rotmat(rotvecs: torch.Tensor) -> torch.Tensor:
     ), dim=0)
     # (9, *reversed batch) -> (*batch, 9) -> (*batch, 3, 3), a view.
     return rotmats.permute(*range(rotmats.ndim - 1, 0, -1), 0).unflatten(-1, (3, 3))
+
+
+def so3_right_jacobian(rotvecs: torch.Tensor) -> torch.Tensor:
+    """The right Jacobian of SO(3) at rotation vectors (..., 3) radians: (..., 3, 3) with
+    exp(v + d) = exp(v) exp(J_r(v) d) to first order in d.
+
+    J_r(v) = I - ((1 - cos t) / t^2) [v]x + ((t - sin t) / t^3) [v]x^2, t = |v| (Barfoot, "State Estimation for
+    Robotics", eq. 7.77 with the sign of the right Jacobian); the coefficients use their Taylor series near 0 (1/2 -
+    t^2/24 and 1/6 - t^2/120), so J_r(0) = I exactly. An additive step d on a rotation vector thus turns the
+    rotation by J_r(v) d in its own (child) frame: the chain rule of a Gauss-Newton step on rotation vectors.
+    """
+    _check("rotvecs", rotvecs, (3,))
+    t2 = (rotvecs * rotvecs).sum(-1)
+    t = torch.sqrt(t2.clamp_min(torch.finfo(rotvecs.dtype).tiny))
+    small = t < 10.0 * _taylor_threshold(rotvecs.dtype)
+    safe_t = torch.where(small, torch.ones_like(t), t)
+    a = torch.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - torch.cos(safe_t)) / safe_t ** 2)
+    b = torch.where(small, 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0, (safe_t - torch.sin(safe_t)) / safe_t ** 3)
+    x, y, z = rotvecs.unbind(-1)
+    zero = torch.zeros_like(x)
+    skew = torch.stack([torch.stack([zero, -z, y], -1), torch.stack([z, zero, -x], -1),
+                        torch.stack([-y, x, zero], -1)], -2)
+    eye = torch.eye(3, dtype=rotvecs.dtype, device=rotvecs.device)
+    return eye - a[..., None, None] * skew + b[..., None, None] * (skew @ skew)
 
 
 def _taylor_threshold(dtype: torch.dtype) -> float:

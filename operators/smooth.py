@@ -39,6 +39,14 @@ keep 3.6 Hz, so that a 0.3 s brow raise survives (the shape's 0.97 Hz, used for 
   (asl_wrong_what) and 6.6 degrees (selfie_signing, fast signing inflating it), so their fingers are smoothed
   0.14x / 0.03x / 0.9x as hard. The reference is the synthetic estimator's (a statement about that benchmark,
   not chosen on the shared clips).
+- The finger image pass (`smooth.finger_pass`, default on; operators/smooth_fingers.py) then re-fits each hand's
+  MCP and PIP rotations of all frames to the hand estimator's 2D landmarks: the per-frame estimates at their
+  measured noise (the same sigma as above), the landmarks at theirs (measured the same way, in hand sizes), and the
+  motion prior of these finger weights (lambda / hand_reference_noise^2). Without landmarks it is this smoother
+  again; with them, the directions the image sees keep the image's handshape. Shared clips
+  (benchmarks/realvideo.py, hand joints vs the landmarks after smoothing, hand sizes, pass off -> on): asl_house
+  0.120 / 0.105 -> 0.101 / 0.093, asl_wrong_what 0.117 -> 0.104, selfie_signing 0.200 -> 0.168; synthetic
+  (benchmarks/integration.py 20 x 150) hands PA-MPVPE 2.19 / 2.12 -> 1.99 / 1.97 mm.
 - Data weights per frame and group (`frame_weights`, the solver's per-frame input; a caller can hand its own to
   `smooth_tables(..., weights=...)`): body-like groups w = body_score where the body estimator found the signer,
   else 0; hands w = hand score for hand-estimator frames, smooth.fallback_weight x the body weight for
@@ -147,6 +155,16 @@ class SmoothConfig:
     image_pass_temporal_scale: float = opt(0.1, "the image-consistency pass's velocity/acceleration/jerk weights on "
                                                 "the joint positions = the body weights x this (chosen on the "
                                                 "synthetic ground truth; operators/smooth_image.py)", min=0)
+    finger_pass: bool = opt(True, "after smoothing (and the image pass), re-fit each hand's 15 finger rotations of "
+                                  "all frames to the hand estimator's 2D landmarks, at each video's measured "
+                                  "landmark noise, with the smoother's motion prior (operators/smooth_fingers.py), "
+                                  "so that smoothing keeps the handshapes the image shows")
+    finger_pass_iterations: int = opt(2, "Gauss-Newton iterations of the finger image pass (it starts at the smoothed "
+                                         "fingers; 4 changed no figure of benchmarks/realvideo.py by more than 0.001 "
+                                         "hand sizes)", min=0, max=100)
+    finger_pass_temporal_scale: float = opt(1.0, "the finger pass's motion prior = the smoother's finger weights / "
+                                                 "hand_reference_noise_deg^2 x this (1: the smoother's own prior on "
+                                                 "finger motion)", min=0)
 
 
 BANDWIDTH = 3
@@ -175,6 +193,8 @@ class SmoothSettings:
     # The final image-consistency pass (operators/smooth_image.py) and the refinement targets it re-uses.
     image_pass_iterations: int = 0
     image_pass_temporal_scale: float = 1.0
+    finger_pass_iterations: int = 0
+    finger_pass_temporal_scale: float = 1.0
     camera: str = "weak_perspective"
     min_keypoint_confidence: float = 0.3
     hand_targets: bool = False
@@ -200,6 +220,8 @@ class SmoothSettings:
                    method=align.forearm, forearm_twist_limit_deg=align.forearm_twist_limit_deg,
                    image_pass_iterations=s.image_pass_iterations if s.image_pass else 0,
                    image_pass_temporal_scale=s.image_pass_temporal_scale, camera=camera,
+                   finger_pass_iterations=s.finger_pass_iterations if s.finger_pass else 0,
+                   finger_pass_temporal_scale=s.finger_pass_temporal_scale,
                    min_keypoint_confidence=r.min_keypoint_confidence,
                    hand_targets=r.joints in ("shoulders_elbows", "arms"),
                    full_hand_targets=r.joints == "arms",
@@ -431,30 +453,16 @@ def finger_noise_deg(hand_pose: np.ndarray, detected: np.ndarray, video_ids: np.
     windows it rests on.
 
     hand_pose: (T, 15, 3) or (T, 45) radians, finger rotations; detected: (T,) bool, frames whose hand came from
-    the hand estimator; video_ids: (T,). The robust (MAD) scale of the third differences over runs of four
-    detected frames of one video, divided by sqrt(20) (the third difference of white noise has 20 times its
-    variance); motion up to a parabola in time cancels in a third difference, so what is left is the estimator's
-    frame-to-frame noise plus the fastest real motion. Returns (sigma per frame's video (T,), windows (T,)); NaN
-    where a video has no window.
+    the hand estimator; video_ids: (T,). `smooth_fingers.third_difference_noise` of the rotations (the robust scale
+    of their third differences over runs of four detected frames / sqrt(20): the estimator's frame-to-frame noise
+    plus the fastest real motion). Returns (sigma per frame's video (T,), windows (T,)); NaN where a video has no
+    window.
     """
-    p = np.asarray(hand_pose, np.float64).reshape(len(detected), -1)
-    d = np.asarray(detected, bool)
-    vids = np.asarray(video_ids)
-    n = len(d)
-    sigma = np.full(n, np.nan)
-    windows = np.zeros(n, np.int64)
-    if n < 4:
-        return sigma, windows
-    ok = d[3:] & d[2:-1] & d[1:-2] & d[:-3] & (vids[3:] == vids[:-3])
-    d3 = np.abs(np.diff(p, n=3, axis=0))                                              # (T - 3, C)
-    _, video_index = np.unique(vids, return_inverse=True)
-    start_video = video_index[:-3]
-    for v in np.unique(start_video[ok]):          # one robust scale per video (a loop over videos, not frames)
-        rows = ok & (start_video == v)
-        scale = 1.4826 * float(np.median(d3[rows])) / math.sqrt(20.0)
-        sigma[video_index == v] = math.degrees(scale)
-        windows[video_index == v] = int(rows.sum())
-    return sigma, windows
+    from .smooth_fingers import third_difference_noise
+
+    sigma, windows = third_difference_noise(np.asarray(hand_pose, np.float64).reshape(len(detected), -1), detected,
+                                            video_ids)
+    return np.degrees(sigma), windows
 
 
 def hand_noise_scale(sigma_deg: np.ndarray, windows: np.ndarray, reference_deg: float,
@@ -530,6 +538,7 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
     out["reye_pose"] = face_sm[:, 2].numpy().astype(np.float32)
     means = {"left": np.asarray(body_model.hands_mean_left, np.float64).reshape(15, 3),
              "right": np.asarray(body_model.hands_mean_right, np.float64).reshape(15, 3)}
+    noise_scale: dict[str, np.ndarray] = {}
     for side in SIDES:
         full = torch.from_numpy(params[f"{side}_hand_pose"] + means[side])
         scale = None
@@ -537,6 +546,7 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
             detected = refined.column(f"{side}_hand_source").to_numpy(zero_copy_only=False) == "hand_estimator"
             scale = hand_noise_scale(*finger_noise_deg(params[f"{side}_hand_pose"], detected, vids),
                                      settings.hand_reference_noise_deg)
+        noise_scale[side] = np.ones(n) if scale is None else scale
         sm = rotmat_to_rotvec(smooth_rotations(rotvec_to_rotmat(full), w[f"{side}_hand"], shard_seg,
                                                lam[f"{side}_hand"], scale))
         out[f"{side}_hand_pose"] = (sm.numpy() - means[side]).astype(np.float32)
@@ -566,6 +576,12 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
             offsets = hand_offsets(body_model.joints_forward(rotmats, rest)[1].numpy())
         body_pose, twist = _image_pass(refined, keypoints, hands, settings, global_orient, body_pose, rest,
                                        transl_cam, wrist_targets, axes, use, shard_seg, lam["body"], offsets)
+
+    if settings.finger_pass_iterations > 0 and hands is not None:
+        for side, fingers in _finger_pass(refined, hands, body_model, settings, global_orient, body_pose, rest,
+                                          transl_cam, out, shard_seg, lam, vids, means, params,
+                                          {side: w[f"{side}_hand"] for side in SIDES}, noise_scale).items():
+            out[f"{side}_hand_pose"] = fingers
 
     out["global_orient"] = global_orient.numpy().astype(np.float32)
     out["body_pose"] = body_pose.numpy().astype(np.float32)
@@ -612,6 +628,71 @@ def _image_pass(refined: pa.Table, keypoints: pa.Table, hands: pa.Table | None, 
                             math.radians(settings.forearm_twist_limit_deg))
 
 
+def _finger_pass(refined: pa.Table, hands: pa.Table, body_model: Any, settings: SmoothSettings,
+                 global_orient: torch.Tensor, body_pose: torch.Tensor, rest: torch.Tensor, transl_cam: np.ndarray,
+                 out: dict[str, Any], shard_seg: np.ndarray, lam: dict[str, np.ndarray], vids: np.ndarray,
+                 means: dict[str, np.ndarray], params: dict[str, np.ndarray], hand_weights: dict[str, np.ndarray],
+                 noise_scale: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The finger image pass (operators/smooth_fingers.py) on the final arms and wrists: {side: stored hand pose
+    (N, 15, 3) float32}, for the sides that have landmarks. params: the refined table's (`read_params`);
+    hand_weights, noise_scale: {side: (N,)} the smoother's finger data weights and lambda factors (the estimates'
+    noise is hand_reference_noise_deg x sqrt(factor), `hand_noise_scale`)."""
+    from .arm_fit import hand_targets_at_scale, landmark_targets
+    from .backends.hand_ik import HAND21_FROM_MEDIAPIPE, hand_skeleton
+    from .camera import table_camera
+    from .image_agreement import HAND_JOINTS
+    from .smooth_fingers import finger_image_pass, landmark_noise_hand_sizes
+
+    n = refined.num_rows
+    cam = transl_cam[:, 3:]
+    targets, weights = landmark_targets(hands, refined, settings.min_hand_score, HAND21_FROM_MEDIAPIPE, cam)
+    stored = {side: torch.from_numpy(out[f"{side}_hand_pose"].astype(np.float64).reshape(n, 45)) for side in SIDES}
+    rotmats = body_model.full_pose_rotmats(global_orient, body_pose.reshape(n, 63), None, stored["left"],
+                                           stored["right"])
+    glob, joints = body_model.joints_forward(rotmats, rest)
+    _, focal, principal = (torch.from_numpy(a) for a in table_camera(refined))
+    cam_t = torch.from_numpy(cam)
+    transl = torch.from_numpy(transl_cam[:, :3])
+    fitted: dict[str, np.ndarray] = {}
+    for k, side in enumerate(SIDES):
+        w = weights[:, k]
+        # Only the segments that hold landmarks of this hand: elsewhere the pass would return its start.
+        rows = np.flatnonzero(np.isin(shard_seg, shard_seg[w > 0]))
+        if not rows.size:
+            continue
+        tree = list(HAND_JOINTS[side])
+        rest16 = rest[rows][:, tree]
+        # Fingertips on each distal bone's line at the template's tip-to-bone ratio (hand_ik.hand_skeleton).
+        template = hand_skeleton(body_model, side).rest_joints.numpy()
+        ratio = torch.from_numpy(np.linalg.norm(template[16:] - template[[3, 6, 9, 12, 15]], axis=-1)
+                                 / np.linalg.norm(template[[3, 6, 9, 12, 15]] - template[[2, 5, 8, 11, 14]], axis=-1))
+        distal, middle = rest16[:, [3, 6, 9, 12, 15]], rest16[:, [2, 5, 8, 11, 14]]
+        rest21 = torch.cat([rest16, distal + ratio[None, :, None] * (distal - middle)], dim=1)
+        wrist_glob = glob[rows, tree[0]]
+        wrist_pos = joints[rows, tree[0]] + transl[rows]
+        full = torch.from_numpy(out[f"{side}_hand_pose"][rows].astype(np.float64).reshape(-1, 15, 3)
+                                + means[side])
+        lm = torch.from_numpy(targets[rows, k])
+        if settings.camera != "perspective":
+            # Weak perspective draws the hand at the torso's scale: the targets scaled about their wrist to the
+            # avatar hand's 2D size, as the arm pass does (arm_fit.hand_targets_at_scale).
+            from .smooth_fingers import hand_points
+            _, pts = hand_points(full, wrist_glob, wrist_pos, rest21)
+            lm = hand_targets_at_scale(lm[:, None], (pts - wrist_pos[:, None])[:, None], cam_t[rows, 0])[:, 0]
+        noise = landmark_noise_hand_sizes(targets[rows, k], w[rows] > 0, vids[rows])
+        reference = math.radians(settings.hand_reference_noise_deg)
+        mu = lam[f"{side}_hand"] / reference ** 2 * settings.finger_pass_temporal_scale
+        estimate = torch.from_numpy(params[f"{side}_hand_pose"][rows].reshape(-1, 15, 3) + means[side])
+        theta = finger_image_pass(full, estimate, hand_weights[side][rows], reference * np.sqrt(noise_scale[side][rows]),
+                                  wrist_glob, wrist_pos, rest21, lm.numpy(), w[rows], noise, shard_seg[rows],
+                                  mu, cam_t[rows], focal[rows], principal[rows], settings.camera,
+                                  settings.finger_pass_iterations)
+        pose = out[f"{side}_hand_pose"].astype(np.float32).copy()
+        pose[rows] = (theta.numpy() - means[side]).reshape(pose[rows].shape).astype(np.float32)
+        fitted[side] = pose
+    return fitted
+
+
 class SmoothOperator(GeometryOperator):
     """Refined + detections -> smoothed (see the module docstring).
 
@@ -645,7 +726,8 @@ class SmoothOperator(GeometryOperator):
         settings = self.settings
         if not self.enabled:
             settings = SmoothSettings(**{**settings.__dict__, "weight_velocity": 0.0, "weight_acceleration": 0.0,
-                                         "weight_jerk": 0.0, "image_pass_iterations": 0})
+                                         "weight_jerk": 0.0, "image_pass_iterations": 0,
+                                         "finger_pass_iterations": 0})
         refined, detections = inputs["refined"], inputs["detections"]
         keypoints, hands = inputs.get("keypoints"), inputs.get("hands")
         for name, table in (("keypoints", keypoints), ("hands", hands)):

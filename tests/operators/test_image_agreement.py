@@ -7,19 +7,25 @@ import math
 import numpy as np
 import pytest
 import torch
-
-from tamaththul3d import schemas
+from geometry_cases import (
+    CAMERA,
+    SIDES,
+    aligned_wrist_glob,
+    make_case,
+    make_detections,
+    make_keypoints,
+    run_operator,
+    set_column,
+    table_arm_points,
+    true_arm_points,
+)
 from tamaththul3d.kinematics.rotations import geodesic_distance, rotvec_to_rotmat
 from tamaththul3d.operators import align as al
 from tamaththul3d.operators import image_agreement as ia
 from tamaththul3d.operators import refine as rf
 from tamaththul3d.operators.backends.hand_image_fit import fit_hand_rotation_2d
 
-from geometry_cases import (
-    CAMERA, SIDES, aligned_wrist_glob, make_case, make_detections, make_keypoints, run_operator,
-    set_column, table_arm_points, true_arm_points,
-)
-
+from tamaththul3d import schemas
 
 # ---- the metric ---------------------------------------------------------------------------------------------------
 
@@ -213,7 +219,7 @@ def test_hand_targets_alone_place_the_wrist(body_model):
     keypoints = make_keypoints(truth, conf=0.0)
     out = run_operator(rf.RefineOperator, body_model, {"aligned": aligned, "keypoints": keypoints, "hands": hands},
                        refine={"joints": "shoulders_elbows", "iterations": 200})
-    wrist_err = lambda t: np.linalg.norm(table_arm_points(t, truth)[:, 4:] - true_arm_points(truth)[:, 4:],  # noqa
+    wrist_err = lambda t: np.linalg.norm(table_arm_points(t, truth)[:, 4:] - true_arm_points(truth)[:, 4:],
                                          axis=-1).mean() * 1000
     assert wrist_err(out) < 0.3 * wrist_err(aligned), (wrist_err(aligned), wrist_err(out))
     # Without the hand table the option has nothing to fit and keeps the pose.
@@ -230,7 +236,6 @@ def test_hand_targets_alone_place_the_wrist(body_model):
 def synthetic_chain(body_model):
     """A small synthetic shard (2 videos x 60 frames) through align and refine, with its 2D evidence."""
     import pyarrow as pa
-
     from tamaththul3d.synthetic import generate_corpus
     from tamaththul3d.synthetic.observations import observe
 
@@ -264,9 +269,11 @@ def test_image_pass_keeps_the_image_fit_and_the_wrists(body_model, synthetic_cha
     # The pose keypoints only (refine.joints = shoulders, the paper's): the pass keeps the smoothed wrists.
     knuckles = {"refine": {"joints": "shoulders"}}
     plain = run_operator(sm.SmoothOperator, body_model, base, **knuckles)
-    passed = run_operator(sm.SmoothOperator, body_model, {**base, "keypoints": kp, "hands": hands}, **knuckles)
+    # The arm pass alone (the finger pass, which also reads the hands, has a test of its own below).
+    passed = run_operator(sm.SmoothOperator, body_model, {**base, "keypoints": kp, "hands": hands},
+                          smooth={"finger_pass": False}, **knuckles)
     looser = run_operator(sm.SmoothOperator, body_model, {**base, "keypoints": kp, "hands": hands},
-                          smooth={"image_pass_temporal_scale": 0.01}, **knuckles)
+                          smooth={"image_pass_temporal_scale": 0.01, "finger_pass": False}, **knuckles)
     # Elbows and wrists: the shoulders' positions follow the smoothed spine and translation, which the pass keeps.
     err = {name: np.nanmean(ia.image_agreement(t, kp, hands, det, body_model).arm_px[:, :, 1:])
            for name, t in (("refined", refined), ("plain", plain), ("passed", passed), ("looser", looser))}
@@ -291,7 +298,7 @@ def test_image_pass_keeps_the_image_fit_and_the_wrists(body_model, synthetic_cha
     assert jit["passed"] < 0.2 * jit["refined"], jit
     # Switched off, it is the plain smoother exactly.
     off = run_operator(sm.SmoothOperator, body_model, {**base, "keypoints": kp, "hands": hands},
-                       smooth={"image_pass": False}, **knuckles)
+                       smooth={"image_pass": False, "finger_pass": False}, **knuckles)
     np.testing.assert_array_equal(schemas.column_to_numpy(off, "body_pose"), schemas.column_to_numpy(plain, "body_pose"))
 
 def test_image_pass_with_the_hand_landmarks_turns_the_wrists_onto_them(body_model, synthetic_chain):
@@ -317,12 +324,13 @@ def test_image_pass_with_the_hand_landmarks_turns_the_wrists_onto_them(body_mode
     det = tables["detections"]
     base = {"refined": refined, "detections": det}
     plain = run_operator(sm.SmoothOperator, body_model, base)
-    passed = run_operator(sm.SmoothOperator, body_model, {**base, "keypoints": kp, "hands": hands})
+    arms_only = {"finger_pass": False}
+    passed = run_operator(sm.SmoothOperator, body_model, {**base, "keypoints": kp, "hands": hands}, smooth=arms_only)
     err = {name: np.nanmean(ia.image_agreement(t, kp, hands, det, body_model).hand_px)
            for name, t in (("refined", refined), ("plain", plain), ("passed", passed))}
     # The fingers stay the smoother's (their share of the error remains); the wrist turn takes back the rest.
     knuckles = run_operator(sm.SmoothOperator, body_model, {**base, "keypoints": kp, "hands": hands},
-                            refine={"joints": "shoulders_elbows"})
+                            refine={"joints": "shoulders_elbows"}, smooth=arms_only)
     err["knuckles"] = np.nanmean(ia.image_agreement(knuckles, kp, hands, det, body_model).hand_px)
     assert err["refined"] < 1e-3 and err["passed"] < 0.8 * err["plain"], err
     assert err["passed"] < 0.9 * err["knuckles"], err
@@ -332,6 +340,21 @@ def test_image_pass_with_the_hand_landmarks_turns_the_wrists_onto_them(body_mode
     assert np.abs(twist).max() < 1e-4
     for name in ("global_orient", "transl", "left_hand_pose", "right_hand_pose", "betas"):
         np.testing.assert_array_equal(schemas.column_to_numpy(passed, name), schemas.column_to_numpy(plain, name))
+    # The finger pass (smooth.finger_pass, default on) then re-fits the fingers to the landmarks. With the synthetic
+    # hand estimator's own landmarks (the true hand, projected, + 2 px; its rotations carry 7 degrees of noise)
+    # the 2D Procrustes-aligned (articulation) error falls; only the finger rotations move, and the arms, wrists
+    # and body are exactly the arm pass's.
+    own = tables["hands"]
+    passed = run_operator(sm.SmoothOperator, body_model, {**base, "keypoints": kp, "hands": own}, smooth=arms_only)
+    fingers = run_operator(sm.SmoothOperator, body_model, {**base, "keypoints": kp, "hands": own})
+    agree = {name: ia.image_agreement(t, kp, own, det, body_model) for name, t in (("passed", passed),
+                                                                                    ("fingers", fingers))}
+    procrustes = {name: np.nanmean(a.hand_pa_sizes) for name, a in agree.items()}
+    assert procrustes["fingers"] < 0.985 * procrustes["passed"], procrustes            # measured: -3 %
+    for name in ("global_orient", "body_pose", "transl", "betas"):
+        np.testing.assert_array_equal(schemas.column_to_numpy(fingers, name), schemas.column_to_numpy(passed, name))
+    assert not np.allclose(schemas.column_to_numpy(fingers, "right_hand_pose"),
+                           schemas.column_to_numpy(passed, "right_hand_pose"), atol=1e-3)
 
 
 # ---- unseen legs --------------------------------------------------------------------------------------------------

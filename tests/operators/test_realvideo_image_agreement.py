@@ -117,7 +117,7 @@ def test_wrists_keep_the_hand_estimators_rotation(figures, clip, body_model):
 
 
 _HAND_FLOOR_NOT_MET = pytest.mark.xfail(
-    strict=True, reason="issue 9 floor not met yet on this clip: hand joints 0.200 hand sizes (selfie_signing) "
+    strict=True, reason="issue 9 floor not met yet on this clip: hand joints 0.168 hand sizes (selfie_signing) "
                         "after smoothing with the defaults, 0.088 after refinement (issue 9 note)")
 
 
@@ -140,7 +140,7 @@ def test_floor_every_arm_joint_within_2_5_percent_of_the_box(figures):
     assert all(v <= FLOOR_ARM_SHARE for v in worst.values()), worst
 
 
-@pytest.mark.xfail(strict=True, reason="issue 10 bound not met yet everywhere (hands +22-127 % after smoothing "
+@pytest.mark.xfail(strict=True, reason="issue 10 bound not met yet everywhere (hands +3-91 % after smoothing "
                                        "from their refined 0.08-0.10 hand sizes; see the issue 9 note)")
 def test_smoothing_keeps_the_image_fit_within_10_percent(figures):
     bad = []

@@ -1,0 +1,304 @@
+"""The smoother's finger image pass (issues 9 and 10: "smoothing that keeps handshapes").
+
+The Whittaker smoother (operators/smooth.py) smooths each finger rotation on its own, with the same weight in every
+direction. But the image sees some directions of a finger's rotation (bending in the image plane) far better than
+others (bending towards the camera, twist about the bone), and a fast handshape change is then smoothed away
+where the image had pinned it: on the shared clips the 2D Procrustes-aligned hand error against the hand
+estimator's landmarks grew 20-120 % from refinement to smoothing. This pass runs after the arm pass
+(operators/smooth_image.py) and re-fits the 15 finger rotations of each hand, over all frames of a shard at once,
+to the hand estimator's 2D landmarks, with the smoother's motion prior:
+
+    min over theta (T, 15, 3)
+        sum_t c_t sum_k |pi(p_tk(theta_t)) - u_tk|^2 / (sigma_v h_t)^2          (2D data, in hand sizes)
+      + sum_t |theta_t - theta_smoothed_t|^2 / SIGMA_FINGER^2                      (the smoother's fingers)
+      + sum_k mu_k |D_k theta|^2                                                   (motion prior, per frame)
+
+- data: the landmarks of each finger's PIP, DIP and tip (the knuckles and the wrist hang from the wrist, which this
+  pass keeps), in the run's camera (weak perspective: the targets scaled about the wrist to the avatar hand's 2D size,
+  `arm_fit.hand_targets_at_scale`, as the arm pass does); c_t the hand score where the hand came from the hand
+  estimator (`arm_fit.landmark_targets`), else 0; h_t the frame's 2D hand size (wrist -> middle knuckle, px);
+- sigma_v: each video's and hand's own landmark noise, in hand sizes (`landmark_noise_hand_sizes`: the robust scale
+  of the wrist-relative landmarks' third differences over detected runs), clipped to [SIGMA_2D_FLOOR,
+  hand_image_fit.SIGMA_2D] (0.1 hand sizes, the per-frame fit's own assumption: never trusted less than that);
+  fewer than MIN_NOISE_WINDOWS windows: SIGMA_2D. A hand estimator that jitters little is thus followed closely and
+  one that jitters much is smoothed, with no constant chosen on a clip;
+- the prior to the smoother's output (SIGMA_FINGER = 0.3 rad, `hand_image_fit.SIGMA_FINGER`): it decides the
+  directions the image does not see (the depth of a bend, a twist) and holds frames without landmarks;
+- motion prior mu = the smoother's finger lambdas / hand_reference_noise^2 x `smooth.finger_pass_temporal_scale`:
+  the smoother's cost sum w |x - y|^2 + l |D x|^2 in units of its reference noise (7 degrees: data weight 1 is a
+  noise of that size) is sum |x - y|^2 / s^2 + (l / s^2) |D x|^2, so l / s^2 is a statement about the motion
+  alone (D3 standard deviation 1 / sqrt(mu_3) = 1.5 degrees per frame^3), which this pass re-uses with the image
+  as its data. Rotation vectors stand in for the smoother's 6D (|d 6D|^2 is 1-2x |d theta|^2).
+
+Solved by Gauss-Newton on the rotation vectors (additive steps; the chain rule through the right Jacobian,
+`kinematics.rotations.so3_right_jacobian`): a finger's three joints move only its own three points, so the normal
+equations split into five independent systems per hand, each banded (9 unknowns per frame, the motion prior coupling
+a frame to the next three): `scipy.linalg.solveh_banded` solves them exactly, O(T) per iteration, all fingers of
+a hand in one call. No loop over frames.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from scipy.linalg import solveh_banded
+from tamaththul3d.kinematics.fk import forward_kinematics
+from tamaththul3d.kinematics.rotations import rotvec_to_rotmat, so3_right_jacobian
+
+from .backends.hand_ik import HAND21_PARENTS
+from .backends.hand_image_fit import SIGMA_2D
+from .camera import MIN_DEPTH_M, CameraModel, project
+
+#: The least landmark noise the pass assumes, in hand sizes (~1 px on a 100 px hand): below it the measured scale
+#: is the estimator's quantisation, not a noise to fit through.
+SIGMA_2D_FLOOR = 0.01
+#: The fewest third-difference windows (runs of four detected frames) that measure a video's landmark noise.
+MIN_NOISE_WINDOWS = 8
+ITERATIONS = 2
+#: Information (per rad^2) that only pins a frame no other term reaches (1e-6: a 1000 rad move costs 1).
+RIDGE = 1e-6
+#: Levenberg-Marquardt damping, relative to the mean diagonal of the normal equations.
+DAMPING = 1e-6
+#: Hand-size landmarks in the 21-point tree (wrist -> middle knuckle).
+SIZE_POINTS = (0, 4)
+#: Per finger (MANO order: index, middle, pinky, ring, thumb): the joints the pass fits, in the 21-point tree
+#: (operators/backends/hand_ik.py: 16 MANO joints, then the five tips), and the points they move: the MCP and PIP
+#: joints, which move the PIP and DIP joints. The avatar has no fingertip (SMPL-X's 55 joints end at the DIP; a tip
+#: is an extrapolation along the distal bone, and the synthetic ground truth draws it on the PIP -> DIP line, i.e.
+#: as if the DIP never bent), so the DIP joint's rotation, which moves only the tip, keeps the smoother's value.
+FINGER_JOINTS = tuple((1 + 3 * f, 2 + 3 * f) for f in range(5))
+FINGER_POINTS = tuple((2 + 3 * f, 3 + 3 * f) for f in range(5))
+#: Which of a finger's joints move each of its points (PIP: the MCP joint; DIP: MCP and PIP).
+_MOVES = np.array([[1, 0], [1, 1]], np.float64)
+#: Fitted joints among the 15 finger rotations (0-based), and unknowns per finger and frame.
+FITTED = tuple(j - 1 for f in FINGER_JOINTS for j in f)
+UNKNOWNS = 3 * 2
+_STENCILS = {1: (-1.0, 1.0), 2: (1.0, -2.0, 1.0), 3: (-1.0, 3.0, -3.0, 1.0)}
+
+
+def third_difference_noise(values: np.ndarray, detected: np.ndarray, video_ids: np.ndarray,
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """Per video: the frame-to-frame noise of a signal (its units), and how many windows it rests on.
+
+    values: (T, C) float; detected: (T,) bool, frames that carry a measurement; video_ids: (T,). The robust (MAD)
+    scale of the third differences over runs of four detected frames of one video, divided by sqrt(20) (the third
+    difference of white noise has 20 times its variance); motion up to a parabola in time cancels in a third
+    difference, so what is left is the measurement's noise plus the fastest real motion (an upper bound). Returns
+    (sigma per frame's video (T,), windows (T,)); NaN where a video has no window.
+    """
+    p = np.asarray(values, np.float64).reshape(len(detected), -1)
+    d = np.asarray(detected, bool)
+    vids = np.asarray(video_ids)
+    n = len(d)
+    sigma = np.full(n, np.nan)
+    windows = np.zeros(n, np.int64)
+    if n < 4:
+        return sigma, windows
+    ok = d[3:] & d[2:-1] & d[1:-2] & d[:-3] & (vids[3:] == vids[:-3])
+    d3 = np.abs(np.diff(p, n=3, axis=0))                                              # (T - 3, C)
+    _, video_index = np.unique(vids, return_inverse=True)
+    start_video = video_index[:-3]
+    for v in np.unique(start_video[ok]):          # one robust scale per video (a loop over videos, not frames)
+        rows = ok & (start_video == v)
+        sigma[video_index == v] = 1.4826 * float(np.median(d3[rows])) / math.sqrt(20.0)
+        windows[video_index == v] = int(rows.sum())
+    return sigma, windows
+
+
+def landmark_noise_hand_sizes(landmarks_2d: np.ndarray, detected: np.ndarray, video_ids: np.ndarray,
+                              ) -> np.ndarray:
+    """(T,) each frame's video's hand-landmark noise in hand sizes, clipped to [SIGMA_2D_FLOOR, SIGMA_2D]
+    (SIGMA_2D where fewer than MIN_NOISE_WINDOWS windows measure it).
+
+    landmarks_2d: (T, 21, 2) px in the 21-point tree order (NaN or anything where not detected); detected: (T,)
+    bool. The landmarks are taken relative to the wrist and divided by the frame's hand size, so that the hand's
+    motion through the image and its distance do not count as noise (`third_difference_noise`)."""
+    lm = np.asarray(landmarks_2d, np.float64)
+    det = np.asarray(detected, bool)
+    size = np.linalg.norm(lm[:, SIZE_POINTS[1]] - lm[:, SIZE_POINTS[0]], axis=-1)
+    det = det & np.isfinite(size) & (size > 1e-6)
+    rel = (lm - lm[:, :1]) / np.where(det, size, 1.0)[:, None, None]
+    rel = np.where(det[:, None, None], rel, 0.0)
+    sigma, windows = third_difference_noise(rel[:, 1:].reshape(len(det), -1), det, video_ids)
+    sigma = np.where(np.isfinite(sigma) & (windows >= MIN_NOISE_WINDOWS), sigma, SIGMA_2D)
+    return np.clip(sigma, SIGMA_2D_FLOOR, SIGMA_2D)
+
+
+def _penalty_scalar_bands(segment: np.ndarray, mu: np.ndarray) -> np.ndarray:
+    """sum_k mu_k D_k^T D_k over frames (windows inside one segment) in upper banded form (4, T)."""
+    n = len(segment)
+    ab = np.zeros((4, n))
+    for order, lam in zip((1, 2, 3), mu):
+        if lam == 0 or n <= order:
+            continue
+        c = _STENCILS[order]
+        valid = (segment[:-order] == segment[order:]).astype(np.float64) * lam
+        rows = n - order
+        for a in range(order + 1):
+            for b in range(a, order + 1):
+                ab[3 + a - b, b:b + rows] += c[a] * c[b] * valid
+    return ab
+
+
+def _banded_matvec(ab: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """A x for symmetric A (T, T) in upper banded form ab (4, T) and x (T, C)."""
+    y = ab[3][:, None] * x
+    for d in (1, 2, 3):
+        if d >= len(x):
+            break
+        a = ab[3 - d, d:][:, None]                       # A[i, i + d], i = 0 .. T - d - 1
+        y[:-d] += a * x[d:]
+        y[d:] += a * x[:-d]
+    return y
+
+
+def hand_points(finger_rotvecs: torch.Tensor, wrist_glob: torch.Tensor, wrist_pos: torch.Tensor,
+                rest_points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """FK of the 21-point hand tree hanging from a fixed wrist.
+
+    finger_rotvecs: (T, 15, 3) radians, the FULL finger rotations (stored + hands_mean), parent frames;
+    wrist_glob: (T, 3, 3) the wrist's global rotation (hand frame -> camera frame); wrist_pos: (T, 3) m, camera
+    frame (transl included); rest_points: (T, 21, 3) m, the hand's rest joints and tips (any origin).
+    Returns (glob_rotmats (T, 21, 3, 3), points (T, 21, 3) m camera frame)."""
+    t = finger_rotvecs.shape[0]
+    eye = torch.eye(3, dtype=finger_rotvecs.dtype).expand(t, 5, 3, 3)
+    local = torch.cat([wrist_glob[:, None], rotvec_to_rotmat(finger_rotvecs), eye], dim=1)
+    glob, joints = forward_kinematics(local, rest_points, HAND21_PARENTS)
+    return glob, joints - rest_points[:, :1] + wrist_pos[:, None]
+
+
+def finger_jacobians(finger_rotvecs: torch.Tensor, glob: torch.Tensor, points: torch.Tensor,
+                     pixel_rows: torch.Tensor) -> torch.Tensor:
+    """d (projected finger points) / d (fitted finger rotation vectors), per finger: (T, 5, 4, 6).
+
+    finger_rotvecs (T, 15, 3); glob (T, 21, 3, 3) and points (T, 21, 3) from `hand_points`; pixel_rows
+    (T, 21, 2, 3) px/m, the camera's d u / d p at each point. Rows: the finger's 2 points (FINGER_POINTS) x (u, v);
+    columns: its 2 fitted joints (FINGER_JOINTS) x 3 rotation-vector components. A step d on joint j's rotation vector
+    turns it by J_r d in its own frame, i.e. by G_j J_r d in the camera frame, and moves a point p below it by
+    (G_j J_r d) x (p - o_j): d p / d d = -[p - o_j]x G_j J_r.
+    """
+    t = finger_rotvecs.shape[0]
+    jr = so3_right_jacobian(finger_rotvecs)                                           # (T, 15, 3, 3)
+    joints = torch.tensor(FINGER_JOINTS)                                              # (5, 2) tree indices
+    pts = torch.tensor(FINGER_POINTS)                                                 # (5, 2)
+    g = glob[:, joints]                                                               # (T, 5, 2, 3, 3)
+    turn = g @ jr[:, joints - 1]                                                      # (T, 5, 2j, 3, 3) camera frame
+    lever = points[:, pts][:, :, :, None] - points[:, joints][:, :, None]             # (T, 5, 2p, 2j, 3)
+    lx, ly, lz = lever.unbind(-1)
+    zero = torch.zeros_like(lx)
+    skew = torch.stack([torch.stack([zero, -lz, ly], -1), torch.stack([lz, zero, -lx], -1),
+                        torch.stack([-ly, lx, zero], -1)], -2)                        # (T, 5, 2p, 2j, 3, 3)
+    dp = -skew @ turn[:, :, None]                                                     # (T, 5, 2p, 2j, 3, 3)
+    dp = dp * torch.from_numpy(_MOVES).to(dp.dtype)[None, None, :, :, None, None]
+    du = pixel_rows[:, pts][:, :, :, None] @ dp                                       # (T, 5, 2p, 2j, 2, 3)
+    return du.permute(0, 1, 2, 4, 3, 5).reshape(t, 5, 4, UNKNOWNS)
+
+
+def pixel_jacobian(points: torch.Tensor, cam: torch.Tensor, focal: torch.Tensor, camera: CameraModel,
+                   ) -> torch.Tensor:
+    """d u / d p (..., K, 2, 3) px/m of `camera.project` at camera-frame points (..., K, 3) m; cam (..., 3)
+    (s, tx, ty), focal (..., 2) px."""
+    if camera == "weak_perspective":
+        rows = torch.zeros(points.shape[:-1] + (2, 3), dtype=points.dtype)
+        s = cam[..., None, 0].expand(points.shape[:-1])
+        rows[..., 0, 0] = s
+        rows[..., 1, 1] = s
+        return rows
+    z = points[..., 2].clamp_min(MIN_DEPTH_M)
+    fx, fy = focal[..., None, 0] / z, focal[..., None, 1] / z
+    zero = torch.zeros_like(z)
+    in_front = (points[..., 2] > MIN_DEPTH_M).to(points.dtype)                        # clamped depth: no z gradient
+    return torch.stack([torch.stack([fx, zero, -fx * points[..., 0] / z * in_front], -1),
+                        torch.stack([zero, fy, -fy * points[..., 1] / z * in_front], -1)], -2)
+
+
+def finger_image_pass(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tensor, estimate_weights: np.ndarray,
+                      estimate_noise_rad: np.ndarray, wrist_glob: torch.Tensor, wrist_pos: torch.Tensor,
+                      rest_points: torch.Tensor, landmarks_2d: np.ndarray, weights: np.ndarray,
+                      noise_hand_sizes: np.ndarray, segment: np.ndarray, mu: np.ndarray, cam: torch.Tensor,
+                      focal: torch.Tensor, principal: torch.Tensor, camera: CameraModel = "perspective",
+                      iterations: int = ITERATIONS) -> torch.Tensor:
+    """Re-fit one hand's 15 finger rotations over all frames (module docstring). float64 throughout.
+
+    finger_rotvecs: (T, 15, 3) radians, the smoother's FULL finger rotations (the start); estimate_rotvecs
+    (T, 15, 3) the per-frame estimates the smoother smoothed (FULL, the refined table's), estimate_weights (T,) >= 0
+    their data weights (the smoother's), estimate_noise_rad (T,) their noise per component; wrist_glob
+    (T, 3, 3), wrist_pos (T, 3) m camera frame, rest_points (T, 21, 3) m: as `hand_points`; landmarks_2d
+    (T, 21, 2) px in the 21-point tree order (any value where the weight is 0); weights (T,) >= 0 (the hand score
+    where the landmarks count, else 0); noise_hand_sizes (T,) the landmark noise sigma_v (`landmark_noise_hand_sizes`);
+    segment (T,) int smoothing segments (no motion prior across a change); mu (3,) the motion prior's velocity,
+    acceleration and jerk weights per rad^2; cam (T, 3), focal (T, 2), principal (T, 2): the run's camera.
+    Returns (T, 15, 3) the fitted full finger rotations.
+    """
+    theta0 = finger_rotvecs.to(torch.float64)
+    n = theta0.shape[0]
+    w = np.asarray(weights, np.float64)
+    if n == 0 or iterations == 0 or not (w > 0).any():
+        return theta0.clone()
+    fitted = list(FITTED)
+    k = UNKNOWNS
+    est = estimate_rotvecs.to(torch.float64)[:, fitted].reshape(n, 5, k).numpy()
+    # Per frame: the estimates' information c / sigma^2, plus a ridge that only pins a frame no term reaches.
+    info = np.asarray(estimate_weights, np.float64) / np.asarray(estimate_noise_rad, np.float64) ** 2 + RIDGE
+    u = torch.from_numpy(np.where((w > 0)[:, None, None], np.asarray(landmarks_2d, np.float64), 0.0))
+    size = torch.linalg.vector_norm(u[:, SIZE_POINTS[1]] - u[:, SIZE_POINTS[0]], dim=-1)
+    use = torch.from_numpy(w > 0) & (size > 1e-6)
+    # Residual weight per frame: sqrt(c_t) / (sigma_v h_t), 0 where there are no landmarks.
+    scale = torch.where(use, torch.sqrt(torch.from_numpy(w)) / (torch.from_numpy(np.asarray(noise_hand_sizes))
+                                                                 * size.clamp_min(1e-6)), torch.zeros(()))
+    pts = torch.tensor(FINGER_POINTS)                                                 # (5, 2)
+    temporal = _penalty_scalar_bands(np.asarray(segment), np.asarray(mu, np.float64))  # (4, T) upper
+    # Finger f's unknowns are columns f * 6T + 6 t + c (c: joint x component): five independent blocks, each banded
+    # with the motion prior at offsets 6, 12, 18 (the same component 1-3 frames on) and the frame's own 6 x 6; in
+    # LAPACK's lower layout (lower[d, j] = A[j + d, j]), which factors ~3x faster than the upper one at this band.
+    band = 3 * k
+    lower_t = np.zeros((band + 1, n, k))
+    for d in range(4):
+        if d < n:
+            lower_t[k * d, :n - d] = temporal[3 - d, d:][:, None]
+    theta = theta0.clone()
+    wp, rest, wg = wrist_pos.to(torch.float64), rest_points.to(torch.float64), wrist_glob.to(torch.float64)
+    for _ in range(iterations):
+        glob, points = hand_points(theta, wg, wp, rest)
+        uv = project(points, cam, focal, principal, camera)                           # (T, 21, 2)
+        res = ((uv - u)[:, pts] * scale[:, None, None, None]).reshape(n, 5, 4)        # (T, 5, 4) hand sizes / sigma
+        jac = finger_jacobians(theta, glob, points, pixel_jacobian(points, cam, focal, camera))
+        jac = jac * scale[:, None, None, None]                                        # (T, 5, 4, 6)
+        hess = (jac.transpose(-1, -2) @ jac).numpy()                                  # (T, 5, 6, 6)
+        grad = (jac.transpose(-1, -2) @ res[..., None])[..., 0].numpy()               # (T, 5, 6)
+        x = theta[:, fitted].reshape(n, 5, k).numpy()
+        grad = grad + info[:, None, None] * (x - est) \
+            + _banded_matvec(temporal, x.reshape(n, 5 * k)).reshape(n, 5, k)
+        lower = np.broadcast_to(lower_t[:, None], (band + 1, 5, n, k)).copy()        # (19, 5, T, 6)
+        lower[0] += info[None, :, None]
+        for e in range(1, k):    # the frame's 6 x 6 block below its diagonal: offset e (band rows, not frames)
+            lower[e, :, :, :k - e] += hess[:, :, np.arange(e, k), np.arange(k - e)].transpose(1, 0, 2)
+        lower[0] += hess[:, :, np.arange(k), np.arange(k)].transpose(1, 0, 2)
+        lower[0] += DAMPING * (float(lower[0].mean()) + 1.0)
+        step = solveh_banded(lower.reshape(band + 1, 5 * n * k), -grad.transpose(1, 0, 2).reshape(-1), lower=True,
+                             check_finite=False)
+        theta = theta.clone()
+        theta[:, fitted] += torch.from_numpy(step.reshape(5, n, k).transpose(1, 0, 2).reshape(n, 10, 3))
+    return theta
+
+
+def finger_pass_cost(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tensor, estimate_weights: np.ndarray,
+                     estimate_noise_rad: np.ndarray, wrist_glob: torch.Tensor, wrist_pos: torch.Tensor,
+                     rest_points: torch.Tensor, landmarks_2d: np.ndarray, weights: np.ndarray,
+                     noise_hand_sizes: np.ndarray, segment: np.ndarray, mu: np.ndarray, cam: torch.Tensor,
+                     focal: torch.Tensor, principal: torch.Tensor, camera: CameraModel = "perspective") -> float:
+    """The pass's objective at finger_rotvecs (module docstring; the ridge left out), evaluated directly."""
+    w = np.asarray(weights, np.float64)
+    u = torch.from_numpy(np.where((w > 0)[:, None, None], np.asarray(landmarks_2d, np.float64), 0.0))
+    size = torch.linalg.vector_norm(u[:, SIZE_POINTS[1]] - u[:, SIZE_POINTS[0]], dim=-1)
+    _, points = hand_points(finger_rotvecs, wrist_glob, wrist_pos, rest_points)
+    uv = project(points, cam, focal, principal, camera)
+    pts = [p for f in FINGER_POINTS for p in f]
+    data = (((uv - u)[:, pts] ** 2).sum((-1, -2)) / (torch.from_numpy(np.asarray(noise_hand_sizes)) * size
+                                                     .clamp_min(1e-6)) ** 2 * torch.from_numpy(w)).sum()
+    est = (((finger_rotvecs - estimate_rotvecs) ** 2).sum((-1, -2)) * torch.from_numpy(
+        np.asarray(estimate_weights, np.float64) / np.asarray(estimate_noise_rad, np.float64) ** 2)).sum()
+    x = finger_rotvecs.reshape(len(w), 45).numpy()
+    temporal = float((x * _banded_matvec(_penalty_scalar_bands(np.asarray(segment), np.asarray(mu)), x)).sum())
+    return float(data + est) + temporal
