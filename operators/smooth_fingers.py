@@ -2,39 +2,48 @@
 
 The Whittaker smoother (operators/smooth.py) smooths each finger rotation on its own, with the same weight in every
 direction. But the image sees some directions of a finger's rotation (bending in the image plane) far better than
-others (bending towards the camera, twist about the bone), and a fast handshape change is then smoothed away
-where the image had pinned it: on the shared clips the 2D Procrustes-aligned hand error against the hand
-estimator's landmarks grew 20-120 % from refinement to smoothing. This pass runs after the arm pass
-(operators/smooth_image.py) and re-fits the 15 finger rotations of each hand, over all frames of a shard at once,
-to the hand estimator's 2D landmarks, with the smoother's motion prior:
+others (bending towards the camera, twist about the bone), and a fast handshape change is then smoothed away where
+the image had pinned it: on the shared clips the 2D Procrustes-aligned hand error against the hand estimator's
+landmarks grew 20-120 % from refinement to smoothing. This pass runs after the arm pass (operators/smooth_image.py)
+and re-fits each hand's MCP and PIP rotations (10 of its 15 joints), over all frames of a shard at once, to the
+hand estimator's 2D landmarks together with the per-frame estimates the smoother smoothed, under the smoother's own
+motion prior:
 
-    min over theta (T, 15, 3)
-        sum_t c_t sum_k |pi(p_tk(theta_t)) - u_tk|^2 / (sigma_v h_t)^2          (2D data, in hand sizes)
-      + sum_t |theta_t - theta_smoothed_t|^2 / SIGMA_FINGER^2                      (the smoother's fingers)
-      + sum_k mu_k |D_k theta|^2                                                   (motion prior, per frame)
+    min over theta (T, 10, 3)
+        sum_t c_t sum_k |pi(p_tk(theta_t)) - u_tk|^2 / (sigma_v h_t)^2     (2D landmarks, in hand sizes)
+      + sum_t e_t |theta_t - theta_est_t|^2 / sigma_e^2                      (per-frame estimates, radians)
+      + sum_k mu_k |D_k theta|^2                                             (motion prior, per frame)
 
-- data: the landmarks of each finger's PIP, DIP and tip (the knuckles and the wrist hang from the wrist, which this
-  pass keeps), in the run's camera (weak perspective: the targets scaled about the wrist to the avatar hand's 2D size,
-  `arm_fit.hand_targets_at_scale`, as the arm pass does); c_t the hand score where the hand came from the hand
-  estimator (`arm_fit.landmark_targets`), else 0; h_t the frame's 2D hand size (wrist -> middle knuckle, px);
+- 2D data: the landmarks of each finger's PIP and DIP joints (the knuckles and the wrist hang from the wrist, which
+  this pass keeps), in the run's camera (weak perspective: the targets scaled about the wrist to the avatar hand's
+  2D size, `arm_fit.hand_targets_at_scale`, as the arm pass does); c_t the hand score where the hand came from the
+  hand estimator (`arm_fit.landmark_targets`), else 0; h_t the frame's 2D hand size (wrist -> middle knuckle, px).
+  The DIP joint's rotation moves only the fingertip, which the avatar does not have (SMPL-X's hand joints end at the
+  DIP; a tip is an extrapolation), so it keeps the smoother's value;
 - sigma_v: each video's and hand's own landmark noise, in hand sizes (`landmark_noise_hand_sizes`: the robust scale
   of the wrist-relative landmarks' third differences over detected runs), clipped to [SIGMA_2D_FLOOR,
-  hand_image_fit.SIGMA_2D] (0.1 hand sizes, the per-frame fit's own assumption: never trusted less than that);
-  fewer than MIN_NOISE_WINDOWS windows: SIGMA_2D. A hand estimator that jitters little is thus followed closely and
-  one that jitters much is smoothed, with no constant chosen on a clip;
-- the prior to the smoother's output (SIGMA_FINGER = 0.3 rad, `hand_image_fit.SIGMA_FINGER`): it decides the
-  directions the image does not see (the depth of a bend, a twist) and holds frames without landmarks;
-- motion prior mu = the smoother's finger lambdas / hand_reference_noise^2 x `smooth.finger_pass_temporal_scale`:
-  the smoother's cost sum w |x - y|^2 + l |D x|^2 in units of its reference noise (7 degrees: data weight 1 is a
-  noise of that size) is sum |x - y|^2 / s^2 + (l / s^2) |D x|^2, so l / s^2 is a statement about the motion
-  alone (D3 standard deviation 1 / sqrt(mu_3) = 1.5 degrees per frame^3), which this pass re-uses with the image
-  as its data. Rotation vectors stand in for the smoother's 6D (|d 6D|^2 is 1-2x |d theta|^2).
+  hand_image_fit.SIGMA_2D] (0.1 hand sizes, the per-frame fit's own assumption); fewer than MIN_NOISE_WINDOWS
+  windows: SIGMA_2D. Fast real motion inflates the estimate (selfie_signing measures > 0.1; the asl clips 0.017-0.025),
+  so it errs towards smoothing;
+- the estimates: the refined table's finger rotations with the smoother's data weights e_t (the hand score, the
+  fallback weight, 0 for interpolated and missing hands) and the smoother's noise estimate sigma_e
+  (`smooth.finger_noise_deg`, `hand_noise_scale`: hand_reference_noise_deg x sqrt(factor));
+- motion prior mu = the smoother's finger lambdas / hand_reference_noise^2 x `smooth.finger_pass_temporal_scale`
+  (default 1): the smoother's cost sum w |x - y|^2 + l |D x|^2 in units of its reference noise s (data weight 1 is
+  a noise of s) is sum |x - y|^2 / s^2 + (l / s^2) |D x|^2, so l / s^2 is a statement about the motion alone
+  (jerk standard deviation 1 / sqrt(mu_3) = 1.6 degrees per frame^3), re-used here. Without landmarks the pass IS
+  the noise-adaptive smoother (in rotation vectors instead of 6D; tested); with them the image's handshape is kept
+  where the image sees it. Rotation vectors stand in for the smoother's 6D (|d 6D|^2 is 1-2x |d theta|^2).
 
 Solved by Gauss-Newton on the rotation vectors (additive steps; the chain rule through the right Jacobian,
-`kinematics.rotations.so3_right_jacobian`): a finger's three joints move only its own three points, so the normal
-equations split into five independent systems per hand, each banded (9 unknowns per frame, the motion prior coupling
-a frame to the next three): `scipy.linalg.solveh_banded` solves them exactly, O(T) per iteration, all fingers of
-a hand in one call. No loop over frames.
+`kinematics.rotations.so3_right_jacobian`), starting at the smoother's output: a finger's two fitted joints move only
+its own two points, so the normal equations split into five independent systems per hand, each banded (6 unknowns
+per frame, the motion prior coupling a frame to the next three); `scipy.linalg.solveh_banded` solves them exactly,
+O(T) per iteration, all fingers of a hand in one call. No loop over frames. ITERATIONS = 2: the start is close, and 4
+changed no shared-clip figure by more than 0.001 hand sizes. Measured (pass off -> on): shared clips, hand joints
+after smoothing 0.120 / 0.105, 0.117, 0.200 -> 0.101 / 0.093, 0.104, 0.168 hand sizes (asl_house, asl_wrong_what,
+selfie_signing); synthetic (benchmarks/integration.py 20 x 150) hands PA-MPVPE 2.19 / 2.12 -> 1.99 / 1.97 mm, body
+7.64 -> 7.62 mm, jitter reduction 0.983, chain 810 us/frame.
 """
 from __future__ import annotations
 
