@@ -447,19 +447,46 @@ def evidence_segments(segment_ids_: np.ndarray, evidence: np.ndarray, timestamps
     return (np.cumsum(change) - 1).astype(np.int64), passed
 
 
+def third_difference_noise(values: np.ndarray, detected: np.ndarray, video_ids: np.ndarray,
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """Per video: the frame-to-frame noise of a signal (its units), and how many windows it rests on.
+
+    values: (T, C) float; detected: (T,) bool, frames that carry a measurement; video_ids: (T,). The robust (MAD)
+    scale of the third differences over runs of four detected frames of one video, divided by sqrt(20) (the third
+    difference of white noise has 20 times its variance); motion up to a parabola in time cancels in a third
+    difference, so what is left is the measurement's noise plus the fastest real motion (an upper bound). Returns
+    (sigma per frame's video (T,), windows (T,)); NaN where a video has no window.
+    """
+    p = np.asarray(values, np.float64).reshape(len(detected), -1)
+    d = np.asarray(detected, bool)
+    vids = np.asarray(video_ids)
+    n = len(d)
+    sigma = np.full(n, np.nan)
+    windows = np.zeros(n, np.int64)
+    if n < 4:
+        return sigma, windows
+    ok = d[3:] & d[2:-1] & d[1:-2] & d[:-3] & (vids[3:] == vids[:-3])
+    d3 = np.abs(np.diff(p, n=3, axis=0))                                              # (T - 3, C)
+    _, video_index = np.unique(vids, return_inverse=True)
+    start_video = video_index[:-3]
+    for v in np.unique(start_video[ok]):          # one robust scale per video (a loop over videos, not frames)
+        rows = ok & (start_video == v)
+        sigma[video_index == v] = 1.4826 * float(np.median(d3[rows])) / math.sqrt(20.0)
+        windows[video_index == v] = int(rows.sum())
+    return sigma, windows
+
+
 def finger_noise_deg(hand_pose: np.ndarray, detected: np.ndarray, video_ids: np.ndarray,
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Per video: the hand estimator's finger-rotation noise (degrees per rotation-vector component), and how many
     windows it rests on.
 
     hand_pose: (T, 15, 3) or (T, 45) radians, finger rotations; detected: (T,) bool, frames whose hand came from
-    the hand estimator; video_ids: (T,). `smooth_fingers.third_difference_noise` of the rotations (the robust scale
+    the hand estimator; video_ids: (T,). `third_difference_noise` of the rotations (the robust scale
     of their third differences over runs of four detected frames / sqrt(20): the estimator's frame-to-frame noise
     plus the fastest real motion). Returns (sigma per frame's video (T,), windows (T,)); NaN where a video has no
     window.
     """
-    from .smooth_fingers import third_difference_noise
-
     sigma, windows = third_difference_noise(np.asarray(hand_pose, np.float64).reshape(len(detected), -1), detected,
                                             video_ids)
     return np.degrees(sigma), windows

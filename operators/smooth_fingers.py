@@ -47,8 +47,6 @@ selfie_signing); synthetic (benchmarks/integration.py 20 x 150) hands PA-MPVPE 2
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 from scipy.linalg import solveh_banded
@@ -58,6 +56,7 @@ from tamaththul3d.kinematics.rotations import rotvec_to_rotmat, so3_right_jacobi
 from .backends.hand_ik import HAND21_PARENTS
 from .backends.hand_image_fit import SIGMA_2D
 from .camera import MIN_DEPTH_M, CameraModel, project
+from .smooth import penalty_bands, third_difference_noise
 
 #: The least landmark noise the pass assumes, in hand sizes (~1 px on a 100 px hand): below it the measured scale
 #: is the estimator's quantisation, not a noise to fit through.
@@ -83,36 +82,6 @@ _MOVES = np.array([[1, 0], [1, 1]], np.float64)
 #: Fitted joints among the 15 finger rotations (0-based), and unknowns per finger and frame.
 FITTED = tuple(j - 1 for f in FINGER_JOINTS for j in f)
 UNKNOWNS = 3 * 2
-_STENCILS = {1: (-1.0, 1.0), 2: (1.0, -2.0, 1.0), 3: (-1.0, 3.0, -3.0, 1.0)}
-
-
-def third_difference_noise(values: np.ndarray, detected: np.ndarray, video_ids: np.ndarray,
-                           ) -> tuple[np.ndarray, np.ndarray]:
-    """Per video: the frame-to-frame noise of a signal (its units), and how many windows it rests on.
-
-    values: (T, C) float; detected: (T,) bool, frames that carry a measurement; video_ids: (T,). The robust (MAD)
-    scale of the third differences over runs of four detected frames of one video, divided by sqrt(20) (the third
-    difference of white noise has 20 times its variance); motion up to a parabola in time cancels in a third
-    difference, so what is left is the measurement's noise plus the fastest real motion (an upper bound). Returns
-    (sigma per frame's video (T,), windows (T,)); NaN where a video has no window.
-    """
-    p = np.asarray(values, np.float64).reshape(len(detected), -1)
-    d = np.asarray(detected, bool)
-    vids = np.asarray(video_ids)
-    n = len(d)
-    sigma = np.full(n, np.nan)
-    windows = np.zeros(n, np.int64)
-    if n < 4:
-        return sigma, windows
-    ok = d[3:] & d[2:-1] & d[1:-2] & d[:-3] & (vids[3:] == vids[:-3])
-    d3 = np.abs(np.diff(p, n=3, axis=0))                                              # (T - 3, C)
-    _, video_index = np.unique(vids, return_inverse=True)
-    start_video = video_index[:-3]
-    for v in np.unique(start_video[ok]):          # one robust scale per video (a loop over videos, not frames)
-        rows = ok & (start_video == v)
-        sigma[video_index == v] = 1.4826 * float(np.median(d3[rows])) / math.sqrt(20.0)
-        windows[video_index == v] = int(rows.sum())
-    return sigma, windows
 
 
 def landmark_noise_hand_sizes(landmarks_2d: np.ndarray, detected: np.ndarray, video_ids: np.ndarray,
@@ -134,24 +103,8 @@ def landmark_noise_hand_sizes(landmarks_2d: np.ndarray, detected: np.ndarray, vi
     return np.clip(sigma, SIGMA_2D_FLOOR, SIGMA_2D)
 
 
-def _penalty_scalar_bands(segment: np.ndarray, mu: np.ndarray) -> np.ndarray:
-    """sum_k mu_k D_k^T D_k over frames (windows inside one segment) in upper banded form (4, T)."""
-    n = len(segment)
-    ab = np.zeros((4, n))
-    for order, lam in zip((1, 2, 3), mu):
-        if lam == 0 or n <= order:
-            continue
-        c = _STENCILS[order]
-        valid = (segment[:-order] == segment[order:]).astype(np.float64) * lam
-        rows = n - order
-        for a in range(order + 1):
-            for b in range(a, order + 1):
-                ab[3 + a - b, b:b + rows] += c[a] * c[b] * valid
-    return ab
-
-
 def _banded_matvec(ab: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """A x for symmetric A (T, T) in upper banded form ab (4, T) and x (T, C)."""
+    """A x for symmetric A (T, T) in upper banded form ab (4, T) (`smooth.penalty_bands`) and x (T, C)."""
     y = ab[3][:, None] * x
     for d in (1, 2, 3):
         if d >= len(x):
@@ -257,7 +210,7 @@ def finger_image_pass(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tens
     scale = torch.where(use, torch.sqrt(torch.from_numpy(w)) / (torch.from_numpy(np.asarray(noise_hand_sizes))
                                                                  * size.clamp_min(1e-6)), torch.zeros(()))
     pts = torch.tensor(FINGER_POINTS)                                                 # (5, 2)
-    temporal = _penalty_scalar_bands(np.asarray(segment), np.asarray(mu, np.float64))  # (4, T) upper
+    temporal = penalty_bands(np.asarray(segment), np.asarray(mu, np.float64))  # (4, T) upper
     # Finger f's unknowns are columns f * 6T + 6 t + c (c: joint x component): five independent blocks, each banded
     # with the motion prior at offsets 6, 12, 18 (the same component 1-3 frames on) and the frame's own 6 x 6; in
     # LAPACK's lower layout (lower[d, j] = A[j + d, j]), which factors ~3x faster than the upper one at this band.
@@ -309,5 +262,5 @@ def finger_pass_cost(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tenso
     est = (((finger_rotvecs - estimate_rotvecs) ** 2).sum((-1, -2)) * torch.from_numpy(
         np.asarray(estimate_weights, np.float64) / np.asarray(estimate_noise_rad, np.float64) ** 2)).sum()
     x = finger_rotvecs.reshape(len(w), 45).numpy()
-    temporal = float((x * _banded_matvec(_penalty_scalar_bands(np.asarray(segment), np.asarray(mu)), x)).sum())
+    temporal = float((x * _banded_matvec(penalty_bands(np.asarray(segment), np.asarray(mu)), x)).sum())
     return float(data + est) + temporal
