@@ -155,8 +155,8 @@ class SmoothConfig:
     image_pass_temporal_scale: float = opt(0.1, "the image-consistency pass's velocity/acceleration/jerk weights on "
                                                 "the joint positions = the body weights x this (chosen on the "
                                                 "synthetic ground truth; operators/smooth_image.py)", min=0)
-    finger_pass: bool = opt(True, "after smoothing (and the image pass), re-fit each hand's 15 finger rotations of "
-                                  "all frames to the hand estimator's 2D landmarks, at each video's measured "
+    finger_pass: bool = opt(True, "after smoothing (and the image pass), re-fit each hand's MCP and PIP rotations "
+                                  "(10 of its 15 finger joints) of all frames to the hand estimator's 2D landmarks, at each video's measured "
                                   "landmark noise, with the smoother's motion prior (operators/smooth_fingers.py), "
                                   "so that smoothing keeps the handshapes the image shows")
     finger_pass_iterations: int = opt(2, "Gauss-Newton iterations of the finger image pass (it starts at the smoothed "
