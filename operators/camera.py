@@ -67,6 +67,24 @@ def project(points: torch.Tensor, weak: torch.Tensor, focal: torch.Tensor, princ
     raise ValueError(f"unknown camera model {model!r}; choose one of {CAMERA_MODELS}")
 
 
+def pixel_jacobian(points: torch.Tensor, cam: torch.Tensor, focal: torch.Tensor, camera: CameraModel,
+                   ) -> torch.Tensor:
+    """d u / d p (..., K, 2, 3) px/m of `camera.project` at camera-frame points (..., K, 3) m; cam (..., 3)
+    (s, tx, ty), focal (..., 2) px."""
+    if camera == "weak_perspective":
+        rows = torch.zeros(points.shape[:-1] + (2, 3), dtype=points.dtype)
+        s = cam[..., None, 0].expand(points.shape[:-1])
+        rows[..., 0, 0] = s
+        rows[..., 1, 1] = s
+        return rows
+    z = points[..., 2].clamp_min(MIN_DEPTH_M)
+    fx, fy = focal[..., None, 0] / z, focal[..., None, 1] / z
+    zero = torch.zeros_like(z)
+    in_front = (points[..., 2] > MIN_DEPTH_M).to(points.dtype)                        # clamped depth: no z gradient
+    return torch.stack([torch.stack([fx, zero, -fx * points[..., 0] / z * in_front], -1),
+                        torch.stack([zero, fy, -fy * points[..., 1] / z * in_front], -1)], -2)
+
+
 def table_camera(table: pa.Table) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(weak (N, 3), focal (N, 2), principal (N, 2)) float64 of a table; a null perspective camera becomes the
     weak camera's equivalent at the pelvis depth (f = s z, principal = (tx, ty))."""

@@ -55,7 +55,7 @@ from tamaththul3d.kinematics.rotations import rotvec_to_rotmat, so3_right_jacobi
 
 from .backends.hand_ik import HAND21_PARENTS
 from .backends.hand_image_fit import SIGMA_2D
-from .camera import MIN_DEPTH_M, CameraModel, project
+from .camera import CameraModel, pixel_jacobian, project
 from .smooth import penalty_bands, third_difference_noise
 
 #: The least landmark noise the pass assumes, in hand sizes (~1 px on a 100 px hand): below it the measured scale
@@ -155,24 +155,6 @@ def finger_jacobians(finger_rotvecs: torch.Tensor, glob: torch.Tensor, points: t
     dp = dp * torch.from_numpy(_MOVES).to(dp.dtype)[None, None, :, :, None, None]
     du = pixel_rows[:, pts][:, :, :, None] @ dp                                       # (T, 5, 2p, 2j, 2, 3)
     return du.permute(0, 1, 2, 4, 3, 5).reshape(t, 5, 4, UNKNOWNS)
-
-
-def pixel_jacobian(points: torch.Tensor, cam: torch.Tensor, focal: torch.Tensor, camera: CameraModel,
-                   ) -> torch.Tensor:
-    """d u / d p (..., K, 2, 3) px/m of `camera.project` at camera-frame points (..., K, 3) m; cam (..., 3)
-    (s, tx, ty), focal (..., 2) px."""
-    if camera == "weak_perspective":
-        rows = torch.zeros(points.shape[:-1] + (2, 3), dtype=points.dtype)
-        s = cam[..., None, 0].expand(points.shape[:-1])
-        rows[..., 0, 0] = s
-        rows[..., 1, 1] = s
-        return rows
-    z = points[..., 2].clamp_min(MIN_DEPTH_M)
-    fx, fy = focal[..., None, 0] / z, focal[..., None, 1] / z
-    zero = torch.zeros_like(z)
-    in_front = (points[..., 2] > MIN_DEPTH_M).to(points.dtype)                        # clamped depth: no z gradient
-    return torch.stack([torch.stack([fx, zero, -fx * points[..., 0] / z * in_front], -1),
-                        torch.stack([zero, fy, -fy * points[..., 1] / z * in_front], -1)], -2)
 
 
 def finger_image_pass(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tensor, estimate_weights: np.ndarray,

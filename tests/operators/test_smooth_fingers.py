@@ -14,7 +14,7 @@ from tamaththul3d.kinematics.rotations import (
 )
 from tamaththul3d.operators import smooth as sm
 from tamaththul3d.operators import smooth_fingers as sf
-from tamaththul3d.operators.camera import project
+from tamaththul3d.operators.camera import pixel_jacobian, project
 
 CAMERAS = ("perspective", "weak_perspective")
 
@@ -66,7 +66,7 @@ def test_finger_jacobians_against_finite_differences(camera):
     theta = truth + torch.from_numpy(rng.normal(size=(n, 15, 3)) * 0.2)
     rest = hand_rest(n)
     glob, points = sf.hand_points(theta, wrist_glob, wrist_pos, rest)
-    jac = sf.finger_jacobians(theta, glob, points, sf.pixel_jacobian(points, cam, focal, camera))
+    jac = sf.finger_jacobians(theta, glob, points, pixel_jacobian(points, cam, focal, camera))
     eps = 1e-6
     for f in range(5):
         for j in range(2):                                     # the fitted MCP and PIP joints
