@@ -18,7 +18,7 @@ straight line inside a gap towards the neighbours' mean), l2 towards straight li
 |---|---|---|
 | body: pelvis + 21 body joints (6D) | smooth.weight_velocity/acceleration/jerk = (0, 2, 10) | 2.61 Hz |
 | hands: 15 finger joints per side, and the wrists' global rotations (6D) | body x hand_multiplier 2 | 2.27 Hz |
-| wrists, refine.joints = arms + image pass (it turns them) | hand x image_pass_temporal_scale 0.1 | 3.56 Hz |
+| wrists, refine.joints = arms + image pass (it turns them) | hand x image_pass_temporal_scale 0.03 | 4.49 Hz |
 | jaw (6D) | body x jaw_multiplier 0.1 | 4.07 Hz |
 | expression (10 coefficients) | body x expression_multiplier 1 | 2.61 Hz |
 | translation + weak-perspective camera | body x translation_multiplier 1 | 2.61 Hz |
@@ -151,8 +151,9 @@ class SmoothConfig:
     image_pass: bool = opt(True, "after smoothing, re-fit the shoulders and elbows of all frames to the 2D evidence "
                                  "the refinement used, with the smoother's temporal weights on the joint positions "
                                  "(operators/smooth_image.py), so that smoothing does not undo the image fit")
-    image_pass_iterations: int = opt(50, "Adam steps of the image-consistency pass", min=0, max=10000)
-    image_pass_temporal_scale: float = opt(0.1, "the image-consistency pass's velocity/acceleration/jerk weights on "
+    image_pass_iterations: int = opt(5, "Levenberg-Marquardt iterations of the image-consistency pass, at most "
+                                         "(it stops when converged)", min=0, max=10000)
+    image_pass_temporal_scale: float = opt(0.03, "the image-consistency pass's velocity/acceleration/jerk weights on "
                                                 "the joint positions = the body weights x this (chosen on the "
                                                 "synthetic ground truth; operators/smooth_image.py)", min=0)
     finger_pass: bool = opt(True, "after smoothing (and the image pass), re-fit each hand's MCP and PIP rotations "
@@ -299,6 +300,18 @@ def penalty_bands(segment_ids: np.ndarray, lambdas: np.ndarray, scale: np.ndarra
             for b in range(a, order + 1):
                 ab[BANDWIDTH + a - b, b:b + rows] += c[a] * c[b] * valid
     return ab
+
+
+def banded_matvec(ab: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """A x for symmetric A (T, T) in upper banded form ab (4, T) (`penalty_bands`) and x (T, C)."""
+    y = ab[3][:, None] * x
+    for d in (1, 2, 3):
+        if d >= len(x):
+            break
+        a = ab[3 - d, d:][:, None]                       # A[i, i + d], i = 0 .. T - d - 1
+        y[:-d] += a * x[d:]
+        y[d:] += a * x[:-d]
+    return y
 
 
 def whittaker_smooth(values: np.ndarray, weights: np.ndarray, segment_ids: np.ndarray,

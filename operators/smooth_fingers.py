@@ -56,7 +56,7 @@ from tamaththul3d.kinematics.rotations import rotvec_to_rotmat, so3_right_jacobi
 from .backends.hand_ik import HAND21_PARENTS
 from .backends.hand_image_fit import SIGMA_2D
 from .camera import CameraModel, pixel_jacobian, project
-from .smooth import penalty_bands, third_difference_noise
+from .smooth import banded_matvec, penalty_bands, third_difference_noise
 
 #: The least landmark noise the pass assumes, in hand sizes (~1 px on a 100 px hand): below it the measured scale
 #: is the estimator's quantisation, not a noise to fit through.
@@ -101,18 +101,6 @@ def landmark_noise_hand_sizes(landmarks_2d: np.ndarray, detected: np.ndarray, vi
     sigma, windows = third_difference_noise(rel[:, 1:].reshape(len(det), -1), det, video_ids)
     sigma = np.where(np.isfinite(sigma) & (windows >= MIN_NOISE_WINDOWS), sigma, SIGMA_2D)
     return np.clip(sigma, SIGMA_2D_FLOOR, SIGMA_2D)
-
-
-def _banded_matvec(ab: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """A x for symmetric A (T, T) in upper banded form ab (4, T) (`smooth.penalty_bands`) and x (T, C)."""
-    y = ab[3][:, None] * x
-    for d in (1, 2, 3):
-        if d >= len(x):
-            break
-        a = ab[3 - d, d:][:, None]                       # A[i, i + d], i = 0 .. T - d - 1
-        y[:-d] += a * x[d:]
-        y[d:] += a * x[:-d]
-    return y
 
 
 def hand_points(finger_rotvecs: torch.Tensor, wrist_glob: torch.Tensor, wrist_pos: torch.Tensor,
@@ -213,7 +201,7 @@ def finger_image_pass(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tens
         grad = (jac.transpose(-1, -2) @ res[..., None])[..., 0].numpy()               # (T, 5, 6)
         x = theta[:, fitted].reshape(n, 5, k).numpy()
         grad = grad + info[:, None, None] * (x - est) \
-            + _banded_matvec(temporal, x.reshape(n, 5 * k)).reshape(n, 5, k)
+            + banded_matvec(temporal, x.reshape(n, 5 * k)).reshape(n, 5, k)
         lower = np.broadcast_to(lower_t[:, None], (band + 1, 5, n, k)).copy()        # (19, 5, T, 6)
         lower[0] += info[None, :, None]
         for e in range(1, k):    # the frame's 6 x 6 block below its diagonal: offset e (band rows, not frames)
@@ -244,5 +232,5 @@ def finger_pass_cost(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tenso
     est = (((finger_rotvecs - estimate_rotvecs) ** 2).sum((-1, -2)) * torch.from_numpy(
         np.asarray(estimate_weights, np.float64) / np.asarray(estimate_noise_rad, np.float64) ** 2)).sum()
     x = finger_rotvecs.reshape(len(w), 45).numpy()
-    temporal = float((x * _banded_matvec(penalty_bands(np.asarray(segment), np.asarray(mu)), x)).sum())
+    temporal = float((x * banded_matvec(penalty_bands(np.asarray(segment), np.asarray(mu)), x)).sum())
     return float(data + est) + temporal

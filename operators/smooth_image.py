@@ -16,35 +16,53 @@ joint POSITIONS, instead of on each rotation:
   with `refine.joints = "arms"` its 16 hand landmarks (`arm_fit.hand_targets`) - the same targets and weights as
   the refinement (`refine.supervision`, `refine.hand_supervision`);
 - temporal: the smoother's own body weights (smooth.weight_velocity / acceleration / jerk) times
-  `smooth.image_pass_temporal_scale` (default 0.1); difference windows that cross a segment (cut or video
-  boundary) are left out, as in the smoother. Against a data weight c ~ 1, l3 = 10 x 0.1 = 1 puts the -3 dB point
-  of the jerk term where (2 sin(w / 2))^6 = 1, w = pi / 3 rad/frame, i.e. fps / 6 (5 Hz at 30 fps; the parameter
-  smoother's body jerk term alone: 3.2 Hz). The scale was chosen on the synthetic ground truth
-  (benchmarks/integration.py, 20 x 150 frames, refine.joints = shoulders; scale 1.0 at 150 iterations, 0.1 and
-  0.01 at 50): scale 1.0 / 0.1 / 0.01
-  -> body PA-MPVPE 8.88 / 8.92 / 9.51 mm (pass off: 8.83), MPJPE 17.95 / 18.08 / 19.63 mm (off: 18.07), arm
-  joints 20.01 / 20.07 / 21.35 mm (off: 20.35), jitter reduction 0.990 / 0.986 / 0.979 (off: 0.986). 0.01 breaks
-  the 5 % bound on the synthetic figures; 0.1 is the weakest (the most image-faithful on real video) within it;
-  scale 1.0 was also measured at 150 iterations and is too slow for the 1000 us/frame budget;
-- w_reg = IMAGE_PASS_REG (1e-3 per rad^2: it only holds frames that carry no 2D evidence, and gauges the elbow's
-  twist, which moves no supervised point; chosen small against the data term, ~ (0.01 m)^2 per keypoint);
+  `smooth.image_pass_temporal_scale` (default 0.03); difference windows that cross a segment (cut or video
+  boundary) are left out, as in the smoother. Against a data weight c ~ 1, l2 = 2 x 0.03 and l3 = 10 x 0.03
+  weigh as much as the data where l2 x^2 + l3 x^3 = 1, x = (2 sin(w / 2))^2: w = 1.28 rad/frame, 6.1 Hz at 30 fps
+  (the parameter smoother's body jerk term alone: 3.2 Hz);
+- w_reg = IMAGE_PASS_REG = 1e-2 per rad^2 on the shoulder and elbow rotation vectors, from units: 0.1 rad costs as
+  much as one keypoint 1 cm off (the data term is in squared metres at the signer), the statement refine's and
+  arm_fit's priors make, and WRIST_TURN_REG's. It holds what the image pins least - the depth of an elbow or a hand
+  (a monocular view sees it only through the hand's 2D size and the bone lengths), the elbow's twist (it moves no
+  supervised point) and frames without 2D evidence - at the smoothed pose;
 - the wrists' smoothed GLOBAL rotations are kept (the knuckles hang from them), and the forearms are re-solved for
   them afterwards (`align.realign_forearms`), so the hand orientation, the exact wrist alignment and the zero
   wrist twist of the smoother's output all hold after this pass too.
 With `refine.joints = "arms"` the pass also turns each wrist's global rotation (fit_wrists): the hand estimator's
-16 landmarks pin the hand's orientation down, and the smoothed orientation had moved off them (shared clips,
-benchmarks/realvideo.py, hand joints after smoothing: asl_house 0.172 / 0.140 -> 0.146 / 0.122, asl_wrong_what R
-0.163 -> 0.155, selfie_signing R 0.359 -> 0.279 hand sizes; synthetic figures unchanged within 0.1 mm, jitter
-reduction 0.985 -> 0.984). The forearms are then re-solved for the turned wrists.
-Otherwise only the shoulders' and elbows' local rotations change; everything else is the smoother's. Adam over all
-frames (the temporal terms couple them), IMAGE_PASS_ITERATIONS steps, lr decayed linearly to a tenth.
+16 landmarks pin the hand's orientation down, and the smoothed orientation had moved off them. The forearms are
+then re-solved for the turned wrists. Otherwise only the shoulders' and elbows' local rotations change; everything
+else is the smoother's.
+
+Solved by Levenberg-Marquardt over all frames at once (`solve_arm_pass`): additive steps on the rotation vectors
+through SO(3)'s right Jacobian (`point_jacobians`, closed form), and the temporal terms are M^T (P x I) M with P the
+smoother's own banded penalty (`smooth.penalty_bands`), so the Gauss-Newton normal equations of each arm are
+block-banded (9 unknowns per frame, a frame coupled to the next three) and one `solveh_banded` call solves both
+arms exactly per iteration. `image_pass_cost` evaluates the objective directly (the tests check the normal
+equations against autograd of it). At most IMAGE_PASS_ITERATIONS = 5 iterations (`smooth.image_pass_iterations`);
+it stops early when a step gains less than CONVERGED of the objective. 5 give the figures of 10 and 40 to 3-4
+digits on the shared clips and the synthetic benchmark; the chain then takes 719 us/frame there (smooth 432).
+
+Why not Adam (the pass's first solver, 50 steps at lr 1e-2): it stopped far from the minimum, and the stop acted as
+an unstated prior towards the smoothed pose. Converged, the same objective with the old w_reg = 1e-3 fitted the 2D
+much better on the shared clips but moved the arms along what one view cannot see (synthetic ground truth,
+benchmarks/integration.py 20 x 150: body PA-MPVPE 7.62 -> 8.00 mm, MPJPE 15.41 -> 16.15 mm, arm joints 17.21 ->
+18.08 mm); w_reg = 1e-2 (from units, above) gives 7.51 mm, 15.19 mm and 16.69 mm, better than Adam on every figure,
+and 3e-2 7.53 / 15.25 / 16.81. The temporal scale was then chosen on the same synthetic benchmark (w_reg 1e-2):
+scale 0.1 / 0.03 / 0.01 -> body PA-MPVPE 7.51 / 7.48 / 7.50 mm, MPJPE 15.19 / 15.12 / 15.17 mm, arm joints 16.69 /
+16.59 / 16.63 mm, jitter reduction 0.985 / 0.979 / 0.970: 0.03, the lowest 3D error (the differences are small; the
+shared clips were not used to choose it). Shared clips after smoothing (benchmarks/realvideo.py, worst arm joint,
+% of the box; Adam -> this solver): asl_house 3.94 / 3.79 -> 3.13 / 3.15, asl_wrong_what right 4.26 -> 3.07,
+selfie_signing right 3.33 -> 3.05.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
+from scipy.linalg import solveh_banded
 from tamaththul3d.kinematics.fk import forward_kinematics
-from tamaththul3d.kinematics.rotations import rotvec_to_rotmat
+from tamaththul3d.kinematics.rotations import rotvec_to_rotmat, so3_right_jacobian
 
 from .align import (
     ARM_SLOTS,
@@ -54,12 +72,18 @@ from .align import (
     arm_rest_bones,
     local_arm_rotmats,
 )
-from .camera import CameraModel, project
+from .camera import CameraModel, pixel_jacobian, project
 from .refine import _ELBOW_BODY_IDX, _SHOULDER_BODY_IDX, HAND_TARGET_JOINTS
+from .smooth import banded_matvec, penalty_bands
 
-IMAGE_PASS_ITERATIONS = 50
-IMAGE_PASS_LR = 1e-2
-IMAGE_PASS_REG = 1e-3
+#: Levenberg-Marquardt iterations at most (each solves all frames' normal equations exactly).
+IMAGE_PASS_ITERATIONS = 5
+#: The starting Levenberg-Marquardt damping, relative to the normal equations' diagonal.
+LM_DAMPING = 1e-3
+#: Stop when a kept step lowers the objective by less than this share of it.
+CONVERGED = 1e-5
+#: The prior on the shoulder and elbow rotation vectors, per rad^2 (module docstring: from units).
+IMAGE_PASS_REG = 1e-2
 #: fit_wrists: the prior on each wrist turn, per rad^2 (0.1 rad costs as much as one hand landmark 1 cm off, in the
 #: pass's squared metres at the signer: loose, so the 16 landmarks decide and the temporal terms smooth).
 WRIST_TURN_REG = 1e-2
@@ -104,77 +128,268 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
     the caller's.
     """
     n = body_pose.shape[0]
-    conf_t = torch.from_numpy(conf)
-    hand_w = torch.from_numpy(hand_weights)
+    conf_t = torch.from_numpy(np.asarray(conf, np.float64))
+    hand_w = torch.from_numpy(np.asarray(hand_weights, np.float64))
     if iterations == 0 or n == 0 or not bool((conf_t.sum() + hand_w.sum()) > 0):
         return body_pose.clone(), wrist_glob.clone()
-    local = local_arm_rotmats(global_orient, body_pose)
-    glob, joints = forward_kinematics(local, rest_joints[:, list(ARM_TREE_JOINTS)], ARM_TREE_PARENTS)
-    loop = torch.float32
-    collar_glob = glob[:, list(ARM_SLOTS["collar"])].to(loop)
-    shoulder_pos = (joints[:, list(ARM_SLOTS["shoulder"])] + transl[:, None]).to(loop)
-    bones = arm_rest_bones(rest_joints)
-    upper_arm, forearm = bones["upper_arm"].to(loop), bones["forearm"].to(loop)
-    if hand_offsets is None:
-        offsets = torch.stack([rest_joints[:, list(HAND_TARGET_JOINTS[s])]
-                               - rest_joints[:, HAND_TARGET_JOINTS[s][0], None] for s in SIDES], dim=1)  # wrist frame
-        hand_off = torch.einsum("nsij,nsmj->nsmi", wrist_glob, offsets).to(loop)      # (N, 2, 5, 3) camera, fixed
-    else:
-        hand_off = torch.from_numpy(np.asarray(hand_offsets)).to(loop)                # (N, 2, K, 3) camera, fixed
-    k_hand = hand_off.shape[2]
-    hand_l = torch.from_numpy(hand_targets).to(loop)
-    if hand_offsets is not None and camera != "perspective":
-        from .arm_fit import (
-            hand_targets_at_scale,  # the same targets as the `arms` refinement
-        )
-        hand_l = hand_targets_at_scale(hand_l, hand_off, cam[:, 0].to(loop))
-    cam_l = cam.to(loop)
-    focal_l = (torch.ones(n, 2) if focal is None else focal).to(loop)
-    principal_l = (cam[:, 1:] if principal is None else principal).to(loop)
-    inv_s2 = 1.0 / cam_l[:, :1].clamp_min(1e-6) ** 2
-    kp_l, conf_l = torch.from_numpy(keypoints_2d).to(loop), conf_t.to(loop)
-    w_pose = conf_l * inv_s2                                                           # (N, 6)
-    w_hand = weight_hand_2d * hand_w.to(loop) * inv_s2                                 # (N, 2)
-    seg = torch.from_numpy(np.asarray(segment))
-    theta_sh0 = body_pose[:, list(_SHOULDER_BODY_IDX)].to(loop)
-    theta_el0 = body_pose[:, list(_ELBOW_BODY_IDX)].to(loop)
-    theta_sh = theta_sh0.clone().requires_grad_(True)
-    theta_el = theta_el0.clone().requires_grad_(True)
-    turn = torch.zeros(n, 2, 3, dtype=loop, requires_grad=fit_wrists)                 # world-frame wrist turns
-    optimiser = torch.optim.Adam([theta_sh, theta_el] + ([turn] if fit_wrists else []), lr=IMAGE_PASS_LR)
-    schedule = torch.optim.lr_scheduler.LinearLR(optimiser, 1.0, 0.1, total_iters=max(iterations, 1))
-    lam = [float(v) * temporal_scale for v in lambdas]
-    for _ in range(iterations):
-        optimiser.zero_grad(set_to_none=True)
-        shoulder_glob = collar_glob @ rotvec_to_rotmat(theta_sh)
-        elbow_glob = shoulder_glob @ rotvec_to_rotmat(theta_el)
-        elbow_pos = shoulder_pos + (shoulder_glob @ upper_arm[..., None])[..., 0]
-        wrist_pos = elbow_pos + (elbow_glob @ forearm[..., None])[..., 0]
-        arm = torch.cat((shoulder_pos, elbow_pos, wrist_pos), dim=1)                  # SUPERVISED order (N, 6, 3)
-        data = (w_pose * ((project(arm, cam_l, focal_l, principal_l, camera) - kp_l) ** 2).sum(-1)).sum()
-        off = hand_off if not fit_wrists else torch.einsum("nsij,nskj->nski", rotvec_to_rotmat(turn), hand_off)
-        hand_pts = wrist_pos[:, :, None] + off                                          # (N, 2, K, 3)
-        hand_uv = project(hand_pts.reshape(n, 2 * k_hand, 3), cam_l, focal_l, principal_l,
-                          camera).reshape(n, 2, k_hand, 2)
-        data = data + (w_hand * ((hand_uv - hand_l) ** 2).sum((-1, -2))).sum()
-        # The temporal terms on the elbow, the wrist and the four knuckles (MANO order 0, 1, 4, 7, 10 when the
-        # 16 hand joints are targets): the hand's points move rigidly with the wrist here, so more of them
-        # would only weigh the same motion more (and cost a third of the pass).
-        moving = torch.cat((elbow_pos[:, :, None], hand_pts if k_hand <= 5 else hand_pts[:, :, list(TEMPORAL_HAND)]),
-                           dim=2)                                                       # (N, 2, 6, 3)
-        temporal = sum(l * (_differences(moving, seg, k + 1) ** 2).sum() for k, l in enumerate(lam) if l > 0
-                       and n > k + 1)
-        reg = IMAGE_PASS_REG * (((theta_sh - theta_sh0) ** 2).sum() + ((theta_el - theta_el0) ** 2).sum())
-        if fit_wrists:
-            reg = reg + WRIST_TURN_REG * (turn ** 2).sum()
-        loss = data + temporal + reg
-        loss.backward()
-        optimiser.step()
-        schedule.step()
+    problem = arm_pass_problem(global_orient, body_pose, rest_joints, transl, cam, keypoints_2d, conf, hand_targets,
+                               hand_weights, wrist_glob, segment, lambdas, weight_hand_2d, temporal_scale, focal,
+                               principal, camera, hand_offsets, fit_wrists)
+    theta_sh, theta_el = problem.theta_sh0.clone(), problem.theta_el0.clone()
+    turn = torch.zeros(n, 2, 3, dtype=torch.float64)
+    theta_sh, theta_el, turn = solve_arm_pass(problem, theta_sh, theta_el, turn, iterations)
     out = body_pose.clone()
-    out[:, list(_SHOULDER_BODY_IDX)] = theta_sh.detach().to(out.dtype)
-    out[:, list(_ELBOW_BODY_IDX)] = theta_el.detach().to(out.dtype)
+    out[:, list(_SHOULDER_BODY_IDX)] = theta_sh.to(out.dtype)
+    out[:, list(_ELBOW_BODY_IDX)] = theta_el.to(out.dtype)
     wrists = wrist_glob.clone()
     if fit_wrists:
-        wrists = rotvec_to_rotmat(turn.detach().to(wrist_glob.dtype)) @ wrist_glob
+        wrists = rotvec_to_rotmat(turn.to(wrist_glob.dtype)) @ wrist_glob
     return out, wrists
+
+
+def arm_pass_problem(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints: torch.Tensor,
+                     transl: torch.Tensor, cam: torch.Tensor, keypoints_2d: np.ndarray, conf: np.ndarray,
+                     hand_targets: np.ndarray, hand_weights: np.ndarray, wrist_glob: torch.Tensor,
+                     segment: np.ndarray, lambdas: np.ndarray, weight_hand_2d: float, temporal_scale: float = 1.0,
+                     focal: torch.Tensor | None = None, principal: torch.Tensor | None = None,
+                     camera: CameraModel = "weak_perspective", hand_offsets: np.ndarray | None = None,
+                     fit_wrists: bool = False) -> ArmPassProblem:
+    """The pass's fixed inputs (`ArmPassProblem`) from `image_consistency_pass`'s arguments, float64."""
+    f64 = torch.float64
+    n = body_pose.shape[0]
+    go, bp, rest = global_orient.to(f64), body_pose.to(f64), rest_joints.to(f64)
+    local = local_arm_rotmats(go, bp)
+    glob, joints = forward_kinematics(local, rest[:, list(ARM_TREE_JOINTS)], ARM_TREE_PARENTS)
+    bones = arm_rest_bones(rest)
+    wg = wrist_glob.to(f64)
+    if hand_offsets is None:
+        offsets = torch.stack([rest[:, list(HAND_TARGET_JOINTS[s])] - rest[:, HAND_TARGET_JOINTS[s][0], None]
+                               for s in SIDES], dim=1)                               # wrist frame
+        hand_off = torch.einsum("nsij,nsmj->nsmi", wg, offsets)                     # (N, 2, 5, 3) camera, fixed
+    else:
+        hand_off = torch.from_numpy(np.asarray(hand_offsets, np.float64))          # (N, 2, K, 3) camera, fixed
+    cam64 = cam.to(f64)
+    hand_uv = torch.from_numpy(np.asarray(hand_targets, np.float64))
+    if hand_offsets is not None and camera != "perspective":
+        from .arm_fit import hand_targets_at_scale  # the same targets as the `arms` refinement
+        hand_uv = hand_targets_at_scale(hand_uv, hand_off, cam64[:, 0])
+    inv_s2 = 1.0 / cam64[:, :1].clamp_min(1e-6) ** 2                                # metres at the signer
+    kp = torch.from_numpy(np.asarray(keypoints_2d, np.float64)).reshape(n, 3, 2, 2)   # (joint, side) order
+    pose_w = (torch.from_numpy(np.asarray(conf, np.float64)) * inv_s2).reshape(n, 3, 2).transpose(1, 2)
+    k_hand = hand_off.shape[2]
+    return ArmPassProblem(
+        collar_glob=glob[:, list(ARM_SLOTS["collar"])],
+        shoulder_pos=joints[:, list(ARM_SLOTS["shoulder"])] + transl.to(f64)[:, None],
+        upper_arm=bones["upper_arm"].to(f64), forearm=bones["forearm"].to(f64), hand_off=hand_off,
+        shoulder_uv=kp[:, 0], elbow_uv=kp[:, 1], wrist_uv=kp[:, 2], pose_w=pose_w, hand_uv=hand_uv,
+        hand_w=weight_hand_2d * torch.from_numpy(np.asarray(hand_weights, np.float64)) * inv_s2,
+        cam=cam64, focal=(torch.ones(n, 2, dtype=f64) if focal is None else focal.to(f64)),
+        principal=(cam64[:, 1:] if principal is None else principal.to(f64)), camera=camera,
+        segment=np.asarray(segment), lambdas=tuple(float(v) * temporal_scale for v in lambdas),
+        temporal_hand=tuple(range(k_hand)) if k_hand <= 5 else TEMPORAL_HAND,
+        theta_sh0=bp[:, list(_SHOULDER_BODY_IDX)].clone(), theta_el0=bp[:, list(_ELBOW_BODY_IDX)].clone(),
+        fit_wrists=fit_wrists)
+
+
+def solve_arm_pass(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: torch.Tensor, turn: torch.Tensor,
+                   iterations: int = IMAGE_PASS_ITERATIONS) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Levenberg-Marquardt on the pass's objective from (theta_sh, theta_el, turn) (N, 2, 3): each step solves the
+    block-banded normal equations of all frames exactly (one `solveh_banded` call, both sides), and is kept only
+    where it lowers the objective (the damping then falls, else it grows and the step is retried)."""
+    n, q = theta_sh.shape[0], problem.unknowns
+    cost = image_pass_cost(problem, theta_sh, theta_el, turn)
+    damping = LM_DAMPING
+    for _ in range(iterations):
+        blocks, g = normal_equations(problem, theta_sh, theta_el, turn)
+        lower = _lower_band(blocks)
+        lower[0] += damping * lower[0] + 1e-12
+        step = solveh_banded(lower, -g.transpose(1, 0, 2).reshape(-1), lower=True, check_finite=False)
+        step = torch.from_numpy(step.reshape(2, n, q).transpose(1, 0, 2))            # (N, 2, q)
+        cand = (theta_sh + step[..., 0:3], theta_el + step[..., 3:6],
+                turn + step[..., 6:9] if problem.fit_wrists else turn)
+        cand_cost = image_pass_cost(problem, *cand)
+        if cand_cost < cost:
+            theta_sh, theta_el, turn = cand
+            if cost - cand_cost <= CONVERGED * cost:
+                break
+            cost, damping = cand_cost, max(damping * 0.3, 1e-9)
+        else:
+            damping *= 10.0
+    return theta_sh, theta_el, turn
+
+
+@dataclass(frozen=True)
+class ArmPassProblem:
+    """The pass's fixed inputs, float64, per frame and side (N frames, sides left / right; K hand points).
+
+    collar_glob (N, 2, 3, 3) the collars' global rotations; shoulder_pos (N, 2, 3) m camera frame (transl
+    included); upper_arm, forearm (N, 2, 3) m the rest bones in their parents' frames; hand_off (N, 2, K, 3) m
+    camera frame, the hand points' offsets from the wrist (the wrist's own offset is 0 where it is a point);
+    shoulder_uv, elbow_uv, wrist_uv (N, 2, 2) px the pose keypoints and pose_w (N, 2, 3) their weights (confidence /
+    s^2: metres at the signer); hand_uv (N, 2, K, 2) px and hand_w (N, 2) (weight_hand_2d x score / s^2);
+    cam (N, 3), focal (N, 2), principal (N, 2): the run's camera; segment (N,) int; lambdas (3,) the temporal
+    weights (already x temporal_scale); temporal_hand: the hand points the temporal terms follow (with the elbow);
+    theta_sh0, theta_el0 (N, 2, 3) the smoother's local rotation vectors; fit_wrists: the wrist turns are free."""
+    collar_glob: torch.Tensor
+    shoulder_pos: torch.Tensor
+    upper_arm: torch.Tensor
+    forearm: torch.Tensor
+    hand_off: torch.Tensor
+    shoulder_uv: torch.Tensor
+    elbow_uv: torch.Tensor
+    wrist_uv: torch.Tensor
+    pose_w: torch.Tensor
+    hand_uv: torch.Tensor
+    hand_w: torch.Tensor
+    cam: torch.Tensor
+    focal: torch.Tensor
+    principal: torch.Tensor
+    camera: CameraModel
+    segment: np.ndarray
+    lambdas: tuple[float, float, float]
+    temporal_hand: tuple[int, ...]
+    theta_sh0: torch.Tensor
+    theta_el0: torch.Tensor
+    fit_wrists: bool
+
+    @property
+    def unknowns(self) -> int:
+        """Per frame and side: shoulder, elbow (and the wrist turn) rotation vectors."""
+        return 9 if self.fit_wrists else 6
+
+
+def arm_chain(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: torch.Tensor, turn: torch.Tensor,
+              ) -> dict[str, torch.Tensor]:
+    """FK of both arms at (theta_sh, theta_el, turn) (N, 2, 3) radians: the shoulders' and elbows' global rotations
+    (N, 2, 3, 3), the elbow and wrist positions (N, 2, 3) m and the hand points (N, 2, K, 3) m (camera frame)."""
+    shoulder_glob = problem.collar_glob @ rotvec_to_rotmat(theta_sh)
+    elbow_glob = shoulder_glob @ rotvec_to_rotmat(theta_el)
+    elbow = problem.shoulder_pos + (shoulder_glob @ problem.upper_arm[..., None])[..., 0]
+    wrist = elbow + (elbow_glob @ problem.forearm[..., None])[..., 0]
+    turn_r = rotvec_to_rotmat(turn)
+    hand = wrist[:, :, None] + torch.einsum("nsij,nskj->nski", turn_r, problem.hand_off)
+    return {"shoulder_glob": shoulder_glob, "elbow_glob": elbow_glob, "elbow": elbow, "wrist": wrist,
+            "turn": turn_r, "hand": hand}
+
+
+def _project(problem: ArmPassProblem, points: torch.Tensor) -> torch.Tensor:
+    """(N, 2, P, 2) px of camera-frame points (N, 2, P, 3)."""
+    return project(points, problem.cam[:, None], problem.focal[:, None], problem.principal[:, None],
+                   problem.camera)
+
+
+def image_pass_cost(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: torch.Tensor, turn: torch.Tensor,
+                    ) -> float:
+    """The pass's objective (module docstring) at (theta_sh, theta_el, turn), evaluated directly: the slow,
+    obvious twin of the Gauss-Newton solve's bookkeeping."""
+    chain = arm_chain(problem, theta_sh, theta_el, turn)
+    pose_pts = torch.stack((problem.shoulder_pos, chain["elbow"], chain["wrist"]), dim=2)      # (N, 2, 3, 3)
+    pose_uv = torch.stack((problem.shoulder_uv, problem.elbow_uv, problem.wrist_uv), dim=2)
+    data = (problem.pose_w * ((_project(problem, pose_pts) - pose_uv) ** 2).sum(-1)).sum()
+    data = data + (problem.hand_w[..., None] * ((_project(problem, chain["hand"]) - problem.hand_uv) ** 2).sum(-1)
+                   ).sum()
+    moving = torch.cat((chain["elbow"][:, :, None], chain["hand"][:, :, list(problem.temporal_hand)]), dim=2)
+    seg = torch.from_numpy(np.asarray(problem.segment))
+    temporal = sum(lam * (_differences(moving, seg, k + 1) ** 2).sum() for k, lam in enumerate(problem.lambdas)
+                   if lam > 0 and moving.shape[0] > k + 1)
+    reg = IMAGE_PASS_REG * (((theta_sh - problem.theta_sh0) ** 2).sum() + ((theta_el - problem.theta_el0) ** 2).sum())
+    if problem.fit_wrists:
+        reg = reg + WRIST_TURN_REG * (turn ** 2).sum()
+    return float(data + temporal + reg)
+
+
+def point_jacobians(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: torch.Tensor, turn: torch.Tensor,
+                    chain: dict[str, torch.Tensor]) -> torch.Tensor:
+    """d (elbow, wrist, hand points) / d (unknowns): (N, 2, 2 + K, 3, q), q = `problem.unknowns`.
+
+    Additive steps on the rotation vectors: joint j's global rotation G_j exp(theta_j) turns by G_j J_r d in the
+    camera frame, moving a point p below it by -[p - o_j]x G_j J_r d (o_j the joint's position); the hand points
+    ride rigidly on the wrist position and turn about it with the wrist turn R(c): d (R(c) o) = -R(c) [o]x J_r d."""
+    n = theta_sh.shape[0]
+    k_hand = problem.hand_off.shape[2]
+    q = problem.unknowns
+    turn_sh = chain["shoulder_glob"] @ so3_right_jacobian(theta_sh)                 # (N, 2, 3, 3)
+    turn_el = chain["elbow_glob"] @ so3_right_jacobian(theta_el)
+    elbow, wrist = chain["elbow"], chain["wrist"]
+    d_elbow_sh = _cross_columns(turn_sh, elbow - problem.shoulder_pos)             # -[p - o]x G J_r
+    d_wrist_sh = _cross_columns(turn_sh, wrist - problem.shoulder_pos)
+    d_wrist_el = _cross_columns(turn_el, wrist - elbow)
+    jac = torch.zeros(n, 2, 2 + k_hand, 3, q, dtype=theta_sh.dtype)
+    jac[:, :, 0, :, 0:3] = d_elbow_sh
+    jac[:, :, 1:, :, 0:3] = d_wrist_sh[:, :, None]
+    jac[:, :, 1:, :, 3:6] = d_wrist_el[:, :, None]
+    if problem.fit_wrists:
+        # -R [o]x J_r = -[R o]x (R J_r): column by column, (R J_r)_col x (R o).
+        turned = chain["hand"] - wrist[:, :, None]                                  # R(c) o, (N, 2, K, 3)
+        basis = (chain["turn"] @ so3_right_jacobian(turn))[:, :, None]              # (N, 2, 1, 3, 3)
+        jac[:, :, 2:, :, 6:9] = _cross_columns(basis, turned)
+    return jac
+
+
+def _cross_columns(basis: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) whose column c is basis[..., :, c] x v: basis (..., 3, 3), v (..., 3) (written out by
+    components: several times faster than a skew-matrix product on these small trailing axes)."""
+    b0, b1, b2 = basis.unbind(-2)                                                   # rows: (..., 3) over columns
+    v0, v1, v2 = (v[..., k, None] for k in range(3))
+    return torch.stack((b1 * v2 - b2 * v1, b2 * v0 - b0 * v2, b0 * v1 - b1 * v0), dim=-2)
+
+
+def normal_equations(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: torch.Tensor, turn: torch.Tensor,
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton normal equations of the pass at a state, halved (cost / 2): (blocks (4, N, 2, q, q), with
+    blocks[d, t] = H[frame t + d, frame t] per side, and g (N, 2, q)). Each side's unknowns couple a frame to the
+    next three only (the temporal windows), so H is block-banded."""
+    n = theta_sh.shape[0]
+    q = problem.unknowns
+    chain = arm_chain(problem, theta_sh, theta_el, turn)
+    jac = point_jacobians(problem, theta_sh, theta_el, turn, chain)                 # (N, 2, 2 + K, 3, q)
+    points = torch.cat((chain["elbow"][:, :, None], chain["wrist"][:, :, None], chain["hand"]), dim=2)
+    uv = _project(problem, points)                                                  # (N, 2, 2 + K, 2)
+    target = torch.cat((problem.elbow_uv[:, :, None], problem.wrist_uv[:, :, None], problem.hand_uv), dim=2)
+    k_hand = problem.hand_off.shape[2]
+    w = torch.cat((problem.pose_w[..., 1:], problem.hand_w[..., None].expand(n, 2, k_hand)), dim=2)
+    rows = (pixel_jacobian(points, problem.cam[:, None], problem.focal[:, None], problem.camera) @ jac
+            ).reshape(n, 2, -1, q)                                                  # (N, 2, 2 (2 + K), q)
+    rows_w = rows * w.repeat_interleave(2, dim=2)[..., None]
+    blocks = np.zeros((4, n, 2, q, q))
+    blocks[0] = (rows_w.transpose(-1, -2) @ rows).numpy()
+    g = (rows_w.transpose(-1, -2) @ (uv - target).reshape(n, 2, -1, 1))[..., 0].numpy()   # (N, 2, q)
+    # The temporal terms sum_k l_k |D_k M|^2 on the moving points M (the elbow and the followed hand points) are
+    # M^T (P x I) M with P = sum_k l_k D_k^T D_k, the smoother's banded penalty (`smooth.penalty_bands`, windows
+    # inside one segment): linearised, H[t + d, t] += P[t + d, t] A_{t+d}^T A_t with A_t = d M_t / d x_t, and
+    # g += A^T (P M).
+    follow = [0] + [2 + i for i in problem.temporal_hand]
+    moving = points[:, :, follow].reshape(n, -1).numpy()                            # (N, 2 x 3M)
+    a = jac[:, :, follow].reshape(n, 2, -1, q)                                      # (N, 2, 3M, q)
+    a_t = a.transpose(-1, -2)
+    penalty = penalty_bands(np.asarray(problem.segment), np.asarray(problem.lambdas, np.float64))  # (4, N) upper
+    if penalty.any():
+        pm = torch.from_numpy(banded_matvec(penalty, moving)).reshape(n, 2, -1, 1)
+        g += (a_t @ pm)[..., 0].numpy()
+        for d in range(min(4, n)):
+            coef = penalty[3 - d, d:]                                               # P[t, t + d], t < N - d
+            blocks[d, :n - d] += coef[:, None, None, None] * (a_t[d:] @ a[:n - d]).numpy()
+    # The priors (their Jacobians: the identity, in the additive rotation-vector steps).
+    prior = [IMAGE_PASS_REG] * 6 + [WRIST_TURN_REG] * (3 if problem.fit_wrists else 0)
+    blocks[0] += np.diag(prior)
+    g[..., 0:3] += IMAGE_PASS_REG * (theta_sh - problem.theta_sh0).numpy()
+    g[..., 3:6] += IMAGE_PASS_REG * (theta_el - problem.theta_el0).numpy()
+    if problem.fit_wrists:
+        g[..., 6:9] += WRIST_TURN_REG * turn.numpy()
+    return blocks, g
+
+
+def _lower_band(blocks: np.ndarray) -> np.ndarray:
+    """LAPACK lower banded form (4q, 2 N q) of the block-banded H (`normal_equations`), unknowns side-major then
+    frame-major: lower[e, col] = H[col + e, col]. The side blocks do not couple (their band entries stay 0)."""
+    _, n, _, q, _ = blocks.shape
+    lower = np.zeros((4 * q, 2, n, q))
+    for d in range(4):
+        if d >= n:
+            break
+        for alpha in range(q):
+            for beta in range(q):
+                e = d * q + beta - alpha
+                if 0 <= e < 4 * q:
+                    lower[e, :, :n - d, alpha] = blocks[d, :n - d, :, beta, alpha].T
+    return lower.reshape(4 * q, 2 * n * q)

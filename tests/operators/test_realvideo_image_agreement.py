@@ -117,8 +117,9 @@ def test_wrists_keep_the_hand_estimators_rotation(figures, clip, body_model):
 
 
 _HAND_FLOOR_NOT_MET = pytest.mark.xfail(
-    strict=True, reason="issue 9 floor not met yet on this clip: hand joints 0.168 hand sizes (selfie_signing) "
-                        "after smoothing with the defaults, 0.088 after refinement (issue 9 note)")
+    strict=True, reason="issue 9 floor not met yet on this clip: hand joints 0.153 hand sizes (selfie_signing) "
+                        "after smoothing with the defaults, 0.088 after refinement; its landmarks' own frame-to-frame "
+                        "noise measures 0.11 hand sizes per coordinate (issue 9 note)")
 
 
 @pytest.mark.parametrize("clip", [pytest.param(c, marks=_HAND_FLOOR_NOT_MET if c == "selfie_signing" else ())
@@ -130,8 +131,8 @@ def test_floor_hand_joints_within_0_15_hand_sizes(figures, clip):
         assert not np.isfinite(value) or value <= FLOOR_HAND_SIZES, (clip, k, value)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 9 floor not met yet on every clip (asl_house 3.9 % / 3.8 %, "
-                                       "asl_wrong_what right 4.3 %, selfie_signing 2.8 % / 3.4 %; issue 9 note)")
+@pytest.mark.xfail(strict=True, reason="issue 9 floor not met yet on every clip (asl_house 3.1 % / 3.2 %, "
+                                       "asl_wrong_what right 3.1 %, selfie_signing 2.6 % / 3.1 %; issue 9 note)")
 def test_floor_every_arm_joint_within_2_5_percent_of_the_box(figures):
     worst = {}
     for clip in CLIPS:
@@ -140,8 +141,9 @@ def test_floor_every_arm_joint_within_2_5_percent_of_the_box(figures):
     assert all(v <= FLOOR_ARM_SHARE for v in worst.values()), worst
 
 
-@pytest.mark.xfail(strict=True, reason="issue 10 bound not met yet everywhere (hands +3-91 % after smoothing "
-                                       "from their refined 0.08-0.10 hand sizes; see the issue 9 note)")
+@pytest.mark.xfail(strict=True, reason="issue 10 bound not met yet on selfie_signing (right hand "
+                                       "6.3 -> 10.9 px, right elbow 3.0 -> 5.6 px); the other clips hold it (see "
+                                       "the issue 9 note)")
 def test_smoothing_keeps_the_image_fit_within_10_percent(figures):
     bad = []
     for clip in CLIPS:

@@ -1,0 +1,176 @@
+"""operators.smooth_image: the smoother's arm image pass (its Gauss-Newton normal equations against autograd on the
+directly evaluated objective, the banded layout, and a synthetic round trip under both cameras and dtypes)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from tamaththul3d.kinematics.rotations import rotvec_to_rotmat
+from tamaththul3d.operators import smooth_image as si
+
+CAMERAS = ("perspective", "weak_perspective")
+
+
+def make_problem(n: int, camera: str, fit_wrists: bool, k_hand: int = 16, seed: int = 0,
+                 lambdas=(0.0, 2.0, 10.0), segments: int = 2, noise_px: float = 0.0):
+    """A signer 2.5 m from an 800 px pinhole (or the weak camera of the same scale, 320 px/m), both arms moving;
+    the targets are the truth's projections (+ noise). Returns (problem at the start, truth (sh, el, turn))."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / 30.0
+    f64 = torch.float64
+    collar = rotvec_to_rotmat(torch.from_numpy(rng.normal(size=(1, 2, 3)) * 0.1).expand(n, 2, 3).contiguous())
+    shoulder = torch.from_numpy(np.broadcast_to([[[0.18, 0.25, 2.5], [-0.18, 0.25, 2.5]]], (n, 2, 3)).copy())
+    upper = torch.from_numpy(np.broadcast_to([[[0.28, 0, 0], [-0.28, 0, 0]]], (n, 2, 3)).copy())
+    fore = torch.from_numpy(np.broadcast_to([[[0.25, 0, 0], [-0.25, 0, 0]]], (n, 2, 3)).copy())
+    hand_off = torch.from_numpy(rng.normal(size=(1, 2, k_hand, 3)) * 0.04).expand(n, 2, k_hand, 3).contiguous()
+    hand_off[:, :, 0] = 0.0                                           # the wrist itself
+    wave = np.sin(2 * np.pi * 0.8 * t)[:, None, None]
+    truth_sh = torch.from_numpy(0.5 * wave * rng.normal(size=(1, 2, 3)) + 0.3 * rng.normal(size=(1, 2, 3)))
+    truth_el = torch.from_numpy(0.6 * wave * rng.normal(size=(1, 2, 3)) + 0.3 * rng.normal(size=(1, 2, 3)))
+    truth_turn = torch.from_numpy(0.3 * wave * rng.normal(size=(1, 2, 3))) if fit_wrists else torch.zeros(n, 2, 3,
+                                                                                                          dtype=f64)
+    cam = torch.tensor([[320.0, 320.0, 240.0]], dtype=f64).expand(n, 3).contiguous()
+    focal = torch.full((n, 2), 800.0, dtype=f64)
+    principal = torch.tensor([[320.0, 240.0]], dtype=f64).expand(n, 2).contiguous()
+    segment = np.repeat(np.arange(segments), -(-n // segments))[:n]
+    base = dict(collar_glob=collar, shoulder_pos=shoulder, upper_arm=upper, forearm=fore, hand_off=hand_off,
+                cam=cam, focal=focal, principal=principal, camera=camera, segment=segment,
+                lambdas=tuple(lambdas), temporal_hand=si.TEMPORAL_HAND if k_hand > 5 else tuple(range(k_hand)),
+                fit_wrists=fit_wrists)
+    zeros2, zeros3 = torch.zeros(n, 2, 2, dtype=f64), torch.zeros(n, 2, 3, dtype=f64)
+    probe = si.ArmPassProblem(shoulder_uv=zeros2, elbow_uv=zeros2, wrist_uv=zeros2, pose_w=zeros3,
+                              hand_uv=torch.zeros(n, 2, k_hand, 2, dtype=f64), hand_w=torch.zeros(n, 2, dtype=f64),
+                              theta_sh0=truth_sh, theta_el0=truth_el, **base)
+    chain = si.arm_chain(probe, truth_sh, truth_el, truth_turn)
+    uv = si._project(probe, torch.cat((shoulder[:, :, None], chain["elbow"][:, :, None], chain["wrist"][:, :, None],
+                                       chain["hand"]), dim=2))
+    uv = uv + torch.from_numpy(rng.normal(size=uv.shape) * noise_px)
+    start_sh = truth_sh + torch.from_numpy(rng.normal(size=(n, 2, 3)) * 0.15)
+    start_el = truth_el + torch.from_numpy(rng.normal(size=(n, 2, 3)) * 0.15)
+    # Weights as the pass gives them: confidence (and score) / s^2, i.e. metres at the signer.
+    inv_s2 = 1.0 / 320.0 ** 2
+    problem = si.ArmPassProblem(shoulder_uv=uv[:, :, 0], elbow_uv=uv[:, :, 1], wrist_uv=uv[:, :, 2],
+                                pose_w=torch.from_numpy(rng.uniform(0.5, 1.0, size=(n, 2, 3)) * inv_s2),
+                                hand_uv=uv[:, :, 3:], hand_w=torch.from_numpy(rng.uniform(0.5, 1.0, (n, 2)) * inv_s2),
+                                theta_sh0=start_sh, theta_el0=start_el, **base)
+    return problem, (truth_sh, truth_el, truth_turn)
+
+
+def dense_from_blocks(blocks: np.ndarray) -> np.ndarray:
+    """The full symmetric H (2 N q, 2 N q), side-major then frame-major, from `normal_equations`' blocks."""
+    _, n, _, q, _ = blocks.shape
+    h = np.zeros((2, n, q, 2, n, q))
+    for d in range(4):
+        for t in range(n - d):
+            for s in range(2):
+                h[s, t + d, :, s, t, :] = blocks[d, t, s]
+                h[s, t, :, s, t + d, :] = blocks[d, t, s].T
+    return h.reshape(2 * n * q, 2 * n * q)
+
+
+def stacked_residuals(problem, x: torch.Tensor) -> torch.Tensor:
+    """The objective as one residual vector (cost = |r|^2) at the additive step x (N, 2, q) from the start: the
+    direct definition the normal equations must match (J^T J and J^T r)."""
+    n = x.shape[0]
+    sh, el = problem.theta_sh0 + x[..., 0:3], problem.theta_el0 + x[..., 3:6]
+    turn = x[..., 6:9] if problem.fit_wrists else torch.zeros(n, 2, 3, dtype=x.dtype)
+    chain = si.arm_chain(problem, sh, el, turn)
+    pose = torch.stack((chain["elbow"], chain["wrist"]), dim=2)
+    r_pose = (si._project(problem, pose) - torch.stack((problem.elbow_uv, problem.wrist_uv), 2)) \
+        * problem.pose_w[..., 1:, None].sqrt()
+    r_hand = (si._project(problem, chain["hand"]) - problem.hand_uv) * problem.hand_w[..., None, None].sqrt()
+    moving = torch.cat((chain["elbow"][:, :, None], chain["hand"][:, :, list(problem.temporal_hand)]), dim=2)
+    seg = torch.from_numpy(problem.segment)
+    parts = [r_pose.reshape(-1), r_hand.reshape(-1)]
+    for k, lam in enumerate(problem.lambdas):
+        if lam > 0:
+            parts.append((si._differences(moving, seg, k + 1) * lam ** 0.5).reshape(-1))
+    parts.append(((sh - problem.theta_sh0) * si.IMAGE_PASS_REG ** 0.5).reshape(-1))
+    parts.append(((el - problem.theta_el0) * si.IMAGE_PASS_REG ** 0.5).reshape(-1))
+    if problem.fit_wrists:
+        parts.append((turn * si.WRIST_TURN_REG ** 0.5).reshape(-1))
+    return torch.cat(parts)
+
+
+@pytest.mark.parametrize("camera", CAMERAS)
+@pytest.mark.parametrize("fit_wrists", (False, True))
+def test_normal_equations_match_autograd_of_the_objective(camera, fit_wrists):
+    n = 9
+    problem, _ = make_problem(n, camera, fit_wrists, k_hand=16 if fit_wrists else 5)
+    q = problem.unknowns
+    # A state away from the start, so that the priors and every rotation-vector Jacobian are exercised.
+    x0 = torch.from_numpy(np.random.default_rng(3).normal(size=(n, 2, q)) * 0.1)
+    sh, el = problem.theta_sh0 + x0[..., 0:3], problem.theta_el0 + x0[..., 3:6]
+    turn = x0[..., 6:9] if fit_wrists else torch.zeros(n, 2, 3, dtype=torch.float64)
+    blocks, g = si.normal_equations(problem, sh, el, turn)
+    r = stacked_residuals(problem, x0)
+    # The cost twin and the residual vector agree.
+    assert si.image_pass_cost(problem, sh, el, turn) == pytest.approx(float((r ** 2).sum()) + float(
+        (problem.pose_w[..., 0] * ((si._project(problem, problem.shoulder_pos[:, :, None])[:, :, 0]
+                                    - problem.shoulder_uv) ** 2).sum(-1)).sum()), rel=1e-10)
+    jac = torch.autograd.functional.jacobian(lambda x: stacked_residuals(problem, x), x0)   # (R, N, 2, q)
+    jac = jac.permute(0, 2, 1, 3).reshape(r.shape[0], 2 * n * q).numpy()                # side-major columns
+    np.testing.assert_allclose(dense_from_blocks(blocks), jac.T @ jac, rtol=1e-7, atol=1e-10)
+    np.testing.assert_allclose(g.transpose(1, 0, 2).reshape(-1), jac.T @ r.numpy(), rtol=1e-7, atol=1e-12)
+    # LAPACK's lower layout holds the same matrix.
+    lower = si._lower_band(blocks)
+    dense = np.zeros((2 * n * q,) * 2)
+    for e in range(lower.shape[0]):
+        idx = np.arange(2 * n * q - e)
+        dense[idx + e, idx] = lower[e, :2 * n * q - e]
+    np.testing.assert_allclose(np.tril(dense), np.tril(dense_from_blocks(blocks)), atol=1e-14)
+
+
+@pytest.mark.parametrize("camera", CAMERAS)
+def test_pass_recovers_the_arms_from_exact_targets(camera):
+    """Exact 2D targets, a start 0.15 rad off per component, weak temporal terms: the solve lands on the image, up
+    to the pull of the prior towards the start (IMAGE_PASS_REG: 0.1 rad weighs as much as ~1 px here)."""
+    n = 40
+    problem, truth = make_problem(n, camera, fit_wrists=True, lambdas=(0.0, 2e-3, 1e-2), seed=5)
+    start = si.arm_chain(problem, problem.theta_sh0, problem.theta_el0, torch.zeros(n, 2, 3, dtype=torch.float64))
+    sh, el, turn = si.solve_arm_pass(problem, problem.theta_sh0, problem.theta_el0,
+                                     torch.zeros(n, 2, 3, dtype=torch.float64), iterations=20)
+    chain = si.arm_chain(problem, sh, el, turn)
+    truth_chain = si.arm_chain(problem, *truth)
+    before = (si._project(problem, start["hand"]) - problem.hand_uv).norm(dim=-1).mean()
+    after = (si._project(problem, chain["hand"]) - problem.hand_uv).norm(dim=-1).mean()
+    wrist_px = (si._project(problem, chain["wrist"][:, :, None])[:, :, 0] - problem.wrist_uv).norm(dim=-1)
+    assert before > 10.0
+    assert after < 1.0 and float(wrist_px.mean()) < 1.0
+    # 3D: the wrist lands within 2 cm of the truth on average (depth is what one view pins least).
+    assert float((chain["wrist"] - truth_chain["wrist"]).norm(dim=-1).mean()) < 0.02
+
+
+def test_pass_lowers_the_objective_and_reaches_a_stationary_point():
+    n = 60
+    problem, _ = make_problem(n, "perspective", fit_wrists=True, noise_px=2.0, seed=7)
+    zero = torch.zeros(n, 2, 3, dtype=torch.float64)
+    start_cost = si.image_pass_cost(problem, problem.theta_sh0, problem.theta_el0, zero)
+    sh, el, turn = si.solve_arm_pass(problem, problem.theta_sh0, problem.theta_el0, zero, iterations=30)
+    assert si.image_pass_cost(problem, sh, el, turn) < 0.05 * start_cost
+    _, g0 = si.normal_equations(problem, problem.theta_sh0, problem.theta_el0, zero)
+    _, g = si.normal_equations(problem, sh, el, turn)
+    assert np.abs(g).max() < 1e-4 * np.abs(g0).max()
+
+
+def test_temporal_terms_do_not_cross_segments():
+    """No normal-equation block couples frames of two segments, and moving one segment's targets changes no
+    other segment's gradient."""
+    n = 30
+    problem, _ = make_problem(n, "perspective", fit_wrists=True, lambdas=(1.0, 50.0, 200.0), seed=2, segments=3)
+    zero = torch.zeros(n, 2, 3, dtype=torch.float64)
+    blocks, g = si.normal_equations(problem, problem.theta_sh0, problem.theta_el0, zero)
+    seg = problem.segment
+    for d in (1, 2, 3):
+        crossing = seg[d:] != seg[:-d]
+        assert crossing.any()
+        assert np.abs(blocks[d, :n - d][crossing]).max() == 0.0
+        assert np.abs(blocks[d, :n - d][~crossing]).max() > 0.0
+    moved = dict(problem.__dict__)
+    shift = torch.zeros(n, 1, 1, dtype=torch.float64)
+    shift[seg == 1] = 15.0
+    moved["wrist_uv"] = problem.wrist_uv + shift
+    moved["hand_uv"] = problem.hand_uv + shift[..., None]
+    _, g_moved = si.normal_equations(si.ArmPassProblem(**moved), problem.theta_sh0, problem.theta_el0, zero)
+    np.testing.assert_array_equal(g_moved[seg != 1], g[seg != 1])
+    assert np.abs(g_moved[seg == 1] - g[seg == 1]).max() > 0.0
