@@ -3,7 +3,6 @@
 pinhole: known hand -> projections -> fit from a perturbed lift -> the landmarks recovered."""
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 from tamaththul3d.kinematics.rotations import geodesic_distance, rotmat_to_rotvec, rotvec_to_rotmat
