@@ -18,6 +18,10 @@ prints (operators/image_agreement.py):
   2D scale and offset): how consistent the hand estimator's rotation is with its image.
 - pose_wrist_vs_hand_wrist_hand_sizes: per clip and side, MediaPipe Pose's wrist against the hand estimator's
   wrist landmark, in hand sizes (the two targets the avatar's wrist must meet).
+- hand_landmark_noise_hand_sizes: per clip and side, the hand estimator's own frame-to-frame landmark noise (sigma
+  per coordinate from the 2nd / 3rd / 4th differences: equal for white noise, falling for motion) and
+  `noise_only_error`, the hand error a noise-free avatar would show against these landmarks (the floor under
+  `hand_sizes`; `operators.image_agreement.landmark_noise`).
 `floors` checks issue 9's: hand <= 0.15 hand sizes on every clip and side, every arm joint <= 2.5 % of the box,
 on the final (smooth) table; `smooth_vs_refine` (issue 10): every arm joint's and each hand's error after smoothing
 within 10 % of its value after refinement, and the articulation (Procrustes) error growing by at most 10 %.
@@ -64,7 +68,8 @@ def clip_figures(tables: dict[str, Any], body_model: Any, camera: str = "weak_pe
     fps = m.fps_of(tables["body"])
     out: dict[str, Any] = {"frames": tables["body"].num_rows, "stages": {},
                            "hand_estimator_self_agreement_hand_sizes": hand_self_agreement(hands, body_model),
-                           "pose_wrist_vs_hand_wrist_hand_sizes": detector_wrist_disagreement(keypoints, hands)}
+                           "pose_wrist_vs_hand_wrist_hand_sizes": detector_wrist_disagreement(keypoints, hands),
+                           "hand_landmark_noise_hand_sizes": hand_landmark_noise(hands)}
     for stage in STAGES:
         table = tables[TABLE_OF[stage]]
         joints = ia.table_joints(table, body_model)
@@ -136,6 +141,21 @@ def detector_wrist_disagreement(keypoints: Any, hands: Any) -> dict[str, float |
         d = np.linalg.norm(kp[:, landmark] - lm[:, 0], axis=-1) / np.where(size > 0, size, np.nan)
         ok = np.isfinite(d) & (conf[:, landmark] >= 0.5)
         out[side] = _r(float(d[ok].mean())) if ok.any() else None
+    return out
+
+
+def hand_landmark_noise(hands: Any) -> dict[str, dict[str, float | None]]:
+    """Per side: the hand estimator's own frame-to-frame landmark noise (sigma per coordinate from the 2nd, 3rd and
+    4th differences, in hand sizes) and the hand error that noise alone gives a noise-free avatar
+    (`image_agreement.landmark_noise`): the floor under the hand figures above."""
+    from tamaththul3d import schemas
+    from tamaththul3d.operators.image_agreement import landmark_noise
+
+    out = {}
+    for side in ("left", "right"):
+        present = hands.column(f"{side}_present").to_numpy(zero_copy_only=False).astype(bool)
+        noise = landmark_noise(schemas.column_to_numpy(hands, f"{side}_keypoints_2d", np.float64), present)
+        out[side] = {k: _r(v) for k, v in noise.items()}
     return out
 
 

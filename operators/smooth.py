@@ -460,15 +460,17 @@ def evidence_segments(segment_ids_: np.ndarray, evidence: np.ndarray, timestamps
     return (np.cumsum(change) - 1).astype(np.int64), passed
 
 
-def third_difference_noise(values: np.ndarray, detected: np.ndarray, video_ids: np.ndarray,
+def third_difference_noise(values: np.ndarray, detected: np.ndarray, video_ids: np.ndarray, order: int = 3,
                            ) -> tuple[np.ndarray, np.ndarray]:
     """Per video: the frame-to-frame noise of a signal (its units), and how many windows it rests on.
 
     values: (T, C) float; detected: (T,) bool, frames that carry a measurement; video_ids: (T,). The robust (MAD)
     scale of the third differences over runs of four detected frames of one video, divided by sqrt(20) (the third
     difference of white noise has 20 times its variance); motion up to a parabola in time cancels in a third
-    difference, so what is left is the measurement's noise plus the fastest real motion (an upper bound). Returns
-    (sigma per frame's video (T,), windows (T,)); NaN where a video has no window.
+    difference, so what is left is the measurement's noise plus the fastest real motion (an upper bound). order:
+    the k-th difference instead (runs of k + 1 frames, divided by sqrt(binomial(2k, k))): white noise gives the
+    same sigma at every order, real motion a sigma that falls with it. Returns (sigma per frame's video (T,),
+    windows (T,)); NaN where a video has no window.
     """
     p = np.asarray(values, np.float64).reshape(len(detected), -1)
     d = np.asarray(detected, bool)
@@ -476,15 +478,18 @@ def third_difference_noise(values: np.ndarray, detected: np.ndarray, video_ids: 
     n = len(d)
     sigma = np.full(n, np.nan)
     windows = np.zeros(n, np.int64)
-    if n < 4:
+    if n <= order:
         return sigma, windows
-    ok = d[3:] & d[2:-1] & d[1:-2] & d[:-3] & (vids[3:] == vids[:-3])
-    d3 = np.abs(np.diff(p, n=3, axis=0))                                              # (T - 3, C)
+    ok = vids[order:] == vids[:n - order]
+    for i in range(order + 1):
+        ok = ok & d[i:n - order + i]
+    dk = np.abs(np.diff(p, n=order, axis=0))                                          # (T - k, C)
     _, video_index = np.unique(vids, return_inverse=True)
-    start_video = video_index[:-3]
+    start_video = video_index[:n - order]
+    norm = math.sqrt(math.comb(2 * order, order))
     for v in np.unique(start_video[ok]):          # one robust scale per video (a loop over videos, not frames)
         rows = ok & (start_video == v)
-        sigma[video_index == v] = 1.4826 * float(np.median(d3[rows])) / math.sqrt(20.0)
+        sigma[video_index == v] = 1.4826 * float(np.median(dk[rows])) / norm
         windows[video_index == v] = int(rows.sum())
     return sigma, windows
 

@@ -119,6 +119,45 @@ def test_procrustes_2d_recovers_a_similarity(dtype):
     np.testing.assert_allclose(ia.procrustes_2d(src, dst.astype(dtype)), dst, atol=1e-4 if dtype == np.float32 else 1e-9)
 
 
+def _moving_hand(n: int, rng: np.random.Generator, speed: float) -> np.ndarray:
+    """(n, 21, 2) px: a 100 px hand drifting and turning slowly in the image (speed: turns per second at 30 fps)."""
+    shape = rng.normal(size=(21, 2)) * 40.0
+    shape[0], shape[9] = 0.0, (100.0, 0.0)                               # wrist -> middle knuckle: 100 px
+    t = np.arange(n) / 30.0
+    angle = 2 * np.pi * speed * t
+    rot = np.stack([np.stack([np.cos(angle), -np.sin(angle)], -1), np.stack([np.sin(angle), np.cos(angle)], -1)], -2)
+    drift = np.stack([300 + 40 * np.sin(2 * np.pi * 0.5 * t), 200 + 30 * t], -1)
+    return np.einsum("nij,kj->nki", rot, shape) + drift[:, None]
+
+
+def test_landmark_noise_recovers_white_noise_and_its_error_floor():
+    rng = np.random.default_rng(4)
+    n, sigma_px = 400, 3.0
+    truth = _moving_hand(n, rng, speed=0.2)
+    noisy = truth + rng.normal(size=truth.shape) * sigma_px
+    detected = rng.uniform(size=n) > 0.1
+    out = ia.landmark_noise(np.where(detected[:, None, None], noisy, np.nan), detected)
+    # The median hand size is ~100 px: sigma in hand sizes ~0.03, at every difference order (white noise).
+    for key in ("sigma_k2", "sigma", "sigma_k4"):
+        assert out[key] == pytest.approx(sigma_px / 100.0, rel=0.12), (key, out)
+    # A noise-free avatar (the truth) is noise_only_error from the landmarks on average.
+    size = np.linalg.norm(noisy[detected, 9] - noisy[detected, 0], axis=-1)
+    measured = np.linalg.norm(truth - noisy, axis=-1)[detected].mean() / np.median(size)
+    assert out["noise_only_error"] == pytest.approx(measured, rel=0.12)
+
+
+def test_landmark_noise_tells_fast_motion_from_noise():
+    """Without noise, fast motion alone: the estimate falls with the difference order (motion cancels in higher
+    differences); too few windows: None."""
+    rng = np.random.default_rng(5)
+    truth = _moving_hand(300, rng, speed=1.5)
+    out = ia.landmark_noise(truth, np.ones(300, bool))
+    assert out["sigma_k2"] > 1.5 * out["sigma"] > 2.0 * out["sigma_k4"] > 0
+    assert ia.landmark_noise(truth[:10], np.ones(10, bool))["sigma"] is None
+    assert ia.landmark_noise(truth, np.zeros(300, bool)) == {"sigma_k2": None, "sigma": None, "sigma_k4": None,
+                                                             "noise_only_error": None}
+
+
 # ---- the hands' rotation from their 2D landmarks ------------------------------------------------------------------
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
