@@ -229,27 +229,20 @@ def landmark_noise(landmarks_2d: np.ndarray, detected: np.ndarray) -> dict[str, 
     error that noise alone gives a noise-free avatar: what a hand error measured against these landmarks cannot go
     below, however right the avatar.
 
-    landmarks_2d: (N, 21, 2) px, MediaPipe order (anything where not detected); detected: (N,) bool. The landmarks
-    are divided by the video's median hand size (HAND_SIZE_LANDMARKS) and their noise sigma per coordinate is
-    `smooth.third_difference_noise` (the robust scale of their third differences over runs of detected frames,
-    normalised to white noise), with the second and fourth differences as a check: white noise gives the same sigma
-    at every order, while real motion, which higher differences cancel better, makes it fall with the order. A
-    noise-free avatar is then on average sqrt(pi / 2) sigma from each landmark (the mean length of a 2D Gaussian
-    error). Returns {"sigma_k2", "sigma", "sigma_k4", "noise_only_error"} in hand sizes (None with fewer than
-    smooth.MIN_NOISE_WINDOWS windows)."""
-    from .smooth import MIN_NOISE_WINDOWS, third_difference_noise
+    landmarks_2d: (N, 21, 2) px, MediaPipe order (anything where not detected); detected: (N,) bool. sigma per
+    coordinate is `smooth.hand_landmark_noise` (the robust scale of the landmarks' third differences over runs of
+    detected frames, in the video's median hand size, normalised to white noise), with the second and fourth
+    differences as a check: white noise gives the same sigma at every order, while real motion, which higher
+    differences cancel better, makes it fall with the order. A noise-free avatar is then on average sqrt(pi / 2)
+    sigma from each landmark (the mean length of a 2D Gaussian error). Returns {"sigma_k2", "sigma", "sigma_k4",
+    "noise_only_error"} in hand sizes (None with fewer than smooth.MIN_NOISE_WINDOWS windows)."""
+    from .smooth import MIN_NOISE_WINDOWS, hand_landmark_noise
 
-    lm = np.asarray(landmarks_2d, np.float64)
-    det = np.asarray(detected, bool) & np.isfinite(lm).all((-1, -2))
     out: dict[str, float | None] = {"sigma_k2": None, "sigma": None, "sigma_k4": None, "noise_only_error": None}
-    if not det.any():
-        return out
-    size = np.linalg.norm(lm[det, HAND_SIZE_LANDMARKS[1]] - lm[det, HAND_SIZE_LANDMARKS[0]], axis=-1)
-    values = np.where(det[:, None], lm.reshape(len(det), -1) / float(np.median(size)), 0.0)
-    one_video = np.zeros(len(det), np.int64)
+    one_video = np.zeros(len(detected), np.int64)
     for key, order in (("sigma_k2", 2), ("sigma", 3), ("sigma_k4", 4)):
-        sigma, windows = third_difference_noise(values, det, one_video, order)
-        if windows[0] >= MIN_NOISE_WINDOWS:
+        sigma, windows = hand_landmark_noise(landmarks_2d, detected, one_video, HAND_SIZE_LANDMARKS, order)
+        if len(windows) and windows[0] >= MIN_NOISE_WINDOWS:
             out[key] = float(sigma[0])
     if out["sigma"] is not None:
         out["noise_only_error"] = math.sqrt(math.pi / 2.0) * out["sigma"]

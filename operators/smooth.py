@@ -494,6 +494,28 @@ def third_difference_noise(values: np.ndarray, detected: np.ndarray, video_ids: 
     return sigma, windows
 
 
+def hand_landmark_noise(landmarks_2d: np.ndarray, detected: np.ndarray, video_ids: np.ndarray,
+                        size_points: tuple[int, int], order: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Per video: a hand estimator's 2D landmark noise per coordinate, in hand sizes, and how many windows it rests
+    on. landmarks_2d: (T, P, 2) px (anything where not detected); detected: (T,) bool; video_ids: (T,);
+    size_points: the two landmarks whose distance is the hand size (wrist, middle knuckle). The landmarks' image
+    positions, divided by each video's median hand size, through `third_difference_noise` (order: the difference
+    order). Image positions, not wrist-relative ones: a residual against a landmark is against its position, and
+    the wrist-relative offsets would count the wrist's noise into every landmark's (twice the variance where they
+    are independent). Returns (sigma (T,), windows (T,)); NaN where a video has no window."""
+    lm = np.asarray(landmarks_2d, np.float64)
+    det = np.asarray(detected, bool) & np.isfinite(lm).all((-1, -2))
+    vids = np.asarray(video_ids)
+    size = np.linalg.norm(lm[:, size_points[1]] - lm[:, size_points[0]], axis=-1)
+    det = det & (size > 1e-6)
+    median = np.ones(len(det))
+    for v in np.unique(vids[det]):                # one hand size per video (a loop over videos, not frames)
+        rows = vids == v
+        median[rows] = np.median(size[rows & det])
+    values = np.where(det[:, None, None], lm / median[:, None, None], 0.0).reshape(len(det), -1)
+    return third_difference_noise(values, det, vids, order)
+
+
 def finger_noise_deg(hand_pose: np.ndarray, detected: np.ndarray, video_ids: np.ndarray,
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Per video: the hand estimator's finger-rotation noise (degrees per rotation-vector component), and how many

@@ -20,11 +20,16 @@ motion prior:
   hand estimator (`arm_fit.landmark_targets`), else 0; h_t the frame's 2D hand size (wrist -> middle knuckle, px).
   The DIP joint's rotation moves only the fingertip, which the avatar does not have (SMPL-X's hand joints end at the
   DIP; a tip is an extrapolation), so it keeps the smoother's value;
-- sigma_v: each video's and hand's own landmark noise, in hand sizes (`landmark_noise_hand_sizes`: the robust scale
-  of the wrist-relative landmarks' third differences over detected runs), clipped to [SIGMA_2D_FLOOR,
+- sigma_v: each video's and hand's own landmark noise per coordinate, in hand sizes (`landmark_noise_hand_sizes`,
+  `smooth.hand_landmark_noise`: the robust scale of the landmarks' third differences over detected runs, their image
+  positions over the video's median hand size - the residuals are against positions; the wrist-relative offsets
+  measured first counted the wrist's noise into every landmark's), clipped to [SIGMA_2D_FLOOR,
   hand_image_fit.SIGMA_2D] (0.1 hand sizes, the per-frame fit's own assumption); fewer than MIN_NOISE_WINDOWS
-  windows: SIGMA_2D. Fast real motion inflates the estimate (selfie_signing measures > 0.1; the asl clips 0.017-0.025),
-  so it errs towards smoothing;
+  windows: SIGMA_2D. Fast real motion would inflate the estimate (towards smoothing); on the shared clips the
+  second to fourth differences agree, i.e. the landmarks' jitter is white noise: asl_house 0.021 / 0.020,
+  asl_wrong_what 0.012, selfie_signing 0.071 (the wrist-relative estimate gave 0.025 / 0.023, 0.017, 0.11). On the
+  synthetic benchmark the change moved no figure by more than 0.01 mm; on the shared clips hands after smoothing
+  0.089 / 0.080, 0.095, 0.153 -> 0.088 / 0.078, 0.090, 0.147 hand sizes;
 - the estimates: the refined table's finger rotations with the smoother's data weights e_t (the hand score, the
   fallback weight, 0 for interpolated and missing hands) and the smoother's noise estimate sigma_e
   (`smooth.finger_noise_deg`, `hand_noise_scale`: hand_reference_noise_deg x sqrt(factor));
@@ -56,7 +61,7 @@ from tamaththul3d.kinematics.rotations import rotvec_to_rotmat, so3_right_jacobi
 from .backends.hand_ik import HAND21_PARENTS
 from .backends.hand_image_fit import SIGMA_2D
 from .camera import CameraModel, pixel_jacobian, project
-from .smooth import banded_matvec, penalty_bands, third_difference_noise
+from .smooth import banded_matvec, hand_landmark_noise, penalty_bands
 
 #: The least landmark noise the pass assumes, in hand sizes (~1 px on a 100 px hand): below it the measured scale
 #: is the estimator's quantisation, not a noise to fit through.
@@ -86,19 +91,12 @@ UNKNOWNS = 3 * 2
 
 def landmark_noise_hand_sizes(landmarks_2d: np.ndarray, detected: np.ndarray, video_ids: np.ndarray,
                               ) -> np.ndarray:
-    """(T,) each frame's video's hand-landmark noise in hand sizes, clipped to [SIGMA_2D_FLOOR, SIGMA_2D]
-    (SIGMA_2D where fewer than MIN_NOISE_WINDOWS windows measure it).
+    """(T,) each frame's video's hand-landmark noise in hand sizes (`smooth.hand_landmark_noise`), clipped to
+    [SIGMA_2D_FLOOR, SIGMA_2D] (SIGMA_2D where fewer than MIN_NOISE_WINDOWS windows measure it).
 
     landmarks_2d: (T, 21, 2) px in the 21-point tree order (NaN or anything where not detected); detected: (T,)
-    bool. The landmarks are taken relative to the wrist and divided by the frame's hand size, so that the hand's
-    motion through the image and its distance do not count as noise (`third_difference_noise`)."""
-    lm = np.asarray(landmarks_2d, np.float64)
-    det = np.asarray(detected, bool)
-    size = np.linalg.norm(lm[:, SIZE_POINTS[1]] - lm[:, SIZE_POINTS[0]], axis=-1)
-    det = det & np.isfinite(size) & (size > 1e-6)
-    rel = (lm - lm[:, :1]) / np.where(det, size, 1.0)[:, None, None]
-    rel = np.where(det[:, None, None], rel, 0.0)
-    sigma, windows = third_difference_noise(rel[:, 1:].reshape(len(det), -1), det, video_ids)
+    bool."""
+    sigma, windows = hand_landmark_noise(landmarks_2d, detected, video_ids, SIZE_POINTS)
     sigma = np.where(np.isfinite(sigma) & (windows >= MIN_NOISE_WINDOWS), sigma, SIGMA_2D)
     return np.clip(sigma, SIGMA_2D_FLOOR, SIGMA_2D)
 

@@ -159,8 +159,8 @@ def test_landmark_noise_estimate_recovers_known_noise_and_clips():
     noisy = hand + rng.normal(size=hand.shape) * sigma * size
     det = np.ones(n, bool)
     got = sf.landmark_noise_hand_sizes(noisy, det, np.zeros(n))
-    # Relative to the (noisy) wrist, each coordinate carries sqrt(2) sigma.
-    assert got[0] == pytest.approx(math.sqrt(2) * sigma, rel=0.15)
+    # The landmarks' own noise per coordinate (their image positions: no wrist noise counted in).
+    assert got[0] == pytest.approx(sigma, rel=0.15)
     assert sf.landmark_noise_hand_sizes(hand, det, np.zeros(n))[0] == sf.SIGMA_2D_FLOOR
     very_noisy = hand + rng.normal(size=hand.shape) * 0.5 * size
     assert sf.landmark_noise_hand_sizes(very_noisy, det, np.zeros(n))[0] == sf.SIGMA_2D
@@ -171,5 +171,5 @@ def test_landmark_noise_estimate_recovers_known_noise_and_clips():
     vids = np.repeat([0, 1], n // 2)
     mixed = np.concatenate([noisy[: n // 2], hand[n // 2:] + rng.normal(size=hand[n // 2:].shape) * 0.04 * size])
     per_video = sf.landmark_noise_hand_sizes(mixed, det, vids)
-    assert per_video[0] == pytest.approx(math.sqrt(2) * 0.02, rel=0.2)
-    assert per_video[-1] == pytest.approx(math.sqrt(2) * 0.04, rel=0.2)
+    assert per_video[0] == pytest.approx(0.02, rel=0.2)
+    assert per_video[-1] == pytest.approx(0.04, rel=0.2)
