@@ -7,7 +7,7 @@ detections, with the embedded default, through the shard worker's own code path 
   refinement.
 The floors are NOT all met yet (see the figures printed and the issue 9 note): where they fail the tests are strict
 xfails, so they report as XPASS-failures the day they start to hold and must then be promoted to plain tests (the
-hand floor holds on asl_house and is asserted plainly there). What already
+hand floor holds on every clip and is asserted plainly). What already
 holds is asserted plainly: refinement and the smoother's image-consistency pass do not make the image agreement
 worse, and the wrists keep the hand estimator's rotation.
 """
@@ -116,14 +116,7 @@ def test_wrists_keep_the_hand_estimators_rotation(figures, clip, body_model):
         assert (twist <= np.deg2rad(45.0)).all(), side
 
 
-_HAND_FLOOR_NOT_MET = pytest.mark.xfail(
-    strict=True, reason="issue 9 floor not met yet on this clip: hand joints 0.153 hand sizes (selfie_signing) "
-                        "after smoothing with the defaults, 0.088 after refinement; its landmarks' own frame-to-frame "
-                        "noise measures 0.11 hand sizes per coordinate (issue 9 note)")
-
-
-@pytest.mark.parametrize("clip", [pytest.param(c, marks=_HAND_FLOOR_NOT_MET if c == "selfie_signing" else ())
-                                  for c in CLIPS])
+@pytest.mark.parametrize("clip", CLIPS)
 def test_floor_hand_joints_within_0_15_hand_sizes(figures, clip):
     a = figures[clip]["smooth"]
     for k in range(2):
@@ -142,7 +135,7 @@ def test_floor_every_arm_joint_within_2_5_percent_of_the_box(figures):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 10 bound not met yet on selfie_signing (right hand "
-                                       "6.3 -> 10.9 px, right elbow 3.0 -> 5.6 px); the other clips hold it (see "
+                                       "6.3 -> 10.5 px, right elbow 3.0 -> 5.6 px); the other clips hold it (see "
                                        "the issue 9 note)")
 def test_smoothing_keeps_the_image_fit_within_10_percent(figures):
     bad = []
