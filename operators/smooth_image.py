@@ -199,9 +199,12 @@ def solve_arm_pass(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: to
     n, q = theta_sh.shape[0], problem.unknowns
     cost = image_pass_cost(problem, theta_sh, theta_el, turn)
     damping = LM_DAMPING
+    banded = None
     for _ in range(iterations):
-        blocks, g = normal_equations(problem, theta_sh, theta_el, turn)
-        lower = _lower_band(blocks)
+        if banded is None:                      # linearise where the state moved (a rejected step keeps it)
+            blocks, g = normal_equations(problem, theta_sh, theta_el, turn)
+            banded = _lower_band(blocks)
+        lower = banded.copy()
         lower[0] += damping * lower[0] + 1e-12
         step = solveh_banded(lower, -g.transpose(1, 0, 2).reshape(-1), lower=True, check_finite=False)
         step = torch.from_numpy(step.reshape(2, n, q).transpose(1, 0, 2))            # (N, 2, q)
@@ -212,7 +215,7 @@ def solve_arm_pass(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: to
             theta_sh, theta_el, turn = cand
             if cost - cand_cost <= CONVERGED * cost:
                 break
-            cost, damping = cand_cost, max(damping * 0.3, 1e-9)
+            cost, damping, banded = cand_cost, max(damping * 0.3, 1e-9), None
         else:
             damping *= 10.0
     return theta_sh, theta_el, turn
