@@ -170,7 +170,7 @@ class SmoothConfig:
 
 BANDWIDTH = 3
 #: Finite-difference stencils of orders 1..3.
-_STENCILS = {1: np.array([-1.0, 1.0]), 2: np.array([1.0, -2.0, 1.0]), 3: np.array([-1.0, 3.0, -3.0, 1.0])}
+DIFFERENCE_STENCILS = {1: (-1.0, 1.0), 2: (1.0, -2.0, 1.0), 3: (-1.0, 3.0, -3.0, 1.0)}
 
 
 @dataclass(frozen=True)
@@ -290,7 +290,7 @@ def penalty_bands(segment_ids: np.ndarray, lambdas: np.ndarray, scale: np.ndarra
     for order, lam in zip((1, 2, 3), lambdas):
         if lam == 0 or n <= order:
             continue
-        c = _STENCILS[order]
+        c = DIFFERENCE_STENCILS[order]
         # Row r of D_k spans frames r..r+k; keep it only if they all lie in one (contiguous) segment.
         valid = (segment_ids[:-order] == segment_ids[order:]).astype(np.float64) * lam
         if scale is not None:

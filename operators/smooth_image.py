@@ -74,7 +74,7 @@ from .align import (
 )
 from .camera import CameraModel, pixel_jacobian, project
 from .refine import _ELBOW_BODY_IDX, _SHOULDER_BODY_IDX, HAND_TARGET_JOINTS
-from .smooth import banded_matvec, penalty_bands
+from .smooth import DIFFERENCE_STENCILS, banded_matvec, penalty_bands
 
 #: Levenberg-Marquardt iterations at most (each solves all frames' normal equations exactly).
 IMAGE_PASS_ITERATIONS = 5
@@ -89,12 +89,11 @@ IMAGE_PASS_REG = 1e-2
 WRIST_TURN_REG = 1e-2
 #: With the 16 hand joints as targets (MANO order), the ones the temporal terms follow: wrist and 4 knuckles.
 TEMPORAL_HAND = (0, 1, 4, 7, 10)
-_STENCILS = {1: (-1.0, 1.0), 2: (1.0, -2.0, 1.0), 3: (-1.0, 3.0, -3.0, 1.0)}
 
 
 def _differences(points: torch.Tensor, segment: torch.Tensor, order: int) -> torch.Tensor:
     """k-th finite differences over frames of points (N, ...) with windows inside one segment: (N - k, ...)."""
-    c = _STENCILS[order]
+    c = DIFFERENCE_STENCILS[order]
     n = points.shape[0]
     d = sum(c[i] * points[i:n - order + i] for i in range(order + 1))
     same = (segment[order:] == segment[:n - order]).to(points.dtype)
