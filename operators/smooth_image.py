@@ -72,6 +72,7 @@ from .align import (
     arm_rest_bones,
     local_arm_rotmats,
 )
+from .arm_fit import _cross_rows
 from .camera import CameraModel, pixel_jacobian, project
 from .refine import _ELBOW_BODY_IDX, _SHOULDER_BODY_IDX, HAND_TARGET_JOINTS
 from .smooth import DIFFERENCE_STENCILS, banded_matvec, penalty_bands
@@ -329,11 +330,9 @@ def point_jacobians(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: t
 
 
 def _cross_columns(basis: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) whose column c is basis[..., :, c] x v: basis (..., 3, 3), v (..., 3) (written out by
-    components: several times faster than a skew-matrix product on these small trailing axes)."""
-    b0, b1, b2 = basis.unbind(-2)                                                   # rows: (..., 3) over columns
-    v0, v1, v2 = (v[..., k, None] for k in range(3))
-    return torch.stack((b1 * v2 - b2 * v1, b2 * v0 - b0 * v2, b0 * v1 - b1 * v0), dim=-2)
+    """(..., 3, 3) whose column c is basis[..., :, c] x v, i.e. -[v]x basis: basis (..., 3, 3), v (..., 3). Through
+    arm_fit's component-wise cross product (`_cross_rows`: v x each row), on the basis's columns as rows."""
+    return -_cross_rows(v, basis.transpose(-1, -2)).transpose(-1, -2)
 
 
 def normal_equations(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: torch.Tensor, turn: torch.Tensor,
