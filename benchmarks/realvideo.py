@@ -17,7 +17,11 @@ prints (operators/image_agreement.py):
 - hand_estimator_self_agreement_hand_sizes: per clip, the hand table's own hand against its own 2D landmarks (best
   2D scale and offset): how consistent the hand estimator's rotation is with its image.
 - pose_wrist_vs_hand_wrist_hand_sizes: per clip and side, MediaPipe Pose's wrist against the hand estimator's
-  wrist landmark, in hand sizes (the two targets the avatar's wrist must meet).
+  wrist landmark, in hand sizes (the two targets the avatar's wrist must meet);
+  pose_wrist_offset_in_hand_frame_hand_sizes: the same offset split along the hand's 2D axis (wrist -> middle
+  knuckle; + = towards the knuckles) and across it, mean and standard deviation over `frames`: a mean many
+  standard errors (std / sqrt(frames)) from 0 is a difference in where the two detectors put "the wrist", which
+  no fit removes (the avatar has one wrist), not noise.
 - hand_landmark_noise_hand_sizes: per clip and side, the hand estimator's own frame-to-frame landmark noise (sigma
   per coordinate from the 2nd / 3rd / 4th differences: equal for white noise, falling for motion) and
   `noise_only_error`, the hand error a noise-free avatar would show against these landmarks (the floor under
@@ -69,6 +73,7 @@ def clip_figures(tables: dict[str, Any], body_model: Any, camera: str = "weak_pe
     out: dict[str, Any] = {"frames": tables["body"].num_rows, "stages": {},
                            "hand_estimator_self_agreement_hand_sizes": hand_self_agreement(hands, body_model),
                            "pose_wrist_vs_hand_wrist_hand_sizes": detector_wrist_disagreement(keypoints, hands),
+                           "pose_wrist_offset_in_hand_frame_hand_sizes": detector_wrist_offset(keypoints, hands),
                            "hand_landmark_noise_hand_sizes": hand_landmark_noise(hands)}
     for stage in STAGES:
         table = tables[TABLE_OF[stage]]
@@ -141,6 +146,32 @@ def detector_wrist_disagreement(keypoints: Any, hands: Any) -> dict[str, float |
         d = np.linalg.norm(kp[:, landmark] - lm[:, 0], axis=-1) / np.where(size > 0, size, np.nan)
         ok = np.isfinite(d) & (conf[:, landmark] >= 0.5)
         out[side] = _r(float(d[ok].mean())) if ok.any() else None
+    return out
+
+
+def detector_wrist_offset(keypoints: Any, hands: Any) -> dict[str, dict[str, float | None] | None]:
+    """Per side: MediaPipe Pose's wrist (confidence >= 0.5) minus the hand estimator's wrist landmark, in the hand's
+    own 2D frame (x along wrist -> middle knuckle, y across), in hand sizes: {frames, along_mean, along_std,
+    across_mean, across_std} over frames with both, None where there are fewer than 3."""
+    from tamaththul3d import schemas
+
+    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)
+    conf = schemas.column_to_numpy(keypoints, "keypoints_conf", np.float64)
+    out: dict[str, dict[str, float | None] | None] = {}
+    for side, landmark in (("left", 15), ("right", 16)):
+        lm = schemas.column_to_numpy(hands, f"{side}_keypoints_2d", np.float64)
+        axis = lm[:, 9] - lm[:, 0]
+        size = np.linalg.norm(axis, axis=-1)
+        ok = np.isfinite(size) & (size > 0) & np.isfinite(kp[:, landmark]).all(-1) & (conf[:, landmark] >= 0.5)
+        if ok.sum() < 3:
+            out[side] = None
+            continue
+        unit = axis[ok] / size[ok, None]
+        offset = (kp[ok, landmark] - lm[ok, 0]) / size[ok, None]
+        along = (offset * unit).sum(-1)
+        across = offset[:, 1] * unit[:, 0] - offset[:, 0] * unit[:, 1]
+        out[side] = {"frames": int(ok.sum()), "along_mean": _r(float(along.mean())), "along_std": _r(float(along.std())),
+                     "across_mean": _r(float(across.mean())), "across_std": _r(float(across.std()))}
     return out
 
 

@@ -148,3 +148,45 @@ def test_long_video_streams_its_frames(tmp_path, capsys):
     assert out["decoded_batch_mb"] < 8
     # The largest part is the faces table: 478 Face Mesh points x (2 + 3) floats = 9.3 KB a frame.
     assert out["stage_table_kb_per_frame"] < 24, out
+
+
+def _columns(table_name: str, **arrays):
+    """A pyarrow table of some of a declared table's vector columns (their fields, shape metadata and all)."""
+    import pyarrow as pa
+
+    from tamaththul3d import schemas
+
+    schema = schemas.get(table_name)
+    fields = [schema.field(k) for k in arrays]
+    return pa.table([schemas.numpy_to_column(v, f) for f, v in zip(fields, arrays.values())], schema=pa.schema(fields))
+
+
+def test_realvideo_splits_the_detectors_wrist_offset_along_and_across_the_hand():
+    """A pose wrist 0.3 hand sizes towards the knuckles and 0.1 to the side of the hand's wrist landmark, hands
+    turned at random, with noise: the benchmark's offset in the hand frame recovers both; low-confidence wrists
+    and frames without a hand are left out, and a side with fewer than 3 frames is None."""
+    import numpy as np
+
+    realvideo = _load("realvideo")
+    rng = np.random.default_rng(0)
+    n = 400
+    angle = rng.uniform(-np.pi, np.pi, n)
+    size = rng.uniform(20.0, 80.0, n)
+    axis = np.stack([np.cos(angle), np.sin(angle)], -1)
+    across = np.stack([-axis[:, 1], axis[:, 0]], -1)          # +90 degrees from the axis, as the benchmark's y
+    wrist = rng.uniform(100.0, 500.0, (n, 2))
+    hand = np.full((n, 21, 2), np.nan)
+    hand[:, 0], hand[:, 9] = wrist, wrist + size[:, None] * axis
+    pose = np.full((n, 33, 2), 300.0)
+    pose[:, 16] = wrist + size[:, None] * (0.3 * axis + 0.1 * across + rng.normal(0.0, 0.05, (n, 2)))
+    conf = np.ones((n, 33))
+    conf[:50, 16] = 0.2                                        # not seen: not judged
+    pose[:50, 16] += 1e4
+    keypoints = _columns("keypoints", keypoints_2d=pose, keypoints_conf=conf)
+    hands = _columns("hands", left_keypoints_2d=np.full((n, 21, 2), np.nan), right_keypoints_2d=hand)
+    out = realvideo.detector_wrist_offset(keypoints, hands)
+    assert out["left"] is None
+    right = out["right"]
+    assert right["frames"] == n - 50
+    assert abs(right["along_mean"] - 0.3) < 0.01 and abs(right["across_mean"] - 0.1) < 0.01, right
+    assert 0.03 < right["along_std"] < 0.07 and 0.03 < right["across_std"] < 0.07, right
