@@ -57,6 +57,16 @@ The default (`arms`, with body.camera = `perspective`) was chosen by measurement
   mesh stride 4): body PA-MPVPE 7.65 -> 7.62 mm, per-hand PA-MPVPE unchanged (2.19 / 2.12), camera-frame hands
   18.85 / 18.23 -> 18.78 / 18.35 mm, chain 587 -> 634 us/frame; every floor holds (on 8 x 100 frames: body 8.14 ->
   8.13, chain 842 us/frame).
+- `refine.weight_shape` (default 1, arm_fit's w_shape): the shape prior's weight. Its default is the synthetic
+  benchmark's choice (20 x 150 frames, mesh stride 4), where the body estimator's betas are off by 0.15 ("good")
+  or 0.4 ("poor") shape-space standard deviations per video (synthetic/observations.py). For 1 / 0.3 / 0.1 /
+  0.005: body PA-MPVPE 7.48 / 7.51 / 7.56 / 11.06 mm (poor estimator 18.21 / 18.24 / 18.37 / 26.31), MPJPE 15.12 /
+  15.21 / 15.33 / 15.67 mm, arm joints after smoothing 16.59 / 16.74 / 16.89 / 17.12 mm: even the poor estimator's
+  shape is better kept than moved by the 2D arms. On the shared clips the embedded body backend's betas (from MediaPipe's metric bone lengths) are
+  further off: with 0.1 the fitted arm-length beta moves ~1.4 standard deviations on both asl clips and the
+  elbows come from 2.84 / 3.15 and 3.07 % of the box to 1.28 / 1.49 and 2.55 %, but asl_wrong_what's left wrist
+  (a low-confidence keypoint at the frame's edge) goes from 1.62 to 3.44 %, so no clip reaches the arm floor
+  either way. Kept at 1; an estimator whose shape is known to be further off may want less.
 None of the arm_fit constants was chosen on these clips (operators/arm_fit.py says where each comes from).
 """
 from __future__ import annotations
@@ -123,6 +133,10 @@ class RefineConfig:
                                      "standard deviation around the body estimator's, clamped to +-3) to the 2D "
                                      "evidence, so that the avatar's upper arms, forearms and hands have the lengths "
                                      "the image shows (operators/arm_fit.py)")
+    weight_shape: float = opt(1.0, "arms + estimate_shape: weight of the shape step's prior |d beta|^2 (per video, "
+                                   "betas in shape-space standard deviations) against the 2D terms (metres at the "
+                                   "signer, summed over the video's frames); lower lets the image move the shape "
+                                   "further from the body estimator's", min=0)
     weight_hand_2d: float = opt(1.0, "shoulders_elbows and arms: weight of each hand-estimator target (wrist and 4 "
                                      "knuckles, or the 16 hand joints; times the hand score) relative to a pose "
                                      "keypoint", min=0)
@@ -176,6 +190,7 @@ class RefineSettings:
     camera: CameraModel = "weak_perspective"
     estimate_focal: bool = True
     estimate_shape: bool = True
+    weight_shape: float = 1.0
     arms_iterations: int = 5
 
     @classmethod
@@ -192,7 +207,7 @@ class RefineSettings:
                    forearm_twist_limit_deg=align.forearm_twist_limit_deg, joints=r.joints,
                    weight_hand_2d=r.weight_hand_2d, min_hand_score=align.min_hand_score, camera=camera,
                    estimate_focal=r.estimate_focal, estimate_shape=r.estimate_shape,
-                   arms_iterations=r.arms_iterations)
+                   weight_shape=r.weight_shape, arms_iterations=r.arms_iterations)
 
 
 def arm_points(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints: torch.Tensor,
@@ -518,7 +533,8 @@ def _refine_arms(aligned: pa.Table, hands: pa.Table | None, params: dict[str, np
                             shoulder_swing_limit_deg=settings.shoulder_swing_limit_deg,
                             shoulder_twist_limit_deg=settings.shoulder_twist_limit_deg,
                             iterations=settings.arms_iterations,
-                            estimate_focal=settings.estimate_focal, estimate_shape=settings.estimate_shape)
+                            estimate_focal=settings.estimate_focal, estimate_shape=settings.estimate_shape,
+                            shape=settings.weight_shape)
     fit = fit_arm_chains(torch.from_numpy(params["global_orient"]), torch.from_numpy(params["body_pose"]),
                          torch.from_numpy(rest), torch.from_numpy(params["transl"]),
                          torch.from_numpy(np.where(ok, cam[:, 0], 1.0)),

@@ -161,3 +161,27 @@ def test_swing_twist_angles_from_rotvecs_match_the_matrix_split():
     theta = rotvecs.clone().requires_grad_(True)
     sum(rf.shoulder_swing_twist_angles(theta, axes)).sum().backward()
     assert torch.isfinite(theta.grad).all()
+
+
+def test_arms_shape_prior_weight_sets_how_far_the_image_moves_the_shape(body_model):
+    """`refine.weight_shape`: the image shows arms 8 % longer than the aligned shape's (elbow and wrist keypoints
+    pushed out along the upper arm and forearm). A heavy prior keeps the betas; a light one lets the shape step
+    lengthen the arms, and the arm keypoints are then met better."""
+    from tamaththul3d.operators.refine import SUPERVISED_MEDIAPIPE
+
+    aligned, truth = aligned_case(body_model, n=30, seed=5)
+    keypoints = make_keypoints(truth)
+    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)
+    sh, el, wr = (list(SUPERVISED_MEDIAPIPE[i:i + 2]) for i in (0, 2, 4))
+    longer_el = kp[:, sh] + 1.08 * (kp[:, el] - kp[:, sh])
+    kp[:, wr] = longer_el + 1.08 * (kp[:, wr] - kp[:, el])
+    kp[:, el] = longer_el
+    keypoints = set_column(keypoints, "keypoints_2d", kp.astype(np.float32))
+    betas0 = schemas.column_to_numpy(aligned, "betas", np.float64)
+    outs = {w: run_operator(rf.RefineOperator, body_model, {"aligned": aligned, "keypoints": keypoints},
+                            refine={"joints": "arms", "weight_shape": w}) for w in (1e3, 1e-2)}
+    step = {w: float(np.abs(schemas.column_to_numpy(o, "betas", np.float64) - betas0).max()) for w, o in outs.items()}
+    err = {w: float(np.mean(o.column("reproj_error_px").to_numpy())) for w, o in outs.items()}
+    # Measured: steps 0.0006 and 1.49 shape-space standard deviations, errors 5.1 and 0.08 px.
+    assert step[1e3] < 0.02 and step[1e-2] > 0.5, step
+    assert err[1e-2] < 0.2 * err[1e3], err
