@@ -16,6 +16,7 @@ import roma
 import torch
 
 __all__ = [
+    "cross_rows",
     "geodesic_distance",
     "geodesic_interpolate",
     "is_rotation_matrix",
@@ -100,6 +101,17 @@ def rotvec_to_rotmat(rotvecs: torch.Tensor) -> torch.Tensor:
     ), dim=0)
     # (9, *reversed batch) -> (*batch, 9) -> (*batch, 3, 3), a view.
     return rotmats.permute(*range(rotmats.ndim - 1, 0, -1), 0).unflatten(-1, (3, 3))
+
+
+def cross_rows(vectors: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """vector x row for each of R rows: vectors (..., 3), rows (..., R, 3) -> (..., R, 3).
+
+    The Jacobians of the rotation fits: d(row . (delta x lever)) / d delta = lever x row, and a point p turned about
+    a joint by a small global rotation delta moves by delta x (p - joint). Written out by components: several times
+    faster than torch.linalg.cross on these small trailing axes (the tests compare it with torch.linalg.cross)."""
+    v0, v1, v2 = (vectors[..., None, k] for k in range(3))
+    r0, r1, r2 = rows.unbind(-1)
+    return torch.stack((v1 * r2 - v2 * r1, v2 * r0 - v0 * r2, v0 * r1 - v1 * r0), dim=-1)
 
 
 def so3_right_jacobian(rotvecs: torch.Tensor) -> torch.Tensor:

@@ -77,7 +77,7 @@ import torch
 from tamaththul3d.kinematics.fk import forward_kinematics
 from tamaththul3d.kinematics.body_model import HAND_PARENTS
 from tamaththul3d.kinematics.skeleton import descendant_mask
-from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
+from tamaththul3d.kinematics.rotations import cross_rows, rotmat_to_rotvec, rotvec_to_rotmat
 
 from tamaththul3d import schemas
 
@@ -407,14 +407,6 @@ class _ChainState:
     shape: torch.Tensor
 
 
-def _cross_rows(levers: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-    """d(row . (delta x lever)) / d delta = lever x row: levers (..., 3), rows (..., R, 3) -> (..., R, 3).
-    Written out by components (several times faster than torch.linalg.cross on these small trailing axes)."""
-    l0, l1, l2 = (levers[..., None, k] for k in range(3))
-    r0, r1, r2 = rows.unbind(-1)
-    return torch.stack((l1 * r2 - l2 * r1, l2 * r0 - l0 * r2, l0 * r1 - l1 * r0), dim=-1)
-
-
 class _ChainProblem:
     """The arm-chain objective of `fit_arm_chains` and its batched Levenberg-Marquardt solver.
 
@@ -556,7 +548,7 @@ class _ChainProblem:
         cols = []
         for joint in range(3):                       # collar, shoulder, elbow: the only loop, over the tree
             lever = out["anchors"] - out["pivots"][:, joint][:, :, None]                   # (m, 2, 19, 3)
-            cols.append(_cross_rows(lever, rows) * self.level_masks[joint])               # (m, 2, 19, 2, 3)
+            cols.append(cross_rows(lever, rows) * self.level_masks[joint])               # (m, 2, 19, 2, 3)
         if self.persp:
             cols += [rows[..., :2], (rows[..., 2] * (-(f / s))[:, None, None, None])[..., None]]
         if self.estimate_focal:
@@ -614,7 +606,7 @@ class _ChainProblem:
             if bool(active.any()):
                 ez = torch.zeros_like(rows[..., :1, :])
                 ez[..., 0, 2] = 1.0
-                jz = [(_cross_rows(out["anchors"] - out["pivots"][:, j][:, :, None], ez)
+                jz = [(cross_rows(out["anchors"] - out["pivots"][:, j][:, :, None], ez)
                        * self.level_masks[j])[..., 0, :] for j in range(3)]
                 jz += [torch.zeros(m, 2, 19, 2, dtype=dtype), (-(f / s))[:, None, None, None].expand(m, 2, 19, 1)]
                 if self.estimate_focal:

@@ -62,7 +62,7 @@ import numpy as np
 import torch
 from scipy.linalg import solveh_banded
 from tamaththul3d.kinematics.fk import forward_kinematics
-from tamaththul3d.kinematics.rotations import rotvec_to_rotmat, so3_right_jacobian
+from tamaththul3d.kinematics.rotations import cross_rows, rotvec_to_rotmat, so3_right_jacobian
 
 from .align import (
     ARM_SLOTS,
@@ -72,7 +72,6 @@ from .align import (
     arm_rest_bones,
     local_arm_rotmats,
 )
-from .arm_fit import _cross_rows
 from .camera import CameraModel, pixel_jacobian, project
 from .refine import _ELBOW_BODY_IDX, _SHOULDER_BODY_IDX, HAND_TARGET_JOINTS
 from .smooth import DIFFERENCE_STENCILS, banded_matvec, penalty_bands
@@ -331,8 +330,8 @@ def point_jacobians(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: t
 
 def _cross_columns(basis: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) whose column c is basis[..., :, c] x v, i.e. -[v]x basis: basis (..., 3, 3), v (..., 3). Through
-    arm_fit's component-wise cross product (`_cross_rows`: v x each row), on the basis's columns as rows."""
-    return -_cross_rows(v, basis.transpose(-1, -2)).transpose(-1, -2)
+    the component-wise cross product (`rotations.cross_rows`: v x each row), on the basis's columns as rows."""
+    return -cross_rows(v, basis.transpose(-1, -2)).transpose(-1, -2)
 
 
 def normal_equations(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: torch.Tensor, turn: torch.Tensor,

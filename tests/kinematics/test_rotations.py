@@ -520,3 +520,15 @@ def test_direction_kernels_match_their_naive_twins():
                                                                                           axis.numpy()), atol=1e-9)
     # float32 keeps its dtype
     assert rotvec_between(src.float(), dst.float()).dtype == torch.float32
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_cross_rows_equals_torch_cross_for_each_row(dtype):
+    """The component-wise vector x row of the rotation fits' Jacobians, against torch.linalg.cross broadcast over
+    the rows, on any batch shape."""
+    gen = torch.Generator().manual_seed(0)
+    vectors = torch.randn(4, 2, 3, generator=gen, dtype=dtype)
+    rows = torch.randn(4, 2, 7, 3, generator=gen, dtype=dtype)
+    expected = torch.linalg.cross(vectors[..., None, :].expand_as(rows), rows, dim=-1)
+    torch.testing.assert_close(rot.cross_rows(vectors, rows), expected)
+    assert rot.cross_rows(vectors[0, 0], rows[0, 0]).shape == (7, 3)
