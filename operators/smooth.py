@@ -9,7 +9,10 @@ the exact minimiser in O(T) per channel, and one factorisation serves every chan
 What each weight does. Far from segment ends and with a constant data weight w the smoother is a linear filter
 with gain H(f) = w / (w + sum_k l_k (2 sin(pi f / fps))^(2k)) at frequency f: 1 at f = 0, falling with f; the
 -3 dB frequency (H = 1/sqrt(2)) is where sum_k l_k x^k = (sqrt(2) - 1) w, x = 4 sin^2(pi f / fps)
-(`cutoff_hz`). The l_k are per frame, so the cut-off in Hz scales with the frame rate (x fps / 30). The
+(`cutoff_hz`). The l_k are configured per frame at 30 fps (REFERENCE_FPS) and each video's are scaled to its
+own frame rate (`frame_rate_scale`: l_k x (fps / 30)^(2k), the same integral of squared derivatives), so every
+cut-off below holds in Hz at any frame rate: within 3 % from 24 to 60 fps for every group; at 15 fps (Nyquist
+7.5 Hz) within 4 % for the 2.3-2.6 Hz groups, up to 21 % higher for the 4-4.5 Hz ones. The
 velocity term l1 pulls towards a constant (a lone l1 = 1 has its -3 dB at 3.1 Hz at 30 fps, and it bends a
 straight line inside a gap towards the neighbours' mean), l2 towards straight lines, l3 towards parabolas
 (neither bends a line). Defaults at 30 fps, for w = 1 (a sure frame; a lower w lowers the cut-off):
@@ -20,7 +23,7 @@ straight line inside a gap towards the neighbours' mean), l2 towards straight li
 | hands: 15 finger joints per side, and the wrists' global rotations (6D) | body x hand_multiplier 2 | 2.27 Hz |
 | wrists, refine.joints = arms + image pass (it turns them) | hand x image_pass_temporal_scale 0.03 | 4.49 Hz |
 | jaw (6D) | body x jaw_multiplier 0.1 | 4.07 Hz |
-| expression (10 coefficients) | body x expression_multiplier 1 | 2.61 Hz |
+| expression (10 coefficients) | body x expression_multiplier 0.2 | 3.56 Hz |
 | translation + weak-perspective camera | body x translation_multiplier 1 | 2.61 Hz |
 | betas (shape) | body x shape_multiplier 100 | 0.97 Hz |
 
@@ -109,8 +112,9 @@ if TYPE_CHECKING:
 #: The [smooth] config section; owned here, composed into the run's Config by workflow/config.py.
 @dataclass(frozen=True)
 class SmoothConfig:
-    """Derivative weights are per frame; each group's -3 dB frequency (operators/smooth.py `cutoff_hz`, for a sure
-    frame, data weight 1) is given at 30 fps and scales with the frame rate (x fps / 30)."""
+    """Derivative weights are per frame at 30 fps; each video's are scaled to its own frame rate
+    (`frame_rate_scale`), so each group's -3 dB frequency (operators/smooth.py `cutoff_hz`, for a sure frame, data
+    weight 1), given at 30 fps, holds in Hz at other frame rates (within 3 % from 24 to 60 fps)."""
     enabled: bool = opt(True, "run the temporal smoother")
     weight_velocity: float = opt(0.0, "lambda_1 (|D1 X|^2), body joints: pulls towards a constant (alone, 1.0 has its "
                                       "-3 dB at 3.1 Hz at 30 fps) and bends straight motion inside gaps; 0 by default",
@@ -246,6 +250,8 @@ class SmoothSettings:
                 "betas": body * self.shape_multiplier, "expression": body * self.expression_multiplier}
 
 
+#: The frame rate the configured (per-frame) lambdas are given at; other rates scale them (`frame_rate_scale`).
+REFERENCE_FPS = 30.0
 #: The least data weight of a frame whose body the estimator found (its score may be 0): still evidence.
 MIN_BODY_WEIGHT = 0.01
 #: hand_noise_adaptive: the fewest third-difference windows (runs of 4 detected frames) that measure a video's finger
@@ -273,6 +279,38 @@ def cutoff_hz(lambdas: np.ndarray, fps: float, weight: float = 1.0) -> float:
     return 2.0 * math.asin(math.sqrt(min(real)) / 2.0) / (2.0 * math.pi) * fps
 
 
+def frame_rates(video_ids: np.ndarray, timestamps_s: np.ndarray) -> np.ndarray:
+    """(T,) float64 frames per second of each frame's video: 1 / the median positive timestamp step within the
+    video (the rate the frames were sampled at, after any stride); REFERENCE_FPS where a video has no step.
+
+    video_ids: (T,), frames of one video contiguous and in order; timestamps_s: (T,) seconds."""
+    vids = np.asarray(video_ids)
+    t = np.asarray(timestamps_s, np.float64)
+    fps = np.full(len(t), REFERENCE_FPS)
+    if len(t) < 2:
+        return fps
+    step = np.diff(t)
+    same = vids[1:] == vids[:-1]
+    for v in np.unique(vids):                       # a loop over videos, not frames
+        rows = vids == v
+        steps = step[same & rows[1:] & (step > 0) & np.isfinite(step)]
+        if steps.size:
+            fps[rows] = 1.0 / float(np.median(steps))
+    return fps
+
+
+def frame_rate_scale(fps: np.ndarray) -> np.ndarray:
+    """(T, 3) the factor on each order's lambda (velocity, acceleration, jerk) at frame rates fps (T,): (fps /
+    REFERENCE_FPS)^(2k) for order k. The configured lambdas are per frame at REFERENCE_FPS; a k-th difference
+    over frames is the k-th derivative times (1 / fps)^k, so scaling each lambda by fps^(2k) makes the penalty the
+    same integral of squared derivatives at every frame rate: one continuous-time smoother sampled at each video's
+    rate, whose -3 dB frequency in Hz stays (`cutoff_hz`: the body's 2.61 Hz at 30 fps is 2.72 / 2.62 / 2.58 Hz
+    at 15 / 25 / 60 fps, the hands' 2.27 Hz 2.34 / 2.28 / 2.25; with per-frame lambdas left as configured they
+    would be 1.30 / 2.17 / 5.21 Hz: a 15 fps video smoothed at half the Hz, a 60 fps one at twice)."""
+    ratio = np.asarray(fps, np.float64)[:, None] / REFERENCE_FPS
+    return ratio ** (2.0 * np.arange(1, 4))
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # The banded solver
 # ---------------------------------------------------------------------------------------------------------------
@@ -281,8 +319,9 @@ def penalty_bands(segment_ids: np.ndarray, lambdas: np.ndarray, scale: np.ndarra
     """sum_k l_k D_k^T D_k in LAPACK upper banded form (BANDWIDTH + 1, T), windows inside one segment only.
 
     segment_ids: (T,) int, contiguous runs (equal ids mark one segment); lambdas: (3,) for orders 1, 2, 3;
-    scale: optional (T,) > 0, a factor on every difference row starting at that frame (constant within a segment:
-    e.g. one per video, `hand_noise_scale`).
+    scale: optional factor on every difference row starting at that frame, constant within a segment: (T,) > 0 for
+    every order (e.g. one per video, `hand_noise_scale`) or (T, 3) > 0 per order (`frame_rate_scale`, or its
+    product with a (T,) one).
     ab[BANDWIDTH + i - j, j] = A[i, j] for i <= j (scipy.linalg.solveh_banded's layout).
     """
     n = len(segment_ids)
@@ -294,7 +333,7 @@ def penalty_bands(segment_ids: np.ndarray, lambdas: np.ndarray, scale: np.ndarra
         # Row r of D_k spans frames r..r+k; keep it only if they all lie in one (contiguous) segment.
         valid = (segment_ids[:-order] == segment_ids[order:]).astype(np.float64) * lam
         if scale is not None:
-            valid = valid * scale[:-order]
+            valid = valid * (scale[:-order] if scale.ndim == 1 else scale[:-order, order - 1])
         rows = n - order
         for a in range(order + 1):
             for b in range(a, order + 1):
@@ -321,7 +360,7 @@ def whittaker_smooth(values: np.ndarray, weights: np.ndarray, segment_ids: np.nd
     values: (T, C) float64 observations; NaN allowed where the weight is 0 (a frame without evidence carries no
     value). weights: (T,) data weights >= 0 (0: no evidence; the solution there is filled from the neighbours).
     segment_ids: (T,) int, contiguous runs; lambdas: (3,) velocity, acceleration, jerk (per frame); scale: optional
-    (T,) > 0 factor on the lambdas, constant within a segment (`penalty_bands`).
+    (T,) or (T, 3) > 0 factor on the lambdas (all orders, or per order), constant within a segment (`penalty_bands`).
     Returns (T, C) minimisers of sum_t w_t |x_t - y_t|^2 + sum_k l_k |D_k x|^2, segment by segment. A segment whose
     weighted frames cannot pin the penalty's null space (fewer than k weighted frames where l_k is the lowest
     non-zero order: constants, lines or parabolas pass the penalty free) is returned as it is.
@@ -551,7 +590,7 @@ def hand_noise_scale(sigma_deg: np.ndarray, windows: np.ndarray, reference_deg: 
 def smooth_rotations(rotmats: torch.Tensor, weights: np.ndarray, seg: np.ndarray, lambdas: np.ndarray,
                      scale: np.ndarray | None = None) -> torch.Tensor:
     """Smooth rotations (T, J, 3, 3) float64 in 6D and map back to SO(3) (Gram-Schmidt). Returns (T, J, 3, 3).
-    scale: optional (T,) factor on the lambdas, constant within a segment (`whittaker_smooth`)."""
+    scale: optional (T,) or (T, 3) factor on the lambdas, constant within a segment (`whittaker_smooth`)."""
     t, j = rotmats.shape[:2]
     sixd = rotmat_to_6d(rotmats).reshape(t, j * 6).numpy()
     smoothed = whittaker_smooth(sixd, weights, seg, lambdas, scale)
@@ -589,17 +628,19 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
     shard_seg, passed = evidence_segments(shard_seg, w["body"] > 0, refined.column("timestamp_s").to_numpy(),
                                           settings.max_gap_s)
     lam = settings.group_lambdas()
+    # Each video's lambdas at its own frame rate: the same smoother in Hz whatever the rate (`frame_rate_scale`).
+    rate = frame_rate_scale(frame_rates(vids, refined.column("timestamp_s").to_numpy()))
 
     out: dict[str, Any] = {name: refined.column(name) for name in refined.schema.names}
     # Body rotations: pelvis and 21 body joints. The face's rotations (jaw and both eyes) with the jaw's weights.
     body_rotvecs = np.concatenate((params["global_orient"][:, None], params["body_pose"]), axis=1)
     body_sm = rotmat_to_rotvec(smooth_rotations(rotvec_to_rotmat(torch.from_numpy(body_rotvecs)), w["body"],
-                                                shard_seg, lam["body"]))
+                                                shard_seg, lam["body"], rate))
     global_orient, body_pose = body_sm[:, 0], body_sm[:, 1:22]
     face_rotvecs = np.stack([params["jaw_pose"]] + [schemas.column_to_numpy(refined, c, np.float64)
                                                     for c in ("leye_pose", "reye_pose")], axis=1)
     face_sm = rotmat_to_rotvec(smooth_rotations(rotvec_to_rotmat(torch.from_numpy(face_rotvecs)), w["jaw"],
-                                                shard_seg, lam["jaw"]))
+                                                shard_seg, lam["jaw"], rate))
     jaw = face_sm[:, 0]
     out["leye_pose"] = face_sm[:, 1].numpy().astype(np.float32)
     out["reye_pose"] = face_sm[:, 2].numpy().astype(np.float32)
@@ -615,14 +656,14 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
                                      settings.hand_reference_noise_deg)
         noise_scale[side] = np.ones(n) if scale is None else scale
         sm = rotmat_to_rotvec(smooth_rotations(rotvec_to_rotmat(full), w[f"{side}_hand"], shard_seg,
-                                               lam[f"{side}_hand"], scale))
+                                               lam[f"{side}_hand"], noise_scale[side][:, None] * rate))
         out[f"{side}_hand_pose"] = (sm.numpy() - means[side]).astype(np.float32)
     # Wrist orientations: smoothed with the hands' weights, then the forearms re-solved to carry them.
     wrist_glob = wrist_glob_rotmats(torch.from_numpy(params["global_orient"]), torch.from_numpy(params["body_pose"]))
     wrist_targets = torch.stack([smooth_rotations(wrist_glob[:, k:k + 1], w[f"{side}_wrist"], shard_seg,
-                                                  lam[f"{side}_wrist"])[:, 0]
+                                                  lam[f"{side}_wrist"], rate)[:, 0]
                                  for k, side in enumerate(SIDES)], dim=1)
-    betas = whittaker_smooth(params["betas"], w["betas"], shard_seg, lam["betas"])
+    betas = whittaker_smooth(params["betas"], w["betas"], shard_seg, lam["betas"], rate)
     rest = torch.from_numpy(rest_joints_of(body_model, betas))
     axes = arm_rest_bones(rest)["forearm_axes"]
     # Every frame of a smoothed segment (evidence, or a short gap filled from both sides) carries its wrists.
@@ -631,7 +672,7 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
                                         math.radians(settings.forearm_twist_limit_deg))
     transl_cam = np.concatenate((params["transl"],
                                  schemas.column_to_numpy(refined, "camera_weak_perspective", np.float64)), axis=1)
-    transl_cam = whittaker_smooth(transl_cam, w["translation"], shard_seg, lam["translation"])
+    transl_cam = whittaker_smooth(transl_cam, w["translation"], shard_seg, lam["translation"], rate)
     if settings.image_pass_iterations > 0 and keypoints is not None:
         offsets = None
         if settings.full_hand_targets:
@@ -642,12 +683,12 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
                 torch.from_numpy(out["right_hand_pose"].astype(np.float64).reshape(n, 45)))
             offsets = hand_offsets(body_model.joints_forward(rotmats, rest)[1].numpy())
         body_pose, twist = _image_pass(refined, keypoints, hands, settings, global_orient, body_pose, rest,
-                                       transl_cam, wrist_targets, axes, use, shard_seg, lam["body"], offsets)
+                                       transl_cam, wrist_targets, axes, use, shard_seg, lam["body"], offsets, rate)
 
     if settings.finger_pass_iterations > 0 and hands is not None:
         for side, fingers in _finger_pass(refined, hands, body_model, settings, global_orient, body_pose, rest,
                                           transl_cam, out, shard_seg, lam, vids, means, params,
-                                          {side: w[f"{side}_hand"] for side in SIDES}, noise_scale).items():
+                                          {side: w[f"{side}_hand"] for side in SIDES}, noise_scale, rate).items():
             out[f"{side}_hand_pose"] = fingers
 
     out["global_orient"] = global_orient.numpy().astype(np.float32)
@@ -655,7 +696,7 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
     out["jaw_pose"] = jaw.numpy().astype(np.float32)
     out["betas"] = betas.astype(np.float32)
     out["expression"] = whittaker_smooth(params["expression"], w["expression"], shard_seg,
-                                         lam["expression"]).astype(np.float32)
+                                         lam["expression"], rate).astype(np.float32)
     out["transl"] = transl_cam[:, :3].astype(np.float32)
     out["camera_weak_perspective"] = transl_cam[:, 3:].astype(np.float32)
     for k, side in enumerate(SIDES):
@@ -670,9 +711,11 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
 def _image_pass(refined: pa.Table, keypoints: pa.Table, hands: pa.Table | None, settings: SmoothSettings,
                 global_orient: torch.Tensor, body_pose: torch.Tensor, rest: torch.Tensor, transl_cam: np.ndarray,
                 wrist_targets: torch.Tensor, axes: torch.Tensor, use: torch.Tensor, shard_seg: np.ndarray,
-                lambdas: np.ndarray, hand_offsets: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                lambdas: np.ndarray, hand_offsets: np.ndarray | None = None,
+                rate_scale: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The final image-consistency pass on the smoothed arms, then the forearms re-solved for the smoothed wrists.
-    hand_offsets: (N, 2, 16, 3) m with `full_hand_targets` (the smoothed hands' joints from their wrists)."""
+    hand_offsets: (N, 2, 16, 3) m with `full_hand_targets` (the smoothed hands' joints from their wrists);
+    rate_scale: (N, 3) the lambdas' factor at each frame's rate (`frame_rate_scale`)."""
     from .camera import table_camera
     from .refine import hand_supervision, supervision
     from .smooth_image import image_consistency_pass
@@ -690,7 +733,7 @@ def _image_pass(refined: pa.Table, keypoints: pa.Table, hands: pa.Table | None, 
         global_orient, body_pose, rest, torch.from_numpy(transl_cam[:, :3]), torch.from_numpy(cam), kp, conf, hand_t,
         hand_w, wrist_targets, shard_seg, lambdas, settings.weight_hand_2d, settings.image_pass_iterations,
         settings.image_pass_temporal_scale, *(torch.from_numpy(a) for a in table_camera(refined)[1:]),
-        settings.camera, hand_offsets, fit_wrists=settings.full_hand_targets)
+        settings.camera, hand_offsets, fit_wrists=settings.full_hand_targets, rate_scale=rate_scale)
     return realign_forearms(global_orient, body_pose, wrist_targets, axes, use, settings.method,
                             math.radians(settings.forearm_twist_limit_deg))
 
@@ -699,11 +742,12 @@ def _finger_pass(refined: pa.Table, hands: pa.Table, body_model: Any, settings: 
                  global_orient: torch.Tensor, body_pose: torch.Tensor, rest: torch.Tensor, transl_cam: np.ndarray,
                  out: dict[str, Any], shard_seg: np.ndarray, lam: dict[str, np.ndarray], vids: np.ndarray,
                  means: dict[str, np.ndarray], params: dict[str, np.ndarray], hand_weights: dict[str, np.ndarray],
-                 noise_scale: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+                 noise_scale: dict[str, np.ndarray], rate_scale: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The finger image pass (operators/smooth_fingers.py) on the final arms and wrists: {side: stored hand pose
     (N, 15, 3) float32}, for the sides that have landmarks. params: the refined table's (`read_params`);
     hand_weights, noise_scale: {side: (N,)} the smoother's finger data weights and lambda factors (the estimates'
-    noise is hand_reference_noise_deg x sqrt(factor), `hand_noise_scale`)."""
+    noise is hand_reference_noise_deg x sqrt(factor), `hand_noise_scale`); rate_scale: (N, 3) the motion prior's
+    factor at each frame's rate (`frame_rate_scale`)."""
     from .arm_fit import hand_targets_at_scale, landmark_targets
     from .backends.hand_ik import HAND21_FROM_MEDIAPIPE, hand_skeleton
     from .camera import table_camera
@@ -753,7 +797,8 @@ def _finger_pass(refined: pa.Table, hands: pa.Table, body_model: Any, settings: 
         theta = finger_image_pass(full, estimate, hand_weights[side][rows], reference * np.sqrt(noise_scale[side][rows]),
                                   wrist_glob, wrist_pos, rest21, lm.numpy(), w[rows], noise, shard_seg[rows],
                                   mu, cam_t[rows], focal[rows], principal[rows], settings.camera,
-                                  settings.finger_pass_iterations)
+                                  settings.finger_pass_iterations,
+                                  None if rate_scale is None else rate_scale[rows])
         pose = out[f"{side}_hand_pose"].astype(np.float32).copy()
         pose[rows] = (theta.numpy() - means[side]).reshape(pose[rows].shape).astype(np.float32)
         fitted[side] = pose

@@ -148,7 +148,7 @@ def finger_image_pass(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tens
                       rest_points: torch.Tensor, landmarks_2d: np.ndarray, weights: np.ndarray,
                       noise_hand_sizes: np.ndarray, segment: np.ndarray, mu: np.ndarray, cam: torch.Tensor,
                       focal: torch.Tensor, principal: torch.Tensor, camera: CameraModel = "perspective",
-                      iterations: int = ITERATIONS) -> torch.Tensor:
+                      iterations: int = ITERATIONS, mu_scale: np.ndarray | None = None) -> torch.Tensor:
     """Re-fit one hand's 15 finger rotations over all frames (module docstring). float64 throughout.
 
     finger_rotvecs: (T, 15, 3) radians, the smoother's FULL finger rotations (the start); estimate_rotvecs
@@ -158,8 +158,9 @@ def finger_image_pass(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tens
     (T, 21, 2) px in the 21-point tree order (any value where the weight is 0); weights (T,) >= 0 (the hand score
     where the landmarks count, else 0); noise_hand_sizes (T,) the landmark noise sigma_v (`landmark_noise_hand_sizes`);
     segment (T,) int smoothing segments (no motion prior across a change); mu (3,) the motion prior's velocity,
-    acceleration and jerk weights per rad^2; cam (T, 3), focal (T, 2), principal (T, 2): the run's camera.
-    Returns (T, 15, 3) the fitted full finger rotations.
+    acceleration and jerk weights per rad^2; cam (T, 3), focal (T, 2), principal (T, 2): the run's camera;
+    mu_scale: optional (T, 3) factor on mu per order, constant within a segment (the smoother's
+    `frame_rate_scale`). Returns (T, 15, 3) the fitted full finger rotations.
     """
     theta0 = finger_rotvecs.to(torch.float64)
     n = theta0.shape[0]
@@ -178,7 +179,7 @@ def finger_image_pass(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tens
     scale = torch.where(use, torch.sqrt(torch.from_numpy(w)) / (torch.from_numpy(np.asarray(noise_hand_sizes))
                                                                  * size.clamp_min(1e-6)), torch.zeros(()))
     pts = torch.tensor(FINGER_POINTS)                                                 # (5, 2)
-    temporal = penalty_bands(np.asarray(segment), np.asarray(mu, np.float64))  # (4, T) upper
+    temporal = penalty_bands(np.asarray(segment), np.asarray(mu, np.float64), mu_scale)  # (4, T) upper
     # Finger f's unknowns are columns f * 6T + 6 t + c (c: joint x component): five independent blocks, each banded
     # with the motion prior at offsets 6, 12, 18 (the same component 1-3 frames on) and the frame's own 6 x 6; in
     # LAPACK's lower layout (lower[d, j] = A[j + d, j]), which factors ~3x faster than the upper one at this band.
@@ -217,7 +218,8 @@ def finger_pass_cost(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tenso
                      estimate_noise_rad: np.ndarray, wrist_glob: torch.Tensor, wrist_pos: torch.Tensor,
                      rest_points: torch.Tensor, landmarks_2d: np.ndarray, weights: np.ndarray,
                      noise_hand_sizes: np.ndarray, segment: np.ndarray, mu: np.ndarray, cam: torch.Tensor,
-                     focal: torch.Tensor, principal: torch.Tensor, camera: CameraModel = "perspective") -> float:
+                     focal: torch.Tensor, principal: torch.Tensor, camera: CameraModel = "perspective",
+                     mu_scale: np.ndarray | None = None) -> float:
     """The pass's objective at finger_rotvecs (module docstring; the ridge left out), evaluated directly."""
     w = np.asarray(weights, np.float64)
     u = torch.from_numpy(np.where((w > 0)[:, None, None], np.asarray(landmarks_2d, np.float64), 0.0))
@@ -230,5 +232,5 @@ def finger_pass_cost(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tenso
     est = (((finger_rotvecs - estimate_rotvecs) ** 2).sum((-1, -2)) * torch.from_numpy(
         np.asarray(estimate_weights, np.float64) / np.asarray(estimate_noise_rad, np.float64) ** 2)).sum()
     x = finger_rotvecs.reshape(len(w), 45).numpy()
-    temporal = float((x * banded_matvec(penalty_bands(np.asarray(segment), np.asarray(mu)), x)).sum())
+    temporal = float((x * banded_matvec(penalty_bands(np.asarray(segment), np.asarray(mu), mu_scale), x)).sum())
     return float(data + est) + temporal

@@ -37,6 +37,65 @@ def test_banded_solver_equals_the_dense_normal_equations():
                                atol=1e-10)
 
 
+def test_per_order_scale_equals_the_dense_normal_equations():
+    """penalty_bands' (T, 3) scale weighs each order's difference rows by its own column (rows starting at a frame
+    take that frame's factor); a (T,) scale is the same factor on every order."""
+    rng = np.random.default_rng(2)
+    n = 40
+    seg = np.repeat([0, 1], [25, 15])
+    lambdas = np.array([0.5, 2.0, 10.0])
+    scale = np.repeat(rng.uniform(0.2, 3.0, (2, 3)), [25, 15], axis=0)           # constant within a segment
+    ab = sm.penalty_bands(seg, lambdas, scale)
+    dense = np.zeros((n, n))
+    for k, lam in enumerate(lambdas, start=1):
+        d = np.diff(np.eye(n), k, axis=0)
+        keep = seg[:-k] == seg[k:]
+        d = d[keep] * np.sqrt(lam * scale[:-k, k - 1][keep])[:, None]
+        dense += d.T @ d
+    got = np.zeros((n, n))
+    for off in range(sm.BANDWIDTH + 1):
+        idx = np.arange(n - off)
+        got[idx, idx + off] = ab[sm.BANDWIDTH - off, off:]
+    np.testing.assert_allclose(np.triu(got), np.triu(dense), atol=1e-12)
+    one = rng.uniform(0.2, 3.0, n)
+    np.testing.assert_array_equal(sm.penalty_bands(seg, lambdas, one),
+                                  sm.penalty_bands(seg, lambdas, np.repeat(one[:, None], 3, axis=1)))
+
+
+def test_frame_rates_are_per_video_from_the_timestamps():
+    vids = np.array(["a"] * 5 + ["b"] * 4 + ["c"])
+    t = np.r_[np.arange(5) / 25.0, 0.5 + np.arange(4) / 60.0, 0.0]
+    t[2] = t[1]                                        # a repeated timestamp does not count as a step
+    fps = sm.frame_rates(vids, t)
+    np.testing.assert_allclose(fps, [25.0] * 5 + [60.0] * 4 + [sm.REFERENCE_FPS])
+    np.testing.assert_allclose(sm.frame_rate_scale(np.array([60.0, 15.0])), [[4, 16, 64], [0.25, 0.0625, 0.015625]])
+
+
+@pytest.mark.parametrize("group", ("body", "left_hand", "betas"))
+def test_the_smoother_is_the_same_in_hz_at_every_frame_rate(group):
+    """A sine at the group's 30 fps cut-off, sampled at 15 / 25 / 60 fps and smoothed with the lambdas scaled to
+    each rate, keeps the 30 fps gain (1 / sqrt(2)) within 3 % at 25 and 60 fps and 6 % at 15 (Nyquist 7.5 Hz, where
+    the sampled differences depart most from derivatives), and the cut-off itself stays within 3 % / 5 %; with the
+    per-frame lambdas as configured the gain would swing from below 0.5 to above 0.85."""
+    lambdas = sm.SmoothSettings().group_lambdas()[group]
+    f = sm.cutoff_hz(lambdas, 30.0)
+    gains, unscaled = {}, {}
+    for fps in (15.0, 25.0, 60.0):
+        n = int(100 * fps)
+        y = np.sin(2 * np.pi * f * np.arange(n) / fps)[:, None]
+        inner = slice(n // 5, n - n // 5)
+        rate = sm.frame_rate_scale(np.full(n, fps))
+        for out, scale in ((gains, rate), (unscaled, None)):
+            x = sm.whittaker_smooth(y, np.ones(n), np.zeros(n, int), lambdas, scale)
+            out[fps] = float(np.sqrt((x[inner, 0] ** 2).mean() / (y[inner, 0] ** 2).mean()))
+    for fps, gain in gains.items():
+        tolerance = 0.06 if fps < 20 else 0.03
+        assert gain == pytest.approx(1 / np.sqrt(2), rel=tolerance), (fps, gains)
+        rate = sm.frame_rate_scale(np.array([fps]))[0]
+        assert sm.cutoff_hz(lambdas * rate, fps) == pytest.approx(f, rel=tolerance - 0.01), fps
+    assert unscaled[15.0] < 0.5 and unscaled[60.0] > 0.85, unscaled
+
+
 def test_smoother_preserves_cubics_and_reduces_noise():
     t = np.linspace(0, 1, 200)
     cubic = (1 - 2 * t + 3 * t ** 2 - t ** 3)[:, None]
@@ -243,7 +302,8 @@ def test_cutoff_hz_is_the_measured_minus_3_db_point(group):
     inner = slice(500, n - 500)                        # far from the segment ends
     gain = np.sqrt((out[inner, 0] ** 2).mean() / (y[inner, 0] ** 2).mean())
     assert gain == pytest.approx(1 / np.sqrt(2), rel=0.01)
-    # The frame rate scales it; the velocity term alone has its own.
+    # Per-frame lambdas scale it with the frame rate (smooth_tables scales them back: frame_rate_scale); the
+    # velocity term alone has its own.
     assert sm.cutoff_hz(lambdas, 60.0) == pytest.approx(2 * f)
     assert sm.cutoff_hz(np.array([1.0, 0.0, 0.0]), 30.0) == pytest.approx(3.13, abs=0.01)
 
