@@ -124,8 +124,9 @@ def test_floor_hand_joints_within_0_15_hand_sizes(figures, clip):
         assert not np.isfinite(value) or value <= FLOOR_HAND_SIZES, (clip, k, value)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 9 floor not met yet on every clip (asl_house 3.1 % / 3.2 %, "
-                                       "asl_wrong_what right 3.1 %, selfie_signing 2.6 % / 3.1 %; issue 9 note)")
+@pytest.mark.xfail(strict=True, reason="issue 9 floor not met yet on every clip (asl_house 3.1 % / 3.1 %, "
+                                       "asl_wrong_what right 3.1 %, selfie_signing 2.6 % / 3.1 %: the detectors' "
+                                       "wrists and the upper arms' reach; issue 9 note)")
 def test_floor_every_arm_joint_within_2_5_percent_of_the_box(figures):
     worst = {}
     for clip in CLIPS:
