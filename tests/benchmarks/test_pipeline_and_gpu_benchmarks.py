@@ -151,14 +151,16 @@ def test_long_video_streams_its_frames(tmp_path, capsys):
 
 
 def _columns(table_name: str, **arrays):
-    """A pyarrow table of some of a declared table's vector columns (their fields, shape metadata and all)."""
+    """A pyarrow table of some of a declared table's columns (their fields, shape metadata and all)."""
     import pyarrow as pa
 
     from tamaththul3d import schemas
 
     schema = schemas.get(table_name)
     fields = [schema.field(k) for k in arrays]
-    return pa.table([schemas.numpy_to_column(v, f) for f, v in zip(fields, arrays.values())], schema=pa.schema(fields))
+    columns = [schemas.numpy_to_column(v, f) if pa.types.is_fixed_size_list(f.type) else pa.array(v, type=f.type)
+               for f, v in zip(fields, arrays.values())]
+    return pa.table(columns, schema=pa.schema(fields))
 
 
 def test_realvideo_splits_the_detectors_wrist_offset_along_and_across_the_hand():
@@ -190,3 +192,59 @@ def test_realvideo_splits_the_detectors_wrist_offset_along_and_across_the_hand()
     assert right["frames"] == n - 50
     assert abs(right["along_mean"] - 0.3) < 0.01 and abs(right["across_mean"] - 0.1) < 0.01, right
     assert 0.03 < right["along_std"] < 0.07 and 0.03 < right["across_std"] < 0.07, right
+
+
+def test_detector_consistency_maps_the_mirrored_run_back_and_measures_what_differs():
+    """A mirror-exact detector (the mirrored run's landmarks at W - u, sides swapped) scores 0; moving the mirrored
+    run's left wrist by 3 px and its right hand by 0.2 hand sizes shows up as exactly that, on the original's right
+    side; a low-confidence landmark and a hand only one run found are left out (and counted)."""
+    import numpy as np
+
+    bench = _load("detector_consistency")
+    rng = np.random.default_rng(1)
+    n, width = 30, 640
+    pose = rng.uniform(50.0, 590.0, (n, 33, 2))
+    conf = np.ones((n, 33))
+    hand = {"left": rng.uniform(50.0, 590.0, (n, 21, 2)), "right": rng.uniform(50.0, 590.0, (n, 21, 2))}
+    hand["right"][5] = np.nan                                     # not found in the original: one run only
+    boxes = np.tile([100.0, 20.0, 500.0, 220.0], (n, 1))           # 200 px tall
+
+    def mirrored(points):
+        out = points.copy()
+        out[..., 0] = width - out[..., 0]
+        return out
+
+    swap = np.arange(33)
+    for a, b in bench.ARM_PAIRS.values():
+        swap[[a, b]] = [b, a]
+    original = {"keypoints": _columns("keypoints", image_width=np.full(n, width, np.int32), keypoints_2d=pose,
+                                      keypoints_conf=conf),
+                "detections": _columns("detections", person_box=boxes),
+                "hands": _columns("hands", left_keypoints_2d=hand["left"], right_keypoints_2d=hand["right"])}
+    flip_pose, flip_conf = mirrored(pose)[:, swap], conf[:, swap].copy()
+    flip_left = mirrored(hand["right"])
+    flip_left[5] = rng.uniform(50.0, 590.0, (21, 2))              # the mirrored run found it
+
+    def run(pose_b, conf_b, left_b, right_b):
+        return bench.consistency(original, {
+            "keypoints": _columns("keypoints", image_width=np.full(n, width, np.int32), keypoints_2d=pose_b,
+                                  keypoints_conf=conf_b),
+            "hands": _columns("hands", left_keypoints_2d=left_b, right_keypoints_2d=right_b)})
+
+    exact = run(flip_pose, flip_conf, flip_left, mirrored(hand["left"]))
+    assert exact["arm_worst_box_percent"] == 0.0
+    assert exact["hands"]["left"]["hand_sizes"] == 0.0 and exact["hands"]["right"]["frames_both"] == n - 1
+    assert exact["hands"]["right"]["frames_one_run_only"] == 1
+    moved_pose = flip_pose.copy()
+    moved_pose[:, 15, 1] += 3.0                                   # the mirrored run's left wrist = original right
+    flip_conf[:10, 16] = 0.1                                      # the original's left wrist unseen there
+    size = np.linalg.norm(hand["right"][:, 9] - hand["right"][:, 0], axis=-1)
+    moved_hand = flip_left.copy()
+    moved_hand[:, :, 1] += 0.2 * np.nan_to_num(size)[:, None]                     # the mirrored left hand = the original's right
+    moved = run(moved_pose, flip_conf, flip_left, mirrored(hand["left"]))
+    assert moved["pose"]["wrist"]["frames"] == 2 * n - 10
+    assert moved["pose"]["wrist"]["px"] == pytest.approx(3.0 * n / (2 * n - 10), abs=1e-3)
+    assert moved["pose"]["elbow"]["px"] == 0.0
+    shifted = run(flip_pose, conf[:, swap], moved_hand, mirrored(hand["left"]))
+    assert shifted["hands"]["right"]["hand_sizes"] == pytest.approx(0.2, abs=1e-4)
+    assert shifted["hands"]["left"]["hand_sizes"] == 0.0

@@ -1,0 +1,158 @@
+"""How repeatable the embedded detectors are: each shared clip against its own mirror image (issue 9's floors).
+
+    python benchmarks/detector_consistency.py --json [--videos ../shared/data/videos]
+
+The image-agreement floors (benchmarks/realvideo.py) judge the avatar against MediaPipe's own detections. How far
+those detections are from the signer is not measurable without ground truth, but a lower bound on their error is:
+the same frames mirrored left to right show the same signer, so an exact detector would give the mirrored
+landmarks. For each clip this runs the embedded default's per-frame operators (`ShardWorker.annotate_video`: pose,
+hands) on the video and on a mirrored copy (cv2.flip, same frame rate), maps the mirrored detections back
+(u -> W - u in continuous pixel coordinates, the subject's left and right swapped) and prints, over frames where
+both runs see the landmark:
+- pose: MediaPipe Pose's shoulders, elbows and wrists (confidence >= 0.5 in both), mean distance in px and in %
+  of the signer box height (the original run's `person_box`), per joint (both sides pooled), and `arm_worst`;
+- hands: the hand estimator's 21 landmarks of each side against the mirrored run's other side, mean px and hand
+  sizes (the original's wrist -> middle-knuckle length), frames where both found that hand; and how many frames
+  only one run found it (`frames_one_run_only`).
+The disagreement of the two runs is half detector noise, half (what is not flip-equivariant in the model)
+systematic; either way an avatar cannot be expected to agree with one run much better than the runs agree with
+each other, so these figures say how much of the floors' margin the detectors themselves use.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+DEFAULT_VIDEOS = Path(__file__).resolve().parents[1] / "../shared/data/videos"
+#: MediaPipe Pose arm landmarks (subject's left, right) per joint.
+ARM_PAIRS = {"shoulder": (11, 12), "elbow": (13, 14), "wrist": (15, 16)}
+MIN_CONF = 0.5
+
+
+def mirror_video(src: Path, dst: Path) -> None:
+    """Write src mirrored left to right (every frame, same frame rate) to dst (mp4v)."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(src))
+    fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
+    out = None
+    try:
+        while True:
+            ok, frame = cap.read()
+            if not ok:
+                break
+            if out is None:
+                out = cv2.VideoWriter(str(dst), cv2.VideoWriter_fourcc(*"mp4v"), fps,
+                                      (frame.shape[1], frame.shape[0]))
+            out.write(cv2.flip(frame, 1))
+    finally:
+        cap.release()
+        if out is not None:
+            out.release()
+    if out is None:
+        raise SystemExit(f"{src}: no frame could be decoded; is it a video?")
+
+
+def unmirror_points(points: np.ndarray, width: np.ndarray) -> np.ndarray:
+    """(N, P, 2) px detected on mirrored frames -> the original frames' coordinates: u -> W - u (continuous pixel
+    coordinates, as MediaPipe's normalised x times the width), v unchanged. width: (N,) px."""
+    out = np.array(points, np.float64, copy=True)
+    out[..., 0] = width[:, None] - out[..., 0]
+    return out
+
+
+def consistency(original: dict[str, Any], mirrored: dict[str, Any]) -> dict[str, Any]:
+    """The figures of one clip (module docstring) from the per-frame tables of the two runs (same frames)."""
+    from tamaththul3d import schemas
+
+    kp_a, kp_b = original["keypoints"], mirrored["keypoints"]
+    if kp_a.num_rows != kp_b.num_rows:
+        raise ValueError(f"the mirrored run has {kp_b.num_rows} frames, the original {kp_a.num_rows}")
+    width = kp_a.column("image_width").to_numpy().astype(np.float64)
+    box = schemas.column_to_numpy(original["detections"], "person_box", np.float64)
+    box_h = box[:, 3] - box[:, 1]
+    uv_a = schemas.column_to_numpy(kp_a, "keypoints_2d", np.float64)
+    uv_b = unmirror_points(schemas.column_to_numpy(kp_b, "keypoints_2d", np.float64), width)
+    conf_a = schemas.column_to_numpy(kp_a, "keypoints_conf", np.float64)
+    conf_b = schemas.column_to_numpy(kp_b, "keypoints_conf", np.float64)
+    pose: dict[str, Any] = {}
+    for joint, (left, right) in ARM_PAIRS.items():
+        # The subject's left in the original is the mirrored run's right.
+        d_px, d_box = [], []
+        for a, b in ((left, right), (right, left)):
+            ok = (conf_a[:, a] >= MIN_CONF) & (conf_b[:, b] >= MIN_CONF) & np.isfinite(box_h) & (box_h > 0)
+            dist = np.linalg.norm(uv_a[ok, a] - uv_b[ok, b], axis=-1)
+            d_px.append(dist)
+            d_box.append(100.0 * dist / box_h[ok])
+        px, share = np.concatenate(d_px), np.concatenate(d_box)
+        pose[joint] = {"frames": int(px.size), "px": _r(px.mean()) if px.size else None,
+                       "box_percent": _r(share.mean()) if share.size else None}
+    worst = [v["box_percent"] for v in pose.values() if v["box_percent"] is not None]
+    hands: dict[str, Any] = {}
+    ha, hb = original["hands"], mirrored["hands"]
+    for side, other in (("left", "right"), ("right", "left")):
+        lm_a = schemas.column_to_numpy(ha, f"{side}_keypoints_2d", np.float64)
+        lm_b = unmirror_points(schemas.column_to_numpy(hb, f"{other}_keypoints_2d", np.float64), width)
+        found_a, found_b = np.isfinite(lm_a).all((-1, -2)), np.isfinite(lm_b).all((-1, -2))
+        both = found_a & found_b
+        size = np.linalg.norm(lm_a[:, 9] - lm_a[:, 0], axis=-1)
+        dist = np.linalg.norm(lm_a[both] - lm_b[both], axis=-1).mean(-1) if both.any() else np.zeros(0)
+        hands[side] = {"frames_both": int(both.sum()), "frames_one_run_only": int((found_a ^ found_b).sum()),
+                       "px": _r(dist.mean()) if dist.size else None,
+                       "hand_sizes": _r((dist / size[both]).mean()) if dist.size else None}
+    return {"frames": int(kp_a.num_rows), "pose": pose, "arm_worst_box_percent": max(worst) if worst else None,
+            "hands": hands}
+
+
+def _r(v: float, digits: int = 4) -> float | None:
+    return None if not np.isfinite(v) else round(float(v), digits)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--videos", type=Path, default=DEFAULT_VIDEOS, help="folder of .mp4 files")
+    ap.add_argument("--json", action="store_true", help="print the JSON object only, on one line")
+    args = ap.parse_args(argv)
+    videos = sorted(args.videos.glob("*.mp4"))
+    if not videos:
+        raise SystemExit(f"no .mp4 videos under {args.videos.resolve()} (the shared sample data lives in "
+                         "../shared/data/videos next to the project root); pass --videos")
+    os.environ.setdefault("MPLCONFIGDIR", tempfile.mkdtemp(prefix="mpl_"))
+    import cv2
+    import torch
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    from tamaththul3d.kinematics.standin import write_standin_model
+    from tamaththul3d.workflow.config import Config
+    from tamaththul3d.workflow.run.runner import ShardWorker
+
+    model_dir = Path(tempfile.mkdtemp(prefix="bench_standin_"))
+    write_standin_model(model_dir)
+    worker = ShardWorker(Config().replace(body_model={"path": str(model_dir), "allow_standin": False}))
+    worker.setup()
+    per_clip = {}
+    with tempfile.TemporaryDirectory(prefix="mirrored_") as tmp:
+        for path in videos:
+            flipped = Path(tmp) / path.name
+            mirror_video(path, flipped)
+            original = worker.annotate_video(path.stem, str(path)).tables
+            mirrored = worker.annotate_video(path.stem, str(flipped)).tables
+            per_clip[path.stem] = consistency(original, mirrored)
+    out = {"benchmark": "embedded detectors against their own mirror image (lower bound on their error)",
+           "per_clip": per_clip}
+    print(json.dumps(out, indent=None if args.json else 1))
+    return out
+
+
+if __name__ == "__main__":
+    main()
