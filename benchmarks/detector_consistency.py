@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import tempfile
 from pathlib import Path
@@ -31,6 +30,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))         # realvideo's clip list and embedded worker
 
 DEFAULT_VIDEOS = Path(__file__).resolve().parents[1] / "../shared/data/videos"
 #: MediaPipe Pose arm landmarks (subject's left, right) per joint.
@@ -122,24 +122,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--videos", type=Path, default=DEFAULT_VIDEOS, help="folder of .mp4 files")
     ap.add_argument("--json", action="store_true", help="print the JSON object only, on one line")
     args = ap.parse_args(argv)
-    videos = sorted(args.videos.glob("*.mp4"))
-    if not videos:
-        raise SystemExit(f"no .mp4 videos under {args.videos.resolve()} (the shared sample data lives in "
-                         "../shared/data/videos next to the project root); pass --videos")
-    os.environ.setdefault("MPLCONFIGDIR", tempfile.mkdtemp(prefix="mpl_"))
-    import cv2
-    import torch
+    from realvideo import clip_paths, embedded_worker
 
-    torch.set_num_threads(1)
-    cv2.setNumThreads(1)
-    from tamaththul3d.kinematics.standin import write_standin_model
-    from tamaththul3d.workflow.config import Config
-    from tamaththul3d.workflow.run.runner import ShardWorker
-
-    model_dir = Path(tempfile.mkdtemp(prefix="bench_standin_"))
-    write_standin_model(model_dir)
-    worker = ShardWorker(Config().replace(body_model={"path": str(model_dir), "allow_standin": False}))
-    worker.setup()
+    videos = clip_paths(args.videos)
+    worker, _, _ = embedded_worker()
     per_clip = {}
     with tempfile.TemporaryDirectory(prefix="mirrored_") as tmp:
         for path in videos:

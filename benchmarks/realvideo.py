@@ -222,6 +222,39 @@ def floors(per_clip: dict[str, Any]) -> dict[str, Any]:
             "final": worst}
 
 
+def clip_paths(folder: Path) -> list[Path]:
+    """The .mp4 files of a folder, sorted; exits with what to pass where there are none."""
+    videos = sorted(Path(folder).glob("*.mp4"))
+    if not videos:
+        raise SystemExit(f"no .mp4 videos under {Path(folder).resolve()} (the shared sample data lives in "
+                         "../shared/data/videos next to the project root); pass --videos")
+    return videos
+
+
+def embedded_worker(model_dir: Path | None = None, overrides: dict[str, dict[str, Any]] | None = None
+                    ) -> tuple[Any, Any, Path]:
+    """(ShardWorker set up, its Config, the body-model folder): the embedded default in this process, torch and
+    OpenCV on one thread (one worker per core, as in a run), the body model from model_dir (a folder with
+    smplx/SMPLX_NEUTRAL.npz) or a fresh stand-in in a temp folder, config `overrides` as `--set` gives them."""
+    os.environ.setdefault("MPLCONFIGDIR", tempfile.mkdtemp(prefix="mpl_"))
+    import cv2
+    import torch
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    from tamaththul3d.kinematics.standin import write_standin_model
+    from tamaththul3d.workflow.config import Config
+    from tamaththul3d.workflow.run.runner import ShardWorker
+
+    if model_dir is None:
+        model_dir = Path(tempfile.mkdtemp(prefix="bench_standin_"))
+        write_standin_model(model_dir)
+    config = Config().replace(body_model={"path": str(model_dir), "allow_standin": False}, **(overrides or {}))
+    worker = ShardWorker(config)
+    worker.setup()
+    return worker, config, model_dir
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--videos", type=Path, default=DEFAULT_VIDEOS, help="folder of .mp4 files")
@@ -232,29 +265,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--json", action="store_true", help="print the JSON object only, on one line")
     args = ap.parse_args(argv)
 
-    videos = sorted(args.videos.glob("*.mp4"))
-    if not videos:
-        raise SystemExit(f"no .mp4 videos under {args.videos.resolve()} (the shared sample data lives in "
-                         "../shared/data/videos next to the project root); pass --videos")
-    os.environ.setdefault("MPLCONFIGDIR", tempfile.mkdtemp(prefix="mpl_"))
-    import cv2
-    import torch
-
-    torch.set_num_threads(1)
-    cv2.setNumThreads(1)
-    from tamaththul3d.kinematics.body_model import load_body_model
-    from tamaththul3d.kinematics.standin import write_standin_model
-    from tamaththul3d.workflow.config import Config
-    from tamaththul3d.workflow.run.runner import ShardWorker
-
-    model_dir = args.model_dir
-    if model_dir is None:
-        model_dir = Path(tempfile.mkdtemp(prefix="bench_standin_"))
-        write_standin_model(model_dir)
+    videos = clip_paths(args.videos)
     overrides = parse_sets(args.set)
-    config = Config().replace(body_model={"path": str(model_dir), "allow_standin": False}, **overrides)
-    worker = ShardWorker(config)
-    worker.setup()
+    worker, config, model_dir = embedded_worker(args.model_dir, overrides)
+    from tamaththul3d.kinematics.body_model import load_body_model
+
     body_model = load_body_model(model_dir)
     per_clip, seconds = {}, {}
     for path in videos:
