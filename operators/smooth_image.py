@@ -16,7 +16,8 @@ joint POSITIONS, instead of on each rotation:
   with `refine.joints = "arms"` its 16 hand landmarks (`arm_fit.hand_targets`) - the same targets and weights as
   the refinement (`refine.supervision`, `refine.hand_supervision`);
 - temporal: the smoother's own body weights (smooth.weight_velocity / acceleration / jerk) times
-  `smooth.image_pass_temporal_scale` (default 0.03); difference windows that cross a segment (cut or video
+  `smooth.image_pass_temporal_scale` (default 0.03), at each video's frame rate as the smoother's
+  (`smooth.frame_rate_scale`, the same in Hz at any rate); difference windows that cross a segment (cut or video
   boundary) are left out, as in the smoother. Against a data weight c ~ 1, l2 = 2 x 0.03 and l3 = 10 x 0.03
   weigh as much as the data where l2 x^2 + l3 x^3 = 1, x = (2 sin(w / 2))^2: w = 1.28 rad/frame, 6.1 Hz at 30 fps
   (the parameter smoother's body jerk term alone: 3.2 Hz);
