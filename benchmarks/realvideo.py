@@ -170,7 +170,8 @@ def detector_wrist_offset(keypoints: Any, hands: Any) -> dict[str, dict[str, flo
         offset = (kp[ok, landmark] - lm[ok, 0]) / size[ok, None]
         along = (offset * unit).sum(-1)
         across = offset[:, 1] * unit[:, 0] - offset[:, 0] * unit[:, 1]
-        out[side] = {"frames": int(ok.sum()), "along_mean": _r(float(along.mean())), "along_std": _r(float(along.std())),
+        out[side] = {"frames": int(ok.sum()),
+                     "along_mean": _r(float(along.mean())), "along_std": _r(float(along.std())),
                      "across_mean": _r(float(across.mean())), "across_std": _r(float(across.std()))}
     return out
 

@@ -62,11 +62,12 @@ The default (`arms`, with body.camera = `perspective`) was chosen by measurement
   or 0.4 ("poor") shape-space standard deviations per video (synthetic/observations.py). For 1 / 0.3 / 0.1 /
   0.005: body PA-MPVPE 7.48 / 7.51 / 7.56 / 11.06 mm (poor estimator 18.21 / 18.24 / 18.37 / 26.31), MPJPE 15.12 /
   15.21 / 15.33 / 15.67 mm, arm joints after smoothing 16.59 / 16.74 / 16.89 / 17.12 mm: even the poor estimator's
-  shape is better kept than moved by the 2D arms. On the shared clips the embedded body backend's betas (from MediaPipe's metric bone lengths) are
-  further off: with 0.1 the fitted arm-length beta moves ~1.4 standard deviations on both asl clips and the
-  elbows come from 2.84 / 3.15 and 3.07 % of the box to 1.28 / 1.49 and 2.55 %, but asl_wrong_what's left wrist
-  (a low-confidence keypoint at the frame's edge) goes from 1.62 to 3.44 %, so no clip reaches the arm floor
-  either way. Kept at 1; an estimator whose shape is known to be further off may want less.
+  shape is better kept than moved by the 2D arms. On the shared clips the embedded body backend's betas (from
+  MediaPipe's metric bone lengths) are further off: with 0.1 the fitted arm-length beta moves ~1.4 standard
+  deviations on both asl clips and the elbows come from 2.84 / 3.15 and 3.07 % of the box to 1.28 / 1.49 and
+  2.55 %, but asl_wrong_what's left wrist (a low-confidence keypoint at the frame's edge) goes from 1.62 to
+  3.44 %, so no clip reaches the arm floor either way. Kept at 1; an estimator whose shape is known to be further
+  off may want less.
 None of the arm_fit constants was chosen on these clips (operators/arm_fit.py says where each comes from).
 """
 from __future__ import annotations

@@ -625,11 +625,11 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
             raise ValueError(f"weights[{group!r}]: expected one of {GROUPS} with shape ({n},), got "
                              f"{np.shape(values)}")
         w[group] = np.asarray(values, np.float64)
-    shard_seg, passed = evidence_segments(shard_seg, w["body"] > 0, refined.column("timestamp_s").to_numpy(),
-                                          settings.max_gap_s)
+    timestamps = refined.column("timestamp_s").to_numpy()
+    shard_seg, passed = evidence_segments(shard_seg, w["body"] > 0, timestamps, settings.max_gap_s)
     lam = settings.group_lambdas()
     # Each video's lambdas at its own frame rate: the same smoother in Hz whatever the rate (`frame_rate_scale`).
-    rate = frame_rate_scale(frame_rates(vids, refined.column("timestamp_s").to_numpy()))
+    rate = frame_rate_scale(frame_rates(vids, timestamps))
 
     out: dict[str, Any] = {name: refined.column(name) for name in refined.schema.names}
     # Body rotations: pelvis and 21 body joints. The face's rotations (jaw and both eyes) with the jaw's weights.

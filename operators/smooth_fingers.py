@@ -34,8 +34,9 @@ motion prior:
   fallback weight, 0 for interpolated and missing hands) and the smoother's noise estimate sigma_e
   (`smooth.finger_noise_deg`, `hand_noise_scale`: hand_reference_noise_deg x sqrt(factor));
 - motion prior mu = the smoother's finger lambdas / hand_reference_noise^2 x `smooth.finger_pass_temporal_scale`
-  (default 1), at each video's frame rate as the smoother's (`smooth.frame_rate_scale`): the smoother's cost sum w |x - y|^2 + l |D x|^2 in units of its reference noise s (data weight 1 is
-  a noise of s) is sum |x - y|^2 / s^2 + (l / s^2) |D x|^2, so l / s^2 is a statement about the motion alone
+  (default 1), at each video's frame rate as the smoother's (`smooth.frame_rate_scale`): the smoother's cost
+  sum w |x - y|^2 + l |D x|^2 in units of its reference noise s (data weight 1 is a noise of s) is
+  sum |x - y|^2 / s^2 + (l / s^2) |D x|^2, so l / s^2 is a statement about the motion alone
   (jerk standard deviation 1 / sqrt(mu_3) = 1.6 degrees per frame^3), re-used here. Without landmarks the pass IS
   the noise-adaptive smoother (in rotation vectors instead of 6D; tested); with them the image's handshape is kept
   where the image sees it. Rotation vectors stand in for the smoother's 6D (|d 6D|^2 is 1-2x |d theta|^2).

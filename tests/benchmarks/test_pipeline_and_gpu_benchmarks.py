@@ -240,7 +240,7 @@ def test_detector_consistency_maps_the_mirrored_run_back_and_measures_what_diffe
     flip_conf[:10, 16] = 0.1                                      # the original's left wrist unseen there
     size = np.linalg.norm(hand["right"][:, 9] - hand["right"][:, 0], axis=-1)
     moved_hand = flip_left.copy()
-    moved_hand[:, :, 1] += 0.2 * np.nan_to_num(size)[:, None]                     # the mirrored left hand = the original's right
+    moved_hand[:, :, 1] += 0.2 * np.nan_to_num(size)[:, None]     # the mirrored left hand = the original's right
     moved = run(moved_pose, flip_conf, flip_left, mirrored(hand["left"]))
     assert moved["pose"]["wrist"]["frames"] == 2 * n - 10
     assert moved["pose"]["wrist"]["px"] == pytest.approx(3.0 * n / (2 * n - 10), abs=1e-3)
