@@ -18,7 +18,10 @@ from tamaththul3d.operators import align as al
 from tamaththul3d.workflow.config import Config
 
 SIDES = ("left", "right")
-CAMERA = (500.0, 320.0, 240.0)  # s px/m, tx, ty
+#: Frame width and height (px) of the cases' tables: the projected arms stay inside it (keypoints outside the frame
+#: count as unobserved, operators/keypoints.py).
+IMAGE_SIZE = 1024
+CAMERA = (500.0, 420.0, 640.0)  # s px/m, tx, ty: the signer (and its arms, however posed) inside the IMAGE_SIZE frame
 
 
 def fill_table(name: str, n: int, columns: dict, metadata: dict | None = None) -> pa.Table:
@@ -40,7 +43,7 @@ def fill_table(name: str, n: int, columns: dict, metadata: dict | None = None) -
         elif pa.types.is_string(f.type):
             cols[f.name] = ["hand_estimator"] * n
         elif pa.types.is_integer(f.type):
-            cols[f.name] = np.full(n, 640 if "image" in f.name else 0, np.int32)
+            cols[f.name] = np.full(n, IMAGE_SIZE if "image" in f.name else 0, np.int32)
         else:
             cols[f.name] = (pa.nulls(n, f.type) if f.nullable else np.ones(n, np.float32))
     return schemas.build_table(name, cols, metadata)
@@ -138,7 +141,7 @@ def make_keypoints(truth, noise_px: float = 0.0, seed: int = 0, conf: float = 0.
 
 
 def make_detections(n: int, boxes: np.ndarray | None = None, video_ids=None) -> pa.Table:
-    boxes = np.tile([200.0, 40.0, 440.0, 470.0], (n, 1)) if boxes is None else boxes
+    boxes = np.tile([300.0, 440.0, 540.0, 870.0], (n, 1)) if boxes is None else boxes
     cols = {"person_box": boxes.astype(np.float32), "person_score": np.full(n, 0.9, np.float32),
             "track_id": np.zeros(n, np.int32)}
     if video_ids is not None:
