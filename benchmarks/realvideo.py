@@ -6,8 +6,10 @@
 Runs the embedded default through the shard worker's own code path (`ShardWorker.annotate_video` then
 `run_geometry`, one process, one thread), then for each clip and each stage table (body, align, refine, smooth)
 prints (operators/image_agreement.py):
-- arm: shoulder / elbow / wrist of each side against MediaPipe Pose keypoints (confidence >= 0.5), px and % of the
-  signer box height; `arm_worst_box_percent` = the worst joint's mean;
+- arm: shoulder / elbow / wrist of each side against MediaPipe Pose keypoints (confidence >= 0.5) inside the
+  frame, px and % of the signer box height; `arm_worst_box_percent` = the worst joint's mean;
+  `arm_including_off_image` the same with the keypoints outside the frame scored too (the figure before they were
+  left out; MediaPipe's guesses for joints the frame cuts off, operators/keypoints.py);
 - hand: the 16 hand joints of each side against the hand estimator's own 2D landmarks, px and hand sizes (2D
   wrist -> middle-knuckle length), frames whose hand came from the hand estimator; `hand_procrustes_sizes` the
   same after a 2D similarity Procrustes (the articulation alone);
@@ -26,9 +28,10 @@ prints (operators/image_agreement.py):
   per coordinate from the 2nd / 3rd / 4th differences: equal for white noise, falling for motion) and
   `noise_only_error`, the hand error a noise-free avatar would show against these landmarks (the floor under
   `hand_sizes`; `operators.image_agreement.landmark_noise`).
-`floors` checks issue 9's: hand <= 0.15 hand sizes on every clip and side, every arm joint <= 2.5 % of the box,
-on the final (smooth) table; `smooth_vs_refine` (issue 10): every arm joint's and each hand's error after smoothing
-within 10 % of its value after refinement, and the articulation (Procrustes) error growing by at most 10 %.
+`floors` checks issue 9's: hand <= 0.15 hand sizes on every clip and side, every arm joint <= 2.5 % of the box
+(in-frame keypoints, and with the off-frame ones too), on the final (smooth) table; `smooth_vs_refine` (issue 10):
+every arm joint's and each hand's error after smoothing within 10 % of its value after refinement, and the
+articulation (Procrustes) error growing by at most 10 %.
 `--set section.key=value` (repeatable; value parsed as JSON, else a string) changes the run's config, to measure
 options. The stand-in body model is used unless --model-dir names a folder with smplx/SMPLX_NEUTRAL.npz.
 """
@@ -83,6 +86,12 @@ def clip_figures(tables: dict[str, Any], body_model: Any, camera: str = "weak_pe
         seg = table.column("segment_id").to_numpy() if "segment_id" in table.schema.names else None
         seq = m.sequence_ids(vids, seg, table.column("frame_index").to_numpy())
         figures = ia.summarise(agreement)
+        # The old definition, off-frame keypoints scored too (MediaPipe's guesses for joints the frame cuts off).
+        with_off_image = ia.summarise(ia.image_agreement(table, keypoints, hands, detections, body_model,
+                                                         joints=joints, camera=camera, in_image_only=False))
+        for side in ia.SIDES:
+            figures[side]["arm_including_off_image"] = with_off_image[side]["arm"]
+            figures[side]["arm_worst_box_percent_including_off_image"] = with_off_image[side]["arm_worst_box_percent"]
         figures["jitter_mm_per_frame3"] = {
             "body": _r(m.jitter(joints[:, BODY_JOINTS], seq, fps)["mm_per_frame3"]),
             "hands": _r(m.jitter(joints[:, list(range(25, 55))], seq, fps)["mm_per_frame3"]),
@@ -196,7 +205,7 @@ def _r(v: float | None, digits: int = 4) -> float | None:
 
 
 def floors(per_clip: dict[str, Any]) -> dict[str, Any]:
-    hand_ok, arm_ok, smooth_ok, artic_ok = True, True, True, True
+    hand_ok, arm_ok, arm_all_ok, smooth_ok, artic_ok = True, True, True, True, True
     worst: dict[str, Any] = {}
     for clip, fig in per_clip.items():
         final, refined = fig["stages"]["smooth"], fig["stages"]["refine"]
@@ -207,6 +216,9 @@ def floors(per_clip: dict[str, Any]) -> dict[str, Any]:
             a = final[side]["arm_worst_box_percent"]
             if a is not None and a > FLOOR_ARM_BOX_PERCENT:
                 arm_ok = False
+            a_all = final[side]["arm_worst_box_percent_including_off_image"]
+            if a_all is not None and a_all > FLOOR_ARM_BOX_PERCENT:
+                arm_all_ok = False
             for joint, v in final[side]["arm"].items():
                 r = refined[side]["arm"][joint]["px"]
                 if v["px"] is not None and r is not None and v["px"] > SMOOTH_TOLERANCE * r:
@@ -217,8 +229,10 @@ def floors(per_clip: dict[str, Any]) -> dict[str, Any]:
             pr, ps = refined[side]["hand_procrustes_sizes"], final[side]["hand_procrustes_sizes"]
             if pr is not None and ps is not None and ps > SMOOTH_TOLERANCE * pr:
                 artic_ok = False
-            worst[f"{clip}.{side}"] = {"hand_sizes": h, "arm_worst_box_percent": a}
+            worst[f"{clip}.{side}"] = {"hand_sizes": h, "arm_worst_box_percent": a,
+                                       "arm_worst_box_percent_including_off_image": a_all}
     return {"hand_le_0.15_hand_sizes": hand_ok, "arm_joints_le_2.5_percent_box": arm_ok,
+            "arm_joints_le_2.5_percent_box_including_off_image": arm_all_ok,
             "smooth_within_10_percent_of_refine": smooth_ok, "articulation_growth_le_10_percent": artic_ok,
             "final": worst}
 

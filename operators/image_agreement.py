@@ -3,9 +3,10 @@ land from the pipeline's OWN 2D detections.
 
 For any stage table that carries SMPL-X parameters and a camera (body, aligned, refined, smoothed, release):
 - arms: the shoulders, elbows and wrists (SMPL-X 16..21) against MediaPipe Pose landmarks 11..16 (the subject's
-  own sides), over keypoints with confidence >= `min_conf` (0.5: MediaPipe's own "visible" threshold), in px and
-  as a share of the frame's signer box height (detections `person_box`), so that figures compare across
-  resolutions and distances;
+  own sides), over keypoints with confidence >= `min_conf` (0.5: MediaPipe's own "visible" threshold) that lie
+  inside the frame (`in_image_only`, default; MediaPipe's guesses for joints the frame cuts off are not
+  detections, operators/keypoints.py), in px and as a share of the frame's signer box height (detections
+  `person_box`), so that figures compare across resolutions and distances;
 - hands: the wrist and the 15 finger joints of each hand (SMPL-X wrist + MANO order) against the hand
   estimator's 21 2D landmarks (hands table `*_keypoints_2d`, MediaPipe order, mapped by
   `hand_ik.MANO_FROM_MEDIAPIPE`), over frames whose final hand came from the hand estimator
@@ -36,6 +37,8 @@ from tamaththul3d import schemas
 from tamaththul3d.kinematics.skeleton import (
     L_ELBOW, L_SHOULDER, L_WRIST, LEFT_HAND_JOINTS, R_ELBOW, R_SHOULDER, R_WRIST, RIGHT_HAND_JOINTS,
 )
+
+from .keypoints import table_landmarks_in_image
 
 SIDES = ("left", "right")
 #: SMPL-X arm joints and their MediaPipe Pose landmarks, per side: (shoulder, elbow, wrist).
@@ -123,11 +126,12 @@ class Agreement:
 
 def image_agreement(table: pa.Table, keypoints: pa.Table, hands: pa.Table, detections: pa.Table, body_model: Any,
                     min_conf: float = MIN_KEYPOINT_CONF, joints: np.ndarray | None = None,
-                    camera: str = "weak_perspective") -> Agreement:
+                    camera: str = "weak_perspective", in_image_only: bool = True) -> Agreement:
     """Per-frame image agreement of a stage table with the run's own 2D detections (module docstring).
 
     All four tables hold the same frames in the same order. joints: precomputed `table_joints` (optional).
-    camera: the run's camera model (config body.camera).
+    camera: the run's camera model (config body.camera). in_image_only: arm keypoints outside the frame are not
+    scored (False: they are, as they were before this option; benchmarks/realvideo.py prints both).
     """
     n = table.num_rows
     if joints is None:
@@ -139,10 +143,13 @@ def image_agreement(table: pa.Table, keypoints: pa.Table, hands: pa.Table, detec
     height = box[:, 3] - box[:, 1]
     height = np.where(np.isfinite(height) & (height > 0), height, np.nan)
     arm_px = np.full((n, 2, 3), np.nan)
+    inside = table_landmarks_in_image(keypoints) if in_image_only else None
     for k, side in enumerate(SIDES):
         lm = list(ARM_LANDMARKS[side])
         d = np.linalg.norm(uv[:, list(ARM_JOINTS[side])] - kp[:, lm], axis=-1)
         seen = (conf[:, lm] >= min_conf) & np.isfinite(d)
+        if in_image_only:
+            seen &= inside[:, lm]
         arm_px[:, k] = np.where(seen, d, np.nan)
     arm_share = arm_px / height[:, None, None]
 

@@ -12,7 +12,15 @@ camera - the camera frame's axes, see docs/contracts.md). The operator adds the 
 invariant: where no pose was detected the landmarks are NaN and the confidences 0.
 
 This module also holds the helpers the other image operators share: `frame_key_columns` (the key columns of a
-FrameBatch) and `rows_for_frames` (an upstream table's rows for the frames of a batch, in batch order).
+FrameBatch), `rows_for_frames` (an upstream table's rows for the frames of a batch, in batch order) and
+`landmarks_in_image` (which landmarks lie inside their frame).
+
+Landmarks outside the frame: MediaPipe Pose returns all 33 landmarks for every detected pose, also those of body
+parts the frame cuts off (the elbows and wrists of a phone video framed at the chest), and their `visibility` is
+not always low there (0.5-0.6 for a wrist below the frame of asl_wrong_what). Those positions are the network's
+guess from the visible body, not an observation. They are kept in the table as MediaPipe gave them; the consumers
+that fit or score the avatar against the image (refine's and the smoother's 2D terms, the image-agreement metric)
+leave them out by default (`refine.off_image_keypoints`, `image_agreement.image_agreement(in_image_only=...)`).
 """
 from __future__ import annotations
 
@@ -23,6 +31,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from tamaththul3d import schemas
 from tamaththul3d.settings import opt
 
 from .base import FrameBatch, ImageOperator
@@ -85,6 +94,29 @@ def rows_for_frames(table: pa.Table, frames: FrameBatch, name: str) -> pa.Table:
         raise ValueError(f"input table {name!r} has no rows for video {frames.video_id!r} frame(s) "
                          f"{missing.tolist()}...; it must come from the same decode (same [frames] settings)")
     return sub.take(pa.array(order[pos]))
+
+
+def landmarks_in_image(points_2d: np.ndarray, image_width: np.ndarray, image_height: np.ndarray) -> np.ndarray:
+    """Which 2D points lie inside their frame: 0 <= x < width and 0 <= y < height (pixels of the original frame,
+    origin at the top-left pixel's corner, as keypoints_2d).
+
+    points_2d: (N, ..., 2) px; image_width, image_height: (N,) px, one frame size per row. Returns (N, ...) bool;
+    False where a point is not finite (NaN landmarks of frames without a pose) or the size is unknown (<= 0).
+    """
+    pts = np.asarray(points_2d, np.float64)
+    extra = (1,) * (pts.ndim - 2)
+    w = np.asarray(image_width, np.float64).reshape((-1,) + extra)
+    h = np.asarray(image_height, np.float64).reshape((-1,) + extra)
+    x, y = pts[..., 0], pts[..., 1]
+    with np.errstate(invalid="ignore"):
+        return (x >= 0) & (x < w) & (y >= 0) & (y < h) & (w > 0) & (h > 0)
+
+
+def table_landmarks_in_image(keypoints: pa.Table) -> np.ndarray:
+    """(N, 33) bool: `landmarks_in_image` of a keypoints table's landmarks with its own image_width/height."""
+    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)
+    return landmarks_in_image(kp, keypoints.column("image_width").to_numpy(),
+                              keypoints.column("image_height").to_numpy())
 
 
 class KeypointsOperator(ImageOperator):

@@ -68,6 +68,13 @@ The default (`arms`, with body.camera = `perspective`) was chosen by measurement
   2.55 %, but asl_wrong_what's left wrist (a low-confidence keypoint at the frame's edge) goes from 1.62 to
   3.44 %, so no clip reaches the arm floor either way. Kept at 1; an estimator whose shape is known to be further
   off may want less.
+- `refine.off_image_keypoints` (default off): pose keypoints outside the frame count 0 in the 2D terms, here and
+  in the smoother's image pass (`supervision`; operators/keypoints.py says why). No constant: the frame's edge.
+  Shared clips, final table, arm joints against the in-frame keypoints, fitted -> left out (% of the box):
+  asl_house elbows 2.82 / 3.10 -> 2.82 / 2.83, wrists 3.61 / 2.71 -> 3.64 / 2.72; asl_wrong_what right elbow 3.07
+  -> 2.21, left elbow 1.41 -> 0.59, right wrist 3.33 -> 3.42; selfie_signing right wrist 3.35 -> 3.34 (its left
+  elbow and wrist are below the frame in every frame). Hands unchanged (within 0.001 hand sizes); the synthetic
+  benchmark, whose keypoints are all inside the frame, is identical.
 None of the arm_fit constants was chosen on these clips (operators/arm_fit.py says where each comes from).
 """
 from __future__ import annotations
@@ -112,6 +119,7 @@ from .align import (
 from .arm_fit import landmark_targets, shoulder_swing_twist_angles
 from .base import GeometryOperator, OperatorContext
 from .camera import CameraModel, project, table_camera
+from .keypoints import table_landmarks_in_image
 from .tables import check_same_keys
 
 
@@ -154,6 +162,9 @@ class RefineConfig:
     shoulder_twist_limit_deg: float = opt(90.0, "shoulder twist about the upper arm beyond this is penalised",
                                           min=0, max=180)
     min_keypoint_confidence: float = opt(0.3, "keypoints below this confidence are ignored", min=0, max=1)
+    off_image_keypoints: bool = opt(False, "also fit pose keypoints that lie outside the frame (MediaPipe's guesses "
+                                           "for body parts the frame cuts off; operators/keypoints.py); default: "
+                                           "they count 0, in refine and in the smoother's image pass")
     vposer_checkpoint: str | None = opt(None, "VPoser v2 checkpoint (.ckpt or .pt); unset: no learned prior")
 
 
@@ -181,6 +192,7 @@ class RefineSettings:
     weight_pose_prior: float = 1e-3
     weight_joint_limits: float = 10.0
     min_keypoint_confidence: float = 0.3
+    off_image_keypoints: bool = False
     shoulder_swing_limit_deg: float = 150.0
     shoulder_twist_limit_deg: float = 90.0
     method: ForearmMethod = DEFAULT_FOREARM
@@ -203,7 +215,7 @@ class RefineSettings:
         return cls(iterations=r.iterations, learning_rate=r.learning_rate, weight_reg=r.weight_reg,
                    weight_2d=r.weight_2d, weight_pose_prior=r.weight_pose_prior,
                    weight_joint_limits=r.weight_joint_limits, min_keypoint_confidence=r.min_keypoint_confidence,
-                   shoulder_swing_limit_deg=r.shoulder_swing_limit_deg,
+                   off_image_keypoints=r.off_image_keypoints, shoulder_swing_limit_deg=r.shoulder_swing_limit_deg,
                    shoulder_twist_limit_deg=r.shoulder_twist_limit_deg, method=align.forearm,
                    forearm_twist_limit_deg=align.forearm_twist_limit_deg, joints=r.joints,
                    weight_hand_2d=r.weight_hand_2d, min_hand_score=align.min_hand_score, camera=camera,
@@ -238,12 +250,21 @@ def reprojection_error_px(points: torch.Tensor, cam: torch.Tensor, keypoints_2d:
 
 
 def supervision(keypoints: pa.Table, body_valid: np.ndarray, cam: np.ndarray, min_conf: float,
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """(keypoints_2d (N, 6, 2) px, conf (N, 6)) of the supervised joints; conf 0 where unusable."""
+                off_image: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(keypoints_2d (N, 6, 2) px, conf (N, 6)) of the supervised joints; conf 0 where unusable: below min_conf,
+    not finite, frames without a pose, a body or a camera, and (unless off_image) keypoints outside the frame.
+
+    Why leave the off-frame ones out: MediaPipe still places a wrist the frame cuts off, from the visible body, and
+    its visibility there can pass min_conf; fitted, such a guess pulls the arm with the weight of a seen joint. On
+    the shared clips (benchmarks/realvideo.py, final table, arm joints against the in-frame keypoints, % of the
+    box) leaving them out brought asl_wrong_what's right elbow from 3.07 to 2.21 and asl_house's from 3.10 to 2.83.
+    """
     kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)[:, list(SUPERVISED_MEDIAPIPE)]
     conf = schemas.column_to_numpy(keypoints, "keypoints_conf", np.float64)[:, list(SUPERVISED_MEDIAPIPE)]
     detected = keypoints.column("pose_detected").to_numpy(zero_copy_only=False).astype(bool)
-    usable = (np.isfinite(kp).all(-1) & np.isfinite(conf) & (conf >= min_conf)
+    seen = (np.ones(conf.shape, bool) if off_image
+            else table_landmarks_in_image(keypoints)[:, list(SUPERVISED_MEDIAPIPE)])
+    usable = (np.isfinite(kp).all(-1) & np.isfinite(conf) & (conf >= min_conf) & seen
               & (detected & body_valid & finite_rows(cam) & (cam[:, 0] > 0))[:, None])
     return np.where(usable[..., None], kp, 0.0), np.where(usable, conf, 0.0)
 
@@ -457,7 +478,8 @@ def refine_tables(aligned: pa.Table, keypoints: pa.Table, body_model: Any, setti
                          "table was produced or edited elsewhere; re-run align")
     body_valid = aligned.column("body_valid").to_numpy(zero_copy_only=False).astype(bool)
     cam, focal, principal = table_camera(aligned)
-    kp, conf = supervision(keypoints, body_valid, cam, settings.min_keypoint_confidence)
+    kp, conf = supervision(keypoints, body_valid, cam, settings.min_keypoint_confidence,
+                           settings.off_image_keypoints)
     focal_t, principal_t = (torch.from_numpy(a) for a in (focal, principal))
     rest = rest_joints_of(body_model, params["betas"])
     go = torch.from_numpy(params["global_orient"])
@@ -588,6 +610,7 @@ class RefineOperator(GeometryOperator):
                 "weight_hand_2d": self.settings.weight_hand_2d, "iterations": self.settings.iterations,
                 "arms_iterations": self.settings.arms_iterations, "estimate_focal": self.settings.estimate_focal,
                 "estimate_shape": self.settings.estimate_shape,
+                "off_image_keypoints": self.settings.off_image_keypoints,
                 "learning_rate": self.settings.learning_rate, "vposer": self.vposer_checkpoint or None}
 
     def compute(self, inputs: dict[str, pa.Table]) -> dict[str, Any]:

@@ -202,6 +202,7 @@ class SmoothSettings:
     finger_pass_temporal_scale: float = 1.0
     camera: str = "weak_perspective"
     min_keypoint_confidence: float = 0.3
+    off_image_keypoints: bool = False
     hand_targets: bool = False
     #: `refine.joints = "arms"`: the hand targets are the hand estimator's 16 hand landmarks (operators/arm_fit.py).
     full_hand_targets: bool = False
@@ -227,7 +228,7 @@ class SmoothSettings:
                    image_pass_temporal_scale=s.image_pass_temporal_scale, camera=camera,
                    finger_pass_iterations=s.finger_pass_iterations if s.finger_pass else 0,
                    finger_pass_temporal_scale=s.finger_pass_temporal_scale,
-                   min_keypoint_confidence=r.min_keypoint_confidence,
+                   min_keypoint_confidence=r.min_keypoint_confidence, off_image_keypoints=r.off_image_keypoints,
                    hand_targets=r.joints in ("shoulders_elbows", "arms"),
                    full_hand_targets=r.joints == "arms",
                    weight_hand_2d=r.weight_hand_2d, min_hand_score=align.min_hand_score)
@@ -722,7 +723,7 @@ def _image_pass(refined: pa.Table, keypoints: pa.Table, hands: pa.Table | None, 
 
     valid = refined.column("body_valid").to_numpy(zero_copy_only=False).astype(bool)
     cam = transl_cam[:, 3:]
-    kp, conf = supervision(keypoints, valid, cam, settings.min_keypoint_confidence)
+    kp, conf = supervision(keypoints, valid, cam, settings.min_keypoint_confidence, settings.off_image_keypoints)
     if settings.full_hand_targets:
         from .arm_fit import hand_targets
         hand_t, hand_w = hand_targets(hands, refined, settings.min_hand_score, cam)

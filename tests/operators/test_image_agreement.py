@@ -109,6 +109,40 @@ def test_metric_ignores_unseen_keypoints_and_fallback_hands(body_model):
     assert q["right_hand_image_error_px"] == pytest.approx(0.0, abs=2e-3)
 
 
+def test_metric_and_supervision_leave_out_keypoints_outside_the_frame(body_model):
+    """A keypoint outside the frame (MediaPipe's guess for a joint the frame cuts off) is neither scored nor fitted
+    by default, however confident; with in_image_only=False / refine.off_image_keypoints it is, as before."""
+    aligned, hands, truth = _truth_table(body_model, n=6)
+    keypoints = make_keypoints(truth)
+    n = aligned.num_rows
+    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)
+    left_wrist = rf.SUPERVISED_MEDIAPIPE[4]
+    width = keypoints.column("image_width").to_numpy()
+    kp[:3, left_wrist, 0] = width[:3] + 30.0              # 3 frames: the left wrist guessed right of the frame
+    keypoints = set_column(keypoints, "keypoints_2d", kp.reshape(n, 66).astype(np.float32))
+    det = make_detections(n)
+    inside = ia.image_agreement(aligned, keypoints, hands, det, body_model)
+    assert np.isnan(inside.arm_px[:3, 0, 2]).all() and np.isfinite(inside.arm_px[3:, 0, 2]).all()
+    assert np.isfinite(inside.arm_px[:, 1]).all()        # the other side and joints are still scored
+    scored = ia.image_agreement(aligned, keypoints, hands, det, body_model, in_image_only=False)
+    assert (scored.arm_px[:3, 0, 2] > 30.0).all()
+    np.testing.assert_array_equal(scored.arm_px[3:], inside.arm_px[3:])
+
+    cam = schemas.column_to_numpy(aligned, "camera_weak_perspective", np.float64)
+    valid = np.ones(n, bool)
+    _, conf = rf.supervision(keypoints, valid, cam, 0.3)
+    assert (conf[:3, 4] == 0).all() and (conf[3:, 4] > 0).all() and (conf[:, [0, 1, 2, 3, 5]] > 0).all()
+    _, conf_all = rf.supervision(keypoints, valid, cam, 0.3, off_image=True)
+    assert (conf_all > 0).all()
+    # The option reaches both fits that use these targets: refine's and the smoother's image pass.
+    from tamaththul3d.operators.smooth import SmoothConfig, SmoothSettings
+    config = rf.RefineConfig(off_image_keypoints=True)
+    assert rf.RefineSettings.from_config(config).off_image_keypoints
+    assert SmoothSettings.from_config(SmoothConfig(), refine=config).off_image_keypoints
+    assert not rf.RefineSettings.from_config(rf.RefineConfig()).off_image_keypoints
+
+
+
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_procrustes_2d_recovers_a_similarity(dtype):
     rng = np.random.default_rng(0)

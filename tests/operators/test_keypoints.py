@@ -13,7 +13,7 @@ import pytest
 from tamaththul3d import schemas
 from tamaththul3d.operators.backends.pose_file import PoseFileError, holistic_pose_landmarks, read_pose_file
 from tamaththul3d.operators.base import FrameBatch
-from tamaththul3d.operators.keypoints import KeypointsOperator, rows_for_frames
+from tamaththul3d.operators.keypoints import KeypointsOperator, landmarks_in_image, rows_for_frames
 from tamaththul3d.workflow.config import Config
 from tamaththul3d.workflow.run.frames import iter_frame_batches
 
@@ -230,3 +230,30 @@ def test_rows_for_frames_order_and_errors():
     frames.frame_indices = np.array([1], np.int32)
     with pytest.raises(ValueError, match=r"no rows for video 'a' frame\(s\) \[1\]"):
         rows_for_frames(table, frames, "t")
+
+
+def _in_image_slow(x: float, y: float, width: int, height: int) -> bool:
+    """The obvious twin of landmarks_in_image for one point."""
+    if not (np.isfinite(x) and np.isfinite(y)) or width <= 0 or height <= 0:
+        return False
+    return 0 <= x < width and 0 <= y < height
+
+
+def test_landmarks_in_image_matches_the_pointwise_rule():
+    rng = np.random.default_rng(3)
+    n = 40
+    width = rng.integers(0, 400, n)                      # some frames with an unknown (0) size
+    height = rng.integers(0, 400, n)
+    pts = rng.uniform(-50, 450, (n, 33, 2))
+    pts[rng.random((n, 33)) < 0.1] = np.nan              # frames/landmarks without a detection
+    pts[0, 0] = (0.0, 0.0)                               # the corner pixel is inside ...
+    pts[0, 1] = (width[0], 5.0)                          # ... x = width is not
+    width[0], height[0] = 100, 100
+    got = landmarks_in_image(pts, width, height)
+    assert got.shape == (n, 33) and got.dtype == bool
+    want = np.array([[_in_image_slow(*pts[i, j], width[i], height[i]) for j in range(33)] for i in range(n)])
+    np.testing.assert_array_equal(got, want)
+    assert got[0, 0] and not got[0, 1]
+    # Any batch shape after the frame axis.
+    np.testing.assert_array_equal(landmarks_in_image(pts.reshape(n, 3, 11, 2), width, height), want.reshape(n, 3, 11))
+    np.testing.assert_array_equal(landmarks_in_image(pts[:, 5], width, height), want[:, 5])

@@ -124,9 +124,10 @@ def test_floor_hand_joints_within_0_15_hand_sizes(figures, clip):
         assert not np.isfinite(value) or value <= FLOOR_HAND_SIZES, (clip, k, value)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 9 floor not met yet on every clip (asl_house 3.1 % / 3.1 %, "
-                                       "asl_wrong_what right 3.1 %, selfie_signing 2.6 % / 3.1 %: the detectors' "
-                                       "wrists and the upper arms' reach; issue 9 note)")
+@pytest.mark.xfail(strict=True, reason="issue 9 floor not met yet on every clip (in-frame keypoints: "
+                                       "asl_house left wrist 3.6 %, right elbow 2.8 %, asl_wrong_what right wrist "
+                                       "3.4 %, selfie_signing right wrist 3.3 %: the two detectors' wrists 2.9-4.8 "
+                                       "% of the box apart, and the upper arms' reach; issue 9 note)")
 def test_floor_every_arm_joint_within_2_5_percent_of_the_box(figures):
     worst = {}
     for clip in CLIPS:
@@ -136,7 +137,7 @@ def test_floor_every_arm_joint_within_2_5_percent_of_the_box(figures):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 10 bound not met yet on selfie_signing (right hand "
-                                       "6.3 -> 10.5 px, right elbow 3.0 -> 5.6 px); the other clips hold it (see "
+                                       "6.2 -> 10.5 px, right elbow 3.8 -> 5.7 px); the other clips hold it (see "
                                        "the issue 9 note)")
 def test_smoothing_keeps_the_image_fit_within_10_percent(figures):
     bad = []
