@@ -14,7 +14,7 @@ def _image_agreement(side: str) -> list[pa.Field]:
     return [
         scalar(f"{side}_arm_image_error_px", pa.float32(), unit="px", nullable=True, convention=_HOW,
                doc=f"mean distance of the {side} shoulder, elbow and wrist from the pose keypoints (confidence >= "
-                   "0.5); null where none was seen"),
+                   "0.5, inside the frame); null where none was seen"),
         scalar(f"{side}_arm_image_error_box_share", pa.float32(), unit="", nullable=True, convention=_HOW,
                doc=f"the worst of the {side} shoulder's, elbow's and wrist's mean distance from its pose keypoint, "
                    "each distance divided by the frame's signer box height"),
