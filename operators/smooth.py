@@ -9,13 +9,17 @@ the exact minimiser in O(T) per channel, and one factorisation serves every chan
 What each weight does. Far from segment ends and with a constant data weight w the smoother is a linear filter
 with gain H(f) = w / (w + sum_k l_k (2 sin(pi f / fps))^(2k)) at frequency f: 1 at f = 0, falling with f; the
 -3 dB frequency (H = 1/sqrt(2)) is where sum_k l_k x^k = (sqrt(2) - 1) w, x = 4 sin^2(pi f / fps)
-(`cutoff_hz`). The l_k are configured per frame at 30 fps (REFERENCE_FPS) and each video's are scaled to its
-own frame rate (`frame_rate_scale`: l_k x (fps / 30)^(2k), the same integral of squared derivatives), so every
-cut-off below holds in Hz at any frame rate: within 3 % from 24 to 60 fps for every group; at 15 fps (Nyquist
-7.5 Hz) within 4 % for the 2.3-2.6 Hz groups, up to 21 % higher for the 4-4.5 Hz ones. The
-velocity term l1 pulls towards a constant (a lone l1 = 1 has its -3 dB at 3.1 Hz at 30 fps, and it bends a
-straight line inside a gap towards the neighbours' mean), l2 towards straight lines, l3 towards parabolas
-(neither bends a line). Defaults at 30 fps, for w = 1 (a sure frame; a lower w lowers the cut-off):
+(`cutoff_hz`). The l_k are configured per frame at 30 fps (REFERENCE_FPS), and every difference is taken at the
+frames' real times (`difference_stencils`: k! (1/30 s)^k times the k-th divided difference over each window's
+timestamps, `sampling_times`): at equal steps of 1 / fps that is each video's l_k x (fps / 30)^(2k)
+(`frame_rate_scale`, the same integral of squared derivatives), so every cut-off below holds in Hz at any frame
+rate: within 3 % from 24 to 60 fps for every group; at 15 fps (Nyquist 7.5 Hz) within 4 % for the 2.3-2.6 Hz groups,
+up to 21 % higher for the 4-4.5 Hz ones. Where the steps are not equal (a phone's variable frame rate, dropped
+frames) the differences are still the derivatives' estimates, so a dropped frame does not read as a jump in speed; a
+container clock's rounding (steps within STEP_ROUNDING_S of the median) is not taken for a change of rate. The
+velocity term l1 pulls towards a constant (a lone l1 = 1 has its -3 dB at 3.1 Hz at 30 fps, and it bends a straight
+line inside a gap towards the neighbours' mean), l2 towards straight lines, l3 towards parabolas (neither bends a
+line). Defaults at 30 fps, for w = 1 (a sure frame; a lower w lowers the cut-off):
 
 | group (channels) | lambdas (l1, l2, l3) | -3 dB at 30 fps |
 |---|---|---|
@@ -112,8 +116,8 @@ if TYPE_CHECKING:
 #: The [smooth] config section; owned here, composed into the run's Config by workflow/config.py.
 @dataclass(frozen=True)
 class SmoothConfig:
-    """Derivative weights are per frame at 30 fps; each video's are scaled to its own frame rate
-    (`frame_rate_scale`), so each group's -3 dB frequency (operators/smooth.py `cutoff_hz`, for a sure frame, data
+    """Derivative weights are per frame at 30 fps; the differences are taken at each frame's real time
+    (`difference_stencils`), so each group's -3 dB frequency (operators/smooth.py `cutoff_hz`, for a sure frame, data
     weight 1), given at 30 fps, holds in Hz at other frame rates (within 3 % from 24 to 60 fps)."""
     enabled: bool = opt(True, "run the temporal smoother")
     weight_velocity: float = opt(0.0, "lambda_1 (|D1 X|^2), body joints: pulls towards a constant (alone, 1.0 has its "
@@ -251,8 +255,11 @@ class SmoothSettings:
                 "betas": body * self.shape_multiplier, "expression": body * self.expression_multiplier}
 
 
-#: The frame rate the configured (per-frame) lambdas are given at; other rates scale them (`frame_rate_scale`).
+#: The frame rate the configured (per-frame) lambdas are given at; other rates scale them (`frame_rate_scale`,
+#: `difference_stencils`).
 REFERENCE_FPS = 30.0
+#: `sampling_times`: timestamp steps within this of a video's median step are its clock's rounding (seconds).
+STEP_ROUNDING_S = 0.0015
 #: The least data weight of a frame whose body the estimator found (its score may be 0): still evidence.
 MIN_BODY_WEIGHT = 0.01
 #: hand_noise_adaptive: the fewest third-difference windows (runs of 4 detected frames) that measure a video's finger
@@ -307,22 +314,98 @@ def frame_rate_scale(fps: np.ndarray) -> np.ndarray:
     same integral of squared derivatives at every frame rate: one continuous-time smoother sampled at each video's
     rate, whose -3 dB frequency in Hz stays (`cutoff_hz`: the body's 2.61 Hz at 30 fps is 2.72 / 2.62 / 2.58 Hz
     at 15 / 25 / 60 fps, the hands' 2.27 Hz 2.34 / 2.28 / 2.25; with per-frame lambdas left as configured they
-    would be 1.30 / 2.17 / 5.21 Hz: a 15 fps video smoothed at half the Hz, a 60 fps one at twice)."""
+    would be 1.30 / 2.17 / 5.21 Hz: a 15 fps video smoothed at half the Hz, a 60 fps one at twice).
+    At equal steps this is what `difference_stencils` gives (its rows are the plain stencils x (fps / 30)^k); the
+    smoother uses those, which also hold where the steps are not equal."""
     ratio = np.asarray(fps, np.float64)[:, None] / REFERENCE_FPS
     return ratio ** (2.0 * np.arange(1, 4))
+
+
+def sampling_times(video_ids: np.ndarray, timestamps_s: np.ndarray) -> np.ndarray:
+    """(T,) float64 seconds: the times the smoother's differences are taken at. Per video, a timestamp step within
+    STEP_ROUNDING_S of the video's median step (`frame_rates`) counts as that step: it is the container clock's
+    rounding, not a change of rate (a 29.97 fps video in a millisecond timescale has steps of 33 and 34 ms).
+    Larger departures are real and kept: a dropped frame (a step of two frames), the variable frame rate of a phone
+    recording in low light. Steps that are not positive and finite count as the median step. Each video starts at
+    its first timestamp (0 where it is not finite).
+
+    video_ids: (T,), frames of one video contiguous and in order; timestamps_s: (T,) seconds."""
+    vids = np.asarray(video_ids)
+    t = np.asarray(timestamps_s, np.float64)
+    n = len(t)
+    if n == 0:
+        return t.copy()
+    median = 1.0 / frame_rates(vids, t)                                     # (T,) each frame's video's step
+    first = np.r_[True, vids[1:] != vids[:-1]]
+    step = np.diff(t)
+    usable = np.isfinite(step) & (step > 0)
+    step = np.where(usable & (np.abs(step - median[1:]) > STEP_ROUNDING_S), step, median[1:])
+    elapsed = np.r_[0.0, np.cumsum(np.where(first[1:], 0.0, step))]
+    start = np.maximum.accumulate(np.where(first, np.arange(n), 0))        # each frame's video's first row
+    origin = np.where(np.isfinite(t[start]), t[start], 0.0)
+    return origin + elapsed - elapsed[start]
+
+
+def difference_stencils(times_s: np.ndarray) -> dict[int, np.ndarray]:
+    """{k: (T - k, k + 1)} for k = 1, 2, 3: the k-th difference of each window of k + 1 consecutive frames at
+    times_s (T,) seconds (`sampling_times`), in the per-frame units of the configured lambdas: k! h^k times the
+    k-th divided difference, h = 1 / REFERENCE_FPS, i.e. coefficient j = k! h^k / prod_{m != j} (t_j - t_m).
+
+    At equal steps of 1 / 30 s every row is DIFFERENCE_STENCILS[k]; at equal steps of 1 / fps it is that times
+    (fps / 30)^k (`frame_rate_scale`, squared in the penalty); at unequal steps it is the k-th derivative's
+    estimate over the real times, so a dropped frame or a variable frame rate does not read as a jump in speed
+    (a straight line at any times has zero second and third differences, a parabola zero third ones). Windows
+    whose times do not increase (they cross a video boundary, which also ends every segment) get the plain
+    stencil; `penalty_bands` leaves such windows out anyway.
+    """
+    t = np.asarray(times_s, np.float64)
+    n = len(t)
+    h = 1.0 / REFERENCE_FPS
+    out: dict[int, np.ndarray] = {}
+    for k in (1, 2, 3):
+        rows = n - k
+        if rows <= 0:
+            out[k] = np.zeros((0, k + 1))
+            continue
+        window = np.stack([t[j:j + rows] for j in range(k + 1)], axis=1)                  # (rows, k + 1)
+        gaps = window[:, :, None] - window[:, None, :]                                     # t_j - t_m
+        prod = np.where(np.eye(k + 1, dtype=bool), 1.0, gaps).prod(-1)                     # prod over m != j
+        ok = (np.diff(window, axis=1) > 0).all(1)
+        coef = math.factorial(k) * h ** k / np.where(ok[:, None], prod, 1.0)
+        out[k] = np.where(ok[:, None], coef, np.asarray(DIFFERENCE_STENCILS[k]))
+    return out
+
+
+def take_stencils(stencils: dict[int, np.ndarray], rows: np.ndarray) -> dict[int, np.ndarray]:
+    """The `difference_stencils` of the frames `rows` (sorted indices of whole segments, e.g. those that hold a
+    hand): a window of consecutive selected rows inside one segment is the window of the same frames in the full
+    sequence; one that crosses from one selected segment to the next is left out by `penalty_bands` (any row
+    serves)."""
+    out = {}
+    for k, coef in stencils.items():
+        start = np.asarray(rows[:-k] if len(rows) > k else rows[:0])
+        out[k] = coef[np.minimum(start, max(len(coef) - 1, 0))] if len(coef) else np.zeros((0, k + 1))
+    return out
+
+
+def video_stencils(video_ids: np.ndarray, timestamps_s: np.ndarray) -> dict[int, np.ndarray]:
+    """`difference_stencils` at `sampling_times`: the smoother's temporal differences for a shard's frames."""
+    return difference_stencils(sampling_times(video_ids, timestamps_s))
 
 
 # ---------------------------------------------------------------------------------------------------------------
 # The banded solver
 # ---------------------------------------------------------------------------------------------------------------
 
-def penalty_bands(segment_ids: np.ndarray, lambdas: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
+def penalty_bands(segment_ids: np.ndarray, lambdas: np.ndarray, scale: np.ndarray | None = None,
+                  stencils: dict[int, np.ndarray] | None = None) -> np.ndarray:
     """sum_k l_k D_k^T D_k in LAPACK upper banded form (BANDWIDTH + 1, T), windows inside one segment only.
 
     segment_ids: (T,) int, contiguous runs (equal ids mark one segment); lambdas: (3,) for orders 1, 2, 3;
     scale: optional factor on every difference row starting at that frame, constant within a segment: (T,) > 0 for
     every order (e.g. one per video, `hand_noise_scale`) or (T, 3) > 0 per order (`frame_rate_scale`, or its
-    product with a (T,) one).
+    product with a (T,) one). stencils: optional {k: (T - k, k + 1)} coefficients of each window's k-th
+    difference (`difference_stencils`: the frames' real times); None: the plain DIFFERENCE_STENCILS.
     ab[BANDWIDTH + i - j, j] = A[i, j] for i <= j (scipy.linalg.solveh_banded's layout).
     """
     n = len(segment_ids)
@@ -330,15 +413,16 @@ def penalty_bands(segment_ids: np.ndarray, lambdas: np.ndarray, scale: np.ndarra
     for order, lam in zip((1, 2, 3), lambdas):
         if lam == 0 or n <= order:
             continue
-        c = DIFFERENCE_STENCILS[order]
+        rows = n - order
+        c = np.broadcast_to(np.asarray(DIFFERENCE_STENCILS[order] if stencils is None else stencils[order],
+                                       np.float64), (rows, order + 1))
         # Row r of D_k spans frames r..r+k; keep it only if they all lie in one (contiguous) segment.
         valid = (segment_ids[:-order] == segment_ids[order:]).astype(np.float64) * lam
         if scale is not None:
             valid = valid * (scale[:-order] if scale.ndim == 1 else scale[:-order, order - 1])
-        rows = n - order
         for a in range(order + 1):
             for b in range(a, order + 1):
-                ab[BANDWIDTH + a - b, b:b + rows] += c[a] * c[b] * valid
+                ab[BANDWIDTH + a - b, b:b + rows] += c[:, a] * c[:, b] * valid
     return ab
 
 
@@ -355,13 +439,15 @@ def banded_matvec(ab: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 def whittaker_smooth(values: np.ndarray, weights: np.ndarray, segment_ids: np.ndarray,
-                     lambdas: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
+                     lambdas: np.ndarray, scale: np.ndarray | None = None,
+                     stencils: dict[int, np.ndarray] | None = None) -> np.ndarray:
     """Exact multi-order Whittaker-Henderson smoothing of many channels that share weights.
 
     values: (T, C) float64 observations; NaN allowed where the weight is 0 (a frame without evidence carries no
     value). weights: (T,) data weights >= 0 (0: no evidence; the solution there is filled from the neighbours).
     segment_ids: (T,) int, contiguous runs; lambdas: (3,) velocity, acceleration, jerk (per frame); scale: optional
-    (T,) or (T, 3) > 0 factor on the lambdas (all orders, or per order), constant within a segment (`penalty_bands`).
+    (T,) or (T, 3) > 0 factor on the lambdas (all orders, or per order), constant within a segment (`penalty_bands`);
+    stencils: optional per-window difference coefficients at the frames' real times (`difference_stencils`).
     Returns (T, C) minimisers of sum_t w_t |x_t - y_t|^2 + sum_k l_k |D_k x|^2, segment by segment. A segment whose
     weighted frames cannot pin the penalty's null space (fewer than k weighted frames where l_k is the lowest
     non-zero order: constants, lines or parabolas pass the penalty free) is returned as it is.
@@ -395,7 +481,7 @@ def whittaker_smooth(values: np.ndarray, weights: np.ndarray, segment_ids: np.nd
         segment_ids = np.where(frozen, -1 - np.arange(len(w)), run)
         w = np.where(frozen, 1.0, w)
         y = np.where(frozen[:, None], values, y)
-    ab = penalty_bands(segment_ids, lambdas, None if scale is None else np.asarray(scale, np.float64))
+    ab = penalty_bands(segment_ids, lambdas, None if scale is None else np.asarray(scale, np.float64), stencils)
     ab[BANDWIDTH] += w
     out = solveh_banded(ab, w[:, None] * y, lower=False, check_finite=False)
     return np.where(frozen[:, None], values, out)
@@ -589,12 +675,14 @@ def hand_noise_scale(sigma_deg: np.ndarray, windows: np.ndarray, reference_deg: 
 # ---------------------------------------------------------------------------------------------------------------
 
 def smooth_rotations(rotmats: torch.Tensor, weights: np.ndarray, seg: np.ndarray, lambdas: np.ndarray,
-                     scale: np.ndarray | None = None) -> torch.Tensor:
+                     scale: np.ndarray | None = None,
+                     stencils: dict[int, np.ndarray] | None = None) -> torch.Tensor:
     """Smooth rotations (T, J, 3, 3) float64 in 6D and map back to SO(3) (Gram-Schmidt). Returns (T, J, 3, 3).
-    scale: optional (T,) or (T, 3) factor on the lambdas, constant within a segment (`whittaker_smooth`)."""
+    scale: optional (T,) or (T, 3) factor on the lambdas, constant within a segment; stencils: the differences at
+    the frames' real times (`whittaker_smooth`)."""
     t, j = rotmats.shape[:2]
     sixd = rotmat_to_6d(rotmats).reshape(t, j * 6).numpy()
-    smoothed = whittaker_smooth(sixd, weights, seg, lambdas, scale)
+    smoothed = whittaker_smooth(sixd, weights, seg, lambdas, scale, stencils)
     return sixd_to_rotmat(torch.from_numpy(smoothed).reshape(t, j, 6))
 
 
@@ -629,19 +717,20 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
     timestamps = refined.column("timestamp_s").to_numpy()
     shard_seg, passed = evidence_segments(shard_seg, w["body"] > 0, timestamps, settings.max_gap_s)
     lam = settings.group_lambdas()
-    # Each video's lambdas at its own frame rate: the same smoother in Hz whatever the rate (`frame_rate_scale`).
-    rate = frame_rate_scale(frame_rates(vids, timestamps))
+    # The differences over each frame's real time: the same smoother in Hz whatever the video's frame rate, and
+    # across dropped frames and variable frame rates (`difference_stencils`).
+    st = video_stencils(vids, timestamps)
 
     out: dict[str, Any] = {name: refined.column(name) for name in refined.schema.names}
     # Body rotations: pelvis and 21 body joints. The face's rotations (jaw and both eyes) with the jaw's weights.
     body_rotvecs = np.concatenate((params["global_orient"][:, None], params["body_pose"]), axis=1)
     body_sm = rotmat_to_rotvec(smooth_rotations(rotvec_to_rotmat(torch.from_numpy(body_rotvecs)), w["body"],
-                                                shard_seg, lam["body"], rate))
+                                                shard_seg, lam["body"], stencils=st))
     global_orient, body_pose = body_sm[:, 0], body_sm[:, 1:22]
     face_rotvecs = np.stack([params["jaw_pose"]] + [schemas.column_to_numpy(refined, c, np.float64)
                                                     for c in ("leye_pose", "reye_pose")], axis=1)
     face_sm = rotmat_to_rotvec(smooth_rotations(rotvec_to_rotmat(torch.from_numpy(face_rotvecs)), w["jaw"],
-                                                shard_seg, lam["jaw"], rate))
+                                                shard_seg, lam["jaw"], stencils=st))
     jaw = face_sm[:, 0]
     out["leye_pose"] = face_sm[:, 1].numpy().astype(np.float32)
     out["reye_pose"] = face_sm[:, 2].numpy().astype(np.float32)
@@ -657,14 +746,14 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
                                      settings.hand_reference_noise_deg)
         noise_scale[side] = np.ones(n) if scale is None else scale
         sm = rotmat_to_rotvec(smooth_rotations(rotvec_to_rotmat(full), w[f"{side}_hand"], shard_seg,
-                                               lam[f"{side}_hand"], noise_scale[side][:, None] * rate))
+                                               lam[f"{side}_hand"], noise_scale[side], st))
         out[f"{side}_hand_pose"] = (sm.numpy() - means[side]).astype(np.float32)
     # Wrist orientations: smoothed with the hands' weights, then the forearms re-solved to carry them.
     wrist_glob = wrist_glob_rotmats(torch.from_numpy(params["global_orient"]), torch.from_numpy(params["body_pose"]))
     wrist_targets = torch.stack([smooth_rotations(wrist_glob[:, k:k + 1], w[f"{side}_wrist"], shard_seg,
-                                                  lam[f"{side}_wrist"], rate)[:, 0]
+                                                  lam[f"{side}_wrist"], stencils=st)[:, 0]
                                  for k, side in enumerate(SIDES)], dim=1)
-    betas = whittaker_smooth(params["betas"], w["betas"], shard_seg, lam["betas"], rate)
+    betas = whittaker_smooth(params["betas"], w["betas"], shard_seg, lam["betas"], stencils=st)
     rest = torch.from_numpy(rest_joints_of(body_model, betas))
     axes = arm_rest_bones(rest)["forearm_axes"]
     # Every frame of a smoothed segment (evidence, or a short gap filled from both sides) carries its wrists.
@@ -673,7 +762,7 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
                                         math.radians(settings.forearm_twist_limit_deg))
     transl_cam = np.concatenate((params["transl"],
                                  schemas.column_to_numpy(refined, "camera_weak_perspective", np.float64)), axis=1)
-    transl_cam = whittaker_smooth(transl_cam, w["translation"], shard_seg, lam["translation"], rate)
+    transl_cam = whittaker_smooth(transl_cam, w["translation"], shard_seg, lam["translation"], stencils=st)
     if settings.image_pass_iterations > 0 and keypoints is not None:
         offsets = None
         if settings.full_hand_targets:
@@ -684,12 +773,12 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
                 torch.from_numpy(out["right_hand_pose"].astype(np.float64).reshape(n, 45)))
             offsets = hand_offsets(body_model.joints_forward(rotmats, rest)[1].numpy())
         body_pose, twist = _image_pass(refined, keypoints, hands, settings, global_orient, body_pose, rest,
-                                       transl_cam, wrist_targets, axes, use, shard_seg, lam["body"], offsets, rate)
+                                       transl_cam, wrist_targets, axes, use, shard_seg, lam["body"], offsets, st)
 
     if settings.finger_pass_iterations > 0 and hands is not None:
         for side, fingers in _finger_pass(refined, hands, body_model, settings, global_orient, body_pose, rest,
                                           transl_cam, out, shard_seg, lam, vids, means, params,
-                                          {side: w[f"{side}_hand"] for side in SIDES}, noise_scale, rate).items():
+                                          {side: w[f"{side}_hand"] for side in SIDES}, noise_scale, st).items():
             out[f"{side}_hand_pose"] = fingers
 
     out["global_orient"] = global_orient.numpy().astype(np.float32)
@@ -697,7 +786,7 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
     out["jaw_pose"] = jaw.numpy().astype(np.float32)
     out["betas"] = betas.astype(np.float32)
     out["expression"] = whittaker_smooth(params["expression"], w["expression"], shard_seg,
-                                         lam["expression"], rate).astype(np.float32)
+                                         lam["expression"], stencils=st).astype(np.float32)
     out["transl"] = transl_cam[:, :3].astype(np.float32)
     out["camera_weak_perspective"] = transl_cam[:, 3:].astype(np.float32)
     for k, side in enumerate(SIDES):
@@ -713,10 +802,10 @@ def _image_pass(refined: pa.Table, keypoints: pa.Table, hands: pa.Table | None, 
                 global_orient: torch.Tensor, body_pose: torch.Tensor, rest: torch.Tensor, transl_cam: np.ndarray,
                 wrist_targets: torch.Tensor, axes: torch.Tensor, use: torch.Tensor, shard_seg: np.ndarray,
                 lambdas: np.ndarray, hand_offsets: np.ndarray | None = None,
-                rate_scale: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                stencils: dict[int, np.ndarray] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The final image-consistency pass on the smoothed arms, then the forearms re-solved for the smoothed wrists.
     hand_offsets: (N, 2, 16, 3) m with `full_hand_targets` (the smoothed hands' joints from their wrists);
-    rate_scale: (N, 3) the lambdas' factor at each frame's rate (`frame_rate_scale`)."""
+    stencils: the smoother's differences at the frames' real times (`difference_stencils`)."""
     from .camera import table_camera
     from .refine import hand_supervision, supervision
     from .smooth_image import image_consistency_pass
@@ -734,7 +823,7 @@ def _image_pass(refined: pa.Table, keypoints: pa.Table, hands: pa.Table | None, 
         global_orient, body_pose, rest, torch.from_numpy(transl_cam[:, :3]), torch.from_numpy(cam), kp, conf, hand_t,
         hand_w, wrist_targets, shard_seg, lambdas, settings.weight_hand_2d, settings.image_pass_iterations,
         settings.image_pass_temporal_scale, *(torch.from_numpy(a) for a in table_camera(refined)[1:]),
-        settings.camera, hand_offsets, fit_wrists=settings.full_hand_targets, rate_scale=rate_scale)
+        settings.camera, hand_offsets, fit_wrists=settings.full_hand_targets, stencils=stencils)
     return realign_forearms(global_orient, body_pose, wrist_targets, axes, use, settings.method,
                             math.radians(settings.forearm_twist_limit_deg))
 
@@ -743,12 +832,13 @@ def _finger_pass(refined: pa.Table, hands: pa.Table, body_model: Any, settings: 
                  global_orient: torch.Tensor, body_pose: torch.Tensor, rest: torch.Tensor, transl_cam: np.ndarray,
                  out: dict[str, Any], shard_seg: np.ndarray, lam: dict[str, np.ndarray], vids: np.ndarray,
                  means: dict[str, np.ndarray], params: dict[str, np.ndarray], hand_weights: dict[str, np.ndarray],
-                 noise_scale: dict[str, np.ndarray], rate_scale: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                 noise_scale: dict[str, np.ndarray],
+                 stencils: dict[int, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """The finger image pass (operators/smooth_fingers.py) on the final arms and wrists: {side: stored hand pose
     (N, 15, 3) float32}, for the sides that have landmarks. params: the refined table's (`read_params`);
     hand_weights, noise_scale: {side: (N,)} the smoother's finger data weights and lambda factors (the estimates'
-    noise is hand_reference_noise_deg x sqrt(factor), `hand_noise_scale`); rate_scale: (N, 3) the motion prior's
-    factor at each frame's rate (`frame_rate_scale`)."""
+    noise is hand_reference_noise_deg x sqrt(factor), `hand_noise_scale`); stencils: the smoother's differences at
+    the frames' real times (`difference_stencils`)."""
     from .arm_fit import hand_targets_at_scale, landmark_targets
     from .backends.hand_ik import HAND21_FROM_MEDIAPIPE, hand_skeleton
     from .camera import table_camera
@@ -799,7 +889,7 @@ def _finger_pass(refined: pa.Table, hands: pa.Table, body_model: Any, settings: 
                                   wrist_glob, wrist_pos, rest21, lm.numpy(), w[rows], noise, shard_seg[rows],
                                   mu, cam_t[rows], focal[rows], principal[rows], settings.camera,
                                   settings.finger_pass_iterations,
-                                  None if rate_scale is None else rate_scale[rows])
+                                  None if stencils is None else take_stencils(stencils, rows))
         pose = out[f"{side}_hand_pose"].astype(np.float32).copy()
         pose[rows] = (theta.numpy() - means[side]).reshape(pose[rows].shape).astype(np.float32)
         fitted[side] = pose

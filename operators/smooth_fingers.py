@@ -34,7 +34,7 @@ motion prior:
   fallback weight, 0 for interpolated and missing hands) and the smoother's noise estimate sigma_e
   (`smooth.finger_noise_deg`, `hand_noise_scale`: hand_reference_noise_deg x sqrt(factor));
 - motion prior mu = the smoother's finger lambdas / hand_reference_noise^2 x `smooth.finger_pass_temporal_scale`
-  (default 1), at each video's frame rate as the smoother's (`smooth.frame_rate_scale`): the smoother's cost
+  (default 1), at each video's frame rate as the smoother's (`smooth.difference_stencils`): the smoother's cost
   sum w |x - y|^2 + l |D x|^2 in units of its reference noise s (data weight 1 is a noise of s) is
   sum |x - y|^2 / s^2 + (l / s^2) |D x|^2, so l / s^2 is a statement about the motion alone
   (jerk standard deviation 1 / sqrt(mu_3) = 1.6 degrees per frame^3), re-used here. Without landmarks the pass IS
@@ -149,7 +149,8 @@ def finger_image_pass(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tens
                       rest_points: torch.Tensor, landmarks_2d: np.ndarray, weights: np.ndarray,
                       noise_hand_sizes: np.ndarray, segment: np.ndarray, mu: np.ndarray, cam: torch.Tensor,
                       focal: torch.Tensor, principal: torch.Tensor, camera: CameraModel = "perspective",
-                      iterations: int = ITERATIONS, mu_scale: np.ndarray | None = None) -> torch.Tensor:
+                      iterations: int = ITERATIONS,
+                      stencils: dict[int, np.ndarray] | None = None) -> torch.Tensor:
     """Re-fit one hand's 15 finger rotations over all frames (module docstring). float64 throughout.
 
     finger_rotvecs: (T, 15, 3) radians, the smoother's FULL finger rotations (the start); estimate_rotvecs
@@ -160,8 +161,8 @@ def finger_image_pass(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tens
     where the landmarks count, else 0); noise_hand_sizes (T,) the landmark noise sigma_v (`landmark_noise_hand_sizes`);
     segment (T,) int smoothing segments (no motion prior across a change); mu (3,) the motion prior's velocity,
     acceleration and jerk weights per rad^2; cam (T, 3), focal (T, 2), principal (T, 2): the run's camera;
-    mu_scale: optional (T, 3) factor on mu per order, constant within a segment (the smoother's
-    `frame_rate_scale`). Returns (T, 15, 3) the fitted full finger rotations.
+    stencils: optional {k: (T - k, k + 1)} difference coefficients at the frames' real times (the smoother's
+    `difference_stencils`). Returns (T, 15, 3) the fitted full finger rotations.
     """
     theta0 = finger_rotvecs.to(torch.float64)
     n = theta0.shape[0]
@@ -180,7 +181,7 @@ def finger_image_pass(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tens
     scale = torch.where(use, torch.sqrt(torch.from_numpy(w)) / (torch.from_numpy(np.asarray(noise_hand_sizes))
                                                                  * size.clamp_min(1e-6)), torch.zeros(()))
     pts = torch.tensor(FINGER_POINTS)                                                 # (5, 2)
-    temporal = penalty_bands(np.asarray(segment), np.asarray(mu, np.float64), mu_scale)  # (4, T) upper
+    temporal = penalty_bands(np.asarray(segment), np.asarray(mu, np.float64), stencils=stencils)  # (4, T) upper
     # Finger f's unknowns are columns f * 6T + 6 t + c (c: joint x component): five independent blocks, each banded
     # with the motion prior at offsets 6, 12, 18 (the same component 1-3 frames on) and the frame's own 6 x 6; in
     # LAPACK's lower layout (lower[d, j] = A[j + d, j]), which factors ~3x faster than the upper one at this band.
@@ -220,7 +221,7 @@ def finger_pass_cost(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tenso
                      rest_points: torch.Tensor, landmarks_2d: np.ndarray, weights: np.ndarray,
                      noise_hand_sizes: np.ndarray, segment: np.ndarray, mu: np.ndarray, cam: torch.Tensor,
                      focal: torch.Tensor, principal: torch.Tensor, camera: CameraModel = "perspective",
-                     mu_scale: np.ndarray | None = None) -> float:
+                     stencils: dict[int, np.ndarray] | None = None) -> float:
     """The pass's objective at finger_rotvecs (module docstring; the ridge left out), evaluated directly."""
     w = np.asarray(weights, np.float64)
     u = torch.from_numpy(np.where((w > 0)[:, None, None], np.asarray(landmarks_2d, np.float64), 0.0))
@@ -233,5 +234,6 @@ def finger_pass_cost(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tenso
     est = (((finger_rotvecs - estimate_rotvecs) ** 2).sum((-1, -2)) * torch.from_numpy(
         np.asarray(estimate_weights, np.float64) / np.asarray(estimate_noise_rad, np.float64) ** 2)).sum()
     x = finger_rotvecs.reshape(len(w), 45).numpy()
-    temporal = float((x * banded_matvec(penalty_bands(np.asarray(segment), np.asarray(mu), mu_scale), x)).sum())
+    temporal = float((x * banded_matvec(penalty_bands(np.asarray(segment), np.asarray(mu), stencils=stencils),
+                                        x)).sum())
     return float(data + est) + temporal

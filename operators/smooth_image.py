@@ -17,7 +17,7 @@ joint POSITIONS, instead of on each rotation:
   the refinement (`refine.supervision`, `refine.hand_supervision`);
 - temporal: the smoother's own body weights (smooth.weight_velocity / acceleration / jerk) times
   `smooth.image_pass_temporal_scale` (default 0.03), at each video's frame rate as the smoother's
-  (`smooth.frame_rate_scale`, the same in Hz at any rate); difference windows that cross a segment (cut or video
+  (`smooth.difference_stencils`, the same in Hz at any rate); difference windows that cross a segment (cut or video
   boundary) are left out, as in the smoother. Against a data weight c ~ 1, l2 = 2 x 0.03 and l3 = 10 x 0.03
   weigh as much as the data where l2 x^2 + l3 x^3 = 1, x = (2 sin(w / 2))^2: w = 1.28 rad/frame, 6.1 Hz at 30 fps
   (the parameter smoother's body jerk term alone: 3.2 Hz);
@@ -92,11 +92,15 @@ WRIST_TURN_REG = 1e-2
 TEMPORAL_HAND = (0, 1, 4, 7, 10)
 
 
-def _differences(points: torch.Tensor, segment: torch.Tensor, order: int) -> torch.Tensor:
-    """k-th finite differences over frames of points (N, ...) with windows inside one segment: (N - k, ...)."""
-    c = DIFFERENCE_STENCILS[order]
+def _differences(points: torch.Tensor, segment: torch.Tensor, order: int,
+                 stencil: np.ndarray | None = None) -> torch.Tensor:
+    """k-th finite differences over frames of points (N, ...) with windows inside one segment: (N - k, ...).
+    stencil: optional (N - k, k + 1) coefficients per window (`smooth.difference_stencils`); None: the plain ones."""
     n = points.shape[0]
-    d = sum(c[i] * points[i:n - order + i] for i in range(order + 1))
+    c = torch.as_tensor(np.broadcast_to(np.asarray(DIFFERENCE_STENCILS[order] if stencil is None else stencil,
+                                                   np.float64), (n - order, order + 1)), dtype=points.dtype)
+    shape = (n - order,) + (1,) * (points.ndim - 1)
+    d = sum(c[:, i].reshape(shape) * points[i:n - order + i] for i in range(order + 1))
     same = (segment[order:] == segment[:n - order]).to(points.dtype)
     return d * same.reshape((-1,) + (1,) * (points.ndim - 1))
 
@@ -110,7 +114,7 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
                            camera: CameraModel = "weak_perspective",
                            hand_offsets: np.ndarray | None = None,
                            fit_wrists: bool = False,
-                           rate_scale: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                           stencils: dict[int, np.ndarray] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Re-fit the shoulders' and elbows' local rotations of all frames to the 2D evidence (module docstring).
 
     global_orient (N, 3), body_pose (N, 21, 3) radians (the smoother's output, float64); rest_joints (N, 55, 3) m;
@@ -124,8 +128,8 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
     fit_wrists: also turn each wrist's global rotation (a world-frame rotation per frame and side, the hand's
     points turning with it about the wrist) to the hand landmarks, with the same temporal terms: the smoother's
     wrist orientation, fitted to the image again (`refine.joints = "arms"`, whose targets pin the orientation down).
-    rate_scale: optional (N, 3) factor on each order's lambda, constant within a segment (the smoother's
-    `frame_rate_scale`: the same temporal terms in Hz at every frame rate).
+    stencils: optional {k: (N - k, k + 1)} difference coefficients at the frames' real times (the smoother's
+    `difference_stencils`: the same temporal terms in Hz at every frame rate, and across dropped frames).
     Returns (body_pose (N, 21, 3) float64 with new shoulder and elbow rotations, wrist_glob (N, 2, 3, 3) float64:
     the wrists' global rotations after the pass, = the input unless fit_wrists); the forearm re-solve for them is
     the caller's.
@@ -137,7 +141,7 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
         return body_pose.clone(), wrist_glob.clone()
     problem = arm_pass_problem(global_orient, body_pose, rest_joints, transl, cam, keypoints_2d, conf, hand_targets,
                                hand_weights, wrist_glob, segment, lambdas, weight_hand_2d, temporal_scale, focal,
-                               principal, camera, hand_offsets, fit_wrists, rate_scale=rate_scale)
+                               principal, camera, hand_offsets, fit_wrists, stencils=stencils)
     theta_sh, theta_el = problem.theta_sh0.clone(), problem.theta_el0.clone()
     turn = torch.zeros(n, 2, 3, dtype=torch.float64)
     theta_sh, theta_el, turn = solve_arm_pass(problem, theta_sh, theta_el, turn, iterations)
@@ -156,7 +160,7 @@ def arm_pass_problem(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_
                      segment: np.ndarray, lambdas: np.ndarray, weight_hand_2d: float, temporal_scale: float = 1.0,
                      focal: torch.Tensor | None = None, principal: torch.Tensor | None = None,
                      camera: CameraModel = "weak_perspective", hand_offsets: np.ndarray | None = None,
-                     fit_wrists: bool = False, rate_scale: np.ndarray | None = None) -> ArmPassProblem:
+                     fit_wrists: bool = False, stencils: dict[int, np.ndarray] | None = None) -> ArmPassProblem:
     """The pass's fixed inputs (`ArmPassProblem`) from `image_consistency_pass`'s arguments, float64."""
     f64 = torch.float64
     n = body_pose.shape[0]
@@ -189,7 +193,7 @@ def arm_pass_problem(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_
         cam=cam64, focal=(torch.ones(n, 2, dtype=f64) if focal is None else focal.to(f64)),
         principal=(cam64[:, 1:] if principal is None else principal.to(f64)), camera=camera,
         segment=np.asarray(segment), lambdas=tuple(float(v) * temporal_scale for v in lambdas),
-        rate_scale=None if rate_scale is None else np.asarray(rate_scale, np.float64),
+        stencils=None if stencils is None else {k: np.asarray(v, np.float64) for k, v in stencils.items()},
         temporal_hand=tuple(range(k_hand)) if k_hand <= 5 else TEMPORAL_HAND,
         theta_sh0=bp[:, list(_SHOULDER_BODY_IDX)].clone(), theta_el0=bp[:, list(_ELBOW_BODY_IDX)].clone(),
         fit_wrists=fit_wrists)
@@ -237,7 +241,7 @@ class ArmPassProblem:
     cam (N, 3), focal (N, 2), principal (N, 2): the run's camera; segment (N,) int; lambdas (3,) the temporal
     weights (already x temporal_scale); temporal_hand: the hand points the temporal terms follow (with the elbow);
     theta_sh0, theta_el0 (N, 2, 3) the smoother's local rotation vectors; fit_wrists: the wrist turns are free;
-    rate_scale: optional (N, 3) factor on each order's lambda (the smoother's `frame_rate_scale`)."""
+    stencils: optional per-window difference coefficients (the smoother's `difference_stencils`)."""
     collar_glob: torch.Tensor
     shoulder_pos: torch.Tensor
     upper_arm: torch.Tensor
@@ -259,7 +263,7 @@ class ArmPassProblem:
     theta_sh0: torch.Tensor
     theta_el0: torch.Tensor
     fit_wrists: bool
-    rate_scale: np.ndarray | None = None
+    stencils: dict[int, np.ndarray] | None = None
 
     @property
     def unknowns(self) -> int:
@@ -300,9 +304,8 @@ def image_pass_cost(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: t
     moving = torch.cat((chain["elbow"][:, :, None], chain["hand"][:, :, list(problem.temporal_hand)]), dim=2)
     seg = torch.from_numpy(np.asarray(problem.segment))
     n = moving.shape[0]
-    rate = torch.ones(n, 3, dtype=moving.dtype) if problem.rate_scale is None else torch.from_numpy(
-        problem.rate_scale).to(moving.dtype)
-    temporal = sum(lam * (rate[:n - k - 1, k, None, None, None] * _differences(moving, seg, k + 1) ** 2).sum()
+    st = problem.stencils or {}
+    temporal = sum(lam * (_differences(moving, seg, k + 1, st.get(k + 1)) ** 2).sum()
                    for k, lam in enumerate(problem.lambdas) if lam > 0 and n > k + 1)
     reg = IMAGE_PASS_REG * (((theta_sh - problem.theta_sh0) ** 2).sum() + ((theta_el - problem.theta_el0) ** 2).sum())
     if problem.fit_wrists:
@@ -373,7 +376,7 @@ def normal_equations(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: 
     a = jac[:, :, follow].reshape(n, 2, -1, q)                                      # (N, 2, 3M, q)
     a_t = a.transpose(-1, -2)
     penalty = penalty_bands(np.asarray(problem.segment), np.asarray(problem.lambdas, np.float64),
-                            problem.rate_scale)                                     # (4, N) upper
+                            stencils=problem.stencils)                              # (4, N) upper
     if penalty.any():
         pm = torch.from_numpy(banded_matvec(penalty, moving)).reshape(n, 2, -1, 1)
         g += (a_t @ pm)[..., 0].numpy()

@@ -1,6 +1,8 @@
 """operators.smooth: the exact banded Whittaker-Henderson solver, segments, weights, rotations, the operator."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -94,6 +96,100 @@ def test_the_smoother_is_the_same_in_hz_at_every_frame_rate(group):
         rate = sm.frame_rate_scale(np.array([fps]))[0]
         assert sm.cutoff_hz(lambdas * rate, fps) == pytest.approx(f, rel=tolerance - 0.01), fps
     assert unscaled[15.0] < 0.5 and unscaled[60.0] > 0.85, unscaled
+
+
+def _divided_difference_slow(times: np.ndarray, values: np.ndarray) -> float:
+    """The textbook recursion f[t0..tk] = (f[t1..tk] - f[t0..tk-1]) / (tk - t0): the obvious twin."""
+    if len(times) == 1:
+        return float(values[0])
+    return (_divided_difference_slow(times[1:], values[1:]) - _divided_difference_slow(times[:-1], values[:-1])) \
+        / (times[-1] - times[0])
+
+
+def test_difference_stencils_are_divided_differences_at_the_real_times():
+    rng = np.random.default_rng(4)
+    h = 1.0 / sm.REFERENCE_FPS
+    n = 30
+    times = np.cumsum(rng.uniform(0.3, 2.5, n)) * h                    # steps from a third to 2.5 frames
+    stencils = sm.difference_stencils(times)
+    values = rng.normal(size=n)
+    for k in (1, 2, 3):
+        assert stencils[k].shape == (n - k, k + 1)
+        for r in (0, 7, n - k - 1):
+            slow = math.factorial(k) * h ** k * _divided_difference_slow(times[r:r + k + 1], values[r:r + k + 1])
+            assert stencils[k][r] @ values[r:r + k + 1] == pytest.approx(slow, rel=1e-9, abs=1e-12)
+        # Polynomials below degree k pass free; t^k (in frames of 1/30 s) gives k! on every window.
+        frames = times / h
+        for degree in range(k + 1):
+            got = (stencils[k] * np.stack([frames[j:j + n - k] ** degree for j in range(k + 1)], 1)).sum(1)
+            np.testing.assert_allclose(got, math.factorial(k) if degree == k else 0.0, atol=1e-6)
+    # Equal steps: the plain stencils at 30 fps, times (fps / 30)^k at other rates, i.e. frame_rate_scale.
+    for fps in (30.0, 25.0, 60.0):
+        st = sm.difference_stencils(np.arange(40) / fps)
+        for k in (1, 2, 3):
+            np.testing.assert_allclose(st[k], np.tile(sm.DIFFERENCE_STENCILS[k], (40 - k, 1)) * (fps / 30.0) ** k,
+                                       rtol=1e-9)
+        seg, lambdas = np.repeat([0, 1], [25, 15]), np.array([0.5, 2.0, 10.0])
+        np.testing.assert_allclose(sm.penalty_bands(seg, lambdas, stencils=st),
+                                   sm.penalty_bands(seg, lambdas, sm.frame_rate_scale(np.full(40, fps))), rtol=1e-9)
+    # Windows across a video boundary (times going back) get the plain stencil, and no NaN.
+    back = sm.difference_stencils(np.r_[np.arange(5) / 30.0, np.arange(5) / 30.0])
+    assert all(np.isfinite(v).all() for v in back.values())
+
+
+def test_sampling_times_remove_clock_rounding_and_keep_dropped_frames():
+    true = np.delete(np.arange(41), 20) * 1001.0 / 30000.0               # 29.97 fps, frame 20 dropped
+    rounded = np.round(true * 1000.0) / 1000.0                             # a millisecond timescale
+    vids = np.array(["a"] * 40 + ["b"] * 6)
+    stamps = np.r_[rounded, 7.0 + np.arange(6) / 25.0]
+    out = sm.sampling_times(vids, stamps)
+    step = np.diff(out[:40])
+    median = 1.0 / sm.frame_rates(vids, stamps)[0]
+    assert abs(median - 1001.0 / 30000.0) < 1e-3
+    assert np.abs(np.delete(step, 19) - median).max() < 1e-12              # the rounding is gone
+    assert step[19] == pytest.approx(rounded[20] - rounded[19])            # the dropped frame is a real 2-step gap
+    assert out[0] == rounded[0] and out[40] == 7.0                         # each video from its own first time
+    np.testing.assert_allclose(np.diff(out[40:]), 1 / 25.0)
+    # Non-positive steps count as the median step; nothing is NaN.
+    odd = sm.sampling_times(np.array(["a"] * 5), np.array([0.0, 0.04, 0.04, 0.12, 0.16]))
+    np.testing.assert_allclose(odd, [0.0, 0.04, 0.08, 0.16, 0.20])
+
+
+def test_smoothing_at_the_real_times_across_dropped_frames():
+    """A phone recording that drops frames (every 6th, and runs of 2-3): a straight line at the real times passes
+    the penalty free, and a 1 Hz motion comes out much nearer to the truth than when the steps are taken equal."""
+    rng = np.random.default_rng(5)
+    keep = np.ones(300, bool)
+    keep[::6] = False
+    keep[100:103] = keep[200:202] = False
+    times = np.flatnonzero(keep) / 30.0
+    n = len(times)
+    seg, w = np.zeros(n, int), np.ones(n)
+    lambdas = sm.SmoothSettings().group_lambdas()["body"]
+    stencils = sm.video_stencils(np.zeros(n, int), times)
+    line = (0.3 + 0.8 * times)[:, None]
+    np.testing.assert_allclose(sm.whittaker_smooth(line, w, seg, lambdas, stencils=stencils), line, atol=1e-9)
+    truth = np.sin(2 * np.pi * 1.0 * times)[:, None]
+    noisy = truth + rng.normal(0, 0.05, truth.shape)
+    real = sm.whittaker_smooth(noisy, w, seg, lambdas, stencils=stencils)
+    equal = sm.whittaker_smooth(noisy, w, seg, lambdas)
+    err_real, err_equal = np.abs(real - truth).mean(), np.abs(equal - truth).mean()
+    assert err_real < 0.6 * err_equal, (err_real, err_equal)
+    assert err_real < 0.6 * np.abs(noisy - truth).mean(), err_real
+
+
+def test_smooth_tables_take_the_differences_at_the_frames_times(body_model):
+    """End to end: a signer moving sideways at constant speed in a video that dropped frames keeps a straight path
+    (the steps taken as equal would bend it at every drop)."""
+    n = 60
+    refined = gap_case(body_model, n, [])
+    stamps = np.delete(np.arange(n + 8), [9, 10, 25, 33, 34, 35, 47, 52]) / 30.0
+    refined = set_column(refined, "timestamp_s", stamps)
+    transl = schemas.column_to_numpy(refined, "transl", np.float64).copy()
+    transl[:, 0] = 0.3 * stamps                                              # 0.3 m/s at the real times
+    refined = set_column(refined, "transl", transl.astype(np.float32))
+    cols = sm.smooth_tables(refined, make_detections(n), body_model, sm.SmoothSettings())
+    np.testing.assert_allclose(cols["transl"][:, 0], 0.3 * stamps, atol=2e-5)
 
 
 def test_smoother_preserves_cubics_and_reduces_noise():

@@ -80,12 +80,12 @@ def test_finger_jacobians_against_finite_differences(camera):
                 np.testing.assert_allclose(jac[:, f, :, 3 * j + c].numpy(), numeric.numpy(), rtol=1e-6, atol=1e-4)
 
 
-@pytest.mark.parametrize("frame_rates", (None, (25.0, 60.0)))
-def test_without_landmarks_the_pass_is_the_whittaker_smoother_of_the_estimates(frame_rates):
+@pytest.mark.parametrize("timed", (False, True))
+def test_without_landmarks_the_pass_is_the_whittaker_smoother_of_the_estimates(timed):
     """No image term: the objective is quadratic, so Gauss-Newton must land on the exact banded Whittaker solution
     of the estimates (information weights, the same motion prior) in a few steps (the damping's bias shrinks
-    geometrically). frame_rates: the segments' rates, the motion prior scaled per order as the smoother's
-    (`smooth.frame_rate_scale`)."""
+    geometrically). timed: the differences at real frame times as the smoother's (`smooth.difference_stencils`):
+    the segments at 25 and 60 fps, with two dropped frames in the first."""
     n = 60
     rng, truth, wrist_glob, wrist_pos, focal, principal, cam = scene(n, seed=2)
     est = truth + torch.from_numpy(rng.normal(size=(n, 15, 3)) * math.radians(7))
@@ -94,7 +94,8 @@ def test_without_landmarks_the_pass_is_the_whittaker_smoother_of_the_estimates(f
     noise = np.full(n, math.radians(5.0))
     seg = np.repeat([0, 1], [35, 25])
     mu = np.array([0.0, 4.0, 20.0]) / math.radians(7.0) ** 2
-    rate = None if frame_rates is None else sm.frame_rate_scale(np.repeat(frame_rates, [35, 25]))
+    times = np.r_[np.delete(np.arange(37), [10, 11]) / 25.0, 2.0 + np.arange(25) / 60.0]
+    stencils = sm.difference_stencils(times) if timed else None
     landmarks = np.zeros((n, 21, 2))
     weights = np.zeros(n)
     weights[0] = 1e-300                                        # "has landmarks" but no information: pass runs
@@ -102,10 +103,10 @@ def test_without_landmarks_the_pass_is_the_whittaker_smoother_of_the_estimates(f
                            focal[:1], principal[:1], "perspective").numpy()[0]
     out = sf.finger_image_pass(est.clone(), est, est_w, noise, wrist_glob, wrist_pos, hand_rest(n), landmarks,
                                weights, np.full(n, 0.05), seg, mu, cam, focal, principal, iterations=8,
-                               mu_scale=rate)
+                               stencils=stencils)
     fitted = list(sf.FITTED)
     expected = sm.whittaker_smooth(est[:, fitted].reshape(n, 30).numpy(), est_w / noise ** 2 + sf.RIDGE, seg, mu,
-                                   rate)
+                                   stencils=stencils)
     np.testing.assert_allclose(out[:, fitted].reshape(n, 30).numpy(), expected, atol=1e-9)
     # The DIP joints (they move only the fingertip, which the avatar does not have) keep their start.
     dip = [j for j in range(15) if j not in fitted]

@@ -12,7 +12,7 @@ CAMERAS = ("perspective", "weak_perspective")
 
 
 def make_problem(n: int, camera: str, fit_wrists: bool, k_hand: int = 16, seed: int = 0,
-                 lambdas=(0.0, 2.0, 10.0), segments: int = 2, noise_px: float = 0.0, rate_scale=None):
+                 lambdas=(0.0, 2.0, 10.0), segments: int = 2, noise_px: float = 0.0, stencils=None):
     """A signer 2.5 m from an 800 px pinhole (or the weak camera of the same scale, 320 px/m), both arms moving;
     the targets are the truth's projections (+ noise). Returns (problem at the start, truth (sh, el, turn))."""
     rng = np.random.default_rng(seed)
@@ -36,7 +36,7 @@ def make_problem(n: int, camera: str, fit_wrists: bool, k_hand: int = 16, seed: 
     base = dict(collar_glob=collar, shoulder_pos=shoulder, upper_arm=upper, forearm=fore, hand_off=hand_off,
                 cam=cam, focal=focal, principal=principal, camera=camera, segment=segment,
                 lambdas=tuple(lambdas), temporal_hand=si.TEMPORAL_HAND if k_hand > 5 else tuple(range(k_hand)),
-                fit_wrists=fit_wrists, rate_scale=rate_scale)
+                fit_wrists=fit_wrists, stencils=stencils)
     zeros2, zeros3 = torch.zeros(n, 2, 2, dtype=f64), torch.zeros(n, 2, 3, dtype=f64)
     probe = si.ArmPassProblem(shoulder_uv=zeros2, elbow_uv=zeros2, wrist_uv=zeros2, pose_w=zeros3,
                               hand_uv=torch.zeros(n, 2, k_hand, 2, dtype=f64), hand_w=torch.zeros(n, 2, dtype=f64),
@@ -82,11 +82,10 @@ def stacked_residuals(problem, x: torch.Tensor) -> torch.Tensor:
     moving = torch.cat((chain["elbow"][:, :, None], chain["hand"][:, :, list(problem.temporal_hand)]), dim=2)
     seg = torch.from_numpy(problem.segment)
     parts = [r_pose.reshape(-1), r_hand.reshape(-1)]
-    rate = np.ones((n, 3)) if problem.rate_scale is None else problem.rate_scale
+    stencils = problem.stencils or {}
     for k, lam in enumerate(problem.lambdas):
         if lam > 0:
-            row_weight = torch.from_numpy(np.sqrt(lam * rate[:n - k - 1, k]))[:, None, None, None]
-            parts.append((si._differences(moving, seg, k + 1) * row_weight).reshape(-1))
+            parts.append((si._differences(moving, seg, k + 1, stencils.get(k + 1)) * lam ** 0.5).reshape(-1))
     parts.append(((sh - problem.theta_sh0) * si.IMAGE_PASS_REG ** 0.5).reshape(-1))
     parts.append(((el - problem.theta_el0) * si.IMAGE_PASS_REG ** 0.5).reshape(-1))
     if problem.fit_wrists:
@@ -96,15 +95,16 @@ def stacked_residuals(problem, x: torch.Tensor) -> torch.Tensor:
 
 @pytest.mark.parametrize("camera", CAMERAS)
 @pytest.mark.parametrize("fit_wrists", (False, True))
-@pytest.mark.parametrize("frame_rates", (None, (15.0, 60.0)))
-def test_normal_equations_match_autograd_of_the_objective(camera, fit_wrists, frame_rates):
-    """frame_rates: the two segments' rates, their lambdas scaled per order (smooth.frame_rate_scale)."""
-    from tamaththul3d.operators.smooth import frame_rate_scale
+@pytest.mark.parametrize("timed", (False, True))
+def test_normal_equations_match_autograd_of_the_objective(camera, fit_wrists, timed):
+    """timed: the differences at real frame times (smooth.difference_stencils): the first segment at 15 fps, the
+    second at 60 fps with a dropped frame."""
+    from tamaththul3d.operators.smooth import difference_stencils
 
     n = 9
-    rate = None if frame_rates is None else frame_rate_scale(np.repeat(frame_rates, [5, 4]))
+    times = np.r_[np.arange(5) / 15.0, 1.0 + np.array([0, 1, 3, 4]) / 60.0]
     problem, _ = make_problem(n, camera, fit_wrists, k_hand=16 if fit_wrists else 5, lambdas=(0.5, 2.0, 10.0),
-                              rate_scale=rate)
+                              stencils=difference_stencils(times) if timed else None)
     q = problem.unknowns
     # A state away from the start, so that the priors and every rotation-vector Jacobian are exercised.
     x0 = torch.from_numpy(np.random.default_rng(3).normal(size=(n, 2, q)) * 0.1)
