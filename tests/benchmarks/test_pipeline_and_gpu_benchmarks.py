@@ -248,3 +248,28 @@ def test_detector_consistency_maps_the_mirrored_run_back_and_measures_what_diffe
     shifted = run(flip_pose, conf[:, swap], moved_hand, mirrored(hand["left"]))
     assert shifted["hands"]["right"]["hand_sizes"] == pytest.approx(0.2, abs=1e-4)
     assert shifted["hands"]["left"]["hand_sizes"] == 0.0
+
+
+def test_dropped_frames_benchmark_parts():
+    """The drop pattern, the pelvis-relative comparison and the 'equal steps' baseline the benchmark prints."""
+    import numpy as np
+    from tamaththul3d.operators import smooth as sm
+
+    bench = _load("dropped_frames")
+    keep = bench.drop_mask(40, 6, 3)
+    assert keep[0] and keep[-1] and keep.sum() == 40 - 6 - 3
+    assert not keep[[5, 11, 17, 20, 21, 22]].any()
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(7, 55, 3))
+    b = a + np.array([0.3, -0.2, 1.0])                       # the same motion, elsewhere in the camera frame
+    assert bench.pelvis_relative_difference_mm(a, b, bench.BODY_JOINTS) == pytest.approx(0.0, abs=1e-9)
+    c = b.copy()
+    c[:, 30] += [0.0, 0.004, 0.0]                            # one finger joint 4 mm off
+    assert bench.pelvis_relative_difference_mm(c, a, bench.FINGER_JOINTS) == pytest.approx(4.0 / 30, rel=1e-9)
+    # At equal steps the baseline is the smoother's own differences; across a dropped frame it is not.
+    vids = np.zeros(30, int)
+    uniform = np.arange(30) / 25.0
+    for k, coef in bench.equal_step_stencils(vids, uniform).items():
+        np.testing.assert_allclose(coef, sm.video_stencils(vids, uniform)[k], rtol=1e-9)
+    gapped = np.delete(np.arange(31), 12) / 25.0
+    assert not np.allclose(bench.equal_step_stencils(vids, gapped)[3], sm.video_stencils(vids, gapped)[3])
