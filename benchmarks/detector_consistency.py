@@ -17,6 +17,13 @@ both runs see the landmark:
 The disagreement of the two runs is half detector noise, half (what is not flip-equivariant in the model)
 systematic; either way an avatar cannot be expected to agree with one run much better than the runs agree with
 each other, so these figures say how much of the floors' margin the detectors themselves use.
+
+`held_out`: the avatar of the original run (its refine and smooth tables) scored against BOTH runs' detections
+with benchmarks/realvideo.py's image-agreement figures (in-frame keypoints; hands on the frames whose hand came
+from the hand estimator and that the other run found too). Against its own run's detections a stage that follows
+their noise scores better; the mirrored run's noise is one the avatar was never fitted to, so there a stage scores
+better only by being nearer to what both runs saw: a held-out check of whether smoothing moves the avatar towards
+the signer or away from it (issue 10's "smoothing must not undo the image fit" judges against the own run).
 """
 from __future__ import annotations
 
@@ -113,6 +120,79 @@ def consistency(original: dict[str, Any], mirrored: dict[str, Any]) -> dict[str,
             "hands": hands}
 
 
+def mirrored_evidence(original: dict[str, Any], mirrored: dict[str, Any]) -> tuple[Any, Any]:
+    """(keypoints, hands) tables in the original run's layout whose arm landmarks (11..16) and hand landmarks are
+    the mirrored run's, mapped back (`unmirror_points`) and with the subject's sides swapped; every other column is
+    the original's (the image-agreement metric reads only these)."""
+    import pyarrow as pa
+
+    from tamaththul3d import schemas
+
+    kp_a, kp_b = original["keypoints"], mirrored["keypoints"]
+    width = kp_a.column("image_width").to_numpy().astype(np.float64)
+    n = kp_a.num_rows
+    uv = schemas.column_to_numpy(kp_a, "keypoints_2d", np.float64).copy()
+    conf = schemas.column_to_numpy(kp_a, "keypoints_conf", np.float64).copy()
+    uv_b = unmirror_points(schemas.column_to_numpy(kp_b, "keypoints_2d", np.float64), width)
+    conf_b = schemas.column_to_numpy(kp_b, "keypoints_conf", np.float64)
+    for left, right in ARM_PAIRS.values():
+        uv[:, [left, right]] = uv_b[:, [right, left]]
+        conf[:, [left, right]] = conf_b[:, [right, left]]
+
+    def replaced(table: pa.Table, columns: dict[str, np.ndarray]) -> pa.Table:
+        for name, values in columns.items():
+            i = table.schema.get_field_index(name)
+            field = table.schema.field(i)
+            table = table.set_column(i, field, schemas.numpy_to_column(values.reshape(n, -1).astype(np.float32),
+                                                                     field))
+        return table
+
+    keypoints = replaced(kp_a, {"keypoints_2d": uv, "keypoints_conf": conf})
+    hands = replaced(original["hands"], {
+        f"{side}_keypoints_2d": unmirror_points(schemas.column_to_numpy(mirrored["hands"], f"{other}_keypoints_2d",
+                                                                        np.float64), width)
+        for side, other in (("left", "right"), ("right", "left"))})
+    return keypoints, hands
+
+
+def held_out(tables: dict[str, Any], mirrored: dict[str, Any], body_model: Any, camera: str,
+             stages: tuple[str, ...] = ("refine", "smooth")) -> dict[str, Any]:
+    """Per stage and side: the original run's avatar against its own run's detections (`own`) and against the
+    mirrored run's (`mirrored`), each {arm_worst_box_percent, arm: {joint: box_percent}, hand_px, hand_sizes,
+    hand_frames}; the hand figures of both over the frames both runs found the hand (module docstring)."""
+    from realvideo import TABLE_OF
+
+    from tamaththul3d.operators import image_agreement as ia
+
+    kp_m, hands_m = mirrored_evidence(tables, mirrored)
+    kp_o, hands_o, detections = ia.stage_inputs(tables)
+    # The hand frames both runs found: the own run's landmarks masked where the mirrored run has none.
+    hands_both = hands_o
+    from tamaththul3d import schemas
+    n = hands_o.num_rows
+    for side in ia.SIDES:
+        own = schemas.column_to_numpy(hands_o, f"{side}_keypoints_2d", np.float64)
+        other = schemas.column_to_numpy(hands_m, f"{side}_keypoints_2d", np.float64)
+        own = np.where(np.isfinite(other).all((-1, -2))[:, None, None], own, np.nan)
+        i = hands_both.schema.get_field_index(f"{side}_keypoints_2d")
+        field = hands_both.schema.field(i)
+        hands_both = hands_both.set_column(i, field, schemas.numpy_to_column(
+            own.reshape(n, -1).astype(np.float32), field))
+    out: dict[str, Any] = {}
+    for stage in stages:
+        table = tables[TABLE_OF[stage]]
+        joints = ia.table_joints(table, body_model)
+        out[stage] = {}
+        for name, kp, hands in (("own", kp_o, hands_both), ("mirrored", kp_m, hands_m)):
+            summary = ia.summarise(ia.image_agreement(table, kp, hands, detections, body_model, joints=joints,
+                                                      camera=camera))
+            out[stage][name] = {side: {"arm_worst_box_percent": summary[side]["arm_worst_box_percent"],
+                                       "arm": {j: v["box_percent"] for j, v in summary[side]["arm"].items()},
+                                       "hand_px": summary[side]["hand_px"], "hand_sizes": summary[side]["hand_sizes"],
+                                       "hand_frames": summary[side]["hand_frames"]} for side in ia.SIDES}
+    return out
+
+
 def _r(v: float, digits: int = 4) -> float | None:
     return None if not np.isfinite(v) else round(float(v), digits)
 
@@ -125,7 +205,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from realvideo import clip_paths, embedded_worker
 
     videos = clip_paths(args.videos)
-    worker, _, _ = embedded_worker()
+    from tamaththul3d.kinematics.body_model import load_body_model
+
+    worker, config, model_dir = embedded_worker()
+    body_model = load_body_model(model_dir)
     per_clip = {}
     with tempfile.TemporaryDirectory(prefix="mirrored_") as tmp:
         for path in videos:
@@ -134,6 +217,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             original = worker.annotate_video(path.stem, str(path)).tables
             mirrored = worker.annotate_video(path.stem, str(flipped)).tables
             per_clip[path.stem] = consistency(original, mirrored)
+            tables = {**original, **worker.run_geometry(original)}
+            per_clip[path.stem]["held_out"] = held_out(tables, mirrored, body_model, config.body.camera)
     out = {"benchmark": "embedded detectors against their own mirror image (lower bound on their error)",
            "per_clip": per_clip}
     print(json.dumps(out, indent=None if args.json else 1))

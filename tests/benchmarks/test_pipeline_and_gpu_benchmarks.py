@@ -250,6 +250,46 @@ def test_detector_consistency_maps_the_mirrored_run_back_and_measures_what_diffe
     assert shifted["hands"]["left"]["hand_sizes"] == 0.0
 
 
+def test_detector_consistency_held_out_evidence_is_the_mirrored_run_mapped_back():
+    """mirrored_evidence of a mirror-exact run is the original's own arm and hand landmarks (sides swapped back);
+    a hand the mirrored run did not find stays missing."""
+    import numpy as np
+    from tamaththul3d import schemas
+
+    bench = _load("detector_consistency")
+    rng = np.random.default_rng(2)
+    n, width = 12, 480
+    pose = rng.uniform(10.0, 470.0, (n, 33, 2))
+    conf = rng.uniform(0.0, 1.0, (n, 33))
+    hand = {s: rng.uniform(10.0, 470.0, (n, 21, 2)) for s in ("left", "right")}
+    hand["left"][3] = np.nan
+
+    def flip(points):
+        out = points.copy()
+        out[..., 0] = width - out[..., 0]
+        return out
+
+    swap = np.arange(33)
+    for a, b in bench.ARM_PAIRS.values():
+        swap[[a, b]] = [b, a]
+    columns = dict(image_width=np.full(n, width, np.int32))
+    original = {"keypoints": _columns("keypoints", **columns, keypoints_2d=pose, keypoints_conf=conf),
+                "hands": _columns("hands", left_keypoints_2d=hand["left"], right_keypoints_2d=hand["right"])}
+    mirrored = {"keypoints": _columns("keypoints", **columns, keypoints_2d=flip(pose)[:, swap],
+                                      keypoints_conf=conf[:, swap]),
+                "hands": _columns("hands", left_keypoints_2d=flip(hand["right"]), right_keypoints_2d=flip(hand["left"]))}
+    kp, hands = bench.mirrored_evidence(original, mirrored)
+    arm = [j for pair in bench.ARM_PAIRS.values() for j in pair]
+    np.testing.assert_allclose(schemas.column_to_numpy(kp, "keypoints_2d", np.float64)[:, arm], pose[:, arm],
+                               atol=1e-4)
+    np.testing.assert_allclose(schemas.column_to_numpy(kp, "keypoints_conf", np.float64)[:, arm], conf[:, arm],
+                               atol=1e-6)
+    for side in ("left", "right"):
+        np.testing.assert_allclose(schemas.column_to_numpy(hands, f"{side}_keypoints_2d", np.float64), hand[side],
+                                   atol=1e-4)
+    assert np.isnan(schemas.column_to_numpy(hands, "left_keypoints_2d", np.float64)[3]).all()
+
+
 def test_dropped_frames_benchmark_parts():
     """The drop pattern, the pelvis-relative comparison and the 'equal steps' baseline the benchmark prints."""
     import numpy as np
