@@ -277,7 +277,8 @@ def test_detector_consistency_held_out_evidence_is_the_mirrored_run_mapped_back(
                 "hands": _columns("hands", left_keypoints_2d=hand["left"], right_keypoints_2d=hand["right"])}
     mirrored = {"keypoints": _columns("keypoints", **columns, keypoints_2d=flip(pose)[:, swap],
                                       keypoints_conf=conf[:, swap]),
-                "hands": _columns("hands", left_keypoints_2d=flip(hand["right"]), right_keypoints_2d=flip(hand["left"]))}
+                "hands": _columns("hands", left_keypoints_2d=flip(hand["right"]),
+                                  right_keypoints_2d=flip(hand["left"]))}
     kp, hands = bench.mirrored_evidence(original, mirrored)
     arm = [j for pair in bench.ARM_PAIRS.values() for j in pair]
     np.testing.assert_allclose(schemas.column_to_numpy(kp, "keypoints_2d", np.float64)[:, arm], pose[:, arm],
