@@ -194,6 +194,23 @@ def test_realvideo_splits_the_detectors_wrist_offset_along_and_across_the_hand()
     assert 0.03 < right["along_std"] < 0.07 and 0.03 < right["across_std"] < 0.07, right
 
 
+def _flip_x(points, width):
+    """points (..., 2) px as a detector would see them in the frame mirrored left to right: u -> width - u."""
+    out = points.copy()
+    out[..., 0] = width - out[..., 0]
+    return out
+
+
+def _arm_side_swap(bench):
+    """(33,) the MediaPipe Pose landmark order with the arms' left and right landmarks swapped."""
+    import numpy as np
+
+    swap = np.arange(33)
+    for a, b in bench.ARM_PAIRS.values():
+        swap[[a, b]] = [b, a]
+    return swap
+
+
 def test_detector_consistency_maps_the_mirrored_run_back_and_measures_what_differs():
     """A mirror-exact detector (the mirrored run's landmarks at W - u, sides swapped) scores 0; moving the mirrored
     run's left wrist by 3 px and its right hand by 0.2 hand sizes shows up as exactly that, on the original's right
@@ -210,13 +227,9 @@ def test_detector_consistency_maps_the_mirrored_run_back_and_measures_what_diffe
     boxes = np.tile([100.0, 20.0, 500.0, 220.0], (n, 1))           # 200 px tall
 
     def mirrored(points):
-        out = points.copy()
-        out[..., 0] = width - out[..., 0]
-        return out
+        return _flip_x(points, width)
 
-    swap = np.arange(33)
-    for a, b in bench.ARM_PAIRS.values():
-        swap[[a, b]] = [b, a]
+    swap = _arm_side_swap(bench)
     original = {"keypoints": _columns("keypoints", image_width=np.full(n, width, np.int32), keypoints_2d=pose,
                                       keypoints_conf=conf),
                 "detections": _columns("detections", person_box=boxes),
@@ -265,13 +278,9 @@ def test_detector_consistency_held_out_evidence_is_the_mirrored_run_mapped_back(
     hand["left"][3] = np.nan
 
     def flip(points):
-        out = points.copy()
-        out[..., 0] = width - out[..., 0]
-        return out
+        return _flip_x(points, width)
 
-    swap = np.arange(33)
-    for a, b in bench.ARM_PAIRS.values():
-        swap[[a, b]] = [b, a]
+    swap = _arm_side_swap(bench)
     columns = dict(image_width=np.full(n, width, np.int32))
     original = {"keypoints": _columns("keypoints", **columns, keypoints_2d=pose, keypoints_conf=conf),
                 "hands": _columns("hands", left_keypoints_2d=hand["left"], right_keypoints_2d=hand["right"])}
