@@ -435,14 +435,17 @@ LEG_BODY_POSE_ROWS = (0, 1, 3, 4, 6, 7, 9, 10)
 
 
 def lower_body_observed(keypoints: pa.Table | None, n: int) -> np.ndarray:
-    """(N,) bool: both legs' hips, knees and ankles seen (visibility >= LEG_MIN_VISIBILITY); all False without
-    keypoints (nothing says the legs were seen)."""
+    """(N,) bool: both legs' hips, knees and ankles seen (visibility >= LEG_MIN_VISIBILITY, inside the frame: a
+    joint the frame cuts off is MediaPipe's guess, operators/keypoints.py); all False without keypoints (nothing
+    says the legs were seen)."""
+    from .keypoints import table_landmarks_in_image
+
     if keypoints is None:
         return np.zeros(n, bool)
     conf = schemas.column_to_numpy(keypoints, "keypoints_conf", np.float64)[:, list(LEG_LANDMARKS)]
-    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)[:, list(LEG_LANDMARKS)]
+    in_frame = table_landmarks_in_image(keypoints)[:, list(LEG_LANDMARKS)]
     detected = keypoints.column("pose_detected").to_numpy(zero_copy_only=False).astype(bool)
-    return detected & (np.nan_to_num(conf) >= LEG_MIN_VISIBILITY).all(-1) & np.isfinite(kp).all((-1, -2))
+    return detected & ((np.nan_to_num(conf) >= LEG_MIN_VISIBILITY) & in_frame).all(-1)
 
 
 def align_tables(body: pa.Table, hands: pa.Table, body_model: Any, *, method: ForearmMethod = DEFAULT_FOREARM,

@@ -20,7 +20,8 @@ parts the frame cuts off (the elbows and wrists of a phone video framed at the c
 not always low there (0.5-0.6 for a wrist below the frame of asl_wrong_what). Those positions are the network's
 guess from the visible body, not an observation. They are kept in the table as MediaPipe gave them; the consumers
 that fit or score the avatar against the image (refine's and the smoother's 2D terms, the image-agreement metric)
-leave them out by default (`refine.off_image_keypoints`, `image_agreement.image_agreement(in_image_only=...)`).
+leave them out by default (`refine.off_image_keypoints`, `image_agreement.image_agreement(in_image_only=...)`),
+and align's `lower_body_observed` counts a leg joint as seen only inside the frame.
 """
 from __future__ import annotations
 

@@ -441,7 +441,8 @@ def test_lower_body_observed_flag_and_declared_rest_legs(body_model, unseen_legs
     seen = np.array([True, True, False, True, False, False])
     kp[:, list(al.LEG_LANDMARKS)] = 100.0
     conf[:, list(al.LEG_LANDMARKS)] = 0.9
-    conf[~seen, 27] = 0.2                                                # a left ankle not seen
+    conf[[2, 4], 27] = 0.2                                               # a left ankle not seen
+    kp[5, 26, 1] = keypoints.column("image_height").to_numpy()[5] + 40.0  # a right knee below the frame
     keypoints = set_column(set_column(keypoints, "keypoints_conf", conf.astype(np.float32)), "keypoints_2d",
                            kp.reshape(6, 66).astype(np.float32))
     out = run_operator(al.AlignOperator, body_model, {"body": body, "hands": hands, "keypoints": keypoints},
