@@ -10,7 +10,7 @@ then the geometry (align -> refine -> smooth, `run_geometry`) runs on
 - the same clip with every `--every`-th frame dropped and one run of `--run` frames dropped in the middle (the
   image operators' tables of the kept frames, their timestamps as decoded), smoothed at the frames' real times
   (`real_times`, the smoother's default) and with every step taken as the median step (`equal_steps`, what the
-  smoother did before `difference_stencils`: the plain stencils scaled to the video's median frame rate).
+  smoother did before `difference_stencils`: `equal_step_times` in place of `smooth.sampling_times`).
 Printed per clip and variant: `vs_full_rate_body_mm` / `_hands_mm`, the mean distance of the smoothed body joints
 (0..21) and finger joints (25..54) from the full-rate annotation at the same frames, pelvis-relative (so that the
 per-video camera and depth, which refine estimates from the frames it is given, do not hide the motion); and the
@@ -56,15 +56,17 @@ def pelvis_relative_difference_mm(joints_a: np.ndarray, joints_b: np.ndarray, jo
     return float(np.linalg.norm(a[:, joints] - b[:, joints], axis=-1).mean() * 1000.0)
 
 
-def equal_step_stencils(video_ids: np.ndarray, timestamps_s: np.ndarray) -> dict[int, np.ndarray]:
-    """The smoother's differences before `difference_stencils`: plain stencils, each video's steps taken equal to
-    its median step (`frame_rate_scale` of `frame_rates`, as a per-row factor (fps / 30)^k on the stencil)."""
+def equal_step_times(video_ids: np.ndarray, timestamps_s: np.ndarray) -> np.ndarray:
+    """(T,) s: each video's frames at equal steps of its median step from its first timestamp. In place of
+    `smooth.sampling_times` this is what the smoother did before `difference_stencils`: the plain stencils scaled
+    to the video's median frame rate (`frame_rate_scale`), and plain differences in its noise estimates."""
     from tamaththul3d.operators import smooth as sm
 
-    n = len(timestamps_s)
-    rate = sm.frame_rate_scale(sm.frame_rates(video_ids, timestamps_s))
-    return {k: np.tile(np.asarray(sm.DIFFERENCE_STENCILS[k]), (max(n - k, 0), 1))
-            * np.sqrt(rate[:max(n - k, 0), k - 1])[:, None] for k in (1, 2, 3)}
+    vids = np.asarray(video_ids)
+    t = np.asarray(timestamps_s, np.float64)
+    first = np.r_[True, vids[1:] != vids[:-1]] if len(t) else np.zeros(0, bool)
+    start = np.maximum.accumulate(np.where(first, np.arange(len(t)), 0))
+    return t[start] + (np.arange(len(t)) - start) / sm.frame_rates(vids, t)
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -84,7 +86,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     videos = clip_paths(args.videos)
     worker, config, model_dir = embedded_worker()
     body_model = load_body_model(model_dir)
-    real_times = sm.video_stencils
+    real_times = sm.sampling_times
     per_clip: dict[str, Any] = {}
     for path in videos:
         annotated = worker.annotate_video(path.stem, str(path)).tables
@@ -95,12 +97,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         full_joints = ia.table_joints(full["smoothed"].take(rows), body_model)
         kept = {name: table.take(rows) for name, table in annotated.items()}
         out: dict[str, Any] = {"frames": n, "frames_kept": int(keep.sum())}
-        for variant, stencils in (("equal_steps", equal_step_stencils), ("real_times", real_times)):
-            sm.video_stencils = stencils            # smooth_tables looks it up at call time
+        for variant, times in (("equal_steps", equal_step_times), ("real_times", real_times)):
+            sm.sampling_times = times               # smooth_tables looks it up at call time
             try:
                 tables = {**kept, **worker.run_geometry(kept)}
             finally:
-                sm.video_stencils = real_times
+                sm.sampling_times = real_times
             joints = ia.table_joints(tables["smoothed"], body_model)
             figures = clip_figures(tables, body_model, config.body.camera)["stages"]["smooth"]
             out[variant] = {

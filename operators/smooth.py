@@ -587,7 +587,7 @@ def evidence_segments(segment_ids_: np.ndarray, evidence: np.ndarray, timestamps
 
 
 def third_difference_noise(values: np.ndarray, detected: np.ndarray, video_ids: np.ndarray, order: int = 3,
-                           ) -> tuple[np.ndarray, np.ndarray]:
+                           times_s: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per video: the frame-to-frame noise of a signal (its units), and how many windows it rests on.
 
     values: (T, C) float; detected: (T,) bool, frames that carry a measurement; video_ids: (T,). The robust (MAD)
@@ -595,7 +595,10 @@ def third_difference_noise(values: np.ndarray, detected: np.ndarray, video_ids: 
     difference of white noise has 20 times its variance); motion up to a parabola in time cancels in a third
     difference, so what is left is the measurement's noise plus the fastest real motion (an upper bound). order:
     the k-th difference instead (runs of k + 1 frames, divided by sqrt(binomial(2k, k))): white noise gives the
-    same sigma at every order, real motion a sigma that falls with it. Returns (sigma per frame's video (T,),
+    same sigma at every order, real motion a sigma that falls with it. times_s: optional (T,) seconds
+    (`sampling_times`): each window's difference is then taken at its frames' times (`difference_stencils`) and
+    divided by its own coefficients' norm instead, which is the same for white noise at any times and still
+    cancels motion up to degree k - 1 across a dropped frame. Returns (sigma per frame's video (T,),
     windows (T,)); NaN where a video has no window.
     """
     p = np.asarray(values, np.float64).reshape(len(detected), -1)
@@ -609,10 +612,16 @@ def third_difference_noise(values: np.ndarray, detected: np.ndarray, video_ids: 
     ok = vids[order:] == vids[:n - order]
     for i in range(order + 1):
         ok = ok & d[i:n - order + i]
-    dk = np.abs(np.diff(p, n=order, axis=0))                                          # (T - k, C)
+    if times_s is None:
+        dk = np.abs(np.diff(p, n=order, axis=0))                                      # (T - k, C)
+        norm = math.sqrt(math.comb(2 * order, order))
+    else:
+        coef = difference_stencils(np.asarray(times_s, np.float64))[order]            # (T - k, k + 1)
+        dk = np.abs(sum(coef[:, i, None] * p[i:n - order + i] for i in range(order + 1)))
+        dk = dk / np.linalg.norm(coef, axis=1, keepdims=True)
+        norm = 1.0
     _, video_index = np.unique(vids, return_inverse=True)
     start_video = video_index[:n - order]
-    norm = math.sqrt(math.comb(2 * order, order))
     for v in np.unique(start_video[ok]):          # one robust scale per video (a loop over videos, not frames)
         rows = ok & (start_video == v)
         sigma[video_index == v] = 1.4826 * float(np.median(dk[rows])) / norm
@@ -621,14 +630,16 @@ def third_difference_noise(values: np.ndarray, detected: np.ndarray, video_ids: 
 
 
 def hand_landmark_noise(landmarks_2d: np.ndarray, detected: np.ndarray, video_ids: np.ndarray,
-                        size_points: tuple[int, int], order: int = 3) -> tuple[np.ndarray, np.ndarray]:
+                        size_points: tuple[int, int], order: int = 3,
+                        times_s: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per video: a hand estimator's 2D landmark noise per coordinate, in hand sizes, and how many windows it rests
     on. landmarks_2d: (T, P, 2) px (anything where not detected); detected: (T,) bool; video_ids: (T,);
     size_points: the two landmarks whose distance is the hand size (wrist, middle knuckle). The landmarks' image
     positions, divided by each video's median hand size, through `third_difference_noise` (order: the difference
     order). Image positions, not wrist-relative ones: a residual against a landmark is against its position, and
     the wrist-relative offsets would count the wrist's noise into every landmark's (twice the variance where they
-    are independent). Returns (sigma (T,), windows (T,)); NaN where a video has no window."""
+    are independent). times_s: the frames' times, as `third_difference_noise`'s. Returns (sigma (T,), windows
+    (T,)); NaN where a video has no window."""
     lm = np.asarray(landmarks_2d, np.float64)
     det = np.asarray(detected, bool) & np.isfinite(lm).all((-1, -2))
     vids = np.asarray(video_ids)
@@ -639,22 +650,22 @@ def hand_landmark_noise(landmarks_2d: np.ndarray, detected: np.ndarray, video_id
         rows = vids == v
         median[rows] = np.median(size[rows & det])
     values = np.where(det[:, None, None], lm / median[:, None, None], 0.0).reshape(len(det), -1)
-    return third_difference_noise(values, det, vids, order)
+    return third_difference_noise(values, det, vids, order, times_s)
 
 
 def finger_noise_deg(hand_pose: np.ndarray, detected: np.ndarray, video_ids: np.ndarray,
-                     ) -> tuple[np.ndarray, np.ndarray]:
+                     times_s: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per video: the hand estimator's finger-rotation noise (degrees per rotation-vector component), and how many
     windows it rests on.
 
     hand_pose: (T, 15, 3) or (T, 45) radians, finger rotations; detected: (T,) bool, frames whose hand came from
     the hand estimator; video_ids: (T,). `third_difference_noise` of the rotations (the robust scale
     of their third differences over runs of four detected frames / sqrt(20): the estimator's frame-to-frame noise
-    plus the fastest real motion). Returns (sigma per frame's video (T,), windows (T,)); NaN where a video has no
-    window.
+    plus the fastest real motion; times_s: the frames' times, as `third_difference_noise`'s). Returns (sigma per
+    frame's video (T,), windows (T,)); NaN where a video has no window.
     """
     sigma, windows = third_difference_noise(np.asarray(hand_pose, np.float64).reshape(len(detected), -1), detected,
-                                            video_ids)
+                                            video_ids, times_s=times_s)
     return np.degrees(sigma), windows
 
 
@@ -719,7 +730,8 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
     lam = settings.group_lambdas()
     # The differences over each frame's real time: the same smoother in Hz whatever the video's frame rate, and
     # across dropped frames and variable frame rates (`difference_stencils`).
-    st = video_stencils(vids, timestamps)
+    times = sampling_times(vids, timestamps)
+    st = difference_stencils(times)
 
     out: dict[str, Any] = {name: refined.column(name) for name in refined.schema.names}
     # Body rotations: pelvis and 21 body joints. The face's rotations (jaw and both eyes) with the jaw's weights.
@@ -742,7 +754,7 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
         scale = None
         if settings.hand_noise_adaptive:
             detected = refined.column(f"{side}_hand_source").to_numpy(zero_copy_only=False) == "hand_estimator"
-            scale = hand_noise_scale(*finger_noise_deg(params[f"{side}_hand_pose"], detected, vids),
+            scale = hand_noise_scale(*finger_noise_deg(params[f"{side}_hand_pose"], detected, vids, times),
                                      settings.hand_reference_noise_deg)
         noise_scale[side] = np.ones(n) if scale is None else scale
         sm = rotmat_to_rotvec(smooth_rotations(rotvec_to_rotmat(full), w[f"{side}_hand"], shard_seg,
@@ -778,7 +790,8 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
     if settings.finger_pass_iterations > 0 and hands is not None:
         for side, fingers in _finger_pass(refined, hands, body_model, settings, global_orient, body_pose, rest,
                                           transl_cam, out, shard_seg, lam, vids, means, params,
-                                          {side: w[f"{side}_hand"] for side in SIDES}, noise_scale, st).items():
+                                          {side: w[f"{side}_hand"] for side in SIDES}, noise_scale, st,
+                                          times).items():
             out[f"{side}_hand_pose"] = fingers
 
     out["global_orient"] = global_orient.numpy().astype(np.float32)
@@ -833,12 +846,14 @@ def _finger_pass(refined: pa.Table, hands: pa.Table, body_model: Any, settings: 
                  out: dict[str, Any], shard_seg: np.ndarray, lam: dict[str, np.ndarray], vids: np.ndarray,
                  means: dict[str, np.ndarray], params: dict[str, np.ndarray], hand_weights: dict[str, np.ndarray],
                  noise_scale: dict[str, np.ndarray],
-                 stencils: dict[int, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+                 stencils: dict[int, np.ndarray] | None = None,
+                 times: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The finger image pass (operators/smooth_fingers.py) on the final arms and wrists: {side: stored hand pose
     (N, 15, 3) float32}, for the sides that have landmarks. params: the refined table's (`read_params`);
     hand_weights, noise_scale: {side: (N,)} the smoother's finger data weights and lambda factors (the estimates'
     noise is hand_reference_noise_deg x sqrt(factor), `hand_noise_scale`); stencils: the smoother's differences at
-    the frames' real times (`difference_stencils`)."""
+    the frames' real times (`difference_stencils`); times: (N,) those times (`sampling_times`), for the landmark
+    noise."""
     from .arm_fit import hand_targets_at_scale, landmark_targets
     from .backends.hand_ik import HAND21_FROM_MEDIAPIPE, hand_skeleton
     from .camera import table_camera
@@ -881,7 +896,8 @@ def _finger_pass(refined: pa.Table, hands: pa.Table, body_model: Any, settings: 
             from .smooth_fingers import hand_points
             _, pts = hand_points(full, wrist_glob, wrist_pos, rest21)
             lm = hand_targets_at_scale(lm[:, None], (pts - wrist_pos[:, None])[:, None], cam_t[rows, 0])[:, 0]
-        noise = landmark_noise_hand_sizes(targets[rows, k], w[rows] > 0, vids[rows])
+        noise = landmark_noise_hand_sizes(targets[rows, k], w[rows] > 0, vids[rows],
+                                          None if times is None else times[rows])
         reference = math.radians(settings.hand_reference_noise_deg)
         mu = lam[f"{side}_hand"] / reference ** 2 * settings.finger_pass_temporal_scale
         estimate = torch.from_numpy(params[f"{side}_hand_pose"][rows].reshape(-1, 15, 3) + means[side])

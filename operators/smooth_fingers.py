@@ -91,13 +91,14 @@ UNKNOWNS = 3 * 2
 
 
 def landmark_noise_hand_sizes(landmarks_2d: np.ndarray, detected: np.ndarray, video_ids: np.ndarray,
-                              ) -> np.ndarray:
+                              times_s: np.ndarray | None = None) -> np.ndarray:
     """(T,) each frame's video's hand-landmark noise in hand sizes (`smooth.hand_landmark_noise`), clipped to
     [SIGMA_2D_FLOOR, SIGMA_2D] (SIGMA_2D where fewer than MIN_NOISE_WINDOWS windows measure it).
 
     landmarks_2d: (T, 21, 2) px in the 21-point tree order (NaN or anything where not detected); detected: (T,)
-    bool."""
-    sigma, windows = hand_landmark_noise(landmarks_2d, detected, video_ids, SIZE_POINTS)
+    bool; times_s: optional (T,) the frames' times (`smooth.sampling_times`; differences across a dropped frame
+    are taken at the real times)."""
+    sigma, windows = hand_landmark_noise(landmarks_2d, detected, video_ids, SIZE_POINTS, times_s=times_s)
     sigma = np.where(np.isfinite(sigma) & (windows >= MIN_NOISE_WINDOWS), sigma, SIGMA_2D)
     return np.clip(sigma, SIGMA_2D_FLOOR, SIGMA_2D)
 

@@ -316,10 +316,15 @@ def test_dropped_frames_benchmark_parts():
     c = b.copy()
     c[:, 30] += [0.0, 0.004, 0.0]                            # one finger joint 4 mm off
     assert bench.pelvis_relative_difference_mm(c, a, bench.FINGER_JOINTS) == pytest.approx(4.0 / 30, rel=1e-9)
-    # At equal steps the baseline is the smoother's own differences; across a dropped frame it is not.
-    vids = np.zeros(30, int)
-    uniform = np.arange(30) / 25.0
-    for k, coef in bench.equal_step_stencils(vids, uniform).items():
-        np.testing.assert_allclose(coef, sm.video_stencils(vids, uniform)[k], rtol=1e-9)
-    gapped = np.delete(np.arange(31), 12) / 25.0
-    assert not np.allclose(bench.equal_step_stencils(vids, gapped)[3], sm.video_stencils(vids, gapped)[3])
+    # At equal steps the baseline is the smoother's own times; across a dropped frame it closes the gap, and its
+    # differences are the plain stencils at the video's median rate (the smoother's before difference_stencils).
+    vids = np.r_[np.zeros(30, int), np.ones(5, int)]
+    uniform = np.r_[np.arange(30) / 25.0, 9.0 + np.arange(5) / 30.0]
+    np.testing.assert_allclose(bench.equal_step_times(vids, uniform), sm.sampling_times(vids, uniform), atol=1e-12)
+    gapped = np.r_[np.delete(np.arange(31), 12) / 25.0, 9.0 + np.arange(5) / 30.0]
+    equal = bench.equal_step_times(vids, gapped)
+    np.testing.assert_allclose(np.diff(equal[:30]), 1 / 25.0)
+    rate = sm.frame_rate_scale(sm.frame_rates(vids, gapped))
+    np.testing.assert_allclose(sm.difference_stencils(equal)[3][:27],
+                               np.tile(sm.DIFFERENCE_STENCILS[3], (27, 1)) * np.sqrt(rate[:27, 2:3]), rtol=1e-9)
+    assert not np.allclose(sm.difference_stencils(equal)[3][:27], sm.video_stencils(vids, gapped)[3][:27])

@@ -192,6 +192,29 @@ def test_smooth_tables_take_the_differences_at_the_frames_times(body_model):
     np.testing.assert_allclose(cols["transl"][:, 0], 0.3 * stamps, atol=2e-5)
 
 
+def test_noise_estimates_take_dropped_frames_at_their_times():
+    """White noise on a fast parabola (the kind of motion a third difference cancels), sampled with dropped frames:
+    taken at the real times the robust scale finds the noise's sigma, and the same at equal steps as the plain
+    estimate; the plain differences count the motion across every drop into the noise."""
+    rng = np.random.default_rng(6)
+    keep = np.ones(400, bool)
+    keep[::4] = False                                                  # a quarter of the frames dropped
+    times = np.flatnonzero(keep) / 30.0
+    n = len(times)
+    sigma = 0.01
+    values = (3.0 * times ** 2 - 2.0 * times)[:, None] * [1.0, -0.5] + rng.normal(0, sigma, (n, 2))
+    detected, vids = np.ones(n, bool), np.zeros(n, int)
+    timed, windows = sm.third_difference_noise(values, detected, vids, times_s=times)
+    plain, _ = sm.third_difference_noise(values, detected, vids)
+    assert windows[0] == n - 3
+    assert timed[0] == pytest.approx(sigma, rel=0.1)
+    assert plain[0] > 1.5 * sigma
+    # At equal steps both are the same estimate.
+    equal = np.arange(n) / 30.0
+    np.testing.assert_allclose(sm.third_difference_noise(values, detected, vids, times_s=equal)[0],
+                               sm.third_difference_noise(values, detected, vids)[0], rtol=1e-9)
+
+
 def test_smoother_preserves_cubics_and_reduces_noise():
     t = np.linspace(0, 1, 200)
     cubic = (1 - 2 * t + 3 * t ** 2 - t ** 3)[:, None]
