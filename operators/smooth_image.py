@@ -97,8 +97,8 @@ def _differences(points: torch.Tensor, segment: torch.Tensor, order: int,
     """k-th finite differences over frames of points (N, ...) with windows inside one segment: (N - k, ...).
     stencil: optional (N - k, k + 1) coefficients per window (`smooth.difference_stencils`); None: the plain ones."""
     n = points.shape[0]
-    c = torch.as_tensor(np.broadcast_to(np.asarray(DIFFERENCE_STENCILS[order] if stencil is None else stencil,
-                                                   np.float64), (n - order, order + 1)), dtype=points.dtype)
+    c = torch.tensor(np.asarray(DIFFERENCE_STENCILS[order] if stencil is None else stencil, np.float64),
+                     dtype=points.dtype).expand(n - order, order + 1)
     shape = (n - order,) + (1,) * (points.ndim - 1)
     d = sum(c[:, i].reshape(shape) * points[i:n - order + i] for i in range(order + 1))
     same = (segment[order:] == segment[:n - order]).to(points.dtype)
