@@ -17,7 +17,8 @@ import pyarrow.compute as pc
 #: left/right_interpolated_frames; the faces table, and eye poses, face source / fit quality and non-manual features
 #: in aligned and after; video_quality gains the per-side image-agreement fields; lower_body_observed and the
 #: camera fields of the perspective camera.
-SCHEMA_VERSION = "1.1.0"
+#: 1.2.0: video_quality gains frame_rate_fps and irregular_frame_steps.
+SCHEMA_VERSION = "1.2.0"
 TABLE_KEY = b"tamaththul3d.table"
 VERSION_KEY = b"tamaththul3d.schema_version"
 PROVENANCE_KEY = b"tamaththul3d.provenance"

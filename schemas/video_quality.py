@@ -41,6 +41,12 @@ SCHEMA = declare(NAME, [
     scalar("left_interpolated_frames", pa.int32(), doc="frames whose left hand was interpolated over a short hole "
                                                        "between two detections (schema 1.1.0)"),
     scalar("right_interpolated_frames", pa.int32()),
+    scalar("frame_rate_fps", pa.float32(), unit="1/s", nullable=True,
+           doc="1 / the median step of the video's timestamps (schema 1.2.0); null with fewer than 2 frames"),
+    scalar("irregular_frame_steps", pa.int32(),
+           doc="timestamp steps that differ from the median step by more than a container clock's rounding "
+               "(operators.smooth.STEP_ROUNDING_S): dropped frames or a variable frame rate, which the smoother "
+               "takes at their real times (schema 1.2.0)"),
     scalar("reproj_error_px", pa.float32(), unit="px", nullable=True, doc="mean arm-joint 2D error after refinement"),
     scalar("jitter_body_mm_per_frame3", pa.float32(), unit="mm/frame^3", nullable=True,
            doc="mean |third difference| of body joint positions (x27 for m/s^3 at 30 fps)"),

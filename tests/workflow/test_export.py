@@ -17,7 +17,7 @@ from tamaththul3d.workflow.release import export as export_mod
 from tamaththul3d.workflow.release import mcap_writer
 from tamaththul3d.workflow.config import Config
 from tamaththul3d.workflow.release.export import ExportError, export_bundle, forward_joints, smplx_parameters
-from tamaththul3d.workflow.release.quality import third_difference_jitter_mm
+from tamaththul3d.workflow.release.quality import frame_timing, third_difference_jitter_mm
 
 FAILED = 3
 
@@ -291,6 +291,19 @@ def test_quality_table_figures(bundle, run_dir, body_model):
         naive = [np.linalg.norm(joints[t + 3, j] - 3 * joints[t + 2, j] + 3 * joints[t + 1, j] - joints[t, j]) * 1000
                  for t in range(len(joints) - 3) if seg[t] == seg[t + 3] for j in range(22)]
         assert row["jitter_body_mm_per_frame3"] == pytest.approx(np.mean(naive), rel=1e-5)
+        steps = np.diff(rows.column("timestamp_s").to_numpy())
+        assert row["frame_rate_fps"] == pytest.approx(1.0 / np.median(steps), rel=1e-5)
+        assert row["irregular_frame_steps"] == 0                 # the fixture's videos are at a constant rate
+
+
+def test_frame_timing_counts_dropped_frames_not_clock_rounding():
+    true = np.arange(60) * 1001.0 / 30000.0                            # 29.97 fps
+    rounded = np.round(true * 1000.0) / 1000.0                         # a millisecond clock: 33 / 34 ms steps
+    assert frame_timing(rounded) == {"frame_rate_fps": pytest.approx(30000 / 1001, rel=0.03),
+                                     "irregular_frame_steps": 0}
+    dropped = np.delete(rounded, [10, 30, 31])                         # one drop and one run of two
+    assert frame_timing(dropped)["irregular_frame_steps"] == 2
+    assert frame_timing(np.array([0.5])) == {"frame_rate_fps": None, "irregular_frame_steps": 0}
 
 
 def test_jitter_ignores_windows_across_cuts():

@@ -156,9 +156,10 @@ not included; `provenance.json` lists them with the reason.
   (`tamaththul3d.provenance`).
 - `manifest.parquet`: one row per video: split, signer, sentence, frame count and the files holding it.
 - `quality/video_quality.parquet`: per-video quality figures (detection rates, fallback and interpolated frames,
-  reprojection error, jitter, and per side the image agreement of the avatar: its arm joints against the pose
-  keypoints inside the frame in px and in shares of the signer box height, its hand joints against the hand estimator's 2D
-  landmarks in px and in hand sizes, measured with the projection below).
+  the frame rate and the timestamp steps off it (dropped frames, variable frame rate), reprojection error, jitter,
+  and per side the image agreement of the avatar: its arm joints against the pose keypoints inside the frame in px
+  and in shares of the signer box height, its hand joints against the hand estimator's 2D landmarks in px and in
+  hand sizes, measured with the projection below).
 - `mcap/<split>-NNNNN-of-NNNNN.mcap`{" (present)" if "mcap" in formats else " (not exported)"}: open in Foxglove
   to see the signer; see "MCAP" below.
 - `npz/<split>/<video>.npz`{" (present)" if "npz" in formats else " (not exported; `--format npz`)"}: one SMPL-X

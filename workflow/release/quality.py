@@ -1,8 +1,8 @@
 """The per-video quality figures of a release (quality/video_quality.parquet, schemas/video_quality.py).
 
-Detection and hand-source counts, reprojection error, jitter, broken wrists, the face's found and fit rates, and
-per side the avatar's image agreement with the run's own 2D detections (operators/image_agreement.py), read from
-the run's keypoints, hands and detections stage tables.
+Detection and hand-source counts, the frame rate and its irregular steps, reprojection error, jitter, broken
+wrists, the face's found and fit rates, and per side the avatar's image agreement with the run's own 2D detections
+(operators/image_agreement.py), read from the run's keypoints, hands and detections stage tables.
 """
 from __future__ import annotations
 
@@ -73,6 +73,7 @@ def video_quality_row(video: pa.Table, joints: np.ndarray, broken_wrist_rad: flo
         "right_fallback_frames": count("right", "body_fallback"),
         "left_interpolated_frames": count("left", "interpolated"),
         "right_interpolated_frames": count("right", "interpolated"),
+        **frame_timing(video.column("timestamp_s").to_numpy()),
         "reproj_error_px": None if reproj is None else float(reproj),
         "jitter_body_mm_per_frame3": third_difference_jitter_mm(joints[:, body_joints], seg),
         "jitter_hands_mm_per_frame3": third_difference_jitter_mm(joints[:, hand_joints], seg),
@@ -81,6 +82,20 @@ def video_quality_row(video: pa.Table, joints: np.ndarray, broken_wrist_rad: flo
         **{name: None if image_agreement is None or image_agreement.get(name) is None else float(image_agreement[name])
            for name in IMAGE_AGREEMENT_FIELDS},
     }
+
+
+def frame_timing(timestamps_s: np.ndarray) -> dict[str, Any]:
+    """frame_rate_fps and irregular_frame_steps of one video's timestamps (T,) s (schemas/video_quality.py)."""
+    from tamaththul3d.operators.smooth import STEP_ROUNDING_S
+
+    t = np.asarray(timestamps_s, np.float64)
+    steps = np.diff(t)
+    steps = steps[np.isfinite(steps) & (steps > 0)]
+    if not steps.size:
+        return {"frame_rate_fps": None, "irregular_frame_steps": 0}
+    median = float(np.median(steps))
+    return {"frame_rate_fps": 1.0 / median,
+            "irregular_frame_steps": int(np.count_nonzero(np.abs(steps - median) > STEP_ROUNDING_S))}
 
 
 def face_quality(video: pa.Table) -> dict[str, Any]:
