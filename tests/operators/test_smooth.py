@@ -192,6 +192,25 @@ def test_smooth_tables_take_the_differences_at_the_frames_times(body_model):
     np.testing.assert_allclose(cols["transl"][:, 0], 0.3 * stamps, atol=2e-5)
 
 
+def test_take_stencils_of_whole_segments_are_their_own_windows():
+    """The finger pass runs on the segments that hold a hand: the stencils it takes for those rows are, on every
+    window inside one segment, the stencils of the same frames computed on their own."""
+    rng = np.random.default_rng(7)
+    times = np.cumsum(rng.uniform(0.5, 2.0, 50)) / 30.0
+    seg = np.repeat([0, 1, 2, 3], [12, 9, 15, 14])
+    rows = np.flatnonzero(np.isin(seg, [1, 3]))
+    full = sm.difference_stencils(times)
+    taken = sm.take_stencils(full, rows)
+    own = sm.difference_stencils(times[rows])
+    sub_seg = seg[rows]
+    for k in (1, 2, 3):
+        assert taken[k].shape == (len(rows) - k, k + 1)
+        inside = sub_seg[k:] == sub_seg[:-k]
+        np.testing.assert_allclose(taken[k][inside], own[k][inside], rtol=1e-12)
+        np.testing.assert_array_equal(sm.penalty_bands(sub_seg, np.ones(3), stencils=taken),
+                                      sm.penalty_bands(sub_seg, np.ones(3), stencils=own))
+
+
 def test_noise_estimates_take_dropped_frames_at_their_times():
     """White noise on a fast parabola (the kind of motion a third difference cancels), sampled with dropped frames:
     taken at the real times the robust scale finds the noise's sigma, and the same at equal steps as the plain
