@@ -346,34 +346,36 @@ def sampling_times(video_ids: np.ndarray, timestamps_s: np.ndarray) -> np.ndarra
     return origin + elapsed - elapsed[start]
 
 
-def difference_stencils(times_s: np.ndarray) -> dict[int, np.ndarray]:
-    """{k: (T - k, k + 1)} for k = 1, 2, 3: the k-th difference of each window of k + 1 consecutive frames at
+def divided_difference_stencil(times_s: np.ndarray, order: int) -> np.ndarray:
+    """(T - k, k + 1) for k = order >= 1: the k-th difference of each window of k + 1 consecutive frames at
     times_s (T,) seconds (`sampling_times`), in the per-frame units of the configured lambdas: k! h^k times the
     k-th divided difference, h = 1 / REFERENCE_FPS, i.e. coefficient j = k! h^k / prod_{m != j} (t_j - t_m).
 
-    At equal steps of 1 / 30 s every row is DIFFERENCE_STENCILS[k]; at equal steps of 1 / fps it is that times
-    (fps / 30)^k (`frame_rate_scale`, squared in the penalty); at unequal steps it is the k-th derivative's
-    estimate over the real times, so a dropped frame or a variable frame rate does not read as a jump in speed
-    (a straight line at any times has zero second and third differences, a parabola zero third ones). Windows
-    whose times do not increase (they cross a video boundary, which also ends every segment) get the plain
-    stencil; `penalty_bands` leaves such windows out anyway.
+    At equal steps of 1 / 30 s every row is the plain k-th difference ((-1)^(k - j) binomial(k, j);
+    DIFFERENCE_STENCILS for k <= 3); at equal steps of 1 / fps it is that times (fps / 30)^k (`frame_rate_scale`,
+    squared in the penalty); at unequal steps it is the k-th derivative's estimate over the real times, so a
+    dropped frame or a variable frame rate does not read as a jump in speed (a straight line at any times has zero
+    second and third differences, a parabola zero third ones). Windows whose times do not increase (they cross a
+    video boundary, which also ends every segment) get the plain stencil; `penalty_bands` leaves such windows out
+    anyway.
     """
     t = np.asarray(times_s, np.float64)
-    n = len(t)
-    h = 1.0 / REFERENCE_FPS
-    out: dict[int, np.ndarray] = {}
-    for k in (1, 2, 3):
-        rows = n - k
-        if rows <= 0:
-            out[k] = np.zeros((0, k + 1))
-            continue
-        window = np.stack([t[j:j + rows] for j in range(k + 1)], axis=1)                  # (rows, k + 1)
-        gaps = window[:, :, None] - window[:, None, :]                                     # t_j - t_m
-        prod = np.where(np.eye(k + 1, dtype=bool), 1.0, gaps).prod(-1)                     # prod over m != j
-        ok = (np.diff(window, axis=1) > 0).all(1)
-        coef = math.factorial(k) * h ** k / np.where(ok[:, None], prod, 1.0)
-        out[k] = np.where(ok[:, None], coef, np.asarray(DIFFERENCE_STENCILS[k]))
-    return out
+    k = int(order)
+    rows = len(t) - k
+    if rows <= 0:
+        return np.zeros((0, k + 1))
+    window = np.stack([t[j:j + rows] for j in range(k + 1)], axis=1)                      # (rows, k + 1)
+    gaps = window[:, :, None] - window[:, None, :]                                         # t_j - t_m
+    prod = np.where(np.eye(k + 1, dtype=bool), 1.0, gaps).prod(-1)                         # prod over m != j
+    ok = (np.diff(window, axis=1) > 0).all(1)
+    coef = math.factorial(k) * (1.0 / REFERENCE_FPS) ** k / np.where(ok[:, None], prod, 1.0)
+    plain = np.array([(-1.0) ** (k - j) * math.comb(k, j) for j in range(k + 1)])
+    return np.where(ok[:, None], coef, plain)
+
+
+def difference_stencils(times_s: np.ndarray) -> dict[int, np.ndarray]:
+    """{k: (T - k, k + 1)} for k = 1, 2, 3: `divided_difference_stencil` of each order the smoother penalises."""
+    return {k: divided_difference_stencil(times_s, k) for k in (1, 2, 3)}
 
 
 def take_stencils(stencils: dict[int, np.ndarray], rows: np.ndarray) -> dict[int, np.ndarray]:
@@ -386,11 +388,6 @@ def take_stencils(stencils: dict[int, np.ndarray], rows: np.ndarray) -> dict[int
         start = np.asarray(rows[:-k] if len(rows) > k else rows[:0])
         out[k] = coef[np.minimum(start, max(len(coef) - 1, 0))] if len(coef) else np.zeros((0, k + 1))
     return out
-
-
-def video_stencils(video_ids: np.ndarray, timestamps_s: np.ndarray) -> dict[int, np.ndarray]:
-    """`difference_stencils` at `sampling_times`: the smoother's temporal differences for a shard's frames."""
-    return difference_stencils(sampling_times(video_ids, timestamps_s))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -596,10 +593,10 @@ def third_difference_noise(values: np.ndarray, detected: np.ndarray, video_ids: 
     difference, so what is left is the measurement's noise plus the fastest real motion (an upper bound). order:
     the k-th difference instead (runs of k + 1 frames, divided by sqrt(binomial(2k, k))): white noise gives the
     same sigma at every order, real motion a sigma that falls with it. times_s: optional (T,) seconds
-    (`sampling_times`): each window's difference is then taken at its frames' times (`difference_stencils`) and
-    divided by its own coefficients' norm instead, which is the same for white noise at any times and still
-    cancels motion up to degree k - 1 across a dropped frame. Returns (sigma per frame's video (T,),
-    windows (T,)); NaN where a video has no window.
+    (`sampling_times`): each window's difference is then taken at its frames' times
+    (`divided_difference_stencil`, any order) and divided by its own coefficients' norm instead, which is the same
+    for white noise at any times and still cancels motion up to degree k - 1 across a dropped frame. Returns
+    (sigma per frame's video (T,), windows (T,)); NaN where a video has no window.
     """
     p = np.asarray(values, np.float64).reshape(len(detected), -1)
     d = np.asarray(detected, bool)
@@ -616,7 +613,7 @@ def third_difference_noise(values: np.ndarray, detected: np.ndarray, video_ids: 
         dk = np.abs(np.diff(p, n=order, axis=0))                                      # (T - k, C)
         norm = math.sqrt(math.comb(2 * order, order))
     else:
-        coef = difference_stencils(np.asarray(times_s, np.float64))[order]            # (T - k, k + 1)
+        coef = divided_difference_stencil(times_s, order)                            # (T - k, k + 1)
         dk = np.abs(sum(coef[:, i, None] * p[i:n - order + i] for i in range(order + 1)))
         dk = dk / np.linalg.norm(coef, axis=1, keepdims=True)
         norm = 1.0

@@ -327,4 +327,4 @@ def test_dropped_frames_benchmark_parts():
     rate = sm.frame_rate_scale(sm.frame_rates(vids, gapped))
     np.testing.assert_allclose(sm.difference_stencils(equal)[3][:27],
                                np.tile(sm.DIFFERENCE_STENCILS[3], (27, 1)) * np.sqrt(rate[:27, 2:3]), rtol=1e-9)
-    assert not np.allclose(sm.difference_stencils(equal)[3][:27], sm.video_stencils(vids, gapped)[3][:27])
+    assert not np.allclose(sm.difference_stencils(equal)[3][:27], sm.difference_stencils(sm.sampling_times(vids, gapped))[3][:27])

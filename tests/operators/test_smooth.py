@@ -166,7 +166,7 @@ def test_smoothing_at_the_real_times_across_dropped_frames():
     n = len(times)
     seg, w = np.zeros(n, int), np.ones(n)
     lambdas = sm.SmoothSettings().group_lambdas()["body"]
-    stencils = sm.video_stencils(np.zeros(n, int), times)
+    stencils = sm.difference_stencils(sm.sampling_times(np.zeros(n, int), times))
     line = (0.3 + 0.8 * times)[:, None]
     np.testing.assert_allclose(sm.whittaker_smooth(line, w, seg, lambdas, stencils=stencils), line, atol=1e-9)
     truth = np.sin(2 * np.pi * 1.0 * times)[:, None]
