@@ -38,7 +38,7 @@ from tamaththul3d.kinematics.skeleton import (
     L_ELBOW, L_SHOULDER, L_WRIST, LEFT_HAND_JOINTS, R_ELBOW, R_SHOULDER, R_WRIST, RIGHT_HAND_JOINTS,
 )
 
-from .keypoints import table_landmarks_in_image
+from .keypoints import landmarks_in_image
 
 SIDES = ("left", "right")
 #: SMPL-X arm joints and their MediaPipe Pose landmarks, per side: (shoulder, elbow, wrist).
@@ -143,7 +143,8 @@ def image_agreement(table: pa.Table, keypoints: pa.Table, hands: pa.Table, detec
     height = box[:, 3] - box[:, 1]
     height = np.where(np.isfinite(height) & (height > 0), height, np.nan)
     arm_px = np.full((n, 2, 3), np.nan)
-    inside = table_landmarks_in_image(keypoints) if in_image_only else None
+    inside = landmarks_in_image(kp, keypoints.column("image_width").to_numpy(),
+                                keypoints.column("image_height").to_numpy()) if in_image_only else None
     for k, side in enumerate(SIDES):
         lm = list(ARM_LANDMARKS[side])
         d = np.linalg.norm(uv[:, list(ARM_JOINTS[side])] - kp[:, lm], axis=-1)

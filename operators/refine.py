@@ -119,7 +119,7 @@ from .align import (
 from .arm_fit import landmark_targets, shoulder_swing_twist_angles
 from .base import GeometryOperator, OperatorContext
 from .camera import CameraModel, project, table_camera
-from .keypoints import table_landmarks_in_image
+from .keypoints import landmarks_in_image
 from .tables import check_same_keys
 
 
@@ -263,7 +263,8 @@ def supervision(keypoints: pa.Table, body_valid: np.ndarray, cam: np.ndarray, mi
     conf = schemas.column_to_numpy(keypoints, "keypoints_conf", np.float64)[:, list(SUPERVISED_MEDIAPIPE)]
     detected = keypoints.column("pose_detected").to_numpy(zero_copy_only=False).astype(bool)
     seen = (np.ones(conf.shape, bool) if off_image
-            else table_landmarks_in_image(keypoints)[:, list(SUPERVISED_MEDIAPIPE)])
+            else landmarks_in_image(kp, keypoints.column("image_width").to_numpy(),
+                                    keypoints.column("image_height").to_numpy()))
     usable = (np.isfinite(kp).all(-1) & np.isfinite(conf) & (conf >= min_conf) & seen
               & (detected & body_valid & finite_rows(cam) & (cam[:, 0] > 0))[:, None])
     return np.where(usable[..., None], kp, 0.0), np.where(usable, conf, 0.0)
