@@ -120,17 +120,26 @@ def consistency(original: dict[str, Any], mirrored: dict[str, Any]) -> dict[str,
             "hands": hands}
 
 
+def _replaced(table: Any, columns: dict[str, np.ndarray]) -> Any:
+    """`table` with the fixed-size-list float columns `columns` ({name: (N, ...) array}) replaced."""
+    from tamaththul3d import schemas
+
+    for name, values in columns.items():
+        i = table.schema.get_field_index(name)
+        field = table.schema.field(i)
+        table = table.set_column(i, field, schemas.numpy_to_column(
+            np.asarray(values).reshape(table.num_rows, -1).astype(np.float32), field))
+    return table
+
+
 def mirrored_evidence(original: dict[str, Any], mirrored: dict[str, Any]) -> tuple[Any, Any]:
     """(keypoints, hands) tables in the original run's layout whose arm landmarks (11..16) and hand landmarks are
     the mirrored run's, mapped back (`unmirror_points`) and with the subject's sides swapped; every other column is
     the original's (the image-agreement metric reads only these)."""
-    import pyarrow as pa
-
     from tamaththul3d import schemas
 
     kp_a, kp_b = original["keypoints"], mirrored["keypoints"]
     width = kp_a.column("image_width").to_numpy().astype(np.float64)
-    n = kp_a.num_rows
     uv = schemas.column_to_numpy(kp_a, "keypoints_2d", np.float64).copy()
     conf = schemas.column_to_numpy(kp_a, "keypoints_conf", np.float64).copy()
     uv_b = unmirror_points(schemas.column_to_numpy(kp_b, "keypoints_2d", np.float64), width)
@@ -138,17 +147,8 @@ def mirrored_evidence(original: dict[str, Any], mirrored: dict[str, Any]) -> tup
     for left, right in ARM_PAIRS.values():
         uv[:, [left, right]] = uv_b[:, [right, left]]
         conf[:, [left, right]] = conf_b[:, [right, left]]
-
-    def replaced(table: pa.Table, columns: dict[str, np.ndarray]) -> pa.Table:
-        for name, values in columns.items():
-            i = table.schema.get_field_index(name)
-            field = table.schema.field(i)
-            table = table.set_column(i, field, schemas.numpy_to_column(values.reshape(n, -1).astype(np.float32),
-                                                                     field))
-        return table
-
-    keypoints = replaced(kp_a, {"keypoints_2d": uv, "keypoints_conf": conf})
-    hands = replaced(original["hands"], {
+    keypoints = _replaced(kp_a, {"keypoints_2d": uv, "keypoints_conf": conf})
+    hands = _replaced(original["hands"], {
         f"{side}_keypoints_2d": unmirror_points(schemas.column_to_numpy(mirrored["hands"], f"{other}_keypoints_2d",
                                                                         np.float64), width)
         for side, other in (("left", "right"), ("right", "left"))})
@@ -162,22 +162,18 @@ def held_out(tables: dict[str, Any], mirrored: dict[str, Any], body_model: Any, 
     hand_frames}; the hand figures of both over the frames both runs found the hand (module docstring)."""
     from realvideo import TABLE_OF
 
+    from tamaththul3d import schemas
     from tamaththul3d.operators import image_agreement as ia
 
     kp_m, hands_m = mirrored_evidence(tables, mirrored)
     kp_o, hands_o, detections = ia.stage_inputs(tables)
     # The hand frames both runs found: the own run's landmarks masked where the mirrored run has none.
-    hands_both = hands_o
-    from tamaththul3d import schemas
-    n = hands_o.num_rows
+    masked = {}
     for side in ia.SIDES:
-        own = schemas.column_to_numpy(hands_o, f"{side}_keypoints_2d", np.float64)
-        other = schemas.column_to_numpy(hands_m, f"{side}_keypoints_2d", np.float64)
-        own = np.where(np.isfinite(other).all((-1, -2))[:, None, None], own, np.nan)
-        i = hands_both.schema.get_field_index(f"{side}_keypoints_2d")
-        field = hands_both.schema.field(i)
-        hands_both = hands_both.set_column(i, field, schemas.numpy_to_column(
-            own.reshape(n, -1).astype(np.float32), field))
+        name = f"{side}_keypoints_2d"
+        found = np.isfinite(schemas.column_to_numpy(hands_m, name, np.float64)).all((-1, -2))
+        masked[name] = np.where(found[:, None, None], schemas.column_to_numpy(hands_o, name, np.float64), np.nan)
+    hands_both = _replaced(hands_o, masked)
     out: dict[str, Any] = {}
     for stage in stages:
         table = tables[TABLE_OF[stage]]
