@@ -93,7 +93,8 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     from tamaththul3d.workflow.release.export import export_bundle
-    formats = tuple(args.format or ("parquet", "mcap"))
+    from tamaththul3d.workflow.release.formats import DEFAULT_FORMATS
+    formats = tuple(dict.fromkeys(args.format or DEFAULT_FORMATS))
     export_bundle(args.run_dir, args.out, split_by=args.split_by, config=_load_config(args), formats=formats,
                   body_model_config=_body_model_override(args))
     return 0
@@ -107,7 +108,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
         for p in problems:
             print(f"  - {p}")
         return 1
-    print(f"verify: {args.bundle} is consistent (checksums, schemas, rows, MCAP, npz, pose, rrd)")
+    print(f"verify: {args.bundle} is consistent (checksums, schemas, rows, MCAP, npz, pose, rrd, glb, bvh)")
     return 0
 
 
@@ -146,6 +147,7 @@ def cmd_op(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from tamaththul3d.workflow.release.formats import FORMATS
     ap = argparse.ArgumentParser(prog="tamaththul3d",
                                  description="Sign-language video -> SMPL-X annotations (Tamaththul3D method).")
     ap.add_argument("-v", "--verbose", action="store_true", help="log progress, and show the full traceback of an "
@@ -181,10 +183,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run_dir")
     p.add_argument("--out", required=True)
     p.add_argument("--split-by", help="manifest column to split files by (e.g. split)")
-    p.add_argument("--format", action="append", choices=["parquet", "mcap", "npz", "pose", "rrd"],
-                   help="repeatable; default parquet and mcap. pose: pose-format files of the 2D and 3D joints; "
-                        "rrd: one Rerun recording per video (needs rerun-sdk: pip install -e '.[viz]'; "
-                        "--set export.rrd_geometry=skeleton for the skeleton instead of the mesh)")
+    p.add_argument("--format", action="extend", nargs="+", choices=FORMATS, metavar="FORMAT",
+                   help=f"one or more of {', '.join(FORMATS)}: `--format npz pose` or `--format npz --format "
+                        "pose` (default parquet and mcap; parquet is always written). pose: pose-format files of "
+                        "the 2D and 3D joints; rrd: one Rerun recording per video (needs rerun-sdk: pip install -e "
+                        "'.[viz]'; --set export.rrd_geometry=skeleton for the skeleton instead of the mesh); glb: "
+                        "the skinned, animated avatar as binary glTF 2.0 (Blender, Unity, the browser); bvh: its "
+                        "skeleton motion")
     _add_config(p)
     p.set_defaults(fn=cmd_export)
 

@@ -12,6 +12,9 @@ reaches, e.g. s3://):
                                            layout (workflow.release.pose_export)
     rrd/<split>/<video>.rrd                with "rrd": one Rerun recording per video (workflow.release.rrd_writer;
                                            needs rerun-sdk, the `viz` extra)
+    glb/<split>/<video>.glb                with "glb": the skinned SMPL-X avatar, animated on the video's timestamps
+                                           (workflow.release.glb_writer)
+    bvh/<split>/<video>.bvh                with "bvh": its skeleton and joint rotations (workflow.release.bvh_writer)
     quality/video_quality.parquet          per-video quality figures (schemas.video_quality)
     manifest.parquet                       one row per exported video: split, signer, sentence, frames, its files
     provenance.json                        run.json's config hash, code version, estimators, body model; the export's
@@ -36,7 +39,7 @@ import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Iterator, Mapping, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -53,6 +56,7 @@ from tamaththul3d.workflow import code_version
 from tamaththul3d.workflow.release import dataset_card
 
 from tamaththul3d.workflow.release import mcap_writer
+from tamaththul3d.workflow.release.formats import DEFAULT_FORMATS, FORMATS  # noqa: F401 (public names here too)
 from tamaththul3d.workflow.release.npz import face_npz_arrays, npz_arrays
 from tamaththul3d.workflow.release.quality import evidence_tables, video_image_agreement, video_quality_row
 from tamaththul3d.workflow.release.quality import video_runs as _video_runs
@@ -63,7 +67,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-FORMATS = ("parquet", "mcap", "npz", "pose", "rrd")
 SUMS_NAME = "SHA256SUMS"
 MANIFEST_NAME = "manifest.parquet"
 PROVENANCE_NAME = "provenance.json"
@@ -95,6 +98,10 @@ BUNDLE_MANIFEST_SCHEMA = schemas.declare("bundle_manifest", [
     scalar("pose3d_file", pa.string(), nullable=True,
            doc="bundle-relative pose-format file of the 3D joints, camera frame, metres (with --format pose)"),
     scalar("rrd_file", pa.string(), nullable=True, doc="bundle-relative Rerun recording (with --format rrd)"),
+    scalar("glb_file", pa.string(), nullable=True,
+           doc="bundle-relative binary glTF 2.0 file: the skinned, animated avatar (with --format glb)"),
+    scalar("bvh_file", pa.string(), nullable=True,
+           doc="bundle-relative BVH motion file: the skeleton and its joint rotations (with --format bvh)"),
 ])
 
 
@@ -303,55 +310,101 @@ def write_checksums(out: Path) -> dict[str, int]:
 
 
 
-def export_bundle(run_dir: str, out: str | os.PathLike, *, split_by: str | None = None,
-                  config: Config | None = None, formats: Sequence[str] = ("parquet", "mcap"),
-                  body_model: Any = None, body_model_config: "BodyModelConfig | None" = None,
-                  name: str | None = None) -> ExportSummary:
-    """Write the release bundle of the run at `run_dir` (a local path or URI) into `out`: a local folder, or a URI
-    (s3://bucket/bundles/b1) that the bundle is uploaded to once it is complete (workflow/release/remote.py).
+@dataclass
+class _VideoFormats:
+    """What the per-video writers of one export need (built once per export by `_video_formats`)."""
 
-    split_by: a manifest column (signer, sentence or split) whose values name the splits; None puts every row
-    in "train". config: export settings ([export]; default: the defaults); the body model and thresholds come from
-    the run's own config (run.json). formats: "parquet" is always written; "mcap" and "npz" on request.
-    body_model: a loaded BodyModel (default: the run's [body_model], or `body_model_config` where the model file
-    lives elsewhere on this machine; `kinematics.body_model.body_model_for` either way). Raises ExportError when
-    the run has no done video, a done video's rows are missing or inconsistent, or `out` is not empty.
-    """
-    from tamaththul3d.workflow.run.rundir import RunDir
+    out: Path
+    formats: frozenset[str]
+    config: Config
+    run_config: Config
+    body_model: Any
+    faces: np.ndarray | None = None          # (F, 3) int64 for the MCAP mesh (export.include_mesh)
+    hands_mean: tuple[np.ndarray, np.ndarray] | None = None
 
-    from .remote import is_remote, writable_bundle
-    if is_remote(out):  # written whole into a staging folder, then uploaded (SHA256SUMS last)
-        with writable_bundle(out) as staging:
-            summary = export_bundle(run_dir, staging, split_by=split_by, config=config, formats=formats,
-                                    body_model=body_model, body_model_config=body_model_config, name=name)
-        summary.out = os.fspath(out)
-        return summary
-    started = time.perf_counter()
+    @property
+    def rrd_mesh(self) -> bool:
+        return "rrd" in self.formats and self.config.export.rrd_geometry == "mesh"
+
+
+def _check_formats(formats: Sequence[str], config: Config) -> None:
+    """Refuse an unknown format, or a format whose optional package is missing, before anything is written."""
     unknown = sorted(set(formats) - set(FORMATS))
     if unknown:
         raise ValueError(f"unknown export format(s) {unknown}; choose from {', '.join(FORMATS)}")
-    config = config or Config()
     if "rrd" in formats:
         from tamaththul3d.workflow.release import rrd_writer
         rrd_writer.import_rerun()  # fail before writing anything, with the pip command
         if config.export.rrd_geometry not in rrd_writer.GEOMETRIES:
             raise ConfigError(f"[export] rrd_geometry = {config.export.rrd_geometry!r}: choose one of "
                               f"{', '.join(rrd_writer.GEOMETRIES)}")
-    out = Path(out)
-    if out.exists() and any(out.iterdir()):
-        raise ExportError(f"output folder {out} is not empty; export into a new or empty folder (a bundle is "
-                          "written whole, never merged into an old one)")
-    rd = RunDir.open(str(run_dir))
-    manifest = rd.manifest()
-    if split_by is not None and split_by not in ("signer", "sentence", "split"):
-        raise ValueError(f"--split-by {split_by!r}: choose a manifest column: signer, sentence or split")
-    run_info = rd.run_info()
-    run_config = _run_config(run_info, config)
-    if body_model is None:
-        from tamaththul3d.kinematics.body_model import body_model_for
-        body_model = body_model_for(body_model_config or run_config.body_model)
-    _check_body_model(body_model, run_info)
 
+
+def _video_files(ctx: _VideoFormats, split: str, video: pa.Table, params: Mapping[str, np.ndarray],
+                 joints: np.ndarray, vertices: np.ndarray | None, observed: tuple[Any, Any]) -> dict[str, str | None]:
+    """Write the per-video files of the formats asked for (npz, pose, rrd, glb, bvh); returns the manifest's
+    file columns (bundle-relative paths, None for a format not exported)."""
+    out, formats, video_id = ctx.out, ctx.formats, video.column("video_id")[0].as_py()
+    stem = safe_file_stem(video_id)
+    files: dict[str, str | None] = {k: None for k in ("npz_file", "pose_file", "pose3d_file", "rrd_file",
+                                                      "glb_file", "bvh_file")}
+    if "npz" in formats:
+        files["npz_file"] = f"npz/{split}/{stem}.npz"
+        (out / files["npz_file"]).parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(out / files["npz_file"], **npz_arrays(video, params, *ctx.hands_mean))
+    if "pose" in formats:
+        from tamaththul3d.workflow.release import pose_export
+        p2, p3 = pose_export.write_video_pose_files(out / pose_export.POSE_DIR / split, stem, video, joints,
+                                                    camera=ctx.run_config.body.camera)
+        files["pose_file"], files["pose3d_file"] = p2.relative_to(out).as_posix(), p3.relative_to(out).as_posix()
+    if "rrd" in formats:
+        from tamaththul3d.workflow.release import rrd_writer
+        files["rrd_file"] = f"{rrd_writer.RRD_DIR}/{split}/{stem}.rrd"
+        # The mesh in blocks of frames (unless the MCAP already has it whole): bounded memory.
+        mesh = vertices if vertices is not None else (
+            lambda a, b, p=params: _mesh_vertices(ctx.body_model, {k: v[a:b] for k, v in p.items()}))
+        rrd_writer.write_video_rrd(
+            out / files["rrd_file"], video, joints, geometry=ctx.config.export.rrd_geometry,
+            vertices=mesh if ctx.rrd_mesh else None,
+            faces=np.asarray(ctx.body_model.faces) if ctx.rrd_mesh else None,
+            observed=rrd_writer.observed_for(video, *observed), camera=ctx.run_config.body.camera)
+    if "glb" in formats or "bvh" in formats:
+        from tamaththul3d.workflow.release import bvh_writer, glb_writer
+        from tamaththul3d.workflow.release.rig import video_rig
+        rig = video_rig(ctx.body_model, video, params)
+        if "glb" in formats:
+            files["glb_file"] = f"{glb_writer.GLB_DIR}/{split}/{stem}.glb"
+            glb_writer.write_video_glb(out / files["glb_file"], rig, ctx.body_model)
+        if "bvh" in formats:
+            files["bvh_file"] = f"{bvh_writer.BVH_DIR}/{split}/{stem}.bvh"
+            bvh_writer.write_video_bvh(out / files["bvh_file"], rig)
+    return files
+
+
+def _export_provenance(rd: Any, run_info: Mapping[str, Any], config: Config, formats: Sequence[str],
+                       split_by: str | None, body_model: Any, failed: list[dict[str, Any]],
+                       unfinished: list[str]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(provenance.json's content, the compact part the parquet footers and MCAP records carry)."""
+    exported_at = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+    provenance = {
+        "run": {k: run_info.get(k) for k in ("config_hash", "code_version", "body_model", "estimators", "config",
+                                             "created_at")},
+        "export": {"exported_at": exported_at, "code_version": code_version(), "formats": sorted(set(formats)),
+                   "split_by": split_by, "rows_per_shard": config.export.rows_per_shard,
+                   "videos_per_mcap": config.export.videos_per_mcap, "include_mesh": config.export.include_mesh,
+                   "body_model": str(getattr(body_model, "identity", "unknown")), "source": rd.uri},
+        "failed_videos": failed,
+        "unfinished_videos": unfinished,
+    }
+    file_provenance = {"config_hash": run_info.get("config_hash"), "code_version": run_info.get("code_version"),
+                       "body_model": run_info.get("body_model"), "estimators": run_info.get("estimators"),
+                       "exported_at": exported_at}
+    return provenance, file_provenance
+
+
+def _ledger_states(rd: Any, manifest: pa.Table) -> tuple[set[str], dict[str, int], list[dict[str, Any]], list[str]]:
+    """(done video ids, ledger frames per video, failed videos with their errors, unfinished video ids); raises
+    ExportError when no video is done."""
     ledger = rd.ledger()
     states = dict(zip(ledger.column("video_id").to_pylist(), ledger.column("state").to_pylist()))
     ledger_frames = dict(zip(ledger.column("video_id").to_pylist(), ledger.column("frames").to_pylist()))
@@ -368,119 +421,66 @@ def export_bundle(run_dir: str, out: str | os.PathLike, *, split_by: str | None 
     if unfinished:
         log.warning("%d video(s) of %s are not finished and are left out (resume the run to include them)",
                     len(unfinished), rd.uri)
+    return done, ledger_frames, failed, unfinished
 
-    meta = {v: dict(signer=s, sentence=t, split=p) for v, s, t, p in zip(
-        all_ids, manifest.column("signer").to_pylist(), manifest.column("sentence").to_pylist(),
-        manifest.column("split").to_pylist())}
-    exported_at = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
-    provenance = {
-        "run": {k: run_info.get(k) for k in ("config_hash", "code_version", "body_model", "estimators", "config",
-                                             "created_at")},
-        "export": {"exported_at": exported_at, "code_version": code_version(), "formats": sorted(set(formats)),
-                   "split_by": split_by, "rows_per_shard": config.export.rows_per_shard,
-                   "videos_per_mcap": config.export.videos_per_mcap, "include_mesh": config.export.include_mesh,
-                   "body_model": str(getattr(body_model, "identity", "unknown")), "source": rd.uri},
-        "failed_videos": failed,
-        "unfinished_videos": unfinished,
-    }
-    # The parquet footers and MCAP records carry the compact part (no config dump, no failure lists).
-    file_provenance = {"config_hash": run_info.get("config_hash"), "code_version": run_info.get("code_version"),
-                       "body_model": run_info.get("body_model"), "estimators": run_info.get("estimators"),
-                       "exported_at": exported_at}
-    release_arrow_schema = schemas.with_provenance(schemas.empty(release_schema.NAME), file_provenance).schema
-    want_mcap, want_npz = "mcap" in formats, "npz" in formats
-    want_pose, want_rrd = "pose" in formats, "rrd" in formats
-    rrd_mesh = want_rrd and config.export.rrd_geometry == "mesh"
-    broken_wrist_rad = float(np.deg2rad(run_config.align.broken_wrist_deg))
-    faces = np.asarray(body_model.faces) if (want_mcap and config.export.include_mesh) else None
-    hands_mean = _hands_mean(body_model) if want_npz else None
 
-    out.mkdir(parents=True, exist_ok=True)
-    splits: dict[str, _SplitFiles] = {}
-    index_rows: list[dict[str, Any]] = []  # one per video: small next to the frames
-    quality_rows: list[dict[str, Any]] = []
-    rows = 0
-    try:
-        for shard in rd.shards():
-            shard_done = [v for v in rd.videos(shard) if v in done]
-            if not shard_done:
-                continue
-            table = schemas.validate(rd.read_stage(FINAL_TABLE, shard), FINAL_TABLE)
-            runs = {v: (s, n) for v, s, n in _video_runs(table)}
-            # Kinematics once per shard: one batched call instead of one per video.
-            shard_params = smplx_parameters(table)
-            shard_joints, shard_glob_rotmats = forward_joints(body_model, shard_params)
-            evidence = evidence_tables(rd, shard)
-            observed_stages = _observed_stages(rd, shard) if want_rrd else (None, None)
-            for video_id in shard_done:
-                if video_id not in runs:
-                    raise ExportError(f"video {video_id!r} is done in the ledger but has no rows in "
-                                      f"stages/{FINAL_TABLE}/{shard}.parquet; the run is inconsistent: resume it "
-                                      "with --retry-failed or re-run that shard")
-                start, count = runs[video_id]
-                expected = ledger_frames.get(video_id) or 0
-                if expected and expected != count:
-                    raise ExportError(f"video {video_id!r}: the ledger records {expected} frames but the smooth "
-                                      f"stage holds {count} rows; re-run shard {shard}")
-                m = meta[video_id]
-                split = split_name(m[split_by]) if split_by else DEFAULT_SPLIT
-                video = _release_rows(table.slice(start, count), m)
-                files = splits.get(split)
-                if files is None:
-                    files = splits[split] = _SplitFiles(out, split, release_arrow_schema, config.export.rows_per_shard,
-                                                        config.export.videos_per_mcap, file_provenance)
-                part = files.add_rows(video)
-                rows_slice = slice(start, start + count)
-                params = {k: v[rows_slice] for k, v in shard_params.items()}
-                joints, glob_rotmats = shard_joints[rows_slice], shard_glob_rotmats[rows_slice]
-                quality_rows.append(video_quality_row(
-                    video, joints, broken_wrist_rad, video_image_agreement(evidence, video_id, video, joints,
-                                                                            body_model, run_config.body.camera)))
-                mcap_part = None
-                vertices = _mesh_vertices(body_model, params) if faces is not None else None
-                if want_mcap:
-                    mcap_part = files.add_motion(mcap_writer.VideoMotion(
-                        video_id, m["signer"], m["sentence"], m["split"], video.column("frame_index").to_numpy(),
-                        video.column("timestamp_s").to_numpy(), params, joints, glob_rotmats, vertices, faces,
-                        {name: video.column(name).to_pylist() for name in mcap_writer.SOURCE_FIELDS},
-                        face=face_motion_columns(video)))
-                npz_file = None
-                if want_npz:
-                    npz_file = f"npz/{split}/{safe_file_stem(video_id)}.npz"
-                    (out / npz_file).parent.mkdir(parents=True, exist_ok=True)
-                    np.savez_compressed(out / npz_file, **npz_arrays(video, params, *hands_mean))
-                pose_file = pose3d_file = rrd_file = None
-                if want_pose:
-                    from tamaththul3d.workflow.release import pose_export
-                    p2, p3 = pose_export.write_video_pose_files(out / pose_export.POSE_DIR / split,
-                                                                safe_file_stem(video_id), video, joints,
-                                                                camera=run_config.body.camera)
-                    pose_file, pose3d_file = p2.relative_to(out).as_posix(), p3.relative_to(out).as_posix()
-                if want_rrd:
-                    rrd_file = f"{rrd_writer.RRD_DIR}/{split}/{safe_file_stem(video_id)}.rrd"
-                    # The mesh in blocks of frames (unless the MCAP already has it whole): bounded memory.
-                    mesh = vertices if vertices is not None else (
-                        lambda a, b, p=params: _mesh_vertices(body_model, {k: v[a:b] for k, v in p.items()}))
-                    rrd_writer.write_video_rrd(
-                        out / rrd_file, video, joints, geometry=config.export.rrd_geometry,
-                        vertices=mesh if rrd_mesh else None, faces=np.asarray(body_model.faces) if rrd_mesh else None,
-                        observed=rrd_writer.observed_for(video, *observed_stages), camera=run_config.body.camera)
-                frames = video.column("frame_index")
-                index_rows.append(dict(video_id=video_id, split=split, signer=m["signer"], sentence=m["sentence"],
-                                       frames=count, first_frame_index=frames[0].as_py(),
-                                       last_frame_index=frames[-1].as_py(), _part=part, _mcap_part=mcap_part,
-                                       npz_file=npz_file, pose_file=pose_file, pose3d_file=pose3d_file,
-                                       rrd_file=rrd_file))
-                rows += count
-            del table, shard_params, shard_joints, shard_glob_rotmats, evidence, observed_stages
-    except BaseException:
-        for files in splits.values():
-            files.discard()
-        raise
-    for files in splits.values():
-        files.close()
+def _export_shard(rd: Any, shard: str, ctx: _VideoFormats, done: set[str], ledger_frames: Mapping[str, int],
+                  meta: Mapping[str, Mapping[str, Any]], split_by: str | None,
+                  open_split: Any) -> Iterator[tuple[dict[str, Any], dict[str, Any]]]:
+    """Export the done videos of one shard; yields (manifest row, quality row) per video. open_split(split) gives
+    the split's `_SplitFiles`."""
+    shard_done = [v for v in rd.videos(shard) if v in done]
+    if not shard_done:
+        return
+    table = schemas.validate(rd.read_stage(FINAL_TABLE, shard), FINAL_TABLE)
+    runs = {v: (s, n) for v, s, n in _video_runs(table)}
+    # Kinematics once per shard: one batched call instead of one per video.
+    shard_params = smplx_parameters(table)
+    shard_joints, shard_glob_rotmats = forward_joints(ctx.body_model, shard_params)
+    evidence = evidence_tables(rd, shard)
+    observed = _observed_stages(rd, shard) if "rrd" in ctx.formats else (None, None)
+    broken_wrist_rad = float(np.deg2rad(ctx.run_config.align.broken_wrist_deg))
+    for video_id in shard_done:
+        if video_id not in runs:
+            raise ExportError(f"video {video_id!r} is done in the ledger but has no rows in "
+                              f"stages/{FINAL_TABLE}/{shard}.parquet; the run is inconsistent: resume it "
+                              "with --retry-failed or re-run that shard")
+        start, count = runs[video_id]
+        expected = ledger_frames.get(video_id) or 0
+        if expected and expected != count:
+            raise ExportError(f"video {video_id!r}: the ledger records {expected} frames but the smooth "
+                              f"stage holds {count} rows; re-run shard {shard}")
+        m = meta[video_id]
+        split = split_name(m[split_by]) if split_by else DEFAULT_SPLIT
+        video = _release_rows(table.slice(start, count), m)
+        files = open_split(split)
+        part = files.add_rows(video)
+        params = {k: v[start:start + count] for k, v in shard_params.items()}
+        joints, glob_rotmats = shard_joints[start:start + count], shard_glob_rotmats[start:start + count]
+        quality = video_quality_row(video, joints, broken_wrist_rad, video_image_agreement(
+            evidence, video_id, video, joints, ctx.body_model, ctx.run_config.body.camera))
+        vertices = _mesh_vertices(ctx.body_model, params) if ctx.faces is not None else None
+        mcap_part = None
+        if "mcap" in ctx.formats:
+            mcap_part = files.add_motion(mcap_writer.VideoMotion(
+                video_id, m["signer"], m["sentence"], m["split"], video.column("frame_index").to_numpy(),
+                video.column("timestamp_s").to_numpy(), params, joints, glob_rotmats, vertices, ctx.faces,
+                {name: video.column(name).to_pylist() for name in mcap_writer.SOURCE_FIELDS},
+                face=face_motion_columns(video)))
+        frames = video.column("frame_index")
+        row = dict(video_id=video_id, split=split, signer=m["signer"], sentence=m["sentence"], frames=count,
+                   first_frame_index=frames[0].as_py(), last_frame_index=frames[-1].as_py(), _part=part,
+                   _mcap_part=mcap_part, **_video_files(ctx, split, video, params, joints, vertices, observed))
+        yield row, quality
+    # A logged warning's traceback can keep this frame alive (pytest keeps the records): drop the shard's arrays.
+    del table, shard_params, shard_joints, shard_glob_rotmats, evidence, observed, video, params, vertices
 
-    # Rename the parts to their final -of-NN names now that the counts are known.
+
+def _finish_bundle(out: Path, rd: Any, splits: Mapping[str, _SplitFiles], index_rows: list[dict[str, Any]],
+                   quality_rows: list[dict[str, Any]], provenance: Mapping[str, Any], formats: Sequence[str],
+                   name: str | None) -> dict[str, int]:
+    """Rename the parts to their final -of-NN names, write the manifest, quality table, provenance, card and
+    SHA256SUMS (last); returns {relative path: bytes}."""
     names = {}
     for split, files in splits.items():
         names[split] = files.final_names()
@@ -491,14 +491,13 @@ def export_bundle(run_dir: str, out: str | os.PathLike, *, split_by: str | None 
         r["data_file"] = names[r["split"]]["parquet"][r.pop("_part")]
         mp = r.pop("_mcap_part")
         r["mcap_file"] = None if mp is None else names[r["split"]]["mcap"][mp]
-    index = pa.Table.from_pylist(index_rows, schema=BUNDLE_MANIFEST_SCHEMA)
-    pq.write_table(index, out / MANIFEST_NAME, compression="zstd")
+    pq.write_table(pa.Table.from_pylist(index_rows, schema=BUNDLE_MANIFEST_SCHEMA), out / MANIFEST_NAME,
+                   compression="zstd")
     quality = schemas.validate(pa.Table.from_pylist(quality_rows, schema=quality_schema.SCHEMA), quality_schema.NAME)
     (out / QUALITY_PATH).parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(quality, out / QUALITY_PATH, compression="zstd")
     (out / PROVENANCE_NAME).write_text(json.dumps(provenance, indent=1, sort_keys=True, default=str) + "\n")
-
-    split_stats = {}
+    split_stats: dict[str, tuple[int, int]] = {}
     for r in index_rows:
         v, f = split_stats.get(r["split"], (0, 0))
         split_stats[r["split"]] = (v + 1, f + r["frames"])
@@ -507,14 +506,90 @@ def export_bundle(run_dir: str, out: str | os.PathLike, *, split_by: str | None 
         data_files={s: sorted(n["parquet"].values()) for s, n in names.items()},
         release_schema=release_schema.SCHEMA, quality_schema=quality_schema.SCHEMA,
         manifest_schema=BUNDLE_MANIFEST_SCHEMA, provenance=provenance,
-        stats={"videos": len(index_rows), "frames": rows, "splits": split_stats}, formats=formats)
+        stats={"videos": len(index_rows), "frames": sum(r["frames"] for r in index_rows), "splits": split_stats},
+        formats=formats)
     (out / CARD_NAME).write_text(card)
-    files = write_checksums(out)
-    seconds = time.perf_counter() - started
-    summary = ExportSummary(out=out, videos=len(index_rows), rows=rows, seconds=seconds, files=files,
-                            failed=[f["video_id"] for f in failed] + unfinished)
-    log.info("exported %d videos, %d rows to %s in %.1f s (%.0f rows/s, %.1f MB)", summary.videos, rows, out, seconds,
-             summary.rows_per_s, summary.total_bytes / 1e6)
+    return write_checksums(out)
+
+
+def export_bundle(run_dir: str, out: str | os.PathLike, *, split_by: str | None = None,
+                  config: Config | None = None, formats: Sequence[str] = DEFAULT_FORMATS,
+                  body_model: Any = None, body_model_config: "BodyModelConfig | None" = None,
+                  name: str | None = None) -> ExportSummary:
+    """Write the release bundle of the run at `run_dir` (a local path or URI) into `out`: a local folder, or a URI
+    (s3://bucket/bundles/b1) that the bundle is uploaded to once it is complete (workflow/release/remote.py).
+
+    split_by: a manifest column (signer, sentence or split) whose values name the splits; None puts every row
+    in "train". config: export settings ([export]; default: the defaults); the body model and thresholds come from
+    the run's own config (run.json). formats: "parquet" is always written; the others of FORMATS on request.
+    body_model: a loaded BodyModel (default: the run's [body_model], or `body_model_config` where the model file
+    lives elsewhere on this machine; `kinematics.body_model.body_model_for` either way). Raises ExportError when
+    the run has no done video, a done video's rows are missing or inconsistent, or `out` is not empty.
+    """
+    from tamaththul3d.workflow.run.rundir import RunDir
+
+    from .remote import is_remote, writable_bundle
+    if is_remote(out):  # written whole into a staging folder, then uploaded (SHA256SUMS last)
+        with writable_bundle(out) as staging:
+            summary = export_bundle(run_dir, staging, split_by=split_by, config=config, formats=formats,
+                                    body_model=body_model, body_model_config=body_model_config, name=name)
+        summary.out = os.fspath(out)
+        return summary
+    started = time.perf_counter()
+    config = config or Config()
+    _check_formats(formats, config)
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise ExportError(f"output folder {out} is not empty; export into a new or empty folder (a bundle is "
+                          "written whole, never merged into an old one)")
+    rd = RunDir.open(str(run_dir))
+    manifest = rd.manifest()
+    if split_by is not None and split_by not in ("signer", "sentence", "split"):
+        raise ValueError(f"--split-by {split_by!r}: choose a manifest column: signer, sentence or split")
+    run_info = rd.run_info()
+    run_config = _run_config(run_info, config)
+    if body_model is None:
+        from tamaththul3d.kinematics.body_model import body_model_for
+        body_model = body_model_for(body_model_config or run_config.body_model)
+    _check_body_model(body_model, run_info)
+    done, ledger_frames, failed, unfinished = _ledger_states(rd, manifest)
+    meta = {v: dict(signer=s, sentence=t, split=p) for v, s, t, p in zip(
+        manifest.column("video_id").to_pylist(), manifest.column("signer").to_pylist(),
+        manifest.column("sentence").to_pylist(), manifest.column("split").to_pylist())}
+    provenance, file_provenance = _export_provenance(rd, run_info, config, formats, split_by, body_model, failed,
+                                                     unfinished)
+    release_arrow_schema = schemas.with_provenance(schemas.empty(release_schema.NAME), file_provenance).schema
+    ctx = _VideoFormats(out, frozenset(formats), config, run_config, body_model,
+                        faces=np.asarray(body_model.faces) if ("mcap" in formats and config.export.include_mesh)
+                        else None, hands_mean=_hands_mean(body_model) if "npz" in formats else None)
+
+    def open_split(split: str) -> _SplitFiles:
+        if split not in splits:
+            splits[split] = _SplitFiles(out, split, release_arrow_schema, config.export.rows_per_shard,
+                                        config.export.videos_per_mcap, file_provenance)
+        return splits[split]
+
+    out.mkdir(parents=True, exist_ok=True)
+    splits: dict[str, _SplitFiles] = {}
+    index_rows: list[dict[str, Any]] = []  # one per video: small next to the frames
+    quality_rows: list[dict[str, Any]] = []
+    try:
+        for shard in rd.shards():
+            for row, quality in _export_shard(rd, shard, ctx, done, ledger_frames, meta, split_by, open_split):
+                index_rows.append(row)
+                quality_rows.append(quality)
+    except BaseException:
+        for files in splits.values():
+            files.discard()
+        raise
+    for files in splits.values():
+        files.close()
+    files = _finish_bundle(out, rd, splits, index_rows, quality_rows, provenance, formats, name)
+    rows = sum(r["frames"] for r in index_rows)
+    summary = ExportSummary(out=out, videos=len(index_rows), rows=rows, seconds=time.perf_counter() - started,
+                            files=files, failed=[f["video_id"] for f in failed] + unfinished)
+    log.info("exported %d videos, %d rows to %s in %.1f s (%.0f rows/s, %.1f MB)", summary.videos, rows, out,
+             summary.seconds, summary.rows_per_s, summary.total_bytes / 1e6)
     return summary
 
 

@@ -18,6 +18,9 @@ What is checked (every problem is collected; nothing stops at the first one):
 9. Rerun recordings (when exported) load with the SDK's reader, carry the video id as recording id, and have one
    row per manifest frame (the same first and last frame_index) on their per-frame entities. Without rerun-sdk
    installed this check is reported as a problem (with the pip command), never skipped silently.
+10. glTF files (when exported) are glTF 2.0 binaries with one skin over the 55 SMPL-X joints (named as SMPL-X
+   names them) and one animation with one keyframe per manifest frame; BVH files (when exported) parse, name the
+   55 SMPL-X joints and hold one motion line per manifest frame.
 
 Memory: one data file at a time, MCAP files are streamed; plus a 32-byte digest per video.
 """
@@ -55,7 +58,7 @@ from tamaththul3d import schemas
 log = logging.getLogger(__name__)
 
 #: Manifest columns added after the first bundles were released (issue 14): an older bundle lacks them.
-ADDED_MANIFEST_COLUMNS = ("pose_file", "pose3d_file", "rrd_file")
+ADDED_MANIFEST_COLUMNS = ("pose_file", "pose3d_file", "rrd_file", "glb_file", "bvh_file")
 _SUM_LINE = re.compile(r"^(?P<digest>[0-9a-f]{64}) [ *](?P<path>.+)$")
 
 
@@ -182,6 +185,8 @@ def verify_bundle(bundle: str | Path) -> list[str]:
         if name not in manifest.schema.names:  # a bundle exported before that format existed: none of those files
             field = BUNDLE_MANIFEST_SCHEMA.field(name)
             manifest = manifest.append_column(field, pa.nulls(manifest.num_rows, field.type))
+    if set(manifest.schema.names) == set(BUNDLE_MANIFEST_SCHEMA.names):
+        manifest = manifest.select(BUNDLE_MANIFEST_SCHEMA.names)  # the added columns in their declared place
     if manifest.schema.names != BUNDLE_MANIFEST_SCHEMA.names or not all(
             a.type.equals(b.type) for a, b in zip(manifest.schema, BUNDLE_MANIFEST_SCHEMA)):
         problems.append(f"{MANIFEST_NAME}: schema {manifest.schema.names} is not the bundle manifest schema "
@@ -198,6 +203,7 @@ def verify_bundle(bundle: str | Path) -> list[str]:
     _check_npz(root, videos, problems)
     _check_pose(root, videos, problems)
     _check_rrd(root, videos, problems)
+    _check_animation_files(root, videos, problems)
     return problems
 
 
@@ -386,3 +392,49 @@ def _check_rrd(root: Path, videos: dict[str, dict[str, Any]], problems: list[str
         for problem in rrd_writer.check_recording(root / rel, video_id, frames=row["frames"],
                                                   first=row["first_frame_index"], last=row["last_frame_index"]):
             problems.append(problem.replace(str(root / rel), rel))
+
+
+def _glb_problems(path: Path, frames: int) -> list[str]:
+    from tamaththul3d.kinematics.skeleton import SMPLX_JOINT_NAMES
+    from tamaththul3d.workflow.release.glb_writer import read_glb
+
+    document, _binary = read_glb(path)
+    problems = []
+    skins, animations = document.get("skins", []), document.get("animations", [])
+    names = [document["nodes"][j].get("name") for j in skins[0]["joints"]] if len(skins) == 1 else []
+    if tuple(names) != SMPLX_JOINT_NAMES:
+        problems.append(f"{len(skins)} skin(s), joints {names[:3]}...; expected one skin over the 55 SMPL-X joints")
+    if len(animations) != 1:
+        problems.append(f"{len(animations)} animations, expected 1")
+    else:
+        inputs = {s["input"] for s in animations[0]["samplers"]}
+        counts = sorted({document["accessors"][i]["count"] for i in inputs})
+        if counts != [frames]:
+            problems.append(f"animation keyframes {counts}, the manifest says {frames} frames")
+    return problems
+
+
+def _check_animation_files(root: Path, videos: dict[str, dict[str, Any]], problems: list[str]) -> None:
+    from tamaththul3d.kinematics.skeleton import SMPLX_JOINT_NAMES
+    from tamaththul3d.workflow.release.bvh_writer import read_bvh
+
+    for video_id, row in sorted(videos.items()):
+        for key in ("glb_file", "bvh_file"):
+            rel = row.get(key)
+            if not rel:
+                continue
+            if not (root / rel).is_file():
+                problems.append(f"{rel}: missing (video {video_id!r})")
+                continue
+            try:
+                if key == "glb_file":
+                    found = _glb_problems(root / rel, row["frames"])
+                else:
+                    bvh = read_bvh(root / rel)
+                    found = [] if sorted(bvh.names) == sorted(SMPLX_JOINT_NAMES) else [
+                        f"joints {bvh.names[:3]}..., expected the 55 SMPL-X joints"]
+                    if len(bvh.motion) != row["frames"]:
+                        found.append(f"{len(bvh.motion)} motion frames, the manifest says {row['frames']}")
+            except (ValueError, KeyError, IndexError) as error:
+                found = [f"unreadable ({type(error).__name__}: {error})"]
+            problems.extend(f"{rel}: {p} (video {video_id!r})" for p in found)

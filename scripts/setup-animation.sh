@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# What the glTF / BVH / HTML-preview tests need beyond the project's venv (called by scripts/setup.sh):
+# - pygltflib (the independent glTF reader of the tests) and playwright (drives the browser; no browser download:
+#   the tests point it at Debian's chromium-headless-shell);
+# - .venv-blender: Blender as a Python module (bpy 5.0.1, Python 3.11), in a venv of its own because bpy pins
+#   numpy < 2; the Blender import test runs it as a subprocess;
+# - chromium-headless-shell from Debian's apt (needs root; skipped with a message when apt-get is not usable);
+# - three.js from the npm registry into .vendor/node_modules, vendored into every `preview --html` page.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+.venv/bin/python -m pip install -q "pygltflib==1.16.5" "playwright==1.66.1"
+if [ ! -x .venv-blender/bin/python ]; then
+  "${PYTHON:-python3}" -m venv .venv-blender
+fi
+.venv-blender/bin/python -m pip install -q "bpy==5.0.1"
+if ! command -v chromium-headless-shell >/dev/null 2>&1; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium-headless-shell >/dev/null
+  else
+    echo "setup-animation: install chromium-headless-shell (apt) for the browser preview test" >&2
+  fi
+fi
+npm install --silent --no-audit --no-fund --prefix .vendor "three@0.187.0"
