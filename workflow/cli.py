@@ -113,6 +113,12 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
 
 def cmd_preview(args: argparse.Namespace) -> int:
+    if args.html:
+        from tamaththul3d.workflow.tools.html_preview import html_preview
+        out = html_preview(args.source, args.video, args.out, video_path=args.video_path, frames=args.frames,
+                           max_frames=args.max_frames, body_model_config=_body_model_override(args))
+        print(f"preview: wrote {out}")
+        return 0
     from tamaththul3d.workflow.tools.preview import preview
     out = preview(args.source, args.video, args.out, video_path=args.video_path, mesh=args.mesh,
                   side_by_side=args.side_by_side, frames=args.frames, png=args.png, max_frames=args.max_frames,
@@ -201,7 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
                                        "with the hand-source legend and optionally a 3D view")
     p.add_argument("source", help="run directory or bundle")
     p.add_argument("--video", required=True, help="video_id")
-    p.add_argument("--out", required=True, help="output .mp4 (with --png: a folder, or a .png for one frame)")
+    p.add_argument("--out", required=True, help="output .mp4 (with --png: a folder, or a .png for one frame; with "
+                                                 "--html: an .html file)")
     p.add_argument("--video-path", help="the source video (default: the manifest's path)")
     p.add_argument("--mesh", action="store_true", help="the shaded, depth-ordered SMPL-X mesh (body, hands, face) "
                                                        "instead of the skeleton")
@@ -209,6 +216,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", metavar="A:B", help="frame_index range, A included, B excluded (0:100, 10:, :50), "
                                                    "or one frame N")
     p.add_argument("--png", action="store_true", help="write single frames as PNG instead of an mp4")
+    p.add_argument("--html", action="store_true", help="write one self-contained web page (--out X.html): the "
+                                                       "animated glTF avatar next to the video on one timeline, "
+                                                       "with the hand source per frame; opens offline in a browser")
     p.add_argument("--max-frames", type=int, help="render only the first N frames (of the range)")
     _add_config(p, "TOML config whose [body_model] to use (default: the run's or bundle's own)")
     p.set_defaults(fn=cmd_preview)

@@ -365,7 +365,8 @@ def select_rows(table: pa.Table, frames: str | tuple[int | None, int | None] | N
     return table
 
 
-def _sources(table: pa.Table, side: str) -> list[str | None]:
+def hand_sources(table: pa.Table, side: str) -> list[str | None]:
+    """The `<side>_hand_source` value of every row (None per row when the table has no such column)."""
     name = f"{side}_hand_source"
     return table.column(name).to_pylist() if name in table.schema.names else [None] * table.num_rows
 
@@ -382,7 +383,7 @@ def render_video_frames(table: pa.Table, body_model: Any, *, video_path: str | N
     pixels, _ = project_rows(joints, cameras)
     width = int(table.column("image_width")[0].as_py())
     height = int(table.column("image_height")[0].as_py())
-    left_src, right_src = _sources(table, "left"), _sources(table, "right")
+    left_src, right_src = hand_sources(table, "left"), hand_sources(table, "right")
     sources = sorted({s for s in left_src + right_src if s is not None})
     frames = table.column("frame_index").to_numpy()
     view = None
