@@ -59,6 +59,35 @@ landmarks alone (not from the SMPL-X fit), so that "brows up or down here?" has 
   `face_valid` is false."""
 
 
+ANIMATION_DOC = """## Animation files (glTF, BVH)
+
+`glb/<split>/<video>.glb` (binary glTF 2.0): the SMPL-X mesh in the video's shape (the per-video median betas)
+skinned to the 55 SMPL-X joints (named as SMPL-X names them; four weights per vertex, the model's largest,
+renormalised), the 10 expression coefficients as morph targets `expression_00`..`expression_09`, and one animation
+keyed on the video's own timestamps (`timestamp_s`, seconds): every joint's local rotation (quaternion), the pelvis
+translation and the morph weights. `bvh/<split>/<video>.bvh`: the same skeleton (rest offsets of the video's
+shape, metres, y up), six channels on `pelvis` and Zrotation Xrotation Yrotation on every other joint, one line
+per row, `Frame Time` = 1 / the median frame interval.
+
+Frame of both: y up, metres; the video's camera sits at the origin looking down -z (the release's OpenCV camera
+frame turned 180 degrees about x), so the signer stands upright facing the viewer, where the video shows them.
+
+- Blender: File > Import > glTF 2.0 (.glb) or Motion Capture (.bvh); import the BVH first with "Update Scene FPS"
+  so the scene runs at the video's rate and the glTF keyframes fall on its frames.
+- Unity: a glTF importer package (glTFast or UniGLTF) reads the .glb with its animation clip; BVH goes through an
+  animation tool (Blender, MotionBuilder) to FBX first.
+- Browser: three.js `GLTFLoader` or `<model-viewer>`; `tamaththul3d preview RUN --video ID --html --out x.html`
+  writes a page that plays it next to the video.
+
+What glTF skinning cannot carry, and so the file does not: SMPL-X's pose-corrective blend shapes (posedirs),
+skinning weights beyond the four largest per vertex, a shape that changes per frame, and the expression's small
+effect on the rest joints. Its vertices therefore differ from `smplx`'s for the same frame by up to a few
+millimetres to a centimetre where joints bend most (measured by `benchmarks/animation_export.py`, which reruns the
+measurement with `--model-dir` on the official model). BVH carries no mesh, no expression and one frame rate:
+a video with dropped frames plays at its median rate there (the glTF animation keeps the real times).
+"""
+
+
 def _yaml_str(value: str) -> str:
     return json.dumps(value)  # a JSON string is a valid YAML double-quoted scalar
 
@@ -113,30 +142,19 @@ def _projection_code(camera: str) -> str:
             "pixels = cam[:, None, :1] * joints[..., :2] + cam[:, None, 1:]   # (N, 55, 2) u, v")
 
 
-def render_card(*, name: str, data_files: Mapping[str, Sequence[str]], release_schema: pa.Schema,
-                quality_schema: pa.Schema, manifest_schema: pa.Schema, provenance: Mapping[str, Any],
-                stats: Mapping[str, Any], formats: Sequence[str]) -> str:
-    """The dataset card text.
-
-    data_files: split -> relative parquet paths; stats: {"videos", "frames", "splits": {split: (videos, frames)},
-    "bytes": total bundle bytes (before the card)}; provenance: the content of provenance.json.
-    """
+def _card_header(data_files: Mapping[str, Sequence[str]]) -> list[str]:
+    """The YAML header dataset hubs read: one named split per parquet file group."""
     header = ["---", "configs:", "- config_name: default", "  data_files:"]
     for split in sorted(data_files):
         header += [f"  - split: {split}", f"    path: {_yaml_str(f'data/{split}-*.parquet')}"]
-    header += ["tags:", "- sign-language", "- smpl-x", "- motion-capture", "- 3d-human-pose", "license: other",
-               "---", ""]
+    return header + ["tags:", "- sign-language", "- smpl-x", "- motion-capture", "- 3d-human-pose",
+                     "license: other", "---", ""]
 
-    run = provenance.get("run", {})
-    camera = ((run.get("config") or {}).get("body") or {}).get("camera") or "weak_perspective"
-    body_model = run.get("body_model")
-    body_model_s = json.dumps(body_model, sort_keys=True) if not isinstance(body_model, str) else body_model
-    estimators = run.get("estimators")
+
+def _intro_section(name: str, stats: Mapping[str, Any], provenance: Mapping[str, Any]) -> str:
     split_lines = "\n".join(f"| {s} | {v} | {f} |" for s, (v, f) in sorted(stats.get("splits", {}).items()))
     failed = provenance.get("failed_videos", [])
-    first_file = next((files[0] for _, files in sorted(data_files.items()) if files), "data/train-00000-of-00001.parquet")
-
-    body = f"""# {name}
+    return f"""# {name}
 
 SMPL-X annotations of sign-language videos made with the Tamaththul3D workflow (whole-body estimator + hand
 estimator + closed-form integration: hand coordinate conversion, left-hand mirroring, geometric forearm alignment,
@@ -149,7 +167,11 @@ estimator + closed-form integration: hand coordinate conversion, left-hand mirro
 {stats.get("videos", 0)} videos, {stats.get("frames", 0)} frames. {len(failed)} video(s) of the run failed and are
 not included; `provenance.json` lists them with the reason.
 
-## Files
+"""
+
+
+def _files_section(formats: Sequence[str]) -> str:
+    return f"""## Files
 
 - `data/<split>-NNNNN-of-NNNNN.parquet`: the release table (zstd). The rows of a video are contiguous and in frame
   order, and a video never spans two files. Provenance is also in each file's schema metadata
@@ -171,11 +193,22 @@ not included; `provenance.json` lists them with the reason.
 - `rrd/<split>/<video>.rrd`{" (present)" if "rrd" in formats else " (not exported; `--format rrd`)"}: one Rerun
   recording per video (`rerun <file>`; rerun-sdk 0.41): the mesh or skeleton per frame, the 2D joints and hand
   landmarks on the image plane and the per-frame quality figures, on the `video_time` timeline.
+- `glb/<split>/<video>.glb`{" (present)" if "glb" in formats else " (not exported; `--format glb`)"}: the
+  avatar as binary glTF 2.0, skinned and animated; `bvh/<split>/<video>.bvh`{" (present)" if "bvh" in formats
+  else " (not exported; `--format bvh`)"}: its skeleton motion. See "Animation files" below.
 - `provenance.json`: config and its hash, code version, estimators, body model, failed videos.
 - `SHA256SUMS`: `sha256sum -c SHA256SUMS` checks every file; `tamaththul3d verify .` checks checksums, schemas,
   rows against the manifest, every frame exactly once, and the MCAP files against the parquet rows.
 
-## Conventions
+"""
+
+
+def _conventions_section(provenance: Mapping[str, Any], camera: str) -> str:
+    run = provenance.get("run", {})
+    body_model = run.get("body_model")
+    body_model_s = json.dumps(body_model, sort_keys=True) if not isinstance(body_model, str) else body_model
+    estimators = run.get("estimators")
+    return f"""## Conventions
 
 - Camera frame: OpenCV axes (x right, y down, z forward), metres. Images: pixels, origin top-left.
 - Rotations: axis-angle (rotation vector) radians in the SMPL-X layout (`global_orient` 3, `body_pose` 63 =
@@ -201,7 +234,11 @@ annotations were made with the project's stand-in model (a test fixture, not the
 
 Estimators: `{_md(json.dumps(estimators, sort_keys=True) if estimators is not None else "unknown")}`.
 
-## Load
+"""
+
+
+def _load_section(first_file: str, camera: str) -> str:
+    return f"""## Load
 
 ```python
 import numpy as np, pyarrow.compute as pc, pyarrow.parquet as pq, torch, smplx
@@ -227,7 +264,11 @@ vertices = output.vertices.detach().numpy()       # (N, 10475, 3)
 With the Hugging Face `datasets` library: `datasets.load_dataset("parquet", data_dir="data")` or load the bundle
 folder directly; the YAML header above names the splits.
 
-## Fields of the release table
+"""
+
+
+def _fields_section(release_schema: pa.Schema, quality_schema: pa.Schema, manifest_schema: pa.Schema) -> str:
+    return f"""## Fields of the release table
 
 {fields_table(release_schema)}
 
@@ -243,7 +284,12 @@ folder directly; the YAML header above names the splits.
 
 {fields_table(manifest_schema)}
 
-## MCAP
+"""
+
+
+def _tail_section(provenance: Mapping[str, Any]) -> str:
+    run = provenance.get("run", {})
+    return f"""## MCAP
 
 Each file holds a group of videos one after another on one timeline (a video's frames are logged at
 `log_time_offset_s + timestamp_s`, the next video starting {mcap_writer.VIDEO_GAP_S:g} s after the previous one ends;
@@ -269,10 +315,27 @@ One file per video, keys in the layout AMASS / Motion-X-style motion-generation 
 |---|---|
 {chr(10).join(f"| {_md(k)} | {_md(v)} |" for k, v in NPZ_KEYS_DOC)}
 
+{ANIMATION_DOC}
 ## Provenance
 
 Config hash `{run.get("config_hash", "unknown")}`, code version `{run.get("code_version", "unknown")}`,
 exported {provenance.get("export", {}).get("exported_at", "")} by tamaththul3d
 {provenance.get("export", {}).get("code_version", "")}. Full details in `provenance.json`.
 """
-    return "\n".join(header) + body
+
+
+def render_card(*, name: str, data_files: Mapping[str, Sequence[str]], release_schema: pa.Schema,
+                quality_schema: pa.Schema, manifest_schema: pa.Schema, provenance: Mapping[str, Any],
+                stats: Mapping[str, Any], formats: Sequence[str]) -> str:
+    """The dataset card text.
+
+    data_files: split -> relative parquet paths; stats: {"videos", "frames", "splits": {split: (videos, frames)},
+    "bytes": total bundle bytes (before the card)}; provenance: the content of provenance.json.
+    """
+    run = provenance.get("run", {})
+    camera = ((run.get("config") or {}).get("body") or {}).get("camera") or "weak_perspective"
+    first_file = next((files[0] for _, files in sorted(data_files.items()) if files), "data/train-00000-of-00001.parquet")
+    body = "".join([_intro_section(name, stats, provenance), _files_section(formats),
+                    _conventions_section(provenance, camera), _load_section(first_file, camera),
+                    _fields_section(release_schema, quality_schema, manifest_schema), _tail_section(provenance)])
+    return "\n".join(_card_header(data_files)) + body
