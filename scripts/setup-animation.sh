@@ -20,4 +20,5 @@ if ! command -v chromium-headless-shell >/dev/null 2>&1; then
     echo "setup-animation: install chromium-headless-shell (apt) for the browser preview test" >&2
   fi
 fi
+command -v npm >/dev/null || { echo "setup-animation: npm (Node.js) is needed to vendor three.js for preview --html: apt-get install npm" >&2; exit 1; }
 npm install --silent --no-audit --no-fund --prefix .vendor "three@0.187.0"

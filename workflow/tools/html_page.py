@@ -35,6 +35,9 @@ const glb = Uint8Array.from(atob(document.getElementById("glb").textContent.trim
 const video = document.querySelector("video#video");
 const canvas = document.getElementById("view");
 const slider = document.getElementById("timeline");
+const k = data.intrinsics, near = 0.05, far = 100;
+canvas.height = Math.round(canvas.width * k.height / k.width);   // the video's aspect
+canvas.style.height = canvas.height + "px";
 slider.max = data.frames - 1;
 const preview = window.preview = { ready: false, frames: data.frames, frame: 0, error: null };
 
@@ -46,9 +49,12 @@ scene.add(new THREE.HemisphereLight(0xffffff, 0x444444, 2.0));
 const sun = new THREE.DirectionalLight(0xffffff, 2.0);
 sun.position.set(1, 2, 1);
 scene.add(sun);
-const camera = new THREE.PerspectiveCamera(data.fov_deg, canvas.width / canvas.height, 0.05, 100);
-camera.position.set(0, 0, 0);                       // the video's camera: the origin of the glTF frame
-camera.lookAt(new THREE.Vector3(...data.look_at));  // towards the signer's mean pelvis
+// The video's own camera: at the origin of the glTF frame, looking down -z, with the rows' pinhole (off-centre
+// principal point included), so the avatar stands where the video shows the signer.
+const camera = new THREE.PerspectiveCamera();
+camera.projectionMatrix.makePerspective(-near * k.cx / k.fx, near * (k.width - k.cx) / k.fx, near * k.cy / k.fy,
+                                        -near * (k.height - k.cy) / k.fy, near, far);
+camera.projectionMatrixInverse.copy(camera.projectionMatrix).invert();
 let mixer = null, action = null;
 
 function show(i) {

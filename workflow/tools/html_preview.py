@@ -84,7 +84,7 @@ def vendored_import_map(package: Path) -> dict[str, str]:
             for path, text in sources.items()}
 
 
-def _page_data(table: Any, fov_deg: float, look_at: np.ndarray) -> dict[str, Any]:
+def _page_data(table: Any, intrinsics: dict[str, float]) -> dict[str, Any]:
     left, right = hand_sources(table, "left"), hand_sources(table, "right")
 
     def css(value: str | None) -> str:
@@ -97,28 +97,36 @@ def _page_data(table: Any, fov_deg: float, look_at: np.ndarray) -> dict[str, Any
             "left_source": left, "right_source": right,
             "colors": {str(s): css(s) for s in sorted({str(v) for v in left + right})},
             "width": int(table.column("image_width")[0].as_py()), "height": int(table.column("image_height")[0].as_py()),
-            "fov_deg": fov_deg, "look_at": look_at.tolist()}
+            "intrinsics": intrinsics}
 
 
-def _camera_view(table: Any, rig: Any) -> tuple[float, np.ndarray]:
-    """(vertical field of view in degrees, the point the 3D view looks at in the glTF frame): the rows' median
-    focal length (the nominal one behind a weak-perspective camera), and the video's mean pelvis."""
-    height = float(table.column("image_height")[0].as_py())
-    focal = None
-    if "camera_focal_px" in table.schema.names and table.column("camera_focal_px").null_count < table.num_rows:
-        values = np.array([v[1] for v in table.column("camera_focal_px").to_pylist() if v is not None], float)
-        focal = float(np.median(values)) if np.isfinite(values).any() else None
-    if focal is None or focal <= 0:
-        focal = height  # a 53-degree view: a plain webcam
-    return float(np.degrees(2 * np.arctan(height / 2 / focal))), rig.root_positions.mean(axis=0)
+def camera_intrinsics(table: Any, rig: Any, camera: str) -> dict[str, float]:
+    """The pinhole the 3D view renders with, so the avatar lands where the video shows the signer: fx, fy, cx, cy
+    (px) and the frame's width, height. camera: the run's `body.camera`. A perspective run's rows carry it
+    (`camera_focal_px`, `camera_principal_px`, medians over the video). A weak-perspective row maps a point to
+    u = s x + tx, which is the pinhole f = s z, principal point (tx, ty) at the pelvis depth z."""
+    from tamaththul3d.workflow.release.projection import camera_arrays
+
+    width, height = float(table.column("image_width")[0].as_py()), float(table.column("image_height")[0].as_py())
+    cams = camera_arrays(table, camera)
+    if camera == "perspective":
+        focal, principal = cams["camera_focal_px"], cams["camera_principal_px"]
+    else:
+        weak = cams["camera_weak_perspective"]                   # (T, 3): s px/m, tx px, ty px
+        pelvis_depth = -rig.root_positions[:, 2]                 # metres ahead of the camera (y-up frame: -z)
+        focal = np.repeat((weak[:, 0] * pelvis_depth)[:, None], 2, axis=1)
+        principal = weak[:, 1:]
+    fx, fy = np.nanmedian(focal, axis=0)
+    cx, cy = np.nanmedian(principal, axis=0)
+    return {"fx": float(fx), "fy": float(fy), "cx": float(cx), "cy": float(cy), "width": width, "height": height}
 
 
-def build_page(table: Any, body_model: Any, video_path: str | None = None) -> str:
+def build_page(table: Any, body_model: Any, video_path: str | None = None, camera: str = "weak_perspective") -> str:
     """The HTML text of one video's page. table: its release / smoothed rows (one video, frame order);
-    video_path: the source video to embed (left out when None or unreadable)."""
+    video_path: the source video to embed (left out when None or unreadable); camera: the run's `body.camera`."""
     rig = video_rig(body_model, table, smplx_parameters(table))
     glb = glb_bytes(*glb_document(rig, body_model))
-    fov_deg, look_at = _camera_view(table, rig)
+    intrinsics = camera_intrinsics(table, rig, camera)
     video_tag = ""
     if video_path and Path(video_path).is_file():
         kind = _VIDEO_TYPES.get(Path(video_path).suffix.lower(), "video/mp4")
@@ -126,7 +134,7 @@ def build_page(table: Any, body_model: Any, video_path: str | None = None) -> st
         video_tag = f'<video id="video" muted playsinline src="data:{kind};base64,{data}"></video>'
     replacements = {
         "__IMPORT_MAP__": json.dumps({"imports": vendored_import_map(three_dir())}),
-        "__PAGE_DATA__": json.dumps(_page_data(table, fov_deg, look_at)).replace("</", "<\\/"),
+        "__PAGE_DATA__": json.dumps(_page_data(table, intrinsics)).replace("</", "<\\/"),
         "__GLB_BASE64__": base64.b64encode(glb).decode(),
         "__VIDEO__": video_tag or '<div id="video" class="novideo">no source video</div>',
         "__TITLE__": str(rig.video_id).replace("<", "&lt;"),
@@ -139,7 +147,8 @@ def html_preview(source: str | Path, video_id: str, out: str | Path, video_path:
                  frames: Any = None, max_frames: int | None = None) -> Path:
     """Write the page of `video_id` from `source` (a run directory or bundle) to `out` (an .html file); returns
     it. video_path: the source video (default: the manifest's path); frames / max_frames as `preview.preview`."""
-    from tamaththul3d.workflow.tools.preview import (load_video_rows, select_rows, source_body_model_config)
+    from tamaththul3d.workflow.tools.preview import (load_video_rows, select_rows, source_body_model_config,
+                                                     source_camera_model)
     out = Path(out)
     if out.suffix.lower() not in (".html", ".htm"):
         raise PreviewError(f"--out {out}: preview --html writes one .html file; give a path ending in .html")
@@ -150,7 +159,7 @@ def html_preview(source: str | Path, video_id: str, out: str | Path, video_path:
     if body_model is None:
         from tamaththul3d.kinematics.body_model import body_model_for
         body_model = body_model_for(body_model_config or source_body_model_config(source))
-    page = build_page(table, body_model, video_path or manifest_path)
+    page = build_page(table, body_model, video_path or manifest_path, camera=source_camera_model(source))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(page, encoding="utf-8")
     return out
