@@ -5,7 +5,8 @@
 # - .venv-blender: Blender as a Python module (bpy 5.0.1, Python 3.11), in a venv of its own because bpy pins
 #   numpy < 2; the Blender import test runs it as a subprocess;
 # - chromium-headless-shell from Debian's apt (needs root; skipped with a message when apt-get is not usable);
-# - three.js from the npm registry into .vendor/node_modules, vendored into every `preview --html` page.
+# - three.js from the npm registry into .vendor/node_modules, vendored into every `preview --html` page, and the
+#   Khronos glTF validator.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 .venv/bin/python -m pip install -q "pygltflib==1.16.5" "playwright==1.66.1"
@@ -21,4 +22,5 @@ if ! command -v chromium-headless-shell >/dev/null 2>&1; then
   fi
 fi
 command -v npm >/dev/null || { echo "setup-animation: npm (Node.js) is needed to vendor three.js for preview --html: apt-get install npm" >&2; exit 1; }
-npm install --silent --no-audit --no-fund --prefix .vendor "three@0.187.0"
+# gltf-validator: the Khronos glTF validator, run on the exported .glb by tests/workflow/test_animation_export.py
+npm install --silent --no-audit --no-fund --prefix .vendor "three@0.187.0" "gltf-validator@2.0.0-dev.3.10"

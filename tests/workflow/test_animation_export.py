@@ -5,6 +5,11 @@ of its own, and a BVH Euler composition), so they test the writers rather than r
 """
 from __future__ import annotations
 
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
 import numpy as np
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
@@ -56,6 +61,22 @@ def _expected_world_rotmats(body_model, rows):
 def _angle(a, b):
     cos = (np.trace(np.swapaxes(a, -1, -2) @ b, axis1=-2, axis2=-1) - 1) / 2
     return np.arccos(np.clip(cos, -1, 1))
+
+
+VALIDATOR = Path(__file__).resolve().parents[2] / ".vendor" / "node_modules" / "gltf-validator"
+_VALIDATE_JS = ("const v = require(process.argv[1]); const fs = require('fs');"
+                "v.validateBytes(new Uint8Array(fs.readFileSync(process.argv[2])))"
+                ".then(r => console.log(JSON.stringify(r.issues)));")
+
+
+@pytest.mark.skipif(shutil.which("node") is None or not VALIDATOR.is_dir(),
+                    reason="node or the npm package gltf-validator is missing: scripts/setup-animation.sh installs it")
+def test_khronos_validator_finds_nothing(bundle):
+    row, _ = _video(bundle)
+    done = subprocess.run(["node", "-e", _VALIDATE_JS, str(VALIDATOR), str(bundle / row["glb_file"])],
+                          capture_output=True, text=True, timeout=120, check=True)
+    issues = json.loads(done.stdout)
+    assert (issues["numErrors"], issues["numWarnings"]) == (0, 0), issues["messages"][:5]
 
 
 def test_glb_structure(bundle):
@@ -139,14 +160,29 @@ def test_verify_knows_the_animation_formats(bundle, tmp_path):
     assert any(row["bvh_file"] in p and "motion frames" in p for p in problems), problems
 
 
+def test_cli_export_writes_verified_animation_files(tmp_path, standin_model_dir, capsys):
+    from tamaththul3d.workflow.cli import main
+
+    run = make_run_dir(tmp_path / "run", videos=1, shard_size=1, frames=[6], failed=())
+    assert main(["export", str(run.base), "--out", str(tmp_path / "b"), "--format", "glb", "bvh",
+                 "--set", f"body_model.path={standin_model_dir}"]) == 0
+    assert main(["verify", str(tmp_path / "b")]) == 0 and "glb, bvh" in capsys.readouterr().out
+    assert sorted(p.suffix for p in (tmp_path / "b").rglob("vid000.*")) == [".bvh", ".glb"]
+
+
 def test_top_influences_keeps_the_largest_weights_renormalised():
     rng = np.random.default_rng(0)
     weights = rng.dirichlet(np.full(55, 0.3), size=200)
+    weights[:10, 3:] = 0.0                                  # vertices with fewer than four influences
+    weights /= weights.sum(1, keepdims=True)
     joints, kept = top_influences(weights)
+    assert (joints[:10, 3] == 0).all() and (kept[:10, 3] == 0).all()
     for v in range(200):   # the slow, obvious twin: sort each row
         order = sorted(range(55), key=lambda j: -weights[v, j])[:4]
-        assert set(joints[v].tolist()) == set(order)
-        np.testing.assert_allclose(kept[v], weights[v, joints[v]] / weights[v, order].sum(), rtol=1e-5)
+        nonzero = [j for j in order if weights[v, j] > 0]
+        assert set(joints[v][kept[v] > 0].tolist()) == set(nonzero)
+        np.testing.assert_allclose(kept[v], np.where(kept[v] > 0, weights[v, joints[v]], 0) / weights[v, order].sum(),
+                                   rtol=1e-5)
 
 
 @pytest.mark.parametrize("argv, expected", [

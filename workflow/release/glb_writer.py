@@ -74,10 +74,12 @@ class _Buffer:
 def top_influences(lbs_weights: np.ndarray, k: int = INFLUENCES) -> tuple[np.ndarray, np.ndarray]:
     """The k largest skinning weights of every vertex, renormalised: (joints (V, k) uint8, weights (V, k) float32).
 
-    lbs_weights: (V, J) float, rows summing to 1 (the model's `weights`). Ties keep the lower joint index."""
+    lbs_weights: (V, J) float, rows summing to 1 (the model's `weights`). Ties keep the lower joint index; an
+    influence of weight 0 names joint 0 (glTF validators flag a zero weight on another joint)."""
     order = np.argsort(-lbs_weights, axis=1, kind="stable")[:, :k]
     weights = np.take_along_axis(lbs_weights, order, axis=1)
     weights = weights / weights.sum(axis=1, keepdims=True)
+    order[weights == 0] = 0
     return order.astype(np.uint8), weights.astype(np.float32)
 
 
