@@ -108,7 +108,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
         for p in problems:
             print(f"  - {p}")
         return 1
-    print(f"verify: {args.bundle} is consistent (checksums, schemas, rows, MCAP, npz, pose, rrd, glb, bvh)")
+    print(f"verify: {args.bundle} is consistent (checksums, schemas, rows, MCAP, npz, pose, rrd, glb, bvh, fbx)")
     return 0
 
 
@@ -195,7 +195,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "the 2D and 3D joints; rrd: one Rerun recording per video (needs rerun-sdk: pip install -e "
                         "'.[viz]'; --set export.rrd_geometry=skeleton for the skeleton instead of the mesh); glb: "
                         "the skinned, animated avatar as binary glTF 2.0 (Blender, Unity, the browser); bvh: its "
-                        "skeleton motion")
+                        "skeleton motion; fbx: the glTF avatar through Blender's FBX exporter (needs bpy: "
+                        "scripts/setup.sh makes .venv-blender)")
     _add_config(p)
     p.set_defaults(fn=cmd_export)
 

@@ -170,6 +170,16 @@ def test_cli_export_writes_verified_animation_files(tmp_path, standin_model_dir,
     assert sorted(p.suffix for p in (tmp_path / "b").rglob("vid000.*")) == [".bvh", ".glb"]
 
 
+def test_fbx_without_blender_is_refused_before_writing(tmp_path, body_model, monkeypatch):
+    from tamaththul3d.workflow.release.fbx_writer import ENV_BLENDER_PYTHON, FbxUnavailableError
+
+    run = make_run_dir(tmp_path / "run", videos=1, shard_size=1, frames=[4], failed=())
+    monkeypatch.setenv(ENV_BLENDER_PYTHON, str(tmp_path / "no-python"))
+    with pytest.raises(FbxUnavailableError, match="pip install bpy"):
+        export_bundle(run.base, tmp_path / "b", formats=("parquet", "fbx"), body_model=body_model)
+    assert not (tmp_path / "b").exists()
+
+
 def test_top_influences_keeps_the_largest_weights_renormalised():
     rng = np.random.default_rng(0)
     weights = rng.dirichlet(np.full(55, 0.3), size=200)
@@ -200,4 +210,4 @@ def test_export_format_refuses_an_unknown_name(capsys):
     with pytest.raises(SystemExit):
         build_parser().parse_args(["export", "run", "--out", "b", "--format", "fbx2"])
     assert "invalid choice: 'fbx2'" in capsys.readouterr().err
-    assert set(FORMATS) >= {"glb", "bvh"}
+    assert set(FORMATS) >= {"glb", "bvh", "fbx"}

@@ -1,4 +1,4 @@
-"""The exported .glb and .bvh opened in real Blender (the bpy module, 5.0): frame count and rate, joint names,
+"""The exported .glb, .bvh and .fbx (Blender's own FBX exporter) opened in real Blender (the bpy module, 5.0): frame count and rate, joint names,
 joint world rotations against the release, and the evaluated mesh against smplx.
 
 bpy pins numpy < 2, so it lives in its own venv (.venv-blender, made by scripts/setup.sh) and runs
@@ -44,14 +44,15 @@ pytestmark = pytest.mark.skipif(not _blender_available(), reason=f"no Python wit
 def blender(tmp_path_factory, body_model):
     run = make_run_dir(tmp_path_factory.mktemp("run"), videos=1, shard_size=1, frames=[12], failed=())
     out = tmp_path_factory.mktemp("bundle") / "b"
-    export_bundle(run.base, out, formats=("parquet", "glb", "bvh"), body_model=body_model)
+    export_bundle(run.base, out, formats=("parquet", "glb", "bvh", "fbx"), body_model=body_model)
     manifest = pq.read_table(out / "manifest.parquet").to_pylist()[0]
     rows = pq.read_table(out / manifest["data_file"])
     rows = rows.filter(pc.equal(rows.column("video_id"), manifest["video_id"]))
     report = tmp_path_factory.mktemp("blender") / "report.json"
     done = subprocess.run([str(BLENDER_PYTHON), str(ROOT / "tests" / "workflow" / "blender_import.py"),
                            str(out / manifest["glb_file"]), str(out / manifest["bvh_file"]), str(report),
-                           *map(str, ROWS)], capture_output=True, text=True, timeout=300)
+                           *map(str, ROWS), "--fbx", str(out / manifest["fbx_file"])], capture_output=True, text=True,
+                          timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     return json.loads(report.read_text()), rows
 
@@ -76,10 +77,12 @@ def test_frames_rate_and_joint_names(blender):
     assert report["bvh"]["keyframes"] == rows.num_rows
     # glTF keyframes are the video's timestamps: at the scene's rate they fall on the video's frame numbers
     np.testing.assert_allclose(report["gltf"]["keyframes"], rows.column("timestamp_s").to_numpy() * FPS, atol=1e-3)
-    assert set(report["gltf"]["bones"]) == set(SMPLX_JOINT_NAMES) == set(report["bvh"]["bones"])
+    assert len(report["fbx"]["keyframes"]) == rows.num_rows
+    assert set(report["gltf"]["bones"]) == set(SMPLX_JOINT_NAMES) == set(report["bvh"]["bones"]) == \
+        set(report["fbx"]["bones"])
 
 
-@pytest.mark.parametrize("kind", ["gltf", "bvh"])
+@pytest.mark.parametrize("kind", ["gltf", "bvh", "fbx"])
 def test_joint_world_rotations_equal_the_release(blender, body_model, kind):
     report, rows = blender
     expected = _expected_deltas(body_model, rows)
@@ -89,12 +92,13 @@ def test_joint_world_rotations_equal_the_release(blender, body_model, kind):
         assert _angle(got, expected[row]).max() < ROTATION_BOUND_RAD, (kind, row)
 
 
-def test_evaluated_mesh_within_the_documented_bound(blender, body_model):
+@pytest.mark.parametrize("kind", ["gltf", "fbx"])
+def test_evaluated_mesh_within_the_documented_bound(blender, body_model, kind):
     report, rows = blender
     params = {k: v for k, v in smplx_parameters(rows).items() if k != "camera_weak_perspective"}
     expected = body_model.mesh_forward(params)[0].numpy().astype(np.float64)
     for row in ROWS:
-        blender_world = np.array(report["gltf"]["vertices"][str(row)])
+        blender_world = np.array(report[kind]["vertices"][str(row)])
         camera = blender_world @ BLENDER_FROM_Y_UP @ FLIP_YZ   # Blender -> y-up -> OpenCV camera (row vectors)
         assert camera.shape == expected[row].shape
         assert np.linalg.norm(camera - expected[row], axis=1).max() < STANDIN_MESH_BOUND_M

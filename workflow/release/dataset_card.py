@@ -74,8 +74,8 @@ frame turned 180 degrees about x), so the signer stands upright facing the viewe
 
 - Blender: File > Import > glTF 2.0 (.glb) or Motion Capture (.bvh); import the BVH first with "Update Scene FPS"
   so the scene runs at the video's rate and the glTF keyframes fall on its frames.
-- Unity: a glTF importer package (glTFast or UniGLTF) reads the .glb with its animation clip; BVH goes through an
-  animation tool (Blender, MotionBuilder) to FBX first.
+- Unity, Unreal, Maya: `fbx/<split>/<video>.fbx` when exported (`--format fbx`: the .glb through Blender's FBX
+  exporter); Unity also reads the .glb with a glTF package (glTFast or UniGLTF).
 - Browser: three.js `GLTFLoader` or `<model-viewer>`; `tamaththul3d preview RUN --video ID --html --out x.html`
   writes a page that plays it next to the video.
 
@@ -195,7 +195,8 @@ def _files_section(formats: Sequence[str]) -> str:
   landmarks on the image plane and the per-frame quality figures, on the `video_time` timeline.
 - `glb/<split>/<video>.glb`{" (present)" if "glb" in formats else " (not exported; `--format glb`)"}: the
   avatar as binary glTF 2.0, skinned and animated; `bvh/<split>/<video>.bvh`{" (present)" if "bvh" in formats
-  else " (not exported; `--format bvh`)"}: its skeleton motion. See "Animation files" below.
+  else " (not exported; `--format bvh`)"}: its skeleton motion; `fbx/<split>/<video>.fbx`{" (present)" if "fbx"
+  in formats else " (not exported; `--format fbx`)"}: the glTF avatar as FBX. See "Animation files" below.
 - `provenance.json`: config and its hash, code version, estimators, body model, failed videos.
 - `SHA256SUMS`: `sha256sum -c SHA256SUMS` checks every file; `tamaththul3d verify .` checks checksums, schemas,
   rows against the manifest, every frame exactly once, and the MCAP files against the parquet rows.

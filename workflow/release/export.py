@@ -15,6 +15,8 @@ reaches, e.g. s3://):
     glb/<split>/<video>.glb                with "glb": the skinned SMPL-X avatar, animated on the video's timestamps
                                            (workflow.release.glb_writer)
     bvh/<split>/<video>.bvh                with "bvh": its skeleton and joint rotations (workflow.release.bvh_writer)
+    fbx/<split>/<video>.fbx                with "fbx": the glTF avatar through Blender's FBX exporter (needs bpy in a
+                                           Python of its own, workflow.release.fbx_writer)
     quality/video_quality.parquet          per-video quality figures (schemas.video_quality)
     manifest.parquet                       one row per exported video: split, signer, sentence, frames, its files
     provenance.json                        run.json's config hash, code version, estimators, body model; the export's
@@ -102,6 +104,8 @@ BUNDLE_MANIFEST_SCHEMA = schemas.declare("bundle_manifest", [
            doc="bundle-relative binary glTF 2.0 file: the skinned, animated avatar (with --format glb)"),
     scalar("bvh_file", pa.string(), nullable=True,
            doc="bundle-relative BVH motion file: the skeleton and its joint rotations (with --format bvh)"),
+    scalar("fbx_file", pa.string(), nullable=True,
+           doc="bundle-relative FBX file of the avatar, written by Blender (with --format fbx)"),
 ])
 
 
@@ -321,6 +325,7 @@ class _VideoFormats:
     body_model: Any
     faces: np.ndarray | None = None          # (F, 3) int64 for the MCAP mesh (export.include_mesh)
     hands_mean: tuple[np.ndarray, np.ndarray] | None = None
+    blender_python: Path | None = None       # the Python with bpy, for "fbx"
 
     @property
     def rrd_mesh(self) -> bool:
@@ -347,7 +352,7 @@ def _video_files(ctx: _VideoFormats, split: str, video: pa.Table, params: Mappin
     out, formats, video_id = ctx.out, ctx.formats, video.column("video_id")[0].as_py()
     stem = safe_file_stem(video_id)
     files: dict[str, str | None] = {k: None for k in ("npz_file", "pose_file", "pose3d_file", "rrd_file",
-                                                      "glb_file", "bvh_file")}
+                                                      "glb_file", "bvh_file", "fbx_file")}
     if "npz" in formats:
         files["npz_file"] = f"npz/{split}/{stem}.npz"
         (out / files["npz_file"]).parent.mkdir(parents=True, exist_ok=True)
@@ -368,16 +373,34 @@ def _video_files(ctx: _VideoFormats, split: str, video: pa.Table, params: Mappin
             vertices=mesh if ctx.rrd_mesh else None,
             faces=np.asarray(ctx.body_model.faces) if ctx.rrd_mesh else None,
             observed=rrd_writer.observed_for(video, *observed), camera=ctx.run_config.body.camera)
-    if "glb" in formats or "bvh" in formats:
-        from tamaththul3d.workflow.release import bvh_writer, glb_writer
-        from tamaththul3d.workflow.release.rig import video_rig
-        rig = video_rig(ctx.body_model, video, params)
-        if "glb" in formats:
-            files["glb_file"] = f"{glb_writer.GLB_DIR}/{split}/{stem}.glb"
-            glb_writer.write_video_glb(out / files["glb_file"], rig, ctx.body_model)
-        if "bvh" in formats:
-            files["bvh_file"] = f"{bvh_writer.BVH_DIR}/{split}/{stem}.bvh"
-            bvh_writer.write_video_bvh(out / files["bvh_file"], rig)
+    if formats & {"glb", "bvh", "fbx"}:
+        files.update(_animation_files(ctx, split, stem, video, params))
+    return files
+
+
+def _animation_files(ctx: _VideoFormats, split: str, stem: str, video: pa.Table,
+                     params: Mapping[str, np.ndarray]) -> dict[str, str]:
+    """Write the glb / bvh / fbx files of one video; returns their manifest columns."""
+    from tamaththul3d.workflow.release import bvh_writer, glb_writer
+    from tamaththul3d.workflow.release.rig import video_rig
+    rig, files = video_rig(ctx.body_model, video, params), {}
+    glb_path = ctx.out / glb_writer.GLB_DIR / split / f"{stem}.glb"
+    if "glb" in ctx.formats or "fbx" in ctx.formats:
+        glb_writer.write_video_glb(glb_path, rig, ctx.body_model)
+    if "glb" in ctx.formats:
+        files["glb_file"] = glb_path.relative_to(ctx.out).as_posix()
+    if "bvh" in ctx.formats:
+        files["bvh_file"] = f"{bvh_writer.BVH_DIR}/{split}/{stem}.bvh"
+        bvh_writer.write_video_bvh(ctx.out / files["bvh_file"], rig)
+    if "fbx" in ctx.formats:
+        from tamaththul3d.workflow.release import fbx_writer
+        files["fbx_file"] = f"{fbx_writer.FBX_DIR}/{split}/{stem}.fbx"
+        fbx_writer.write_video_fbx(ctx.out / files["fbx_file"], glb_path, rig.frame_rate_fps, ctx.blender_python)
+        if "glb" not in ctx.formats:
+            glb_path.unlink()
+            for folder in (glb_path.parent, glb_path.parent.parent):
+                if not any(folder.iterdir()):
+                    folder.rmdir()
     return files
 
 
@@ -562,6 +585,9 @@ def export_bundle(run_dir: str, out: str | os.PathLike, *, split_by: str | None 
     ctx = _VideoFormats(out, frozenset(formats), config, run_config, body_model,
                         faces=np.asarray(body_model.faces) if ("mcap" in formats and config.export.include_mesh)
                         else None, hands_mean=_hands_mean(body_model) if "npz" in formats else None)
+    if "fbx" in formats:  # found (or refused, with the install command) before anything is written
+        from tamaththul3d.workflow.release.fbx_writer import blender_python
+        ctx.blender_python = blender_python()
 
     def open_split(split: str) -> _SplitFiles:
         if split not in splits:

@@ -20,7 +20,8 @@ What is checked (every problem is collected; nothing stops at the first one):
    installed this check is reported as a problem (with the pip command), never skipped silently.
 10. glTF files (when exported) are glTF 2.0 binaries with one skin over the 55 SMPL-X joints (named as SMPL-X
    names them) and one animation with one keyframe per manifest frame; BVH files (when exported) parse, name the
-   55 SMPL-X joints and hold one motion line per manifest frame.
+   55 SMPL-X joints and hold one motion line per manifest frame; FBX files (when exported) are FBX binaries (their
+   content needs Blender to read: tests/workflow/test_blender_import.py re-imports them).
 
 Memory: one data file at a time, MCAP files are streamed; plus a 32-byte digest per video.
 """
@@ -58,7 +59,9 @@ from tamaththul3d import schemas
 log = logging.getLogger(__name__)
 
 #: Manifest columns added after the first bundles were released (issue 14): an older bundle lacks them.
-ADDED_MANIFEST_COLUMNS = ("pose_file", "pose3d_file", "rrd_file", "glb_file", "bvh_file")
+ADDED_MANIFEST_COLUMNS = ("pose_file", "pose3d_file", "rrd_file", "glb_file", "bvh_file", "fbx_file")
+#: The first bytes of a binary FBX file.
+FBX_MAGIC = b"Kaydara FBX Binary  \x00"
 _SUM_LINE = re.compile(r"^(?P<digest>[0-9a-f]{64}) [ *](?P<path>.+)$")
 
 
@@ -419,7 +422,7 @@ def _check_animation_files(root: Path, videos: dict[str, dict[str, Any]], proble
     from tamaththul3d.workflow.release.bvh_writer import read_bvh
 
     for video_id, row in sorted(videos.items()):
-        for key in ("glb_file", "bvh_file"):
+        for key in ("glb_file", "bvh_file", "fbx_file"):
             rel = row.get(key)
             if not rel:
                 continue
@@ -429,6 +432,9 @@ def _check_animation_files(root: Path, videos: dict[str, dict[str, Any]], proble
             try:
                 if key == "glb_file":
                     found = _glb_problems(root / rel, row["frames"])
+                elif key == "fbx_file":
+                    with open(root / rel, "rb") as f:
+                        found = [] if f.read(len(FBX_MAGIC)) == FBX_MAGIC else ["not an FBX binary file"]
                 else:
                     bvh = read_bvh(root / rel)
                     found = [] if sorted(bvh.names) == sorted(SMPLX_JOINT_NAMES) else [
