@@ -45,6 +45,7 @@ class VideoError(ValueError):
         self.path = path
         self.reason = reason
         self.detail = detail
+        self.decode: dict | None = None  # what decoding found before it failed (the ledger's decode columns)
         super().__init__(f"video {path}: {reason}: {detail}")
 
 

@@ -170,7 +170,7 @@ def test_truncated_video_yields_what_decodes(tmp_path, video):
         _, idx = collect(stream)
     assert 0 < stream.decoded_frames < 10
     np.testing.assert_array_equal(idx, np.arange(stream.decoded_frames))
-    assert f"only {stream.decoded_frames} decoded" in stream.issue
+    assert f"after {stream.decoded_frames} frames" in stream.issue and "of the 1.00 s" in stream.issue
     strict = iter_frame_batches(path, FramesConfig(), on_truncated="error")
     with pytest.raises(VideoError) as e:
         collect(strict)
@@ -210,12 +210,12 @@ def test_bad_files_raise_with_reason(tmp_path, video, case, reason):
 
 
 def test_timestamp_fallbacks():
-    # Container gives nothing (all zeros): index / fps.
+    # Container gives nothing: index / fps.
     t = _Timestamps(25.0)
-    np.testing.assert_allclose([t(i, 0.0) for i in range(4)], np.arange(4) / 25.0)
+    np.testing.assert_allclose([t(i, None) for i in range(4)], np.arange(4) / 25.0)
     # Non-monotonic and NaN values mid-stream: continue from the last good time at 1/fps, strictly increasing.
     t = _Timestamps(10.0)
-    out = [t(0, 0.0), t(1, 100.0), t(2, 50.0), t(3, float("nan")), t(4, 400.0)]
+    out = [t(0, 0.0), t(1, 0.1), t(2, 0.05), t(3, float("nan")), t(4, 0.4)]
     np.testing.assert_allclose(out, [0.0, 0.1, 0.2, 0.3, 0.4])
     assert np.all(np.diff(out) > 0)
 

@@ -92,7 +92,8 @@ def test_keep_existing_reuses_done_videos_and_counts_attempts(tmp_path, config, 
     before = rundir.read_stage("keypoints", shard)
     annotated = []
     original = worker.annotate_video
-    monkeypatch.setattr(worker, "annotate_video", lambda vid, path: annotated.append(vid) or original(vid, path))
+    monkeypatch.setattr(worker, "annotate_video",
+                        lambda vid, path, **kw: annotated.append(vid) or original(vid, path, **kw))
     report = worker.run_shard(rundir, shard, rows, attempt=2, keep_existing=["v000", "v002"])
     assert annotated == ["v001"] and report.videos_done == 3
     assert rundir.read_stage("keypoints", shard).sort_by("video_id").equals(before.sort_by("video_id"))

@@ -19,7 +19,9 @@ from tamaththul3d.workflow import code_version
 from tamaththul3d.workflow.config import Config, from_dict
 from tamaththul3d.workflow.run.ledger import state_counts
 from tamaththul3d.workflow.run.plan import expand_inputs, plan_manifest
-from tamaththul3d.workflow.run.progress import Progress, RunStatus, run_status  # noqa: F401  (the driver's public API)
+from tamaththul3d.workflow.run.progress import (  # noqa: F401  (the driver's public API)
+    PROGRESS_EVERY_S, Progress, RunStatus, run_status,
+)
 from tamaththul3d.workflow.run.rundir import RunDir, RunDirExistsError
 from tamaththul3d.workflow.run.scheduler import (  # noqa: F401  (the driver's public API)
     Outcome, WorkerSetupError, init_ray, run_shards, actor_resources, release_workers,
@@ -135,19 +137,21 @@ def plan_run(inputs: Sequence[str], out: str, *, config: Config, new_run: bool =
 
 def annotate(inputs: Sequence[str], out: str, *, config: Config, address: str | None = None,
              shard_size: int | None = None, workers: int | None = None, new_run: bool = False,
-             progress_stream=sys.stderr) -> RunSummary:
-    """Plan `inputs` into the run directory `out` (local path or URI) and annotate every shard."""
+             progress_stream=sys.stderr, progress_every_s: float = PROGRESS_EVERY_S) -> RunSummary:
+    """Plan `inputs` into the run directory `out` (local path or URI) and annotate every shard.
+    progress_every_s: the live line is printed (and written for `status`) at most this often."""
     t0 = time.perf_counter()
     if shard_size:
         config = config.replace(run={"shard_size": shard_size})
     rundir = plan_run(inputs, out, config=config, new_run=new_run, explicit_shard_size=bool(shard_size),
                       local=not (address or os.environ.get("RAY_ADDRESS")))
     return _execute(rundir, config, address=address, workers=workers, retry_failed=False,
-                    progress_stream=progress_stream, t0=t0, verify_checksum=False)
+                    progress_stream=progress_stream, t0=t0, verify_checksum=False, progress_every_s=progress_every_s)
 
 
 def resume(run_dir: str, *, retry_failed: bool = False, address: str | None = None, workers: int | None = None,
-           config: Config | None = None, progress_stream=sys.stderr) -> RunSummary:
+           config: Config | None = None, progress_stream=sys.stderr,
+           progress_every_s: float = PROGRESS_EVERY_S) -> RunSummary:
     """Run only what is not complete (or fails its checksum), with the run's own config.
 
     `config`: optional; its annotation settings must hash like the run's (else RunConfigChangedError: a changed
@@ -170,11 +174,11 @@ def resume(run_dir: str, *, retry_failed: bool = False, address: str | None = No
                 "to replace this one).")
         stored = stored.replace(run=config.to_dict()["run"])
     return _execute(rundir, stored, address=address, workers=workers, retry_failed=retry_failed,
-                    progress_stream=progress_stream, t0=t0, verify_checksum=True)
+                    progress_stream=progress_stream, t0=t0, verify_checksum=True, progress_every_s=progress_every_s)
 
 
 def _execute(rundir: RunDir, config: Config, *, address, workers, retry_failed, progress_stream, t0,
-             verify_checksum: bool) -> RunSummary:
+             verify_checksum: bool, progress_every_s: float = PROGRESS_EVERY_S) -> RunSummary:
     import ray
     with rundir.lock(stale_after_s=config.run.heartbeat_timeout_s, note="tamaththul3d annotate/resume") as lock:
         shards = rundir.shards_to_run(pipeline().tables, retry_failed=retry_failed, verify_checksum=verify_checksum)
@@ -188,7 +192,7 @@ def _execute(rundir: RunDir, config: Config, *, address, workers, retry_failed, 
         # counting them here too read "2/1 videos" with a negative ETA.
         progress = Progress(manifest.num_rows, videos_before=counts["done"] + counts["failed"],
                             failed_before=counts["failed"], frames_before=pc.sum(before.column("frames")).as_py() or 0,
-                            stream=progress_stream)
+                            stream=progress_stream, every_s=progress_every_s, rundir=rundir)
         outcome = Outcome()
         started = init_ray(address) if shards else False
         try:

@@ -3,35 +3,48 @@
 What this module guarantees
 - One decode per video, bounded memory: `iter_frame_batches` is a generator that holds at most one batch of frames
   (`config.frames.batch_size`), never the whole video.
+- The frames a player shows: FFmpeg (through PyAV) decodes the span the container presents. A clip trimmed without
+  re-encoding (a phone gallery's or an editor's "trim", `ffmpeg -ss A -t B -c copy`) keeps every stored frame from
+  the keyframe before its start and carries an EDIT LIST saying which part to show; FFmpeg's MOV/MP4 demuxer
+  applies it (the stored frames before the edit are decoded as references, flagged "discard" and dropped by the
+  decoder), so the frames yielded are exactly those that `ffmpeg -i f -f null -` counts.
 - RGB uint8 frames, rotation-corrected, downscaled so that the longer side is at most `frames.max_side`
   (`FrameBatch.scale` = processed / original; operators report pixels of the ORIGINAL, rotation-corrected frame).
-- `frame_index` is the 0-based index of the decoded frame in the source; `frames.stride` keeps every N-th decoded
-  frame and `frames.max_frames` stops after that many SOURCE frames (so a stride does not change which part of the
-  clip is covered).
-- Timestamps come from the container (`CAP_PROP_POS_MSEC` after each read, i.e. the presentation time of the frame
-  just decoded). Where the container gives none (every frame reports 0 / NaN) they are `index / fps`; where a value
-  is missing or goes backwards mid-stream, the stream continues from the last good timestamp in steps of 1/fps, so
-  timestamps are always strictly increasing.
+  Colour conversion and downscaling are one libswscale pass from the decoder's own format (8- or 10-bit YUV) to the
+  processed size, so a 4K frame is never held as full-size RGB. Decoding runs in FFmpeg's threads (frame and slice
+  threading, one thread per core).
+- `frame_index` is the 0-based index of the presented frame; `frames.stride` keeps every N-th presented frame and
+  `frames.max_frames` stops after that many PRESENTED frames (so a stride does not change which part of the clip is
+  covered).
+- Timestamps are each frame's presentation time from the container (`pts x time_base`), relative to the video
+  stream's start, so a variable frame rate keeps its real times. Where a frame has none they are `index / fps`;
+  where a value is missing or goes backwards mid-stream, the stream continues from the last good timestamp in
+  steps of 1/fps, so timestamps are always strictly increasing.
 
-Rotation (phone videos carry a display matrix instead of rotated pixels). OpenCV's FFmpeg backend reads it into
-`CAP_PROP_ORIENTATION_META` (degrees clockwise, 0/90/180/270). By default (`CAP_PROP_ORIENTATION_AUTO` on, OpenCV
->= 4.5) it also rotates the decoded frames itself and reports the rotated size in `CAP_PROP_FRAME_WIDTH/HEIGHT`;
-with auto-rotation off it reports and returns the stored (unrotated) frames. Whether a given build or backend
-auto-rotates cannot be told reliably from the frames, so we switch auto-rotation OFF and rotate with `cv2.rotate`
-from the metadata ourselves: the same upright frames on every build. Only the rotation part of the display matrix
-is honoured (OpenCV exposes no flips).
+Rotation: phone videos carry a display matrix instead of rotated pixels. FFmpeg attaches it to every decoded frame
+(`VideoFrame.rotation`, degrees counter-clockwise); it is turned into degrees clockwise (0/90/180/270, the
+convention of `VideoInfo.rotation`) and the downscaled frame is rotated upright with `cv2.rotate`. Only the
+rotation part of the matrix is honoured (flips are not).
+
+What decoding found is kept in `FrameStream.findings` (`DecodeFindings`): the frames the header declares, the
+frames presented, whether an edit list hides stored frames, codec and pixel format. The runner writes them into the
+video's ledger row.
 
 Failures raise `VideoError` (a ValueError) with a `reason` code - "missing", "empty", "not_video", "unreadable",
 "truncated" - so the runner can record a bad video as a failure with a reason instead of crashing the job.
-A TRUNCATED video (it decodes fewer frames than its header declares, e.g. an interrupted download) is not an error
-by default: the frames that decode are real, so they are yielded, a warning is emitted, and `FrameStream.issue` /
-`FrameStream.decoded_frames` say what happened (the runner can put that in the ledger). `on_truncated="error"`
-makes it raise `VideoError(reason="truncated")` after the decoded frames were yielded.
+A video is TRUNCATED only when decoding actually stops early: the demuxer or decoder fails before the end of the
+stream, or the last presented frame ends far short of the duration the container declares (an interrupted
+download with its index in front), or an MP4's media data runs past the end of the file (cut short before its
+index). A header frame count that disagrees with the presented frames is never a truncation (it is a stored-sample
+count or an estimate, and an edit list makes it larger). Truncation is not an error by default: the frames that
+decode are real, so they are yielded, a warning is emitted, and `FrameStream.issue` says what happened (None for a
+complete video).
+`on_truncated="error"` makes it raise `VideoError(reason="truncated")` after the decoded frames were yielded.
 
 Sources
 - a local path or `file://` URI;
-- any `pyarrow.fs` URI (`s3://bucket/key.mp4`, ...) or a path on a given `pyarrow.fs.FileSystem`: OpenCV cannot
-  read object stores, so the object is first copied to a local temporary file (deleted when the stream ends);
+- any `pyarrow.fs` URI (`s3://bucket/key.mp4`, ...) or a path on a given `pyarrow.fs.FileSystem`: the object is
+  first copied to a local temporary file (deleted when the stream ends);
 - `synthetic://<video_id>?frames=N&width=W&height=H&fps=F`: N frames of (1, 1, 3) zero images declaring an original
   size of W x H, for the synthetic estimator backends, which ignore pixels.
 """
@@ -40,10 +53,11 @@ from __future__ import annotations
 import math
 import os
 import shutil
+import struct
 import tempfile
 import warnings
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Iterator, Literal, TYPE_CHECKING
 from urllib.parse import urlparse
@@ -62,6 +76,7 @@ from tamaththul3d.media import (  # noqa: F401
 from tamaththul3d.settings import opt
 
 if TYPE_CHECKING:
+    import av
     import pyarrow.fs as pafs
 
 #: The [frames] config section; owned here, composed into the run's Config by workflow/config.py.
@@ -76,10 +91,17 @@ class FramesConfig:
 
 #: fps assumed when a container declares none (and no timestamps): the most common video rate.
 FALLBACK_FPS = 30.0
-#: A video counts as truncated when it decodes fewer than `expected - tolerance` frames: FFmpeg's frame count is
-#: exact for MP4/MOV (from the sample table) but only an estimate (duration x fps) for some containers.
-TRUNCATION_TOLERANCE = 0.01
-
+#: A video is truncated when its last presented frame ends more than max(TRUNCATION_MIN_GAP_S,
+#: TRUNCATION_TOLERANCE x duration) before the duration the container declares. Not fitted to any clip: a
+#: container's duration may exceed its video legitimately by an audio track that runs on, encoder priming and ms
+#: rounding (a fraction of a second), while an interrupted download loses a share of the file.
+TRUNCATION_MIN_GAP_S = 0.5
+TRUNCATION_TOLERANCE = 0.05
+#: libswscale's filter for the one colour-conversion + downscale pass: AREA averages the source pixels, so
+#: shrinking a 4K frame does not alias.
+RESIZE_INTERPOLATION = "AREA"
+#: FFmpeg demuxers of single still images (a photo renamed .mp4 opens as a one-frame "video").
+_IMAGE_DEMUXERS = ("image2", "_pipe")
 
 
 @dataclass(frozen=True)
@@ -87,18 +109,44 @@ class VideoInfo:
     """What the container declares. width/height are of the ROTATION-CORRECTED frame (what operators see).
 
     fps: frames per second from the container (FALLBACK_FPS when it declares none); frame_count: the header's count
-    (an estimate for some containers; 0 when unknown); rotation: display rotation in degrees clockwise (0/90/180/270).
+    (a stored-sample count, an estimate for some containers, 0 when unknown; an edit list can present fewer);
+    rotation: display rotation in degrees clockwise (0/90/180/270); duration_s: the video stream's declared duration
+    (else the container's; 0 when unknown); codec / pixel_format: FFmpeg's names ("hevc", "yuv420p10le").
     """
     width: int
     height: int
     fps: float
     frame_count: int
     rotation: int
+    duration_s: float = 0.0
+    codec: str = ""
+    pixel_format: str = ""
+
+
+@dataclass
+class DecodeFindings:
+    """What decoding one video found (written into its ledger row).
+
+    declared_frames: the header's frame count (None when it declares none); presented_frames: frames decoded and
+    presented (what a player shows; before stride / max_frames); discarded_frames: stored frames outside the edit
+    list's span, decoded only as references; edit_list: the container presents fewer frames than it stores (a trim
+    without re-encoding); corrupt_frames: frames the decoder flagged as damaged but concealed; decode_error: the
+    demuxer's or decoder's error that stopped decoding early, if any.
+    """
+    declared_frames: int | None = None
+    presented_frames: int = 0
+    discarded_frames: int = 0
+    edit_list: bool = False
+    corrupt_frames: int = 0
+    codec: str = ""
+    pixel_format: str = ""
+    decode_error: str | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
 
 
 # ---- sources -------------------------------------------------------------------------------------------------------
-
-
 
 def _is_local(uri: str, filesystem: "pafs.FileSystem | None") -> bool:
     if filesystem is not None:
@@ -185,54 +233,137 @@ def _check_file(path: str, shown: str) -> None:
         raise VideoError(shown, "not_video", f"the file is text, not a video (starts with {preview!r})")
 
 
-def _open_capture(path: str, shown: str):
-    import cv2
+def iso_box_past_end(path: str) -> tuple[bytes, int, int] | None:
+    """(box type, declared end, file size) of the first top-level ISO-BMFF box that runs past the end of the file
+    (a file cut short), else None. Reads only the box headers."""
+    size = os.path.getsize(path)
+    at = 0
+    with open(path, "rb") as f:
+        while at + 8 <= size:
+            f.seek(at)
+            box_size, kind = struct.unpack(">I4s", f.read(8))
+            if box_size == 1:  # 64-bit size follows the type
+                extended = f.read(8)
+                if len(extended) < 8:
+                    return kind, at + 16, size
+                box_size = struct.unpack(">Q", extended)[0]
+            elif box_size == 0:  # the box runs to the end of the file
+                return None
+            if box_size < 8:
+                return None  # not ISO-BMFF boxes after all
+            if at + box_size > size:
+                return kind, at + box_size, size
+            at += box_size
+    return None
+
+
+def _open_error(path: str, shown: str, error: Exception) -> VideoError:
+    """The VideoError for a file FFmpeg cannot open: cut short, a known container that is damaged, or not a video."""
+    with open(path, "rb") as f:
+        head = f.read(16)
+    iso = head[4:8] in _ISO_BOX_TYPES
+    cut = iso_box_past_end(path) if iso else None
+    if cut is not None:
+        kind, end, size = cut
+        return VideoError(shown, "truncated", f"the file ends inside its '{kind.decode('latin-1')}' box ({size} of "
+                          f"{end} bytes present) and its index is missing: it was cut short (an interrupted "
+                          "recording, download or copy); fetch it again")
+    if iso or head.startswith(_MAGICS):
+        return VideoError(shown, "unreadable", f"FFmpeg could not open it although it looks like a video container "
+                          f"({error}; a damaged header, e.g. an MP4 whose 'moov' index is missing); re-encode or "
+                          "re-download it")
+    return VideoError(shown, "not_video", f"FFmpeg does not recognise the format (first bytes {head[:8]!r})")
+
+
+def _open_container(path: str, shown: str) -> "tuple[av.container.InputContainer, av.video.stream.VideoStream]":
+    """The opened container and its first video stream; VideoError for anything that is not a decodable video."""
+    import av
     _check_file(path, shown)
-    cap = cv2.VideoCapture(path, cv2.CAP_FFMPEG)
-    if not cap.isOpened():
-        with open(path, "rb") as f:
-            head = f.read(16)
-        known = head[4:8] in _ISO_BOX_TYPES or head.startswith(_MAGICS)
-        if known:
-            raise VideoError(shown, "unreadable", "FFmpeg could not open it although it looks like a video container "
-                             "(damaged header, e.g. an MP4 whose 'moov' index is missing); re-encode or re-download")
-        raise VideoError(shown, "not_video", f"FFmpeg does not recognise the format (first bytes {head[:8]!r})")
-    # We rotate from the metadata ourselves (see the module docstring): raw frames and raw size from OpenCV.
-    cap.set(cv2.CAP_PROP_ORIENTATION_AUTO, 0)
-    return cap
+    try:
+        container = av.open(path, metadata_errors="ignore")
+    except av.error.FFmpegError as error:
+        raise _open_error(path, shown, error) from None
+    streams = container.streams
+    if not streams.video:
+        kinds = ", ".join(f"{s.type} ({s.codec_context.name})" for s in streams) or "no streams"
+        container.close()
+        raise VideoError(shown, "not_video", f"the file holds no video stream ({kinds}): an audio recording or a "
+                         "sound track; give the video file itself")
+    fmt = container.format.name
+    if any(tag in fmt for tag in _IMAGE_DEMUXERS):
+        container.close()
+        raise VideoError(shown, "not_video", f"the file is a still image ({fmt.replace('_pipe', '').upper()}), not "
+                         "a video, whatever its name says; give the recording itself")
+    stream = streams.video[0]
+    if stream.codec_context is None or not stream.codec_context.name:
+        container.close()
+        raise VideoError(shown, "unreadable", "this FFmpeg build has no decoder for the video stream's codec; "
+                         "re-encode it to H.264 or HEVC")
+    return container, stream
 
 
-def _capture_info(cap) -> VideoInfo:
-    import cv2
-    fps = cap.get(cv2.CAP_PROP_FPS)
-    fps = float(fps) if math.isfinite(fps) and fps > 0 else FALLBACK_FPS
-    count = cap.get(cv2.CAP_PROP_FRAME_COUNT)
-    count = int(count) if math.isfinite(count) and count > 0 else 0
-    rotation = cap.get(cv2.CAP_PROP_ORIENTATION_META)
-    rotation = int(round(rotation)) % 360 if math.isfinite(rotation) else 0
-    width, height = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+def _seconds(value: int | None, time_base) -> float | None:
+    return None if value is None or time_base is None else float(value * time_base)
+
+
+def _duration_s(container, stream) -> float:
+    """The video stream's declared duration; else a Matroska DURATION tag; else the container's (0 if none)."""
+    duration = _seconds(stream.duration, stream.time_base)
+    if duration:
+        return duration
+    tag = stream.metadata.get("DURATION") or stream.metadata.get("duration")
+    if tag:
+        try:
+            h, m, s = tag.split(":")
+            return int(h) * 3600 + int(m) * 60 + float(s)
+        except ValueError:
+            pass
+    return container.duration / 1_000_000 if container.duration else 0.0
+
+
+def _clockwise(frame_rotation: float | None) -> int:
+    """FFmpeg's display rotation (degrees counter-clockwise) -> degrees clockwise, snapped to 0/90/180/270."""
+    if frame_rotation is None or not math.isfinite(frame_rotation):
+        return 0
+    return int(round(-frame_rotation / 90.0)) % 4 * 90
+
+
+def _stream_info(container, stream, first: "av.VideoFrame | None") -> VideoInfo:
+    rate = stream.average_rate or stream.guessed_rate or stream.base_rate
+    fps = float(rate) if rate and math.isfinite(float(rate)) and float(rate) > 0 else FALLBACK_FPS
+    rotation = _clockwise(first.rotation) if first is not None else 0
+    width = first.width if first is not None else stream.codec_context.width
+    height = first.height if first is not None else stream.codec_context.height
     if rotation in (90, 270):  # the stored frame is turned on its side: report the upright size
         width, height = height, width
-    return VideoInfo(width=width, height=height, fps=fps, frame_count=count, rotation=rotation)
+    pix = first.format.name if first is not None else (stream.codec_context.pix_fmt or "")
+    return VideoInfo(width=width, height=height, fps=fps, frame_count=int(stream.frames or 0), rotation=rotation,
+                     duration_s=_duration_s(container, stream), codec=stream.codec_context.name, pixel_format=pix)
 
 
 def probe_video(path: str | os.PathLike, filesystem: "pafs.FileSystem | None" = None) -> VideoInfo:
-    """The container's declared size (rotation-corrected), fps, frame count and rotation, without decoding.
+    """The container's declared size (rotation-corrected), fps, frame count, rotation and duration; decodes the
+    first frame only (its display matrix gives the rotation).
 
     path: a local path, a pyarrow.fs URI, a path on `filesystem`, or a synthetic:// URI. Raises VideoError.
     """
+    import av
     uri = os.fspath(path)
     if is_synthetic(uri):
         s = parse_synthetic(uri)
-        return VideoInfo(s.width, s.height, s.fps, s.frames, 0)
+        return VideoInfo(s.width, s.height, s.fps, s.frames, 0, s.frames / s.fps)
     with local_copy(uri, filesystem) as local:
-        cap = _open_capture(local, uri)
+        container, stream = _open_container(local, uri)
         try:
-            info = _capture_info(cap)
+            try:
+                first = next(container.decode(stream), None)
+            except av.error.FFmpegError:
+                first = None
+            info = _stream_info(container, stream, first)
         finally:
-            cap.release()
+            container.close()
     if info.width <= 0 or info.height <= 0:
-        raise VideoError(uri, "unreadable", "the container declares no video stream size (audio only?)")
+        raise VideoError(uri, "unreadable", "the container declares no video frame size and none decoded")
     return info
 
 
@@ -250,22 +381,17 @@ def downscale_factor(width: int, height: int, max_side: int) -> float:
 
 
 class _Timestamps:
-    """Strictly increasing timestamps from the container, falling back to index / fps (see the module docstring)."""
+    """Strictly increasing timestamps (s) from the container, falling back to index / fps (see the module
+    docstring). `container_s`: the frame's presentation time in seconds from the stream's start, or None / NaN."""
 
     def __init__(self, fps: float):
         self.fps = fps
         self.last_index = -1
         self.last_s = -math.inf
-        self.container_ok = True   # False once the container's times proved unusable
-        self.seen_positive = False
 
-    def __call__(self, index: int, container_ms: float) -> float:
-        t = container_ms / 1000.0 if math.isfinite(container_ms) else math.nan
-        if index > 0 and not self.seen_positive and not t > 0:
-            # Frame 1+ at time 0: this container reports no timestamps at all; count frames instead.
-            self.container_ok = False
-        self.seen_positive |= t > 0
-        if self.container_ok and math.isfinite(t) and t > self.last_s:
+    def __call__(self, index: int, container_s: float | None) -> float:
+        t = container_s if container_s is not None and math.isfinite(container_s) else math.nan
+        if math.isfinite(t) and t > self.last_s:
             out = t
         elif self.last_index < 0:
             out = index / self.fps
@@ -276,9 +402,60 @@ class _Timestamps:
         return out
 
 
+class _BatchBuffer:
+    """Fills one batch of processed frames at a time: one libswscale pass (colour conversion + downscale) into
+    the stored orientation, then the upright rotation. Buffers are allocated once per video."""
+
+    def __init__(self, stream: "FrameStream", info: VideoInfo, stored_size: tuple[int, int]):
+        cfg = stream.cfg
+        self.stream = stream
+        self.stored_size = stored_size                         # (width, height) as decoded
+        self.size = (info.width, info.height)                  # rotation-corrected original
+        self.scale = downscale_factor(*self.size, cfg.max_side)
+        sw, sh = stored_size
+        self.stored_out = (max(1, round(sw * self.scale)), max(1, round(sh * self.scale)))
+        self.rotate = _rotate_code(info.rotation)
+        out_w, out_h = (self.stored_out[1], self.stored_out[0]) if info.rotation in (90, 270) else self.stored_out
+        self.images = np.empty((cfg.batch_size, out_h, out_w, 3), np.uint8)
+        self.indices: list[int] = []
+        self.times: list[float] = []
+
+    def add(self, frame: "av.VideoFrame", index: int, time_s: float) -> FrameBatch | None:
+        """Put `frame` in the batch; the full batch when this filled it, else None."""
+        import cv2
+        if (frame.width, frame.height) != self.stored_size:
+            raise VideoError(self.stream.uri, "unreadable", f"frame {index} is {frame.width}x{frame.height}, earlier "
+                             f"frames {self.stored_size[0]}x{self.stored_size[1]}: size changes mid-stream are not "
+                             "supported; re-encode to one size")
+        rgb = frame.to_ndarray(width=self.stored_out[0], height=self.stored_out[1], format="rgb24",
+                               interpolation=RESIZE_INTERPOLATION)
+        slot = self.images[len(self.indices)]
+        if self.rotate is None:
+            slot[...] = rgb
+        else:
+            slot[...] = cv2.rotate(rgb, self.rotate)
+        self.indices.append(index)
+        self.times.append(time_s)
+        return self.flush() if len(self.indices) == len(self.images) else None
+
+    def flush(self) -> FrameBatch | None:
+        if not self.indices:
+            return None
+        n = len(self.indices)
+        # Copy: the next batch reuses the buffer, and a consumer may keep this one.
+        batch = FrameBatch(video_id=self.stream.video_id, frame_indices=np.asarray(self.indices, np.int32),
+                           timestamps_s=np.asarray(self.times, np.float64), images=self.images[:n].copy(),
+                           original_width=self.size[0], original_height=self.size[1], scale=self.scale,
+                           source_uri=self.stream.uri)
+        self.stream.yielded_frames += n
+        self.indices, self.times = [], []
+        return batch
+
+
 class FrameStream:
-    """Iterable of the `FrameBatch`es of one video; iterate once. After iteration, `decoded_frames` (source frames
-    decoded), `yielded_frames` (frames put in batches) and `issue` (None, or why the video was short) are set.
+    """Iterable of the `FrameBatch`es of one video; iterate once. After iteration, `decoded_frames` (frames
+    presented and decoded), `yielded_frames` (frames put in batches), `findings` (`DecodeFindings`) and `issue`
+    (None, or why the video was short) are set.
 
     uri: local path / pyarrow.fs URI / synthetic:// URI; video_id: the key written into every table (default: the
     file's stem, or the synthetic id); frames_config: the run's [frames] section; filesystem: read `uri` as a path on
@@ -301,6 +478,7 @@ class FrameStream:
             default_id = Path(urlparse(self.uri).path if "://" in self.uri else self.uri).stem
         self.video_id = video_id or default_id
         self.info: VideoInfo | None = None
+        self.findings = DecodeFindings()
         self.decoded_frames = 0
         self.yielded_frames = 0
         self.issue: str | None = None
@@ -318,10 +496,11 @@ class FrameStream:
 
     # ---- synthetic
     def _synthetic_batches(self, s: SyntheticVideo) -> Iterator[FrameBatch]:
-        self.info = VideoInfo(s.width, s.height, s.fps, s.frames, 0)
+        self.info = VideoInfo(s.width, s.height, s.fps, s.frames, 0, s.frames / s.fps)
         n = s.frames if self.cfg.max_frames == 0 else min(s.frames, self.cfg.max_frames)
         indices = np.arange(0, n, self.cfg.stride, dtype=np.int32)
         self.decoded_frames = n
+        self.findings = DecodeFindings(declared_frames=s.frames, presented_frames=n, codec="synthetic")
         for start in range(0, len(indices), self.cfg.batch_size):
             idx = indices[start:start + self.cfg.batch_size]
             self.yielded_frames += len(idx)
@@ -330,94 +509,93 @@ class FrameStream:
                              original_height=s.height, scale=1.0, source_uri=self.uri)
 
     # ---- real videos
-    def _decoded_batches(self, local: str) -> Iterator[FrameBatch]:
-        import cv2
-        cap = _open_capture(local, self.uri)
+    def _presented_frames(self, container, stream) -> "Iterator[av.VideoFrame]":
+        """Every frame the container presents, in order; stops (recording the error) where FFmpeg fails."""
+        import av
+        findings = self.findings
         try:
-            info = self.info = _capture_info(cap)
-            stamps = _Timestamps(info.fps)
+            for packet in container.demux(stream):
+                if packet.size and packet.is_discard:
+                    findings.discarded_frames += 1
+                for frame in packet.decode():
+                    findings.corrupt_frames += bool(frame.is_corrupt)
+                    yield frame
+        except av.error.FFmpegError as error:
+            findings.decode_error = f"{type(error).__name__}: {error}"
+
+    def _decoded_batches(self, local: str) -> Iterator[FrameBatch]:
+        container, stream = _open_container(local, self.uri)
+        try:
+            # Frame and slice threads, as many as FFmpeg finds cores (thread_count 0).
+            stream.thread_type = "AUTO"
+            stream.codec_context.thread_count = 0
             cfg = self.cfg
             limit = cfg.max_frames or None
-            images: np.ndarray | None = None     # the batch being filled, allocated once per size
-            indices: list[int] = []
-            times: list[float] = []
-            size: tuple[int, int] | None = None  # (width, height) of the rotation-corrected original frame
-            scale = 1.0
-            rotate = _rotate_code(info.rotation)
+            start_s = _seconds(stream.start_time, stream.time_base) or 0.0
+            buffer: _BatchBuffer | None = None
+            stamps: _Timestamps | None = None
             index = 0
-            while limit is None or index < limit:
-                keep = index % cfg.stride == 0
-                # grab() decodes; retrieve() (colour conversion, copy) only for frames we keep.
-                if not cap.grab():
-                    break
-                container_ms = cap.get(cv2.CAP_PROP_POS_MSEC)
-                if keep:
-                    ok, bgr = cap.retrieve()
-                    if not ok or bgr is None:
-                        break
-                    if rotate is not None:
-                        bgr = cv2.rotate(bgr, rotate)
-                    if size is None:
-                        size = (bgr.shape[1], bgr.shape[0])
-                        scale = downscale_factor(*size, cfg.max_side)
-                        out_hw = (max(1, round(size[1] * scale)), max(1, round(size[0] * scale)))
-                        images = np.empty((cfg.batch_size, *out_hw, 3), np.uint8)
-                    elif (bgr.shape[1], bgr.shape[0]) != size:
-                        raise VideoError(self.uri, "unreadable", f"frame {index} is {bgr.shape[1]}x{bgr.shape[0]}, "
-                                         f"earlier frames {size[0]}x{size[1]}: size changes mid-stream are not "
-                                         "supported; re-encode to one size")
-                    assert images is not None
-                    slot = images[len(indices)]
-                    if scale != 1.0:
-                        # INTER_AREA averages the source pixels: no aliasing when shrinking 4K frames.
-                        small = cv2.resize(bgr, (slot.shape[1], slot.shape[0]), interpolation=cv2.INTER_AREA)
-                        cv2.cvtColor(small, cv2.COLOR_BGR2RGB, dst=slot)
-                    else:
-                        cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=slot)
-                    indices.append(index)
-                    times.append(stamps(index, container_ms))
-                    if len(indices) == cfg.batch_size:
-                        yield self._batch(images, indices, times, size, scale)
-                        indices, times = [], []
-                else:
-                    stamps(index, container_ms)  # keeps the fallback clock in step over skipped frames
+            last_s = end_s = 0.0
+            for frame in self._presented_frames(container, stream):
+                if buffer is None:
+                    info = self.info = _stream_info(container, stream, frame)
+                    self.findings.codec, self.findings.pixel_format = info.codec, info.pixel_format
+                    buffer = _BatchBuffer(self, info, (frame.width, frame.height))
+                    stamps = _Timestamps(info.fps)
+                assert stamps is not None
+                t = frame.time
+                last_s = stamps(index, None if t is None else t - start_s)
+                step = _seconds(frame.duration, frame.time_base) or 1.0 / stamps.fps
+                end_s = last_s + step
+                if index % cfg.stride == 0:
+                    full = buffer.add(frame, index, last_s)
+                    if full is not None:
+                        yield full
                 index += 1
+                if limit is not None and index >= limit:
+                    break
             self.decoded_frames = index
-            if indices:
-                assert images is not None and size is not None
-                yield self._batch(images[:len(indices)], indices, times, size, scale)
+            if buffer is not None:
+                rest = buffer.flush()
+                if rest is not None:
+                    yield rest
+            if self.info is None:
+                self.info = _stream_info(container, stream, None)
         finally:
-            cap.release()
-        self._check_complete(info, index, stopped_early=limit is not None and index >= limit)
+            container.close()
+        self._check_complete(self.info, index, end_s, stopped_early=limit is not None and index >= limit)
 
-    def _batch(self, images: np.ndarray, indices: list[int], times: list[float], size: tuple[int, int],
-               scale: float) -> FrameBatch:
-        self.yielded_frames += len(indices)
-        # Copy: the next batch reuses the buffer, and a consumer may keep this one.
-        return FrameBatch(video_id=self.video_id, frame_indices=np.asarray(indices, np.int32),
-                          timestamps_s=np.asarray(times, np.float64), images=images[:len(indices)].copy(),
-                          original_width=size[0], original_height=size[1], scale=scale, source_uri=self.uri)
-
-    def _check_complete(self, info: VideoInfo, decoded: int, stopped_early: bool) -> None:
+    def _check_complete(self, info: VideoInfo, decoded: int, end_s: float, stopped_early: bool) -> None:
+        findings = self.findings
+        findings.presented_frames = decoded
+        findings.declared_frames = info.frame_count or None
         if decoded == 0:
-            raise VideoError(self.uri, "unreadable", "the container opened but no frame decoded (no video stream, "
-                             "an unsupported codec, or the data is missing); re-encode to H.264")
-        expected = info.frame_count
-        if stopped_early or expected == 0:
+            raise VideoError(self.uri, "unreadable", "the container opened but no frame decoded ("
+                             + (findings.decode_error or "no data in the video stream") + "); re-encode it to H.264 "
+                             "or fetch it again")
+        if stopped_early:
             return
-        if decoded < expected - max(1, math.ceil(TRUNCATION_TOLERANCE * expected)):
-            self.issue = (f"truncated: the header declares {expected} frames but only {decoded} decoded "
-                          f"(frames 0..{decoded - 1} were yielded); the file is probably cut short, re-download it")
-            if self.on_truncated == "error":
-                raise VideoError(self.uri, "truncated", self.issue)
-            warnings.warn(f"video {self.uri}: {self.issue}", RuntimeWarning, stacklevel=3)
+        gap = info.duration_s - end_s
+        short = info.duration_s > 0 and gap > max(TRUNCATION_MIN_GAP_S, TRUNCATION_TOLERANCE * info.duration_s)
+        if findings.decode_error is None and not short:
+            # A complete decode that presents fewer frames than stored: an edit list hides the rest.
+            findings.edit_list = findings.discarded_frames > 0 or (
+                findings.declared_frames is not None and decoded < findings.declared_frames)
+            return
+        why = (f"decoding failed at {end_s:.2f} s ({findings.decode_error})" if findings.decode_error is not None
+               else f"the last frame ends at {end_s:.2f} s")
+        self.issue = (f"{why} of the {info.duration_s:.2f} s the container declares, after {decoded} frames (all "
+                      "yielded); the file is cut short (an interrupted download or copy?): fetch it again")
+        if self.on_truncated == "error":
+            raise VideoError(self.uri, "truncated", self.issue)
+        warnings.warn(f"video {self.uri}: truncated: {self.issue}", RuntimeWarning, stacklevel=3)
 
 
 def iter_frame_batches(uri: str | os.PathLike, config: Any, video_id: str | None = None, *,
                        filesystem: "pafs.FileSystem | None" = None,
                        on_truncated: Literal["keep", "error"] = "keep") -> FrameStream:
     """Stream the frames of one video as FrameBatch objects (see `FrameStream`); `config` is its [frames] section
-    (`FramesConfig`), or the run's Config, whose [frames] is taken. Errors that can be told before decoding (missing, empty, not a video, unreadable) are raised
-    when iteration starts."""
+    (`FramesConfig`), or the run's Config, whose [frames] is taken. Errors that can be told before decoding
+    (missing, empty, not a video, unreadable) are raised when iteration starts."""
     frames_config = getattr(config, "frames", config)
     return FrameStream(uri, frames_config, video_id, filesystem=filesystem, on_truncated=on_truncated)

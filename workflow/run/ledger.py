@@ -34,7 +34,8 @@ def _utcnow() -> dt.datetime:
 
 @dataclass(frozen=True)
 class LedgerRow:
-    """One video's ledger entry. `seconds_by_stage`: operator name -> wall seconds spent on this video."""
+    """One video's ledger entry. `seconds_by_stage`: operator name -> wall seconds spent on this video;
+    declared_frames / presented_frames / edit_list / video_codec: what decoding found (`decode_fields`)."""
 
     video_id: str
     shard: str
@@ -44,6 +45,10 @@ class LedgerRow:
     error_kind: str | None = None
     frames: int = 0
     seconds_by_stage: Mapping[str, float] = field(default_factory=dict)
+    declared_frames: int | None = None
+    presented_frames: int | None = None
+    edit_list: bool | None = None
+    video_codec: str | None = None
     started_at: dt.datetime | None = None
     finished_at: dt.datetime | None = None
 
@@ -102,30 +107,40 @@ class ShardLedger:
         """Mark `video_id` running; counts one more attempt and clears the previous error."""
         row = self[video_id]
         row = replace(row, state="running", attempts=row.attempts + 1, error=None, error_kind=None,
-                      started_at=at or _utcnow(), finished_at=None)
+                      started_at=at or _utcnow(), finished_at=None,
+                      **{name: None for name in ledger_schema.DECODE_FIELDS})
         self._rows[video_id] = row
         return row
 
     def finish(self, video_id: str, frames: int, seconds_by_stage: Mapping[str, float],
-               at: dt.datetime | None = None) -> LedgerRow:
-        """Mark `video_id` done with its frame count and per-operator seconds."""
+               at: dt.datetime | None = None, decode: Mapping[str, object] | None = None) -> LedgerRow:
+        """Mark `video_id` done with its frame count, per-operator seconds and decode findings (`decode_fields`)."""
         row = replace(self[video_id], state="done", frames=int(frames),
                       seconds_by_stage={k: float(v) for k, v in seconds_by_stage.items()},
-                      finished_at=at or _utcnow(), error=None, error_kind=None)
+                      finished_at=at or _utcnow(), error=None, error_kind=None, **dict(decode or {}))
         self._rows[video_id] = row
         return row
 
     def fail(self, video_id: str, error: str, error_kind: str, *, frames: int = 0,
-             seconds_by_stage: Mapping[str, float] | None = None, at: dt.datetime | None = None) -> LedgerRow:
+             seconds_by_stage: Mapping[str, float] | None = None, at: dt.datetime | None = None,
+             decode: Mapping[str, object] | None = None) -> LedgerRow:
         """Mark `video_id` failed. `error_kind`: "video" (bad input; retried only on request) or "system"
-        (worker/infrastructure; always retried on resume)."""
+        (worker/infrastructure; always retried on resume). `decode`: what decoding found, where it got that far."""
         row = replace(self[video_id], state="failed", error=str(error), error_kind=error_kind, frames=int(frames),
-                      seconds_by_stage=dict(seconds_by_stage or {}), finished_at=at or _utcnow())
+                      seconds_by_stage=dict(seconds_by_stage or {}), finished_at=at or _utcnow(),
+                      **dict(decode or {}))
         self._rows[video_id] = row
         return row
 
     def to_table(self) -> pa.Table:
         return rows_to_table(self._rows.values())
+
+
+def decode_fields(findings) -> dict[str, object]:
+    """The ledger's decode columns from a `frames.DecodeFindings`."""
+    return {"declared_frames": findings.declared_frames, "presented_frames": findings.presented_frames,
+            "edit_list": findings.edit_list, "video_codec": (f"{findings.codec}/{findings.pixel_format}"
+                                                             if findings.codec else None)}
 
 
 def _ms(ts: dt.datetime | None) -> dt.datetime | None:
@@ -149,6 +164,7 @@ def rows_to_table(rows: Iterable[LedgerRow]) -> pa.Table:
         "error_kind": [r.error_kind for r in rows],
         "frames": [r.frames for r in rows],
         "seconds_by_stage": [json.dumps(dict(r.seconds_by_stage), sort_keys=True) for r in rows],
+        **{name: [getattr(r, name) for r in rows] for name in ledger_schema.DECODE_FIELDS},
         "started_at": [_ms(r.started_at) for r in rows],
         "finished_at": [_ms(r.finished_at) for r in rows],
     }
@@ -167,7 +183,12 @@ def rows_from_table(table: pa.Table) -> list[LedgerRow]:
 
 
 def validate_ledger(table: pa.Table, shard: str | None = None) -> pa.Table:
-    """Check the declared schema, the state/error_kind vocabularies, unique video ids and (if given) the shard."""
+    """Check the declared schema, the state/error_kind vocabularies, unique video ids and (if given) the shard.
+    A ledger written before the decode fields existed gets them as nulls."""
+    declared = schemas.get(ledger_schema.NAME)
+    for name in ledger_schema.DECODE_FIELDS:
+        if name not in table.schema.names:
+            table = table.append_column(declared.field(name), pa.nulls(table.num_rows, declared.field(name).type))
     table = schemas.validate(table, ledger_schema.NAME)
     bad_states = set(pc.unique(table.column("state")).to_pylist()) - set(STATES)
     if bad_states:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -34,8 +34,9 @@ class VideoFailure(Exception):
     """An error of the video itself (no frames, no person, geometry failed on it): recorded in the ledger, not
     retried unless --retry-failed. `reason` is a short code ("no_person", "no_frames", "geometry")."""
 
-    def __init__(self, reason: str, message: str):
+    def __init__(self, reason: str, message: str, decode: Mapping[str, Any] | None = None):
         self.reason = reason
+        self.decode = decode  # what decoding found (the ledger's decode columns), where it got that far
         super().__init__(message)
 
 
@@ -76,6 +77,7 @@ class VideoResult:
     tables: dict[str, pa.Table] = field(default_factory=dict)  # the image operators' tables by name, one video
     frames: int = 0
     seconds_by_stage: dict[str, float] = field(default_factory=dict)
+    decode: dict[str, Any] = field(default_factory=dict)  # what decoding found (the ledger's decode columns)
 
 
 @dataclass
@@ -134,12 +136,17 @@ class ShardWorker:
         return {n: op.provenance() for n, op in self.operators.items()}
 
     # -- image stage ------------------------------------------------------------------------------------------------
-    def annotate_video(self, video_id: str, path: str) -> VideoResult:
+    def annotate_video(self, video_id: str, path: str,
+                       on_frames: Callable[[int], None] | None = None) -> VideoResult:
         """Decode `path` once and run the image operators over its frame batches. Raises VideoError (frames.py)
-        or VideoFailure for a bad video. A truncated file is a failure (reason "truncated"): its frames decode, but
-        the annotation of a cut-short video is not what the corpus holds; re-download it and `resume --retry-failed`.
+        or VideoFailure for a bad video; either carries `decode` (what decoding found) where decoding began.
+        A truncated file is a failure (reason "truncated"): its frames decode, but the annotation of a cut-short
+        video is not what the corpus holds; re-download it and `resume --retry-failed`.
+
+        on_frames: called after each frame batch with the frames of this video processed so far (live progress).
         """
         from tamaththul3d.workflow.run.frames import iter_frame_batches
+        from tamaththul3d.workflow.run.ledger import decode_fields
 
         ops = self.operators
         image_ops = pipeline().image
@@ -147,30 +154,44 @@ class ShardWorker:
         parts: dict[str, list[pa.Table]] = {op.output: [] for op in image_ops}
         t_decode = 0.0
         t0 = time.perf_counter()
-        batches = iter(iter_frame_batches(path, self.config, video_id=video_id, on_truncated="error"))
-        while True:
-            t1 = time.perf_counter()
-            batch = next(batches, None)
-            t_decode += time.perf_counter() - t1
-            if batch is None:
-                break
-            tables: dict[str, pa.Table] = {}
-            for op in image_ops:  # in graph order: every input is written before it is read
-                tables[op.output] = ops[op.name]({t: tables[t] for t in pipeline().inputs_of(op)}, batch)
-                parts[op.output].append(tables[op.output])
-        result = VideoResult(video_id)
+        stream = iter_frame_batches(path, self.config, video_id=video_id, on_truncated="error")
+        batches = iter(stream)
+        frames_so_far = 0
+        try:
+            while True:
+                t1 = time.perf_counter()
+                batch = next(batches, None)
+                t_decode += time.perf_counter() - t1
+                if batch is None:
+                    break
+                tables: dict[str, pa.Table] = {}
+                for op in image_ops:  # in graph order: every input is written before it is read
+                    tables[op.output] = ops[op.name]({t: tables[t] for t in pipeline().inputs_of(op)}, batch)
+                    parts[op.output].append(tables[op.output])
+                frames_so_far += len(batch)
+                if on_frames is not None:
+                    on_frames(frames_so_far)
+        except Exception as error:
+            if stream.info is not None and getattr(error, "decode", None) is None:
+                try:
+                    error.decode = decode_fields(stream.findings)  # the ledger keeps what decoding found
+                except (AttributeError, TypeError):  # an exception type that takes no attributes
+                    pass
+            raise
+        result = VideoResult(video_id, decode=decode_fields(stream.findings))
         result.tables = {t: _concat(parts[t], t) for t in parts}
         result.frames = result.tables["keypoints"].num_rows
         result.seconds_by_stage = {op.name: ops[op.name].stats.seconds - before[op.name] for op in image_ops}
         result.seconds_by_stage["decode"] = t_decode
         result.seconds_by_stage["video_total"] = time.perf_counter() - t0
         if result.frames == 0:
-            raise VideoFailure("no_frames", f"no frames decoded from {path} (frames.stride / max_frames?)")
+            raise VideoFailure("no_frames", f"no frames decoded from {path} (frames.stride / max_frames?)",
+                               result.decode)
         signer_seen = (pc.any(result.tables["body"].column("body_valid")).as_py()
                        and pc.any(pc.greater_equal(result.tables["detections"].column("track_id"), 0)).as_py())
         if not signer_seen:
             raise VideoFailure("no_person", f"no person detected in any of the {result.frames} frames of {path}; "
-                                            "check that the video shows the signer")
+                                            "check that the video shows the signer", result.decode)
         return result
 
     # -- geometry stage ---------------------------------------------------------------------------------------------
@@ -208,18 +229,21 @@ class ShardWorker:
 
     # -- a whole shard ----------------------------------------------------------------------------------------------
     def run_shard(self, run_dir: "str | RunDir", shard: str, videos: Iterable[Mapping[str, Any]], attempt: int = 1,
-                  keep_existing: Iterable[str] = ()) -> ShardReport:
+                  keep_existing: Iterable[str] = (), progress: Callable[[dict], None] | None = None) -> ShardReport:
         """Annotate `videos` (manifest rows with video_id and path) of `shard`; write its stage tables (each with
         its completion marker), then its ledger.
 
         keep_existing: video ids already done in an earlier attempt whose stages are complete (`resume
         --retry-failed`, or a shard with system failures): their image tables are read back from the run
         directory instead of being recomputed; the geometry runs again over the whole shard.
+        progress: called with a cumulative live report of this attempt at every finished video and while frames
+        go through (`progress.ShardProgress`), for the driver's live line.
         Raises ShardSystemError (and any error of the system) without writing the ledger.
         """
         import os
 
         from tamaththul3d.workflow.run.ledger import ShardLedger
+        from tamaththul3d.workflow.run.progress import ShardProgress
 
         rundir = run_dir if isinstance(run_dir, RunDir) else RunDir.open(run_dir)
         t0 = time.perf_counter()
@@ -240,23 +264,27 @@ class ShardWorker:
                     res.tables[t] = table.filter(pc.equal(table.column("video_id"), vid))
                 done.append(res)
         errors: dict[str, BaseException] = {}
+        live = ShardProgress(shard, attempt, progress) if progress is not None else None
         for v in videos:
             vid = v["video_id"]
             if vid in keep:
                 continue
             ledger.start(vid)
             try:
-                done.append(self.annotate_video(vid, v["path"]))
+                done.append(self.annotate_video(vid, v["path"], on_frames=live.frames if live else None))
             except Exception as error:  # noqa: BLE001 - classified right below; system errors re-raised
                 if _failure_reason(error) is None:
                     raise
                 log.warning("video %s failed: %s", vid, error)
                 errors[vid] = error
+            if live is not None:
+                live.video_finished(done[-1].frames if vid not in errors else 0, failed=vid in errors)
         self._check_not_systemic(shard, errors, done)
         done.sort(key=lambda r: r.video_id)
         geometry, geo_errors = self._geometry_isolating(done)
-        errors.update({vid: VideoFailure("geometry", f"geometry stage failed: {type(e).__name__}: {e}")
-                       for vid, e in geo_errors.items()})
+        decode_of = {r.video_id: r.decode for r in done}
+        errors.update({vid: VideoFailure("geometry", f"geometry stage failed: {type(e).__name__}: {e}",
+                                         decode_of.get(vid)) for vid, e in geo_errors.items()})
         kept = [r for r in done if r.video_id not in geo_errors]
         image = {t: _concat([r.tables[t] for r in kept], t) for t in pipeline().image_tables}
         provenance = {"config_hash": self.config.hash(), "code_version": code_version(), "shard": shard,
@@ -273,12 +301,12 @@ class ShardWorker:
             secs = dict(r.seconds_by_stage)
             if r.video_id not in keep:
                 secs.update({n: s * share for n, s in geo_seconds.items()})
-            ledger.finish(r.video_id, frames=r.frames, seconds_by_stage=secs)
+            ledger.finish(r.video_id, frames=r.frames, seconds_by_stage=secs, decode=r.decode)
         failures: dict[str, str] = {}
         for vid, error in errors.items():
             reason, _ = _failure_reason(error) or ("error", False)
             failures[vid] = f"[{reason}] {type(error).__name__}: {error}"
-            ledger.fail(vid, failures[vid], "video")
+            ledger.fail(vid, failures[vid], "video", decode=getattr(error, "decode", None))
         rundir.write_ledger(shard, ledger.to_table())
         write_seconds = time.perf_counter() - t_write
         op_secs = {n: op.stats.seconds - stats0[n][0] for n, op in self.operators.items()}

@@ -115,8 +115,12 @@ class _ShardActor:
         import socket
         return {"setup_seconds": self.worker.setup(), "pid": os.getpid(), "host": socket.gethostname()}
 
-    def run_shard(self, rundir: RunDir, shard: str, videos: list[dict], attempt: int, keep: list[str]) -> dict:
-        return self.worker.run_shard(rundir, shard, videos, attempt=attempt, keep_existing=keep).as_dict()
+    def run_shard(self, rundir: RunDir, shard: str, videos: list[dict], attempt: int, keep: list[str],
+                  sink: Any = None) -> dict:
+        """Run one shard; live reports go to the driver's `_ProgressSink` actor `sink` (fire and forget)."""
+        send = None if sink is None else (lambda event: sink.report.remote(event))
+        return self.worker.run_shard(rundir, shard, videos, attempt=attempt, keep_existing=keep,
+                                     progress=send).as_dict()
 
 
 @dataclass
@@ -158,129 +162,188 @@ def release_workers() -> None:
     _POOL.clear()
 
 
+class _ProgressSink:
+    """The Ray actor workers send their live shard reports to (`progress.ShardProgress`, fire and forget); the
+    driver polls `latest`. Keeps only the latest report per shard (reports are cumulative)."""
+
+    def __init__(self):
+        self.reports: dict[str, dict[str, Any]] = {}
+
+    def report(self, event: dict[str, Any]) -> None:
+        current = self.reports.get(event["shard"])
+        if current is None or event["attempt"] >= current["attempt"]:
+            self.reports[event["shard"]] = event
+
+    def latest(self) -> dict[str, dict[str, Any]]:
+        return self.reports
+
+
+#: How often the driver polls the workers' live reports (s); the line itself is printed every Progress.every_s.
+LIVE_POLL_S = 0.5
+
+
 def run_shards(rundir: RunDir, config: Config, shards: list[str], keep: dict[str, list[str]],
-                workers: int | None, progress: Progress, lock, *, reuse_workers: bool = False) -> Outcome:
+               workers: int | None, progress: Progress, lock, *, reuse_workers: bool = False) -> Outcome:
     """Give `shards` to worker actors until every one is done or out of system retries.
 
     reuse_workers: take set-up actors kept by an earlier call with the same config, and keep the idle ones for the
     next call (only when the caller owns the Ray session)."""
-    import ray
-    from ray.exceptions import ActorUnschedulableError, RayError, RayTaskError, RuntimeEnvSetupError
+    return _Scheduler(rundir, config, shards, keep, progress, lock, reuse_workers).run(workers)
 
-    out = Outcome()
-    manifest = rundir.manifest()
-    key = _pool_key(config) if reuse_workers else None
-    if key is None or key not in _POOL:
-        release_workers()  # idle actors of another config would hold the slots the new ones need
-    reused = _POOL.pop(key, []) if key is not None else []
-    n_workers = min(_worker_count(config, workers), len(shards))
-    out.workers = n_workers
-    need = actor_resources(config)
-    actor_cls = ray.remote(_ShardActor).options(
-        num_cpus=need["CPU"], num_gpus=need["GPU"],
-        max_restarts=0, max_concurrency=1, scheduling_strategy="SPREAD")
-    cfg = config.to_dict()
-    queue = deque(shards)
-    attempts = {s: 0 for s in shards}
-    starting: dict[Any, Any] = {}   # setup ref -> actor (loading its models)
-    idle: list[Any] = []
-    in_flight: dict[Any, tuple[Any, str]] = {}
-    # Replacements are bounded: a cluster that keeps killing actors (OOM at model load) must not spin forever.
-    max_starts = n_workers * (config.run.max_system_retries + 2)
-    starts = 0
-    last_event = time.monotonic()
 
-    def start_actor() -> None:
-        nonlocal starts
-        if starts >= max_starts:
+class _Scheduler:
+    """The state of one `run_shards` call: the queue of shards, the actors starting, idle and busy, and the
+    retries, advanced one Ray event at a time."""
+
+    def __init__(self, rundir: RunDir, config: Config, shards: list[str], keep: dict[str, list[str]],
+                 progress: Progress, lock, reuse_workers: bool):
+        self.rundir, self.config, self.keep, self.progress, self.lock = rundir, config, keep, progress, lock
+        self.out = Outcome()
+        self.manifest = rundir.manifest()
+        self.key = _pool_key(config) if reuse_workers else None
+        self.queue = deque(shards)
+        self.attempts = {s: 0 for s in shards}
+        self.starting: dict[Any, Any] = {}   # setup ref -> actor (loading its models)
+        self.idle: list[Any] = []
+        self.in_flight: dict[Any, tuple[Any, str]] = {}
+        self.starts = self.max_starts = 0
+        self.last_event = time.monotonic()
+        self.sink = self.actor_cls = None
+
+    # -- actors
+    def start_actor(self) -> None:
+        if self.starts >= self.max_starts:
             return
-        starts += 1
-        actor = actor_cls.remote(cfg)
-        starting[actor.setup.remote()] = actor
+        self.starts += 1
+        actor = self.actor_cls.remote(self.config.to_dict())
+        self.starting[actor.setup.remote()] = actor
 
-    def give_up(shard: str, why: str) -> None:
-        out.system_failures[shard] = why
-        _record_system_failure(rundir, shard, why)
-
-    def lost_shard(shard: str, why: str) -> None:
-        if attempts[shard] <= config.run.max_system_retries:
-            out.retried += 1
-            queue.appendleft(shard)
-        else:
-            give_up(shard, f"{why} (after {attempts[shard]} attempts)")
-
-    try:
-        idle.extend(reused[:n_workers])
+    def _start_pool(self, workers: int | None) -> None:
+        import ray
+        if self.key is None or self.key not in _POOL:
+            release_workers()  # idle actors of another config would hold the slots the new ones need
+        reused = _POOL.pop(self.key, []) if self.key is not None else []
+        n_workers = min(_worker_count(self.config, workers), len(self.queue))
+        self.out.workers = n_workers
+        need = actor_resources(self.config)
+        self.actor_cls = ray.remote(_ShardActor).options(
+            num_cpus=need["CPU"], num_gpus=need["GPU"],
+            max_restarts=0, max_concurrency=1, scheduling_strategy="SPREAD")
+        # Replacements are bounded: a cluster that keeps killing actors (OOM at model load) must not spin forever.
+        self.max_starts = n_workers * (self.config.run.max_system_retries + 2)
+        # The sink reserves no CPU: it only holds a few counters, and must not take a worker's slot.
+        self.sink = ray.remote(_ProgressSink).options(num_cpus=0).remote()
+        self.idle.extend(reused[:n_workers])
         for actor in reused[n_workers:]:
             ray.kill(actor, no_restart=True)
-        for _ in range(n_workers - len(idle)):
-            start_actor()
-        while queue or in_flight:
-            lock.check()
-            while queue and idle:
-                actor, shard = idle.pop(), queue.popleft()
-                attempts[shard] += 1
-                ref = actor.run_shard.remote(rundir, shard, manifest_rows(manifest, shard), attempts[shard],
-                                             keep.get(shard, []))
-                in_flight[ref] = (actor, shard)
-            pending = list(in_flight) + list(starting)
-            if not pending or (not in_flight and time.monotonic() - last_event > ACTOR_START_TIMEOUT_S):
-                why = ("no worker actor could be started (all replacements used up)" if not pending else
-                       f"no worker actor started within {ACTOR_START_TIMEOUT_S:.0f} s (the cluster has no free slot)")
-                while queue:
-                    give_up(queue.popleft(), why)
-                break
-            ready, _ = ray.wait(pending, num_returns=1, timeout=progress.every_s)
-            if not ready:
-                progress.show()
-                continue
-            last_event = time.monotonic()
-            ref = ready[0]
-            if ref in starting:
-                actor = starting.pop(ref)
-                try:
-                    ray.get(ref)
-                except (RayTaskError, ActorUnschedulableError, RuntimeEnvSetupError) as error:
-                    raise WorkerSetupError(f"a worker actor could not load its models: {error}") from error
-                except RayError as error:
-                    log.warning("a worker actor died while loading its models: %s", error)
-                    out.lost += 1
-                    start_actor()
-                    continue
-                idle.append(actor)
-                continue
-            actor, shard = in_flight.pop(ref)
-            try:
-                report = ray.get(ref)
-            except RayTaskError as error:
-                # An error raised inside run_shard: storage trouble is retried, anything else is a bug or a broken
-                # backend, recorded at once (resume retries it after the fix).
-                cause = error.cause if getattr(error, "cause", None) is not None else error
-                log.error("shard %s failed (attempt %d): %s: %s", shard, attempts[shard], type(cause).__name__, cause)
-                if _transient(cause):
-                    lost_shard(shard, f"{type(cause).__name__}: {cause}")
-                else:
-                    give_up(shard, f"{type(cause).__name__}: {cause}")
-                idle.append(actor)
-                continue
-            except RayError as error:
-                # The worker (or its node) died: the shard's partial output has no valid markers; give it again.
-                log.warning("shard %s lost with its worker (attempt %d): %s", shard, attempts[shard],
-                            type(error).__name__)
-                out.lost += 1
+        for _ in range(n_workers - len(self.idle)):
+            self.start_actor()
+
+    # -- shards
+    def give_up(self, shard: str, why: str) -> None:
+        self.out.system_failures[shard] = why
+        self.progress.lost(shard)
+        _record_system_failure(self.rundir, shard, why)
+
+    def lost_shard(self, shard: str, why: str) -> None:
+        self.progress.lost(shard)
+        if self.attempts[shard] <= self.config.run.max_system_retries:
+            self.out.retried += 1
+            self.queue.appendleft(shard)
+        else:
+            self.give_up(shard, f"{why} (after {self.attempts[shard]} attempts)")
+
+    def _hand_out(self) -> None:
+        while self.queue and self.idle:
+            actor, shard = self.idle.pop(), self.queue.popleft()
+            self.attempts[shard] += 1
+            self.progress.started(shard, self.attempts[shard])
+            ref = actor.run_shard.remote(self.rundir, shard, manifest_rows(self.manifest, shard),
+                                         self.attempts[shard], self.keep.get(shard, []), self.sink)
+            self.in_flight[ref] = (actor, shard)
+
+    def _poll_live(self) -> None:
+        import ray
+        from ray.exceptions import RayError
+        try:
+            self.progress.live(ray.get(self.sink.latest.remote(), timeout=10))
+        except RayError as error:  # live counts are advisory; the final reports still count every video
+            log.debug("live progress unavailable: %s", error)
+        self.progress.show()
+
+    def run(self, workers: int | None) -> Outcome:
+        import ray
+        try:
+            self._start_pool(workers)
+            while self.queue or self.in_flight:
+                self.lock.check()
+                self._hand_out()
+                pending = list(self.in_flight) + list(self.starting)
+                if not pending or (not self.in_flight
+                                   and time.monotonic() - self.last_event > ACTOR_START_TIMEOUT_S):
+                    why = ("no worker actor could be started (all replacements used up)" if not pending else
+                           f"no worker actor started within {ACTOR_START_TIMEOUT_S:.0f} s (the cluster has no free "
+                           "slot)")
+                    while self.queue:
+                        self.give_up(self.queue.popleft(), why)
+                    break
+                ready, _ = ray.wait(pending, num_returns=1, timeout=min(LIVE_POLL_S, self.progress.every_s))
+                self._poll_live()
+                if ready:
+                    self.last_event = time.monotonic()
+                    self._handle(ready[0])
+            if self.key is not None:
+                _POOL[self.key], self.idle = self.idle, []
+        finally:
+            for actor in [*self.idle, *self.starting.values(), *(a for a, _ in self.in_flight.values())]:
                 ray.kill(actor, no_restart=True)
-                lost_shard(shard, f"worker lost: {type(error).__name__}")
-                start_actor()
-                continue
-            out.reports += 1
-            progress.update(report)
-            idle.append(actor)
-        if key is not None:
-            _POOL[key], idle = idle, []
-    finally:
-        for actor in [*idle, *starting.values(), *(a for a, _ in in_flight.values())]:
+            if self.sink is not None:
+                ray.kill(self.sink, no_restart=True)
+        return self.out
+
+    def _handle(self, ref) -> None:
+        """One finished Ray call: an actor's setup or a shard."""
+        import ray
+        from ray.exceptions import ActorUnschedulableError, RayError, RayTaskError, RuntimeEnvSetupError
+        if ref in self.starting:
+            actor = self.starting.pop(ref)
+            try:
+                ray.get(ref)
+            except (RayTaskError, ActorUnschedulableError, RuntimeEnvSetupError) as error:
+                raise WorkerSetupError(f"a worker actor could not load its models: {error}") from error
+            except RayError as error:
+                log.warning("a worker actor died while loading its models: %s", error)
+                self.out.lost += 1
+                self.start_actor()
+                return
+            self.idle.append(actor)
+            return
+        actor, shard = self.in_flight.pop(ref)
+        attempt = self.attempts[shard]
+        try:
+            report = ray.get(ref)
+        except RayTaskError as error:
+            # An error raised inside run_shard: storage trouble is retried, anything else is a bug or a broken
+            # backend, recorded at once (resume retries it after the fix).
+            cause = error.cause if getattr(error, "cause", None) is not None else error
+            log.error("shard %s failed (attempt %d): %s: %s", shard, attempt, type(cause).__name__, cause)
+            if _transient(cause):
+                self.lost_shard(shard, f"{type(cause).__name__}: {cause}")
+            else:
+                self.give_up(shard, f"{type(cause).__name__}: {cause}")
+            self.idle.append(actor)
+            return
+        except RayError as error:
+            # The worker (or its node) died: the shard's partial output has no valid markers; give it again.
+            log.warning("shard %s lost with its worker (attempt %d): %s", shard, attempt, type(error).__name__)
+            self.out.lost += 1
             ray.kill(actor, no_restart=True)
-    return out
+            self.lost_shard(shard, f"worker lost: {type(error).__name__}")
+            self.start_actor()
+            return
+        self.out.reports += 1
+        self.progress.update(report)
+        self.idle.append(actor)
 
 
 def _transient(error: BaseException) -> bool:
