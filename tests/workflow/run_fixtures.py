@@ -130,3 +130,16 @@ class SlowBody:
         import time
         time.sleep(1.0)
         return self.inner.predict(frames, inputs, stats)
+
+
+class PacedBody(SlowBody):
+    """[body] plugin for the live-progress tests: the synthetic body estimator, 0.25 s per frame batch, so that a
+    shard of a few short videos takes long enough for the driver's live line to be seen moving."""
+
+    def identity(self) -> dict[str, Any]:
+        return {"model": "synthetic body, 0.25 s per batch (tests)"}
+
+    def predict(self, frames, inputs, stats):
+        import time
+        time.sleep(0.25)
+        return self.inner.predict(frames, inputs, stats)
