@@ -243,7 +243,11 @@ class _Scheduler:
     def give_up(self, shard: str, why: str) -> None:
         self.out.system_failures[shard] = why
         self.progress.lost(shard)
-        _record_system_failure(self.rundir, shard, why)
+        try:
+            _record_system_failure(self.rundir, shard, why)
+        except OSError as error:
+            # E.g. the disk is full: the shard's ledger keeps its unfinished rows, which resume reruns anyway.
+            log.error("could not record the system failure of shard %s (%s): %s", shard, why, error)
 
     def lost_shard(self, shard: str, why: str) -> None:
         self.progress.lost(shard)
