@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import re
 import shutil
+import struct
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,6 +60,26 @@ def cut_like_head_c(src: Path, dst: Path, keep: float = 0.5) -> Path:
     return dst
 
 
+def shorten_edit_list(src: Path, dst: Path, seconds: float) -> Path:
+    """`src` (a MOV/MP4 with a one-entry edit list, as a stream-copy trim writes) with the edit cut to `seconds`:
+    a clip trimmed at both ends, whose stored frames run past the presented span on either side (what a phone
+    gallery's trim of both ends writes)."""
+    data = bytearray(src.read_bytes())
+    mvhd = data.find(b"mvhd")
+    version = data[mvhd + 4]
+    timescale_at = mvhd + 8 + (8 if version == 0 else 16)
+    timescale = struct.unpack(">I", data[timescale_at:timescale_at + 4])[0]
+    elst = data.find(b"elst")
+    assert elst > 0 and struct.unpack(">I", data[elst + 8:elst + 12])[0] == 1, "expected one edit list entry"
+    duration = int(seconds * timescale)  # in the movie's timescale
+    if data[elst + 4] == 0:
+        data[elst + 12:elst + 16] = struct.pack(">I", duration)
+    else:
+        data[elst + 12:elst + 20] = struct.pack(">Q", duration)
+    dst.write_bytes(bytes(data))
+    return dst
+
+
 @dataclass(frozen=True)
 class Clip:
     path: Path
@@ -84,7 +105,8 @@ def make_matrix(exe: str, folder: Path) -> dict[str, Clip]:
         return str(folder / name)
 
     # Trimmed by stream copy, as a gallery app does: the stored frames from the keyframe on, an edit list to show.
-    ffmpeg(exe, "-ss", "0.9", "-t", "1.2", "-i", src, "-c", "copy", out("h264_trimmed.mov", edit_list=True))
+    ffmpeg(exe, "-ss", "0.9", "-t", "1.2", "-i", src, "-c", "copy", out("h264_trimmed.MOV", edit_list=True))
+    shorten_edit_list(folder / "h264_trimmed.MOV", Path(out("h264_trimmed_both_ends.mov", edit_list=True)), 0.6)
     ffmpeg(exe, "-t", "2.2", "-i", src, *HEVC, "-pix_fmt", "yuv420p10le", str(work / "hevc10.mov"))
     ffmpeg(exe, "-ss", "0.9", "-t", "1.2", "-i", str(work / "hevc10.mov"), "-c", "copy",
            out("hevc10_trimmed.mov", edit_list=True))

@@ -116,13 +116,16 @@ def test_one_run_annotates_exports_and_verifies_the_matrix(tmp_path, matrix, loc
             assert row["error_kind"] == "video"
     assert ledger["hevc10_trimmed"]["video_codec"] == "hevc/yuv420p10le"
     assert ledger["h264_trimmed"]["declared_frames"] > ledger["h264_trimmed"]["presented_frames"]
+    # Trimmed at both ends: fewer frames again, every one of them a presented frame.
+    assert presented["h264_trimmed_both_ends"] < presented["h264_trimmed"]
     assert ledger["cut_faststart"]["presented_frames"] > 0  # it decoded part of the way, and says so
     keypoints = stage_table(rundir, "keypoints")
     sizes = {v: (w, h) for v, w, h in zip(*(keypoints.column(c).to_pylist()
                                             for c in ("video_id", "image_width", "image_height")))}
     assert sizes["rot90ccw"] == sizes["rot270ccw"] == (240, 320) and sizes["rot180ccw"] == (320, 240)
     status = driver.run_status(rundir)
-    assert status.edit_list_videos == 2 and "with an edit list" in status.render()
+    assert status.edit_list_videos == sum(c.edit_list for c in clips.values()) == 3
+    assert "with an edit list" in status.render()
 
     bundle = tmp_path / "bundle"
     export_bundle(str(tmp_path / "run"), bundle, body_model=body_model)
