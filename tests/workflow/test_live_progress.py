@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from run_fixtures import ray_environment, synthetic_config, synthetic_uris
-from tamaththul3d.workflow.run import driver
+from tamaththul3d.workflow.run import driver, scheduler
 from tamaththul3d.workflow.run.progress import LIVE_PROGRESS_NAME
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
@@ -52,10 +52,13 @@ class Lines(io.StringIO):
 
 
 def test_one_shard_of_12_videos_moves_the_line_video_by_video(tmp_path, cluster, standin_model_dir):
-    # 8 frames in batches of 4 at 0.25 s per batch: about 0.5 s per video, one shard on one worker.
+    assert scheduler.LIVE_POLL_S < 0.75
+    # 16-18 frames in batches of 4 at 0.25 s per batch: 1-1.25 s per video, one shard on one worker. A video's
+    # frames are reported from its first batch on, 0.75 s or more before it finishes: longer than the driver's
+    # poll interval (scheduler.LIVE_POLL_S), so the line shows them.
     config = synthetic_config(standin_model_dir, frames={"batch_size": 4},
                               body={"backend": "python", "plugin": "run_fixtures:PacedBody"}, run={"workers": 1})
-    uris = synthetic_uris(12, frames=8)
+    uris = synthetic_uris(12, frames=16)
     out = tmp_path / "run"
     stream = Lines()
     statuses: list[str] = []
