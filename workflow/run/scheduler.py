@@ -5,6 +5,10 @@ Each worker actor builds its operators once, loads the models once (`ShardWorker
 shard) and then processes shard after shard. Scheduling only: workers read videos and write stages, markers and
 ledgers to the run directory themselves, so the driver's memory does not grow with the corpus.
 
+Live progress: workers send a cumulative report of their shard (videos finished, frames so far) to a small
+`_ProgressSink` actor at every finished video and while frames go through; the driver polls it every LIVE_POLL_S
+and its `Progress` line counts those running shards until their final reports replace them.
+
 Failures:
 - an error of a video itself is recorded by the worker in the shard's ledger (error_kind "video") and never
   retried unless `resume --retry-failed`;
