@@ -3,6 +3,9 @@
 Backends (chosen by `[hand] backend`):
 - `mediapipe` (default, embedded): MediaPipe Hands landmarks lifted by closed-form IK on the body model's hands
   (backends/mediapipe_hands.py, backends/hand_ik.py);
+- `litert`: MediaPipe Holistic's hand path on the wheel's networks run directly (hand regions from the pose
+  landmarks, refined by hand_recrop, then hand_landmark_full, batched; no palm detector), the same IK and image
+  fits (backends/litert_hands.py);
 - `onnx`: a WiLoR/HaMeR-style network exported to ONNX (backends/onnx_hand.py);
 - `python`: a user's class, e.g. the original PyTorch WiLoR (backends/python_plugin.py);
 - `synthetic`: hands from the synthetic ground truth (backends/synthetic.py).
@@ -30,7 +33,7 @@ from .base import FrameBatch, ImageOperator
 #: The [hand] config section; owned here, composed into the run's Config by workflow/config.py.
 @dataclass(frozen=True)
 class HandConfig:
-    backend: Literal["mediapipe", "onnx", "python", "synthetic"] = opt("mediapipe", "MANO hand estimator")
+    backend: Literal["mediapipe", "litert", "onnx", "python", "synthetic"] = opt("mediapipe", "MANO hand estimator")
     model_path: str | None = opt(None, "onnx backend: WiLoR/HaMeR-style export (.onnx)")
     plugin: str | None = opt(None, "python backend: 'package.module:ClassName' implementing the hand protocol")
     crop_scale: float = opt(2.0, "hand crop side as a multiple of the hand box (WiLoR demo: 2.0)", min=1, max=4)
@@ -46,6 +49,10 @@ class HandConfig:
                                        "handshape and wrist do not pop (0: a hard switch)", min=0, max=1)
     mediapipe_crop_fallback: bool = opt(True, "mediapipe backend: search a side the full frame missed again in a "
                                               "crop around its hand box (finds more hands, ~2x the time)")
+    landmark_runtime: Literal["auto", "litert", "onnxruntime"] = opt(
+        "auto", "litert backend: what runs the wheel's hand networks; `litert` (LiteRT, CPU), `onnxruntime` (converted "
+                "to ONNX once, cached, run with `providers`: the GPU path), `auto`: onnxruntime where it offers CUDA, "
+                "else litert")
     batch_size: int = opt(16, "inference batch", min=1)
     providers: list[str] = opt([], "ONNX Runtime providers in order; empty: CUDA if present, else CPU")
     intra_op_threads: int = opt(0, "ONNX Runtime threads per operator (0: its default, one per core)", min=0)
@@ -69,6 +76,7 @@ class HandOperator(ImageOperator):
     config_section = "hand"
     BACKENDS = {
         "mediapipe": "tamaththul3d.operators.backends.mediapipe_hands:MediapipeHandsBackend",
+        "litert": "tamaththul3d.operators.backends.litert_hands:LiteRTHandsBackend",
         "onnx": "tamaththul3d.operators.backends.onnx_hand:OnnxHandBackend",
         "python": "tamaththul3d.operators.backends.python_plugin:PythonHandBackend",
         "synthetic": "tamaththul3d.operators.backends.synthetic:SyntheticHandBackend",

@@ -235,14 +235,8 @@ class MediapipeHandsBackend:
         for i in range(n):  # MediaPipe's graph takes one image at a time, in order (tracking)
             found.append(self._frame(frames, i, kp2d[i], kp_conf[i], {s: boxes[s][i] for s in SIDES}, stats))
         # the operator adds the key columns
-        pinhole = None
-        if self.context.camera == "perspective":
-            from tamaththul3d.operators.camera import focal_from_fov
-
-            w, h = frames.original_width, frames.original_height
-            pinhole = (focal_from_fov(w, h, self.context.fov_deg), (w / 2.0, h / 2.0))
-        return _columns(found, frames, self._heavy["skeletons"], orient_from_image=self.orient_from_image,
-                        fingers_from_image=self.fingers_from_image, pinhole=pinhole)
+        return hand_columns(found, frames, self._heavy["skeletons"], orient_from_image=self.orient_from_image,
+                            fingers_from_image=self.fingers_from_image, pinhole=run_pinhole(self.context, frames))
 
     def _frame(self, frames: FrameBatch, i: int, kp2d: np.ndarray, kp_conf: np.ndarray,
                boxes: Mapping[str, np.ndarray], stats: OperatorStats) -> dict[str, Candidate]:
@@ -275,10 +269,21 @@ class MediapipeHandsBackend:
         return chosen
 
 
-def _columns(found: list[dict[str, Candidate]], frames: FrameBatch,
-             skeletons: Mapping[str, HandSkeleton], orient_from_image: bool = True,
-             fingers_from_image: bool = True,
-             pinhole: tuple[float, tuple[float, float]] | None = None) -> dict[str, np.ndarray]:
+def run_pinhole(context: OperatorContext, frames: FrameBatch) -> tuple[float, tuple[float, float]] | None:
+    """(focal px, principal point px) of the run's perspective camera for the frames' original size (the prior focal
+    length of body.fov_deg), or None under the weak-perspective camera: what `hand_columns` fits under."""
+    if context.camera != "perspective":
+        return None
+    from tamaththul3d.operators.camera import focal_from_fov
+
+    w, h = frames.original_width, frames.original_height
+    return focal_from_fov(w, h, context.fov_deg), (w / 2.0, h / 2.0)
+
+
+def hand_columns(found: list[dict[str, Candidate]], frames: FrameBatch,
+                 skeletons: Mapping[str, HandSkeleton], orient_from_image: bool = True,
+                 fingers_from_image: bool = True,
+                 pinhole: tuple[float, tuple[float, float]] | None = None) -> dict[str, np.ndarray]:
     """The hand table's side columns from the chosen candidates; IK in one batched call per side.
 
     orient_from_image: re-fit each hand's wrist rotation to its 2D landmarks (`hand_image_fit`), the lifted
