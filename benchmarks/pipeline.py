@@ -1,6 +1,7 @@
 """Benchmark of the embedded default end to end (issue 4): all seven operators on the shared real videos.
 
     python benchmarks/pipeline.py --json [--videos ../shared/data/videos] [--workers 2] [--model-dir DIR]
+                                  [--set hand.backend=litert ...]
 
 Each worker is a process of its own that runs exactly what a shard worker runs (`workflow.run.runner.ShardWorker`:
 `annotate_video` = decode once + keypoints -> detect -> body, hand over the frame batches, then `run_geometry` =
@@ -24,7 +25,9 @@ Prints ONE JSON object:
 - per_clip: frames, size, seconds, frames_per_s (one worker), model share, per-operator seconds;
 - floors: frames_per_s_320x240 >= 15 and outside_inference_share <= 0.15 in every pass (issue 4, 2-core machine);
 - machine: cores, and the 1-minute load average before and after (the figures drop when other work shares the
-  cores: read them against it).
+  cores: read them against it);
+- config_overrides: the `--set section.key=value` changes (as benchmarks/realvideo.py takes them), e.g.
+  `--set hand.backend=litert` for the hand backend that runs the wheel's networks directly.
 """
 from __future__ import annotations
 
@@ -48,7 +51,8 @@ FLOOR_FRAMES_PER_S = 15.0
 FLOOR_OUTSIDE_INFERENCE = 0.15
 
 
-def _worker(model_dir: str, tasks: "mp.Queue", results: "mp.Queue") -> None:
+def _worker(model_dir: str, tasks: "mp.Queue", results: "mp.Queue",
+            overrides: dict[str, dict[str, Any]] | None = None) -> None:
     """One benchmark worker: set up a ShardWorker, then annotate videos from `tasks` until it gets None."""
     os.environ.setdefault("MPLCONFIGDIR", tempfile.mkdtemp(prefix="mpl_"))
     import cv2
@@ -59,7 +63,8 @@ def _worker(model_dir: str, tasks: "mp.Queue", results: "mp.Queue") -> None:
     from tamaththul3d.workflow.config import Config
     from tamaththul3d.workflow.run.runner import ShardWorker
 
-    worker = ShardWorker(Config().replace(body_model={"path": model_dir, "allow_standin": False}))
+    worker = ShardWorker(Config().replace(body_model={"path": model_dir, "allow_standin": False},
+                                          **(overrides or {})))
     t0 = time.perf_counter()
     worker.setup()
     results.put({"kind": "ready", "pid": os.getpid(), "setup_seconds": time.perf_counter() - t0})
@@ -156,8 +161,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--workers", type=int, default=2, help="worker processes (one per core)")
     ap.add_argument("--model-dir", type=Path, default=None,
                     help="folder with smplx/SMPLX_NEUTRAL.npz (default: a fresh stand-in in a temp folder)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="config override (repeatable), e.g. hand.backend=litert")
     ap.add_argument("--json", action="store_true", help="print the JSON object only")
     args = ap.parse_args(argv)
+    from tamaththul3d.workflow.cli import parse_overrides
+    overrides = parse_overrides(args.set)
 
     videos = sorted(args.videos.glob("*.mp4"))
     if not videos:
@@ -174,7 +183,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     ctx = mp.get_context("spawn")  # fresh interpreters: no MediaPipe/torch state forked from this one
     tasks, results = ctx.Queue(), ctx.Queue()
-    procs = [ctx.Process(target=_worker, args=(str(model_dir), tasks, results), daemon=True)
+    procs = [ctx.Process(target=_worker, args=(str(model_dir), tasks, results, overrides), daemon=True)
              for _ in range(args.workers)]
     for p in procs:
         p.start()
@@ -196,6 +205,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     small_pass = passes.get("320x240")
     out = {
         "benchmark": "embedded default end to end (mediapipe keypoints/body/hand, align, refine, smooth)",
+        "config_overrides": overrides,
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "workers": args.workers,
                     "threads_per_worker": 1, "load_average_1min_before": load_before,
                     "load_average_1min_after": round(os.getloadavg()[0], 2)},

@@ -14,8 +14,9 @@ hand_recrop_by_roi), so no palm detector runs:
    px), the hand presence, the handedness, and 21 world landmarks (metres, in the crop's frame; rotated here by the
    region's rotation into the camera-aligned frame, as MediaPipe's WorldLandmarkProjectionCalculator does).
    A hand counts where presence >= `[hand] min_detection_confidence`.
-Every crop of a batch (both sides of every frame) goes through each network in ONE call (`LandmarkModel`, LiteRT
-or, for the GPU path, the same file converted to ONNX under `[hand] landmark_runtime`). There is no frame-to-frame
+Every crop of a batch (both sides of every frame) goes through the landmark network in ONE call (`LandmarkModel`,
+LiteRT or, for the GPU path, the same file converted to ONNX under `[hand] landmark_runtime`); the small re-crop
+network runs one crop per call (its graph does not take a resized batch, see litert_runtime). There is no frame-to-frame
 tracking state: each frame's regions come from its own pose, so frames and videos can be batched freely.
 
 Sides come from the pose, not from the handedness output. Where both sides' regions found the same image hand
@@ -187,9 +188,11 @@ class LiteRTHandsBackend:
         torch.set_num_threads(1)  # one worker per core, as the MediaPipe backend
         runtime = self._runtime()
         threads = self.hand_config.intra_op_threads or 1
-        models = {key: LandmarkModel(wheel_model_path(module, name), runtime, threads, self.hand_config.providers)
-                  for key, (module, name) in {"recrop": ("holistic_landmark", "hand_recrop"),
-                                              "landmark": ("hand_landmark", "hand_landmark_full")}.items()}
+        providers = self.hand_config.providers
+        models = {"recrop": LandmarkModel(wheel_model_path("holistic_landmark", "hand_recrop"), runtime, threads,
+                                          providers, batchable=False),  # its graph mixes a resized batch
+                  "landmark": LandmarkModel(wheel_model_path("hand_landmark", "hand_landmark_full"), runtime,
+                                            threads, providers, batchable=True)}
         body_model = self.context.body_model_instance()
         self._heavy = {**models, "runtime": runtime, "body_model": body_model.identity,
                        "skeletons": {side: hand_skeleton(body_model, side) for side in SIDES}}

@@ -5,8 +5,11 @@ Models: the wheel ships the legacy solutions' `.tflite` files under `mediapipe/m
 (`wheel_model_path` finds them without importing MediaPipe's graph runtime).
 
 Runtimes (`LandmarkModel`):
-- `litert`: LiteRT (`ai-edge-litert`), which runs the `.tflite` files as they are. Its input batch can be resized,
-  so one call runs every crop of a batch (both hands of every frame); one interpreter is kept per batch size seen.
+- `litert`: LiteRT (`ai-edge-litert`), which runs the `.tflite` files as they are. Where a model is `batchable`
+  its input batch is resized, so one call runs every crop of a batch (both hands of every frame); one interpreter
+  is kept per batch size seen. Not every file survives the resize: hand_recrop's graph mixes the samples of a
+  resized batch (the second sample's output differs from its own single run by pixels), so it runs one crop per
+  call; tests/operators/test_litert_hands.py checks batched against single runs for each model used.
 - `onnxruntime`: the same file converted to ONNX once (`tflite2onnx`, cached next to the run's other caches under
   `$XDG_CACHE_HOME/tamaththul3d/onnx/`, keyed by the file's hash) and run by ONNX Runtime with the configured
   providers (CUDA where present): the GPU path. The converted graph takes NCHW input with a batch of 1 (its
@@ -108,14 +111,17 @@ def _check_conversion(tflite_path: Path, onnx_path: Path) -> None:
 
 
 class LandmarkModel:
-    """One wheel model under one runtime, batched: `run((N, H, W, 3) float32 in [0, 1]) -> {output: (N, ...)}`.
+    """One wheel model under one runtime: `run((N, H, W, 3) float32 in [0, 1]) -> {output: (N, ...)}`.
 
-    runtime `litert`: LiteRT with `num_threads` threads (1: one worker per core); `onnxruntime`: the converted graph
-    (`onnx_path`, else `convert_to_onnx`) with `providers` (empty: CUDA if onnxruntime offers it, else CPU).
+    runtime `litert`: LiteRT with `num_threads` threads (1: one worker per core), all N in one call where
+    `batchable` (only for a model whose batched output equals its single runs), else one call per sample;
+    `onnxruntime`: the converted graph (`onnx_path`, else `convert_to_onnx`) with `providers` (empty: CUDA if
+    onnxruntime offers it, else CPU), one call per sample.
     Heavy state is made on first use, so the object is cheap to build and to pickle before a worker's setup."""
 
     def __init__(self, tflite_path: str | os.PathLike, runtime: Runtime = "litert", num_threads: int = 1,
-                 providers: Sequence[str] = (), onnx_path: str | os.PathLike | None = None):
+                 providers: Sequence[str] = (), onnx_path: str | os.PathLike | None = None,
+                 batchable: bool = False):
         if runtime not in ("litert", "onnxruntime"):
             raise ValueError(f"landmark runtime must be 'litert' or 'onnxruntime', got {runtime!r}")
         self.tflite_path = Path(tflite_path)
@@ -123,6 +129,7 @@ class LandmarkModel:
         self.num_threads = int(num_threads)
         self.providers = list(providers)
         self.onnx_path = Path(onnx_path) if onnx_path is not None else None
+        self.batchable = bool(batchable)
         self._heavy: dict[Any, Any] = {}
 
     def __getstate__(self) -> dict[str, Any]:
@@ -149,6 +156,9 @@ class LandmarkModel:
         return interpreter
 
     def _run_litert(self, images: np.ndarray) -> dict[str, np.ndarray]:
+        if not self.batchable and len(images) > 1:
+            parts = [self._run_litert(images[i:i + 1]) for i in range(len(images))]
+            return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         interpreter = self._interpreter(len(images))
         interpreter.set_tensor(interpreter.get_input_details()[0]["index"], images)
         interpreter.invoke()
