@@ -1,7 +1,7 @@
 """Image agreement of the avatar on the shared REAL clips, per clip and per stage (issue 9).
 
     python benchmarks/realvideo.py --json [--videos ../shared/data/videos] [--model-dir DIR]
-                                   [--set refine.joints=shoulders_elbows ...]
+                                   [--set refine.joints=shoulders_elbows ...] [--hand-backends mediapipe,litert]
 
 Runs the embedded default through the shard worker's own code path (`ShardWorker.annotate_video` then
 `run_geometry`, one process, one thread), then for each clip and each stage table (body, align, refine, smooth)
@@ -33,7 +33,10 @@ prints (operators/image_agreement.py):
 every arm joint's and each hand's error after smoothing within 10 % of its value after refinement, and the
 articulation (Procrustes) error growing by at most 10 %.
 `--set section.key=value` (repeatable; value parsed as JSON, else a string) changes the run's config, to measure
-options. The stand-in body model is used unless --model-dir names a folder with smplx/SMPLX_NEUTRAL.npz.
+options. `--hand-backends a,b` runs everything once per hand backend (`[hand] backend`) and prints each run under
+`per_hand_backend`, with `hand_backend_comparison`: per clip and side, the frames whose pose wrist is in view
+(inside the frame, visibility >= 0.5), how many of them have a hand from the hand estimator, the final hand and
+arm figures and the final hand_coverage, side by side. The stand-in body model is used unless --model-dir names a folder with smplx/SMPLX_NEUTRAL.npz.
 """
 from __future__ import annotations
 
@@ -277,12 +280,29 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     help="folder with smplx/SMPLX_NEUTRAL.npz (default: a fresh stand-in in a temp folder)")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="config override (repeatable)")
+    ap.add_argument("--hand-backends", default=None, metavar="A,B",
+                    help="run once per hand backend ([hand] backend) and compare them, e.g. mediapipe,litert")
     ap.add_argument("--json", action="store_true", help="print the JSON object only, on one line")
     args = ap.parse_args(argv)
 
     videos = clip_paths(args.videos)
     overrides = parse_sets(args.set)
-    worker, config, model_dir = embedded_worker(args.model_dir, overrides)
+    if args.hand_backends is None:
+        out = run_clips(videos, args.model_dir, overrides)
+    else:
+        runs = {name: run_clips(videos, args.model_dir, {**overrides, "hand": {**overrides.get("hand", {}),
+                                                                               "backend": name}})
+                for name in (b.strip() for b in args.hand_backends.split(",") if b.strip())}
+        out = {"benchmark": "image agreement of the avatar on the shared real clips, per hand backend",
+               "config_overrides": overrides, "hand_backend_comparison": compare_hand_backends(runs),
+               "per_hand_backend": runs}
+    print(json.dumps(out, indent=None if args.json else 1))
+    return out
+
+
+def run_clips(videos: list[Path], model_dir: Path | None, overrides: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Every clip through the shard worker's path under `overrides`: per-clip figures, floors, seconds."""
+    worker, config, model_dir = embedded_worker(model_dir, overrides)
     from tamaththul3d.kinematics.body_model import load_body_model
 
     body_model = load_body_model(model_dir)
@@ -293,10 +313,47 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         tables = {**result.tables, **worker.run_geometry(result.tables)}
         seconds[path.stem] = round(time.perf_counter() - t0, 2)
         per_clip[path.stem] = clip_figures(tables, body_model, config.body.camera)
-    out = {"benchmark": "image agreement of the avatar on the shared real clips (embedded default)",
-           "config_overrides": overrides, "body_model": str(body_model.identity), "seconds": seconds,
-           "per_clip": per_clip, "floors": floors(per_clip)}
-    print(json.dumps(out, indent=None if args.json else 1))
+        per_clip[path.stem]["hand_found_where_wrist_in_view"] = hand_found_where_wrist_in_view(tables)
+    return {"benchmark": "image agreement of the avatar on the shared real clips (embedded default)",
+            "config_overrides": overrides, "body_model": str(body_model.identity), "seconds": seconds,
+            "per_clip": per_clip, "floors": floors(per_clip)}
+
+
+def hand_found_where_wrist_in_view(tables: dict[str, Any]) -> dict[str, dict[str, int]]:
+    """Per side: frames whose pose wrist is in view (inside the frame, visibility >= 0.5) and how many of them have
+    a hand from the hand estimator (the hands table's own detections, before align fills or falls back)."""
+    from tamaththul3d import schemas
+    from tamaththul3d.operators.backends.pose_landmarks import MIN_VISIBILITY
+    from tamaththul3d.operators.keypoints import L_WRIST, R_WRIST, table_landmarks_in_image
+
+    keypoints, hands = tables["keypoints"], tables["hands"]
+    conf = schemas.column_to_numpy(keypoints, "keypoints_conf")
+    inside = table_landmarks_in_image(keypoints)
+    out = {}
+    for side, wrist in (("left", L_WRIST), ("right", R_WRIST)):
+        view = inside[:, wrist] & (conf[:, wrist] >= MIN_VISIBILITY)
+        present = hands.column(f"{side}_present").to_numpy(zero_copy_only=False).astype(bool)
+        out[side] = {"wrist_in_view": int(view.sum()), "hand_found": int((view & present).sum())}
+    return out
+
+
+def compare_hand_backends(runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Per clip and side, each backend's coverage where the wrist is in view and its final (smooth) figures."""
+    first = next(iter(runs.values()))
+    out: dict[str, Any] = {}
+    for clip in first["per_clip"]:
+        for side in ("left", "right"):
+            row = {}
+            for name, run in runs.items():
+                fig = run["per_clip"][clip]
+                final = fig["stages"]["smooth"]
+                row[name] = {**fig["hand_found_where_wrist_in_view"][side],
+                             "final_hand_coverage": final.get("hand_coverage", {}).get(side),
+                             "hand_sizes": final[side]["hand_sizes"],
+                             "hand_procrustes_sizes": final[side]["hand_procrustes_sizes"],
+                             "arm_worst_box_percent": final[side]["arm_worst_box_percent"],
+                             "seconds": run["seconds"][clip]}
+            out[f"{clip}.{side}"] = row
     return out
 
 

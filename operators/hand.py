@@ -53,6 +53,9 @@ class HandConfig:
         "auto", "litert backend: what runs the wheel's hand networks; `litert` (LiteRT, CPU), `onnxruntime` (converted "
                 "to ONNX once, cached, run with `providers`: the GPU path), `auto`: onnxruntime where it offers CUDA, "
                 "else litert")
+    landmark_refine: bool = opt(True, "litert backend: look at every hand found once more in the region its own "
+                                      "landmarks give (MediaPipe's tracking region): closer to MediaPipe Hands' "
+                                      "landmarks, a second landmark-network call per hand")
     batch_size: int = opt(16, "inference batch", min=1)
     providers: list[str] = opt([], "ONNX Runtime providers in order; empty: CUDA if present, else CPU")
     intra_op_threads: int = opt(0, "ONNX Runtime threads per operator (0: its default, one per core)", min=0)

@@ -23,7 +23,11 @@ Sides come from the pose, not from the handedness output. Where both sides' regi
 (hands together or crossed: mean landmark distance < `mediapipe_hands.DUPLICATE_DISTANCE` hand sizes) the side
 whose pose wrist is nearer (in hand sizes, plus `LABEL_DISAGREES_COST` where the handedness names the other side)
 keeps it. A hand whose wrist lies farther than `MISSING_SIDE_COST` hand sizes from its side's pose wrist is not
-kept (the region saw another hand or none). The IK and the fits to the image are the MediaPipe backend's
+kept (the region saw another hand or none).
+4. With `[hand] landmark_refine` (default on) every hand found is looked at once more, in the region its own
+   landmarks give (`litert_runtime.rects_from_hand_landmarks`: the region MediaPipe's tracking takes into the next
+   frame), and kept from there where it is still present: a second landmark call per hand, for landmarks closer to
+   the MediaPipe Hands solution's (which tracks in that region). The IK and the fits to the image are the MediaPipe backend's
 (`mediapipe_hands.hand_columns`).
 """
 from __future__ import annotations
@@ -254,7 +258,24 @@ class LiteRTHandsBackend:
             for row in np.flatnonzero(ok):
                 found[ids[missed[row]]][sides[missed[row]]] = self._candidate(again, row)
             missed, last = missed[~ok], again["landmarks_px"][~ok]
+        if self.hand_config.landmark_refine:
+            self._refine(frames, found, pose_wrists, stats)
         return [resolve_duplicates(f, {s: pose_wrists[s][i] for s in SIDES}) for i, f in enumerate(found)]
+
+    def _refine(self, frames: FrameBatch, found: list[dict[str, Candidate]], pose_wrists: Mapping[str, np.ndarray],
+                stats: OperatorStats) -> None:
+        """Every hand found, looked at again in the region its own landmarks give (as MediaPipe's tracking does
+        from frame to frame); kept where the hand is still present there, in place."""
+        rows = [(i, side) for i, f in enumerate(found) for side in f]
+        if not rows:
+            return
+        ids = np.array([i for i, _ in rows])
+        sides = np.array([side for _, side in rows])
+        source = np.stack([found[i][side].landmarks_px for i, side in rows])
+        again = landmarks_in_regions(frames.images, ids, *rects_from_hand_landmarks(source),
+                                     self._heavy["landmark"], stats)
+        for k in np.flatnonzero(self._keep(again, sides, ids, pose_wrists)):
+            found[ids[k]][sides[k]] = self._candidate(again, k)
 
     def _keep(self, out: Mapping[str, np.ndarray], sides: np.ndarray, ids: np.ndarray,
               pose_wrists: Mapping[str, np.ndarray]) -> np.ndarray:
