@@ -147,7 +147,7 @@ def test_operator_rejects_a_table_contradicting_the_declaration(plugins):
 
 
 def test_registry_and_pickling():
-    assert set(HandOperator.BACKENDS) == {"mediapipe", "onnx", "python", "synthetic"}
+    assert set(HandOperator.BACKENDS) == {"mediapipe", "litert", "onnx", "python", "synthetic"}
     op = HandOperator.from_run_config(Config())
     assert op.backend.hand_pose_convention == "flat" and op.backend.left_hand_mirrored == "false"
     op.backend._heavy = {"tracker": object()}  # stands for the MediaPipe graph set up on a worker

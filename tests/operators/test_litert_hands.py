@@ -269,3 +269,18 @@ def test_litert_hand_table_is_well_formed(both_backends):
         assert np.isfinite(kp2d[present]).all() and np.isnan(kp2d[~present]).all()
         score = hands.column(f"{side}_score").to_numpy()
         assert (score[present] >= 0.5).all() and (score[~present] == 0).all()
+
+
+def test_backend_pickles_without_its_interpreters_and_sets_up_again():
+    _wheel_or_skip()
+    import pickle
+
+    from tamaththul3d.operators.hand import HandOperator
+    from tamaththul3d.workflow.config import Config
+
+    op = HandOperator.from_run_config(Config().replace(hand={"backend": "litert", "landmark_runtime": "litert"}))
+    op.backend.setup()
+    clone = pickle.loads(pickle.dumps(op))
+    assert clone.backend._heavy == {} and clone.backend.runtime == "litert"
+    clone.backend.setup()
+    assert clone.identity()["runtime"] == "litert"
