@@ -66,9 +66,11 @@ RECROP_SIZE, LANDMARK_SIZE = 256, 224
 HANDEDNESS_RIGHT_ABOVE = 0.5
 #: A side the first pass missed in a frame is looked for again in the region tracked from the same side's hand
 #: in the nearest frame of the batch at most this many frames away (else from the first pass's own landmarks).
+#: 2 frames (~0.07 s at 30 fps): a round choice, not fitted to any data.
 NEIGHBOUR_FRAMES = 2
 #: How many times a missed side is looked for again that way (each pass runs the landmark network once, batched,
-#: on the sides still missing; a later pass can start from a neighbour the pass before found).
+#: on the sides still missing; a later pass can start from a neighbour the pass before found). Chosen on the
+#: shared clips: a second pass found one more frame on asl_house (left) and on selfie_signing than one pass did.
 RETRY_PASSES = 2
 
 
