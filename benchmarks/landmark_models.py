@@ -26,7 +26,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 #: (module folder, file stem, batchable under LiteRT) of the wheel's models the embedded backends use or could.
-MODELS = (("hand_landmark", "hand_landmark_full", True), ("holistic_landmark", "hand_recrop", False),
+MODELS = (("hand_landmark", "hand_landmark_full", True), ("hand_landmark", "hand_landmark_lite", True),
+          ("holistic_landmark", "hand_recrop", False),
           ("pose_landmark", "pose_landmark_full", True), ("pose_detection", "pose_detection", True),
           ("palm_detection", "palm_detection_full", True),
           ("face_landmark", "face_landmark", True), ("face_landmark", "face_landmark_with_attention", True),

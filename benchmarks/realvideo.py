@@ -36,7 +36,8 @@ articulation (Procrustes) error growing by at most 10 %.
 options. `--hand-backends a,b` runs everything once per hand backend (`[hand] backend`) and prints each run under
 `per_hand_backend`, with `hand_backend_comparison`: per clip and side, the frames whose pose wrist is in view
 (inside the frame, visibility >= 0.5), how many of them have a hand from the hand estimator, the final hand and
-arm figures and the final hand_coverage, side by side. The stand-in body model is used unless --model-dir names a folder with smplx/SMPLX_NEUTRAL.npz.
+arm figures and the final hand_coverage, side by side. The stand-in body model is used unless --model-dir names a
+folder with smplx/SMPLX_NEUTRAL.npz.
 """
 from __future__ import annotations
 

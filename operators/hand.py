@@ -53,6 +53,8 @@ class HandConfig:
         "auto", "litert backend: what runs the wheel's hand networks; `litert` (LiteRT, CPU), `onnxruntime` (converted "
                 "to ONNX once, cached, run with `providers`: the GPU path), `auto`: onnxruntime where it offers CUDA, "
                 "else litert")
+    landmark_model: Literal["full", "lite"] = opt("full", "litert backend: the wheel's hand landmark network, "
+                                                          "hand_landmark_full or the smaller hand_landmark_lite")
     landmark_refine: bool = opt(True, "litert backend: look at every hand found once more in the region its own "
                                       "landmarks give (MediaPipe's tracking region): closer to MediaPipe Hands' "
                                       "landmarks, a second landmark-network call per hand")

@@ -90,7 +90,8 @@ def test_region_from_hand_landmarks_bounds_them_upright():
     centre, side, rotation = rects_from_hand_landmarks(landmarks[None], scale=1.0, shift_y=0.0)
     assert abs(rotation[0] - angle) < 1e-9
     maps = rotated_square_maps(centre, side, rotation, 100)
-    inside = np.einsum("ij,kj->ki", maps[0, :, :2], landmarks[[0, 1, 2, 3, 5, 6, 9, 10, 13, 14, 17, 18]]) + maps[0, :, 2]
+    bounded = landmarks[[0, 1, 2, 3, 5, 6, 9, 10, 13, 14, 17, 18]]
+    inside = np.einsum("ij,kj->ki", maps[0, :, :2], bounded) + maps[0, :, 2]
     assert inside.min() >= -1e-9 and inside.max() <= 100 + 1e-9
     assert np.isclose(inside.min(0), 0).any() or np.isclose(inside.max(0), 100).any()   # tight on one axis
 
