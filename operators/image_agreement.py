@@ -2,11 +2,14 @@
 land from the pipeline's OWN 2D detections.
 
 For any stage table that carries SMPL-X parameters and a camera (body, aligned, refined, smoothed, release):
-- arms: the shoulders, elbows and wrists (SMPL-X 16..21) against MediaPipe Pose landmarks 11..16 (the subject's
-  own sides), over keypoints with confidence >= `min_conf` (0.5: MediaPipe's own "visible" threshold) that lie
-  inside the frame (`in_image_only`, default; MediaPipe's guesses for joints the frame cuts off are not
-  detections, operators/keypoints.py), in px and as a share of the frame's signer box height (detections
-  `person_box`), so that figures compare across resolutions and distances;
+- arms: the shoulders and elbows (SMPL-X 16..19) against MediaPipe Pose landmarks 11..14 (the subject's own
+  sides), over keypoints with confidence >= `min_conf` (0.5: MediaPipe's own "visible" threshold) that lie inside
+  the frame (`in_image_only`, default; MediaPipe's guesses for joints the frame cuts off are not detections,
+  operators/keypoints.py); the wrists (20, 21) against the hand estimator's wrist landmark where it found that
+  hand (the more repeatable of the two detections of the wrist), against the pose wrist (15, 16; same rules) only
+  where it did not; in px and as a share of the frame's signer box height (detections `person_box`), so that
+  figures compare across resolutions and distances. `arm_pose_px` / `arm_pose_share` keep all three joints
+  against the pose keypoints;
 - hands: the wrist and the 15 finger joints of each hand (SMPL-X wrist + MANO order) against the hand
   estimator's 21 2D landmarks (hands table `*_keypoints_2d`, MediaPipe order, mapped by
   `hand_ik.MANO_FROM_MEDIAPIPE`), over frames whose final hand came from the hand estimator
@@ -19,6 +22,12 @@ For any stage table that carries SMPL-X parameters and a camera (body, aligned, 
 Projection (`project_points`): the run's camera (config `body.camera`, operators/camera.py) of camera-frame points
 with `transl` applied: `weak_perspective` u = s x + tx, v = s y + ty with `camera_weak_perspective` (s, tx, ty), or
 `perspective` u = fx x / z + cx, v = fy y / z + cy with `camera_focal_px` and `camera_principal_px`.
+
+Smoothing bound (`smoothing_bound`): the smoother may move a joint group away from the clip's own detections by
+what their noise explains: smooth <= max(refine + `SMOOTH_NOISE_FACTOR` sigma, `SMOOTH_RATIO` refine +
+`SMOOTH_SLACK_PX`), sigma the clip's white-noise estimate of that group's detections per coordinate in px
+(`detection_noise_px`: `smooth.third_difference_noise` of the pose keypoints, `smooth.hand_landmark_noise` of the
+hand landmarks as the finger pass measures them).
 
 Everything is vectorised over frames; joints come from the project's joints-only FK (`BodyModel.joints_forward`),
 which equals the first 55 joints of smplx's forward.
@@ -53,6 +62,12 @@ MANO_FROM_MEDIAPIPE = (0, 5, 6, 7, 9, 10, 11, 17, 18, 19, 13, 14, 15, 1, 2, 3)
 HAND_SIZE_LANDMARKS = (0, 9)
 #: Pose keypoints below this confidence are not judged (MediaPipe's visibility threshold for "seen").
 MIN_KEYPOINT_CONF = 0.5
+#: The smoothing bound (module docstring): noise factor on sigma, ratio on the refined error, and slack px.
+SMOOTH_NOISE_FACTOR = 1.25
+SMOOTH_RATIO = 1.1
+SMOOTH_SLACK_PX = 1.0
+#: Joint groups of the smoothing bound, each the arm joint index into ARM_NAMES, or "hand" (the 16 hand joints).
+BOUND_GROUPS = ("shoulder", "elbow", "wrist", "hand")
 
 _PARAMS = ("global_orient", "body_pose", "jaw_pose", "left_hand_pose", "right_hand_pose", "betas", "expression",
            "transl")
@@ -111,7 +126,9 @@ def procrustes_2d(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 class Agreement:
     """Per-frame image agreement of one table (N frames). NaN where not judged.
 
-    arm_px: (N, 2, 3) px, (left, right) x (shoulder, elbow, wrist); arm_share: the same / signer box height;
+    arm_px: (N, 2, 3) px, (left, right) x (shoulder, elbow, wrist), the wrist against the hand landmark where the
+    hand was found; arm_share: the same / signer box height; arm_pose_px, arm_pose_share: the same with the wrist
+    against the pose keypoint; wrist_on_hand: (N, 2) bool, the wrist was scored against the hand landmark;
     hand_px, hand_sizes, hand_pa_sizes: (N, 2) mean over the 16 hand joints (px; hand sizes; after 2D Procrustes,
     hand sizes); hand_size_px: (N, 2) the detection's hand size; hand_used: (N, 2) bool, the hand was judged.
     """
@@ -122,6 +139,9 @@ class Agreement:
     hand_pa_sizes: np.ndarray
     hand_size_px: np.ndarray
     hand_used: np.ndarray
+    arm_pose_px: np.ndarray
+    arm_pose_share: np.ndarray
+    wrist_on_hand: np.ndarray
 
 
 def image_agreement(table: pa.Table, keypoints: pa.Table, hands: pa.Table, detections: pa.Table, body_model: Any,
@@ -142,16 +162,27 @@ def image_agreement(table: pa.Table, keypoints: pa.Table, hands: pa.Table, detec
     box = schemas.column_to_numpy(detections, "person_box", np.float64)
     height = box[:, 3] - box[:, 1]
     height = np.where(np.isfinite(height) & (height > 0), height, np.nan)
-    arm_px = np.full((n, 2, 3), np.nan)
-    inside = landmarks_in_image(kp, keypoints.column("image_width").to_numpy(),
-                                keypoints.column("image_height").to_numpy()) if in_image_only else None
+    width, image_height = keypoints.column("image_width").to_numpy(), keypoints.column("image_height").to_numpy()
+    arm_pose_px = np.full((n, 2, 3), np.nan)
+    inside = landmarks_in_image(kp, width, image_height) if in_image_only else None
     for k, side in enumerate(SIDES):
         lm = list(ARM_LANDMARKS[side])
         d = np.linalg.norm(uv[:, list(ARM_JOINTS[side])] - kp[:, lm], axis=-1)
         seen = (conf[:, lm] >= min_conf) & np.isfinite(d)
         if in_image_only:
             seen &= inside[:, lm]
-        arm_px[:, k] = np.where(seen, d, np.nan)
+        arm_pose_px[:, k] = np.where(seen, d, np.nan)
+    arm_px = arm_pose_px.copy()
+    wrist_on_hand = np.zeros((n, 2), bool)
+    for k, side in enumerate(SIDES):
+        wrist_2d = schemas.column_to_numpy(hands, f"{side}_keypoints_2d", np.float64)[:, 0]     # (N, 2)
+        found = hands.column(f"{side}_present").to_numpy(zero_copy_only=False).astype(bool)
+        found &= np.isfinite(wrist_2d).all(-1)
+        if in_image_only:
+            found &= landmarks_in_image(wrist_2d[:, None], width, image_height)[:, 0]
+        d = np.linalg.norm(uv[:, ARM_JOINTS[side][2]] - wrist_2d, axis=-1)
+        arm_px[:, k, 2] = np.where(found, d, arm_pose_px[:, k, 2])
+        wrist_on_hand[:, k] = found
     arm_share = arm_px / height[:, None, None]
 
     hand_px = np.full((n, 2), np.nan)
@@ -176,7 +207,8 @@ def image_agreement(table: pa.Table, keypoints: pa.Table, hands: pa.Table, detec
         hand_sizes[ok, k] = err / size[ok]
         aligned = procrustes_2d(pred, target[ok])
         hand_pa[ok, k] = np.linalg.norm(aligned - target[ok], axis=-1).mean(-1) / size[ok]
-    return Agreement(arm_px, arm_share, hand_px, hand_sizes, hand_pa, size_px, used)
+    return Agreement(arm_px, arm_share, hand_px, hand_sizes, hand_pa, size_px, used, arm_pose_px,
+                     arm_pose_px / height[:, None, None], wrist_on_hand)
 
 
 def _mean(values: np.ndarray) -> float | None:
@@ -184,18 +216,29 @@ def _mean(values: np.ndarray) -> float | None:
     return float(v.mean()) if v.size else None
 
 
+def _arm_summary(px: np.ndarray, share: np.ndarray) -> tuple[dict[str, Any], float | None]:
+    """({joint: {px, box_percent}}, the worst joint's box_percent) of one side's (N, 3) px and box shares."""
+    arm = {name: {"px": _round(_mean(px[:, j])), "box_percent": _round(_scale(_mean(share[:, j]), 100.0))}
+           for j, name in enumerate(ARM_NAMES)}
+    shares = [a["box_percent"] for a in arm.values() if a["box_percent"] is not None]
+    return arm, (max(shares) if shares else None)
+
+
 def summarise(agreement: Agreement) -> dict[str, Any]:
     """Means over frames, per side: arm joints (px and % of the signer box height, per joint and the worst joint's
-    mean), hands (px, hand sizes, Procrustes-aligned hand sizes, mean hand size px, frames judged)."""
+    mean; the wrist against the hand landmark where the hand was found, `wrist_on_hand_frames` of them; `arm_pose`
+    and `arm_pose_worst_box_percent`: every joint against the pose keypoints), hands (px, hand sizes,
+    Procrustes-aligned hand sizes, mean hand size px, frames judged)."""
     out: dict[str, Any] = {}
     for k, side in enumerate(SIDES):
-        arm = {name: {"px": _round(_mean(agreement.arm_px[:, k, j])),
-                      "box_percent": _round(_scale(_mean(agreement.arm_share[:, k, j]), 100.0))}
-               for j, name in enumerate(ARM_NAMES)}
-        shares = [a["box_percent"] for a in arm.values() if a["box_percent"] is not None]
+        arm, worst = _arm_summary(agreement.arm_px[:, k], agreement.arm_share[:, k])
+        arm_pose, worst_pose = _arm_summary(agreement.arm_pose_px[:, k], agreement.arm_pose_share[:, k])
         out[side] = {
             "arm": arm,
-            "arm_worst_box_percent": max(shares) if shares else None,
+            "arm_worst_box_percent": worst,
+            "wrist_on_hand_frames": int(agreement.wrist_on_hand[:, k].sum()),
+            "arm_pose": arm_pose,
+            "arm_pose_worst_box_percent": worst_pose,
             "hand_px": _round(_mean(agreement.hand_px[:, k])),
             "hand_sizes": _round(_mean(agreement.hand_sizes[:, k])),
             "hand_procrustes_sizes": _round(_mean(agreement.hand_pa_sizes[:, k])),
@@ -224,6 +267,77 @@ def quality_columns(agreement: Agreement) -> dict[str, float | None]:
         out[f"{side}_hand_image_error_px"] = _mean(agreement.hand_px[:, k])
         out[f"{side}_hand_image_error_hand_sizes"] = _mean(agreement.hand_sizes[:, k])
         out[f"{side}_hand_articulation_error_hand_sizes"] = _mean(agreement.hand_pa_sizes[:, k])
+    return out
+
+
+def detection_noise_px(keypoints: pa.Table, hands: pa.Table, min_conf: float = MIN_KEYPOINT_CONF,
+                       ) -> dict[str, dict[str, float | None]]:
+    """Per side and joint group (`BOUND_GROUPS`): the clip's white-noise estimate of the detections that group is
+    scored against, px per coordinate (None with fewer than smooth.MIN_NOISE_WINDOWS windows).
+
+    One video's tables (same frames, same order). Shoulders and elbows: `smooth.third_difference_noise` of the
+    pose keypoints over frames where they are seen (confidence >= min_conf, inside the frame); the wrist: of the
+    hand estimator's wrist landmark over the frames it found the hand, the pose wrist's where that has too few
+    windows (the targets `image_agreement` scores the wrist against); the hand: `smooth.hand_landmark_noise` (the
+    finger pass's estimate, in hand sizes) times the clip's median hand size. Differences are taken at the frames'
+    times (`smooth.sampling_times`)."""
+    from .smooth import MIN_NOISE_WINDOWS, hand_landmark_noise, sampling_times, third_difference_noise
+
+    n = keypoints.num_rows
+    video = np.zeros(n, np.int64)
+    times = sampling_times(video, keypoints.column("timestamp_s").to_numpy().astype(np.float64))
+    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)
+    seen = (schemas.column_to_numpy(keypoints, "keypoints_conf", np.float64) >= min_conf) & landmarks_in_image(
+        kp, keypoints.column("image_width").to_numpy(), keypoints.column("image_height").to_numpy())
+
+    def noise(values: np.ndarray, detected: np.ndarray) -> float | None:
+        sigma, windows = third_difference_noise(np.where(detected[:, None], values, 0.0), detected, video,
+                                                times_s=times)
+        return float(sigma[0]) if n and windows[0] >= MIN_NOISE_WINDOWS else None
+
+    out: dict[str, dict[str, float | None]] = {}
+    for k, side in enumerate(SIDES):
+        lm2d = schemas.column_to_numpy(hands, f"{side}_keypoints_2d", np.float64)
+        found = hands.column(f"{side}_present").to_numpy(zero_copy_only=False).astype(bool)
+        found &= np.isfinite(lm2d).all((-1, -2))
+        group = {name: noise(kp[:, lm], seen[:, lm]) for name, lm in zip(ARM_NAMES, ARM_LANDMARKS[side])}
+        wrist = noise(lm2d[:, 0], found)
+        group["wrist"] = wrist if wrist is not None else group["wrist"]
+        sigma, windows = hand_landmark_noise(lm2d, found, video, HAND_SIZE_LANDMARKS, times_s=times)
+        size = np.linalg.norm(lm2d[:, HAND_SIZE_LANDMARKS[1]] - lm2d[:, HAND_SIZE_LANDMARKS[0]], axis=-1)[found]
+        group["hand"] = float(sigma[0] * np.median(size)) if n and windows[0] >= MIN_NOISE_WINDOWS else None
+        out[side] = group
+    return out
+
+
+def smoothing_bound(refine_px: float | None, sigma_px: float | None) -> float | None:
+    """The largest error after smoothing that a joint group's error after refinement allows (px; module docstring):
+    max(refine + SMOOTH_NOISE_FACTOR sigma, SMOOTH_RATIO refine + SMOOTH_SLACK_PX); without a noise estimate the
+    second alone. None without a refined error."""
+    if refine_px is None:
+        return None
+    ratio = SMOOTH_RATIO * refine_px + SMOOTH_SLACK_PX
+    return ratio if sigma_px is None else max(refine_px + SMOOTH_NOISE_FACTOR * sigma_px, ratio)
+
+
+def smoothing_within_bound(refine: Mapping[str, Any], smooth: Mapping[str, Any],
+                           noise_px: Mapping[str, Mapping[str, float | None]]) -> dict[str, Any]:
+    """Per side and joint group: {refine_px, smooth_px, sigma_px, bound_px, within} from two `summarise` results
+    (refined and smoothed table, same detections) and `detection_noise_px`; `all_within`: every group with both
+    figures within its bound."""
+    out: dict[str, Any] = {}
+    ok = True
+    for side in SIDES:
+        out[side] = {}
+        for group in BOUND_GROUPS:
+            key = (lambda f: f[side]["hand_px"]) if group == "hand" else (lambda f: f[side]["arm"][group]["px"])
+            r, s_px, sigma = key(refine), key(smooth), noise_px[side][group]
+            bound = smoothing_bound(r, sigma)
+            within = None if bound is None or s_px is None else bool(s_px <= bound)
+            ok &= within is not False
+            out[side][group] = {"refine_px": r, "smooth_px": s_px, "sigma_px": _round(sigma),
+                                "bound_px": _round(bound), "within": within}
+    out["all_within"] = ok
     return out
 
 

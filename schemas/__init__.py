@@ -18,7 +18,9 @@ import pyarrow.compute as pc
 #: in aligned and after; video_quality gains the per-side image-agreement fields; lower_body_observed and the
 #: camera fields of the perspective camera.
 #: 1.2.0: video_quality gains frame_rate_fps and irregular_frame_steps.
-SCHEMA_VERSION = "1.2.0"
+#: 1.3.0: video_quality gains the per-side surface contact fields (face / hand contact frames, hand-head and
+#: hand-hand surface distances, penetration) and scores the wrist against the hand estimator's wrist landmark.
+SCHEMA_VERSION = "1.3.0"
 TABLE_KEY = b"tamaththul3d.table"
 VERSION_KEY = b"tamaththul3d.schema_version"
 PROVENANCE_KEY = b"tamaththul3d.provenance"

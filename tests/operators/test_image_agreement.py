@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pyarrow as pa
 import pytest
 import torch
 from geometry_cases import (
@@ -102,10 +103,14 @@ def test_metric_ignores_unseen_keypoints_and_fallback_hands(body_model):
     for s in SIDES:
         hands = set_column(hands, f"{s}_keypoints_2d", _hand_landmarks(joints, s).reshape(6, 42).astype(np.float32))
     agreement = ia.image_agreement(aligned, keypoints, hands, make_detections(6), body_model)
-    assert np.isnan(agreement.arm_px).all()
+    assert np.isnan(agreement.arm_pose_px).all() and np.isnan(agreement.arm_px[..., :2]).all()
+    # The wrist is scored against the hand estimator's wrist landmark, which these frames have.
+    assert agreement.wrist_on_hand.all()
+    np.testing.assert_allclose(agreement.arm_px[..., 2], 0.0, atol=2e-3)
     assert not agreement.hand_used[:, 0].any() and agreement.hand_used[:, 1].all()
     q = ia.quality_columns(agreement)
-    assert q["left_arm_image_error_px"] is None and q["left_hand_image_error_px"] is None
+    assert q["left_hand_image_error_px"] is None
+    assert q["left_arm_image_error_px"] == pytest.approx(0.0, abs=2e-3)
     assert q["right_hand_image_error_px"] == pytest.approx(0.0, abs=2e-3)
 
 
@@ -122,11 +127,13 @@ def test_metric_and_supervision_leave_out_keypoints_outside_the_frame(body_model
     keypoints = set_column(keypoints, "keypoints_2d", kp.reshape(n, 66).astype(np.float32))
     det = make_detections(n)
     inside = ia.image_agreement(aligned, keypoints, hands, det, body_model)
-    assert np.isnan(inside.arm_px[:3, 0, 2]).all() and np.isfinite(inside.arm_px[3:, 0, 2]).all()
-    assert np.isfinite(inside.arm_px[:, 1]).all()        # the other side and joints are still scored
+    assert np.isnan(inside.arm_pose_px[:3, 0, 2]).all() and np.isfinite(inside.arm_pose_px[3:, 0, 2]).all()
+    assert np.isfinite(inside.arm_pose_px[:, 1]).all()   # the other side and joints are still scored
     scored = ia.image_agreement(aligned, keypoints, hands, det, body_model, in_image_only=False)
-    assert (scored.arm_px[:3, 0, 2] > 30.0).all()
-    np.testing.assert_array_equal(scored.arm_px[3:], inside.arm_px[3:])
+    assert (scored.arm_pose_px[:3, 0, 2] > 30.0).all()
+    np.testing.assert_array_equal(scored.arm_pose_px[3:], inside.arm_pose_px[3:])
+    # The hand landmark's wrist is in the frame: the wrist is scored against it either way.
+    np.testing.assert_array_equal(scored.arm_px[:, 0, 2], inside.arm_px[:, 0, 2])
 
     cam = schemas.column_to_numpy(aligned, "camera_weak_perspective", np.float64)
     valid = np.ones(n, bool)
@@ -348,7 +355,7 @@ def test_image_pass_keeps_the_image_fit_and_the_wrists(body_model, synthetic_cha
     looser = run_operator(sm.SmoothOperator, body_model, {**base, "keypoints": kp, "hands": hands},
                           smooth={"image_pass_temporal_scale": 0.01, "finger_pass": False}, **knuckles)
     # Elbows and wrists: the shoulders' positions follow the smoothed spine and translation, which the pass keeps.
-    err = {name: np.nanmean(ia.image_agreement(t, kp, hands, det, body_model).arm_px[:, :, 1:])
+    err = {name: np.nanmean(ia.image_agreement(t, kp, hands, det, body_model).arm_pose_px[:, :, 1:])
            for name, t in (("refined", refined), ("plain", plain), ("passed", passed), ("looser", looser))}
     # The pass starts from the smoothed shoulders' positions (torso and translation stay the smoother's), so it
     # cannot take all of it back; the weaker its temporal terms, the closer it comes.
@@ -458,3 +465,66 @@ def test_lower_body_observed_flag_and_declared_rest_legs(body_model, unseen_legs
     # Without keypoints nothing says the legs were seen.
     alone = run_operator(al.AlignOperator, body_model, {"body": body, "hands": hands})
     assert not alone.column("lower_body_observed").to_numpy(zero_copy_only=False).any()
+
+
+def test_wrist_scored_on_the_hand_landmark_where_found_else_on_the_pose_wrist(body_model):
+    aligned, hands, truth = _truth_table(body_model, n=6)
+    n = aligned.num_rows
+    joints = ia.table_joints(aligned, body_model)
+    keypoints = make_keypoints(truth)
+    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)
+    kp[:, ia.ARM_LANDMARKS["left"][2], 0] += 7.0                        # the pose wrist 7 px right
+    keypoints = set_column(keypoints, "keypoints_2d", kp.reshape(n, 66).astype(np.float32))
+    lm = _hand_landmarks(joints, "left")
+    lm[..., 1] += 2.0                                                   # the hand landmarks 2 px down
+    lm[4:] = np.nan                                                     # the hand not found on 2 frames
+    hands = set_column(hands, "left_keypoints_2d", lm.reshape(n, 42).astype(np.float32))
+    hands = set_column(hands, "left_present", [True] * 4 + [False] * 2)
+    agreement = ia.image_agreement(aligned, keypoints, hands, make_detections(n), body_model)
+    np.testing.assert_array_equal(agreement.wrist_on_hand[:, 0], [True] * 4 + [False] * 2)
+    np.testing.assert_allclose(agreement.arm_px[:4, 0, 2], 2.0, atol=2e-3)
+    np.testing.assert_allclose(agreement.arm_px[4:, 0, 2], 7.0, atol=2e-3)
+    np.testing.assert_allclose(agreement.arm_pose_px[:, 0, 2], 7.0, atol=2e-3)
+    summary = ia.summarise(agreement)
+    assert summary["left"]["wrist_on_hand_frames"] == 4
+    assert summary["left"]["arm_pose"]["wrist"]["px"] == pytest.approx(7.0, abs=2e-3)
+
+
+def test_smoothing_bound_takes_the_larger_allowance():
+    assert ia.smoothing_bound(10.0, 4.0) == pytest.approx(15.0)            # refine + 1.25 sigma
+    assert ia.smoothing_bound(10.0, 0.1) == pytest.approx(12.0)            # 1.1 refine + 1 px
+    assert ia.smoothing_bound(10.0, None) == pytest.approx(12.0)
+    assert ia.smoothing_bound(None, 3.0) is None
+    summary = {s: {"arm": {j: {"px": 10.0} for j in ia.ARM_NAMES}, "hand_px": 5.0} for s in SIDES}
+    moved = {s: {"arm": {j: {"px": 14.0} for j in ia.ARM_NAMES}, "hand_px": 5.0} for s in SIDES}
+    noise = {s: {g: 4.0 for g in ia.BOUND_GROUPS} for s in SIDES}
+    assert ia.smoothing_within_bound(summary, moved, noise)["all_within"]
+    noise["right"]["elbow"] = 1.0
+    verdict = ia.smoothing_within_bound(summary, moved, noise)
+    assert not verdict["all_within"] and verdict["right"]["elbow"]["within"] is False
+
+
+def test_detection_noise_recovers_white_noise_per_coordinate(body_model):
+    """Seeded white noise of known sigma on smooth tracks: detection_noise_px measures it per joint group."""
+    rng = np.random.default_rng(5)
+    aligned, hands, truth = _truth_table(body_model, n=6)
+    n = 200
+    keypoints = make_keypoints(truth)
+    keypoints = pa.concat_tables([keypoints] * 34).slice(0, n)
+    keypoints = set_column(keypoints, "timestamp_s", np.arange(n) / 30.0)
+    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)
+    t = np.arange(n)[:, None, None] / 30.0
+    sigma = {"pose": 1.5, "hand": 0.8}
+    kp = 200.0 + 30.0 * np.sin(t + np.arange(33)[None, :, None]) + rng.normal(0, sigma["pose"], kp.shape)
+    keypoints = set_column(keypoints, "keypoints_2d", kp.reshape(n, 66).astype(np.float64))
+    hands = pa.concat_tables([hands] * 34).slice(0, n)
+    for s in SIDES:
+        lm = 300.0 + 40.0 * np.sin(2 * t + np.arange(21)[None, :, None]) + rng.normal(0, sigma["hand"], (n, 21, 2))
+        hands = set_column(hands, f"{s}_keypoints_2d", lm.reshape(n, 42).astype(np.float64))
+        hands = set_column(hands, f"{s}_present", [True] * n)
+    noise = ia.detection_noise_px(keypoints, hands)
+    for s in SIDES:
+        for group in ("shoulder", "elbow"):
+            assert noise[s][group] == pytest.approx(sigma["pose"], rel=0.15)
+        for group in ("wrist", "hand"):
+            assert noise[s][group] == pytest.approx(sigma["hand"], rel=0.15)

@@ -2,7 +2,8 @@
 
 Detection and hand-source counts, the frame rate and its irregular steps, reprojection error, jitter, broken
 wrists, the face's found and fit rates, and per side the avatar's image agreement with the run's own 2D detections
-(operators/image_agreement.py), read from the run's keypoints, hands and detections stage tables.
+(operators/image_agreement.py) and its surface contact where the detections show a hand on the face or on the other
+hand (operators/contact_metrics.py), read from the run's keypoints, hands, detections (and faces) stage tables.
 """
 from __future__ import annotations
 
@@ -49,8 +50,9 @@ def video_quality_row(video: pa.Table, joints: np.ndarray, broken_wrist_rad: flo
                       image_agreement: Mapping[str, float | None] | None = None) -> dict[str, Any]:
     """One row of the video_quality table from a video's release rows and its joints (T, 55, 3) metres.
 
-    image_agreement: `operators.image_agreement.quality_columns` of the video (None: those fields are null, e.g.
-    when the run's keypoints / hand / detect stages are not there).
+    image_agreement: `operators.image_agreement.quality_columns` and `operators.contact_metrics.
+    contact_quality_columns` of the video (`video_image_agreement`; None: those fields are null and the contact
+    counts 0, e.g. when the run's keypoints / hand / detect stages are not there).
     """
     t = video.num_rows
     seg = video.column("segment_id").to_numpy()
@@ -80,7 +82,8 @@ def video_quality_row(video: pa.Table, joints: np.ndarray, broken_wrist_rad: flo
         "broken_wrist_frames": int(np.count_nonzero((twist_l > broken_wrist_rad) | (twist_r > broken_wrist_rad))),
         **face_quality(video),
         **{name: None if image_agreement is None or image_agreement.get(name) is None else float(image_agreement[name])
-           for name in IMAGE_AGREEMENT_FIELDS},
+           for name in IMAGE_AGREEMENT_FIELDS + CONTACT_FIELDS if name not in _CONTACT_COUNTS},
+        **{name: int((image_agreement or {}).get(name) or 0) for name in _CONTACT_COUNTS},
     }
 
 
@@ -115,20 +118,32 @@ def face_quality(video: pa.Table) -> dict[str, Any]:
 #: The video_quality fields computed by operators.image_agreement.quality_columns.
 IMAGE_AGREEMENT_FIELDS = tuple(f.name for f in quality_schema.SCHEMA if "_image_error_" in f.name
                                or "_articulation_error_" in f.name)
+#: The video_quality fields computed by operators.contact_metrics.contact_quality_columns.
+CONTACT_FIELDS = tuple(f.name for f in quality_schema.SCHEMA if f.metadata and b"contact_metrics.py" in
+                       f.metadata.get(b"convention", b""))
+#: Contact counts are 0, not null, where the evidence is missing (the schema's count fields are not nullable).
+_CONTACT_COUNTS = tuple(name for name in CONTACT_FIELDS if name.endswith("_frames"))
 
 
 #: The run's stage tables whose 2D detections the image agreement is measured against.
 EVIDENCE_TABLES = ("keypoints", "hands", "detections")
+#: Read where the run has it: the face region of the contact evidence (else the pose face keypoints).
+OPTIONAL_EVIDENCE_TABLES = ("faces",)
 
 
 def evidence_tables(rd: Any, shard: str) -> dict[str, tuple[pa.Table, dict[str, tuple[int, int]]]] | None:
-    """The shard's keypoints / hands / detections tables with their per-video row runs, or None (with a warning)
-    when any is missing: the quality table then has null image-agreement fields."""
+    """The shard's keypoints / hands / detections (and, where there, faces) tables with their per-video row runs,
+    or None (with a warning) when a required one is missing: the quality table then has null image-agreement and
+    contact fields."""
     out = {}
-    for table_name in EVIDENCE_TABLES:
+    for table_name in EVIDENCE_TABLES + OPTIONAL_EVIDENCE_TABLES:
         try:
             table = schemas.validate(rd.read_stage(table_name, shard), table_name)
         except Exception as error:  # a run without the stage (or an unreadable one) still exports
+            if table_name in OPTIONAL_EVIDENCE_TABLES:
+                log.info("shard %s: stage %s not readable (%s); the face region comes from the pose keypoints",
+                         shard, table_name, error)
+                continue
             log.warning("shard %s: stage %s not readable (%s); image-agreement figures left null", shard,
                         table_name, error)
             return None
@@ -138,13 +153,19 @@ def evidence_tables(rd: Any, shard: str) -> dict[str, tuple[pa.Table, dict[str, 
 
 def video_image_agreement(evidence: Mapping[str, Any] | None, video_id: str, video: pa.Table, joints: np.ndarray,
                            body_model: Any, camera: str = "weak_perspective") -> dict[str, float | None] | None:
+    """The video's image-agreement and surface-contact fields of the video_quality row, from the shard's evidence
+    tables (`evidence_tables`); None where a required one does not hold the video's frames."""
     from tamaththul3d.operators import image_agreement as ia
 
     if evidence is None:
         return None
+    from tamaththul3d.operators import contact_metrics as cm
+
     parts = {}
     for name, (table, runs) in evidence.items():
         if runs.get(video_id, (0, -1))[1] != video.num_rows:
+            if name in OPTIONAL_EVIDENCE_TABLES:
+                continue
             log.warning("video %s: the %s stage does not hold its %d frames; image agreement left null", video_id,
                         name, video.num_rows)
             return None
@@ -152,4 +173,5 @@ def video_image_agreement(evidence: Mapping[str, Any] | None, video_id: str, vid
         parts[name] = table.slice(start, count)
     agreement = ia.image_agreement(video, parts["keypoints"], parts["hands"], parts["detections"], body_model,
                                    joints=joints, camera=camera)
-    return ia.quality_columns(agreement)
+    contact = cm.surface_contact(video, parts["hands"], parts["keypoints"], parts.get("faces"), body_model)
+    return {**ia.quality_columns(agreement), **cm.contact_quality_columns(contact)}
