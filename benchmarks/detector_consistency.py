@@ -24,6 +24,10 @@ from the hand estimator and that the other run found too). Against its own run's
 their noise scores better; the mirrored run's noise is one the avatar was never fitted to, so there a stage scores
 better only by being nearer to what both runs saw: a held-out check of whether smoothing moves the avatar towards
 the signer or away from it (issue 10's "smoothing must not undo the image fit" judges against the own run).
+The arm figures score the wrist against the hand estimator's wrist landmark where that run found the hand
+(`arm`), and every joint against the pose keypoints (`arm_pose`); `smoothing_bound`: per side and joint group,
+smooth <= max(refine + 1.25 sigma, 1.1 refine + 1 px) against each run's detections, sigma that run's own
+white-noise estimate (`image_agreement.smoothing_within_bound`, `detection_noise_px`).
 """
 from __future__ import annotations
 
@@ -174,18 +178,29 @@ def held_out(tables: dict[str, Any], mirrored: dict[str, Any], body_model: Any, 
         found = np.isfinite(schemas.column_to_numpy(hands_m, name, np.float64)).all((-1, -2))
         masked[name] = np.where(found[:, None, None], schemas.column_to_numpy(hands_o, name, np.float64), np.nan)
     hands_both = _replaced(hands_o, masked)
+    evidence = {"own": (kp_o, hands_both), "mirrored": (kp_m, hands_m)}
     out: dict[str, Any] = {}
+    summaries: dict[str, dict[str, Any]] = {}
     for stage in stages:
         table = tables[TABLE_OF[stage]]
         joints = ia.table_joints(table, body_model)
         out[stage] = {}
-        for name, kp, hands in (("own", kp_o, hands_both), ("mirrored", kp_m, hands_m)):
+        for name, (kp, hands) in evidence.items():
             summary = ia.summarise(ia.image_agreement(table, kp, hands, detections, body_model, joints=joints,
                                                       camera=camera))
+            summaries[f"{stage}.{name}"] = summary
             out[stage][name] = {side: {"arm_worst_box_percent": summary[side]["arm_worst_box_percent"],
                                        "arm": {j: v["box_percent"] for j, v in summary[side]["arm"].items()},
+                                       "arm_pose_worst_box_percent": summary[side]["arm_pose_worst_box_percent"],
+                                       "arm_pose": {j: v["box_percent"] for j, v in summary[side]["arm_pose"].items()},
                                        "hand_px": summary[side]["hand_px"], "hand_sizes": summary[side]["hand_sizes"],
                                        "hand_frames": summary[side]["hand_frames"]} for side in ia.SIDES}
+    if "refine" in stages and "smooth" in stages:
+        # The smoothing bound against each run's detections, with that run's own noise estimate.
+        out["smoothing_bound"] = {
+            name: ia.smoothing_within_bound(summaries[f"refine.{name}"], summaries[f"smooth.{name}"],
+                                            ia.detection_noise_px(kp, hands))
+            for name, (kp, hands) in evidence.items()}
     return out
 
 

@@ -28,10 +28,25 @@ prints (operators/image_agreement.py):
   per coordinate from the 2nd / 3rd / 4th differences: equal for white noise, falling for motion) and
   `noise_only_error`, the hand error a noise-free avatar would show against these landmarks (the floor under
   `hand_sizes`; `operators.image_agreement.landmark_noise`).
+- arm (as above) scores the wrist against the hand estimator's wrist landmark where it found the hand
+  (`wrist_on_hand_frames`), against the pose wrist only where not; `arm_pose` / `arm_pose_worst_box_percent` keep
+  all three joints against the pose keypoints (the figures before that rule);
+- contact (operators/contact_metrics.py), per side: frames whose fingertip landmarks lie in the face region
+  (`face_contact_frames`) and the median hand-head mesh surface distance on them (`hand_head_distance_mm`), the
+  same off the face (`hand_head_distance_off_face_mm`: a change that brings hands to the face must not move it),
+  frames with fingertips on the other hand and the hand-hand distance on them, and the penetration depth of the
+  hand into the head, torso or other hand (p95 and max over frames, mm), every frame's full mesh (stride 1);
+  `contact_labelled`: the same over the frames `LABELLED_CONTACT` names (looked at: a hand on the face);
+- detection_noise_px: per clip, side and joint group the white-noise estimate of the detections, px per coordinate
+  (`image_agreement.detection_noise_px`), which the smoothing bound below uses.
 `floors` checks issue 9's: hand <= 0.15 hand sizes on every clip and side, every arm joint <= 2.5 % of the box
 (in-frame keypoints, and with the off-frame ones too), on the final (smooth) table; `smooth_vs_refine` (issue 10):
 every arm joint's and each hand's error after smoothing within 10 % of its value after refinement, and the
-articulation (Procrustes) error growing by at most 10 %.
+articulation (Procrustes) error growing by at most 10 %; and, per joint group, the smoothing bound
+(`image_agreement.smoothing_within_bound`: smooth <= max(refine + 1.25 sigma, 1.1 refine + 1 px)), hand-head
+distance <= 30 mm on the labelled contact frames, hand-hand distance <= 15 mm on hand-contact frames and
+penetration p95 <= 5 mm on every clip and side (final table), with the wrist on the hand landmark; the pose-wrist
+arm floors are kept beside them (`*_pose_wrist`).
 `--set section.key=value` (repeatable; value parsed as JSON, else a string) changes the run's config, to measure
 options. The stand-in body model is used unless --model-dir names a folder with smplx/SMPLX_NEUTRAL.npz.
 """
@@ -57,6 +72,11 @@ TABLE_OF = {"body": "body", "align": "aligned", "refine": "refined", "smooth": "
 FLOOR_HAND_SIZES = 0.15
 FLOOR_ARM_BOX_PERCENT = 2.5
 SMOOTH_TOLERANCE = 1.10
+FLOOR_CONTACT_HEAD_MM = 30.0
+FLOOR_CONTACT_HAND_MM = 15.0
+FLOOR_PENETRATION_P95_MM = 5.0
+#: Frames where a hand was seen touching the face, by looking at them: clip -> (side, first frame, last frame).
+LABELLED_CONTACT = {"asl_wrong_what": ("right", 38, 71)}
 BODY_JOINTS = list(range(22))
 
 
@@ -66,7 +86,10 @@ def parse_sets(items: list[str]) -> dict[str, dict[str, Any]]:
     return parse_overrides(items)
 
 
-def clip_figures(tables: dict[str, Any], body_model: Any, camera: str = "weak_perspective") -> dict[str, Any]:
+def clip_figures(tables: dict[str, Any], body_model: Any, camera: str = "weak_perspective",
+                 labelled: tuple[str, int, int] | None = None) -> dict[str, Any]:
+    """The figures of one clip (module docstring); labelled: (side, first, last frame) of a labelled contact."""
+    from tamaththul3d.operators import contact_metrics as cm
     from tamaththul3d.operators import image_agreement as ia
     from tamaththul3d.operators import metrics as m
 
@@ -77,7 +100,8 @@ def clip_figures(tables: dict[str, Any], body_model: Any, camera: str = "weak_pe
                            "hand_estimator_self_agreement_hand_sizes": hand_self_agreement(hands, body_model),
                            "pose_wrist_vs_hand_wrist_hand_sizes": detector_wrist_disagreement(keypoints, hands),
                            "pose_wrist_offset_in_hand_frame_hand_sizes": detector_wrist_offset(keypoints, hands),
-                           "hand_landmark_noise_hand_sizes": hand_landmark_noise(hands)}
+                           "hand_landmark_noise_hand_sizes": hand_landmark_noise(hands),
+                           "detection_noise_px": ia.detection_noise_px(keypoints, hands)}
     for stage in STAGES:
         table = tables[TABLE_OF[stage]]
         joints = ia.table_joints(table, body_model)
@@ -90,8 +114,16 @@ def clip_figures(tables: dict[str, Any], body_model: Any, camera: str = "weak_pe
         with_off_image = ia.summarise(ia.image_agreement(table, keypoints, hands, detections, body_model,
                                                          joints=joints, camera=camera, in_image_only=False))
         for side in ia.SIDES:
-            figures[side]["arm_including_off_image"] = with_off_image[side]["arm"]
-            figures[side]["arm_worst_box_percent_including_off_image"] = with_off_image[side]["arm_worst_box_percent"]
+            figures[side]["arm_including_off_image"] = with_off_image[side]["arm_pose"]
+            figures[side]["arm_worst_box_percent_including_off_image"] = \
+                with_off_image[side]["arm_pose_worst_box_percent"]
+        contact = cm.surface_contact(table, hands, keypoints, tables.get("faces"), body_model)
+        figures["contact"] = cm.summarise_contact(contact)
+        if labelled is not None:
+            frames = table.column("frame_index").to_numpy()
+            figures["contact_labelled"] = {
+                "side": labelled[0], "frames": [labelled[1], labelled[2]],
+                **cm.summarise_contact(contact, (frames >= labelled[1]) & (frames <= labelled[2]))[labelled[0]]}
         figures["jitter_mm_per_frame3"] = {
             "body": _r(m.jitter(joints[:, BODY_JOINTS], seq, fps)["mm_per_frame3"]),
             "hands": _r(m.jitter(joints[:, list(range(25, 55))], seq, fps)["mm_per_frame3"]),
@@ -205,7 +237,7 @@ def _r(v: float | None, digits: int = 4) -> float | None:
 
 
 def floors(per_clip: dict[str, Any]) -> dict[str, Any]:
-    hand_ok, arm_ok, arm_all_ok, smooth_ok, artic_ok = True, True, True, True, True
+    hand_ok, arm_ok, arm_pose_ok, arm_all_ok, smooth_ok, artic_ok = True, True, True, True, True, True
     worst: dict[str, Any] = {}
     for clip, fig in per_clip.items():
         final, refined = fig["stages"]["smooth"], fig["stages"]["refine"]
@@ -214,13 +246,14 @@ def floors(per_clip: dict[str, Any]) -> dict[str, Any]:
             if h is not None and h > FLOOR_HAND_SIZES:
                 hand_ok = False
             a = final[side]["arm_worst_box_percent"]
-            if a is not None and a > FLOOR_ARM_BOX_PERCENT:
-                arm_ok = False
+            arm_ok &= a is None or a <= FLOOR_ARM_BOX_PERCENT
+            a_pose = final[side]["arm_pose_worst_box_percent"]
+            arm_pose_ok &= a_pose is None or a_pose <= FLOOR_ARM_BOX_PERCENT
             a_all = final[side]["arm_worst_box_percent_including_off_image"]
             if a_all is not None and a_all > FLOOR_ARM_BOX_PERCENT:
                 arm_all_ok = False
-            for joint, v in final[side]["arm"].items():
-                r = refined[side]["arm"][joint]["px"]
+            for joint, v in final[side]["arm_pose"].items():
+                r = refined[side]["arm_pose"][joint]["px"]
                 if v["px"] is not None and r is not None and v["px"] > SMOOTH_TOLERANCE * r:
                     smooth_ok = False
             hr, hs = refined[side]["hand_px"], final[side]["hand_px"]
@@ -230,11 +263,47 @@ def floors(per_clip: dict[str, Any]) -> dict[str, Any]:
             if pr is not None and ps is not None and ps > SMOOTH_TOLERANCE * pr:
                 artic_ok = False
             worst[f"{clip}.{side}"] = {"hand_sizes": h, "arm_worst_box_percent": a,
+                                       "arm_pose_worst_box_percent": a_pose,
                                        "arm_worst_box_percent_including_off_image": a_all}
     return {"hand_le_0.15_hand_sizes": hand_ok, "arm_joints_le_2.5_percent_box": arm_ok,
+            "arm_joints_le_2.5_percent_box_pose_wrist": arm_pose_ok,
             "arm_joints_le_2.5_percent_box_including_off_image": arm_all_ok,
             "smooth_within_10_percent_of_refine": smooth_ok, "articulation_growth_le_10_percent": artic_ok,
-            "final": worst}
+            **contact_floors(per_clip), "smoothing_bound": smoothing_floors(per_clip), "final": worst}
+
+
+def contact_floors(per_clip: dict[str, Any]) -> dict[str, Any]:
+    """The contact floors on the final (smooth) table: labelled hand-head distance, hand-hand distance on contact
+    frames, penetration p95 (module docstring); None where no clip has the frames a floor judges."""
+    labelled, hand_hand, penetration = [], [], []
+    for fig in per_clip.values():
+        final = fig["stages"]["smooth"]
+        if "contact_labelled" in final:
+            labelled.append(final["contact_labelled"]["hand_head_distance_mm"])
+        for side in ("left", "right"):
+            hand_hand.append(final["contact"][side]["hand_hand_distance_mm"])
+            penetration.append(final["contact"][side]["penetration_p95_mm"])
+
+    def floor(values: list[float | None], limit: float) -> bool | None:
+        seen = [v for v in values if v is not None]
+        return None if not seen else all(v <= limit for v in seen)
+
+    return {"labelled_hand_head_le_30_mm": floor(labelled, FLOOR_CONTACT_HEAD_MM),
+            "hand_hand_contact_le_15_mm": floor(hand_hand, FLOOR_CONTACT_HAND_MM),
+            "penetration_p95_le_5_mm": floor(penetration, FLOOR_PENETRATION_P95_MM)}
+
+
+def smoothing_floors(per_clip: dict[str, Any]) -> dict[str, Any]:
+    """Per clip the smoothing bound of every side and joint group (`image_agreement.smoothing_within_bound`,
+    against the clip's own detections), and `all_within` over the clips."""
+    from tamaththul3d.operators.image_agreement import smoothing_within_bound
+
+    out: dict[str, Any] = {}
+    for clip, fig in per_clip.items():
+        out[clip] = smoothing_within_bound(fig["stages"]["refine"], fig["stages"]["smooth"],
+                                           fig["detection_noise_px"])
+    out["all_within"] = all(v["all_within"] for v in out.values())
+    return out
 
 
 def clip_paths(folder: Path) -> list[Path]:
@@ -292,7 +361,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         result = worker.annotate_video(path.stem, str(path))
         tables = {**result.tables, **worker.run_geometry(result.tables)}
         seconds[path.stem] = round(time.perf_counter() - t0, 2)
-        per_clip[path.stem] = clip_figures(tables, body_model, config.body.camera)
+        per_clip[path.stem] = clip_figures(tables, body_model, config.body.camera, LABELLED_CONTACT.get(path.stem))
     out = {"benchmark": "image agreement of the avatar on the shared real clips (embedded default)",
            "config_overrides": overrides, "body_model": str(body_model.identity), "seconds": seconds,
            "per_clip": per_clip, "floors": floors(per_clip)}

@@ -2,7 +2,8 @@
 detections, with the embedded default, through the shard worker's own code path (as benchmarks/realvideo.py).
 
 - hand joints vs the hand estimator's 2D landmarks <= 0.15 hand sizes (mean) on every clip and side;
-- every arm joint (shoulders, elbows, wrists) <= 2.5 % of the signer box height on every clip;
+- every arm joint (shoulders, elbows, wrists; all against the pose keypoints, `arm_pose_*`) <= 2.5 % of the signer
+  box height on every clip;
 - issue 10: after smoothing, every arm joint's and each hand's image error within 10 % of its value after
   refinement.
 The floors are NOT all met yet (see the figures printed and the issue 9 note): where they fail the tests are strict
@@ -55,7 +56,7 @@ def _mean(a: np.ndarray) -> float:
 def _print(clip, agreement):
     for stage in ("align", "refine", "smooth"):
         a = agreement[stage]
-        arm = [f"{_mean(a.arm_share[:, k, j]) * 100:.2f}" for k in range(2) for j in range(3)]
+        arm = [f"{_mean(a.arm_pose_share[:, k, j]) * 100:.2f}" for k in range(2) for j in range(3)]
         print(f"\n{clip} {stage}: arm % box (L sh/el/wr, R sh/el/wr) {arm}; hand sizes L/R "
               f"{_mean(a.hand_sizes[:, 0]):.3f}/{_mean(a.hand_sizes[:, 1]):.3f}")
 
@@ -67,7 +68,7 @@ def test_refinement_and_image_pass_do_not_worsen_the_image_agreement(figures, cl
     for k in range(2):
         # Per side, the mean over shoulder, elbow and wrist (what the refinement minimises; the paper's
         # shoulder-only refinement may move one joint away to bring another closer).
-        align, refine, smooth = (_mean(agreement[s].arm_px[:, k]) for s in ("align", "refine", "smooth"))
+        align, refine, smooth = (_mean(agreement[s].arm_pose_px[:, k]) for s in ("align", "refine", "smooth"))
         if np.isfinite(align):
             # 2D-supervised on these keypoints: the refined arm is not worse than the aligned one (5 % slack: L1
             # versus the mean), and the smoother with its image pass keeps the refined fit within 25 % (its
@@ -132,7 +133,7 @@ def test_floor_every_arm_joint_within_2_5_percent_of_the_box(figures):
     worst = {}
     for clip in CLIPS:
         a = figures[clip]["smooth"]
-        worst[clip] = max(_mean(a.arm_share[:, k, j]) for k in range(2) for j in range(3))
+        worst[clip] = max(_mean(a.arm_pose_share[:, k, j]) for k in range(2) for j in range(3))
     assert all(v <= FLOOR_ARM_SHARE for v in worst.values()), worst
 
 
@@ -145,7 +146,7 @@ def test_smoothing_keeps_the_image_fit_within_10_percent(figures):
         r, s = figures[clip]["refine"], figures[clip]["smooth"]
         for k in range(2):
             for j in range(3):
-                if _mean(s.arm_px[:, k, j]) > SMOOTH_TOLERANCE * _mean(r.arm_px[:, k, j]):
+                if _mean(s.arm_pose_px[:, k, j]) > SMOOTH_TOLERANCE * _mean(r.arm_pose_px[:, k, j]):
                     bad.append((clip, k, j))
             if _mean(s.hand_px[:, k]) > SMOOTH_TOLERANCE * _mean(r.hand_px[:, k]):
                 bad.append((clip, "hand", k))

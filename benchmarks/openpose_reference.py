@@ -1,0 +1,190 @@
+"""The avatar and the MediaPipe inputs against a detector of another family: OpenPose on a real clip.
+
+    python benchmarks/openpose_reference.py --json [--clip ../shared/data/reference/wlasl_30385] [--model-dir DIR]
+
+The clip folder holds `video.mp4` and `openpose/*_keypoints.json` (OpenPose 1.3 per-frame JSON, one file per frame
+in frame order: `pose_keypoints_2d` BODY_25 and `hand_left_keypoints_2d` / `hand_right_keypoints_2d` 21 points
+each, x, y, confidence in px; where two people appear, the one with the larger keypoint box is taken). The
+embedded default annotates the video through the shard worker's own code path (benchmarks/realvideo.py's
+`embedded_worker`), then per joint and side it prints the mean 2D distance from OpenPose, in px and in % of the
+torso height, with the frames it rests on:
+- `avatar`, per stage (body, align, refine, smooth): the SMPL-X shoulders, elbows and wrists projected with the
+  table's camera (`image_agreement.table_joints`, `project_points`), and `hand`: the 16 hand joints (wrist and
+  15 finger joints, MANO order) against OpenPose's hand points of the same landmarks, mean over the joints;
+- `mediapipe`: the run's own inputs: MediaPipe Pose's shoulders, elbows and wrists (confidence >= 0.5, inside the
+  frame, as the image agreement judges them), `wrist_hand_landmark` the hand estimator's wrist landmark, and
+  `hand` its 16 landmarks of the same joints.
+OpenPose points count where their confidence reaches OpenPose's own default render thresholds
+(`OPENPOSE_BODY_THRESHOLD` 0.05, `OPENPOSE_HAND_THRESHOLD` 0.2), the detector's documented defaults.
+
+Torso height (px), one per clip: OpenPose's neck (1) to mid-hip (8) median over frames where both are seen, where
+at least half the frames see them; otherwise (an upper-body clip: this one never shows the hips) the clip's median
+OpenPose shoulder width (2 -> 5) times the body model's own rest-pose ratio |neck - pelvis| / |left shoulder -
+right shoulder| (SMPL-X joints 12, 0, 16, 17; betas 0), which says how tall a torso of that width is. `torso_height`
+prints which was used. The signer box (% of the run's detections `person_box` height) is printed too, as the image
+agreement's own unit.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))         # realvideo's embedded worker and stage names
+
+DEFAULT_CLIP = Path(__file__).resolve().parents[1] / "../shared/data/reference/wlasl_30385"
+#: OpenPose's default render thresholds (its --render_threshold and --hand_render_threshold).
+OPENPOSE_BODY_THRESHOLD = 0.05
+OPENPOSE_HAND_THRESHOLD = 0.2
+#: BODY_25 keypoints per side: (shoulder, elbow, wrist); and the neck, mid-hip.
+OPENPOSE_ARM = {"left": (5, 6, 7), "right": (2, 3, 4)}
+OPENPOSE_NECK, OPENPOSE_MID_HIP = 1, 8
+
+
+def read_openpose(folder: Path) -> dict[str, np.ndarray]:
+    """{"body": (T, 25, 3), "left_hand", "right_hand": (T, 21, 3)} x, y px and confidence from one JSON per frame
+    (sorted by name); frames without a person are NaN with confidence 0."""
+    files = sorted(Path(folder).glob("*_keypoints.json"))
+    if not files:
+        raise SystemExit(f"no OpenPose *_keypoints.json under {Path(folder).resolve()}; pass --clip with the folder "
+                         "that holds video.mp4 and openpose/")
+    out = {"body": np.zeros((len(files), 25, 3)), "left_hand": np.zeros((len(files), 21, 3)),
+           "right_hand": np.zeros((len(files), 21, 3))}
+    for t, path in enumerate(files):
+        people = json.loads(path.read_text()).get("people", [])
+        if not people:
+            continue
+
+        def box_area(person: dict) -> float:
+            p = np.asarray(person["pose_keypoints_2d"], np.float64).reshape(-1, 3)
+            seen = p[p[:, 2] > 0, :2]
+            return float(np.prod(seen.max(0) - seen.min(0))) if len(seen) > 1 else 0.0
+
+        person = max(people, key=box_area)
+        for key, name in (("body", "pose_keypoints_2d"), ("left_hand", "hand_left_keypoints_2d"),
+                          ("right_hand", "hand_right_keypoints_2d")):
+            values = np.asarray(person.get(name) or [], np.float64)
+            if values.size == out[key][t].size:
+                out[key][t] = values.reshape(out[key][t].shape)
+    for key, threshold in (("body", OPENPOSE_BODY_THRESHOLD), ("left_hand", OPENPOSE_HAND_THRESHOLD),
+                           ("right_hand", OPENPOSE_HAND_THRESHOLD)):
+        unseen = out[key][..., 2] < threshold
+        out[key][..., :2][unseen] = np.nan
+    return out
+
+
+def torso_height_px(openpose: dict[str, np.ndarray], body_model: Any) -> dict[str, Any]:
+    """{"px", "definition"}: the clip's torso height (module docstring)."""
+    from tamaththul3d.kinematics.skeleton import L_SHOULDER, NECK, PELVIS, R_SHOULDER
+
+    body = openpose["body"][..., :2]
+    neck_hip = np.linalg.norm(body[:, OPENPOSE_NECK] - body[:, OPENPOSE_MID_HIP], axis=-1)
+    if np.isfinite(neck_hip).mean() >= 0.5:
+        return {"px": float(np.nanmedian(neck_hip)), "definition": "OpenPose neck -> mid-hip, median"}
+    width = np.linalg.norm(body[:, OPENPOSE_ARM["left"][0]] - body[:, OPENPOSE_ARM["right"][0]], axis=-1)
+    rest = np.asarray(body_model.J_template)
+    ratio = np.linalg.norm(rest[NECK] - rest[PELVIS]) / np.linalg.norm(rest[L_SHOULDER] - rest[R_SHOULDER])
+    return {"px": float(np.nanmedian(width) * ratio), "shoulder_width_px": float(np.nanmedian(width)),
+            "body_model_torso_to_shoulder_ratio": round(float(ratio), 4),
+            "definition": "OpenPose shoulder width (median) x the body model's rest torso / shoulder-width ratio "
+                          "(the hips are not seen)"}
+
+
+def _score(pred: np.ndarray, ref: np.ndarray, torso_px: float, box_px: np.ndarray) -> dict[str, Any]:
+    """Mean 2D distance of pred from ref ((T, 2) or (T, J, 2), mean over J per frame) over frames where both are
+    finite: px, % of the torso height, % of the signer box height, frames."""
+    d = np.linalg.norm(pred - ref, axis=-1)
+    if d.ndim == 2:
+        d = np.where(np.isfinite(d).all(-1), d.mean(-1), np.nan)
+    ok = np.isfinite(d)
+    if not ok.any():
+        return {"px": None, "torso_percent": None, "box_percent": None, "frames": 0}
+    return {"px": round(float(d[ok].mean()), 3), "torso_percent": round(float(100.0 * d[ok].mean() / torso_px), 3),
+            "box_percent": round(float(100.0 * np.nanmean(d[ok] / box_px[ok])), 3), "frames": int(ok.sum())}
+
+
+def score_clip(tables: dict[str, Any], openpose: dict[str, np.ndarray], body_model: Any, camera: str,
+               stages: tuple[str, ...]) -> dict[str, Any]:
+    """The figures of the module docstring for one annotated clip (tables by name, as the shard worker returns)."""
+    from realvideo import TABLE_OF
+
+    from tamaththul3d import schemas
+    from tamaththul3d.operators import image_agreement as ia
+    from tamaththul3d.operators.keypoints import landmarks_in_image
+
+    keypoints, hands, detections = ia.stage_inputs(tables)
+    n = keypoints.num_rows
+    if len(openpose["body"]) != n:
+        raise SystemExit(f"the OpenPose folder has {len(openpose['body'])} frames, the video {n}; they must be "
+                         "the same frames")
+    torso = torso_height_px(openpose, body_model)
+    box = schemas.column_to_numpy(detections, "person_box", np.float64)
+    box_px = np.where(box[:, 3] > box[:, 1], box[:, 3] - box[:, 1], np.nan)
+    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)
+    seen = (schemas.column_to_numpy(keypoints, "keypoints_conf", np.float64) >= ia.MIN_KEYPOINT_CONF) \
+        & landmarks_in_image(kp, keypoints.column("image_width").to_numpy(), keypoints.column("image_height").to_numpy())
+    kp = np.where(seen[..., None], kp, np.nan)
+    mano = list(ia.MANO_FROM_MEDIAPIPE)
+    out: dict[str, Any] = {"frames": n, "torso_height": torso, "avatar": {}, "mediapipe": {}}
+    for side in ia.SIDES:
+        ref_arm = openpose["body"][:, list(OPENPOSE_ARM[side]), :2]
+        ref_hand = openpose[f"{side}_hand"][:, mano, :2]
+        lm = schemas.column_to_numpy(hands, f"{side}_keypoints_2d", np.float64)
+        found = hands.column(f"{side}_present").to_numpy(zero_copy_only=False).astype(bool)
+        lm = np.where(found[:, None, None], lm, np.nan)
+        mp = {name: _score(kp[:, landmark], ref_arm[:, j], torso["px"], box_px)
+              for j, (name, landmark) in enumerate(zip(ia.ARM_NAMES, ia.ARM_LANDMARKS[side]))}
+        mp["wrist_hand_landmark"] = _score(lm[:, 0], ref_arm[:, 2], torso["px"], box_px)
+        mp["hand"] = _score(lm[:, mano], ref_hand, torso["px"], box_px)
+        out["mediapipe"][side] = mp
+    for stage in stages:
+        table = tables[TABLE_OF[stage]]
+        uv = ia.project_points(ia.table_joints(table, body_model), table, camera)
+        out["avatar"][stage] = {}
+        for side in ia.SIDES:
+            ref_arm = openpose["body"][:, list(OPENPOSE_ARM[side]), :2]
+            figures = {name: _score(uv[:, joint], ref_arm[:, j], torso["px"], box_px)
+                       for j, (name, joint) in enumerate(zip(ia.ARM_NAMES, ia.ARM_JOINTS[side]))}
+            figures["hand"] = _score(uv[:, list(ia.HAND_JOINTS[side])], openpose[f"{side}_hand"][:, mano, :2],
+                                     torso["px"], box_px)
+            out["avatar"][stage][side] = figures
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    from realvideo import STAGES, embedded_worker, parse_sets
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--clip", type=Path, default=DEFAULT_CLIP, help="folder with video.mp4 and openpose/")
+    ap.add_argument("--model-dir", type=Path, default=None,
+                    help="folder with smplx/SMPLX_NEUTRAL.npz (default: a fresh stand-in in a temp folder)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="config override (repeatable)")
+    ap.add_argument("--json", action="store_true", help="print the JSON object only, on one line")
+    args = ap.parse_args(argv)
+    video = args.clip / "video.mp4"
+    if not video.is_file():
+        raise SystemExit(f"{video.resolve()} not found; pass --clip with the folder that holds video.mp4 and "
+                         "openpose/ (the shared reference clip is ../shared/data/reference/wlasl_30385)")
+    openpose = read_openpose(args.clip / "openpose")
+    overrides = parse_sets(args.set)
+    worker, config, model_dir = embedded_worker(args.model_dir, overrides)
+    from tamaththul3d.kinematics.body_model import load_body_model
+
+    body_model = load_body_model(model_dir)
+    result = worker.annotate_video(args.clip.name, str(video))
+    tables = {**result.tables, **worker.run_geometry(result.tables)}
+    out = {"benchmark": "avatar and MediaPipe inputs against OpenPose BODY_25 + hands (embedded default)",
+           "clip": args.clip.name, "config_overrides": overrides, "body_model": str(body_model.identity),
+           **score_clip(tables, openpose, body_model, config.body.camera, STAGES)}
+    print(json.dumps(out, indent=None if args.json else 1))
+    return out
+
+
+if __name__ == "__main__":
+    main()
