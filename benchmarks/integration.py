@@ -38,6 +38,17 @@ Prints one JSON object. Everything runs on one thread (torch.set_num_threads(1))
   The ablation's `diagnostic_elbow_solve_only_eq4` row is Eq. 4 alone (the old `paper` mode, forearm swung).
 - modularity: the full chain with the "good" and the "poor" synthetic body estimator and the same hand estimator;
   hand_difference_mm on per-hand PA-MPVPE, hand_difference_cam_mm on the camera-frame hand error.
+- depth_and_contact (new scenes and observations: the figures above do not change):
+  `wrist_depth_error_mm`: mean |error| of each wrist's depth (camera z) relative to the pelvis and relative to the
+  head joint, per stage (body, aligned, refined, smoothed) and for the observed MediaPipe world landmarks (hip-
+  relative wrist depth), on `--depth-videos` corpus videos observed as the corpus is (`default`) and with
+  MediaPipe-like world-landmark depth errors (`mediapipe_like_depth`: synthetic.observations.MEDIAPIPE_LIKE_DEPTH,
+  depth pulled halfway to the torso plane, noise a quarter of the distance from it);
+  `contact`: `--contact-scenes` scenes per kind (synthetic.motion.contact_sequence: the right index fingertip on
+  the chin, "face", or on the left palm, "hand", frames 35-65 of 90), observed with the MediaPipe-like depth
+  errors, through the chain: the median right-hand surface distance to the head / the left hand over the contact
+  frames (mm, 0 where they overlap; operators.contact_metrics.surface_gaps) and the penetration p95 over all
+  frames (mm), for the ground truth itself and per stage.
 """
 from __future__ import annotations
 
@@ -81,6 +92,80 @@ def build_shard(body_model, seed: int, videos: int, frames: int, body_quality: s
     tables = {k: pa.concat_tables([o[k] for o in obs]) for k in obs[0]}
     tables["gt"] = pa.concat_tables([ground_truth_table(seq, body_model) for _, seq in corpus])
     return tables
+
+
+def wrist_depth_errors_mm(table: pa.Table, gt_joints: np.ndarray, body_model) -> dict[str, float]:
+    """Mean |error| (mm) of the wrists' camera depth relative to the pelvis and to the head joint, both sides."""
+    from tamaththul3d.kinematics.skeleton import HEAD
+
+    joints = m.posed_joints(m.table_params(table), body_model)
+    out = {}
+    for name, ref in (("pelvis_relative", 0), ("head_relative", HEAD)):
+        pred = joints[:, [L_WRIST, R_WRIST], 2] - joints[:, [ref], 2]
+        true = gt_joints[:, [L_WRIST, R_WRIST], 2] - gt_joints[:, [ref], 2]
+        out[name] = float(np.abs(pred - true).mean() * 1000.0)
+    return out
+
+
+def observed_wrist_depth_error_mm(keypoints: pa.Table, gt_joints: np.ndarray) -> float:
+    """Mean |error| (mm) of MediaPipe's world-landmark wrist depth (15, 16) relative to its hip midpoint (its
+    origin) against the truth's wrist depth relative to the hip-joint midpoint."""
+    from tamaththul3d.kinematics.skeleton import L_HIP, R_HIP
+
+    world = schemas.column_to_numpy(keypoints, "world_landmarks", np.float64)
+    observed = world[:, [15, 16], 2]
+    true = gt_joints[:, [L_WRIST, R_WRIST], 2] - 0.5 * (gt_joints[:, [L_HIP], 2] + gt_joints[:, [R_HIP], 2])
+    return float(np.nanmean(np.abs(observed - true)) * 1000.0)
+
+
+def depth_figures(body_model, ops, seed: int, videos: int, frames: int) -> dict[str, Any]:
+    """`wrist_depth_error_mm` of the module docstring: per observation model, per stage."""
+    from tamaththul3d.synthetic.observations import MEDIAPIPE_LIKE_DEPTH, KeypointNoise
+
+    corpus = generate_corpus(seed, videos, (frames, frames))
+    gt = pa.concat_tables([ground_truth_table(seq, body_model) for _, seq in corpus])
+    gt_joints = m.posed_joints(m.table_params(gt), body_model)
+    out: dict[str, Any] = {}
+    for name, noise in (("default", KeypointNoise()), ("mediapipe_like_depth", KeypointNoise(**MEDIAPIPE_LIKE_DEPTH))):
+        obs = [observe(seq, body_model, seed, keypoint_noise=noise) for _, seq in corpus]
+        tables = {k: pa.concat_tables([o[k] for o in obs]) for k in obs[0]}
+        chain = run_chain(ops, tables)
+        out[name] = {"observed_world_landmarks": observed_wrist_depth_error_mm(tables["keypoints"], gt_joints),
+                     **{stage: wrist_depth_errors_mm(t, gt_joints, body_model) for stage, t in (
+                         ("body", body_as_table(tables)), ("aligned", chain["aligned"]),
+                         ("refined", chain["refined"]), ("smoothed", chain["smoothed"]))}}
+    out["videos"], out["frames_per_video"] = videos, frames
+    return out
+
+
+def contact_figures(body_model, ops, seed: int, scenes: int) -> dict[str, Any]:
+    """`contact` of the module docstring: per kind, the truth's and each stage's contact distance and penetration."""
+    from tamaththul3d.kinematics.surface import part_vertex_ids
+    from tamaththul3d.operators.contact_metrics import surface_gaps
+    from tamaththul3d.synthetic.motion import CONTACT_KINDS, contact_sequence
+    from tamaththul3d.synthetic.observations import MEDIAPIPE_LIKE_DEPTH, KeypointNoise
+
+    parts, faces = part_vertex_ids(body_model), np.asarray(body_model.faces)
+    span = (35, 65)
+    out: dict[str, Any] = {"contact_frames": list(span), "scenes_per_kind": scenes}
+    for kind in CONTACT_KINDS:
+        per_stage: dict[str, dict[str, list[np.ndarray]]] = {}
+        for i in range(scenes):
+            seq = contact_sequence(seed + i, body_model, kind, contact_span=span)
+            tables = observe(seq, body_model, seed, keypoint_noise=KeypointNoise(**MEDIAPIPE_LIKE_DEPTH))
+            chain = run_chain(ops, tables)
+            for stage, table in (("ground_truth", ground_truth_table(seq, body_model)),
+                                 ("body", body_as_table(tables)), ("refined", chain["refined"]),
+                                 ("smoothed", chain["smoothed"])):
+                gaps = surface_gaps(m.posed_vertices(m.table_params(table), body_model), faces, parts)
+                gap = gaps["head" if kind == "face" else "hand"][span[0]:span[1] + 1, 1]
+                slot = per_stage.setdefault(stage, {"distance": [], "penetration": []})
+                slot["distance"].append(np.maximum(gap, 0.0))
+                slot["penetration"].append(gaps["penetration"].ravel())
+        out[kind] = {stage: {"distance_mm": float(np.median(np.concatenate(v["distance"])) * 1000.0),
+                             "penetration_p95_mm": float(np.percentile(np.concatenate(v["penetration"]), 95) * 1000.0)}
+                     for stage, v in per_stage.items()}
+    return out
 
 
 def make_operators(config: Config, body_model) -> dict[str, Any]:
@@ -359,6 +444,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--model", default=None, help="SMPLX_NEUTRAL.npz or its folder (default: official, else stand-in)")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="config override (repeatable), e.g. refine.joints=shoulders_elbows")
+    ap.add_argument("--depth-videos", type=int, default=4, help="corpus videos of the wrist depth figures (0: off)")
+    ap.add_argument("--contact-scenes", type=int, default=2, help="contact scenes per kind (0: off)")
     args = ap.parse_args(argv)
     if args.videos < 20 or args.frames < 150:
         print("note: issue 3 asks for at least 20 videos x 150 frames", file=sys.stderr)
@@ -498,6 +585,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "align_methods": methods,
         "modularity": modularity,
         "mesh_stride": args.mesh_stride, "wrist_range_scale": args.wrist_range_scale,
+        "depth_and_contact": {
+            "wrist_depth_error_mm": depth_figures(body_model, ops, args.seed + 1000, args.depth_videos, args.frames)
+            if args.depth_videos > 0 else None,
+            "contact": contact_figures(body_model, ops, args.seed, args.contact_scenes)
+            if args.contact_scenes > 0 else None},
     }
     floors = {
         "chain_us_per_frame<=1000": ours_us <= 1000,

@@ -733,3 +733,111 @@ def video_uri(seq: SyntheticSequence) -> str:
     """The frame-source URI of a synthetic video (workflow/frames.py): its id, length, size and rate."""
     return (f"synthetic://{seq.video_id}?frames={seq.num_frames}&width={seq.image_width}"
             f"&height={seq.image_height}&fps={seq.fps:g}")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Contact scenes
+# ---------------------------------------------------------------------------------------------------------------
+
+#: Where `contact_sequence` brings the right index fingertip: the chin, or the left palm.
+CONTACT_KINDS = ("face", "hand")
+#: Right arm joints `contact_sequence` turns to reach the contact (body_pose rows: SMPL-X joint - 1).
+CONTACT_ARM_JOINTS = (R_COLLAR, R_SHOULDER, R_ELBOW)
+#: Frames over which the reach blends in before the contact span and out after it (minimum jerk).
+CONTACT_RAMP_FRAMES = 10
+#: How far off the target surface, along its normal, the fingertip vertex is aimed (metres): the fingertip vertex
+#: is the finger's end, and its pad reaches a few mm further round; this keeps the truth's penetration small.
+CONTACT_STANDOFF_M = 0.006
+
+
+def contact_vertices(body_model) -> dict[str, int]:
+    """Rest-pose mesh vertices of the contact scenes: {"fingertip": the right index fingertip (the right index3
+    vertex farthest along the rest arm, -x), "chin": the jaw vertex farthest forward and down (max z - y), "palm":
+    the left wrist vertex nearest a point 3 cm on the palm side (-y) of the wrist -> middle-knuckle midpoint}.
+    body_model: a kinematics.body_model.BodyModel (its skinning weights, rest vertices and joints)."""
+    from tamaththul3d.kinematics.skeleton import JAW, LEFT_HAND_JOINTS, RIGHT_HAND_JOINTS
+
+    v = np.asarray(body_model.v_template)
+    joints = np.asarray(body_model.J_template)
+    owner = np.asarray(body_model.lbs_weights).argmax(-1)
+    index3, left_middle1 = RIGHT_HAND_JOINTS[2], LEFT_HAND_JOINTS[3]
+    tip = np.flatnonzero(owner == index3)
+    chin = np.flatnonzero(owner == JAW)
+    palm = np.flatnonzero(owner == L_WRIST)
+    palm_point = 0.5 * (joints[L_WRIST] + joints[left_middle1]) - np.array([0.0, 0.03, 0.0])
+    return {"fingertip": int(tip[np.argmin(v[tip, 0])]), "chin": int(chin[np.argmax(v[chin, 2] - v[chin, 1])]),
+            "palm": int(palm[np.argmin(np.linalg.norm(v[palm] - palm_point, axis=-1))])}
+
+
+def _rigid_vertex_frame(body_model, betas, rest_joints, vertex: int, standoff_m: float = 0.0):
+    """(main skinning joint j, (T, 3) the vertex's rest offset from joint j for the frames' betas, plus standoff_m
+    along its rest normal): a vertex moved rigidly with joint j is glob_j @ offset + joint_j (no pose blend
+    shapes), what `contact_sequence` aims with. betas (T, B), rest_joints (T, 55, 3) torch float64."""
+    import torch
+
+    from tamaththul3d.kinematics.surface import vertex_normals
+
+    j = int(np.asarray(body_model.lbs_weights)[vertex].argmax())
+    dirs = torch.from_numpy(np.array(body_model.shapedirs[vertex], np.float64)[:, :betas.shape[-1]])
+    rest = torch.from_numpy(np.array(body_model.v_template[vertex], np.float64)) + betas @ dirs.T
+    normal = vertex_normals(torch.from_numpy(np.array(body_model.v_template, np.float64)), body_model.faces)[vertex]
+    return j, rest - rest_joints[:, j] + standoff_m * normal
+
+
+def contact_sequence(seed: int, body_model, kind: str = "face", num_frames: int = 90, fps: float = 30.0,
+                     contact_span: tuple[int, int] = (35, 65), iterations: int = 100) -> SyntheticSequence:
+    """A synthetic video (`generate_sequence(seed, num_frames, fps)`, no cuts) whose right index fingertip touches
+    the chin (kind "face") or the left palm (kind "hand") on the frames of `contact_span` (first, last), reaching
+    there and back over CONTACT_RAMP_FRAMES frames.
+
+    The reach turns the right collar, shoulder and elbow (`CONTACT_ARM_JOINTS`) by the smallest rotations (Adam,
+    `iterations` steps, a small ridge on the turn) that put the fingertip vertex on the target vertex
+    (`contact_vertices`; CONTACT_STANDOFF_M off its surface), both moved rigidly with their main joint; the full
+    mesh, with its blend shapes, can
+    differ by a few mm, which the ground truth's own contact distance shows. body_model: the model whose mesh
+    the contact is made on. Same arguments -> identical arrays.
+    """
+    import torch
+
+    from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
+
+    if kind not in CONTACT_KINDS:
+        raise ValueError(f"kind must be one of {CONTACT_KINDS}, got {kind!r}")
+    first, last = contact_span
+    if not (CONTACT_RAMP_FRAMES <= first <= last < num_frames - CONTACT_RAMP_FRAMES):
+        raise ValueError(f"contact_span {contact_span} must lie inside the {num_frames} frames with "
+                         f"{CONTACT_RAMP_FRAMES} frames to spare at each end")
+    seq = generate_sequence(seed, num_frames, fps, video_id=f"synthetic-contact-{kind}-{seed}")
+    marks = contact_vertices(body_model)
+    rows = np.arange(first, last + 1)
+    t = lambda a: torch.as_tensor(np.asarray(a, np.float64)[rows])  # noqa: E731
+    betas = t(seq.betas)
+    rest_joints = body_model.rest_joints(betas)
+    base = body_model.full_pose_rotmats(t(seq.global_orient), t(seq.body_pose), t(seq.jaw_pose),
+                                        t(seq.left_hand_pose), t(seq.right_hand_pose))
+    arm = list(CONTACT_ARM_JOINTS)
+    delta = torch.zeros(len(rows), len(arm), 3, dtype=torch.float64, requires_grad=True)
+    tip_joint, tip_offset = _rigid_vertex_frame(body_model, betas, rest_joints, marks["fingertip"])
+    target_joint, target_offset = _rigid_vertex_frame(body_model, betas, rest_joints,
+                                                      marks["chin" if kind == "face" else "palm"], CONTACT_STANDOFF_M)
+    optimiser = torch.optim.Adam([delta], lr=0.04)
+    for _ in range(iterations):
+        rotmats = base.clone()
+        rotmats[:, arm] = base[:, arm] @ rotvec_to_rotmat(delta)
+        glob, joints = body_model.joints_forward(rotmats, rest_joints)
+        tip = torch.einsum("tij,tj->ti", glob[:, tip_joint], tip_offset) + joints[:, tip_joint]
+        target = torch.einsum("tij,tj->ti", glob[:, target_joint], target_offset) + joints[:, target_joint]
+        loss = ((tip - target) ** 2).sum() + 1e-4 * (delta ** 2).sum()
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    # Blend: the span's turns in full, ramped in and out with minimum jerk from the span's end frames.
+    turns = np.zeros((num_frames, len(arm), 3))
+    turns[rows] = delta.detach().numpy()
+    ramp = _minimum_jerk(np.arange(1, CONTACT_RAMP_FRAMES + 1) / (CONTACT_RAMP_FRAMES + 1))
+    turns[first - CONTACT_RAMP_FRAMES:first] = ramp[:, None, None] * turns[first]
+    turns[last + 1:last + 1 + CONTACT_RAMP_FRAMES] = ramp[::-1, None, None] * turns[last]
+    body_pose = seq.body_pose.reshape(num_frames, -1, 3).copy()
+    local = rotvec_to_rotmat(torch.as_tensor(body_pose[:, [j - 1 for j in arm]]))
+    body_pose[:, [j - 1 for j in arm]] = rotmat_to_rotvec(local @ rotvec_to_rotmat(torch.as_tensor(turns))).numpy()
+    return replace(seq, body_pose=body_pose.reshape(num_frames, -1))

@@ -54,7 +54,7 @@ from .motion import SyntheticSequence, rng_for
 __all__ = [
     "BodyNoise", "HandNoise", "KeypointNoise", "BODY_QUALITIES", "HANDS_METADATA", "PosedJoints", "observe",
     "ground_truth_table", "pose_parameters", "pose_ground_truth", "hand_keypoints_21", "mediapipe_points",
-    "resolve_body_noise",
+    "resolve_body_noise", "MEDIAPIPE_LIKE_DEPTH", "depth_errors",
 ]
 
 TABLES = ("keypoints", "detections", "body", "hands")
@@ -167,6 +167,11 @@ class KeypointNoise:
     pixel_px: 2D noise; low_conf_rate: share of landmark-frames that come out as low-confidence outliers, with
     outlier_px noise and confidence in low_conf_range; world_m: noise of the world landmarks (metres);
     person_box_px: noise of the signer box corners.
+    World-landmark depth errors like MediaPipe's (off by default, so default observations stay as they were):
+    each landmark's depth (camera z) relative to the torso plane (the mean depth of the shoulders and hips,
+    landmarks 11, 12, 23, 24) is pulled towards that plane by `world_depth_pull` (0: kept, 1: flattened onto it),
+    plus Gaussian depth noise of `world_depth_noise_per_m` metres per metre of the true distance from the plane
+    (a hand 0.4 m in front of the chest at 0.25 gets 0.1 m of depth noise). `MEDIAPIPE_LIKE_DEPTH` holds a set.
     """
     pixel_px: float = 2.0
     low_conf_rate: float = 0.03
@@ -174,6 +179,27 @@ class KeypointNoise:
     low_conf_range: tuple[float, float] = (0.05, 0.35)
     world_m: float = 0.01
     person_box_px: float = 3.0
+    world_depth_pull: float = 0.0
+    world_depth_noise_per_m: float = 0.0
+
+
+#: World-landmark depth errors of the kind MediaPipe Pose shows: depth pulled halfway to the torso plane, noise a
+#: quarter of the distance from it. A modelling choice (depth flattening and distance-dependent depth noise are
+#: the qualitative behaviour of monocular world landmarks); no clip chose these values.
+MEDIAPIPE_LIKE_DEPTH = {"world_depth_pull": 0.5, "world_depth_noise_per_m": 0.25}
+#: MediaPipe Pose landmarks whose mean depth is the torso plane of the depth-error model: shoulders and hips.
+TORSO_PLANE_LANDMARKS = (11, 12, 23, 24)
+
+
+def depth_errors(world: np.ndarray, pull: float, noise_per_m: float, rng: np.random.Generator) -> np.ndarray:
+    """(T, P, 3) world landmarks with KeypointNoise's depth errors (its docstring): z relative to the torso plane
+    (mean z of TORSO_PLANE_LANDMARKS per frame) times (1 - pull), plus N(0, noise_per_m |z - plane|) noise.
+    world: (T, P, 3) metres, camera-aligned axes (z away from the camera)."""
+    out = np.array(world, np.float64, copy=True)
+    plane = out[:, list(TORSO_PLANE_LANDMARKS), 2].mean(-1, keepdims=True)             # (T, 1)
+    offset = out[..., 2] - plane
+    out[..., 2] = plane + (1.0 - pull) * offset + rng.normal(0.0, 1.0, offset.shape) * noise_per_m * np.abs(offset)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -397,6 +423,9 @@ def _keypoints(seq: SyntheticSequence, pose: PosedJoints, rng_stream, noise: Key
     kp2d = true_2d + rng.normal(0.0, 1.0, true_2d.shape) * sigma
     mid_hip = (points[:, 23] + points[:, 24]) / 2
     world = points - mid_hip[:, None] + rng.normal(0.0, noise.world_m, points.shape)
+    if noise.world_depth_pull or noise.world_depth_noise_per_m:   # its own stream: the draws above stay the same
+        world = depth_errors(world, noise.world_depth_pull, noise.world_depth_noise_per_m,
+                             rng_stream("keypoints", "world_depth"))
     return schemas.build_table("keypoints", {
         **_keys(seq), **_image_size(seq), "pose_detected": np.ones(n, bool), "keypoints_2d": kp2d,
         "keypoints_conf": conf, "world_landmarks": world})

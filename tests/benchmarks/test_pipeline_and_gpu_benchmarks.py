@@ -126,7 +126,7 @@ def test_integration_quick_mode_figures_that_are_not_timings(standin_model_dir, 
     integration = _load("integration")
     out = integration.main(["--json", "--videos", "4", "--frames", "60", "--reference-frames", "2",
                             "--batched-reference-frames", "20", "--mesh-stride", "10",
-                            "--model", str(standin_model_dir)])
+                            "--depth-videos", "1", "--contact-scenes", "0", "--model", str(standin_model_dir)])
     capsys.readouterr()
     timing = {"chain_us_per_frame<=1000", "speedup>=100"}
     failed = {k for k, ok in out["floors"].items() if not ok and k not in timing}
@@ -134,6 +134,11 @@ def test_integration_quick_mode_figures_that_are_not_timings(standin_model_dir, 
     assert out["wrist_rotation_error_max_rad"] < 1e-5 and out["broken_wrist_rate_aligned"] == 0.0
     assert out["jitter_reduction"] >= 0.8
     assert out["batched_smplx_reference_frames"] == 20 and out["batched_smplx_reference_us_per_frame"] > 0
+    depth = out["depth_and_contact"]["wrist_depth_error_mm"]
+    assert out["depth_and_contact"]["contact"] is None and depth["videos"] == 1
+    # The depth-error model makes MediaPipe's world wrists worse; the chain does not read them (yet).
+    assert depth["mediapipe_like_depth"]["observed_world_landmarks"] > depth["default"]["observed_world_landmarks"]
+    assert depth["default"]["smoothed"]["pelvis_relative"] > 0
 
 
 @pytest.mark.slow

@@ -1,0 +1,92 @@
+"""Synthetic ground truth that can show depth errors: MediaPipe-like world-landmark depth errors, and scenes where
+the right index fingertip touches the chin or the left palm."""
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+from tamaththul3d import schemas
+from tamaththul3d.kinematics.surface import part_vertex_ids
+from tamaththul3d.operators.contact_metrics import surface_gaps, table_vertices
+from tamaththul3d.synthetic import generate_sequence
+from tamaththul3d.synthetic.motion import CONTACT_RAMP_FRAMES, contact_sequence, contact_vertices
+from tamaththul3d.synthetic.observations import (
+    MEDIAPIPE_LIKE_DEPTH, TORSO_PLANE_LANDMARKS, KeypointNoise, depth_errors, ground_truth_table, observe,
+)
+
+
+def test_depth_errors_pull_towards_the_torso_plane_with_noise_growing_with_distance():
+    rng = np.random.default_rng(0)
+    world = rng.normal(0.0, 0.3, (4000, 33, 3))
+    plane = world[:, list(TORSO_PLANE_LANDMARKS), 2].mean(-1, keepdims=True)
+    flat = depth_errors(world, 1.0, 0.0, np.random.default_rng(1))
+    np.testing.assert_allclose(flat[..., 2], np.broadcast_to(plane, flat[..., 2].shape), atol=1e-12)
+    np.testing.assert_array_equal(flat[..., :2], world[..., :2])
+    half = depth_errors(world, 0.5, 0.0, np.random.default_rng(1))
+    np.testing.assert_allclose(half[..., 2] - plane, 0.5 * (world[..., 2] - plane), atol=1e-12)
+    noisy = depth_errors(world, 0.0, 0.25, np.random.default_rng(2))
+    offset = np.abs(world[..., 2] - plane)
+    error = noisy[..., 2] - world[..., 2]
+    for lo, hi in ((0.05, 0.1), (0.3, 0.4)):
+        band = (offset >= lo) & (offset < hi)
+        assert np.std(error[band] / offset[band]) == pytest.approx(0.25, rel=0.05)
+
+
+def assert_same_table(a, b) -> None:
+    """Column by column, NaN equal to NaN (missing hands are NaN)."""
+    assert a.schema.names == b.schema.names
+    for name in a.schema.names:
+        if pa.types.is_fixed_size_list(a.schema.field(name).type):
+            np.testing.assert_array_equal(schemas.column_to_numpy(a, name, np.float64),
+                                          schemas.column_to_numpy(b, name, np.float64), err_msg=name)
+        else:
+            assert a.column(name).equals(b.column(name)), name
+
+
+def test_default_observations_are_unchanged_and_depth_errors_touch_only_the_world_depth(body_model):
+    seq = generate_sequence(3, 30)
+    plain = observe(seq, body_model, 0)
+    zero = observe(seq, body_model, 0, keypoint_noise=KeypointNoise(world_depth_pull=0.0))
+    deep = observe(seq, body_model, 0, keypoint_noise=KeypointNoise(**MEDIAPIPE_LIKE_DEPTH))
+    for name in plain:
+        assert_same_table(plain[name], zero[name])
+    for column in ("keypoints_2d", "keypoints_conf"):
+        assert plain["keypoints"].column(column).equals(deep["keypoints"].column(column))
+    a, b = (schemas.column_to_numpy(t["keypoints"], "world_landmarks", np.float64) for t in (plain, deep))
+    np.testing.assert_array_equal(a[..., :2], b[..., :2])
+    assert np.abs(a[..., 2] - b[..., 2]).mean() > 0.01
+    for name in ("body", "hands", "detections"):
+        assert_same_table(plain[name], deep[name])
+
+
+@pytest.mark.parametrize("kind", ["face", "hand"])
+def test_contact_scene_touches_on_its_span_and_keeps_the_rest_of_the_motion(body_model, kind):
+    span = (12, 20)
+    n = span[1] + CONTACT_RAMP_FRAMES + 2
+    seq = contact_sequence(4, body_model, kind, num_frames=n, contact_span=span)
+    again = contact_sequence(4, body_model, kind, num_frames=n, contact_span=span)
+    np.testing.assert_array_equal(seq.body_pose, again.body_pose)
+    base = generate_sequence(4, n, video_id=seq.video_id)
+    before = span[0] - CONTACT_RAMP_FRAMES
+    np.testing.assert_allclose(seq.body_pose[:before], base.body_pose[:before], atol=1e-12)
+    np.testing.assert_array_equal(seq.right_hand_pose, base.right_hand_pose)
+    gt = ground_truth_table(seq, body_model)
+    rows = np.arange(n)
+    gaps = surface_gaps(table_vertices(gt, body_model, rows), np.asarray(body_model.faces), part_vertex_ids(body_model))
+    gap_mm = 1000.0 * gaps["head" if kind == "face" else "hand"][:, 1]
+    on = gap_mm[span[0]:span[1] + 1]
+    assert np.abs(np.median(on)) < 10.0, on                 # the surfaces meet (to the rigid aim's few mm)
+    if kind == "face":                                      # (the base motion's hands may meet at rest)
+        base_gaps = surface_gaps(table_vertices(ground_truth_table(base, body_model), body_model, rows),
+                                 np.asarray(body_model.faces), part_vertex_ids(body_model))
+        assert np.median(1000.0 * base_gaps["head"][span[0]:span[1] + 1, 1]) > np.median(on) + 20.0
+    with pytest.raises(ValueError, match="kind"):
+        contact_sequence(4, body_model, "elbow")
+
+
+def test_contact_vertices_lie_on_their_parts(body_model):
+    marks = contact_vertices(body_model)
+    parts = part_vertex_ids(body_model)
+    assert marks["fingertip"] in parts["right_hand"] and marks["palm"] in parts["left_hand"]
+    assert marks["chin"] in parts["head"]
