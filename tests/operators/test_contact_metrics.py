@@ -128,3 +128,25 @@ def test_surface_contact_on_the_standin_mesh_with_a_frame_stride(body_model):
                                                                             abs=0.01)
     with pytest.raises(ValueError, match="frame_stride"):
         cm.surface_contact(table, hands, keypoints, None, body_model, frame_stride=0)
+
+
+def test_quality_fields_come_with_and_without_a_faces_table(body_model):
+    from geometry_cases import make_detections
+
+    from tamaththul3d.workflow.release import quality
+
+    table, hands, _truth = make_case(body_model, n=6)
+    parts = {"keypoints": fill_table("keypoints", 6, {}), "hands": hands, "detections": make_detections(6)}
+    runs = {"v0": (0, 6)}
+    evidence = {name: (t, runs) for name, t in parts.items()}
+    joints = np.zeros((6, 55, 3))
+    without = quality.video_image_agreement(evidence, "v0", table, joints, body_model)
+    faces = fill_table("faces", 6, {"face_detected": np.zeros(6, bool)})
+    with_faces = quality.video_image_agreement({**evidence, "faces": (faces, runs)}, "v0", table, joints, body_model)
+    assert set(quality.CONTACT_FIELDS) <= set(without)
+    for name in quality.CONTACT_FIELDS:
+        assert without[name] == with_faces[name], name     # no face found: the pose face keypoints either way
+    assert without["left_hand_head_distance_off_face_mm"] > 0
+    # A faces table that does not hold the video's frames is left out, not fatal.
+    short = {**evidence, "faces": (faces.slice(0, 3), {"v0": (0, 3)})}
+    assert quality.video_image_agreement(short, "v0", table, joints, body_model) == without
