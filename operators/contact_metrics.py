@@ -114,18 +114,35 @@ def surface_gaps(vertices: np.ndarray, faces: np.ndarray, parts: dict[str, np.nd
 
     head / hand: the smallest signed distance of the hand's vertices to the head / other hand surface;
     penetration: the largest depth of a hand vertex inside the head, torso or other hand (0 where none).
-    faces: (F, 3) the mesh's triangles; parts: `kinematics.surface.part_vertex_ids`."""
+    faces: (F, 3) the mesh's triangles; parts: `kinematics.surface.part_vertex_ids`. Both hands are queried
+    against one tree per frame and part; the torso only on frames where a hand's bounding box meets the torso's
+    (outside it no hand vertex can be inside the torso)."""
     vertices = np.asarray(vertices, np.float64)
     normals = vertex_normals(torch.from_numpy(vertices), faces).numpy()
-    out: dict[str, list[np.ndarray]] = {"head": [], "hand": [], "penetration": []}
-    for k, side in enumerate(SIDES):
-        own = vertices[:, parts[f"{side}_hand"]]
-        gap = {target: signed_distances(own, vertices[:, parts[target]], normals[:, parts[target]]).min(-1)
-               for target in ("head", "torso", f"{SIDES[1 - k]}_hand")}
-        out["head"].append(gap["head"])
-        out["hand"].append(gap[f"{SIDES[1 - k]}_hand"])
-        out["penetration"].append(np.maximum(-np.stack(list(gap.values()), -1).min(-1), 0.0))
-    return {k: np.stack(v, -1) for k, v in out.items()}
+    hand_ids = [parts[f"{side}_hand"] for side in SIDES]
+    hands = vertices[:, np.concatenate(hand_ids)]                                      # (M, H_l + H_r, 3)
+    split = len(hand_ids[0])
+
+    def per_hand(d: np.ndarray) -> np.ndarray:                                        # (M, H) -> (M, 2) minima
+        return np.stack([d[:, :split].min(-1), d[:, split:].min(-1)], -1)
+
+    def to(part: str, pts: np.ndarray, rows: np.ndarray | slice = slice(None)) -> np.ndarray:
+        return signed_distances(pts, vertices[rows][:, parts[part]], normals[rows][:, parts[part]])
+
+    head = per_hand(to("head", hands))
+    hand = np.stack([to("right_hand", vertices[:, hand_ids[0]]).min(-1),
+                     to("left_hand", vertices[:, hand_ids[1]]).min(-1)], -1)
+    torso_pts = vertices[:, parts["torso"]]
+    lo, hi = torso_pts.min(1), torso_pts.max(1)                                        # (M, 3)
+    near = np.zeros(len(vertices), bool)
+    for ids in hand_ids:
+        near |= ((vertices[:, ids].min(1) <= hi) & (vertices[:, ids].max(1) >= lo)).all(-1)
+    torso = np.full_like(head, np.inf)
+    rows = np.flatnonzero(near)
+    if len(rows):
+        torso[rows] = per_hand(to("torso", hands[rows], rows))
+    penetration = np.maximum(-np.minimum(np.minimum(head, hand), torso), 0.0)
+    return {"head": head, "hand": hand, "penetration": penetration}
 
 
 def surface_contact(table: pa.Table, hands: pa.Table, keypoints: pa.Table, faces: pa.Table | None, body_model: Any,
