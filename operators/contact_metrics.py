@@ -14,7 +14,7 @@ For any stage table that carries SMPL-X parameters (body, aligned, refined, smoo
   `kinematics.surface.part_vertex_ids`). `head_gap_mm`: the smallest over the hand's vertices of the distance to
   the head (negative where the hand is inside it); `hand_gap_mm` the same to the other hand; `penetration_mm`:
   the deepest hand vertex inside any of the three parts (0 where none is inside).
-Frames: every `frame_stride`-th frame of the table (the mesh forward costs ~10 ms per frame on a CPU); the other
+Frames: every `frame_stride`-th frame of the table (the full mesh and the distances are the costly part); the other
 frames are NaN / False.
 """
 from __future__ import annotations
