@@ -1,0 +1,60 @@
+"""benchmarks/openpose_reference.py on hand-made OpenPose JSON: the larger person, the detector's own thresholds,
+and the torso height's two definitions."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
+
+
+def _load():
+    sys.path.insert(0, str(BENCHMARKS))
+    spec = importlib.util.spec_from_file_location("bench_openpose_reference", BENCHMARKS / "openpose_reference.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _person(scale: float, hips: bool) -> dict:
+    body = np.zeros((25, 3))
+    body[:, 2] = 0.9
+    body[:, :2] = np.random.default_rng(0).uniform(100, 100 + scale, (25, 2))
+    body[2, :2], body[5, :2] = (200.0, 300.0), (200.0 + scale, 300.0)      # shoulders `scale` px apart
+    body[1, :2], body[8, :2] = (200.0 + scale / 2, 300.0), (200.0 + scale / 2, 300.0 + 2 * scale)
+    if not hips:
+        body[8:15] = 0.0
+    hand = np.full((21, 3), 0.5)
+    hand[3, 2] = 0.1                                                         # below the hand threshold
+    return {"pose_keypoints_2d": body.ravel().tolist(), "hand_left_keypoints_2d": hand.ravel().tolist(),
+            "hand_right_keypoints_2d": hand.ravel().tolist()}
+
+
+@pytest.mark.parametrize("hips", [True, False])
+def test_read_openpose_takes_the_larger_person_and_the_torso_height(tmp_path, body_model, hips):
+    op = _load()
+    for t in range(3):
+        people = [_person(20.0, hips), _person(100.0, hips)] if t == 1 else [_person(100.0, hips)]
+        (tmp_path / f"clip_{t:012d}_keypoints.json").write_text(json.dumps({"version": 1.3, "people": people}))
+    (tmp_path / "clip_000000000003_keypoints.json").write_text(json.dumps({"version": 1.3, "people": []}))
+    data = op.read_openpose(tmp_path)
+    assert data["body"].shape == (4, 25, 3) and data["left_hand"].shape == (4, 21, 3)
+    np.testing.assert_allclose(data["body"][1, 5, :2], (300.0, 300.0))    # the larger of the two people
+    assert np.isnan(data["body"][3, :, :2]).all() and np.isnan(data["left_hand"][:, 3, :2]).all()
+    torso = op.torso_height_px(data, body_model)
+    if hips:
+        assert torso["px"] == pytest.approx(200.0) and "mid-hip" in torso["definition"]
+    else:
+        rest = np.asarray(body_model.J_template)
+        ratio = np.linalg.norm(rest[12] - rest[0]) / np.linalg.norm(rest[16] - rest[17])
+        assert torso["px"] == pytest.approx(100.0 * ratio) and torso["shoulder_width_px"] == pytest.approx(100.0)
+
+
+def test_read_openpose_says_what_to_pass_without_files(tmp_path):
+    with pytest.raises(SystemExit, match="--clip"):
+        _load().read_openpose(tmp_path)
