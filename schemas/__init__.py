@@ -19,6 +19,8 @@ import pyarrow.compute as pc
 #: camera fields of the perspective camera.
 #: 1.2.0: video_quality gains frame_rate_fps and irregular_frame_steps.
 #: 1.3.0: the ledger gains what decoding found (declared_frames, presented_frames, edit_list, video_codec).
+#:        video_quality gains the per-side surface contact fields (face / hand contact frames, hand-head and
+#:        hand-hand surface distances, penetration) and scores the wrist against the hand estimator's wrist landmark.
 SCHEMA_VERSION = "1.3.0"
 TABLE_KEY = b"tamaththul3d.table"
 VERSION_KEY = b"tamaththul3d.schema_version"
