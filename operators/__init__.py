@@ -1,7 +1,7 @@
 """The operators of the method, one module each, and their backends (operators/backends/).
 
 Image operators, per frame batch of one video:  keypoints -> detect -> body, hand; keypoints -> face
-Geometry operators, per shard:                   align -> refine -> smooth
+Geometry operators, per shard:                   align -> depth, refine -> smooth
 
 The order is not written anywhere: `pipeline()` reads it from each operator's declared `inputs` and `output`
 (operators/graph.py). Adding an operator is one module and one line in `OPERATORS`.
@@ -27,6 +27,7 @@ OPERATORS: dict[str, str] = {
     "hand": "tamaththul3d.operators.hand:HandOperator",
     "face": "tamaththul3d.operators.face:FaceOperator",
     "align": "tamaththul3d.operators.align:AlignOperator",
+    "depth": "tamaththul3d.operators.depth:DepthOperator",
     "refine": "tamaththul3d.operators.refine:RefineOperator",
     "smooth": "tamaththul3d.operators.smooth:SmoothOperator",
 }

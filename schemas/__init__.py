@@ -18,7 +18,8 @@ import pyarrow.compute as pc
 #: in aligned and after; video_quality gains the per-side image-agreement fields; lower_body_observed and the
 #: camera fields of the perspective camera.
 #: 1.2.0: video_quality gains frame_rate_fps and irregular_frame_steps.
-SCHEMA_VERSION = "1.2.0"
+#: 1.3.0: the hand_depth table; release gains left_hand_contact / right_hand_contact.
+SCHEMA_VERSION = "1.3.0"
 TABLE_KEY = b"tamaththul3d.table"
 VERSION_KEY = b"tamaththul3d.schema_version"
 PROVENANCE_KEY = b"tamaththul3d.provenance"
@@ -37,9 +38,9 @@ def declare(name: str, fields: list[pa.Field], extra_metadata: Mapping[str, str]
 
 def registry() -> dict[str, pa.Schema]:
     """All declared tables by name."""
-    from . import (aligned, body, detections, faces, hands, keypoints, ledger, manifest, refined, release, smoothed,
-                   video_quality)
-    mods = (detections, keypoints, body, hands, faces, aligned, refined, smoothed, release, manifest, ledger,
+    from . import (aligned, body, detections, faces, hand_depth, hands, keypoints, ledger, manifest, refined, release,
+                   smoothed, video_quality)
+    mods = (detections, keypoints, body, hands, faces, aligned, hand_depth, refined, smoothed, release, manifest, ledger,
             video_quality)
     return {m.NAME: m.SCHEMA for m in mods}
 

@@ -6,6 +6,7 @@ Each section's dataclass (every key, its default and what it means) lives with w
     [frames]     workflow/frames.py          [detect]    operators/detect.py      [refine] operators/refine.py
     [synthetic]  synthetic/motion.py         [body]      operators/body.py        [smooth] operators/smooth.py
     [run], [export]  here                    [hand]      operators/hand.py        [face]   operators/face.py
+                                                                                  [depth]  operators/depth.py
 
 `tamaththul3d config` prints them all as TOML. `load_config()` validates a TOML file: an unknown section or key,
 a wrong type, or a value outside what is allowed raises ConfigError naming the key, the bad value and what is
@@ -26,6 +27,7 @@ from typing import Any, Literal, Mapping
 from tamaththul3d.kinematics.body_model import BodyModelConfig
 from tamaththul3d.operators.align import AlignConfig
 from tamaththul3d.operators.body import BodyConfig
+from tamaththul3d.operators.depth import DepthConfig
 from tamaththul3d.operators.detect import DetectConfig
 from tamaththul3d.operators.face import FaceConfig
 from tamaththul3d.operators.hand import HandConfig
@@ -39,7 +41,7 @@ from tamaththul3d.settings import ConfigError, opt
 from tamaththul3d.workflow.run.frames import FramesConfig
 
 __all__ = [
-    "AlignConfig", "BodyConfig", "BodyModelConfig", "Config", "ConfigError", "DetectConfig", "ExportConfig", "FaceConfig",
+    "AlignConfig", "BodyConfig", "BodyModelConfig", "Config", "ConfigError", "DepthConfig", "DetectConfig", "ExportConfig", "FaceConfig",
     "FramesConfig", "HandConfig", "KeypointsConfig", "RefineConfig", "RunConfig", "SmoothConfig", "SyntheticConfig",
     "defaults_toml", "from_dict", "load_config", "opt",
 ]
@@ -80,6 +82,7 @@ class Config:
     refine: RefineConfig = field(default_factory=RefineConfig)
     smooth: SmoothConfig = field(default_factory=SmoothConfig)
     face: FaceConfig = field(default_factory=FaceConfig)
+    depth: DepthConfig = field(default_factory=DepthConfig)
     run: RunConfig = field(default_factory=RunConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)

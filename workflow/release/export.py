@@ -411,6 +411,7 @@ def export_bundle(run_dir: str, out: str | os.PathLike, *, split_by: str | None 
             shard_params = smplx_parameters(table)
             shard_joints, shard_glob_rotmats = forward_joints(body_model, shard_params)
             evidence = evidence_tables(rd, shard)
+            contacts = _contact_stage(rd, shard)
             observed_stages = _observed_stages(rd, shard) if want_rrd else (None, None)
             for video_id in shard_done:
                 if video_id not in runs:
@@ -424,7 +425,7 @@ def export_bundle(run_dir: str, out: str | os.PathLike, *, split_by: str | None 
                                       f"stage holds {count} rows; re-run shard {shard}")
                 m = meta[video_id]
                 split = split_name(m[split_by]) if split_by else DEFAULT_SPLIT
-                video = _release_rows(table.slice(start, count), m)
+                video = _release_rows(table.slice(start, count), m, contacts)
                 files = splits.get(split)
                 if files is None:
                     files = splits[split] = _SplitFiles(out, split, release_arrow_schema, config.export.rows_per_shard,
@@ -522,12 +523,37 @@ def export_bundle(run_dir: str, out: str | os.PathLike, *, split_by: str | None 
 export = export_bundle
 
 
-def _release_rows(video: pa.Table, meta: Mapping[str, Any]) -> pa.Table:
-    """A video's smoothed rows with the manifest's signer / sentence / split, in the release schema."""
+def _release_rows(video: pa.Table, meta: Mapping[str, Any], contacts: pa.Table | None = None) -> pa.Table:
+    """A video's smoothed rows with the manifest's signer / sentence / split and the hands' contact classes (from
+    the run's hand_depth table, `contacts`), in the release schema."""
     n = video.num_rows
     for name in ("signer", "sentence", "split"):
         video = video.append_column(name, pa.array([meta[name]] * n, type=pa.string()))
+    for name, column in hand_contact_columns(video, contacts).items():
+        video = video.append_column(name, column)
     return schemas.validate(video, release_schema.NAME)
+
+
+def _contact_stage(rd: Any, shard: str) -> pa.Table | None:
+    """The run's hand_depth table of a shard, or None where the run has none (its release contact is null)."""
+    return rd.read_stage("hand_depth", shard) if rd.stage_complete("hand_depth", shard) else None
+
+
+def hand_contact_columns(video: pa.Table, contacts: pa.Table | None) -> dict[str, pa.Array]:
+    """`left_hand_contact` / `right_hand_contact` of one video's rows, joined on frame_index from the hand_depth
+    table `contacts` (any videos); null for frames it has no row of."""
+    n = video.num_rows
+    sides = ("left", "right")
+    if contacts is None or n == 0:
+        return {f"{side}_hand_contact": pa.nulls(n, pa.string()) for side in sides}
+    mine = contacts.filter(pc.equal(contacts.column("video_id"), video.column("video_id")[0]))
+    frames = mine.column("frame_index").to_numpy()
+    wanted = video.column("frame_index").to_numpy()
+    at = np.clip(np.searchsorted(frames, wanted), 0, max(len(frames) - 1, 0))  # a video's rows are in frame order
+    found = (frames[at] == wanted) if len(frames) else np.zeros(n, bool)
+    return {f"{side}_hand_contact": pa.array(
+        np.asarray(mine.column(f"{side}_hand_contact").to_pylist() or [None], object)[at], type=pa.string(),
+        mask=~found) for side in sides}
 
 
 def _observed_stages(rd: Any, shard: str) -> tuple[pa.Table | None, pa.Table | None]:

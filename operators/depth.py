@@ -1,0 +1,358 @@
+"""depth: each hand's and the head's 3D position from apparent size, and each hand's contact, per frame.
+
+Reads `aligned` (the camera, the video's shape, the face's validity and the body for the torso) and, where the
+pipeline has them, `hands` (the hand estimator's 2D landmarks and articulation), `faces` (the face landmarks) and
+`keypoints` (the pose's torso outline); writes `hand_depth` (schemas/hand_depth.py). It runs after align and
+before refine, whose arm fit and smoother take the positions as 3D targets (docs/depth_and_contact.md).
+
+Per frame, every frame of a shard at once:
+1. hands (operators/hand_depth.py `hand_depth`): the body model's hand with the video's shape (per-video median
+   betas of the aligned table), posed with the hands table's finger rotations, fitted by perspective-n-point to
+   the 21 landmarks inside the frame, started at the hand estimator's wrist rotation;
+2. head (`head_depth`): the SMPL-X face fitted to the face landmarks (kinematics/face_fit.py, the [face]
+   section's settings, as align does), then by perspective-n-point on its 51 inner landmarks, started at f / s;
+   only where align accepted the face fit (face_valid);
+3. contact (operators/contact.py): a fingertip seen over the face oval, the other hand or the torso outline whose
+   depth agrees with that surface's within `[depth] contact_z_score` standard deviations plus the fingertip's
+   radius. The torso's surface is the aligned body's mesh, scaled about the camera centre (which leaves its image
+   unchanged) so that its head joint has the face's depth.
+With `[depth] enabled = false`, or without a hands table, every hand is NaN / `none`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pyarrow as pa
+import torch
+
+from tamaththul3d import schemas
+from tamaththul3d.kinematics.face_fit import face_landmarks_local, face_model_from_body_model, fit_face_in_chunks
+from tamaththul3d.kinematics.face_landmarks import NUM_CONTOUR, mediapipe_to_ibug68
+from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
+from tamaththul3d.kinematics.skeleton import HEAD, PELVIS, SPINE1, SPINE2, SPINE3
+from tamaththul3d.schemas.hand_depth import CONTACT_CLASSES
+from tamaththul3d.settings import opt
+
+from . import contact
+from .align import SIDES, convert_hands, read_params
+from .base import GeometryOperator, OperatorContext
+from .camera import table_camera
+from .face_align import fit_settings, per_video_median
+from .hand_depth import FINGERTIPS, DepthEstimate, hand_depth, head_depth, landmarks_in_frame
+
+if TYPE_CHECKING:
+    from .face import FaceConfig
+
+
+#: The [depth] config section; owned here, composed into the run's Config by workflow/config.py.
+@dataclass(frozen=True)
+class DepthConfig:
+    """[depth]: depth from apparent size and contact (operators/depth.py)."""
+    enabled: bool = opt(True, "estimate the hands' and head's 3D positions and the hands' contact; off: the "
+                              "hand_depth table is NaN and every contact `none`")
+    iterations: int = opt(12, "Levenberg-Marquardt iterations of each perspective fit (the synthetic tests "
+                              "converge in 5-8 from the estimator's rotation)", min=1, max=100)
+    contact_z_score: float = opt(2.0, "a fingertip touches the surface it is seen over unless its depth is nearer "
+                                      "the camera by more than this many standard deviations of the gap (plus "
+                                      "the fingertip radius); 2: a two-sided 95 % test of a normal gap", min=0)
+    fingertip_radius_m: float = opt(0.008, "radius of a fingertip (m): from the landmark on the finger's axis to "
+                                           "the skin; adult distal finger breadths are 14-18 mm (hand "
+                                           "anthropometry). Also the 2D margin around a surface's outline",
+                                    min=0, max=0.05)
+    resolved_gap_m: float = opt(0.10, "contact is decided only where the depths can tell a touch from a hand this "
+                                      "far in front of the surface (m; z-score x gap std + radius must stay within "
+                                      "it), else the hand is `none`: 10 cm, the nearest a hand held in front of the "
+                                      "face in signing space comes (not fitted to any clip)", min=0)
+    surface_neighbours: int = opt(3, "a surface's depth at a fingertip's pixel is the inverse-square-distance mean "
+                                     "of this many of its fitted points nearest in the image", min=1, max=16)
+
+
+#: Body-model joints whose vertices make the torso's surface (argmax skinning weight).
+TORSO_JOINTS = (PELVIS, SPINE1, SPINE2, SPINE3)
+
+
+class DepthOperator(GeometryOperator):
+    """aligned (+ hands, faces, keypoints) -> hand_depth (module docstring)."""
+
+    name = "depth"
+    inputs = ("aligned",)
+    optional_inputs = ("hands", "faces", "keypoints")
+    output = "hand_depth"
+    config_section = "depth"
+
+    def __init__(self, config: DepthConfig, context: OperatorContext | None = None, *,
+                 face: "FaceConfig | None" = None):
+        super().__init__(config, context)
+        from .face import FaceConfig
+        self.face = face if face is not None else FaceConfig()
+
+    @classmethod
+    def from_run_config(cls, run_config: Any) -> "DepthOperator":
+        return cls(run_config.depth, OperatorContext.of(run_config), face=run_config.face)
+
+    def process(self, inputs: dict[str, pa.Table], frames: Any = None) -> pa.Table:
+        from .tables import check_same_keys
+
+        for other in ("hands", "faces", "keypoints"):
+            if other in inputs:
+                check_same_keys(inputs["aligned"], inputs[other], "aligned", other)
+        if inputs["aligned"].num_rows == 0:
+            return schemas.empty(self.output)
+        return schemas.build_table(self.output, self.compute(inputs))
+
+    def compute(self, inputs: dict[str, pa.Table]) -> dict[str, Any]:
+        aligned = inputs["aligned"]
+        n = aligned.num_rows
+        body_model = self._heavy_body_model
+        _, focal, principal = table_camera(aligned)
+        cols: dict[str, Any] = {k: aligned.column(k) for k in ("video_id", "frame_index", "timestamp_s")}
+        cols["camera_focal_px"] = focal.astype(np.float32)
+        hands = self._hand_estimates(aligned, inputs.get("hands"), focal, principal) if self.config.enabled else {}
+        head, face_surface = (self._head_estimate(aligned, inputs.get("faces"), focal, principal)
+                              if self.config.enabled else (None, None))
+        for side in SIDES:
+            cols.update(_side_columns(side, hands.get(side), n))
+        cols.update(_head_columns(head, n))
+        codes = {side: np.zeros(n, np.int8) for side in SIDES}
+        gaps = {side: (np.full(n, np.nan), np.full(n, np.nan)) for side in SIDES}
+        if hands:
+            codes, gaps = self._contacts(aligned, inputs, hands, head, face_surface, focal, principal, body_model)
+        for side in SIDES:
+            cols[f"{side}_hand_contact"] = [CONTACT_CLASSES[c] for c in codes[side]]
+            cols[f"{side}_contact_gap_m"] = gaps[side][0].astype(np.float32)
+            cols[f"{side}_contact_gap_std_m"] = gaps[side][1].astype(np.float32)
+        return cols
+
+    # -- the three estimates ----------------------------------------------------------------------------------------
+    def _hand_estimates(self, aligned: pa.Table, hands: pa.Table | None, focal: np.ndarray, principal: np.ndarray,
+                        ) -> dict[str, tuple[DepthEstimate, np.ndarray]]:
+        """Per side: (the hand's DepthEstimate, its observed landmarks (N, 21, 2) px)."""
+        if hands is None:
+            return {}
+        from .backends.hand_ik import HandSkeleton, hand_keypoints_fk, hand_skeleton
+
+        body_model = self._heavy_body_model
+        converted = convert_hands(hands, body_model.hands_mean_left, body_model.hands_mean_right)
+        betas = self._video_betas(aligned)
+        video_ids = aligned.column("video_id").to_numpy(zero_copy_only=False)
+        width = torch.from_numpy(aligned.column("image_width").to_numpy().astype(np.float64))
+        height = torch.from_numpy(aligned.column("image_height").to_numpy().astype(np.float64))
+        out = {}
+        for side in SIDES:
+            rest = np.zeros((aligned.num_rows, 21, 3))
+            axes = None
+            for vid in np.unique(video_ids):  # one skeleton per video (its shape), not per frame
+                skeleton = hand_skeleton(body_model, side, betas[np.flatnonzero(video_ids == vid)[0]])
+                rest[video_ids == vid] = skeleton.rest_joints.numpy()
+                axes = skeleton.flexion_axes
+            skeleton = HandSkeleton(side, torch.from_numpy(rest), axes)
+            c = converted[side]
+            mean = np.asarray(body_model.hands_mean_left if side == "left" else body_model.hands_mean_right,
+                              np.float64).reshape(15, 3)
+            flat_pose = torch.from_numpy(np.where(c["finite"][:, None, None], c["hand_pose"] + mean, 0.0))
+            points = hand_keypoints_fk(torch.zeros(aligned.num_rows, 3, dtype=torch.float64), flat_pose, skeleton)
+            wrist = rotvec_to_rotmat(torch.from_numpy(np.where(c["finite"][:, None], c["wrist_rotvecs"], 0.0)))
+            lm = schemas.column_to_numpy(hands, f"{side}_keypoints_2d", np.float64)
+            use = c["present"] & c["finite"]
+            lm_t = torch.from_numpy(np.where(use[:, None, None], lm, np.nan))
+            in_frame = landmarks_in_frame(lm_t, width, height)
+            est = hand_depth(points, wrist, lm_t, in_frame, torch.from_numpy(focal), torch.from_numpy(principal),
+                             iterations=self.config.iterations)
+            out[side] = (est, lm_t.numpy())
+        return out
+
+    def _video_betas(self, aligned: pa.Table) -> np.ndarray:
+        params = read_params(aligned)
+        valid = aligned.column("body_valid").to_numpy(zero_copy_only=False).astype(bool)
+        return per_video_median(params["betas"], aligned.column("video_id").to_numpy(zero_copy_only=False), valid)
+
+    def _head_estimate(self, aligned: pa.Table, faces: pa.Table | None, focal: np.ndarray, principal: np.ndarray,
+                       ) -> tuple[DepthEstimate | None, np.ndarray | None]:
+        """(the head's DepthEstimate, the face oval's observed pixels (N, 36, 2)); (None, None) without faces."""
+        if faces is None or not self.face.enabled:
+            return None, None
+        fm = face_model_from_body_model(self._heavy_body_model, num_expression=self.face.num_expression)
+        lm = schemas.column_to_numpy(faces, "face_landmarks_3d", np.float64)
+        score = faces.column("face_score").to_numpy(zero_copy_only=False).astype(np.float64)
+        valid = aligned.column("face_valid").to_numpy(zero_copy_only=False).astype(bool)
+        valid &= faces.column("face_detected").to_numpy(zero_copy_only=False).astype(bool)
+        observed = torch.from_numpy(mediapipe_to_ibug68(lm))
+        conf = torch.from_numpy(np.where(valid, np.clip(score, 0, 1), 0.0)[:, None].repeat(observed.shape[1], 1))
+        betas = torch.from_numpy(self._video_betas(aligned))
+        fit = fit_face_in_chunks(fm, observed, conf, betas, fit_settings(self.face))
+        local = face_landmarks_local(fm, betas, fit.expression, rotvec_to_rotmat(fit.jaw_rotvecs), fit.views)
+        inner = conf.clone()
+        inner[:, :NUM_CONTOUR] = 0.0          # the contour is the silhouette, which moves with the view
+        box = schemas.column_to_numpy(faces, "face_box", np.float64)
+        size = np.sqrt(np.clip(box[:, 2] - box[:, 0], 0, None) * np.clip(box[:, 3] - box[:, 1], 0, None))
+        est = head_depth(local, fit.head_rotmats, observed[..., :2], inner, fit.scale, fit.transl,
+                         torch.from_numpy(focal), torch.from_numpy(principal), torch.from_numpy(size),
+                         iterations=self.config.iterations)
+        oval = schemas.column_to_numpy(faces, "face_landmarks_2d", np.float64)[:, list(contact.FACE_OVAL)]
+        return est, np.where(valid[:, None, None], oval, np.nan)
+
+    # -- contact ------------------------------------------------------------------------------------------------------
+    def _contacts(self, aligned: pa.Table, inputs: dict[str, pa.Table], hands: dict[str, tuple[DepthEstimate, np.ndarray]],
+                  head: DepthEstimate | None, face_oval: np.ndarray | None, focal: np.ndarray, principal: np.ndarray,
+                  body_model: Any) -> tuple[dict[str, np.ndarray], dict[str, tuple[np.ndarray, np.ndarray]]]:
+        """Per side: contact codes (N,) int8 and the deciding gap and its std (N,) m (module docstring)."""
+        cfg = self.config
+        tips = list(FINGERTIPS)
+        radius = {}
+        for side in SIDES:  # the fingertip's radius in pixels at the hand's depth
+            z = hands[side][0].centroid_depth_m.numpy()
+            radius[side] = cfg.fingertip_radius_m * focal.mean(-1) / np.where(np.isfinite(z), z, np.inf)
+        torso = self._torso(aligned, inputs.get("keypoints"), head, focal, principal, body_model,
+                            {s: (hands[s][1][:, tips], radius[s]) for s in SIDES})
+        codes, gaps = {}, {}
+        for side in SIDES:
+            est, lm = hands[side]
+            other_est, other_lm = hands[SIDES[1 - SIDES.index(side)]]
+            tip_px = lm[:, tips]                                                        # (N, 5, 2) observed
+            tip_z, tip_std = est.points_m[:, tips, 2].numpy(), est.points_ray_std_m[:, tips].numpy()
+            r = radius[side]
+            no_face = face_oval is None
+            surfaces = (
+                (None if no_face else contact.polygon_overlap(tip_px, face_oval, r),
+                 fitted_surface(head, focal, principal), cfg.fingertip_radius_m),
+                (contact.hand_overlap(tip_px, other_lm, r), fitted_surface(other_est, focal, principal),
+                 2 * cfg.fingertip_radius_m),
+                (None, None, cfg.fingertip_radius_m) if torso is None else
+                (contact.polygon_overlap(tip_px, torso[0], r), torso[1], cfg.fingertip_radius_m),
+            )
+            decided = [fingertip_contact(overlap, tip_px, tip_z, tip_std, surface, slack, cfg)
+                       for overlap, surface, slack in surfaces]
+            codes[side] = contact.contact_class(*(d[0] for d in decided))
+            gap, gap_std = np.full(len(tip_z), np.nan), np.full(len(tip_z), np.nan)
+            for k in (2, 1, 0):  # the contact's surface; without contact the first surface (in precedence) with a gap
+                _, g, s = decided[k]
+                pick = (codes[side] == k + 1) | ((codes[side] == contact.NONE) & np.isfinite(g))
+                gap, gap_std = np.where(pick, g, gap), np.where(pick, s, gap_std)
+            gaps[side] = (gap, gap_std)
+        return codes, gaps
+
+    def _torso(self, aligned: pa.Table, keypoints: pa.Table | None, head: DepthEstimate | None, focal: np.ndarray,
+               principal: np.ndarray, body_model: Any, tips: dict[str, tuple[np.ndarray, np.ndarray]],
+               ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]] | None:
+        """(the torso outline (N, 4, 2) px, the front torso surface (pixels (N, S, 2), depths (N, S), stds (N, S))),
+        or None without keypoints or a head. The mesh is computed only on frames where a fingertip is on the
+        outline, and its surface is NaN elsewhere."""
+        if keypoints is None or head is None:
+            return None
+        outline = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)[:, list(contact.TORSO_OUTLINE)]
+        near = np.zeros(len(outline), bool)
+        for px, r in tips.values():
+            near |= contact.polygon_overlap(px, outline, r).any(-1)
+        near &= head.valid.numpy()
+        ids = torso_vertex_ids(body_model)
+        surface = (np.full((len(outline), len(ids), 2), np.nan), np.full((len(outline), len(ids)), np.nan),
+                   np.full((len(outline), len(ids)), np.nan))
+        rows = np.flatnonzero(near)
+        if rows.size:
+            params = {k: v[rows].reshape(len(rows), -1) for k, v in read_params(aligned).items()}
+            vertices, joints = body_model.mesh_forward(params, dtype=torch.float64)
+            px, z, std = front_surface(vertices.numpy(), np.asarray(body_model.faces), ids, joints[:, HEAD].numpy(),
+                                       head.position_m[rows].numpy(), head.ray_std_m[rows].numpy(), focal[rows],
+                                       principal[rows])
+            surface[0][rows], surface[1][rows], surface[2][rows] = px, z, std
+        return outline, surface
+
+
+def torso_vertex_ids(body_model: Any) -> np.ndarray:
+    """(S,) int: the body model's vertices skinned mostly to the torso joints (TORSO_JOINTS)."""
+    owner = np.argmax(np.asarray(body_model.lbs_weights), axis=1)
+    return np.flatnonzero(np.isin(owner, TORSO_JOINTS))
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(N, V, 3) unit area-weighted vertex normals of meshes (N, V, 3) with triangles (F, 3) (outward for the
+    body model's counter-clockwise faces)."""
+    v = torch.from_numpy(vertices)
+    f = torch.from_numpy(np.asarray(faces, np.int64))
+    tri = torch.linalg.cross(v[:, f[:, 1]] - v[:, f[:, 0]], v[:, f[:, 2]] - v[:, f[:, 0]])       # (N, F, 3)
+    normals = torch.zeros_like(v)
+    for corner in range(3):  # the triangle's three corners, not frames
+        normals.index_add_(1, f[:, corner], tri)
+    return (normals / torch.linalg.vector_norm(normals, dim=-1, keepdim=True).clamp_min(1e-12)).numpy()
+
+
+def front_surface(vertices: np.ndarray, faces: np.ndarray, ids: np.ndarray, model_head: np.ndarray,
+                  head_position: np.ndarray, head_ray_std: np.ndarray, focal: np.ndarray, principal: np.ndarray,
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The camera-facing part of a body surface, at the depth the face gives the head.
+
+    vertices (N, V, 3) m camera frame (the aligned body), faces (F, 3), ids (S,) the surface's vertices,
+    model_head (N, 3) m the body's head joint, head_position (N, 3) m and head_ray_std (N,) m the face's
+    estimate, focal, principal (N, 2) px. The body is scaled about the camera centre by k = face depth / body head
+    depth (its image does not change); each vertex's std is the head's relative std times its depth. Returns
+    (pixels (N, S, 2), depths (N, S) (NaN where the vertex faces away), stds (N, S))."""
+    k = head_position[:, 2] / model_head[:, 2]
+    v = vertices[:, ids] * k[:, None, None]
+    facing = (vertex_normals(vertices, faces)[:, ids] * v).sum(-1) < 0
+    px = focal[:, None] * v[..., :2] / v[..., 2:] + principal[:, None]
+    z = np.where(facing, v[..., 2], np.nan)
+    return px, z, head_ray_std[:, None] / head_position[:, 2:3] * v[..., 2]
+
+
+def fitted_surface(est: DepthEstimate | None, focal: np.ndarray, principal: np.ndarray,
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(pixels (N, K, 2), depths (N, K), ray stds (N, K)) of a fit's points, or None."""
+    if est is None:
+        return None
+    pts = est.points_m.numpy()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        px = focal[:, None] * pts[..., :2] / pts[..., 2:] + principal[:, None]
+    return px, pts[..., 2], est.points_ray_std_m.numpy()
+
+
+def fingertip_contact(overlap: np.ndarray | None, tip_px: np.ndarray, tip_z: np.ndarray, tip_std: np.ndarray,
+           surface: tuple[np.ndarray, np.ndarray, np.ndarray] | None, slack: float, cfg: DepthConfig,
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(touching (N,) bool, the deciding gap (N,) m, its std (N,) m) of the fingertips (N, 5) against one surface:
+    the touching tip nearest to the surface where one touches, else the overlapping tip nearest to touching."""
+    n = len(tip_z)
+    if overlap is None or surface is None:
+        return np.zeros(n, bool), np.full(n, np.nan), np.full(n, np.nan)
+    depth, std = contact.surface_depth_at(tip_px, *surface, neighbours=cfg.surface_neighbours)
+    gap = tip_z - depth
+    gap_std = np.sqrt(tip_std ** 2 + std ** 2)
+    touch = overlap & contact.touching(gap, gap_std, slack, cfg.contact_z_score, cfg.resolved_gap_m)
+    g_touch, s_touch = contact.nearest_gap(touch, gap, gap_std)
+    g_any, s_any = contact.nearest_gap(overlap, gap, gap_std)
+    touching = touch.any(-1)
+    return touching, np.where(touching, g_touch, g_any), np.where(touching, s_touch, s_any)
+
+
+def _side_columns(side: str, hand: tuple[DepthEstimate, np.ndarray] | None, n: int) -> dict[str, np.ndarray]:
+    """The hand_depth columns of one hand (NaN without an estimate); contact columns are set by the caller."""
+    p = f"{side}_hand"
+    if hand is None:
+        nan = lambda *shape: np.full((n, *shape), np.nan, np.float32)  # noqa: E731
+        return {f"{p}_position_m": nan(3), f"{p}_position_cov_m2": nan(3, 3), f"{p}_ray_std_m": nan(),
+                f"{p}_orient": nan(3), f"{p}_depth_m": nan(), f"{p}_size_px": nan(), f"{p}_reprojection_px": nan()}
+    est = hand[0]
+    orient = rotmat_to_rotvec(torch.nan_to_num(est.rotmats)).numpy()
+    orient[~est.valid.numpy()] = np.nan
+    size = est.size_px.numpy()
+    return {f"{p}_position_m": est.position_m.numpy().astype(np.float32),
+            f"{p}_position_cov_m2": est.position_cov_m2.numpy().astype(np.float32),
+            f"{p}_ray_std_m": est.ray_std_m.numpy().astype(np.float32), f"{p}_orient": orient.astype(np.float32),
+            f"{p}_depth_m": est.centroid_depth_m.numpy().astype(np.float32),
+            f"{p}_size_px": np.where(est.valid.numpy(), size, np.nan).astype(np.float32),
+            f"{p}_reprojection_px": est.rms_px.numpy().astype(np.float32)}
+
+
+def _head_columns(head: DepthEstimate | None, n: int) -> dict[str, np.ndarray]:
+    if head is None:
+        nan = lambda *shape: np.full((n, *shape), np.nan, np.float32)  # noqa: E731
+        return {"head_position_m": nan(3), "head_position_cov_m2": nan(3, 3), "head_ray_std_m": nan(),
+                "face_depth_m": nan(), "face_size_px": nan(), "face_reprojection_px": nan()}
+    valid = head.valid.numpy()
+    return {"head_position_m": head.position_m.numpy().astype(np.float32),
+            "head_position_cov_m2": head.position_cov_m2.numpy().astype(np.float32),
+            "head_ray_std_m": head.ray_std_m.numpy().astype(np.float32),
+            "face_depth_m": head.centroid_depth_m.numpy().astype(np.float32),
+            "face_size_px": np.where(valid, head.size_px.numpy(), np.nan).astype(np.float32),
+            "face_reprojection_px": head.rms_px.numpy().astype(np.float32)}
