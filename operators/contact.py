@@ -1,7 +1,8 @@
 """Contact from 2D overlap and 3D depth: is a hand on the face, on the other hand, on the body, or on none?
 
 Per frame and hand, vectorised over any batch shape (numpy, float64):
-1. 2D evidence: a fingertip landmark lies on a surface's image region: inside the face's outline (MediaPipe Face
+1. 2D evidence: a finger landmark ("tip" below: a fingertip, or a knuckle a sign touches with) lies on a surface's
+   image region: inside the face's outline (MediaPipe Face
    Mesh's face oval) or within `radius_px` of it; within `radius_px` of a bone of the other hand's 2D skeleton;
    inside the torso's quadrilateral of the pose keypoints (shoulders, hips) or within `radius_px` of it;
 2. depth evidence: the fingertip's depth (from the hand's perspective fit, `operators.hand_depth`) against the

@@ -12,9 +12,9 @@ Per frame, every frame of a shard at once:
 2. head (`head_depth`): the SMPL-X face fitted to the face landmarks (kinematics/face_fit.py, the [face]
    section's settings, as align does), then by perspective-n-point on its 51 inner landmarks, started at f / s;
    only where align accepted the face fit (face_valid);
-3. contact (operators/contact.py): a fingertip seen over the face oval, the other hand or the torso outline whose
-   depth agrees with that surface's within `[depth] contact_z_score` standard deviations plus the fingertip's
-   radius. The torso's surface is the aligned body's mesh, scaled about the camera centre (which leaves its image
+3. contact (operators/contact.py): a finger landmark (a fingertip or a knuckle: `CONTACT_LANDMARKS`) seen over
+   the face oval, the other hand or the torso outline whose depth agrees with that surface's within
+   `[depth] contact_z_score` standard deviations plus a finger's radius. The torso's surface is the aligned body's mesh, scaled about the camera centre (which leaves its image
    unchanged) so that its head joint has the face's depth.
 With `[depth] enabled = false`, or without a hands table, every hand is NaN / `none`.
 """
@@ -40,7 +40,7 @@ from .align import SIDES, convert_hands, read_params
 from .base import GeometryOperator, OperatorContext
 from .camera import table_camera
 from .face_align import fit_settings, per_video_median
-from .hand_depth import FINGERTIPS, DepthEstimate, hand_depth, head_depth, landmarks_in_frame
+from .hand_depth import CONTACT_LANDMARKS, DepthEstimate, hand_depth, head_depth, landmarks_in_frame
 
 if TYPE_CHECKING:
     from .face import FaceConfig
@@ -54,18 +54,17 @@ class DepthConfig:
                               "hand_depth table is NaN and every contact `none`")
     iterations: int = opt(12, "Levenberg-Marquardt iterations of each perspective fit (the synthetic tests "
                               "converge in 5-8 from the estimator's rotation)", min=1, max=100)
-    contact_z_score: float = opt(2.0, "a fingertip touches the surface it is seen over unless its depth is nearer "
-                                      "the camera by more than this many standard deviations of the gap (plus "
-                                      "the fingertip radius); 2: a two-sided 95 % test of a normal gap", min=0)
-    fingertip_radius_m: float = opt(0.008, "radius of a fingertip (m): from the landmark on the finger's axis to "
-                                           "the skin; adult distal finger breadths are 14-18 mm (hand "
-                                           "anthropometry). Also the 2D margin around a surface's outline",
-                                    min=0, max=0.05)
+    contact_z_score: float = opt(2.0, "a finger landmark touches the surface it is seen over unless its depth is "
+                                      "nearer the camera by more than this many standard deviations of the gap "
+                                      "(plus the finger radius); 2: a two-sided 95 % test of a normal gap", min=0)
+    finger_radius_m: float = opt(0.008, "radius of a finger (m): from a landmark on the finger's axis to the skin; "
+                                        "adult distal finger breadths are 14-18 mm (hand anthropometry). Also the "
+                                        "2D margin around a surface's outline", min=0, max=0.05)
     resolved_gap_m: float = opt(0.10, "contact is decided only where the depths can tell a touch from a hand this "
                                       "far in front of the surface (m; z-score x gap std + radius must stay within "
                                       "it), else the hand is `none`: 10 cm, the nearest a hand held in front of the "
                                       "face in signing space comes (not fitted to any clip)", min=0)
-    surface_neighbours: int = opt(3, "a surface's depth at a fingertip's pixel is the inverse-square-distance mean "
+    surface_neighbours: int = opt(3, "a surface's depth at a finger landmark's pixel is the inverse-square-distance mean "
                                      "of this many of its fitted points nearest in the image", min=1, max=16)
 
 
@@ -199,30 +198,30 @@ class DepthOperator(GeometryOperator):
                   body_model: Any) -> tuple[dict[str, np.ndarray], dict[str, tuple[np.ndarray, np.ndarray]]]:
         """Per side: contact codes (N,) int8 and the deciding gap and its std (N,) m (module docstring)."""
         cfg = self.config
-        tips = list(FINGERTIPS)
+        tips = list(CONTACT_LANDMARKS)
         radius = {}
-        for side in SIDES:  # the fingertip's radius in pixels at the hand's depth
+        for side in SIDES:  # the finger's radius in pixels at the hand's depth
             z = hands[side][0].centroid_depth_m.numpy()
-            radius[side] = cfg.fingertip_radius_m * focal.mean(-1) / np.where(np.isfinite(z), z, np.inf)
+            radius[side] = cfg.finger_radius_m * focal.mean(-1) / np.where(np.isfinite(z), z, np.inf)
         torso = self._torso(aligned, inputs.get("keypoints"), head, focal, principal, body_model,
                             {s: (hands[s][1][:, tips], radius[s]) for s in SIDES})
         codes, gaps = {}, {}
         for side in SIDES:
             est, lm = hands[side]
             other_est, other_lm = hands[SIDES[1 - SIDES.index(side)]]
-            tip_px = lm[:, tips]                                                        # (N, 5, 2) observed
+            tip_px = lm[:, tips]                                                        # (N, 20, 2) observed
             tip_z, tip_std = est.points_m[:, tips, 2].numpy(), est.points_ray_std_m[:, tips].numpy()
             r = radius[side]
             no_face = face_oval is None
             surfaces = (
                 (None if no_face else contact.polygon_overlap(tip_px, face_oval, r),
-                 fitted_surface(head, focal, principal), cfg.fingertip_radius_m),
+                 fitted_surface(head, focal, principal), cfg.finger_radius_m),
                 (contact.hand_overlap(tip_px, other_lm, r), fitted_surface(other_est, focal, principal),
-                 2 * cfg.fingertip_radius_m),
-                (None, None, cfg.fingertip_radius_m) if torso is None else
-                (contact.polygon_overlap(tip_px, torso[0], r), torso[1], cfg.fingertip_radius_m),
+                 2 * cfg.finger_radius_m),
+                (None, None, cfg.finger_radius_m) if torso is None else
+                (contact.polygon_overlap(tip_px, torso[0], r), torso[1], cfg.finger_radius_m),
             )
-            decided = [fingertip_contact(overlap, tip_px, tip_z, tip_std, surface, slack, cfg)
+            decided = [finger_contact(overlap, tip_px, tip_z, tip_std, surface, slack, cfg)
                        for overlap, surface, slack in surfaces]
             codes[side] = contact.contact_class(*(d[0] for d in decided))
             gap, gap_std = np.full(len(tip_z), np.nan), np.full(len(tip_z), np.nan)
@@ -237,7 +236,7 @@ class DepthOperator(GeometryOperator):
                principal: np.ndarray, body_model: Any, tips: dict[str, tuple[np.ndarray, np.ndarray]],
                ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]] | None:
         """(the torso outline (N, 4, 2) px, the front torso surface (pixels (N, S, 2), depths (N, S), stds (N, S))),
-        or None without keypoints or a head. The mesh is computed only on frames where a fingertip is on the
+        or None without keypoints or a head. The mesh is computed only on frames where a finger landmark is on the
         outline, and its surface is NaN elsewhere."""
         if keypoints is None or head is None:
             return None
@@ -270,7 +269,7 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(N, V, 3) unit area-weighted vertex normals of meshes (N, V, 3) with triangles (F, 3) (outward for the
     body model's counter-clockwise faces)."""
     v = torch.from_numpy(vertices)
-    f = torch.from_numpy(np.asarray(faces, np.int64))
+    f = torch.from_numpy(np.array(faces, np.int64))
     tri = torch.linalg.cross(v[:, f[:, 1]] - v[:, f[:, 0]], v[:, f[:, 2]] - v[:, f[:, 0]])       # (N, F, 3)
     normals = torch.zeros_like(v)
     for corner in range(3):  # the triangle's three corners, not frames
@@ -307,10 +306,10 @@ def fitted_surface(est: DepthEstimate | None, focal: np.ndarray, principal: np.n
     return px, pts[..., 2], est.points_ray_std_m.numpy()
 
 
-def fingertip_contact(overlap: np.ndarray | None, tip_px: np.ndarray, tip_z: np.ndarray, tip_std: np.ndarray,
+def finger_contact(overlap: np.ndarray | None, tip_px: np.ndarray, tip_z: np.ndarray, tip_std: np.ndarray,
            surface: tuple[np.ndarray, np.ndarray, np.ndarray] | None, slack: float, cfg: DepthConfig,
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(touching (N,) bool, the deciding gap (N,) m, its std (N,) m) of the fingertips (N, 5) against one surface:
+    """(touching (N,) bool, the deciding gap (N,) m, its std (N,) m) of the finger landmarks (N, Q) against one surface:
     the touching tip nearest to the surface where one touches, else the overlapping tip nearest to touching."""
     n = len(tip_z)
     if overlap is None or surface is None:

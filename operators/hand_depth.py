@@ -33,6 +33,9 @@ from .camera import fit_translation
 HAND_SIZE_LANDMARKS = (0, 9)
 #: MediaPipe hand landmarks of the fingertips (thumb, index, middle, ring, pinky).
 FINGERTIPS = (4, 8, 12, 16, 20)
+#: The hand landmarks that can touch a surface: every finger landmark (tips, and the knuckles a sign may touch
+#: with, e.g. the back of bent fingers on the chin), not the wrist.
+CONTACT_LANDMARKS = tuple(range(1, 21))
 
 
 @dataclass

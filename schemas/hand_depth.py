@@ -16,10 +16,10 @@ from ._fields import AXIS_ANGLE, CAMERA_FRAME, IMAGE_FRAME, key_fields, scalar, 
 NAME = "hand_depth"
 #: Contact classes of `*_hand_contact` (operators/contact.py CONTACT_CLASSES, the same order).
 CONTACT_CLASSES = ("none", "face", "hand", "body")
-CONTACT_DOC = ("what the hand touches: `face` (a fingertip seen on the face whose depth agrees with the face's "
-               "within their uncertainty), `hand` (on the other hand), `body` (on the torso), or `none` (no "
-               "fingertip on any of them in the image, or the hand clearly nearer the camera than the surface it is "
-               "seen over)")
+CONTACT_DOC = ("what the hand touches: `face` (a finger landmark, tip or knuckle, seen on the face whose depth "
+               "agrees with the face's within their uncertainty), `hand` (on the other hand), `body` (on the "
+               "torso), or `none` (no finger landmark on any of them in the image, the hand clearly nearer the "
+               "camera than the surface it is seen over, or depths too uncertain to tell)")
 
 
 def _side(side: str) -> list[pa.Field]:
@@ -40,9 +40,9 @@ def _side(side: str) -> list[pa.Field]:
                doc="rms distance between the fitted hand's projection and its landmarks"),
         scalar(f"{side}_hand_contact", pa.string(), convention="|".join(CONTACT_CLASSES), doc=CONTACT_DOC),
         scalar(f"{side}_contact_gap_m", pa.float32(), unit="m",
-               doc="depth of the fingertip most likely touching minus the depth of the surface it is seen over "
+               doc="depth of the finger landmark most likely touching minus the depth of the surface it is seen over "
                    "(< 0: the tip is nearer the camera), of the contact's surface (else the nearest tip of any); "
-                   "NaN where no fingertip is seen over a surface"),
+                   "NaN where no finger landmark is seen over a surface"),
         scalar(f"{side}_contact_gap_std_m", pa.float32(), unit="m", doc="standard deviation of the gap"),
     ]
 

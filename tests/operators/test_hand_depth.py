@@ -283,7 +283,7 @@ def test_face_oval_is_mediapipes_closed_outline():
 def test_contact_of_a_fingertip_at_the_chin(hand_scene, face_scene, case):
     """A face at 0.6 m and a hand whose index tip is at the chin (touching), 15 cm nearer the camera on the same
     pixel (in front, the selfie case), or beside the face (far): fitted from noisy pixels, the decision follows."""
-    from tamaththul3d.operators.depth import DepthConfig, fingertip_contact, fitted_surface
+    from tamaththul3d.operators.depth import DepthConfig, finger_contact, fitted_surface
     n = 30
     rng = np.random.default_rng({"touching": 0, "in_front": 1, "far": 2}[case])
     face, face_rot, face_t = face_scene(n, seed=4)
@@ -311,12 +311,12 @@ def test_contact_of_a_fingertip_at_the_chin(hand_scene, face_scene, case):
     tips = list(FINGERTIPS)
     tip_px = hand_px[:, tips].numpy()
     cfg = DepthConfig()
-    radius = cfg.fingertip_radius_m * FOCAL / est.centroid_depth_m.numpy()
+    radius = cfg.finger_radius_m * FOCAL / est.centroid_depth_m.numpy()
     overlap = contact.polygon_overlap(tip_px, outline, radius)
-    touch, gap, gap_std = fingertip_contact(overlap, tip_px, est.points_m[:, tips, 2].numpy(),
+    touch, gap, gap_std = finger_contact(overlap, tip_px, est.points_m[:, tips, 2].numpy(),
                                             est.points_ray_std_m[:, tips].numpy(),
                                             fitted_surface(head, focal.numpy(), principal.numpy()),
-                                            cfg.fingertip_radius_m, cfg)
+                                            cfg.finger_radius_m, cfg)
     if case == "touching":
         assert touch.mean() >= 0.9 and np.nanmedian(np.abs(gap)) < 0.03, (touch.mean(), np.nanmedian(gap))
     elif case == "in_front":

@@ -192,12 +192,13 @@ not included; `provenance.json` lists them with the reason.
   the neighbouring detection, so the hand does not pop); `missing` (no signer). The quality table counts
   fallback and interpolated frames per video.
 - What each hand touches (`left_hand_contact` / `right_hand_contact`): `face`, `hand` (the other hand), `body` (the
-  torso) or `none`. A hand touches a surface where one of its fingertips is seen over it in the image AND the
-  fingertip's depth, from a perspective fit of the metric hand to its landmarks, is not clearly nearer the camera
-  than the surface's (the face's from a fit of the face; within `depth.contact_z_score` standard deviations of
-  both estimates plus a fingertip's radius). A hand seen in front of the face but clearly nearer the camera is
-  `none`. Null where the run computed no depth evidence. Filter on these columns to find (or leave out) signs made
-  on the face or body.
+  torso) or `none`. A hand touches a surface where one of its finger landmarks (a tip or a knuckle) is seen over it
+  in the image AND that landmark's depth, from a perspective fit of the metric hand to its landmarks, is not
+  clearly nearer the camera than the surface's (the face's from a fit of the face): within `depth.contact_z_score`
+  standard deviations of both estimates plus a finger's radius, and only where the depths are certain enough to
+  tell a touch from a hand `depth.resolved_gap_m` in front. A hand seen in front of the face but clearly nearer the
+  camera is `none`. Null where the run computed no depth evidence. Filter on these columns to find (or leave out)
+  signs made on the face or body.
 
 ## Body model
 
