@@ -14,7 +14,9 @@ Per frame, every frame of a shard at once:
    only where align accepted the face fit (face_valid);
 3. contact (operators/contact.py): a finger landmark (a fingertip or a knuckle: `CONTACT_LANDMARKS`) seen over
    the face oval, the other hand or the torso outline whose depth agrees with that surface's within
-   `[depth] contact_z_score` standard deviations plus a finger's radius. The torso's surface is the aligned body's mesh, scaled about the camera centre (which leaves its image
+   `[depth] contact_z_score` standard deviations plus a finger's radius. Each depth's standard deviation there is
+   its fit's (residuals through the Jacobian) and `[depth] size_std` x its depth: the fit cannot see an error of
+   the model's metric size, which moves the depth in proportion without leaving a residual. The torso's surface is the aligned body's mesh, scaled about the camera centre (which leaves its image
    unchanged) so that its head joint has the face's depth.
 With `[depth] enabled = false`, or without a hands table, every hand is NaN / `none`.
 """
@@ -60,6 +62,11 @@ class DepthConfig:
     finger_radius_m: float = opt(0.008, "radius of a finger (m): from a landmark on the finger's axis to the skin; "
                                         "adult distal finger breadths are 14-18 mm (hand anthropometry). Also the "
                                         "2D margin around a surface's outline", min=0, max=0.05)
+    size_std: float = opt(0.05, "relative standard deviation of a metric model's size against the person's (hand "
+                                "and face): a depth error that no residual shows (landmarks of a larger object fit "
+                                "exactly at a nearer depth), added to each depth's std in the contact test as "
+                                "size_std x depth. 0.05: the coefficient of variation of adult hand length and face "
+                                "breadth in anthropometric surveys (4-6 %); not fitted to any clip", min=0, max=0.5)
     resolved_gap_m: float = opt(0.10, "contact is decided only where the depths can tell a touch from a hand this "
                                       "far in front of the surface (m; z-score x gap std + radius must stay within "
                                       "it), else the hand is `none`: 10 cm, the nearest a hand held in front of the "
@@ -316,7 +323,7 @@ def finger_contact(overlap: np.ndarray | None, tip_px: np.ndarray, tip_z: np.nda
         return np.zeros(n, bool), np.full(n, np.nan), np.full(n, np.nan)
     depth, std = contact.surface_depth_at(tip_px, *surface, neighbours=cfg.surface_neighbours)
     gap = tip_z - depth
-    gap_std = np.sqrt(tip_std ** 2 + std ** 2)
+    gap_std = np.sqrt(tip_std ** 2 + std ** 2 + (cfg.size_std * tip_z) ** 2 + (cfg.size_std * depth) ** 2)
     touch = overlap & contact.touching(gap, gap_std, slack, cfg.contact_z_score, cfg.resolved_gap_m)
     g_touch, s_touch = contact.nearest_gap(touch, gap, gap_std)
     g_any, s_any = contact.nearest_gap(overlap, gap, gap_std)

@@ -308,7 +308,8 @@ def test_contact_of_a_fingertip_at_the_chin(hand_scene, face_scene, case):
     est = hand_depth(hand, _perturbed(hand_rot, 15.0, 1), hand_px, torch.ones(n, 21, dtype=torch.bool), focal,
                      principal)
     outline = face_px[:, list(range(17)) + list(range(26, 16, -1))].numpy()   # jaw line, then the brows back
-    tips = list(FINGERTIPS)
+    # The index tip alone: the hand's other landmarks are where its random rotation puts them, near the face or not.
+    tips = [8]
     tip_px = hand_px[:, tips].numpy()
     cfg = DepthConfig()
     radius = cfg.finger_radius_m * FOCAL / est.centroid_depth_m.numpy()
@@ -320,10 +321,10 @@ def test_contact_of_a_fingertip_at_the_chin(hand_scene, face_scene, case):
     if case == "touching":
         assert touch.mean() >= 0.9 and np.nanmedian(np.abs(gap)) < 0.03, (touch.mean(), np.nanmedian(gap))
     elif case == "in_front":
-        assert overlap[:, 1].all() and not touch.any()
+        assert overlap[:, 0].all() and not touch.any()
         np.testing.assert_allclose(np.nanmedian(gap), -0.15, atol=0.04)
     else:
-        assert not overlap[:, 1].any() and not touch.any()
+        assert not overlap[:, 0].any() and not touch.any()
 
 
 @pytest.fixture(scope="module")

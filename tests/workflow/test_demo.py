@@ -23,3 +23,9 @@ def test_demo_annotates_exports_verifies_and_scores(tmp_path):
     assert pa_mpvpe["left_hand"] < 10 and pa_mpvpe["right_hand"] < 10, pa_mpvpe
     assert report["broken_wrist_rate"] == 0
     assert (tmp_path / "demo" / "bundle" / "SHA256SUMS").is_file()
+    # The release carries each hand's contact class, joined from the run's hand_depth stage.
+    import pyarrow.parquet as pq
+    rows = pq.read_table(sorted((tmp_path / "demo" / "bundle" / "data").glob("*.parquet"))[0])
+    for side in ("left", "right"):
+        classes = rows.column(f"{side}_hand_contact")
+        assert classes.null_count == 0 and set(classes.to_pylist()) <= {"none", "face", "hand", "body"}
