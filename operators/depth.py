@@ -16,8 +16,9 @@ Per frame, every frame of a shard at once:
    the face oval, the other hand or the torso outline whose depth agrees with that surface's within
    `[depth] contact_z_score` standard deviations plus a finger's radius. Each depth's standard deviation there is
    its fit's (residuals through the Jacobian) and `[depth] size_std` x its depth: the fit cannot see an error of
-   the model's metric size, which moves the depth in proportion without leaving a residual. The torso's surface is the aligned body's mesh, scaled about the camera centre (which leaves its image
-   unchanged) so that its head joint has the face's depth.
+   the model's metric size, which moves the depth in proportion without leaving a residual. The torso's surface
+   is the aligned body's mesh, scaled about the camera centre (which leaves its image unchanged) so that its head
+   joint has the face's depth.
 With `[depth] enabled = false`, or without a hands table, every hand is NaN / `none`.
 """
 from __future__ import annotations
@@ -66,12 +67,14 @@ class DepthConfig:
                                 "and face): a depth error that no residual shows (landmarks of a larger object fit "
                                 "exactly at a nearer depth), added to each depth's std in the contact test as "
                                 "size_std x depth. 0.05: the coefficient of variation of adult hand length and face "
-                                "breadth in anthropometric surveys (4-6 %); not fitted to any clip", min=0, max=0.5)
+                                "breadth in anthropometric surveys (4-6 %); the value not fitted to any clip",
+                          min=0, max=0.5)
     resolved_gap_m: float = opt(0.10, "contact is decided only where the depths can tell a touch from a hand this "
                                       "far in front of the surface (m; z-score x gap std + radius must stay within "
                                       "it), else the hand is `none`: 10 cm, the nearest a hand held in front of the "
                                       "face in signing space comes (not fitted to any clip)", min=0)
-    surface_neighbours: int = opt(3, "a surface's depth at a finger landmark's pixel is the inverse-square-distance mean "
+    surface_neighbours: int = opt(3, "a surface's depth at a finger landmark's pixel is the inverse-square-distance "
+                                     "mean "
                                      "of this many of its fitted points nearest in the image", min=1, max=16)
 
 
@@ -200,9 +203,10 @@ class DepthOperator(GeometryOperator):
         return est, np.where(valid[:, None, None], oval, np.nan)
 
     # -- contact ------------------------------------------------------------------------------------------------------
-    def _contacts(self, aligned: pa.Table, inputs: dict[str, pa.Table], hands: dict[str, tuple[DepthEstimate, np.ndarray]],
-                  head: DepthEstimate | None, face_oval: np.ndarray | None, focal: np.ndarray, principal: np.ndarray,
-                  body_model: Any) -> tuple[dict[str, np.ndarray], dict[str, tuple[np.ndarray, np.ndarray]]]:
+    def _contacts(self, aligned: pa.Table, inputs: dict[str, pa.Table],
+                  hands: dict[str, tuple[DepthEstimate, np.ndarray]], head: DepthEstimate | None,
+                  face_oval: np.ndarray | None, focal: np.ndarray, principal: np.ndarray, body_model: Any,
+                  ) -> tuple[dict[str, np.ndarray], dict[str, tuple[np.ndarray, np.ndarray]]]:
         """Per side: contact codes (N,) int8 and the deciding gap and its std (N,) m (module docstring)."""
         cfg = self.config
         tips = list(CONTACT_LANDMARKS)

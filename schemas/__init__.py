@@ -40,8 +40,8 @@ def registry() -> dict[str, pa.Schema]:
     """All declared tables by name."""
     from . import (aligned, body, detections, faces, hand_depth, hands, keypoints, ledger, manifest, refined, release,
                    smoothed, video_quality)
-    mods = (detections, keypoints, body, hands, faces, aligned, hand_depth, refined, smoothed, release, manifest, ledger,
-            video_quality)
+    mods = (detections, keypoints, body, hands, faces, aligned, hand_depth, refined, smoothed, release, manifest,
+            ledger, video_quality)
     return {m.NAME: m.SCHEMA for m in mods}
 
 

@@ -41,7 +41,8 @@ from tamaththul3d.settings import ConfigError, opt
 from tamaththul3d.workflow.run.frames import FramesConfig
 
 __all__ = [
-    "AlignConfig", "BodyConfig", "BodyModelConfig", "Config", "ConfigError", "DepthConfig", "DetectConfig", "ExportConfig", "FaceConfig",
+    "AlignConfig", "BodyConfig", "BodyModelConfig", "Config", "ConfigError", "DepthConfig", "DetectConfig",
+    "ExportConfig", "FaceConfig",
     "FramesConfig", "HandConfig", "KeypointsConfig", "RefineConfig", "RunConfig", "SmoothConfig", "SyntheticConfig",
     "defaults_toml", "from_dict", "load_config", "opt",
 ]
