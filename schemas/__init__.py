@@ -21,6 +21,7 @@ import pyarrow.compute as pc
 #: 1.3.0: the ledger gains what decoding found (declared_frames, presented_frames, edit_list, video_codec).
 #:        video_quality gains the per-side surface contact fields (face / hand contact frames, hand-head and
 #:        hand-hand surface distances, penetration) and scores the wrist against the hand estimator's wrist landmark.
+#:        the hand_depth table; release gains left_hand_contact / right_hand_contact.
 SCHEMA_VERSION = "1.3.0"
 TABLE_KEY = b"tamaththul3d.table"
 VERSION_KEY = b"tamaththul3d.schema_version"
@@ -40,10 +41,10 @@ def declare(name: str, fields: list[pa.Field], extra_metadata: Mapping[str, str]
 
 def registry() -> dict[str, pa.Schema]:
     """All declared tables by name."""
-    from . import (aligned, body, detections, faces, hands, keypoints, ledger, manifest, refined, release, smoothed,
-                   video_quality)
-    mods = (detections, keypoints, body, hands, faces, aligned, refined, smoothed, release, manifest, ledger,
-            video_quality)
+    from . import (aligned, body, detections, faces, hand_depth, hands, keypoints, ledger, manifest, refined, release,
+                   smoothed, video_quality)
+    mods = (detections, keypoints, body, hands, faces, aligned, hand_depth, refined, smoothed, release, manifest,
+            ledger, video_quality)
     return {m.NAME: m.SCHEMA for m in mods}
 
 
