@@ -60,13 +60,13 @@ def equal_step_times(video_ids: np.ndarray, timestamps_s: np.ndarray) -> np.ndar
     """(T,) s: each video's frames at equal steps of its median step from its first timestamp. In place of
     `smooth.sampling_times` this is what the smoother did before `difference_stencils`: the plain stencils scaled
     to the video's median frame rate (`frame_rate_scale`), and plain differences in its noise estimates."""
-    from tamaththul3d.operators import smooth as sm
+    from tamaththul3d.operators.fit import temporal as tp
 
     vids = np.asarray(video_ids)
     t = np.asarray(timestamps_s, np.float64)
     first = np.r_[True, vids[1:] != vids[:-1]] if len(t) else np.zeros(0, bool)
     start = np.maximum.accumulate(np.where(first, np.arange(len(t)), 0))
-    return t[start] + (np.arange(len(t)) - start) / sm.frame_rates(vids, t)
+    return t[start] + (np.arange(len(t)) - start) / tp.frame_rates(vids, t)
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:

@@ -62,6 +62,8 @@ from tamaththul3d.kinematics.rotations import (  # noqa: E402
     geodesic_distance, project_weak_perspective, rotmat_to_rotvec, rotvec_to_rotmat, twist_angle,
 )
 from tamaththul3d.kinematics.skeleton import L_ELBOW, L_SHOULDER, L_WRIST, R_ELBOW, R_SHOULDER, R_WRIST  # noqa: E402
+from tamaththul3d.operators.fit import indices as ix
+from tamaththul3d.operators.fit import arm_chain as ac
 from tamaththul3d.operators import align as al  # noqa: E402
 from tamaththul3d.operators import metrics as m  # noqa: E402
 from tamaththul3d.operators import refine as rf  # noqa: E402
@@ -149,7 +151,7 @@ def uses_hand(table) -> np.ndarray:
 def wrist_error_max(table, targets, keep: np.ndarray | None = None) -> float:
     go = torch.from_numpy(schemas.column_to_numpy(table, "global_orient", np.float64))
     bp = torch.from_numpy(schemas.column_to_numpy(table, "body_pose", np.float64))
-    err = geodesic_distance(al.wrist_glob_rotmats(go, bp), targets).numpy()
+    err = geodesic_distance(ac.wrist_glob_rotmats(go, bp), targets).numpy()
     use = uses_hand(table) & (True if keep is None else keep)
     return float(err[use].max()) if use.any() else math.nan
 
@@ -158,11 +160,11 @@ def naive_broken_rate(tables, body_model, targets, hands, threshold_deg) -> floa
     body = tables["body"]
     go = torch.from_numpy(schemas.column_to_numpy(body, "global_orient", np.float64))
     bp = torch.from_numpy(schemas.column_to_numpy(body, "body_pose", np.float64))
-    local = al.local_arm_rotmats(go, bp)
-    glob = local_to_global(local, al.ARM_TREE_PARENTS)
-    wrist = al.substitute_wrist(glob[:, list(al.ARM_SLOTS["shoulder"])], local[:, list(al.ARM_SLOTS["elbow"])], targets)
+    local = ac.local_arm_rotmats(go, bp)
+    glob = local_to_global(local, ix.ARM_TREE_PARENTS)
+    wrist = al.substitute_wrist(glob[:, list(ix.ARM_SLOTS["shoulder"])], local[:, list(ix.ARM_SLOTS["elbow"])], targets)
     rest = body_model.rest_joints(torch.from_numpy(schemas.column_to_numpy(body, "betas", np.float64)))
-    twist = twist_angle(wrist, al.arm_rest_bones(rest)["forearm_axes"]).numpy()
+    twist = twist_angle(wrist, ac.arm_rest_bones(rest)["forearm_axes"]).numpy()
     has = np.stack([hands[s]["present"] & hands[s]["finite"] for s in SIDES], 1)
     return m.broken_wrist_rate(twist, has, threshold_deg)
 
@@ -191,10 +193,10 @@ def wrist_angles_deg(table, body_model) -> dict[str, np.ndarray]:
     swing (flexion/deviation) and |twist|, and the elbow's signed twist."""
     p = {c: torch.from_numpy(schemas.column_to_numpy(table, c, np.float64)) for c in ("global_orient", "body_pose",
                                                                                        "betas")}
-    local = al.local_arm_rotmats(p["global_orient"], p["body_pose"])
-    axes = al.arm_rest_bones(body_model.rest_joints(p["betas"]))["forearm_axes"]
-    wrist, elbow = local[:, list(al.ARM_SLOTS["wrist"])], local[:, list(al.ARM_SLOTS["elbow"])]
-    swing, twist = rf.shoulder_swing_twist_angles(rotmat_to_rotvec(wrist), axes)
+    local = ac.local_arm_rotmats(p["global_orient"], p["body_pose"])
+    axes = ac.arm_rest_bones(body_model.rest_joints(p["betas"]))["forearm_axes"]
+    wrist, elbow = local[:, list(ix.ARM_SLOTS["wrist"])], local[:, list(ix.ARM_SLOTS["elbow"])]
+    swing, twist = ac.shoulder_swing_twist_angles(rotmat_to_rotvec(wrist), axes)
     return {"wrist_swing": np.degrees(swing.numpy()), "wrist_twist": np.degrees(twist.numpy()),
             "elbow_twist": np.degrees(twist_angle(elbow, axes).numpy())}
 
@@ -237,13 +239,13 @@ def elbow_solve_only(aligned_coord: pa.Table, targets: torch.Tensor) -> pa.Table
     `paper` mode, which swings the forearm (and moves the wrist) instead of only turning it."""
     go = torch.from_numpy(schemas.column_to_numpy(aligned_coord, "global_orient", np.float64))
     bp = torch.from_numpy(schemas.column_to_numpy(aligned_coord, "body_pose", np.float64)).clone()
-    local = al.local_arm_rotmats(go, bp)
-    glob = local_to_global(local, al.ARM_TREE_PARENTS)
-    sh, wr = list(al.ARM_SLOTS["shoulder"]), list(al.ARM_SLOTS["wrist"])
+    local = ac.local_arm_rotmats(go, bp)
+    glob = local_to_global(local, ix.ARM_TREE_PARENTS)
+    sh, wr = list(ix.ARM_SLOTS["shoulder"]), list(ix.ARM_SLOTS["wrist"])
     elbow = glob[:, sh].transpose(-1, -2) @ targets @ local[:, wr].transpose(-1, -2)
     use = torch.from_numpy(uses_hand(aligned_coord))
     for k, side in enumerate(SIDES):
-        j = al.SIDE_JOINTS[side][2] - 1
+        j = ix.SIDE_JOINTS[side][2] - 1
         bp[:, j] = torch.where(use[:, k, None], rotmat_to_rotvec(elbow[:, k]), bp[:, j])
     i = aligned_coord.schema.get_field_index("body_pose")
     return aligned_coord.set_column(i, aligned_coord.schema.field(i),
@@ -261,10 +263,10 @@ def per_frame_reference(aligned: pa.Table, keypoints: pa.Table, body_model, fram
     smplx mesh forward + backward (the joints then come from the mesh model, as a straightforward script does)."""
     layer = body_model.smplx_layer(batch_size=1)
     params = m.table_params(aligned)
-    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)[:, list(rf.SUPERVISED_MEDIAPIPE)]
-    conf = schemas.column_to_numpy(keypoints, "keypoints_conf", np.float64)[:, list(rf.SUPERVISED_MEDIAPIPE)]
+    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)[:, list(ix.SUPERVISED_MEDIAPIPE)]
+    conf = schemas.column_to_numpy(keypoints, "keypoints_conf", np.float64)[:, list(ix.SUPERVISED_MEDIAPIPE)]
     cam_all = schemas.column_to_numpy(aligned, "camera_weak_perspective", np.float64)
-    sup = list(rf.SUPERVISED_SMPLX)
+    sup = list(ix.SUPERVISED_SMPLX)
     frames = min(frames, aligned.num_rows)
     # The same warm-up our chain gets: one untimed frame (first calls allocate and pick kernels).
     frame_range = [0] + list(range(frames))
@@ -300,13 +302,13 @@ def batched_reference(aligned: pa.Table, keypoints: pa.Table, body_model, frames
     frames = min(frames, aligned.num_rows)
     layer = body_model.smplx_layer(batch_size=frames)
     params = {k: torch.tensor(v[:frames], dtype=torch.float32) for k, v in m.table_params(aligned).items()}
-    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)[:frames, list(rf.SUPERVISED_MEDIAPIPE)]
-    conf = schemas.column_to_numpy(keypoints, "keypoints_conf", np.float64)[:frames, list(rf.SUPERVISED_MEDIAPIPE)]
+    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)[:frames, list(ix.SUPERVISED_MEDIAPIPE)]
+    conf = schemas.column_to_numpy(keypoints, "keypoints_conf", np.float64)[:frames, list(ix.SUPERVISED_MEDIAPIPE)]
     cam = torch.tensor(schemas.column_to_numpy(aligned, "camera_weak_perspective", np.float64)[:frames],
                        dtype=torch.float32)
     target, c = torch.tensor(np.nan_to_num(kp), dtype=torch.float32), torch.tensor(np.nan_to_num(conf),
                                                                                   dtype=torch.float32)
-    sup = list(rf.SUPERVISED_SMPLX)
+    sup = list(ix.SUPERVISED_SMPLX)
 
     def run(steps: int) -> None:
         shoulders = params["body_pose"][:, 45:51].clone().requires_grad_(True)
@@ -386,7 +388,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     fps = m.fps_of(gt)
     jit_refined = m.jitter(joints_refined, seq, fps)
     jit_smoothed = m.jitter(joints_smoothed, seq, fps)
-    smoothed_targets = al.wrist_glob_rotmats(
+    smoothed_targets = ac.wrist_glob_rotmats(
         torch.from_numpy(schemas.column_to_numpy(out["smoothed"], "global_orient", np.float64)),
         torch.from_numpy(schemas.column_to_numpy(out["smoothed"], "body_pose", np.float64)))
     use = uses_hand(out["smoothed"])
@@ -476,7 +478,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                                             wrist_error_max(out["refined"], targets, ~limited)),
         "wrist_rotation_after_smooth": {
             "max_rad_vs_smoothed_target": float(
-                geodesic_distance(al.wrist_glob_rotmats(
+                geodesic_distance(ac.wrist_glob_rotmats(
                     torch.from_numpy(schemas.column_to_numpy(out["smoothed"], "global_orient", np.float64)),
                     torch.from_numpy(schemas.column_to_numpy(out["smoothed"], "body_pose", np.float64))),
                     smoothed_targets).max()),

@@ -53,25 +53,12 @@ from tamaththul3d.kinematics.rotations import (
     rotvec_to_rotmat,
     twist_angle,
 )
-from tamaththul3d.kinematics.skeleton import (
-    L_COLLAR,
-    L_ELBOW,
-    L_SHOULDER,
-    L_WRIST,
-    PELVIS,
-    R_COLLAR,
-    R_ELBOW,
-    R_SHOULDER,
-    R_WRIST,
-    SPINE1,
-    SPINE2,
-    SPINE3,
-)
-
 from tamaththul3d import schemas
 from tamaththul3d.settings import opt
 
 from .base import GeometryOperator, OperatorContext
+from .fit.arm_chain import arm_rest_bones, local_arm_rotmats, wrist_glob_rotmats
+from .fit.indices import ARM_SLOTS, ARM_TREE_PARENTS, SIDE_JOINTS, SIDES
 from .tables import TableKeyError, check_same_keys  # noqa: F401  (refine, smooth and tests import them here)
 
 if TYPE_CHECKING:
@@ -98,21 +85,10 @@ class AlignConfig:
                 "the body estimator's (the embedded one already leaves unseen leg joints at rest) or `rest`")
 
 
-SIDES = ("left", "right")
 ForearmMethod = Literal["swing_twist", "paper"]
 FOREARM_METHODS: tuple[str, ...] = ("swing_twist", "paper")
 DEFAULT_FOREARM: ForearmMethod = "swing_twist"
 
-#: The sub-tree that carries the arms: pelvis -> spine1..3 -> collars -> shoulders -> elbows -> wrists.
-#: Only these 12 of the 55 joints are needed to place shoulders, elbows and wrists.
-ARM_TREE_JOINTS: tuple[int, ...] = (PELVIS, SPINE1, SPINE2, SPINE3, L_COLLAR, R_COLLAR,
-                                    L_SHOULDER, R_SHOULDER, L_ELBOW, R_ELBOW, L_WRIST, R_WRIST)
-#: Parents inside ARM_TREE_JOINTS (positions in that tuple).
-ARM_TREE_PARENTS: tuple[int, ...] = (-1, 0, 1, 2, 3, 3, 4, 5, 6, 7, 8, 9)
-#: Positions in ARM_TREE_JOINTS of (collar, shoulder, elbow, wrist), index 0 left, 1 right.
-ARM_SLOTS = {"collar": (4, 5), "shoulder": (6, 7), "elbow": (8, 9), "wrist": (10, 11)}
-#: Body joints (1..21) of the arm tree that have a local rotation in body_pose; the pelvis is global_orient.
-SIDE_JOINTS = {"left": (L_COLLAR, L_SHOULDER, L_ELBOW, L_WRIST), "right": (R_COLLAR, R_SHOULDER, R_ELBOW, R_WRIST)}
 
 _PARAM_COLUMNS = ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "jaw_pose", "betas",
                   "expression", "transl")
@@ -139,32 +115,6 @@ def finite_rows(*arrays: np.ndarray) -> np.ndarray:
 def read_params(table: pa.Table) -> dict[str, np.ndarray]:
     """SMPL-X parameter columns as float64 arrays: global_orient (N,3), body_pose (N,21,3), hands (N,15,3), ..."""
     return {name: schemas.column_to_numpy(table, name, np.float64) for name in _PARAM_COLUMNS}
-
-
-def local_arm_rotmats(global_orient: torch.Tensor, body_pose: torch.Tensor) -> torch.Tensor:
-    """Local rotations of the ARM_TREE_JOINTS.
-
-    global_orient: (..., 3) radians, axis-angle, camera frame; body_pose: (..., 21, 3) radians, parent frames.
-    Returns (..., 12, 3, 3) in ARM_TREE_JOINTS order.
-    """
-    body_idx = torch.as_tensor([j - 1 for j in ARM_TREE_JOINTS[1:]], device=body_pose.device)
-    rotvecs = torch.cat((global_orient[..., None, :], body_pose.index_select(-2, body_idx)), dim=-2)
-    return rotvec_to_rotmat(rotvecs)
-
-
-def arm_rest_bones(rest_joints: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Rest-pose arm geometry from rest_joints (..., 55, 3) metres.
-
-    Returns `upper_arm` (..., 2, 3) shoulder->elbow and `forearm` (..., 2, 3) elbow->wrist vectors (left, right),
-    and `forearm_axes` (..., 2, 3), the unit elbow->wrist direction: the twist axis f in the elbow's (and, at
-    rest, the wrist's) local frame, since SMPL-X rest-pose joint frames are all aligned with the model frame.
-    """
-    sh = rest_joints[..., [L_SHOULDER, R_SHOULDER], :]
-    el = rest_joints[..., [L_ELBOW, R_ELBOW], :]
-    wr = rest_joints[..., [L_WRIST, R_WRIST], :]
-    forearm = wr - el
-    return {"upper_arm": el - sh, "forearm": forearm,
-            "forearm_axes": forearm / torch.linalg.vector_norm(forearm, dim=-1, keepdim=True)}
 
 
 def check_rotations(name: str, rotmats: torch.Tensor, tol: float = 1e-4) -> None:
@@ -252,12 +202,6 @@ def substitute_wrist(shoulder_glob_rotmats: torch.Tensor, elbow_rel_rotmats: tor
     pronation shows up as a large wrist twist (a broken wrist).
     """
     return (shoulder_glob_rotmats @ elbow_rel_rotmats).transpose(-1, -2) @ target_wrist_glob_rotmats
-
-
-def wrist_glob_rotmats(global_orient: torch.Tensor, body_pose: torch.Tensor) -> torch.Tensor:
-    """Global wrist rotations (..., 2, 3, 3), (left, right), camera frame, from the SMPL-X parameters."""
-    glob = local_to_global(local_arm_rotmats(global_orient, body_pose), ARM_TREE_PARENTS)
-    return glob[..., list(ARM_SLOTS["wrist"]), :, :]
 
 
 def realign_forearms(global_orient: torch.Tensor, body_pose: torch.Tensor, target_wrist_glob: torch.Tensor,

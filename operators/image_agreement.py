@@ -34,23 +34,17 @@ import pyarrow as pa
 import torch
 
 from tamaththul3d import schemas
-from tamaththul3d.kinematics.skeleton import (
-    L_ELBOW, L_SHOULDER, L_WRIST, LEFT_HAND_JOINTS, R_ELBOW, R_SHOULDER, R_WRIST, RIGHT_HAND_JOINTS,
-)
+from tamaththul3d.kinematics.skeleton import L_ELBOW, L_SHOULDER, L_WRIST, R_ELBOW, R_SHOULDER, R_WRIST
 
+from .fit.camera import project, table_camera
+from .fit.indices import HAND_JOINTS, HAND_SIZE_LANDMARKS, MANO_FROM_MEDIAPIPE, SIDES
+from .fit.noise import MIN_NOISE_WINDOWS, hand_landmark_noise
 from .keypoints import landmarks_in_image
 
-SIDES = ("left", "right")
 #: SMPL-X arm joints and their MediaPipe Pose landmarks, per side: (shoulder, elbow, wrist).
 ARM_JOINTS = {"left": (L_SHOULDER, L_ELBOW, L_WRIST), "right": (R_SHOULDER, R_ELBOW, R_WRIST)}
 ARM_LANDMARKS = {"left": (11, 13, 15), "right": (12, 14, 16)}
 ARM_NAMES = ("shoulder", "elbow", "wrist")
-#: SMPL-X hand joints in MANO order (wrist, index1-3, middle1-3, pinky1-3, ring1-3, thumb1-3).
-HAND_JOINTS = {"left": (L_WRIST,) + LEFT_HAND_JOINTS, "right": (R_WRIST,) + RIGHT_HAND_JOINTS}
-#: MediaPipe hand landmark of each MANO joint (same as backends.hand_ik.MANO_FROM_MEDIAPIPE).
-MANO_FROM_MEDIAPIPE = (0, 5, 6, 7, 9, 10, 11, 17, 18, 19, 13, 14, 15, 1, 2, 3)
-#: Hand size: the 2D distance of these two hand landmarks (wrist -> middle MCP).
-HAND_SIZE_LANDMARKS = (0, 9)
 #: Pose keypoints below this confidence are not judged (MediaPipe's visibility threshold for "seen").
 MIN_KEYPOINT_CONF = 0.5
 
@@ -84,8 +78,6 @@ def table_joints(table: pa.Table, body_model: Any) -> np.ndarray:
 def project_points(points: np.ndarray, table: pa.Table, camera: str = "weak_perspective") -> np.ndarray:
     """(N, J, 2) px: camera-frame points (N, J, 3) metres projected with each row's camera (module docstring);
     camera: the run's model (config body.camera; operators/camera.py)."""
-    from .camera import project, table_camera
-
     weak, focal, principal = (torch.from_numpy(a) for a in table_camera(table))
     return project(torch.from_numpy(np.asarray(points, np.float64)), weak, focal, principal, camera).numpy()
 
@@ -244,8 +236,6 @@ def landmark_noise(landmarks_2d: np.ndarray, detected: np.ndarray) -> dict[str, 
     differences cancel better, makes it fall with the order. A noise-free avatar is then on average sqrt(pi / 2)
     sigma from each landmark (the mean length of a 2D Gaussian error). Returns {"sigma_k2", "sigma", "sigma_k4",
     "noise_only_error"} in hand sizes (None with fewer than smooth.MIN_NOISE_WINDOWS windows)."""
-    from .smooth import MIN_NOISE_WINDOWS, hand_landmark_noise
-
     out: dict[str, float | None] = {"sigma_k2": None, "sigma": None, "sigma_k4": None, "noise_only_error": None}
     one_video = np.zeros(len(detected), np.int64)
     for key, order in (("sigma_k2", 2), ("sigma", 3), ("sigma_k4", 4)):

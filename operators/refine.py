@@ -88,37 +88,43 @@ import pyarrow as pa
 import torch
 from tamaththul3d.kinematics.fk import forward_kinematics
 from tamaththul3d.kinematics.rotations import rotvec_to_rotmat
-from tamaththul3d.kinematics.skeleton import (
-    L_ELBOW,
-    L_SHOULDER,
-    L_WRIST,
-    R_ELBOW,
-    R_SHOULDER,
-    R_WRIST,
-)
 
 from tamaththul3d import schemas
 from tamaththul3d.settings import opt
 
 from .align import (
-    ARM_SLOTS,
-    ARM_TREE_JOINTS,
-    ARM_TREE_PARENTS,
     DEFAULT_FOREARM,
-    SIDES,
     AlignConfig,
     ForearmMethod,
-    arm_rest_bones,
     finite_rows,
-    local_arm_rotmats,
     read_params,
     realign_forearms,
     rest_joints_of,
+)
+from .base import GeometryOperator, OperatorContext
+from .fit.arm_chain import (
+    arm_points,
+    arm_rest_bones,
+    hand_offsets,
+    hand_offsets_shape_jacobian,
+    knuckle_offsets,
+    local_arm_rotmats,
+    shoulder_swing_twist_angles,
     wrist_glob_rotmats,
 )
-from .arm_fit import landmark_targets, shoulder_swing_twist_angles
-from .base import GeometryOperator, OperatorContext
-from .camera import CameraModel, project, table_camera
+from .fit.arm_fit import ArmFitWeights, fit_arm_chains
+from .fit.camera import CameraModel, project, table_camera
+from .fit.evidence import hand_supervision, hand_targets, pose_targets
+from .fit.indices import (
+    ARM_SLOTS,
+    ARM_TREE_JOINTS,
+    ARM_TREE_PARENTS,
+    ELBOW_BODY_ROWS,
+    SHOULDER_BODY_ROWS,
+    SIDES,
+    SUPERVISED_MEDIAPIPE,
+)
+from .image_agreement import table_rotmats
 from .keypoints import landmarks_in_image
 from .tables import check_same_keys
 
@@ -168,19 +174,8 @@ class RefineConfig:
     vposer_checkpoint: str | None = opt(None, "VPoser v2 checkpoint (.ckpt or .pt); unset: no learned prior")
 
 
-#: The six supervised joints, in this order: SMPL-X joint and MediaPipe Pose landmark (subject's own sides).
-SUPERVISED_SMPLX = (L_SHOULDER, R_SHOULDER, L_ELBOW, R_ELBOW, L_WRIST, R_WRIST)
-SUPERVISED_MEDIAPIPE = (11, 12, 13, 14, 15, 16)
-_SHOULDER_BODY_IDX = (L_SHOULDER - 1, R_SHOULDER - 1)
-_ELBOW_BODY_IDX = (L_ELBOW - 1, R_ELBOW - 1)
 RefineJoints = Literal["shoulders", "shoulders_elbows", "arms"]
 REFINE_JOINTS: tuple[str, ...] = ("shoulders", "shoulders_elbows", "arms")
-#: Hand-estimator 2D targets of `shoulders_elbows`: MediaPipe hand landmarks (wrist, index / middle / ring / pinky
-#: MCP) and the SMPL-X joints at the same places (wrist, index1, middle1, ring1, pinky1), per side. The knuckles
-#: hang from the wrist alone, so their positions follow from the wrist's position and global rotation (the hand
-#: estimator's, kept exactly) whatever the finger pose.
-HAND_TARGET_LANDMARKS = (0, 5, 9, 13, 17)
-HAND_TARGET_JOINTS = {"left": (L_WRIST, 25, 28, 34, 31), "right": (R_WRIST, 40, 43, 49, 46)}
 
 
 @dataclass(frozen=True)
@@ -223,18 +218,6 @@ class RefineSettings:
                    weight_shape=r.weight_shape, arms_iterations=r.arms_iterations)
 
 
-def arm_points(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints: torch.Tensor,
-               transl: torch.Tensor) -> torch.Tensor:
-    """Camera-frame positions (N, 6, 3) metres of the SUPERVISED_SMPLX joints, by joints-only FK on the arm tree.
-
-    global_orient (N, 3), body_pose (N, 21, 3) radians; rest_joints (N, 55, 3) metres; transl (N, 3) metres.
-    """
-    _, joints = forward_kinematics(local_arm_rotmats(global_orient, body_pose),
-                                   rest_joints[:, list(ARM_TREE_JOINTS)], ARM_TREE_PARENTS)
-    slots = [ARM_TREE_JOINTS.index(j) for j in SUPERVISED_SMPLX]
-    return joints[:, slots] + transl[:, None, :]
-
-
 def reprojection_error_px(points: torch.Tensor, cam: torch.Tensor, keypoints_2d: torch.Tensor,
                           conf: torch.Tensor, focal: torch.Tensor | None = None, principal: torch.Tensor | None = None,
                           camera: CameraModel = "weak_perspective") -> torch.Tensor:
@@ -265,9 +248,7 @@ def supervision(keypoints: pa.Table, body_valid: np.ndarray, cam: np.ndarray, mi
     seen = (np.ones(conf.shape, bool) if off_image
             else landmarks_in_image(kp, keypoints.column("image_width").to_numpy(),
                                     keypoints.column("image_height").to_numpy()))
-    usable = (np.isfinite(kp).all(-1) & np.isfinite(conf) & (conf >= min_conf) & seen
-              & (detected & body_valid & finite_rows(cam) & (cam[:, 0] > 0))[:, None])
-    return np.where(usable[..., None], kp, 0.0), np.where(usable, conf, 0.0)
+    return pose_targets(kp, conf, detected, seen, body_valid, cam, min_conf)
 
 
 def _limits_and_prior(theta_sh: torch.Tensor, theta_el: torch.Tensor | None, upper_axis: torch.Tensor,
@@ -286,9 +267,9 @@ def _limits_and_prior(theta_sh: torch.Tensor, theta_el: torch.Tensor | None, upp
     if vposer is not None and settings.weight_pose_prior > 0:
         from .vposer import prior_energy
         full = body_pose.clone()
-        full[:, list(_SHOULDER_BODY_IDX)] = theta_sh
+        full[:, list(SHOULDER_BODY_ROWS)] = theta_sh
         if theta_el is not None:
-            full[:, list(_ELBOW_BODY_IDX)] = theta_el
+            full[:, list(ELBOW_BODY_ROWS)] = theta_el
         loss = loss + settings.weight_pose_prior * prior_energy(vposer, full.reshape(-1, 63)).sum()
     return loss
 
@@ -326,7 +307,7 @@ def refine_shoulders(params: dict[str, np.ndarray], rest_joints: np.ndarray, cam
     bones = arm_rest_bones(rest)
     upper_arm, forearm = bones["upper_arm"], bones["forearm"]
     upper_axis = upper_arm / torch.linalg.vector_norm(upper_arm, dim=-1, keepdim=True)
-    theta_init = body_pose[:, list(_SHOULDER_BODY_IDX)].clone()
+    theta_init = body_pose[:, list(SHOULDER_BODY_ROWS)].clone()
     # The loop runs in float32 (the closed-form forearm re-solve afterwards is float64): half the memory traffic,
     # and 50 Adam steps at lr 1e-2 do not need more than float32's 1e-7 relative precision.
     loop = torch.float32
@@ -352,7 +333,7 @@ def refine_shoulders(params: dict[str, np.ndarray], rest_joints: np.ndarray, cam
         optimiser.step()
     out = params["body_pose"].copy()
     refined = out[idx.numpy()]
-    refined[:, list(_SHOULDER_BODY_IDX)] = theta.detach().numpy()
+    refined[:, list(SHOULDER_BODY_ROWS)] = theta.detach().numpy()
     out[idx.numpy()] = refined
     return out
 
@@ -365,16 +346,6 @@ def _perspective(cam: np.ndarray, focal: np.ndarray | None, principal: np.ndarra
     f = np.ones((n, 2)) if focal is None else np.nan_to_num(focal, nan=1.0)
     c = cam[:, 1:] if principal is None else np.nan_to_num(principal)
     return torch.from_numpy(np.ascontiguousarray(f)), torch.from_numpy(np.ascontiguousarray(c))
-
-
-def hand_supervision(hands: pa.Table | None, aligned: pa.Table, cam: np.ndarray, min_score: float,
-                     ) -> tuple[np.ndarray, np.ndarray]:
-    """(targets (N, 2, 5, 2) px, weights (N, 2)) of the hand estimator's wrist and knuckles (HAND_TARGET_LANDMARKS).
-
-    A side counts (weight = its hand score) where its final hand came from the hand estimator, the score is at
-    least `min_score`, all five landmarks are finite and the frame has a camera; elsewhere weight 0 and targets 0.
-    """
-    return landmark_targets(hands, aligned, min_score, HAND_TARGET_LANDMARKS, cam)
 
 
 def refine_shoulders_elbows(params: dict[str, np.ndarray], rest_joints: np.ndarray, cam: np.ndarray,
@@ -420,16 +391,13 @@ def refine_shoulders_elbows(params: dict[str, np.ndarray], rest_joints: np.ndarr
     bones = arm_rest_bones(rest)
     upper_arm, forearm = bones["upper_arm"], bones["forearm"]
     upper_axis = upper_arm / torch.linalg.vector_norm(upper_arm, dim=-1, keepdim=True)
-    # Knuckle offsets from the wrist in the wrist's frame (rest pose; SMPL-X rest frames are the model frame).
-    offsets = torch.stack([rest[:, list(HAND_TARGET_JOINTS[s])] - rest[:, HAND_TARGET_JOINTS[s][0], None]
-                           for s in SIDES], dim=1)                                   # (n, 2, 5, 3)
-    hand_offsets = torch.einsum("nsij,nsmj->nsmi", wrist_g, offsets)                 # camera frame, fixed
-    theta_sh0 = body_pose[:, list(_SHOULDER_BODY_IDX)].clone()
-    theta_el0 = body_pose[:, list(_ELBOW_BODY_IDX)].clone()
+    hand_off = knuckle_offsets(rest, wrist_g)                                        # (n, 2, 5, 3) camera, fixed
+    theta_sh0 = body_pose[:, list(SHOULDER_BODY_ROWS)].clone()
+    theta_el0 = body_pose[:, list(ELBOW_BODY_ROWS)].clone()
     loop = torch.float32
     (collar_glob, shoulder_pos, upper_arm, forearm, upper_axis, cam_l, kp_l, conf_l, hand_l, hand_wl, hand_off,
      theta_sh0, theta_el0) = (t.to(loop) for t in (collar_glob, shoulder_pos, upper_arm, forearm, upper_axis,
-                                                    cam_t, kp, conf_t, hand_t, hand_w, hand_offsets, theta_sh0,
+                                                    cam_t, kp, conf_t, hand_t, hand_w, hand_off, theta_sh0,
                                                     theta_el0))
     focal_l, principal_l = focal_t.to(loop), principal_t.to(loop)
     theta_sh = theta_sh0.clone().requires_grad_(True)
@@ -459,8 +427,8 @@ def refine_shoulders_elbows(params: dict[str, np.ndarray], rest_joints: np.ndarr
         schedule.step()
     out = params["body_pose"].copy()
     refined = out[idx.numpy()]
-    refined[:, list(_SHOULDER_BODY_IDX)] = theta_sh.detach().numpy()
-    refined[:, list(_ELBOW_BODY_IDX)] = theta_el.detach().numpy()
+    refined[:, list(SHOULDER_BODY_ROWS)] = theta_sh.detach().numpy()
+    refined[:, list(ELBOW_BODY_ROWS)] = theta_el.detach().numpy()
     out[idx.numpy()] = refined
     return out
 
@@ -533,9 +501,6 @@ def _refine_arms(aligned: pa.Table, hands: pa.Table | None, params: dict[str, np
                  body_model: Any, settings: RefineSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`refine.joints = "arms"` (operators/arm_fit.py). Updates params["transl"] and (estimate_shape) params["betas"]
     in place; returns (body_pose (N, 21, 3), cam (N, 3) with the fitted scale, focal (N, 2) px)."""
-    from .arm_fit import ArmFitWeights, fit_arm_chains, hand_offsets, hand_offsets_shape_jacobian, hand_targets
-    from .image_agreement import table_rotmats
-
     hand_uv, hand_w = hand_targets(hands, aligned, settings.min_hand_score, cam)
     ok = finite_rows(cam) & (cam[:, 0] > 0)
     # The hands as aligned: their offsets from the wrist depend only on the wrist's global rotation, the finger pose

@@ -88,7 +88,7 @@ from tamaththul3d.kinematics.skeleton import (HEAD, L_COLLAR, L_ELBOW, L_HIP, L_
                                  R_SHOULDER, R_WRIST, SMPLX_PARENTS, SPINE1, SPINE2, SPINE3)
 
 from ..base import FrameBatch, ModelTimer, OperatorContext, OperatorStats
-from ..camera import fit_weak_perspective
+from ..fit.camera import fit_translation, fit_weak_perspective, focal_from_fov
 from ..keypoints import rows_for_frames
 from .body_shape import NUM_SHAPE_BETAS, SHAPE_BONES, fit_betas_to_bone_lengths, observed_bone_lengths
 from .pose_landmarks import MIN_VISIBILITY, MP
@@ -406,8 +406,6 @@ def body_from_keypoints(keypoints: "pa.Table", model: "BodyModel", betas: torch.
     world_t = torch.from_numpy(np.where(valid[:, None, None], np.nan_to_num(world), 0.0))
     vis_t = torch.from_numpy(np.where(valid[:, None], np.nan_to_num(vis), 0.0))
     kp2d_t = torch.from_numpy(np.where(valid[:, None, None], kp2d, np.nan))
-    from tamaththul3d.operators.camera import fit_translation, focal_from_fov
-
     focal = float(max(width, height)) if fov_deg is None else focal_from_fov(width, height, fov_deg)
     if image_plane_weight > 0:
         world_t = image_consistent_landmarks(world_t, kp2d_t, vis_t, image_plane_weight, perspective=(

@@ -35,6 +35,14 @@ import torch
 from tamaththul3d.kinematics.fk import forward_kinematics
 from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
 
+from ..fit.indices import (
+    HAND21_FROM_MEDIAPIPE,
+    HAND21_PARENTS,
+    MANO_FROM_MEDIAPIPE,
+    MEDIAPIPE_FROM_HAND21,
+    TIPS_FROM_MEDIAPIPE,
+)
+
 if TYPE_CHECKING:
     from tamaththul3d.kinematics.body_model import BodyModel
 
@@ -43,15 +51,6 @@ __all__ = [
     "HandSkeleton", "HandLift", "hand_skeleton", "lift_hands", "hand_keypoints_fk",
 ]
 
-#: MediaPipe landmark of each MANO joint: wrist, index MCP/PIP/DIP, middle, pinky, ring, thumb CMC/MCP/IP.
-MANO_FROM_MEDIAPIPE = (0, 5, 6, 7, 9, 10, 11, 17, 18, 19, 13, 14, 15, 1, 2, 3)
-#: MediaPipe landmark of each fingertip, in MANO finger order (index, middle, pinky, ring, thumb).
-TIPS_FROM_MEDIAPIPE = (8, 12, 20, 16, 4)
-#: hand21[k] = mediapipe[HAND21_FROM_MEDIAPIPE[k]]; mediapipe[m] = hand21[MEDIAPIPE_FROM_HAND21[m]].
-HAND21_FROM_MEDIAPIPE = MANO_FROM_MEDIAPIPE + TIPS_FROM_MEDIAPIPE
-MEDIAPIPE_FROM_HAND21 = tuple(int(i) for i in np.argsort(HAND21_FROM_MEDIAPIPE))
-#: Parents in hand21: MANO's tree (every finger's first joint hangs from the wrist) plus a tip under each DIP.
-HAND21_PARENTS = (-1, 0, 1, 2, 0, 4, 5, 0, 7, 8, 0, 10, 11, 0, 13, 14, 3, 6, 9, 12, 15)
 
 _FINGER_BASES = torch.tensor([1, 4, 7, 10, 13])       # first joint of index, middle, pinky, ring, thumb
 _PALM_KNUCKLES = torch.tensor([1, 4, 7, 10])          # the rigid palm: wrist -> index/middle/pinky/ring MCP

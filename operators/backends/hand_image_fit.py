@@ -37,12 +37,12 @@ from tamaththul3d.kinematics.fk import forward_kinematics
 from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
 from tamaththul3d.kinematics.skeleton import descendant_mask
 
-SIGMA_2D = 0.1
+from ..fit.indices import HAND_SIZE_LANDMARKS
+from ..fit.noise import SIGMA_2D
+
 SIGMA_ROT = 0.5
 GN_ITERATIONS = 12
 DAMPING = 1e-6
-#: Hand size landmarks (MediaPipe order): wrist -> middle MCP.
-SIZE_LANDMARKS = (0, 9)
 
 
 def _init_camera(projected_xy: torch.Tensor, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -75,8 +75,8 @@ def fit_hand_rotation_2d(landmarks_2d: torch.Tensor, local_points: torch.Tensor,
     u = landmarks_2d.to(torch.float64)
     x = local_points.to(torch.float64)
     r0 = init_rotmats.to(torch.float64)
-    size = torch.linalg.vector_norm(u[:, SIZE_LANDMARKS[1]] - u[:, SIZE_LANDMARKS[0]], dim=-1).clamp_min(1e-6)
-    if u.shape[1] <= max(SIZE_LANDMARKS):  # fewer points than the 21 landmarks: use their spread as the size
+    size = torch.linalg.vector_norm(u[:, HAND_SIZE_LANDMARKS[1]] - u[:, HAND_SIZE_LANDMARKS[0]], dim=-1).clamp_min(1e-6)
+    if u.shape[1] <= max(HAND_SIZE_LANDMARKS):  # fewer points than the 21 landmarks: use their spread as the size
         size = (u - u.mean(-2, keepdim=True)).norm(dim=-1).mean(-1).clamp_min(1e-6)
 
     log_s, t = _init_camera((x @ r0.transpose(-1, -2))[..., :2], u)
@@ -168,7 +168,7 @@ def fit_hand_pose_2d(landmarks_2d: torch.Tensor, init_rotmats: torch.Tensor, ini
     l0 = rotvec_to_rotmat(init_hand_pose.to(f64))                                  # (N, 15, 3, 3)
     rest = rest_joints.to(f64)
     num_tree = len(parents)
-    size = torch.linalg.vector_norm(u[:, SIZE_LANDMARKS[1]] - u[:, SIZE_LANDMARKS[0]], dim=-1).clamp_min(1e-6)
+    size = torch.linalg.vector_norm(u[:, HAND_SIZE_LANDMARKS[1]] - u[:, HAND_SIZE_LANDMARKS[0]], dim=-1).clamp_min(1e-6)
     w2d = 1.0 / (sigma_2d * size)
     idx = list(points)
     below = torch.from_numpy(descendant_mask(parents, 16)[idx])                    # (K, 16)

@@ -303,7 +303,7 @@ def test_detector_consistency_held_out_evidence_is_the_mirrored_run_mapped_back(
 def test_dropped_frames_benchmark_parts():
     """The drop pattern, the pelvis-relative comparison and the 'equal steps' baseline the benchmark prints."""
     import numpy as np
-    from tamaththul3d.operators import smooth as sm
+    from tamaththul3d.operators.fit import temporal as tp
 
     bench = _load("dropped_frames")
     keep = bench.drop_mask(40, 6, 3)
@@ -320,11 +320,11 @@ def test_dropped_frames_benchmark_parts():
     # differences are the plain stencils at the video's median rate (the smoother's before difference_stencils).
     vids = np.r_[np.zeros(30, int), np.ones(5, int)]
     uniform = np.r_[np.arange(30) / 25.0, 9.0 + np.arange(5) / 30.0]
-    np.testing.assert_allclose(bench.equal_step_times(vids, uniform), sm.sampling_times(vids, uniform), atol=1e-12)
+    np.testing.assert_allclose(bench.equal_step_times(vids, uniform), tp.sampling_times(vids, uniform), atol=1e-12)
     gapped = np.r_[np.delete(np.arange(31), 12) / 25.0, 9.0 + np.arange(5) / 30.0]
     equal = bench.equal_step_times(vids, gapped)
     np.testing.assert_allclose(np.diff(equal[:30]), 1 / 25.0)
-    rate = sm.frame_rate_scale(sm.frame_rates(vids, gapped))
-    np.testing.assert_allclose(sm.difference_stencils(equal)[3][:27],
-                               np.tile(sm.DIFFERENCE_STENCILS[3], (27, 1)) * np.sqrt(rate[:27, 2:3]), rtol=1e-9)
-    assert not np.allclose(sm.difference_stencils(equal)[3][:27], sm.difference_stencils(sm.sampling_times(vids, gapped))[3][:27])
+    rate = tp.frame_rate_scale(tp.frame_rates(vids, gapped))
+    np.testing.assert_allclose(tp.difference_stencils(equal)[3][:27],
+                               np.tile(tp.DIFFERENCE_STENCILS[3], (27, 1)) * np.sqrt(rate[:27, 2:3]), rtol=1e-9)
+    assert not np.allclose(tp.difference_stencils(equal)[3][:27], tp.difference_stencils(tp.sampling_times(vids, gapped))[3][:27])

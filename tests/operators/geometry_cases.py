@@ -14,6 +14,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from tamaththul3d import schemas
+from tamaththul3d.operators.fit import arm_chain as ac
 from tamaththul3d.operators import align as al
 from tamaththul3d.workflow.config import Config
 
@@ -70,14 +71,14 @@ def make_case(body_model, n: int = 40, seed: int = 0, mirrored: bool = True, con
     betas = rng.normal(0, 0.5, (n, 10))
     transl = np.array([0.0, 0.2, 3.0]) + rng.normal(0, 0.02, (n, 3))
     rest = torch.from_numpy(al.rest_joints_of(body_model, betas))
-    axes = al.arm_rest_bones(rest)["forearm_axes"].numpy()     # (n, 2, 3)
+    axes = ac.arm_rest_bones(rest)["forearm_axes"].numpy()     # (n, 2, 3)
     # Ground truth: the elbow additionally carries a pronation twist the body estimator does not see.
     twist = rng.uniform(-max_twist, max_twist, (n, 2))
     gt_pose = body_pose.copy()
     for k, elbow in enumerate((18, 19)):
         tw = Rotation.from_rotvec(axes[:, k] * twist[:, k, None])
         gt_pose[:, elbow - 1] = (Rotation.from_rotvec(body_pose[:, elbow - 1]) * tw).as_rotvec()
-    wrist_glob = al.wrist_glob_rotmats(torch.from_numpy(global_orient), torch.from_numpy(gt_pose)).numpy()
+    wrist_glob = ac.wrist_glob_rotmats(torch.from_numpy(global_orient), torch.from_numpy(gt_pose)).numpy()
     target_rotvecs = Rotation.from_matrix(wrist_glob.reshape(-1, 3, 3)).as_rotvec().reshape(n, 2, 3)
     gt_hands = {s: rng.normal(0, 0.3, (n, 15, 3)) for s in SIDES}   # stored (mean-relative) finger poses
     means = {"left": body_model.hands_mean_left.reshape(15, 3), "right": body_model.hands_mean_right.reshape(15, 3)}
@@ -166,4 +167,4 @@ def run_operator(cls, body_model, inputs: dict, **sections) -> pa.Table:
 def aligned_wrist_glob(table: pa.Table) -> np.ndarray:
     go = torch.from_numpy(schemas.column_to_numpy(table, "global_orient", np.float64))
     bp = torch.from_numpy(schemas.column_to_numpy(table, "body_pose", np.float64))
-    return al.wrist_glob_rotmats(go, bp).numpy()
+    return ac.wrist_glob_rotmats(go, bp).numpy()

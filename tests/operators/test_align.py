@@ -19,6 +19,8 @@ from tamaththul3d.kinematics.fk import local_to_global
 from tamaththul3d.kinematics.rotations import (
     geodesic_distance, projection_twist_angle, rotvec_to_rotmat, swing_twist, twist_angle,
 )
+from tamaththul3d.operators.fit import indices as ix
+from tamaththul3d.operators.fit import arm_chain as ac
 from tamaththul3d.operators import align as al
 
 from geometry_cases import SIDES, aligned_wrist_glob, make_case, run_operator, set_column, table_arm_points
@@ -169,8 +171,8 @@ def test_alignment_fixes_broken_wrists_that_plain_substitution_makes(body_model)
     out = run_align(body_model, body, hands)
     go = torch.from_numpy(schemas.column_to_numpy(body, "global_orient", np.float64))
     bp = torch.from_numpy(schemas.column_to_numpy(body, "body_pose", np.float64))
-    glob = local_to_global(al.local_arm_rotmats(go, bp), al.ARM_TREE_PARENTS)
-    local = al.local_arm_rotmats(go, bp)
+    glob = local_to_global(ac.local_arm_rotmats(go, bp), ix.ARM_TREE_PARENTS)
+    local = ac.local_arm_rotmats(go, bp)
     naive = al.substitute_wrist(glob[:, [6, 7]], local[:, [8, 9]], torch.from_numpy(truth["target"]))
     naive_twist = twist_angle(naive, torch.from_numpy(truth["axes"])).numpy()
     limit = math.radians(45)

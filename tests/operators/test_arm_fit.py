@@ -16,10 +16,13 @@ from geometry_cases import (
     true_arm_points,
 )
 from tamaththul3d.kinematics.rotations import geodesic_distance
+from tamaththul3d.operators.fit import indices as ix
+from tamaththul3d.operators.fit import evidence as ev
+from tamaththul3d.operators.fit import arm_chain as ac
 from tamaththul3d.operators import align as al
-from tamaththul3d.operators import arm_fit as af
+from tamaththul3d.operators.fit import arm_fit as af
 from tamaththul3d.operators import refine as rf
-from tamaththul3d.operators.camera import project
+from tamaththul3d.operators.fit.camera import project
 from test_image_agreement import _hand_landmarks, _perturbed_case, _truth_joints
 
 from tamaththul3d import schemas
@@ -50,8 +53,8 @@ def _targets(joints, camera, scale, focal, centre):
     f = torch.from_numpy(np.tile([focal, focal], (n, 1)).astype(np.float64))
     c = torch.from_numpy(np.tile(centre, (n, 1)).astype(np.float64))
     uv = project(torch.from_numpy(joints), cam, f, c, camera).numpy()
-    pose = uv[:, list(rf.SUPERVISED_SMPLX)]
-    hand = np.stack([uv[:, list(af.HAND_JOINTS[s])] for s in SIDES], axis=1)
+    pose = uv[:, list(ix.SUPERVISED_SMPLX)]
+    hand = np.stack([uv[:, list(ix.HAND_JOINTS[s])] for s in SIDES], axis=1)
     return pose, hand
 
 
@@ -63,7 +66,7 @@ def _fit(params, rest, joints, camera, scale, focal0, pose_uv, hand_uv, dtype, *
     return af.fit_arm_chains(
         t(params["global_orient"]), t(params["body_pose"]), t(rest), t(transl), t(scale),
         t(np.tile([320.0, 240.0], (n, 1))), t(np.full(n, focal0)), camera, pose_uv, np.full((n, 6), 0.9), hand_uv,
-        np.full((n, 2), 0.9), af.hand_offsets(joints), np.zeros(n, np.int64), np.array([focal0]),
+        np.full((n, 2), 0.9), ac.hand_offsets(joints), np.zeros(n, np.int64), np.array([focal0]),
         af.ArmFitWeights(**{"iterations": 200, **weights}))
 
 
@@ -71,9 +74,9 @@ def _perturb(params, seed, collar=0.1, shoulder=0.2, elbow=0.25):
     rng = np.random.default_rng(seed)
     out = {k: v.copy() for k, v in params.items()}
     n = len(out["body_pose"])
-    out["body_pose"][:, list(af.COLLAR_IDX)] += rng.normal(0, collar, (n, 2, 3))
-    out["body_pose"][:, list(af.SHOULDER_IDX)] += rng.normal(0, shoulder, (n, 2, 3))
-    out["body_pose"][:, list(af.ELBOW_IDX)] += rng.normal(0, elbow, (n, 2, 3))
+    out["body_pose"][:, list(ix.COLLAR_BODY_ROWS)] += rng.normal(0, collar, (n, 2, 3))
+    out["body_pose"][:, list(ix.SHOULDER_BODY_ROWS)] += rng.normal(0, shoulder, (n, 2, 3))
+    out["body_pose"][:, list(ix.ELBOW_BODY_ROWS)] += rng.normal(0, elbow, (n, 2, 3))
     return out
 
 
@@ -107,7 +110,7 @@ def test_weak_perspective_fit_recovers_the_arms_in_the_image(body_model, dtype):
     np.testing.assert_allclose(fit["transl"][:, :2], params["transl"][:, :2], atol=1e-6)
     # Only collars, shoulders and elbows change.
     changed = np.flatnonzero(np.abs(fit["body_pose"] - start["body_pose"]).max(axis=(0, 2)) > 1e-7)
-    assert set(changed) <= set(af.COLLAR_IDX + af.SHOULDER_IDX + af.ELBOW_IDX), changed
+    assert set(changed) <= set(ix.COLLAR_BODY_ROWS + ix.SHOULDER_BODY_ROWS + ix.ELBOW_BODY_ROWS), changed
 
 
 def test_perspective_fit_estimates_the_focal_length_from_the_hands(body_model):
@@ -140,7 +143,7 @@ def test_frames_without_targets_keep_their_pose_and_camera(body_model):
     transl[:, 2] = 540.0 / scale
     fit = af.fit_arm_chains(t(start["global_orient"]), t(start["body_pose"]), t(rest), t(transl), t(scale),
                             t(np.tile([320.0, 240.0], (n, 1))), t(np.full(n, 540.0)), "weak_perspective", pose_uv,
-                            pose_w, hand_uv, hand_w, af.hand_offsets(joints), np.zeros(n, np.int64),
+                            pose_w, hand_uv, hand_w, ac.hand_offsets(joints), np.zeros(n, np.int64),
                             np.array([540.0]), af.ArmFitWeights(iterations=20))
     np.testing.assert_array_equal(fit["body_pose"][:3], start["body_pose"][:3])
     np.testing.assert_array_equal(fit["transl"][:3], transl[:3])
@@ -157,7 +160,7 @@ def test_hand_targets_at_scale_undo_a_nearer_hand():
     wrist_uv = torch.randn(5, 2, 1, 2, generator=g, dtype=torch.float64) * 50 + 300
     avatar = wrist_uv + off[..., :2] * 700.0
     seen = wrist_uv + 2.3 * off[..., :2] * 700.0
-    torch.testing.assert_close(af.hand_targets_at_scale(seen, off, scale), avatar)
+    torch.testing.assert_close(ev.hand_targets_at_scale(seen, off, scale), avatar)
 
 
 @pytest.mark.parametrize("method", al.FOREARM_METHODS)
@@ -176,8 +179,8 @@ def test_arms_refinement_keeps_the_wrist_and_puts_the_hand_on_the_hand(body_mode
 
     def hand_px(table):
         uv = ia.project_points(ia.table_joints(table, body_model), table)
-        return float(np.mean([np.linalg.norm(uv[:, list(ia.HAND_JOINTS[s])]
-                                             - _hand_landmarks(joints, s)[:, list(ia.MANO_FROM_MEDIAPIPE)],
+        return float(np.mean([np.linalg.norm(uv[:, list(ix.HAND_JOINTS[s])]
+                                             - _hand_landmarks(joints, s)[:, list(ix.MANO_FROM_MEDIAPIPE)],
                                              axis=-1).mean() for s in SIDES]))
 
     assert hand_px(out["arms"]) < 0.3 * hand_px(aligned), (hand_px(aligned), hand_px(out["arms"]))
@@ -225,9 +228,9 @@ def test_hand_offsets_shape_jacobian_is_exact(body_model):
     betas = rng.normal(0, 0.5, (5, 10))
     d = rng.normal(0, 0.7, 10)
     glob, joints = _posed(body_model, params, betas)
-    jac = af.hand_offsets_shape_jacobian(glob, np.asarray(body_model.J_shapedirs[..., :10]))
+    jac = ac.hand_offsets_shape_jacobian(glob, np.asarray(body_model.J_shapedirs[..., :10]))
     assert jac.shape == (5, 2, 16, 3, 10)
-    slow = af.hand_offsets(_posed(body_model, params, betas + d)[1]) - af.hand_offsets(joints)
+    slow = ac.hand_offsets(_posed(body_model, params, betas + d)[1]) - ac.hand_offsets(joints)
     np.testing.assert_allclose(jac @ d, slow, atol=1e-9)
 
 
@@ -267,10 +270,10 @@ def test_shape_step_gives_the_arms_the_lengths_the_image_shows(body_model, camer
         return af.fit_arm_chains(
             t(params["global_orient"]), t(params["body_pose"]), t(al.rest_joints_of(body_model, betas0)), t(transl),
             t(scale), t(np.tile([320.0, 240.0], (n, 1))), t(np.full(n, focal)), camera, pose_uv,
-            np.full((n, 6), 0.9), hand_uv, np.full((n, 2), 0.9), af.hand_offsets(joints0), np.zeros(n, np.int64),
+            np.full((n, 6), 0.9), hand_uv, np.full((n, 2), 0.9), ac.hand_offsets(joints0), np.zeros(n, np.int64),
             np.array([focal]), af.ArmFitWeights(iterations=60, reg=0.01, collar=0.04, shape=1e-3,
                                                 estimate_focal=False, estimate_shape=shape),
-            torch.from_numpy(dirs), af.hand_offsets_shape_jacobian(glob0, dirs), betas0)
+            torch.from_numpy(dirs), ac.hand_offsets_shape_jacobian(glob0, dirs), betas0)
 
     def reprojection(out):
         betas = betas0 + out["betas_delta"] if out["betas_delta"].size else betas0

@@ -15,7 +15,7 @@ from tamaththul3d.operators.backends.body_ik import image_consistent_landmarks, 
 from tamaththul3d.operators.backends.body_shape import (SHAPE_BETA_LIMIT, SHAPE_BONES, fit_betas_to_bone_lengths,
                                                         observed_bone_lengths)
 from tamaththul3d.operators.backends.pose_landmarks import MP
-from tamaththul3d.operators.camera import fit_weak_perspective
+from tamaththul3d.operators.fit.camera import fit_weak_perspective
 from tamaththul3d.operators.base import FrameBatch
 from tamaththul3d.operators.body import BodyOperator
 from tamaththul3d.operators.keypoints import frame_key_columns
@@ -178,7 +178,7 @@ def test_operator_end_to_end_camera_and_invalid_frames(body_model, standin_model
     global_orient, body_pose = synthetic_pose(T, seed=5, torso_at_rest=True)
     transl = torch.tensor([0.1, -0.05, 2.5], dtype=torch.float64).expand(T, 3)
     world_cam, glob, joints, rest = landmarks_from_fk(body_model, global_orient, body_pose, transl)
-    from tamaththul3d.operators.camera import focal_from_fov
+    from tamaththul3d.operators.fit.camera import focal_from_fov
     # The nominal pinhole of the run: focal from [body] fov_deg (a phone camera by default).
     f, cx, cy = focal_from_fov(W, H, Config().body.fov_deg), W / 2, H / 2
     s_true = f / 2.5

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from tamaththul3d.operators import camera as cm
+from tamaththul3d.operators.fit import camera as cm
 
 
 def _scene(n=25, seed=0):

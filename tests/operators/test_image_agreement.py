@@ -20,6 +20,7 @@ from geometry_cases import (
     true_arm_points,
 )
 from tamaththul3d.kinematics.rotations import geodesic_distance, rotvec_to_rotmat
+from tamaththul3d.operators.fit import indices as ix
 from tamaththul3d.operators import align as al
 from tamaththul3d.operators import image_agreement as ia
 from tamaththul3d.operators import refine as rf
@@ -45,7 +46,7 @@ def _hand_landmarks(joints: np.ndarray, side: str) -> np.ndarray:
     """(N, 21, 2) px: MediaPipe-order hand landmarks at the projected SMPL-X hand joints (tips at the DIPs)."""
     uv = CAMERA[0] * joints[..., :2] + np.array(CAMERA[1:])
     out = np.zeros((len(joints), 21, 2))
-    out[:, list(ia.MANO_FROM_MEDIAPIPE)] = uv[:, list(ia.HAND_JOINTS[side])]
+    out[:, list(ix.MANO_FROM_MEDIAPIPE)] = uv[:, list(ix.HAND_JOINTS[side])]
     for tip, dip in ((4, 3), (8, 7), (12, 11), (16, 15), (20, 19)):
         out[:, tip] = out[:, dip]
     return out
@@ -71,7 +72,7 @@ def test_metric_measures_known_offsets(body_model, offset):
     np.testing.assert_allclose(joints, _truth_joints(truth, body_model), atol=2e-5)
     keypoints = make_keypoints(truth)
     kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)
-    kp[:, list(rf.SUPERVISED_MEDIAPIPE), 0] += offset                   # every arm keypoint `offset` px right
+    kp[:, list(ix.SUPERVISED_MEDIAPIPE), 0] += offset                   # every arm keypoint `offset` px right
     keypoints = set_column(keypoints, "keypoints_2d", kp.reshape(n, 66).astype(np.float32))
     box_h = 430.0
     detections = make_detections(n)
@@ -116,7 +117,7 @@ def test_metric_and_supervision_leave_out_keypoints_outside_the_frame(body_model
     keypoints = make_keypoints(truth)
     n = aligned.num_rows
     kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)
-    left_wrist = rf.SUPERVISED_MEDIAPIPE[4]
+    left_wrist = ix.SUPERVISED_MEDIAPIPE[4]
     width = keypoints.column("image_width").to_numpy()
     kp[:3, left_wrist, 0] = width[:3] + 30.0              # 3 frames: the left wrist guessed right of the frame
     keypoints = set_column(keypoints, "keypoints_2d", kp.reshape(n, 66).astype(np.float32))
@@ -390,7 +391,7 @@ def test_image_pass_with_the_hand_landmarks_turns_the_wrists_onto_them(body_mode
         kp2d[:, list(ia.ARM_LANDMARKS[side])] = uv[:, list(ia.ARM_JOINTS[side])]
         conf[:, list(ia.ARM_LANDMARKS[side])] = 0.9
         lm = schemas.column_to_numpy(hands, f"{side}_keypoints_2d", np.float64).reshape(n, 21, 2)
-        lm[:, list(ia.MANO_FROM_MEDIAPIPE)] = uv[:, list(ia.HAND_JOINTS[side])]
+        lm[:, list(ix.MANO_FROM_MEDIAPIPE)] = uv[:, list(ix.HAND_JOINTS[side])]
         hands = set_column(hands, f"{side}_keypoints_2d", lm.reshape(n, 42).astype(np.float32))
     kp = set_column(set_column(tables["keypoints"], "keypoints_2d", kp2d.reshape(n, 66).astype(np.float32)),
                     "keypoints_conf", conf.astype(np.float32))

@@ -7,6 +7,7 @@ import torch
 
 from tamaththul3d import schemas
 from tamaththul3d.kinematics.rotations import geodesic_distance
+from tamaththul3d.operators.fit import arm_chain as ac
 from tamaththul3d.operators import align as al
 from tamaththul3d.operators import refine as rf
 
@@ -106,7 +107,7 @@ def test_joint_limits_pull_an_out_of_range_shoulder_back(body_model):
     aligned, truth = aligned_case(body_model, n=4, seed=4)
     bp = schemas.column_to_numpy(aligned, "body_pose").copy()
     rest = torch.from_numpy(truth["rest"])
-    upper = al.arm_rest_bones(rest)["upper_arm"][:, 0].numpy()
+    upper = ac.arm_rest_bones(rest)["upper_arm"][:, 0].numpy()
     bp[:, 15] = 2.5 * upper / np.linalg.norm(upper, axis=-1, keepdims=True)   # 143 deg of twist, limit 90
     aligned = set_column(aligned, "body_pose", bp.reshape(4, 63))
     keypoints = set_column(make_keypoints(truth), "pose_detected", np.ones(4, bool))
@@ -153,13 +154,13 @@ def test_swing_twist_angles_from_rotvecs_match_the_matrix_split():
     rotvecs[0] = 0.0
     rotvecs[1] = torch.tensor([3.5, 0.0, 0.0], dtype=torch.float64)  # beyond pi: wraps
     axes = torch.nn.functional.normalize(torch.randn(400, 3, dtype=torch.float64, generator=g), dim=-1)
-    swing, twist = rf.shoulder_swing_twist_angles(rotvecs, axes)
+    swing, twist = ac.shoulder_swing_twist_angles(rotvecs, axes)
     r = rotvec_to_rotmat(rotvecs)
     swing_m, _ = swing_twist(r, axes)
     torch.testing.assert_close(twist, twist_angle(r, axes), atol=1e-9, rtol=0)
     torch.testing.assert_close(swing, geodesic_distance(torch.eye(3, dtype=torch.float64), swing_m), atol=1e-7, rtol=0)
     theta = rotvecs.clone().requires_grad_(True)
-    sum(rf.shoulder_swing_twist_angles(theta, axes)).sum().backward()
+    sum(ac.shoulder_swing_twist_angles(theta, axes)).sum().backward()
     assert torch.isfinite(theta.grad).all()
 
 

@@ -10,6 +10,8 @@ from scipy.spatial.transform import Rotation
 
 from tamaththul3d import schemas
 from tamaththul3d.kinematics.rotations import geodesic_distance, is_rotation_matrix, rotvec_to_rotmat
+from tamaththul3d.operators.fit import temporal as tp
+from tamaththul3d.operators.fit import noise as fn
 from tamaththul3d.operators import align as al
 from tamaththul3d.operators import smooth as sm
 
@@ -35,7 +37,7 @@ def test_banded_solver_equals_the_dense_normal_equations():
     w = rng.uniform(0.05, 1.0, n)
     seg = np.repeat([0, 1, 2, 3], [20, 1, 30, 6])
     lambdas = np.array([0.5, 2.0, 10.0])
-    np.testing.assert_allclose(sm.whittaker_smooth(y, w, seg, lambdas), dense_solution(y, w, seg, lambdas),
+    np.testing.assert_allclose(tp.whittaker_smooth(y, w, seg, lambdas), dense_solution(y, w, seg, lambdas),
                                atol=1e-10)
 
 
@@ -47,7 +49,7 @@ def test_per_order_scale_equals_the_dense_normal_equations():
     seg = np.repeat([0, 1], [25, 15])
     lambdas = np.array([0.5, 2.0, 10.0])
     scale = np.repeat(rng.uniform(0.2, 3.0, (2, 3)), [25, 15], axis=0)           # constant within a segment
-    ab = sm.penalty_bands(seg, lambdas, scale)
+    ab = tp.penalty_bands(seg, lambdas, scale)
     dense = np.zeros((n, n))
     for k, lam in enumerate(lambdas, start=1):
         d = np.diff(np.eye(n), k, axis=0)
@@ -55,22 +57,22 @@ def test_per_order_scale_equals_the_dense_normal_equations():
         d = d[keep] * np.sqrt(lam * scale[:-k, k - 1][keep])[:, None]
         dense += d.T @ d
     got = np.zeros((n, n))
-    for off in range(sm.BANDWIDTH + 1):
+    for off in range(tp.BANDWIDTH + 1):
         idx = np.arange(n - off)
-        got[idx, idx + off] = ab[sm.BANDWIDTH - off, off:]
+        got[idx, idx + off] = ab[tp.BANDWIDTH - off, off:]
     np.testing.assert_allclose(np.triu(got), np.triu(dense), atol=1e-12)
     one = rng.uniform(0.2, 3.0, n)
-    np.testing.assert_array_equal(sm.penalty_bands(seg, lambdas, one),
-                                  sm.penalty_bands(seg, lambdas, np.repeat(one[:, None], 3, axis=1)))
+    np.testing.assert_array_equal(tp.penalty_bands(seg, lambdas, one),
+                                  tp.penalty_bands(seg, lambdas, np.repeat(one[:, None], 3, axis=1)))
 
 
 def test_frame_rates_are_per_video_from_the_timestamps():
     vids = np.array(["a"] * 5 + ["b"] * 4 + ["c"])
     t = np.r_[np.arange(5) / 25.0, 0.5 + np.arange(4) / 60.0, 0.0]
     t[2] = t[1]                                        # a repeated timestamp does not count as a step
-    fps = sm.frame_rates(vids, t)
-    np.testing.assert_allclose(fps, [25.0] * 5 + [60.0] * 4 + [sm.REFERENCE_FPS])
-    np.testing.assert_allclose(sm.frame_rate_scale(np.array([60.0, 15.0])), [[4, 16, 64], [0.25, 0.0625, 0.015625]])
+    fps = tp.frame_rates(vids, t)
+    np.testing.assert_allclose(fps, [25.0] * 5 + [60.0] * 4 + [tp.REFERENCE_FPS])
+    np.testing.assert_allclose(tp.frame_rate_scale(np.array([60.0, 15.0])), [[4, 16, 64], [0.25, 0.0625, 0.015625]])
 
 
 @pytest.mark.parametrize("group", ("body", "left_hand", "betas"))
@@ -80,21 +82,21 @@ def test_the_smoother_is_the_same_in_hz_at_every_frame_rate(group):
     the sampled differences depart most from derivatives), and the cut-off itself stays within 3 % / 5 %; with the
     per-frame lambdas as configured the gain would swing from below 0.5 to above 0.85."""
     lambdas = sm.SmoothSettings().group_lambdas()[group]
-    f = sm.cutoff_hz(lambdas, 30.0)
+    f = tp.cutoff_hz(lambdas, 30.0)
     gains, unscaled = {}, {}
     for fps in (15.0, 25.0, 60.0):
         n = int(100 * fps)
         y = np.sin(2 * np.pi * f * np.arange(n) / fps)[:, None]
         inner = slice(n // 5, n - n // 5)
-        rate = sm.frame_rate_scale(np.full(n, fps))
+        rate = tp.frame_rate_scale(np.full(n, fps))
         for out, scale in ((gains, rate), (unscaled, None)):
-            x = sm.whittaker_smooth(y, np.ones(n), np.zeros(n, int), lambdas, scale)
+            x = tp.whittaker_smooth(y, np.ones(n), np.zeros(n, int), lambdas, scale)
             out[fps] = float(np.sqrt((x[inner, 0] ** 2).mean() / (y[inner, 0] ** 2).mean()))
     for fps, gain in gains.items():
         tolerance = 0.06 if fps < 20 else 0.03
         assert gain == pytest.approx(1 / np.sqrt(2), rel=tolerance), (fps, gains)
-        rate = sm.frame_rate_scale(np.array([fps]))[0]
-        assert sm.cutoff_hz(lambdas * rate, fps) == pytest.approx(f, rel=tolerance - 0.01), fps
+        rate = tp.frame_rate_scale(np.array([fps]))[0]
+        assert tp.cutoff_hz(lambdas * rate, fps) == pytest.approx(f, rel=tolerance - 0.01), fps
     assert unscaled[15.0] < 0.5 and unscaled[60.0] > 0.85, unscaled
 
 
@@ -108,10 +110,10 @@ def _divided_difference_slow(times: np.ndarray, values: np.ndarray) -> float:
 
 def test_difference_stencils_are_divided_differences_at_the_real_times():
     rng = np.random.default_rng(4)
-    h = 1.0 / sm.REFERENCE_FPS
+    h = 1.0 / tp.REFERENCE_FPS
     n = 30
     times = np.cumsum(rng.uniform(0.3, 2.5, n)) * h                    # steps from a third to 2.5 frames
-    stencils = sm.difference_stencils(times)
+    stencils = tp.difference_stencils(times)
     values = rng.normal(size=n)
     for k in (1, 2, 3):
         assert stencils[k].shape == (n - k, k + 1)
@@ -125,15 +127,15 @@ def test_difference_stencils_are_divided_differences_at_the_real_times():
             np.testing.assert_allclose(got, math.factorial(k) if degree == k else 0.0, atol=1e-6)
     # Equal steps: the plain stencils at 30 fps, times (fps / 30)^k at other rates, i.e. frame_rate_scale.
     for fps in (30.0, 25.0, 60.0):
-        st = sm.difference_stencils(np.arange(40) / fps)
+        st = tp.difference_stencils(np.arange(40) / fps)
         for k in (1, 2, 3):
-            np.testing.assert_allclose(st[k], np.tile(sm.DIFFERENCE_STENCILS[k], (40 - k, 1)) * (fps / 30.0) ** k,
+            np.testing.assert_allclose(st[k], np.tile(tp.DIFFERENCE_STENCILS[k], (40 - k, 1)) * (fps / 30.0) ** k,
                                        rtol=1e-9)
         seg, lambdas = np.repeat([0, 1], [25, 15]), np.array([0.5, 2.0, 10.0])
-        np.testing.assert_allclose(sm.penalty_bands(seg, lambdas, stencils=st),
-                                   sm.penalty_bands(seg, lambdas, sm.frame_rate_scale(np.full(40, fps))), rtol=1e-9)
+        np.testing.assert_allclose(tp.penalty_bands(seg, lambdas, stencils=st),
+                                   tp.penalty_bands(seg, lambdas, tp.frame_rate_scale(np.full(40, fps))), rtol=1e-9)
     # Windows across a video boundary (times going back) get the plain stencil, and no NaN.
-    back = sm.difference_stencils(np.r_[np.arange(5) / 30.0, np.arange(5) / 30.0])
+    back = tp.difference_stencils(np.r_[np.arange(5) / 30.0, np.arange(5) / 30.0])
     assert all(np.isfinite(v).all() for v in back.values())
 
 
@@ -142,16 +144,16 @@ def test_sampling_times_remove_clock_rounding_and_keep_dropped_frames():
     rounded = np.round(true * 1000.0) / 1000.0                             # a millisecond timescale
     vids = np.array(["a"] * 40 + ["b"] * 6)
     stamps = np.r_[rounded, 7.0 + np.arange(6) / 25.0]
-    out = sm.sampling_times(vids, stamps)
+    out = tp.sampling_times(vids, stamps)
     step = np.diff(out[:40])
-    median = 1.0 / sm.frame_rates(vids, stamps)[0]
+    median = 1.0 / tp.frame_rates(vids, stamps)[0]
     assert abs(median - 1001.0 / 30000.0) < 1e-3
     assert np.abs(np.delete(step, 19) - median).max() < 1e-12              # the rounding is gone
     assert step[19] == pytest.approx(rounded[20] - rounded[19])            # the dropped frame is a real 2-step gap
     assert out[0] == rounded[0] and out[40] == 7.0                         # each video from its own first time
     np.testing.assert_allclose(np.diff(out[40:]), 1 / 25.0)
     # Non-positive steps count as the median step; nothing is NaN.
-    odd = sm.sampling_times(np.array(["a"] * 5), np.array([0.0, 0.04, 0.04, 0.12, 0.16]))
+    odd = tp.sampling_times(np.array(["a"] * 5), np.array([0.0, 0.04, 0.04, 0.12, 0.16]))
     np.testing.assert_allclose(odd, [0.0, 0.04, 0.08, 0.16, 0.20])
 
 
@@ -166,13 +168,13 @@ def test_smoothing_at_the_real_times_across_dropped_frames():
     n = len(times)
     seg, w = np.zeros(n, int), np.ones(n)
     lambdas = sm.SmoothSettings().group_lambdas()["body"]
-    stencils = sm.difference_stencils(sm.sampling_times(np.zeros(n, int), times))
+    stencils = tp.difference_stencils(tp.sampling_times(np.zeros(n, int), times))
     line = (0.3 + 0.8 * times)[:, None]
-    np.testing.assert_allclose(sm.whittaker_smooth(line, w, seg, lambdas, stencils=stencils), line, atol=1e-9)
+    np.testing.assert_allclose(tp.whittaker_smooth(line, w, seg, lambdas, stencils=stencils), line, atol=1e-9)
     truth = np.sin(2 * np.pi * 1.0 * times)[:, None]
     noisy = truth + rng.normal(0, 0.05, truth.shape)
-    real = sm.whittaker_smooth(noisy, w, seg, lambdas, stencils=stencils)
-    equal = sm.whittaker_smooth(noisy, w, seg, lambdas)
+    real = tp.whittaker_smooth(noisy, w, seg, lambdas, stencils=stencils)
+    equal = tp.whittaker_smooth(noisy, w, seg, lambdas)
     err_real, err_equal = np.abs(real - truth).mean(), np.abs(equal - truth).mean()
     assert err_real < 0.6 * err_equal, (err_real, err_equal)
     assert err_real < 0.6 * np.abs(noisy - truth).mean(), err_real
@@ -199,16 +201,16 @@ def test_take_stencils_of_whole_segments_are_their_own_windows():
     times = np.cumsum(rng.uniform(0.5, 2.0, 50)) / 30.0
     seg = np.repeat([0, 1, 2, 3], [12, 9, 15, 14])
     rows = np.flatnonzero(np.isin(seg, [1, 3]))
-    full = sm.difference_stencils(times)
-    taken = sm.take_stencils(full, rows)
-    own = sm.difference_stencils(times[rows])
+    full = tp.difference_stencils(times)
+    taken = tp.take_stencils(full, rows)
+    own = tp.difference_stencils(times[rows])
     sub_seg = seg[rows]
     for k in (1, 2, 3):
         assert taken[k].shape == (len(rows) - k, k + 1)
         inside = sub_seg[k:] == sub_seg[:-k]
         np.testing.assert_allclose(taken[k][inside], own[k][inside], rtol=1e-12)
-        np.testing.assert_array_equal(sm.penalty_bands(sub_seg, np.ones(3), stencils=taken),
-                                      sm.penalty_bands(sub_seg, np.ones(3), stencils=own))
+        np.testing.assert_array_equal(tp.penalty_bands(sub_seg, np.ones(3), stencils=taken),
+                                      tp.penalty_bands(sub_seg, np.ones(3), stencils=own))
 
 
 def test_noise_estimates_take_dropped_frames_at_their_times():
@@ -223,15 +225,15 @@ def test_noise_estimates_take_dropped_frames_at_their_times():
     sigma = 0.01
     values = (3.0 * times ** 2 - 2.0 * times)[:, None] * [1.0, -0.5] + rng.normal(0, sigma, (n, 2))
     detected, vids = np.ones(n, bool), np.zeros(n, int)
-    timed, windows = sm.third_difference_noise(values, detected, vids, times_s=times)
-    plain, _ = sm.third_difference_noise(values, detected, vids)
+    timed, windows = fn.third_difference_noise(values, detected, vids, times_s=times)
+    plain, _ = fn.third_difference_noise(values, detected, vids)
     assert windows[0] == n - 3
     assert timed[0] == pytest.approx(sigma, rel=0.1)
     assert plain[0] > 1.5 * sigma
     # At equal steps both are the same estimate.
     equal = np.arange(n) / 30.0
-    np.testing.assert_allclose(sm.third_difference_noise(values, detected, vids, times_s=equal)[0],
-                               sm.third_difference_noise(values, detected, vids)[0], rtol=1e-9)
+    np.testing.assert_allclose(fn.third_difference_noise(values, detected, vids, times_s=equal)[0],
+                               fn.third_difference_noise(values, detected, vids)[0], rtol=1e-9)
 
 
 def test_smoother_preserves_cubics_and_reduces_noise():
@@ -239,11 +241,11 @@ def test_smoother_preserves_cubics_and_reduces_noise():
     cubic = (1 - 2 * t + 3 * t ** 2 - t ** 3)[:, None]
     seg = np.zeros(200, int)
     # Third differences of a cubic are constant, so only D1/D2 move it: with l1 = l2 = 0 it is reproduced.
-    out = sm.whittaker_smooth(cubic, np.ones(200), seg, np.array([0.0, 0.0, 50.0]))
+    out = tp.whittaker_smooth(cubic, np.ones(200), seg, np.array([0.0, 0.0, 50.0]))
     d3 = np.diff(cubic[:, 0], 3)
     assert np.abs(np.diff(out[:, 0], 3) - d3).max() < 1e-6
     noisy = np.sin(6 * t)[:, None] + np.random.default_rng(1).normal(0, 0.05, (200, 1))
-    smooth = sm.whittaker_smooth(noisy, np.ones(200), seg, np.array([0.0, 2.0, 10.0]))
+    smooth = tp.whittaker_smooth(noisy, np.ones(200), seg, np.array([0.0, 2.0, 10.0]))
     assert np.abs(np.diff(smooth[:, 0], 3)).mean() < 0.05 * np.abs(np.diff(noisy[:, 0], 3)).mean()
     assert np.abs(smooth[:, 0] - np.sin(6 * t)).mean() < np.abs(noisy[:, 0] - np.sin(6 * t)).mean()
 
@@ -251,11 +253,11 @@ def test_smoother_preserves_cubics_and_reduces_noise():
 def test_segments_do_not_leak_and_one_frame_segments_are_kept():
     y = np.r_[np.zeros(30), np.ones(30), [5.0]][:, None]
     seg = np.repeat([0, 1, 2], [30, 30, 1])
-    out = sm.whittaker_smooth(y, np.ones(61), seg, np.array([1.0, 10.0, 100.0]))
+    out = tp.whittaker_smooth(y, np.ones(61), seg, np.array([1.0, 10.0, 100.0]))
     np.testing.assert_allclose(out[:, 0], y[:, 0], atol=1e-9)
-    assert sm.whittaker_smooth(np.zeros((0, 3)), np.zeros(0), np.zeros(0, int), np.ones(3)).shape == (0, 3)
+    assert tp.whittaker_smooth(np.zeros((0, 3)), np.zeros(0), np.zeros(0, int), np.ones(3)).shape == (0, 3)
     with pytest.raises(ValueError, match="non-finite"):
-        sm.whittaker_smooth(np.full((4, 1), np.nan), np.ones(4), np.zeros(4, int), np.ones(3))
+        tp.whittaker_smooth(np.full((4, 1), np.nan), np.ones(4), np.zeros(4, int), np.ones(3))
 
 
 def test_low_weight_frames_follow_their_neighbours():
@@ -263,7 +265,7 @@ def test_low_weight_frames_follow_their_neighbours():
     y[20] = 10.0          # an outlier with a tiny weight
     w = np.ones(41)
     w[20] = 0.01
-    out = sm.whittaker_smooth(y, w, np.zeros(41, int), np.array([0.0, 2.0, 10.0]))
+    out = tp.whittaker_smooth(y, w, np.zeros(41, int), np.array([0.0, 2.0, 10.0]))
     assert abs(out[20, 0]) < 0.2
 
 
@@ -386,7 +388,7 @@ def test_gaps_of_15_and_30_frames_follow_the_line_through_their_neighbours(lambd
     gaps = [slice(30, 45), slice(80, 110)]
     for g in gaps:
         w[g], y[g] = 0.0, np.nan
-    out = sm.whittaker_smooth(y, w, np.zeros(n, int), lambdas)
+    out = tp.whittaker_smooth(y, w, np.zeros(n, int), lambdas)
     line = np.column_stack([np.full(n, 2.5), 0.3 + 0.01 * t])
     for g in gaps:
         assert np.all(np.abs(out[g] - line[g]) <= 0.02 * np.abs(line[g])), (g, out[g] - line[g])
@@ -432,18 +434,18 @@ def test_rotations_inside_gaps_do_not_flip(body_model):
 def test_cutoff_hz_is_the_measured_minus_3_db_point(group):
     lambdas = sm.SmoothSettings().group_lambdas()[group]
     fps, n = 30.0, 3000
-    f = sm.cutoff_hz(lambdas, fps)
+    f = tp.cutoff_hz(lambdas, fps)
     assert 0.5 < f < 6.0
     t = np.arange(n) / fps
     y = np.sin(2 * np.pi * f * t)[:, None]
-    out = sm.whittaker_smooth(y, np.ones(n), np.zeros(n, int), lambdas)
+    out = tp.whittaker_smooth(y, np.ones(n), np.zeros(n, int), lambdas)
     inner = slice(500, n - 500)                        # far from the segment ends
     gain = np.sqrt((out[inner, 0] ** 2).mean() / (y[inner, 0] ** 2).mean())
     assert gain == pytest.approx(1 / np.sqrt(2), rel=0.01)
     # Per-frame lambdas scale it with the frame rate (smooth_tables scales them back: frame_rate_scale); the
     # velocity term alone has its own.
-    assert sm.cutoff_hz(lambdas, 60.0) == pytest.approx(2 * f)
-    assert sm.cutoff_hz(np.array([1.0, 0.0, 0.0]), 30.0) == pytest.approx(3.13, abs=0.01)
+    assert tp.cutoff_hz(lambdas, 60.0) == pytest.approx(2 * f)
+    assert tp.cutoff_hz(np.array([1.0, 0.0, 0.0]), 30.0) == pytest.approx(3.13, abs=0.01)
 
 
 def test_caller_weights_replace_the_frame_weights(body_model):
@@ -484,7 +486,7 @@ def test_per_segment_lambda_scale_equals_the_dense_solution_with_scaled_rows():
     w = rng.uniform(0.1, 1.0, 60)
     lambdas = np.array([0.0, 2.0, 10.0])
     scale = np.repeat([1.0, 0.1, 0.02], [25, 15, 20])
-    out = sm.whittaker_smooth(y, w, seg, lambdas, scale)
+    out = tp.whittaker_smooth(y, w, seg, lambdas, scale)
     for k, (a, b) in enumerate(((0, 25), (25, 40), (40, 60))):
         part = dense_solution(y[a:b], w[a:b], seg[a:b], lambdas * scale[a])
         np.testing.assert_allclose(out[a:b], part, atol=1e-10)
@@ -503,14 +505,14 @@ def test_finger_noise_is_measured_through_the_motion_and_scales_the_lambdas():
     vids = np.repeat(["a", "b", "c"], [120, 120, 10])
     detected = np.ones(250, bool)
     detected[30:40] = False
-    sigma, windows = sm.finger_noise_deg(pose, detected, vids)
+    sigma, windows = fn.finger_noise_deg(pose, detected, vids)
     assert abs(sigma[0] - 2.0) < 0.25 and abs(sigma[150] - 7.0) < 0.7, (sigma[0], sigma[150])
     assert windows[0] == 117 - 13 and windows[150] == 117 and windows[-1] == 7
-    scale = sm.hand_noise_scale(sigma, windows, 7.0)
+    scale = fn.hand_noise_scale(sigma, windows, 7.0)
     np.testing.assert_allclose(scale[0], (sigma[0] / 7.0) ** 2)
     assert scale[150] == pytest.approx(min(1.0, (sigma[150] / 7.0) ** 2))
     assert scale[-1] == 1.0                                    # 7 windows < MIN_NOISE_WINDOWS: as configured
-    assert sm.hand_noise_scale(np.array([0.01]), np.array([50]), 7.0)[0] == sm.MIN_HAND_NOISE_SCALE
+    assert fn.hand_noise_scale(np.array([0.01]), np.array([50]), 7.0)[0] == fn.MIN_HAND_NOISE_SCALE
 
 
 def test_hand_noise_adaptive_smooths_a_quiet_hand_less(body_model):

@@ -12,9 +12,11 @@ from tamaththul3d.kinematics.rotations import (
     rotvec_to_rotmat,
     so3_right_jacobian,
 )
+from tamaththul3d.operators.fit import temporal as tp
+from tamaththul3d.operators.fit import noise as fn
 from tamaththul3d.operators import smooth as sm
-from tamaththul3d.operators import smooth_fingers as sf
-from tamaththul3d.operators.camera import pixel_jacobian, project
+from tamaththul3d.operators.fit import finger_pass as sf
+from tamaththul3d.operators.fit.camera import pixel_jacobian, project
 
 CAMERAS = ("perspective", "weak_perspective")
 
@@ -95,7 +97,7 @@ def test_without_landmarks_the_pass_is_the_whittaker_smoother_of_the_estimates(t
     seg = np.repeat([0, 1], [35, 25])
     mu = np.array([0.0, 4.0, 20.0]) / math.radians(7.0) ** 2
     times = np.r_[np.delete(np.arange(37), [10, 11]) / 25.0, 2.0 + np.arange(25) / 60.0]
-    stencils = sm.difference_stencils(times) if timed else None
+    stencils = tp.difference_stencils(times) if timed else None
     landmarks = np.zeros((n, 21, 2))
     weights = np.zeros(n)
     weights[0] = 1e-300                                        # "has landmarks" but no information: pass runs
@@ -105,7 +107,7 @@ def test_without_landmarks_the_pass_is_the_whittaker_smoother_of_the_estimates(t
                                weights, np.full(n, 0.05), seg, mu, cam, focal, principal, iterations=8,
                                stencils=stencils)
     fitted = list(sf.FITTED)
-    expected = sm.whittaker_smooth(est[:, fitted].reshape(n, 30).numpy(), est_w / noise ** 2 + sf.RIDGE, seg, mu,
+    expected = tp.whittaker_smooth(est[:, fitted].reshape(n, 30).numpy(), est_w / noise ** 2 + sf.RIDGE, seg, mu,
                                    stencils=stencils)
     np.testing.assert_allclose(out[:, fitted].reshape(n, 30).numpy(), expected, atol=1e-9)
     # The DIP joints (they move only the fingertip, which the avatar does not have) keep their start.
@@ -129,7 +131,7 @@ def test_round_trip_the_pass_recovers_the_hand_the_image_shows(camera):
     est = truth + torch.from_numpy(rng.normal(size=(n, 15, 3)) * math.radians(7))
     est_w = np.ones(n)
     est_noise = np.full(n, math.radians(7))
-    noise = sf.landmark_noise_hand_sizes(landmarks, weights > 0, np.zeros(n))
+    noise = fn.landmark_noise_hand_sizes(landmarks, weights > 0, np.zeros(n))
     seg = np.zeros(n, np.int64)
     mu = np.array([0.0, 4.0, 20.0]) / math.radians(7.0) ** 2
     args = (est, est_w, est_noise, wrist_glob, wrist_pos, rest, landmarks, weights, noise, seg, mu, cam, focal,
@@ -164,18 +166,18 @@ def test_landmark_noise_estimate_recovers_known_noise_and_clips():
     sigma = 0.02
     noisy = hand + rng.normal(size=hand.shape) * sigma * size
     det = np.ones(n, bool)
-    got = sf.landmark_noise_hand_sizes(noisy, det, np.zeros(n))
+    got = fn.landmark_noise_hand_sizes(noisy, det, np.zeros(n))
     # The landmarks' own noise per coordinate (their image positions: no wrist noise counted in).
     assert got[0] == pytest.approx(sigma, rel=0.15)
-    assert sf.landmark_noise_hand_sizes(hand, det, np.zeros(n))[0] == sf.SIGMA_2D_FLOOR
+    assert fn.landmark_noise_hand_sizes(hand, det, np.zeros(n))[0] == fn.SIGMA_2D_FLOOR
     very_noisy = hand + rng.normal(size=hand.shape) * 0.5 * size
-    assert sf.landmark_noise_hand_sizes(very_noisy, det, np.zeros(n))[0] == sf.SIGMA_2D
+    assert fn.landmark_noise_hand_sizes(very_noisy, det, np.zeros(n))[0] == fn.SIGMA_2D
     few = np.zeros(n, bool)
     few[:6] = True                                             # 3 windows: too few to measure
-    assert sf.landmark_noise_hand_sizes(noisy, few, np.zeros(n))[0] == sf.SIGMA_2D
+    assert fn.landmark_noise_hand_sizes(noisy, few, np.zeros(n))[0] == fn.SIGMA_2D
     # One estimate per video.
     vids = np.repeat([0, 1], n // 2)
     mixed = np.concatenate([noisy[: n // 2], hand[n // 2:] + rng.normal(size=hand[n // 2:].shape) * 0.04 * size])
-    per_video = sf.landmark_noise_hand_sizes(mixed, det, vids)
+    per_video = fn.landmark_noise_hand_sizes(mixed, det, vids)
     assert per_video[0] == pytest.approx(0.02, rel=0.2)
     assert per_video[-1] == pytest.approx(0.04, rel=0.2)

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 from tamaththul3d.kinematics.rotations import rotvec_to_rotmat
-from tamaththul3d.operators import smooth_image as si
+from tamaththul3d.operators.fit import temporal as tp
+from tamaththul3d.operators.fit import arm_pass as si
 
 CAMERAS = ("perspective", "weak_perspective")
 
@@ -85,7 +86,7 @@ def stacked_residuals(problem, x: torch.Tensor) -> torch.Tensor:
     stencils = problem.stencils or {}
     for k, lam in enumerate(problem.lambdas):
         if lam > 0:
-            parts.append((si._differences(moving, seg, k + 1, stencils.get(k + 1)) * lam ** 0.5).reshape(-1))
+            parts.append((tp.point_differences(moving, seg, k + 1, stencils.get(k + 1)) * lam ** 0.5).reshape(-1))
     parts.append(((sh - problem.theta_sh0) * si.IMAGE_PASS_REG ** 0.5).reshape(-1))
     parts.append(((el - problem.theta_el0) * si.IMAGE_PASS_REG ** 0.5).reshape(-1))
     if problem.fit_wrists:

@@ -17,19 +17,94 @@ LAYERS = ("tamaththul3d", "schemas", "kinematics", "synthetic", "operators", "wo
 FOLDERS = {"tamaththul3d": ROOT / "tamaththul3d", **{n: ROOT / n for n in LAYERS[1:]}}
 
 
-def _imports(path: Path) -> list[tuple[int, str]]:
-    """(line, dotted module) of every tamaththul3d import in a file, TYPE_CHECKING blocks and functions included."""
+def module_name(root: Path, package: str, path: Path) -> str:
+    """The dotted name of a module file under `root`, the folder of the package named `package`."""
+    rel = path.relative_to(root).with_suffix("").parts
+    rel = rel[:-1] if rel[-1] == "__init__" else rel
+    return ".".join((package,) + rel)
+
+
+def _imports(path: Path, module: str, is_package: bool = False, *, lazy: bool = True) -> list[tuple[int, str]]:
+    """(line, dotted module) of every tamaththul3d import in a file: absolute and relative, at module level, in
+    functions and in TYPE_CHECKING blocks, and `importlib.import_module` of a literal name. `module` is the file's
+    own dotted name (relative imports resolve against it). `from pkg import name` yields `pkg.name` (a submodule,
+    or a name the graph resolves back to `pkg`). lazy=False: only the imports outside functions."""
     tree = ast.parse(path.read_text(), filename=str(path))
+    package = module if is_package else module.rpartition(".")[0]
+    in_function = {id(n) for f in ast.walk(tree) if isinstance(f, (ast.FunctionDef, ast.AsyncFunctionDef))
+                   for n in ast.walk(f) if n is not f}
     found = []
     for node in ast.walk(tree):
-        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            if node.module == "tamaththul3d":
-                found += [(node.lineno, f"tamaththul3d.{a.name}") for a in node.names]
-            elif node.module.startswith("tamaththul3d."):
-                found.append((node.lineno, node.module))
+        if not lazy and id(node) in in_function:
+            continue
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")
+                base = base[:len(base) - (node.level - 1)]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            if target == "tamaththul3d" or target.startswith("tamaththul3d."):
+                found += [(node.lineno, f"{target}.{a.name}") for a in node.names if a.name != "*"]
         elif isinstance(node, ast.Import):
             found += [(node.lineno, a.name) for a in node.names if a.name.startswith("tamaththul3d.")]
+        elif (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "import_module"
+              and node.args and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str)
+              and node.args[0].value.startswith("tamaththul3d.")):
+            found.append((node.lineno, node.args[0].value))
     return found
+
+
+def package_modules(folders: dict[str, Path]) -> dict[str, Path]:
+    """{dotted module name: file} of every module under `folders` ({package name: its folder})."""
+    return {module_name(folder, name, path): path for name, folder in folders.items() for path in folder.rglob("*.py")}
+
+
+def import_graph(modules: dict[str, Path]) -> dict[str, set[str]]:
+    """{module: the package modules it imports}, every import form counted (`_imports`), with one exception: a
+    package's __init__ importing its own submodules inside a function (a registry, e.g. schemas.registry()) is
+    not an edge, since the submodules import the package to be defined and the registry only lists them."""
+    graph = {}
+    for name, path in modules.items():
+        is_package = path.name == "__init__.py"
+        eager = {t for _, t in _imports(path, name, is_package, lazy=False)}
+        deps = set()
+        for _, target in _imports(path, name, is_package):
+            registry = is_package and target not in eager and target.startswith(name + ".")
+            while target and target not in modules:
+                target = target.rpartition(".")[0]
+            if target and target != name and not registry:
+                deps.add(target)
+        graph[name] = deps
+    return graph
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import cycle of the graph as [a, b, ..., a], or None (depth-first search)."""
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(n: str) -> list[str] | None:
+        state[n] = 1
+        stack.append(n)
+        for d in sorted(graph.get(n, ())):
+            if state.get(d) == 1:
+                return stack[stack.index(d):] + [d]
+            if d not in state and (cycle := visit(d)):
+                return cycle
+        stack.pop()
+        state[n] = 2
+        return None
+
+    for n in sorted(graph):
+        if n not in state and (cycle := visit(n)):
+            return cycle
+    return None
+
+
+def _our_modules() -> dict[str, Path]:
+    return package_modules({"tamaththul3d" if layer == "tamaththul3d" else f"tamaththul3d.{layer}": folder
+                            for layer, folder in FOLDERS.items()})
 
 
 def _layer_of(module: str) -> str:
@@ -39,14 +114,14 @@ def _layer_of(module: str) -> str:
 
 def test_no_import_from_a_lower_layer_to_a_higher_one():
     bad = []
-    for layer, folder in FOLDERS.items():
-        for path in sorted(folder.rglob("*.py")):
-            if path == ROOT / "tamaththul3d" / "__main__.py":
-                continue  # `python -m tamaththul3d` is the command line: the top, above every layer
-            for line, module in _imports(path):
-                target = _layer_of(module)
-                if LAYERS.index(target) > LAYERS.index(layer):
-                    bad.append(f"{path.relative_to(ROOT)}:{line} ({layer}) imports {module} ({target})")
+    for name, path in sorted(_our_modules().items()):
+        if path == ROOT / "tamaththul3d" / "__main__.py":
+            continue  # `python -m tamaththul3d` is the command line: the top, above every layer
+        layer = _layer_of(name)
+        for line, module in _imports(path, name, path.name == "__init__.py"):
+            target = _layer_of(module)
+            if LAYERS.index(target) > LAYERS.index(layer):
+                bad.append(f"{path.relative_to(ROOT)}:{line} ({layer}) imports {module} ({target})")
     assert not bad, "imports that go up a layer:\n" + "\n".join(bad)
 
 
@@ -74,41 +149,47 @@ def test_no_bare_top_level_imports_of_the_layers():
 
 
 def test_module_import_graph_has_no_cycle():
-    modules: dict[str, Path] = {}
-    for layer, folder in FOLDERS.items():
-        for path in folder.rglob("*.py"):
-            rel = path.relative_to(folder).with_suffix("").parts
-            rel = rel[:-1] if rel[-1] == "__init__" else rel
-            modules[".".join(("tamaththul3d",) + (() if layer == "tamaththul3d" else (layer,)) + rel)] = path
-    graph = {}
-    for name, path in modules.items():
-        deps = set()
-        for _, module in _imports(path):
-            while module and module not in modules:
-                module = module.rpartition(".")[0]
-            if module and module != name:
-                deps.add(module)
-        graph[name] = deps
-    # A package's __init__ importing its own submodules lazily is the registry pattern, not a cycle of
-    # definitions; only module-level (import-time) edges could deadlock, but any cycle is a design smell: none.
-    state: dict[str, int] = {}
-    stack: list[str] = []
+    # Every import form counts (relative, inside functions, TYPE_CHECKING): a cycle closed only by a function-level
+    # import still ties the modules into one unit that cannot be read, tested or changed apart.
+    cycle = find_cycle(import_graph(_our_modules()))
+    assert cycle is None, "import cycle: " + " -> ".join(cycle)
 
-    def visit(n: str) -> list[str] | None:
-        state[n] = 1
-        stack.append(n)
-        for d in sorted(graph[n]):
-            if state.get(d) == 1:
-                return stack[stack.index(d):] + [d]
-            if d not in state and (cycle := visit(d)):
-                return cycle
-        stack.pop()
-        state[n] = 2
-        return None
 
-    for n in sorted(graph):
-        if n not in state and (cycle := visit(n)):
-            pytest.fail("import cycle: " + " -> ".join(cycle))
+def _write_package(root: Path, files: dict[str, str]) -> dict[str, Path]:
+    for rel, text in files.items():
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        (root / rel).write_text(text)
+    return package_modules({"tamaththul3d.fake": root})
+
+
+@pytest.mark.parametrize("closing_import", [
+    "from .a import thing",                                      # relative, module level
+    "def late():\n    from . import a\n",                        # relative, inside a function
+    "def late():\n    from ..fake.a import thing\n",            # relative two levels up
+    "import tamaththul3d.fake.a\n",                              # absolute
+    "def late():\n    from tamaththul3d.fake import a\n",       # absolute, a submodule by name
+    "import importlib\nA = importlib.import_module('tamaththul3d.fake.a')\n",
+])
+def test_cycle_check_finds_an_injected_cycle(tmp_path, closing_import):
+    # The check above must be able to fail: a generated package whose a -> sub.b edge is closed by b's import.
+    files = {"__init__.py": "", "a.py": "from .sub.b import other\nthing = 1\n", "sub/__init__.py": "",
+             "sub/b.py": "other = 2\n" + closing_import.replace("from .a", "from ..a").replace(
+                 "from . import a", "from .. import a").replace("from ..fake.a", "from ...fake.a")}
+    modules = _write_package(tmp_path / "fake", files)
+    cycle = find_cycle(import_graph(modules))
+    assert cycle is not None and {"tamaththul3d.fake.a", "tamaththul3d.fake.sub.b"} <= set(cycle), cycle
+
+
+def test_cycle_check_passes_a_package_without_a_cycle(tmp_path):
+    modules = _write_package(tmp_path / "fake", {
+        "__init__.py": "def registry():\n    from . import a\n    return a\n",   # a lazy registry of its own
+        "a.py": "from tamaththul3d import fake\nfrom .sub.b import other\n", "sub/__init__.py": "from . import b\n",
+        "sub/b.py": "import numpy\ndef late():\n    from tamaththul3d.fake.sub import c\n",
+        "sub/c.py": "x = 1\n"})
+    graph = import_graph(modules)
+    assert graph["tamaththul3d.fake.a"] == {"tamaththul3d.fake", "tamaththul3d.fake.sub.b"}
+    assert graph["tamaththul3d.fake.sub.b"] == {"tamaththul3d.fake.sub.c"}
+    assert find_cycle(graph) is None
 
 
 def test_pyproject_declares_what_is_true():

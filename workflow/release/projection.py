@@ -46,7 +46,7 @@ def camera_arrays(table: pa.Table, model: str = "weak_perspective") -> dict:
         raise ValueError(f"unknown camera model {model!r}; choose one of {', '.join(CAMERA_MODELS)} (body.camera)")
     out: dict = {"model": model}
     if model == "perspective":
-        from tamaththul3d.operators.camera import table_camera
+        from tamaththul3d.operators.fit.camera import table_camera
         weak, focal, principal = table_camera(table)
         out.update(camera_weak_perspective=weak, camera_focal_px=focal, camera_principal_px=principal)
         return out

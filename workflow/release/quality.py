@@ -86,7 +86,7 @@ def video_quality_row(video: pa.Table, joints: np.ndarray, broken_wrist_rad: flo
 
 def frame_timing(timestamps_s: np.ndarray) -> dict[str, Any]:
     """frame_rate_fps and irregular_frame_steps of one video's timestamps (T,) s (schemas/video_quality.py)."""
-    from tamaththul3d.operators.smooth import STEP_ROUNDING_S
+    from tamaththul3d.operators.fit.temporal import STEP_ROUNDING_S
 
     t = np.asarray(timestamps_s, np.float64)
     steps = np.diff(t)

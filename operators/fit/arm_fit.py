@@ -72,34 +72,19 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import pyarrow as pa
 import torch
 from tamaththul3d.kinematics.fk import forward_kinematics
-from tamaththul3d.kinematics.body_model import HAND_PARENTS
-from tamaththul3d.kinematics.skeleton import descendant_mask
 from tamaththul3d.kinematics.rotations import cross_rows, rotmat_to_rotvec, rotvec_to_rotmat
 
-from tamaththul3d import schemas
-
-from .align import (
-    ARM_SLOTS,
-    ARM_TREE_JOINTS,
-    ARM_TREE_PARENTS,
-    SIDES,
-    arm_rest_bones,
-    local_arm_rotmats,
-)
+from .arm_chain import arm_rest_bones, local_arm_rotmats, shoulder_swing_twist_angles
 from .camera import CameraModel, project
-from .image_agreement import HAND_JOINTS, MANO_FROM_MEDIAPIPE
+from .evidence import hand_targets_at_scale
+from .indices import ARM_SLOTS, ARM_TREE_JOINTS, ARM_TREE_PARENTS, COLLAR_BODY_ROWS, ELBOW_BODY_ROWS, SHOULDER_BODY_ROWS
 
 FOCAL_LOG_SIGMA = 0.5
 MIN_FIT_DEPTH_M = 0.15
 #: The data term's smooth core (px): below it the residual counts quadratically (`_robust_px`).
 ROBUST_EPS_PX = 1.0
-#: Body-pose indices (0-based into body_pose (21, 3)) of the collars, shoulders, elbows (left, right).
-COLLAR_IDX = (12, 13)
-SHOULDER_IDX = (15, 16)
-ELBOW_IDX = (17, 18)
 #: The per-video shape step's prior (`estimate_shape`): a Gaussian of this many shape-space standard deviations per
 #: beta around the body estimator's betas (the betas are unit-variance over the training population, so 1 says "the
 #: estimator may be off by about one population spread"), and the clamp of the betas themselves (as the embedded
@@ -150,102 +135,6 @@ def spread_frames(active: np.ndarray, groups: np.ndarray, per_group: int) -> np.
     bins = rank * per_group // count
     out[order] = (rank == 0) | (bins != (rank - 1) * per_group // count)
     return out
-
-
-def landmark_targets(hands: pa.Table | None, aligned: pa.Table, min_score: float, landmarks: tuple[int, ...],
-                     cam: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(targets (N, 2, K, 2) px, weights (N, 2)): the hand estimator's 2D landmarks `landmarks` (MediaPipe hand
-    indices, K of them) per side, where the final hand came from the hand estimator, its score is at least
-    `min_score`, all K landmarks are finite and (with `cam` (N, 3)) the frame has a camera (weight = the score);
-    elsewhere weight 0 and targets 0."""
-    n = aligned.num_rows
-    targets, weights = np.zeros((n, 2, len(landmarks), 2)), np.zeros((n, 2))
-    if hands is None:
-        return targets, weights
-    has_camera = np.ones(n, bool) if cam is None else (np.isfinite(cam).all(-1) & (cam[:, 0] > 0))
-    for k, side in enumerate(SIDES):
-        lm = schemas.column_to_numpy(hands, f"{side}_keypoints_2d", np.float64)[:, list(landmarks)]
-        score = np.nan_to_num(hands.column(f"{side}_score").to_numpy(zero_copy_only=False).astype(np.float64))
-        used = aligned.column(f"{side}_hand_source").to_numpy(zero_copy_only=False) == "hand_estimator"
-        ok = used & (score >= min_score) & np.isfinite(lm).all((-1, -2)) & has_camera
-        targets[ok, k] = lm[ok]
-        weights[ok, k] = score[ok]
-    return targets, weights
-
-
-def hand_targets(hands: pa.Table | None, aligned: pa.Table, min_score: float, cam: np.ndarray | None = None,
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """`landmark_targets` of the 16 hand joints (MANO order, `image_agreement.MANO_FROM_MEDIAPIPE`):
-    (N, 2, 16, 2) px and (N, 2)."""
-    return landmark_targets(hands, aligned, min_score, MANO_FROM_MEDIAPIPE, cam)
-
-
-def hand_offsets(joints: np.ndarray) -> np.ndarray:
-    """(N, 2, 16, 3, ...) metres, camera frame: the 16 hand joints (HAND_JOINTS) minus the wrist, from posed joints
-    (N, 55, 3, ...) (trailing axes kept). They depend only on the wrist's global rotation, the finger pose and the
-    shape; the fit keeps the first two (their derivative by the betas: `hand_offsets_shape_jacobian`)."""
-    return np.stack([joints[:, list(HAND_JOINTS[s])] - joints[:, HAND_JOINTS[s][0], None] for s in SIDES], axis=1)
-
-
-def hand_offsets_shape_jacobian(glob_rotmats: torch.Tensor, shape_dirs: np.ndarray) -> np.ndarray:
-    """(N, 2, 16, 3, K) float64 m per unit beta: how the camera-frame hand offsets (`hand_offsets`) move with each
-    of K betas at fixed rotations. glob_rotmats: (N, 55, 3, 3) the posed global rotations (`joints_forward`);
-    shape_dirs: (55, 3, K) the rest joints' shape directions (`BodyModel.J_shapedirs[..., :K]`).
-
-    Exact, not linearised: the rest joints are linear in the betas and a hand joint's offset from its wrist is the
-    sum, down its finger, of each rest bone (joint - parent) turned by its parent's global rotation, so each
-    offset's derivative is the same sum over the bones' shape directions."""
-    dirs = torch.as_tensor(np.array(shape_dirs, np.float64), dtype=glob_rotmats.dtype)
-    # Offset m is the sum of the bones of the finger joints from the wrist down to m (MANO order, the wrist's
-    # column dropped: it has no bone of its own here).
-    ancestry = torch.as_tensor(descendant_mask(HAND_PARENTS)[:, 1:], dtype=glob_rotmats.dtype)      # (16, 15)
-    out = []
-    for side in SIDES:
-        joints = np.asarray(HAND_JOINTS[side])                     # wrist + 15 finger joints, SMPL-X indices
-        fingers, parents = list(joints[1:]), list(joints[HAND_PARENTS[1:]])
-        bones = dirs[fingers] - dirs[parents]                      # (15, 3, K) rest bone directions
-        turned = glob_rotmats[:, parents] @ bones                  # (N, 15, 3, K)
-        out.append(torch.einsum("ab,nbck->nack", ancestry, turned))
-    return torch.stack(out, dim=1).numpy()
-
-
-def hand_targets_at_scale(hand_uv: torch.Tensor, hand_off: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    """Weak perspective only: the hand landmarks (..., 2, K, 2) px scaled about their wrist (landmark 0) to the
-    avatar hand's own 2D size, the 2D Procrustes scale of its projected offsets hand_off (..., 2, K, 3) m at the
-    camera scale `scale` (...,) px/m onto the landmarks (clamped to [1/4, 4]).
-
-    Weak perspective draws every joint at the root's scale, so a hand nearer the camera than the torso (the
-    close-range case: 2.3x on shared/selfie_signing) is drawn smaller than it is seen, and no placement fixes that.
-    Matched to the scaled landmarks, the hand is put where its wrist was seen and turned as it was seen, the camera
-    keeps the torso's scale, and the arm is not dragged towards the fingers of a hand drawn too small.
-    """
-    proj = hand_off[..., :2] * scale[..., None, None, None]
-    a = proj - proj.mean(-2, keepdim=True)
-    b = hand_uv - hand_uv.mean(-2, keepdim=True)
-    ratio = torch.sqrt((a * a).sum((-1, -2)) / (b * b).sum((-1, -2)).clamp_min(1e-12)).clamp(0.25, 4.0)
-    wrist_uv = hand_uv[..., :1, :]
-    return wrist_uv + (hand_uv - wrist_uv) * ratio[..., None, None]
-
-
-def shoulder_swing_twist_angles(rotvecs: torch.Tensor, axes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Swing angle [0, pi] and signed twist angle of rotations given as rotation vectors, about unit `axes`.
-
-    rotvecs, axes: (..., 3). Straight from the quaternion q = (v, w) = (sin(a/2) u, cos(a/2)) with w >= 0:
-    twist = 2 atan2(v.f, w) and, since the swing's scalar part is sqrt(w^2 + (v.f)^2),
-    swing = 2 atan2(|v - (v.f) f|, sqrt(w^2 + (v.f)^2)). Cheaper than a matrix swing-twist inside the Adam loop,
-    and equal to `kinematics.rotations.swing_twist`'s split (tested). Gradients are finite at the identity.
-    """
-    angle = torch.linalg.vector_norm(rotvecs, dim=-1, keepdim=True)
-    # sin(a/2)/a = sinc(a / (2 pi)) / 2 with torch.sinc(x) = sin(pi x)/(pi x), smooth at 0.
-    v = rotvecs * (0.5 * torch.sinc(angle / (2 * math.pi)))
-    w = torch.cos(0.5 * angle)[..., 0]
-    sign = torch.where(w < 0, -1.0, 1.0).to(w.dtype)      # |a| > pi: use -q (same rotation) so that w >= 0
-    v, w = v * sign[..., None], w * sign
-    along = (v * axes).sum(-1)
-    perp = torch.linalg.vector_norm(v - along[..., None] * axes, dim=-1)
-    twist = 2.0 * torch.atan2(along, w)
-    swing = 2.0 * torch.atan2(perp, torch.sqrt(w * w + along * along))
-    return swing, twist
 
 
 def _robust_px(residual: torch.Tensor) -> torch.Tensor:
@@ -334,7 +223,7 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     bones = arm_rest_bones(rest)
     upper_arm, forearm = bones["upper_arm"].to(loop), bones["forearm"].to(loop)
     upper_axis = upper_arm / torch.linalg.vector_norm(upper_arm, dim=-1, keepdim=True)
-    theta_c0, theta_s0, theta_e0 = (bp[:, list(i)].to(loop) for i in (COLLAR_IDX, SHOULDER_IDX, ELBOW_IDX))
+    theta_c0, theta_s0, theta_e0 = (bp[:, list(i)].to(loop) for i in (COLLAR_BODY_ROWS, SHOULDER_BODY_ROWS, ELBOW_BODY_ROWS))
     log_s0 = torch.log(scale[idx].clamp_min(1e-6)).to(loop)
     grp = torch.from_numpy(groups)[idx]
     log_f0 = torch.log(torch.from_numpy(np.asarray(focal0, np.float64))).to(loop)
@@ -381,7 +270,7 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     theta_c, theta_s, theta_e = rotvecs[:, 0:2], rotvecs[:, 2:4], rotvecs[:, 4:6]
     log_s, shift, log_f = state.log_s, state.shift, state.log_f
     fitted = bp.clone()
-    for slots, theta in ((COLLAR_IDX, theta_c), (SHOULDER_IDX, theta_s), (ELBOW_IDX, theta_e)):
+    for slots, theta in ((COLLAR_BODY_ROWS, theta_c), (SHOULDER_BODY_ROWS, theta_s), (ELBOW_BODY_ROWS, theta_e)):
         fitted[:, list(slots)] = theta.to(fitted.dtype)
     body_out[idx] = fitted
     scale_out[idx] = torch.exp(log_s).to(scale_out.dtype)

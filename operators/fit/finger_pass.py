@@ -59,23 +59,15 @@ from scipy.linalg import solveh_banded
 from tamaththul3d.kinematics.fk import forward_kinematics
 from tamaththul3d.kinematics.rotations import rotvec_to_rotmat, so3_right_jacobian
 
-from .backends.hand_ik import HAND21_PARENTS
-from .backends.hand_image_fit import SIGMA_2D
 from .camera import CameraModel, pixel_jacobian, project
-from .smooth import banded_matvec, hand_landmark_noise, penalty_bands
+from .indices import HAND21_PARENTS, HAND21_SIZE_POINTS
+from .temporal import banded_matvec, penalty_bands
 
-#: The least landmark noise the pass assumes, in hand sizes (~1 px on a 100 px hand): below it the measured scale
-#: is the estimator's quantisation, not a noise to fit through.
-SIGMA_2D_FLOOR = 0.01
-#: The fewest third-difference windows (runs of four detected frames) that measure a video's landmark noise.
-MIN_NOISE_WINDOWS = 8
 ITERATIONS = 2
 #: Information (per rad^2) that only pins a frame no other term reaches (1e-6: a 1000 rad move costs 1).
 RIDGE = 1e-6
 #: Levenberg-Marquardt damping, relative to the mean diagonal of the normal equations.
 DAMPING = 1e-6
-#: Hand-size landmarks in the 21-point tree (wrist -> middle knuckle).
-SIZE_POINTS = (0, 4)
 #: Per finger (MANO order: index, middle, pinky, ring, thumb): the joints the pass fits, in the 21-point tree
 #: (operators/backends/hand_ik.py: 16 MANO joints, then the five tips), and the points they move: the MCP and PIP
 #: joints, which move the PIP and DIP joints. The avatar has no fingertip (SMPL-X's 55 joints end at the DIP; a tip
@@ -88,19 +80,6 @@ _MOVES = np.array([[1, 0], [1, 1]], np.float64)
 #: Fitted joints among the 15 finger rotations (0-based), and unknowns per finger and frame.
 FITTED = tuple(j - 1 for f in FINGER_JOINTS for j in f)
 UNKNOWNS = 3 * 2
-
-
-def landmark_noise_hand_sizes(landmarks_2d: np.ndarray, detected: np.ndarray, video_ids: np.ndarray,
-                              times_s: np.ndarray | None = None) -> np.ndarray:
-    """(T,) each frame's video's hand-landmark noise in hand sizes (`smooth.hand_landmark_noise`), clipped to
-    [SIGMA_2D_FLOOR, SIGMA_2D] (SIGMA_2D where fewer than MIN_NOISE_WINDOWS windows measure it).
-
-    landmarks_2d: (T, 21, 2) px in the 21-point tree order (NaN or anything where not detected); detected: (T,)
-    bool; times_s: optional (T,) the frames' times (`smooth.sampling_times`; differences across a dropped frame
-    are taken at the real times)."""
-    sigma, windows = hand_landmark_noise(landmarks_2d, detected, video_ids, SIZE_POINTS, times_s=times_s)
-    sigma = np.where(np.isfinite(sigma) & (windows >= MIN_NOISE_WINDOWS), sigma, SIGMA_2D)
-    return np.clip(sigma, SIGMA_2D_FLOOR, SIGMA_2D)
 
 
 def hand_points(finger_rotvecs: torch.Tensor, wrist_glob: torch.Tensor, wrist_pos: torch.Tensor,
@@ -176,7 +155,7 @@ def finger_image_pass(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tens
     # Per frame: the estimates' information c / sigma^2, plus a ridge that only pins a frame no term reaches.
     info = np.asarray(estimate_weights, np.float64) / np.asarray(estimate_noise_rad, np.float64) ** 2 + RIDGE
     u = torch.from_numpy(np.where((w > 0)[:, None, None], np.asarray(landmarks_2d, np.float64), 0.0))
-    size = torch.linalg.vector_norm(u[:, SIZE_POINTS[1]] - u[:, SIZE_POINTS[0]], dim=-1)
+    size = torch.linalg.vector_norm(u[:, HAND21_SIZE_POINTS[1]] - u[:, HAND21_SIZE_POINTS[0]], dim=-1)
     use = torch.from_numpy(w > 0) & (size > 1e-6)
     # Residual weight per frame: sqrt(c_t) / (sigma_v h_t), 0 where there are no landmarks.
     scale = torch.where(use, torch.sqrt(torch.from_numpy(w)) / (torch.from_numpy(np.asarray(noise_hand_sizes))
@@ -226,7 +205,7 @@ def finger_pass_cost(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tenso
     """The pass's objective at finger_rotvecs (module docstring; the ridge left out), evaluated directly."""
     w = np.asarray(weights, np.float64)
     u = torch.from_numpy(np.where((w > 0)[:, None, None], np.asarray(landmarks_2d, np.float64), 0.0))
-    size = torch.linalg.vector_norm(u[:, SIZE_POINTS[1]] - u[:, SIZE_POINTS[0]], dim=-1)
+    size = torch.linalg.vector_norm(u[:, HAND21_SIZE_POINTS[1]] - u[:, HAND21_SIZE_POINTS[0]], dim=-1)
     _, points = hand_points(finger_rotvecs, wrist_glob, wrist_pos, rest_points)
     uv = project(points, cam, focal, principal, camera)
     pts = [p for f in FINGER_POINTS for p in f]

@@ -65,17 +65,11 @@ from scipy.linalg import solveh_banded
 from tamaththul3d.kinematics.fk import forward_kinematics
 from tamaththul3d.kinematics.rotations import cross_rows, rotvec_to_rotmat, so3_right_jacobian
 
-from .align import (
-    ARM_SLOTS,
-    ARM_TREE_JOINTS,
-    ARM_TREE_PARENTS,
-    SIDES,
-    arm_rest_bones,
-    local_arm_rotmats,
-)
+from .arm_chain import arm_rest_bones, knuckle_offsets, local_arm_rotmats
 from .camera import CameraModel, pixel_jacobian, project
-from .refine import _ELBOW_BODY_IDX, _SHOULDER_BODY_IDX, HAND_TARGET_JOINTS
-from .smooth import DIFFERENCE_STENCILS, banded_matvec, penalty_bands
+from .evidence import hand_targets_at_scale
+from .indices import ARM_SLOTS, ARM_TREE_JOINTS, ARM_TREE_PARENTS, ELBOW_BODY_ROWS, SHOULDER_BODY_ROWS
+from .temporal import banded_matvec, penalty_bands, point_differences
 
 #: Levenberg-Marquardt iterations at most (each solves all frames' normal equations exactly).
 IMAGE_PASS_ITERATIONS = 5
@@ -90,19 +84,6 @@ IMAGE_PASS_REG = 1e-2
 WRIST_TURN_REG = 1e-2
 #: With the 16 hand joints as targets (MANO order), the ones the temporal terms follow: wrist and 4 knuckles.
 TEMPORAL_HAND = (0, 1, 4, 7, 10)
-
-
-def _differences(points: torch.Tensor, segment: torch.Tensor, order: int,
-                 stencil: np.ndarray | None = None) -> torch.Tensor:
-    """k-th finite differences over frames of points (N, ...) with windows inside one segment: (N - k, ...).
-    stencil: optional (N - k, k + 1) coefficients per window (`smooth.difference_stencils`); None: the plain ones."""
-    n = points.shape[0]
-    c = torch.tensor(np.asarray(DIFFERENCE_STENCILS[order] if stencil is None else stencil, np.float64),
-                     dtype=points.dtype).expand(n - order, order + 1)
-    shape = (n - order,) + (1,) * (points.ndim - 1)
-    d = sum(c[:, i].reshape(shape) * points[i:n - order + i] for i in range(order + 1))
-    same = (segment[order:] == segment[:n - order]).to(points.dtype)
-    return d * same.reshape((-1,) + (1,) * (points.ndim - 1))
 
 
 def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints: torch.Tensor,
@@ -146,8 +127,8 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
     turn = torch.zeros(n, 2, 3, dtype=torch.float64)
     theta_sh, theta_el, turn = solve_arm_pass(problem, theta_sh, theta_el, turn, iterations)
     out = body_pose.clone()
-    out[:, list(_SHOULDER_BODY_IDX)] = theta_sh.to(out.dtype)
-    out[:, list(_ELBOW_BODY_IDX)] = theta_el.to(out.dtype)
+    out[:, list(SHOULDER_BODY_ROWS)] = theta_sh.to(out.dtype)
+    out[:, list(ELBOW_BODY_ROWS)] = theta_el.to(out.dtype)
     wrists = wrist_glob.clone()
     if fit_wrists:
         wrists = rotvec_to_rotmat(turn.to(wrist_glob.dtype)) @ wrist_glob
@@ -170,15 +151,12 @@ def arm_pass_problem(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_
     bones = arm_rest_bones(rest)
     wg = wrist_glob.to(f64)
     if hand_offsets is None:
-        offsets = torch.stack([rest[:, list(HAND_TARGET_JOINTS[s])] - rest[:, HAND_TARGET_JOINTS[s][0], None]
-                               for s in SIDES], dim=1)                               # wrist frame
-        hand_off = torch.einsum("nsij,nsmj->nsmi", wg, offsets)                     # (N, 2, 5, 3) camera, fixed
+        hand_off = knuckle_offsets(rest, wg)                                        # (N, 2, 5, 3) camera, fixed
     else:
         hand_off = torch.from_numpy(np.asarray(hand_offsets, np.float64))          # (N, 2, K, 3) camera, fixed
     cam64 = cam.to(f64)
     hand_uv = torch.from_numpy(np.asarray(hand_targets, np.float64))
     if hand_offsets is not None and camera != "perspective":
-        from .arm_fit import hand_targets_at_scale  # the same targets as the `arms` refinement
         hand_uv = hand_targets_at_scale(hand_uv, hand_off, cam64[:, 0])
     inv_s2 = 1.0 / cam64[:, :1].clamp_min(1e-6) ** 2                                # metres at the signer
     kp = torch.from_numpy(np.asarray(keypoints_2d, np.float64)).reshape(n, 3, 2, 2)   # (joint, side) order
@@ -195,7 +173,7 @@ def arm_pass_problem(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_
         segment=np.asarray(segment), lambdas=tuple(float(v) * temporal_scale for v in lambdas),
         stencils=None if stencils is None else {k: np.asarray(v, np.float64) for k, v in stencils.items()},
         temporal_hand=tuple(range(k_hand)) if k_hand <= 5 else TEMPORAL_HAND,
-        theta_sh0=bp[:, list(_SHOULDER_BODY_IDX)].clone(), theta_el0=bp[:, list(_ELBOW_BODY_IDX)].clone(),
+        theta_sh0=bp[:, list(SHOULDER_BODY_ROWS)].clone(), theta_el0=bp[:, list(ELBOW_BODY_ROWS)].clone(),
         fit_wrists=fit_wrists)
 
 
@@ -305,7 +283,7 @@ def image_pass_cost(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: t
     seg = torch.from_numpy(np.asarray(problem.segment))
     n = moving.shape[0]
     st = problem.stencils or {}
-    temporal = sum(lam * (_differences(moving, seg, k + 1, st.get(k + 1)) ** 2).sum()
+    temporal = sum(lam * (point_differences(moving, seg, k + 1, st.get(k + 1)) ** 2).sum()
                    for k, lam in enumerate(problem.lambdas) if lam > 0 and n > k + 1)
     reg = IMAGE_PASS_REG * (((theta_sh - problem.theta_sh0) ** 2).sum() + ((theta_el - problem.theta_el0) ** 2).sum())
     if problem.fit_wrists:
