@@ -220,50 +220,71 @@ def lift_world_landmarks(world: torch.Tensor, visibility: torch.Tensor, rest_joi
         glob[:, j] = spine3
 
     hand_seen = torch.zeros(T, 2, dtype=torch.bool, device=device)
-    forward = torch.tensor([0.0, 0.0, 1.0], dtype=dtype, device=device)
-    for k, (side, (joints, marks)) in enumerate(ARMS.items()):
-        collar, shoulder, elbow, wrist, index1, pinky1 = joints
-        m_sh, m_el, m_wr, m_ix, m_pk = marks
-        parent = glob[:, collar]
-        upper_rest = _unit(rest[elbow] - rest[shoulder])
-        fore_rest = _unit(rest[wrist] - rest[elbow])
-        upper_obs = _apply_t(parent, world[:, m_el] - world[:, m_sh])   # parent frame
-        fore_obs = _apply_t(parent, world[:, m_wr] - world[:, m_el])
-        # 5. shoulder: swing, then the hinge twist about the observed upper arm.
-        swing = rotmat_between(upper_rest.expand_as(upper_obs), upper_obs)
-        hinge_rest = _unit(torch.linalg.cross(upper_rest, _unit(forward - _dot(forward, upper_rest) * upper_rest)))
-        upper_dir = _unit(upper_obs)
-        plane_normal = torch.linalg.cross(upper_dir, _unit(fore_obs))
-        hinge_now = _apply(swing, hinge_rest.expand_as(upper_obs))
-        twist = signed_angle(hinge_now, _unit(plane_normal), upper_dir)
-        # Weight by how far the elbow must bend from its REST angle (not the absolute bend), so that a rest pose
-        # observed is a fixed point: sin of the angle between the swung rest forearm and the observed one.
-        fore_swung = _apply(swing, fore_rest.expand_as(fore_obs))
-        bend = torch.linalg.vector_norm(torch.linalg.cross(fore_swung, _unit(fore_obs)), dim=-1)
-        weight = (bend / math.sin(HINGE_FULL_WEIGHT_RAD)).clamp(0.0, 1.0)
-        weight = torch.where(_dot(fore_swung, _unit(fore_obs)) < 0, torch.ones_like(weight), weight)  # > 90 deg
-        shoulder_rot = rotvec_to_rotmat(upper_dir * (weight * twist)[:, None]) @ swing
-        rel[:, shoulder] = shoulder_rot
-        glob[:, shoulder] = parent @ shoulder_rot
-        # 6. elbow: swing of the forearm in the upper-arm frame.
-        fore_in_upper = _apply_t(glob[:, shoulder], world[:, m_wr] - world[:, m_el])
-        elbow_swing = rotmat_between(fore_rest.expand_as(fore_in_upper), fore_in_upper)
-        # 7. wrist target from the hand points; twist to the elbow, remainder to the wrist.
-        seen_hand = seen[:, [m_wr, m_ix, m_pk]].all(dim=1)
-        knuckles = (world[:, m_ix] + world[:, m_pk]) / 2
-        hand_obs = frame_from(knuckles - world[:, m_wr], world[:, m_ix] - world[:, m_pk])
-        hand_rest = frame_from((rest[index1] + rest[pinky1]) / 2 - rest[wrist], rest[index1] - rest[pinky1])
-        wrist_target = hand_obs @ hand_rest.T
-        relative = (glob[:, shoulder] @ elbow_swing).transpose(-1, -2) @ wrist_target
-        _, forearm_twist = swing_twist(relative, fore_rest.expand(T, 3))
-        elbow_rot = _select(seen_hand, elbow_swing @ forearm_twist, elbow_swing)
-        wrist_rot = _select(seen_hand, forearm_twist.transpose(-1, -2) @ relative)
-        rel[:, elbow], rel[:, wrist] = elbow_rot, wrist_rot
-        glob[:, elbow] = glob[:, shoulder] @ elbow_rot
-        glob[:, wrist] = glob[:, elbow] @ wrist_rot
-        hand_seen[:, k] = seen_hand
+    for k, (joints, marks) in enumerate(ARMS.values()):
+        hand_seen[:, k] = _lift_arm(world, seen, rest, rel, glob, joints, marks)
 
     # 8. legs: swings where seen, else rest.
+    _lift_legs(world, seen, rest, rel, glob, pelvis)
+    # The ankles' and feet's own rotations stay at rest; their globals follow their parents.
+    for j in (L_ANKLE, R_ANKLE, 10, 11):
+        glob[:, j] = glob[:, SMPLX_PARENTS[j]] @ rel[:, j]
+    return {"rel_rotmats": rel, "glob_rotmats": glob, "hand_seen": hand_seen}
+
+
+def _lift_arm(world: torch.Tensor, seen: torch.Tensor, rest: torch.Tensor, rel: torch.Tensor, glob: torch.Tensor,
+              joints: tuple[int, ...], marks: tuple[int, ...]) -> torch.Tensor:
+    """Steps 5-7 of `lift_world_landmarks` for one arm, written into rel and glob (T, 22, 3, 3) in place: the
+    shoulder (swing, then the hinge twist), the elbow (swing of the forearm) and the wrist (the hand points' frame,
+    its twist given to the elbow). joints: SMPL-X (collar, shoulder, elbow, wrist, index1, pinky1); marks: MediaPipe
+    (shoulder, elbow, wrist, index, pinky). Returns (T,) bool: the hand points were seen (the wrist was fitted)."""
+    T, dtype, device = world.shape[0], world.dtype, world.device
+    forward = torch.tensor([0.0, 0.0, 1.0], dtype=dtype, device=device)
+    collar, shoulder, elbow, wrist, index1, pinky1 = joints
+    m_sh, m_el, m_wr, m_ix, m_pk = marks
+    parent = glob[:, collar]
+    upper_rest = _unit(rest[elbow] - rest[shoulder])
+    fore_rest = _unit(rest[wrist] - rest[elbow])
+    upper_obs = _apply_t(parent, world[:, m_el] - world[:, m_sh])   # parent frame
+    fore_obs = _apply_t(parent, world[:, m_wr] - world[:, m_el])
+    # 5. shoulder: swing, then the hinge twist about the observed upper arm.
+    swing = rotmat_between(upper_rest.expand_as(upper_obs), upper_obs)
+    hinge_rest = _unit(torch.linalg.cross(upper_rest, _unit(forward - _dot(forward, upper_rest) * upper_rest)))
+    upper_dir = _unit(upper_obs)
+    plane_normal = torch.linalg.cross(upper_dir, _unit(fore_obs))
+    hinge_now = _apply(swing, hinge_rest.expand_as(upper_obs))
+    twist = signed_angle(hinge_now, _unit(plane_normal), upper_dir)
+    # Weight by how far the elbow must bend from its REST angle (not the absolute bend), so that a rest pose
+    # observed is a fixed point: sin of the angle between the swung rest forearm and the observed one.
+    fore_swung = _apply(swing, fore_rest.expand_as(fore_obs))
+    bend = torch.linalg.vector_norm(torch.linalg.cross(fore_swung, _unit(fore_obs)), dim=-1)
+    weight = (bend / math.sin(HINGE_FULL_WEIGHT_RAD)).clamp(0.0, 1.0)
+    weight = torch.where(_dot(fore_swung, _unit(fore_obs)) < 0, torch.ones_like(weight), weight)  # > 90 deg
+    shoulder_rot = rotvec_to_rotmat(upper_dir * (weight * twist)[:, None]) @ swing
+    rel[:, shoulder] = shoulder_rot
+    glob[:, shoulder] = parent @ shoulder_rot
+    # 6. elbow: swing of the forearm in the upper-arm frame.
+    fore_in_upper = _apply_t(glob[:, shoulder], world[:, m_wr] - world[:, m_el])
+    elbow_swing = rotmat_between(fore_rest.expand_as(fore_in_upper), fore_in_upper)
+    # 7. wrist target from the hand points; twist to the elbow, remainder to the wrist.
+    seen_hand = seen[:, [m_wr, m_ix, m_pk]].all(dim=1)
+    knuckles = (world[:, m_ix] + world[:, m_pk]) / 2
+    hand_obs = frame_from(knuckles - world[:, m_wr], world[:, m_ix] - world[:, m_pk])
+    hand_rest = frame_from((rest[index1] + rest[pinky1]) / 2 - rest[wrist], rest[index1] - rest[pinky1])
+    wrist_target = hand_obs @ hand_rest.T
+    relative = (glob[:, shoulder] @ elbow_swing).transpose(-1, -2) @ wrist_target
+    _, forearm_twist = swing_twist(relative, fore_rest.expand(T, 3))
+    elbow_rot = _select(seen_hand, elbow_swing @ forearm_twist, elbow_swing)
+    wrist_rot = _select(seen_hand, forearm_twist.transpose(-1, -2) @ relative)
+    rel[:, elbow], rel[:, wrist] = elbow_rot, wrist_rot
+    glob[:, elbow] = glob[:, shoulder] @ elbow_rot
+    glob[:, wrist] = glob[:, elbow] @ wrist_rot
+    return seen_hand
+
+
+def _lift_legs(world: torch.Tensor, seen: torch.Tensor, rest: torch.Tensor, rel: torch.Tensor, glob: torch.Tensor,
+               pelvis: torch.Tensor) -> None:
+    """Step 8 of `lift_world_landmarks`, written into rel and glob in place: each hip and knee swung onto its
+    observed bone where both ends are seen, else at rest; pelvis (T, 3, 3) its global rotation."""
     for side, (joints, marks) in LEGS.items():
         hip, knee, ankle = joints
         m_hip, m_knee, m_ankle = marks
@@ -277,10 +298,6 @@ def lift_world_landmarks(world: torch.Tensor, visibility: torch.Tensor, rest_joi
         knee_rot = _select(shin_seen, rotmat_between(_unit(rest[ankle] - rest[knee]).expand_as(shin_obs), shin_obs))
         rel[:, knee] = knee_rot
         glob[:, knee] = glob[:, hip] @ knee_rot
-    # The ankles' and feet's own rotations stay at rest; their globals follow their parents.
-    for j in (L_ANKLE, R_ANKLE, 10, 11):
-        glob[:, j] = glob[:, SMPLX_PARENTS[j]] @ rel[:, j]
-    return {"rel_rotmats": rel, "glob_rotmats": glob, "hand_seen": hand_seen}
 
 
 class MediapipeBodyBackend:

@@ -37,8 +37,10 @@ from tamaththul3d.kinematics.fk import forward_kinematics
 from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
 from tamaththul3d.kinematics.skeleton import descendant_mask
 
+from ..fit.camera import pixel_jacobian
 from ..fit.indices import HAND_SIZE_LANDMARKS
 from ..fit.noise import SIGMA_2D
+from ..fit.solvers import damped_gauss_newton_step
 
 SIGMA_ROT = 0.5
 GN_ITERATIONS = 12
@@ -101,12 +103,8 @@ def fit_hand_rotation_2d(landmarks_2d: torch.Tensor, local_points: torch.Tensor,
         w_prior = rotmat_to_rotvec(rot @ r0.transpose(-1, -2)) / sigma_rot     # (N, 3)
         jac_p = torch.cat([torch.eye(3, dtype=torch.float64) / sigma_rot, torch.zeros(3, 3, dtype=torch.float64)],
                           -1).expand(len(u), 3, 6)
-        jac_all = torch.cat([jac, jac_p], 1)
-        res_all = torch.cat([r2d.reshape(len(u), 2 * k), w_prior], 1)
-        jtj = jac_all.transpose(-1, -2) @ jac_all
-        damping = DAMPING * (jtj.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] + 1.0) * torch.eye(
-            6, dtype=torch.float64)
-        step = torch.linalg.solve(jtj + damping, -(jac_all.transpose(-1, -2) @ res_all[..., None]))[..., 0]
+        step = damped_gauss_newton_step(torch.cat([jac, jac_p], 1),
+                                        torch.cat([r2d.reshape(len(u), 2 * k), w_prior], 1), DAMPING)
         rot = rotvec_to_rotmat(step[:, :3]) @ rot
         log_s = log_s + step[:, 3]
         t = t + step[:, 4:]
@@ -201,16 +199,11 @@ def fit_hand_pose_2d(landmarks_2d: torch.Tensor, init_rotmats: torch.Tensor, ini
     for _ in range(iterations):  # Gauss-Newton (Levenberg-Marquardt) iterations, all hands at once
         p = joints[:, idx]                                                          # (N, K, 3)
         r2d = (project(p) - u) * w2d[:, None, None]
-        if pinhole:
-            q = p + shift[:, None]
-            z = q[..., 2].clamp_min(1e-3)
-            fz = f[:, None] / z
-            zero_k = torch.zeros_like(z)
-            rows = torch.stack([torch.stack([fz, zero_k, -fz * q[..., 0] / z], -1),
-                                torch.stack([zero_k, fz, -fz * q[..., 1] / z], -1)], -2)   # du/dp (N, K, 2, 3)
+        if pinhole:                                                                 # du/dp (N, K, 2, 3)
+            rows = pixel_jacobian(p + shift[:, None], None, torch.stack((f, f), -1), "perspective",
+                                  min_depth=1e-3, zero_clamped=False)
         else:
-            rows = torch.zeros(n, k, 2, 3, dtype=f64)
-            rows[..., 0, 0] = rows[..., 1, 1] = torch.exp(log_s)[:, None]
+            rows = pixel_jacobian(p, torch.exp(log_s)[:, None].expand(n, 3), None, "weak_perspective")
         lever = (p[:, :, None] - joints[:, None, :16]) * below[None, :, :, None]    # (N, K, 16, 3)
         # d p_k = delta_j x lever, so d (row . p_k) / d delta_j = lever x row, for each row of du/dp.
         l0_, l1_, l2_ = (v[..., None] for v in lever.unbind(-1))                   # (N, K, 16, 1)
@@ -234,12 +227,9 @@ def fit_hand_pose_2d(landmarks_2d: torch.Tensor, init_rotmats: torch.Tensor, ini
         blocks = torch.zeros(n, 15, 3, 15, 3, dtype=f64)
         blocks[:, rows, :, rows, :] = g_par.permute(1, 0, 2, 3)
         jac_p[:, 3:, 3:48] = blocks.reshape(n, 45, 45)
-        jac_all = torch.cat([jac, jac_p], 1)
-        res_all = torch.cat([r2d.reshape(n, 2 * k), r_wrist, r_fingers.reshape(n, 45)], 1)
-        jtj = jac_all.transpose(-1, -2) @ jac_all
-        damping = DAMPING * (jtj.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] + 1.0) * torch.eye(
-            num_params, dtype=f64)
-        step = torch.linalg.solve(jtj + damping, -(jac_all.transpose(-1, -2) @ res_all[..., None]))[..., 0]
+        step = damped_gauss_newton_step(torch.cat([jac, jac_p], 1),
+                                        torch.cat([r2d.reshape(n, 2 * k), r_wrist, r_fingers.reshape(n, 45)], 1),
+                                        DAMPING)
         delta = step[:, :48].reshape(n, 16, 3)
         rot = rotvec_to_rotmat(delta[:, 0]) @ rot
         local = rotvec_to_rotmat((glob[:, finger_parents].transpose(-1, -2) @ delta[:, 1:, :, None])[..., 0]) @ local

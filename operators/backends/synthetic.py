@@ -58,7 +58,7 @@ def _body_model(context: OperatorContext):
         return _MODELS[key]
 
 
-class _SyntheticBackend:
+class SyntheticBackend:
     """Shared by the four backends; a subclass names the table it returns."""
 
     name = "synthetic"
@@ -135,22 +135,22 @@ class _SyntheticBackend:
         return table_columns(rows)
 
 
-class SyntheticKeypointsBackend(_SyntheticBackend):
+class SyntheticKeypointsBackend(SyntheticBackend):
     """MediaPipe-Pose-like 33 landmarks (table `keypoints`)."""
     table = "keypoints"
 
 
-class SyntheticDetectBackend(_SyntheticBackend):
+class SyntheticDetectBackend(SyntheticBackend):
     """Signer and hand boxes (table `detections`)."""
     table = "detections"
 
 
-class SyntheticBodyBackend(_SyntheticBackend):
+class SyntheticBodyBackend(SyntheticBackend):
     """SMPLer-X-like whole-body SMPL-X parameters (table `body`); `[synthetic] body_quality` picks the noise."""
     table = "body"
 
 
-class SyntheticHandBackend(_SyntheticBackend):
+class SyntheticHandBackend(SyntheticBackend):
     """WiLoR-like MANO hands (table `hands`): poses relative to the flat hand, left hands as mirrored right hands."""
     table = "hands"
     hand_pose_convention = "flat"

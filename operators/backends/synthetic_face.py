@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from ..base import FrameBatch, ModelTimer, OperatorStats
-from .synthetic import SyntheticVideoError, _SyntheticBackend
+from .synthetic import SyntheticVideoError, SyntheticBackend
 
 if TYPE_CHECKING:
     import pyarrow as pa
@@ -46,7 +46,7 @@ def ibug_to_mesh_layout(ibug: np.ndarray) -> np.ndarray:
     return out
 
 
-class SyntheticFaceBackend(_SyntheticBackend):
+class SyntheticFaceBackend(SyntheticBackend):
     table = "faces"
 
     def __getstate__(self) -> dict[str, Any]:

@@ -77,9 +77,10 @@ from tamaththul3d.kinematics.fk import forward_kinematics
 from tamaththul3d.kinematics.rotations import cross_rows, rotmat_to_rotvec, rotvec_to_rotmat
 
 from .arm_chain import arm_rest_bones, local_arm_rotmats, shoulder_swing_twist_angles
-from .camera import CameraModel, project
+from .camera import CameraModel, pixel_jacobian, project
 from .evidence import hand_targets_at_scale
 from .indices import ARM_SLOTS, ARM_TREE_JOINTS, ARM_TREE_PARENTS, COLLAR_BODY_ROWS, ELBOW_BODY_ROWS, SHOULDER_BODY_ROWS
+from .solvers import marquardt, next_damping, solve_shared
 
 FOCAL_LOG_SIGMA = 0.5
 MIN_FIT_DEPTH_M = 0.15
@@ -150,7 +151,7 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
                    hand_w: np.ndarray, hand_off: np.ndarray, groups: np.ndarray, focal0: np.ndarray,
                    weights: ArmFitWeights, shape_dirs: torch.Tensor | None = None,
                    hand_off_shape: np.ndarray | None = None, betas0: np.ndarray | None = None,
-                   _shape_pass: bool = False) -> dict[str, np.ndarray]:
+                   ) -> dict[str, np.ndarray]:
     """Fit collars, shoulders, elbows, camera scale and root shift of every frame (module docstring).
 
     global_orient (N, 3), body_pose (N, 21, 3) radians; rest_joints (N, 55, 3) m; transl (N, 3) m; scale (N,) px/m
@@ -174,19 +175,16 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     num_groups = int(groups.max()) + 1 if n else 0
     pose_w_t, hand_w_t = torch.from_numpy(pose_w), torch.from_numpy(hand_w)
     active = ((pose_w_t > 0).sum(-1) >= 2) | (hand_w_t.sum(-1) > 0)
-    body_out = body_pose.clone()
-    transl_out, scale_out, focal_out = transl.clone(), scale.clone(), focal.clone()
-    estimate_focal = weights.estimate_focal and camera == "perspective"
     fit_shape = weights.estimate_shape and shape_dirs is not None and hand_off_shape is not None
     num_shape = int(shape_dirs.shape[-1]) if fit_shape else 0
     if fit_shape and (betas0 is None or np.shape(betas0)[0] != n or np.shape(betas0)[1] < num_shape):
         raise ValueError(f"the shape step needs betas0 (N={n}, >= {num_shape}) with shape_dirs; got "
                          f"{None if betas0 is None else np.shape(betas0)}")
-    delta_out = np.zeros((n, num_shape), dtype=body_pose.numpy().dtype)
     if weights.iterations == 0 or not bool(active.any()):
-        return {"body_pose": body_out.numpy(), "transl": transl_out.numpy(), "scale": scale_out.numpy(),
-                "focal": focal_out.numpy(), "betas_delta": delta_out}
-    if fit_shape and not _shape_pass:
+        return {"body_pose": body_pose.clone().numpy(), "transl": transl.clone().numpy(),
+                "scale": scale.clone().numpy(), "focal": focal.clone().numpy(),
+                "betas_delta": np.zeros((n, num_shape), dtype=body_pose.numpy().dtype)}
+    if fit_shape:
         # Two passes: the shape on SHAPE_FRAMES_PER_VIDEO frames spread over each video (with the arms and camera of
         # those frames free too), then every frame on that shape. One shape per video is pinned by a few views of
         # the arms, and the shape's K columns in the per-frame blocks would otherwise double the fit's cost.
@@ -196,18 +194,44 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
         num_active = np.bincount(groups, weights=active.numpy(), minlength=num_groups)
         num_chosen = np.bincount(groups, weights=sel, minlength=num_groups)
         stand_for = np.where(sel, num_active[groups] / np.maximum(num_chosen[groups], 1), 0.0)[:, None]
-        first = fit_arm_chains(global_orient, body_pose, rest_joints, transl, scale, principal, focal, camera,
-                               pose_uv, pose_w * stand_for, hand_uv, hand_w * stand_for, hand_off, groups, focal0,
-                               weights, shape_dirs, hand_off_shape, betas0, _shape_pass=True)
+        first = _fit_pass(global_orient, body_pose, rest_joints, transl, scale, principal, focal, camera,
+                          pose_uv, pose_w * stand_for, hand_uv, hand_w * stand_for, hand_off, groups, focal0,
+                          weights, shape_dirs, hand_off_shape, betas0)
         d = torch.from_numpy(first["betas_delta"]).to(rest_joints.dtype)                  # (N, K)
         dirs = shape_dirs.to(rest_joints.dtype)
         rest_shaped = rest_joints + (dirs[None] * d[:, None, None, :]).sum(-1)
         off_shaped = hand_off + (np.asarray(hand_off_shape) * first["betas_delta"][:, None, None, None, :]).sum(-1)
-        out = fit_arm_chains(global_orient, body_pose, rest_shaped, transl, scale, principal, focal, camera,
-                             pose_uv, pose_w, hand_uv, hand_w, off_shaped.astype(hand_off.dtype), groups, focal0,
-                             weights)
+        out = _fit_pass(global_orient, body_pose, rest_shaped, transl, scale, principal, focal, camera,
+                        pose_uv, pose_w, hand_uv, hand_w, off_shaped.astype(hand_off.dtype), groups, focal0, weights)
         out["betas_delta"] = first["betas_delta"]
         return out
+    return _fit_pass(global_orient, body_pose, rest_joints, transl, scale, principal, focal, camera, pose_uv, pose_w,
+                     hand_uv, hand_w, hand_off, groups, focal0, weights)
+
+
+def _fit_pass(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints: torch.Tensor,
+              transl: torch.Tensor, scale: torch.Tensor, principal: torch.Tensor, focal: torch.Tensor,
+              camera: CameraModel, pose_uv: np.ndarray, pose_w: np.ndarray, hand_uv: np.ndarray,
+              hand_w: np.ndarray, hand_off: np.ndarray, groups: np.ndarray, focal0: np.ndarray,
+              weights: ArmFitWeights, shape_dirs: torch.Tensor | None = None,
+              hand_off_shape: np.ndarray | None = None, betas0: np.ndarray | None = None,
+              ) -> dict[str, np.ndarray]:
+    """One Levenberg-Marquardt fit of every active frame (`fit_arm_chains`' arguments and result); with
+    shape_dirs, hand_off_shape and betas0 (and weights.estimate_shape) one shape step per group too."""
+    n = body_pose.shape[0]
+    groups = np.asarray(groups, dtype=np.int64)
+    num_groups = int(groups.max()) + 1 if n else 0
+    pose_w_t, hand_w_t = torch.from_numpy(pose_w), torch.from_numpy(hand_w)
+    active = ((pose_w_t > 0).sum(-1) >= 2) | (hand_w_t.sum(-1) > 0)
+    body_out = body_pose.clone()
+    transl_out, scale_out, focal_out = transl.clone(), scale.clone(), focal.clone()
+    estimate_focal = weights.estimate_focal and camera == "perspective"
+    fit_shape = weights.estimate_shape and shape_dirs is not None and hand_off_shape is not None
+    num_shape = int(shape_dirs.shape[-1]) if fit_shape else 0
+    delta_out = np.zeros((n, num_shape), dtype=body_pose.numpy().dtype)
+    if weights.iterations == 0 or not bool(active.any()):
+        return {"body_pose": body_out.numpy(), "transl": transl_out.numpy(), "scale": scale_out.numpy(),
+                "focal": focal_out.numpy(), "betas_delta": delta_out}
     idx = torch.nonzero(active)[:, 0]
     # float32: the fit converges to the same pose as in float64 (test_arm_fit.py runs both input dtypes).
     loop = torch.float32
@@ -223,7 +247,8 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     bones = arm_rest_bones(rest)
     upper_arm, forearm = bones["upper_arm"].to(loop), bones["forearm"].to(loop)
     upper_axis = upper_arm / torch.linalg.vector_norm(upper_arm, dim=-1, keepdim=True)
-    theta_c0, theta_s0, theta_e0 = (bp[:, list(i)].to(loop) for i in (COLLAR_BODY_ROWS, SHOULDER_BODY_ROWS, ELBOW_BODY_ROWS))
+    theta_c0, theta_s0, theta_e0 = (bp[:, list(rows)].to(loop)
+                                    for rows in (COLLAR_BODY_ROWS, SHOULDER_BODY_ROWS, ELBOW_BODY_ROWS))
     log_s0 = torch.log(scale[idx].clamp_min(1e-6)).to(loop)
     grp = torch.from_numpy(groups)[idx]
     log_f0 = torch.log(torch.from_numpy(np.asarray(focal0, np.float64))).to(loop)
@@ -237,25 +262,8 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     m = len(idx)
     shape_terms = None
     if fit_shape:
-        # The rest skeleton is linear in the betas and FK is linear in the rest skeleton at fixed rotations, so the
-        # collars' posed positions (rotations above them are not fitted) move by forward_kinematics of the shape
-        # directions, and each rest bone by the difference of its ends' directions: exact, not linearised.
-        dirs = shape_dirs.to(glob.dtype)[list(ARM_TREE_JOINTS)].permute(2, 0, 1)[:, None]  # (K, 1, T, 3)
-        collar_dirs = forward_kinematics(local, dirs.expand(-1, len(idx), -1, -1), ARM_TREE_PARENTS)[1]
-        bone_dirs = dirs[:, 0]                                                            # (K, T, 3)
-        elbow_slots, wrist_slots = list(ARM_SLOTS["elbow"]), list(ARM_SLOTS["wrist"])
-        shape_terms = {
-            "collar_pos": collar_dirs[:, :, collar_slots].permute(1, 2, 3, 0).to(loop),        # (m, 2, 3, K)
-            "collar_bone": (bone_dirs[:, shoulder_slots] - bone_dirs[:, collar_slots]).permute(1, 2, 0).to(loop),
-            "upper_arm": (bone_dirs[:, elbow_slots] - bone_dirs[:, shoulder_slots]).permute(1, 2, 0).to(loop),
-            "forearm": (bone_dirs[:, wrist_slots] - bone_dirs[:, elbow_slots]).permute(1, 2, 0).to(loop),
-            "hand_off": torch.from_numpy(hand_off_shape)[idx].to(loop),                         # (m, 2, 16, 3, K)
-        }
-        b0 = torch.from_numpy(np.asarray(betas0, np.float64)[:, :num_shape])
-        counts = torch.zeros(num_groups, dtype=torch.float64).index_add_(0, torch.from_numpy(groups),
-                                                                         torch.ones(n, dtype=torch.float64))
-        shape_terms["betas0"] = (torch.zeros(num_groups, num_shape, dtype=torch.float64).index_add_(
-            0, torch.from_numpy(groups), b0) / counts.clamp_min(1)[:, None]).to(loop)         # (G, K) video means
+        shape_terms = _shape_terms(local, idx, glob.dtype, shape_dirs, hand_off_shape, betas0, groups, num_groups,
+                                   num_shape, loop)
     state = _ChainState(rotvec_to_rotmat(torch.cat((theta_c0, theta_s0, theta_e0), dim=1)).contiguous(),
                         torch.zeros(m, 2, dtype=loop), log_s0.clone(), log_f.clone(),
                         torch.zeros(num_groups, num_shape, dtype=loop))
@@ -282,6 +290,38 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
         delta_out = state.shape.to(body_out.dtype)[torch.from_numpy(groups)].numpy()
     return {"body_pose": body_out.numpy(), "transl": transl_out.numpy(), "scale": scale_out.numpy(),
             "focal": focal_out.numpy(), "betas_delta": delta_out}
+
+
+
+def _shape_terms(local: torch.Tensor, idx: torch.Tensor, dtype: torch.dtype, shape_dirs: torch.Tensor,
+                 hand_off_shape: np.ndarray, betas0: np.ndarray, groups: np.ndarray, num_groups: int, num_shape: int,
+                 loop: torch.dtype) -> dict[str, torch.Tensor]:
+    """How the fit's fixed skeleton moves with the shape step (d / d beta, K = num_shape betas), in `loop` dtype:
+    the collars' posed positions (m, 2, 3, K), the collar bones, upper arms and forearms (2, 3, K), the hand offsets
+    (m, 2, 16, 3, K), and each group's mean betas "betas0" (G, K). local: (m, 12, 3, 3) the active frames' arm-tree
+    rotations; idx: (m,) their rows; dtype: the rest joints' dtype."""
+    n = len(groups)
+    collar_slots, shoulder_slots = list(ARM_SLOTS["collar"]), list(ARM_SLOTS["shoulder"])
+    # The rest skeleton is linear in the betas and FK is linear in the rest skeleton at fixed rotations, so the
+    # collars' posed positions (rotations above them are not fitted) move by forward_kinematics of the shape
+    # directions, and each rest bone by the difference of its ends' directions: exact, not linearised.
+    dirs = shape_dirs.to(dtype)[list(ARM_TREE_JOINTS)].permute(2, 0, 1)[:, None]  # (K, 1, T, 3)
+    collar_dirs = forward_kinematics(local, dirs.expand(-1, len(idx), -1, -1), ARM_TREE_PARENTS)[1]
+    bone_dirs = dirs[:, 0]                                                            # (K, T, 3)
+    elbow_slots, wrist_slots = list(ARM_SLOTS["elbow"]), list(ARM_SLOTS["wrist"])
+    terms = {
+        "collar_pos": collar_dirs[:, :, collar_slots].permute(1, 2, 3, 0).to(loop),        # (m, 2, 3, K)
+        "collar_bone": (bone_dirs[:, shoulder_slots] - bone_dirs[:, collar_slots]).permute(1, 2, 0).to(loop),
+        "upper_arm": (bone_dirs[:, elbow_slots] - bone_dirs[:, shoulder_slots]).permute(1, 2, 0).to(loop),
+        "forearm": (bone_dirs[:, wrist_slots] - bone_dirs[:, elbow_slots]).permute(1, 2, 0).to(loop),
+        "hand_off": torch.from_numpy(hand_off_shape)[idx].to(loop),                         # (m, 2, 16, 3, K)
+    }
+    b0 = torch.from_numpy(np.asarray(betas0, np.float64)[:, :num_shape])
+    counts = torch.zeros(num_groups, dtype=torch.float64).index_add_(0, torch.from_numpy(groups),
+                                                                     torch.ones(n, dtype=torch.float64))
+    terms["betas0"] = (torch.zeros(num_groups, num_shape, dtype=torch.float64).index_add_(
+        0, torch.from_numpy(groups), b0) / counts.clamp_min(1)[:, None]).to(loop)         # (G, K) video means
+    return terms
 
 
 @dataclass(frozen=True)
@@ -424,16 +464,9 @@ class _ChainProblem:
         pts, uv, s, f = out["points"], out["uv"], out["s"], out["f"]
         err = uv - self.targets                                                           # (m, 2, 19, 2)
         irls = (self.data_weights / s[:, None, None]) / torch.sqrt((err * err).sum(-1) + ROBUST_EPS_PX ** 2)
-        if self.persp:
-            z = pts[..., 2].clamp_min(1e-6)
-            fz = f[:, None, None] / z
-            zero = torch.zeros_like(z)
-            rows = torch.stack((torch.stack((fz, zero, -fz * pts[..., 0] / z), -1),
-                                torch.stack((zero, fz, -fz * pts[..., 1] / z), -1)), -2)   # du/dp (m, 2, 19, 2, 3)
-        else:
-            rows = torch.zeros(m, 2, 19, 2, 3, dtype=dtype)
-            rows[..., 0, 0] = s[:, None, None]
-            rows[..., 1, 1] = s[:, None, None]
+        # du/dp (m, 2, 19, 2, 3); the depth guard keeps the points in front, so no clamp is active at a solution.
+        rows = pixel_jacobian(pts, s[:, None, None].expand(m, 2, 3), torch.stack((f, f), -1)[:, None].expand(m, 2, 2),
+                              self.camera, min_depth=1e-6, zero_clamped=False)
         cols = []
         for joint in range(3):                       # collar, shoulder, elbow: the only loop, over the tree
             lever = out["anchors"] - out["pivots"][:, joint][:, :, None]                   # (m, 2, 19, 3)
@@ -553,7 +586,6 @@ class _ChainProblem:
         # shape step's (0, shape_sigma), as precisions (Q,).
         prior = torch.tensor([2.0 * w.focal / FOCAL_LOG_SIGMA ** 2] * int(self.estimate_focal)
                              + [2.0 * w.shape / w.shape_sigma ** 2] * self.num_shape, dtype=dtype)
-        eye = torch.eye(self.num_free, dtype=dtype)
 
         def video_offset(state: _ChainState) -> torch.Tensor:
             parts = ([(state.log_f - self.log_f0)[:, None]] if self.estimate_focal else []) + [state.shape]
@@ -563,25 +595,16 @@ class _ChainProblem:
             t = torch.zeros(num_lm, dtype=dtype).index_add_(0, lm_groups, costs)
             return t + 0.5 * (prior * video_offset(state) ** 2).sum(-1) if per_video else t
 
-        def group_sum(values: torch.Tensor) -> torch.Tensor:
-            return torch.zeros((num_lm,) + values.shape[1:], dtype=dtype).index_add_(0, lm_groups, values)
-
         costs, out = self.frame_costs(st)
         total = totals(st, costs)
         damping = torch.full((num_lm,), 1e-3, dtype=dtype)
         for _ in range(w.iterations):          # LM iterations, every frame and video in one batched step
             hxx, grad, hxv, hvv, gv = self.normal_equations(st, out)
-            a = hxx + damping[lm_groups][:, None, None] * torch.diagonal(hxx, dim1=1, dim2=2).diag_embed() \
-                + 1e-9 * eye
+            a = marquardt(hxx, damping[lm_groups], ridge=1e-9)
             if hxv is not None:
-                # Bundle adjustment's Schur complement: the per-frame blocks eliminated, one (Q, Q) system per video.
-                solved = torch.linalg.solve(a, torch.cat((grad[..., None], hxv), -1))
-                a_g, a_b = solved[..., 0], solved[..., 1:]                                # (m, P), (m, P, Q)
-                schur = group_sum(hvv - hxv.transpose(-1, -2) @ a_b) + torch.diag(prior)
-                rhs = group_sum(gv - (hxv.transpose(-1, -2) @ a_g[..., None])[..., 0]) + prior * video_offset(st)
-                damped = schur + damping[:, None, None] * torch.diagonal(schur, dim1=1, dim2=2).diag_embed()
-                delta_v = -torch.linalg.solve(damped, rhs[..., None])[..., 0]              # (G, Q)
-                delta = -(a_g + (a_b @ delta_v[self.groups][..., None])[..., 0])
+                # The per-frame blocks eliminated (Schur complement), one (Q, Q) system per video.
+                delta, delta_v = solve_shared(a, grad, hxv, hvv, gv, self.groups, num_lm, prior, video_offset(st),
+                                              damping)
             else:
                 delta = -torch.linalg.solve(a, grad[..., None])[..., 0]
                 delta_v = torch.zeros(st.log_f.shape[0], 0, dtype=dtype)
@@ -598,5 +621,5 @@ class _ChainProblem:
             costs = torch.where(keep, cand_costs, costs)
             out = {k: torch.where(keep.reshape((m,) + (1,) * (v.ndim - 1)), cand_out[k], v) for k, v in out.items()}
             total = torch.where(better, cand_total, total)
-            damping = torch.where(better, damping * 0.3, damping * 10.0).clamp(1e-8, 1e8)
+            damping = next_damping(damping, better, 1e-8, 1e8)
         return st

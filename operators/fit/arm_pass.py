@@ -61,7 +61,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy.linalg import solveh_banded
 from tamaththul3d.kinematics.fk import forward_kinematics
 from tamaththul3d.kinematics.rotations import cross_rows, rotvec_to_rotmat, so3_right_jacobian
 
@@ -69,6 +68,7 @@ from .arm_chain import arm_rest_bones, knuckle_offsets, local_arm_rotmats
 from .camera import CameraModel, pixel_jacobian, project
 from .evidence import hand_targets_at_scale
 from .indices import ARM_SLOTS, ARM_TREE_JOINTS, ARM_TREE_PARENTS, ELBOW_BODY_ROWS, SHOULDER_BODY_ROWS
+from .solvers import banded_step, next_damping
 from .temporal import banded_matvec, penalty_bands, point_differences
 
 #: Levenberg-Marquardt iterations at most (each solves all frames' normal equations exactly).
@@ -191,8 +191,8 @@ def solve_arm_pass(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: to
             blocks, g = normal_equations(problem, theta_sh, theta_el, turn)
             banded = _lower_band(blocks)
         lower = banded.copy()
-        lower[0] += damping * lower[0] + 1e-12
-        step = solveh_banded(lower, -g.transpose(1, 0, 2).reshape(-1), lower=True, check_finite=False)
+        lower[0] += damping * lower[0] + 1e-12                                     # Marquardt, on the diagonal
+        step = banded_step(lower, g.transpose(1, 0, 2).reshape(-1))
         step = torch.from_numpy(step.reshape(2, n, q).transpose(1, 0, 2))            # (N, 2, q)
         cand = (theta_sh + step[..., 0:3], theta_el + step[..., 3:6],
                 turn + step[..., 6:9] if problem.fit_wrists else turn)
@@ -201,9 +201,9 @@ def solve_arm_pass(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: to
             theta_sh, theta_el, turn = cand
             if cost - cand_cost <= CONVERGED * cost:
                 break
-            cost, damping, banded = cand_cost, max(damping * 0.3, 1e-9), None
+            cost, damping, banded = cand_cost, next_damping(damping, True, 1e-9), None
         else:
-            damping *= 10.0
+            damping = next_damping(damping, False, 1e-9)
     return theta_sh, theta_el, turn
 
 

@@ -67,20 +67,28 @@ def project(points: torch.Tensor, weak: torch.Tensor, focal: torch.Tensor, princ
     raise ValueError(f"unknown camera model {model!r}; choose one of {CAMERA_MODELS}")
 
 
-def pixel_jacobian(points: torch.Tensor, cam: torch.Tensor, focal: torch.Tensor, camera: CameraModel,
-                   ) -> torch.Tensor:
-    """d u / d p (..., K, 2, 3) px/m of `camera.project` at camera-frame points (..., K, 3) m; cam (..., 3)
-    (s, tx, ty), focal (..., 2) px."""
+def pixel_jacobian(points: torch.Tensor, cam: torch.Tensor, focal: torch.Tensor | None, camera: CameraModel,
+                   min_depth: float = MIN_DEPTH_M, zero_clamped: bool = True) -> torch.Tensor:
+    """d u / d p (..., K, 2, 3) px/m of the projection at camera-frame points (..., K, 3) m; cam (..., 3)
+    (s, tx, ty), focal (..., 2) px (perspective only).
+
+    Perspective: u = f x / z + c, so du/dp = (f / z) [[1, 0, -x / z], [0, 1, -y / z]] at z clamped to min_depth.
+    zero_clamped: where the depth is clamped the projection does not move with z, so its z column is 0 (`project`,
+    whose depth floor is MIN_DEPTH_M); False keeps -f x / z^2 there, for a fit whose own depth guard keeps its
+    points in front of the camera."""
     if camera == "weak_perspective":
         rows = torch.zeros(points.shape[:-1] + (2, 3), dtype=points.dtype)
         s = cam[..., None, 0].expand(points.shape[:-1])
         rows[..., 0, 0] = s
         rows[..., 1, 1] = s
         return rows
-    z = points[..., 2].clamp_min(MIN_DEPTH_M)
+    z = points[..., 2].clamp_min(min_depth)
     fx, fy = focal[..., None, 0] / z, focal[..., None, 1] / z
     zero = torch.zeros_like(z)
-    in_front = (points[..., 2] > MIN_DEPTH_M).to(points.dtype)                        # clamped depth: no z gradient
+    if not zero_clamped:
+        return torch.stack([torch.stack([fx, zero, -fx * points[..., 0] / z], -1),
+                            torch.stack([zero, fy, -fy * points[..., 1] / z], -1)], -2)
+    in_front = (points[..., 2] > min_depth).to(points.dtype)                          # clamped depth: no z gradient
     return torch.stack([torch.stack([fx, zero, -fx * points[..., 0] / z * in_front], -1),
                         torch.stack([zero, fy, -fy * points[..., 1] / z * in_front], -1)], -2)
 

@@ -55,12 +55,12 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from scipy.linalg import solveh_banded
 from tamaththul3d.kinematics.fk import forward_kinematics
 from tamaththul3d.kinematics.rotations import rotvec_to_rotmat, so3_right_jacobian
 
 from .camera import CameraModel, pixel_jacobian, project
 from .indices import HAND21_PARENTS, HAND21_SIZE_POINTS
+from .solvers import banded_step, levenberg_shift
 from .temporal import banded_matvec, penalty_bands
 
 ITERATIONS = 2
@@ -188,9 +188,8 @@ def finger_image_pass(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tens
         for e in range(1, k):    # the frame's 6 x 6 block below its diagonal: offset e (band rows, not frames)
             lower[e, :, :, :k - e] += hess[:, :, np.arange(e, k), np.arange(k - e)].transpose(1, 0, 2)
         lower[0] += hess[:, :, np.arange(k), np.arange(k)].transpose(1, 0, 2)
-        lower[0] += DAMPING * (float(lower[0].mean()) + 1.0)
-        step = solveh_banded(lower.reshape(band + 1, 5 * n * k), -grad.transpose(1, 0, 2).reshape(-1), lower=True,
-                             check_finite=False)
+        lower[0] += levenberg_shift(float(lower[0].mean()), DAMPING)
+        step = banded_step(lower.reshape(band + 1, 5 * n * k), grad.transpose(1, 0, 2).reshape(-1))
         theta = theta.clone()
         theta[:, fitted] += torch.from_numpy(step.reshape(5, n, k).transpose(1, 0, 2).reshape(n, 10, 3))
     return theta

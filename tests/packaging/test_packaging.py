@@ -239,3 +239,102 @@ def test_wheel_installs_one_top_level_package(tmp_path):
     for sub in LAYERS[1:]:
         expected |= {f"tamaththul3d/{sub}/{p.relative_to(ROOT / sub).as_posix()}" for p in (ROOT / sub).rglob("*.py")}
     assert expected <= set(names), sorted(expected - set(names))
+
+
+def _private_imports(path: Path, module: str, is_package: bool) -> list[str]:
+    """`from other import _name` and `other_module._name` in a module of the package, as "file:line ..."."""
+    return [f"{path.relative_to(ROOT)}:{b}" for b in _private_names(path)]
+
+
+def _private_names(path: Path) -> list[str]:
+    """"line imports _name" and "line uses module._name" of a file, for package imports."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    bad, module_aliases = [], set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            names = [a.name for a in node.names]
+            bad += [f"{node.lineno} imports {n}" for n in names
+                    if n.startswith("_") and not n.startswith("__")]
+            if node.level or (node.module or "").startswith("tamaththul3d"):
+                module_aliases |= {a.asname or a.name for a in node.names}
+        elif isinstance(node, ast.Import):
+            module_aliases |= {a.asname or a.name.split(".")[0] for a in node.names if a.name.startswith("tamaththul3d")}
+    for node in ast.walk(tree):
+        if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in module_aliases
+                and node.attr.startswith("_") and not node.attr.startswith("__")):
+            bad.append(f"{node.lineno} uses {node.value.id}.{node.attr}")
+    return bad
+
+
+#: Private names still imported across modules, as "file: name". Both are defined in workflow/release/export.py,
+#: which another branch is restructuring at the same time; the coordinator makes them public after merging both
+#: branches and empties this set.
+PRIVATE_IMPORT_ALLOWLIST = {"workflow/release/verify.py: _sha256_file", "workflow/tools/preview.py: _mesh_vertices"}
+
+
+def test_no_module_imports_another_modules_private_name():
+    # A leading underscore says "this module's own": a caller elsewhere ties itself to what may change unannounced.
+    bad = [b for name, path in sorted(_our_modules().items())
+           for b in _private_imports(path, name, path.name == "__init__.py")
+           if f"{b.split(':')[0]}: {b.split()[-1]}" not in PRIVATE_IMPORT_ALLOWLIST]
+    assert not bad, "private names used across modules:\n" + "\n".join(bad)
+
+
+def test_private_name_check_finds_both_forms(tmp_path):
+    modules = _write_package(tmp_path / "fake", {"__init__.py": "", "a.py": "_x = 1\n",
+                                                 "b.py": "from .a import _x\nfrom . import a\ny = a._x\n"})
+    assert _private_names(modules["tamaththul3d.fake.b"]) == ["1 imports _x", "3 uses a._x"]
+    assert _private_names(modules["tamaththul3d.fake.a"]) == []
+
+
+def test_the_fitting_wing_imports_no_operator():
+    # operators/fit is shared by align, refine and smooth: it may import kinematics, schemas and itself only.
+    allowed = ("tamaththul3d.kinematics", "tamaththul3d.schemas", "tamaththul3d.operators.fit")
+    bad = [f"{path.relative_to(ROOT)}:{line} imports {target}"
+           for name, path in sorted(_our_modules().items()) if name.startswith("tamaththul3d.operators.fit")
+           for line, target in _imports(path, name, path.name == "__init__.py")
+           if not target.startswith(allowed)]
+    assert not bad, "the wing imports an operator:\n" + "\n".join(bad)
+
+
+#: The longest a function may be, in lines from its `def` to its last line (docstring and comments included).
+MAX_FUNCTION_LINES = 120
+#: Functions still longer, as "file:function". Each is being split on another branch at the same time; the
+#: coordinator empties this set after merging those branches.
+LONG_FUNCTION_ALLOWLIST = {
+    "workflow/run/scheduler.py:run_shards",
+    "workflow/release/export.py:export_bundle",
+    "workflow/release/dataset_card.py:render_card",
+}
+
+
+def long_functions(path: Path, limit: int = MAX_FUNCTION_LINES) -> list[tuple[str, int]]:
+    """(qualified name, lines) of every function or method in a file longer than `limit` lines."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    found = []
+
+    def visit(node: ast.AST, prefix: str) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                name = f"{prefix}{child.name}"
+                if not isinstance(child, ast.ClassDef) and child.end_lineno - child.lineno + 1 > limit:
+                    found.append((name, child.end_lineno - child.lineno + 1))
+                visit(child, name + ".")
+
+    visit(tree, "")
+    return found
+
+
+def test_no_function_is_longer_than_the_limit():
+    bad = [f"{path.relative_to(ROOT)}:{name} ({lines} lines)" for path in sorted(_our_modules().values())
+           for name, lines in long_functions(path) if f"{path.relative_to(ROOT)}:{name}" not in LONG_FUNCTION_ALLOWLIST]
+    assert not bad, f"functions longer than {MAX_FUNCTION_LINES} lines:\n" + "\n".join(bad)
+
+
+def test_function_length_check_counts_nested_and_methods(tmp_path):
+    body = "".join(f"    x{i} = {i}\n" for i in range(5))
+    path = tmp_path / "m.py"
+    path.write_text(f"def short():\n{body}\nclass C:\n    def method(self):\n" + body.replace("    ", "        ")
+                    + "        def inner():\n" + body.replace("    ", "            "))
+    assert long_functions(path, limit=6) == [("C.method", 12)]
+    assert long_functions(path, limit=100) == []
