@@ -30,6 +30,8 @@ from tamaththul3d.kinematics.body_model import BodyModelConfig
 from tamaththul3d.media import FrameBatch
 from tamaththul3d.synthetic.motion import SyntheticConfig
 
+from .fit.camera import DEFAULT_CAMERA
+
 if TYPE_CHECKING:
     from tamaththul3d.kinematics.body_model import BodyModel
 
@@ -49,7 +51,7 @@ class OperatorContext:
     The defaults are [body]'s."""
     body_model: BodyModelConfig = field(default_factory=BodyModelConfig)
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
-    camera: str = "perspective"
+    camera: str = DEFAULT_CAMERA
     fov_deg: float = 69.4
 
     @classmethod

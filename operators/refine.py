@@ -93,7 +93,6 @@ from tamaththul3d import schemas
 from tamaththul3d.settings import opt
 
 from .align import (
-    DEFAULT_FOREARM,
     AlignConfig,
     ForearmMethod,
     finite_rows,
@@ -113,7 +112,7 @@ from .fit.arm_chain import (
     wrist_glob_rotmats,
 )
 from .fit.arm_fit import ArmFitWeights, fit_arm_chains
-from .fit.camera import CameraModel, project, table_camera
+from .fit.camera import DEFAULT_CAMERA, CameraModel, project, table_camera
 from .fit.evidence import hand_supervision, hand_targets, pose_targets
 from .fit.indices import (
     ARM_SLOTS,
@@ -180,33 +179,37 @@ REFINE_JOINTS: tuple[str, ...] = ("shoulders", "shoulders_elbows", "arms")
 
 @dataclass(frozen=True)
 class RefineSettings:
-    iterations: int = 50
-    learning_rate: float = 1e-2
-    weight_reg: float = 1.0
-    weight_2d: float = 1.0
-    weight_pose_prior: float = 1e-3
-    weight_joint_limits: float = 10.0
-    min_keypoint_confidence: float = 0.3
-    off_image_keypoints: bool = False
-    shoulder_swing_limit_deg: float = 150.0
-    shoulder_twist_limit_deg: float = 90.0
-    method: ForearmMethod = DEFAULT_FOREARM
-    forearm_twist_limit_deg: float = 90.0
-    joints: RefineJoints = "shoulders"
-    weight_hand_2d: float = 1.0
-    min_hand_score: float = 0.3
-    camera: CameraModel = "weak_perspective"
-    estimate_focal: bool = True
-    estimate_shape: bool = True
-    weight_shape: float = 1.0
-    arms_iterations: int = 5
+    """What the refinement reads, built from the run's sections (`from_config`) and nowhere else: its defaults are
+    the sections' own, so a setting has one default."""
+    iterations: int
+    learning_rate: float
+    weight_reg: float
+    weight_2d: float
+    weight_pose_prior: float
+    weight_joint_limits: float
+    min_keypoint_confidence: float
+    off_image_keypoints: bool
+    shoulder_swing_limit_deg: float
+    shoulder_twist_limit_deg: float
+    method: ForearmMethod
+    forearm_twist_limit_deg: float
+    joints: RefineJoints
+    weight_hand_2d: float
+    min_hand_score: float
+    camera: CameraModel
+    estimate_focal: bool
+    estimate_shape: bool
+    weight_shape: float
+    arms_iterations: int
 
     @classmethod
-    def from_config(cls, r: RefineConfig, align: AlignConfig | None = None,
-                    camera: CameraModel = "weak_perspective") -> RefineSettings:
+    def from_config(cls, r: RefineConfig | None = None, align: AlignConfig | None = None,
+                    camera: CameraModel | None = None) -> RefineSettings:
         """The [refine] section, plus align's forearm method, twist limit and hand score threshold (the re-solve
-        and the hand targets use them) and the run's camera model ([body] camera)."""
+        and the hand targets use them) and the run's camera model ([body] camera); each one's default when None."""
+        r = r if r is not None else RefineConfig()
         align = align if align is not None else AlignConfig()
+        camera = camera if camera is not None else DEFAULT_CAMERA
         return cls(iterations=r.iterations, learning_rate=r.learning_rate, weight_reg=r.weight_reg,
                    weight_2d=r.weight_2d, weight_pose_prior=r.weight_pose_prior,
                    weight_joint_limits=r.weight_joint_limits, min_keypoint_confidence=r.min_keypoint_confidence,
@@ -496,6 +499,17 @@ def refine_tables(aligned: pa.Table, keypoints: pa.Table, body_model: Any, setti
     return out
 
 
+def arm_fit_weights(settings: RefineSettings) -> ArmFitWeights:
+    """The `arms` fit's weights from the refinement's settings (the fit's own constants as they are)."""
+    return ArmFitWeights(hand=settings.weight_hand_2d, reg=settings.weight_reg,
+                         joint_limits=settings.weight_joint_limits,
+                         shoulder_swing_limit_deg=settings.shoulder_swing_limit_deg,
+                         shoulder_twist_limit_deg=settings.shoulder_twist_limit_deg,
+                         iterations=settings.arms_iterations,
+                         estimate_focal=settings.estimate_focal, estimate_shape=settings.estimate_shape,
+                         shape=settings.weight_shape)
+
+
 def _refine_arms(aligned: pa.Table, hands: pa.Table | None, params: dict[str, np.ndarray], rest: np.ndarray,
                  cam: np.ndarray, focal: np.ndarray, principal: np.ndarray, kp: np.ndarray, conf: np.ndarray,
                  body_model: Any, settings: RefineSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -517,13 +531,7 @@ def _refine_arms(aligned: pa.Table, hands: pa.Table | None, params: dict[str, np
     _, groups = np.unique(videos, return_inverse=True)
     f = focal[:, 0]
     focal0 = np.array([np.median(f[groups == g]) for g in range(int(groups.max()) + 1)]) if len(f) else np.ones(0)
-    weights = ArmFitWeights(hand=settings.weight_hand_2d, reg=settings.weight_reg,
-                            joint_limits=settings.weight_joint_limits,
-                            shoulder_swing_limit_deg=settings.shoulder_swing_limit_deg,
-                            shoulder_twist_limit_deg=settings.shoulder_twist_limit_deg,
-                            iterations=settings.arms_iterations,
-                            estimate_focal=settings.estimate_focal, estimate_shape=settings.estimate_shape,
-                            shape=settings.weight_shape)
+    weights = arm_fit_weights(settings)
     fit = fit_arm_chains(torch.from_numpy(params["global_orient"]), torch.from_numpy(params["body_pose"]),
                          torch.from_numpy(rest), torch.from_numpy(params["transl"]),
                          torch.from_numpy(np.where(ok, cam[:, 0], 1.0)),
@@ -543,7 +551,7 @@ class RefineOperator(GeometryOperator):
     """Aligned + keypoints -> refined (see the module docstring).
 
     `align`: the run's [align] section, whose forearm method, twist limit and hand score threshold the re-solve and
-    the hand targets use (its defaults when None); `camera`: the run's camera model ([body] camera)."""
+    the hand targets use (its defaults when None); the camera model is the context's ([body] camera)."""
 
     name = "refine"
     inputs = ("aligned", "keypoints")
@@ -552,16 +560,15 @@ class RefineOperator(GeometryOperator):
     config_section = "refine"
 
     def __init__(self, config: RefineConfig, context: OperatorContext | None = None, *,
-                 align: AlignConfig | None = None, camera: CameraModel = "weak_perspective"):
+                 align: AlignConfig | None = None):
         super().__init__(config, context)
-        self.settings = RefineSettings.from_config(config, align, camera)
+        self.settings = RefineSettings.from_config(config, align, self.context.camera)
         self.enabled = bool(config.enabled)
         self.vposer_checkpoint = config.vposer_checkpoint
 
     @classmethod
     def from_run_config(cls, run_config: Any) -> RefineOperator:
-        return cls(run_config.refine, OperatorContext.of(run_config), align=run_config.align,
-                   camera=run_config.body.camera)
+        return cls(run_config.refine, OperatorContext.of(run_config), align=run_config.align)
 
     def setup(self) -> None:
         super().setup()

@@ -89,7 +89,6 @@ from tamaththul3d import schemas
 from tamaththul3d.settings import opt
 
 from .align import (
-    DEFAULT_FOREARM,
     AlignConfig,
     ForearmMethod,
     finite_rows,
@@ -101,7 +100,7 @@ from .backends.hand_ik import hand_skeleton
 from .base import GeometryOperator, OperatorContext
 from .fit.arm_chain import arm_rest_bones, hand_offsets, wrist_glob_rotmats
 from .fit.arm_pass import image_consistency_pass
-from .fit.camera import table_camera
+from .fit.camera import DEFAULT_CAMERA, table_camera
 from .fit.evidence import hand_supervision, hand_targets, hand_targets_at_scale, landmark_targets
 from .fit.finger_pass import finger_image_pass, hand_points
 from .fit.indices import HAND21_FROM_MEDIAPIPE, HAND_JOINTS, SIDES
@@ -176,42 +175,47 @@ class SmoothConfig:
 
 @dataclass(frozen=True)
 class SmoothSettings:
-    weight_velocity: float = 0.0
-    weight_acceleration: float = 2.0
-    weight_jerk: float = 10.0
-    hand_multiplier: float = 2.0
-    jaw_multiplier: float = 0.1
-    expression_multiplier: float = 0.2
-    translation_multiplier: float = 1.0
-    shape_multiplier: float = 100.0
-    fallback_weight: float = 0.3
-    hand_noise_adaptive: bool = False
-    hand_reference_noise_deg: float = 7.0
-    max_gap_s: float = 1.0
-    cut_threshold: float = 0.35
-    betas_cut_threshold: float = 1.5
-    method: ForearmMethod = DEFAULT_FOREARM
-    forearm_twist_limit_deg: float = 90.0
-    # The final image-consistency pass (operators/smooth_image.py) and the refinement targets it re-uses.
-    image_pass_iterations: int = 0
-    image_pass_temporal_scale: float = 1.0
-    finger_pass_iterations: int = 0
-    finger_pass_temporal_scale: float = 1.0
-    camera: str = "weak_perspective"
-    min_keypoint_confidence: float = 0.3
-    off_image_keypoints: bool = False
-    hand_targets: bool = False
+    """What the smoother reads, built from the run's sections (`from_config`) and nowhere else: its defaults are
+    the sections' own, so a setting has one default."""
+    weight_velocity: float
+    weight_acceleration: float
+    weight_jerk: float
+    hand_multiplier: float
+    jaw_multiplier: float
+    expression_multiplier: float
+    translation_multiplier: float
+    shape_multiplier: float
+    fallback_weight: float
+    hand_noise_adaptive: bool
+    hand_reference_noise_deg: float
+    max_gap_s: float
+    cut_threshold: float
+    betas_cut_threshold: float
+    method: ForearmMethod
+    forearm_twist_limit_deg: float
+    # The image pass (operators/fit/arm_pass.py), the finger pass and the refinement targets they re-use.
+    image_pass_iterations: int
+    image_pass_temporal_scale: float
+    finger_pass_iterations: int
+    finger_pass_temporal_scale: float
+    camera: str
+    min_keypoint_confidence: float
+    off_image_keypoints: bool
+    hand_targets: bool
     #: `refine.joints = "arms"`: the hand targets are the hand estimator's 16 hand landmarks (operators/arm_fit.py).
-    full_hand_targets: bool = False
-    weight_hand_2d: float = 1.0
-    min_hand_score: float = 0.3
+    full_hand_targets: bool
+    weight_hand_2d: float
+    min_hand_score: float
 
     @classmethod
-    def from_config(cls, s: SmoothConfig, align: AlignConfig | None = None, refine: RefineConfig | None = None,
-                    camera: str = "weak_perspective") -> SmoothSettings:
+    def from_config(cls, s: SmoothConfig | None = None, align: AlignConfig | None = None,
+                    refine: RefineConfig | None = None, camera: str | None = None) -> SmoothSettings:
         """The [smooth] section, plus align's forearm method, twist limit and hand score threshold (the forearm
-        re-solve), refine's 2D targets (the image pass re-uses them) and the run's camera model ([body] camera)."""
+        re-solve), refine's 2D targets (the image pass re-uses them) and the run's camera model ([body] camera);
+        each one's default when None."""
+        s = s if s is not None else SmoothConfig()
         align = align if align is not None else AlignConfig()
+        camera = camera if camera is not None else DEFAULT_CAMERA
         r = refine if refine is not None else RefineConfig()
         return cls(weight_velocity=s.weight_velocity, weight_acceleration=s.weight_acceleration,
                    weight_jerk=s.weight_jerk, hand_multiplier=s.hand_multiplier, jaw_multiplier=s.jaw_multiplier,
@@ -572,9 +576,9 @@ def _finger_pass(refined: pa.Table, hands: pa.Table, body_model: Any, settings: 
 class SmoothOperator(GeometryOperator):
     """Refined + detections -> smoothed (see the module docstring).
 
-    `align`, `refine`, `camera`: the run's [align] section (forearm method, twist limit, hand score threshold of the
-    forearm re-solve), [refine] section (the 2D targets the image pass re-uses) and camera model ([body] camera);
-    their defaults when None."""
+    `align`, `refine`: the run's [align] section (forearm method, twist limit, hand score threshold of the forearm
+    re-solve) and [refine] section (the 2D targets the image pass re-uses), their defaults when None; the camera
+    model is the context's ([body] camera)."""
 
     name = "smooth"
     inputs = ("refined", "detections")
@@ -584,16 +588,15 @@ class SmoothOperator(GeometryOperator):
     config_section = "smooth"
 
     def __init__(self, config: SmoothConfig, context: OperatorContext | None = None, *,
-                 align: AlignConfig | None = None, refine: RefineConfig | None = None,
-                 camera: str = "weak_perspective"):
+                 align: AlignConfig | None = None, refine: RefineConfig | None = None):
         super().__init__(config, context)
-        self.settings = SmoothSettings.from_config(config, align, refine, camera)
+        self.settings = SmoothSettings.from_config(config, align, refine, self.context.camera)
         self.enabled = bool(config.enabled)
 
     @classmethod
     def from_run_config(cls, run_config: Any) -> SmoothOperator:
         return cls(run_config.smooth, OperatorContext.of(run_config), align=run_config.align,
-                   refine=run_config.refine, camera=run_config.body.camera)
+                   refine=run_config.refine)
 
     def identity(self) -> dict[str, Any]:
         return {"operator": self.name, "enabled": self.enabled, **self.settings.__dict__}

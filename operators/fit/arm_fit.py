@@ -98,20 +98,29 @@ SHAPE_BETA_LIMIT = 3.0
 SHAPE_FRAMES_PER_VIDEO = 16
 
 
+#: The fit's own prior weights (module docstring: chosen from units): the collars' rotations, the camera's log
+#: scale and the focal length's log prior.
+COLLAR_WEIGHT = 4.0
+SCALE_WEIGHT = 1.0
+FOCAL_WEIGHT = 1.0
+
+
 @dataclass(frozen=True)
 class ArmFitWeights:
-    hand: float = 1.0
-    reg: float = 1.0
-    collar: float = 4.0
-    scale: float = 1.0
-    focal: float = 1.0
-    joint_limits: float = 10.0
-    shoulder_swing_limit_deg: float = 150.0
-    shoulder_twist_limit_deg: float = 90.0
-    iterations: int = 5
-    estimate_focal: bool = True
-    estimate_shape: bool = True
-    shape: float = 1.0
+    """The fit's weights. The first nine come from the [refine] section (refine builds them: `arm_fit_weights`),
+    so they have no default here; the last five are the fit's own constants."""
+    hand: float
+    reg: float
+    joint_limits: float
+    shoulder_swing_limit_deg: float
+    shoulder_twist_limit_deg: float
+    iterations: int
+    estimate_focal: bool
+    estimate_shape: bool
+    shape: float
+    collar: float = COLLAR_WEIGHT
+    scale: float = SCALE_WEIGHT
+    focal: float = FOCAL_WEIGHT
     shape_sigma: float = SHAPE_DELTA_SIGMA
     shape_limit: float = SHAPE_BETA_LIMIT
 

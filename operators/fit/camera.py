@@ -41,6 +41,8 @@ from tamaththul3d.kinematics.rotations import project_perspective, project_weak_
 
 CameraModel = Literal["weak_perspective", "perspective"]
 CAMERA_MODELS: tuple[str, ...] = ("weak_perspective", "perspective")
+#: The run's camera unless [body] camera says otherwise: phone video is filmed at close range (the module docstring).
+DEFAULT_CAMERA: CameraModel = "perspective"
 #: A phone main camera: 26 mm full-frame-equivalent focal length -> 69.4 degrees along the 36 mm (long) side.
 PHONE_FOV_DEG = 2.0 * math.degrees(math.atan(18.0 / 26.0))
 #: Points are never projected from closer than this (metres): a joint at or behind the camera is an error.

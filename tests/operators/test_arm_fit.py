@@ -2,6 +2,8 @@
 known pose and camera -> projections -> fit -> recovered, under both cameras, float32 and float64 inputs."""
 from __future__ import annotations
 
+import dataclasses
+
 import math
 
 import numpy as np
@@ -24,6 +26,11 @@ from tamaththul3d.operators.fit import arm_fit as af
 from tamaththul3d.operators import refine as rf
 from tamaththul3d.operators.fit.camera import project
 from test_image_agreement import _hand_landmarks, _perturbed_case, _truth_joints
+
+
+def arm_weights(**changes):
+    """The fit's weights of a default run (the [refine] section's defaults), with `changes`."""
+    return dataclasses.replace(rf.arm_fit_weights(rf.RefineSettings.from_config()), **changes)
 
 from tamaththul3d import schemas
 
@@ -67,7 +74,7 @@ def _fit(params, rest, joints, camera, scale, focal0, pose_uv, hand_uv, dtype, *
         t(params["global_orient"]), t(params["body_pose"]), t(rest), t(transl), t(scale),
         t(np.tile([320.0, 240.0], (n, 1))), t(np.full(n, focal0)), camera, pose_uv, np.full((n, 6), 0.9), hand_uv,
         np.full((n, 2), 0.9), ac.hand_offsets(joints), np.zeros(n, np.int64), np.array([focal0]),
-        af.ArmFitWeights(**{"iterations": 200, **weights}))
+        arm_weights(**{"iterations": 200, **weights}))
 
 
 def _perturb(params, seed, collar=0.1, shoulder=0.2, elbow=0.25):
@@ -144,7 +151,7 @@ def test_frames_without_targets_keep_their_pose_and_camera(body_model):
     fit = af.fit_arm_chains(t(start["global_orient"]), t(start["body_pose"]), t(rest), t(transl), t(scale),
                             t(np.tile([320.0, 240.0], (n, 1))), t(np.full(n, 540.0)), "weak_perspective", pose_uv,
                             pose_w, hand_uv, hand_w, ac.hand_offsets(joints), np.zeros(n, np.int64),
-                            np.array([540.0]), af.ArmFitWeights(iterations=20))
+                            np.array([540.0]), arm_weights(iterations=20))
     np.testing.assert_array_equal(fit["body_pose"][:3], start["body_pose"][:3])
     np.testing.assert_array_equal(fit["transl"][:3], transl[:3])
     assert np.abs(fit["body_pose"][3:] - start["body_pose"][3:]).max() > 1e-4
@@ -271,8 +278,8 @@ def test_shape_step_gives_the_arms_the_lengths_the_image_shows(body_model, camer
             t(params["global_orient"]), t(params["body_pose"]), t(al.rest_joints_of(body_model, betas0)), t(transl),
             t(scale), t(np.tile([320.0, 240.0], (n, 1))), t(np.full(n, focal)), camera, pose_uv,
             np.full((n, 6), 0.9), hand_uv, np.full((n, 2), 0.9), ac.hand_offsets(joints0), np.zeros(n, np.int64),
-            np.array([focal]), af.ArmFitWeights(iterations=60, reg=0.01, collar=0.04, shape=1e-3,
-                                                estimate_focal=False, estimate_shape=shape),
+            np.array([focal]), arm_weights(iterations=60, reg=0.01, collar=0.04, shape=1e-3,
+                                        estimate_focal=False, estimate_shape=shape),
             torch.from_numpy(dirs), ac.hand_offsets_shape_jacobian(glob0, dirs), betas0)
 
     def reprojection(out):

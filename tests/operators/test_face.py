@@ -178,7 +178,7 @@ def test_face_source_body_keeps_the_body_estimator_face(synthetic_run):
 def test_smoother_keeps_a_short_brow_raise():
     """A 0.3 s (9 frames at 30 fps) expression pulse of amplitude 1 keeps most of its peak through the smoother."""
     from tamaththul3d.operators.smooth import SmoothSettings, whittaker_smooth
-    s = SmoothSettings()
+    s = SmoothSettings.from_config()
     y = np.zeros((90, 1))
     y[40:49] = 1.0
     out = whittaker_smooth(y, np.ones(90), np.zeros(90, int), s.body_lambdas * s.expression_multiplier)

@@ -1,6 +1,8 @@
 """operators.refine: shoulder-only 2D refinement, batched; the align invariants still hold afterwards."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -15,6 +17,12 @@ from geometry_cases import (
     SIDES, aligned_wrist_glob, make_case, make_keypoints, run_operator, set_column, table_arm_points,
     true_arm_points,
 )
+
+
+def paper_settings(**changes) -> rf.RefineSettings:
+    """The paper's refinement (shoulders only, weak-perspective camera), the other settings the config's defaults."""
+    return dataclasses.replace(rf.RefineSettings.from_config(rf.RefineConfig(joints="shoulders"),
+                                                             camera="weak_perspective"), **changes)
 
 
 def run_refine(body_model, inputs, refine=None, **sections):
@@ -96,7 +104,7 @@ def test_batched_equals_one_frame_at_a_time(body_model):
     """Adam's update is elementwise, so optimising all frames at once equals per-frame runs."""
     aligned, truth = aligned_case(body_model, n=6, seed=3, shoulder_noise=0.2)
     keypoints = make_keypoints(truth, noise_px=2.0)
-    settings = rf.RefineSettings(iterations=20)
+    settings = paper_settings(iterations=20)
     batched = rf.refine_tables(aligned, keypoints, body_model, settings)["body_pose"]
     for i in (0, 4):
         single = rf.refine_tables(aligned.slice(i, 1), keypoints.slice(i, 1), body_model, settings)["body_pose"]
@@ -112,8 +120,8 @@ def test_joint_limits_pull_an_out_of_range_shoulder_back(body_model):
     aligned = set_column(aligned, "body_pose", bp.reshape(4, 63))
     keypoints = set_column(make_keypoints(truth), "pose_detected", np.ones(4, bool))
     kw = dict(iterations=50, weight_2d=0.0, weight_reg=0.0)
-    free = rf.refine_tables(aligned, keypoints, body_model, rf.RefineSettings(weight_joint_limits=0.0, **kw))
-    limited = rf.refine_tables(aligned, keypoints, body_model, rf.RefineSettings(weight_joint_limits=10.0, **kw))
+    free = rf.refine_tables(aligned, keypoints, body_model, paper_settings(weight_joint_limits=0.0, **kw))
+    limited = rf.refine_tables(aligned, keypoints, body_model, paper_settings(weight_joint_limits=10.0, **kw))
     np.testing.assert_allclose(free["body_pose"][:, 15], bp[:, 15], atol=1e-6)
     assert np.all(np.linalg.norm(limited["body_pose"][:, 15], axis=-1) < 2.5 - 0.2)
 

@@ -1,6 +1,8 @@
 """operators.smooth: the exact banded Whittaker-Henderson solver, segments, weights, rotations, the operator."""
 from __future__ import annotations
 
+import dataclasses
+
 import math
 
 import numpy as np
@@ -16,6 +18,14 @@ from tamaththul3d.operators import align as al
 from tamaththul3d.operators import smooth as sm
 
 from geometry_cases import SIDES, fill_table, make_case, make_detections, run_operator, set_column
+
+
+def smoother_alone(**changes) -> sm.SmoothSettings:
+    """The Whittaker smoother of the config's defaults alone: no image or finger pass, the configured finger weights
+    (not scaled by the measured noise), no hand targets, the weak-perspective camera; with `changes`."""
+    return dataclasses.replace(sm.SmoothSettings.from_config(camera="weak_perspective"), hand_noise_adaptive=False,
+                               image_pass_iterations=0, finger_pass_iterations=0, hand_targets=False,
+                               full_hand_targets=False, **changes)
 
 
 def dense_solution(y, w, seg, lambdas):
@@ -81,7 +91,7 @@ def test_the_smoother_is_the_same_in_hz_at_every_frame_rate(group):
     each rate, keeps the 30 fps gain (1 / sqrt(2)) within 3 % at 25 and 60 fps and 6 % at 15 (Nyquist 7.5 Hz, where
     the sampled differences depart most from derivatives), and the cut-off itself stays within 3 % / 5 %; with the
     per-frame lambdas as configured the gain would swing from below 0.5 to above 0.85."""
-    lambdas = sm.SmoothSettings().group_lambdas()[group]
+    lambdas = smoother_alone().group_lambdas()[group]
     f = tp.cutoff_hz(lambdas, 30.0)
     gains, unscaled = {}, {}
     for fps in (15.0, 25.0, 60.0):
@@ -167,7 +177,7 @@ def test_smoothing_at_the_real_times_across_dropped_frames():
     times = np.flatnonzero(keep) / 30.0
     n = len(times)
     seg, w = np.zeros(n, int), np.ones(n)
-    lambdas = sm.SmoothSettings().group_lambdas()["body"]
+    lambdas = smoother_alone().group_lambdas()["body"]
     stencils = tp.difference_stencils(tp.sampling_times(np.zeros(n, int), times))
     line = (0.3 + 0.8 * times)[:, None]
     np.testing.assert_allclose(tp.whittaker_smooth(line, w, seg, lambdas, stencils=stencils), line, atol=1e-9)
@@ -190,7 +200,7 @@ def test_smooth_tables_take_the_differences_at_the_frames_times(body_model):
     transl = schemas.column_to_numpy(refined, "transl", np.float64).copy()
     transl[:, 0] = 0.3 * stamps                                              # 0.3 m/s at the real times
     refined = set_column(refined, "transl", transl.astype(np.float32))
-    cols = sm.smooth_tables(refined, make_detections(n), body_model, sm.SmoothSettings())
+    cols = sm.smooth_tables(refined, make_detections(n), body_model, smoother_alone())
     np.testing.assert_allclose(cols["transl"][:, 0], 0.3 * stamps, atol=2e-5)
 
 
@@ -345,7 +355,7 @@ def test_fallback_weighs_less_missing_weighs_nothing_and_cuts_split(body_model):
     valid[20] = False
     refined = set_column(refined, "left_hand_source", src.tolist())
     refined = set_column(refined, "body_valid", valid)
-    w = sm.frame_weights(refined, sm.SmoothSettings())
+    w = sm.frame_weights(refined, smoother_alone())
     assert set(w) == set(sm.GROUPS)
     assert 0 < w["left_hand"][10] < w["left_hand"][9] and w["left_hand"][12] == 0 and w["body"][20] == 0
     assert w["jaw"][20] == 0 and w["expression"][5] == w["body"][5]
@@ -432,7 +442,7 @@ def test_rotations_inside_gaps_do_not_flip(body_model):
 
 @pytest.mark.parametrize("group", sm.GROUPS)
 def test_cutoff_hz_is_the_measured_minus_3_db_point(group):
-    lambdas = sm.SmoothSettings().group_lambdas()[group]
+    lambdas = smoother_alone().group_lambdas()[group]
     fps, n = 30.0, 3000
     f = tp.cutoff_hz(lambdas, fps)
     assert 0.5 < f < 6.0
@@ -457,10 +467,10 @@ def test_caller_weights_replace_the_frame_weights(body_model):
     refined = set_column(refined, "transl", transl.astype(np.float32))
     w = np.ones(n)
     w[30] = 0.0
-    cols = sm.smooth_tables(refined, make_detections(n), body_model, sm.SmoothSettings(), weights={"translation": w})
+    cols = sm.smooth_tables(refined, make_detections(n), body_model, smoother_alone(), weights={"translation": w})
     assert abs(cols["transl"][30, 2] - 2.5) < 0.02
     with pytest.raises(ValueError, match="weights\\['nose'\\]"):
-        sm.smooth_tables(refined, make_detections(n), body_model, sm.SmoothSettings(), weights={"nose": w})
+        sm.smooth_tables(refined, make_detections(n), body_model, smoother_alone(), weights={"nose": w})
 
 
 def test_bad_input_keys_empty_one_frame(body_model):

@@ -1,6 +1,8 @@
 """operators.vposer: the VPoser v2 network loads checkpoints of its architecture (generated here) and fails clearly."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -85,7 +87,8 @@ def test_refinement_uses_the_prior_when_given(body_model, standin_model_dir, tmp
     body, hands, truth = make_case(body_model, n=8, seed=2, shoulder_noise=0.2)
     aligned = run_operator(al.AlignOperator, body_model, {"body": body, "hands": hands})
     keypoints = make_keypoints(truth)
-    settings = rf.RefineSettings(iterations=10, weight_pose_prior=10.0)
+    settings = dataclasses.replace(rf.RefineSettings.from_config(rf.RefineConfig(joints="shoulders"), camera="weak_perspective"),
+                                   iterations=10, weight_pose_prior=10.0)
     without = rf.refine_tables(aligned, keypoints, body_model, settings)["body_pose"]
     with_prior = rf.refine_tables(aligned, keypoints, body_model, settings, vp.load_vposer(path))["body_pose"]
     assert np.abs(with_prior - without).max() > 1e-4
