@@ -78,7 +78,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import pyarrow as pa
@@ -369,17 +369,91 @@ def evidence_segments(segment_ids_: np.ndarray, evidence: np.ndarray, timestamps
 # ---------------------------------------------------------------------------------------------------------------
 
 
+@dataclass
+class Shard:
+    """A shard as the smoothing passes see it: the inputs, the segments, data weights, lambdas and times every pass
+    shares, and the values being smoothed, which each pass reads and replaces in turn.
+
+    params: the refined table's SMPL-X parameters (`read_params`, float64); vids (N,); shard_seg (N,) one id per
+    (video, segment) over the shard; passed (N,) bool, frames passed through as they are; weights {group: (N,)} and
+    lambdas {group: (3,)} (GROUPS); times (N,) s (`sampling_times`) and stencils their differences
+    (`difference_stencils`); means {side: (15, 3)} the model's hands_mean; columns: the output table being built.
+    After the Whittaker pass: global_orient (N, 3), body_pose (N, 21, 3), twist (N, 2) radians; wrist_targets
+    (N, 2, 3, 3) the wrists' smoothed global rotations; rest (N, 55, 3) m of the smoothed betas; forearm_axes,
+    use_wrist (N, 2): the forearm re-solve's axes and where it applies; transl_cam (N, 6) transl + weak camera;
+    noise_scale {side: (N,)} the finger lambdas' factors (`hand_noise_scale`)."""
+    refined: pa.Table
+    keypoints: pa.Table | None
+    hands: pa.Table | None
+    body_model: Any
+    settings: SmoothSettings
+    params: dict[str, np.ndarray]
+    vids: np.ndarray
+    shard_seg: np.ndarray
+    passed: np.ndarray
+    weights: dict[str, np.ndarray]
+    lambdas: dict[str, np.ndarray]
+    times: np.ndarray
+    stencils: dict[int, np.ndarray]
+    means: dict[str, np.ndarray]
+    columns: dict[str, Any]
+    global_orient: torch.Tensor | None = None
+    body_pose: torch.Tensor | None = None
+    twist: torch.Tensor | None = None
+    wrist_targets: torch.Tensor | None = None
+    rest: torch.Tensor | None = None
+    forearm_axes: torch.Tensor | None = None
+    use_wrist: torch.Tensor | None = None
+    transl_cam: np.ndarray | None = None
+    noise_scale: dict[str, np.ndarray] | None = None
+
+    @property
+    def num_frames(self) -> int:
+        return self.refined.num_rows
+
+    def realign(self, wrist_targets: torch.Tensor) -> None:
+        """The forearms re-solved (`realign_forearms`) so that the wrists carry wrist_targets (N, 2, 3, 3)."""
+        s = self.settings
+        self.body_pose, self.twist = realign_forearms(self.global_orient, self.body_pose, wrist_targets,
+                                                      self.forearm_axes, self.use_wrist, s.method,
+                                                      math.radians(s.forearm_twist_limit_deg))
+
+
+def smoothing_passes(settings: SmoothSettings, keypoints: pa.Table | None,
+                     hands: pa.Table | None) -> list[Callable[[Shard], None]]:
+    """The smoother's passes, in order: the Whittaker smoother of every parameter; then, where enabled and their
+    evidence is given, the arm image pass (the shoulders and elbows refitted to the 2D evidence over time) and the
+    finger pass (the MCP and PIP joints refitted to the hand landmarks)."""
+    passes: list[Callable[[Shard], None]] = [whittaker_pass]
+    if settings.image_pass_iterations > 0 and keypoints is not None:
+        passes.append(arm_image_pass)
+    if settings.finger_pass_iterations > 0 and hands is not None:
+        passes.append(finger_pass)
+    return passes
+
+
 def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, settings: SmoothSettings,
                   keypoints: pa.Table | None = None, hands: pa.Table | None = None,
                   weights: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
-    """The columns of the `smoothed` table (the operator's work, callable without an operator).
+    """The columns of the `smoothed` table (the operator's work, callable without an operator): the shard's
+    segments and weights (`prepare_shard`), then each of `smoothing_passes` in turn.
 
     weights: optional per-frame data weights {group: (T,) >= 0} that replace `frame_weights`' for the groups given
     (GROUPS), e.g. weights that follow the image evidence; 0 marks a frame without evidence for that group. The
     "body" group's zeros also decide the gaps (filled, or cut and passed through when longer than max_gap_s).
-    keypoints, hands: the 2D evidence of the final image-consistency pass (`operators.smooth_image`), run when
-    `settings.image_pass_iterations > 0` and keypoints are given (hands: only with `settings.hand_targets`).
+    keypoints, hands: the 2D evidence of the image passes (`smoothing_passes`; hands: arm targets only with
+    `settings.hand_targets`).
     """
+    shard = prepare_shard(refined, detections, body_model, settings, keypoints, hands, weights)
+    for smoothing_pass in smoothing_passes(settings, keypoints, hands):
+        smoothing_pass(shard)
+    return shard_columns(shard)
+
+
+def prepare_shard(refined: pa.Table, detections: pa.Table, body_model: Any, settings: SmoothSettings,
+                  keypoints: pa.Table | None, hands: pa.Table | None,
+                  weights: dict[str, np.ndarray] | None) -> Shard:
+    """The `Shard` of smooth_tables' arguments: segments (cuts, then long gaps), data weights, lambdas, times."""
     params = read_params(refined)
     if not finite_rows(*params.values()).all():
         raise ValueError("the refined table holds non-finite SMPL-X parameters; re-run align and refine")
@@ -399,178 +473,166 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
         w[group] = np.asarray(values, np.float64)
     timestamps = refined.column("timestamp_s").to_numpy()
     shard_seg, passed = evidence_segments(shard_seg, w["body"] > 0, timestamps, settings.max_gap_s)
-    lam = settings.group_lambdas()
     # The differences over each frame's real time: the same smoother in Hz whatever the video's frame rate, and
     # across dropped frames and variable frame rates (`difference_stencils`).
     times = sampling_times(vids, timestamps)
-    st = difference_stencils(times)
+    means = {"left": np.asarray(body_model.hands_mean_left, np.float64).reshape(15, 3),
+             "right": np.asarray(body_model.hands_mean_right, np.float64).reshape(15, 3)}
+    return Shard(refined, keypoints, hands, body_model, settings, params, vids, shard_seg, passed, w,
+                 settings.group_lambdas(), times, difference_stencils(times), means,
+                 {name: refined.column(name) for name in refined.schema.names})
 
-    out: dict[str, Any] = {name: refined.column(name) for name in refined.schema.names}
+
+def whittaker_pass(shard: Shard) -> None:
+    """Every parameter smoothed on its own (`whittaker_smooth`, rotations in 6D), then the forearms re-solved so
+    that the wrists carry the smoothed wrist orientations."""
+    settings, params, w, lam, st, seg = (shard.settings, shard.params, shard.weights, shard.lambdas, shard.stencils,
+                                         shard.shard_seg)
+    out, n = shard.columns, shard.num_frames
     # Body rotations: pelvis and 21 body joints. The face's rotations (jaw and both eyes) with the jaw's weights.
     body_rotvecs = np.concatenate((params["global_orient"][:, None], params["body_pose"]), axis=1)
     body_sm = rotmat_to_rotvec(smooth_rotations(rotvec_to_rotmat(torch.from_numpy(body_rotvecs)), w["body"],
-                                                shard_seg, lam["body"], stencils=st))
-    global_orient, body_pose = body_sm[:, 0], body_sm[:, 1:22]
-    face_rotvecs = np.stack([params["jaw_pose"]] + [schemas.column_to_numpy(refined, c, np.float64)
+                                                seg, lam["body"], stencils=st))
+    shard.global_orient, shard.body_pose = body_sm[:, 0], body_sm[:, 1:22]
+    face_rotvecs = np.stack([params["jaw_pose"]] + [schemas.column_to_numpy(shard.refined, c, np.float64)
                                                     for c in ("leye_pose", "reye_pose")], axis=1)
     face_sm = rotmat_to_rotvec(smooth_rotations(rotvec_to_rotmat(torch.from_numpy(face_rotvecs)), w["jaw"],
-                                                shard_seg, lam["jaw"], stencils=st))
-    jaw = face_sm[:, 0]
+                                                seg, lam["jaw"], stencils=st))
+    out["jaw_pose"] = face_sm[:, 0].numpy().astype(np.float32)
     out["leye_pose"] = face_sm[:, 1].numpy().astype(np.float32)
     out["reye_pose"] = face_sm[:, 2].numpy().astype(np.float32)
-    means = {"left": np.asarray(body_model.hands_mean_left, np.float64).reshape(15, 3),
-             "right": np.asarray(body_model.hands_mean_right, np.float64).reshape(15, 3)}
-    noise_scale: dict[str, np.ndarray] = {}
+    shard.noise_scale = {}
     for side in SIDES:
-        full = torch.from_numpy(params[f"{side}_hand_pose"] + means[side])
+        full = torch.from_numpy(params[f"{side}_hand_pose"] + shard.means[side])
         scale = None
         if settings.hand_noise_adaptive:
-            detected = refined.column(f"{side}_hand_source").to_numpy(zero_copy_only=False) == "hand_estimator"
-            scale = hand_noise_scale(*finger_noise_deg(params[f"{side}_hand_pose"], detected, vids, times),
-                                     settings.hand_reference_noise_deg)
-        noise_scale[side] = np.ones(n) if scale is None else scale
-        sm = rotmat_to_rotvec(smooth_rotations(rotvec_to_rotmat(full), w[f"{side}_hand"], shard_seg,
-                                               lam[f"{side}_hand"], noise_scale[side], st))
-        out[f"{side}_hand_pose"] = (sm.numpy() - means[side]).astype(np.float32)
+            detected = shard.refined.column(f"{side}_hand_source").to_numpy(zero_copy_only=False) == "hand_estimator"
+            scale = hand_noise_scale(*finger_noise_deg(params[f"{side}_hand_pose"], detected, shard.vids,
+                                                       shard.times), settings.hand_reference_noise_deg)
+        shard.noise_scale[side] = np.ones(n) if scale is None else scale
+        sm = rotmat_to_rotvec(smooth_rotations(rotvec_to_rotmat(full), w[f"{side}_hand"], seg,
+                                               lam[f"{side}_hand"], shard.noise_scale[side], st))
+        out[f"{side}_hand_pose"] = (sm.numpy() - shard.means[side]).astype(np.float32)
     # Wrist orientations: smoothed with the hands' weights, then the forearms re-solved to carry them.
     wrist_glob = wrist_glob_rotmats(torch.from_numpy(params["global_orient"]), torch.from_numpy(params["body_pose"]))
-    wrist_targets = torch.stack([smooth_rotations(wrist_glob[:, k:k + 1], w[f"{side}_wrist"], shard_seg,
-                                                  lam[f"{side}_wrist"], stencils=st)[:, 0]
-                                 for k, side in enumerate(SIDES)], dim=1)
-    betas = whittaker_smooth(params["betas"], w["betas"], shard_seg, lam["betas"], stencils=st)
-    rest = torch.from_numpy(rest_joints_of(body_model, betas))
-    axes = arm_rest_bones(rest)["forearm_axes"]
-    # Every frame of a smoothed segment (evidence, or a short gap filled from both sides) carries its wrists.
-    use = torch.from_numpy(np.repeat(~passed[:, None], 2, axis=1))
-    body_pose, twist = realign_forearms(global_orient, body_pose, wrist_targets, axes, use, settings.method,
-                                        math.radians(settings.forearm_twist_limit_deg))
-    transl_cam = np.concatenate((params["transl"],
-                                 schemas.column_to_numpy(refined, "camera_weak_perspective", np.float64)), axis=1)
-    transl_cam = whittaker_smooth(transl_cam, w["translation"], shard_seg, lam["translation"], stencils=st)
-    if settings.image_pass_iterations > 0 and keypoints is not None:
-        offsets = None
-        if settings.full_hand_targets:
-            rotmats = body_model.full_pose_rotmats(
-                global_orient, body_pose.reshape(n, 63), None,
-                torch.from_numpy(out["left_hand_pose"].astype(np.float64).reshape(n, 45)),
-                torch.from_numpy(out["right_hand_pose"].astype(np.float64).reshape(n, 45)))
-            offsets = hand_offsets(body_model.joints_forward(rotmats, rest)[1].numpy())
-        body_pose, twist = _image_pass(refined, keypoints, hands, settings, global_orient, body_pose, rest,
-                                       transl_cam, wrist_targets, axes, use, shard_seg, lam["body"], offsets, st)
-
-    if settings.finger_pass_iterations > 0 and hands is not None:
-        for side, fingers in _finger_pass(refined, hands, body_model, settings, global_orient, body_pose, rest,
-                                          transl_cam, out, shard_seg, lam, vids, means, params,
-                                          {side: w[f"{side}_hand"] for side in SIDES}, noise_scale, st,
-                                          times).items():
-            out[f"{side}_hand_pose"] = fingers
-
-    out["global_orient"] = global_orient.numpy().astype(np.float32)
-    out["body_pose"] = body_pose.numpy().astype(np.float32)
-    out["jaw_pose"] = jaw.numpy().astype(np.float32)
+    shard.wrist_targets = torch.stack([smooth_rotations(wrist_glob[:, k:k + 1], w[f"{side}_wrist"], seg,
+                                                        lam[f"{side}_wrist"], stencils=st)[:, 0]
+                                       for k, side in enumerate(SIDES)], dim=1)
+    betas = whittaker_smooth(params["betas"], w["betas"], seg, lam["betas"], stencils=st)
     out["betas"] = betas.astype(np.float32)
-    out["expression"] = whittaker_smooth(params["expression"], w["expression"], shard_seg,
+    shard.rest = torch.from_numpy(rest_joints_of(shard.body_model, betas))
+    shard.forearm_axes = arm_rest_bones(shard.rest)["forearm_axes"]
+    # Every frame of a smoothed segment (evidence, or a short gap filled from both sides) carries its wrists.
+    shard.use_wrist = torch.from_numpy(np.repeat(~shard.passed[:, None], 2, axis=1))
+    shard.realign(shard.wrist_targets)
+    transl_cam = np.concatenate((params["transl"],
+                                 schemas.column_to_numpy(shard.refined, "camera_weak_perspective", np.float64)), axis=1)
+    shard.transl_cam = whittaker_smooth(transl_cam, w["translation"], seg, lam["translation"], stencils=st)
+    out["expression"] = whittaker_smooth(params["expression"], w["expression"], seg,
                                          lam["expression"], stencils=st).astype(np.float32)
-    out["transl"] = transl_cam[:, :3].astype(np.float32)
-    out["camera_weak_perspective"] = transl_cam[:, 3:].astype(np.float32)
-    for k, side in enumerate(SIDES):
-        out[f"{side}_wrist_twist_rad"] = twist[:, k].numpy().astype(np.float32)
-    # Segment ids within each video: 0 at its first frame, +1 at every cut (detected, or a long gap).
-    first_of_video = np.maximum.accumulate(np.where(np.r_[True, vids[1:] != vids[:-1]], shard_seg, 0))
-    out["segment_id"] = (shard_seg - first_of_video).astype(np.int32)
-    out["smoothing_weight"] = w["body"].astype(np.float32)
-    return out
 
 
-def _image_pass(refined: pa.Table, keypoints: pa.Table, hands: pa.Table | None, settings: SmoothSettings,
-                global_orient: torch.Tensor, body_pose: torch.Tensor, rest: torch.Tensor, transl_cam: np.ndarray,
-                wrist_targets: torch.Tensor, axes: torch.Tensor, use: torch.Tensor, shard_seg: np.ndarray,
-                lambdas: np.ndarray, hand_offsets: np.ndarray | None = None,
-                stencils: dict[int, np.ndarray] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """The final image-consistency pass on the smoothed arms, then the forearms re-solved for the smoothed wrists.
-    hand_offsets: (N, 2, 16, 3) m with `full_hand_targets` (the smoothed hands' joints from their wrists);
-    stencils: the smoother's differences at the frames' real times (`difference_stencils`)."""
-
+def arm_image_pass(shard: Shard) -> None:
+    """The shoulders and elbows of all frames refitted to the 2D evidence the refinement used, with the smoother's
+    temporal weights on the joint positions (operators/fit/arm_pass.py), and the wrists turned onto the hand
+    landmarks with `full_hand_targets`; then the forearms re-solved for the wrists."""
+    settings, refined, hands, n = shard.settings, shard.refined, shard.hands, shard.num_frames
+    offsets = None
+    if settings.full_hand_targets:
+        rotmats = shard.body_model.full_pose_rotmats(
+            shard.global_orient, shard.body_pose.reshape(n, 63), None,
+            torch.from_numpy(shard.columns["left_hand_pose"].astype(np.float64).reshape(n, 45)),
+            torch.from_numpy(shard.columns["right_hand_pose"].astype(np.float64).reshape(n, 45)))
+        offsets = hand_offsets(shard.body_model.joints_forward(rotmats, shard.rest)[1].numpy())
     valid = refined.column("body_valid").to_numpy(zero_copy_only=False).astype(bool)
-    cam = transl_cam[:, 3:]
-    kp, conf = supervision(keypoints, valid, cam, settings.min_keypoint_confidence, settings.off_image_keypoints)
+    cam = shard.transl_cam[:, 3:]
+    kp, conf = supervision(shard.keypoints, valid, cam, settings.min_keypoint_confidence,
+                           settings.off_image_keypoints)
     if settings.full_hand_targets:
         hand_t, hand_w = hand_targets(hands, refined, settings.min_hand_score, cam)
     else:
         hand_t, hand_w = hand_supervision(hands if settings.hand_targets else None, refined, cam,
                                           settings.min_hand_score)
-    body_pose, wrist_targets = image_consistency_pass(
-        global_orient, body_pose, rest, torch.from_numpy(transl_cam[:, :3]), torch.from_numpy(cam), kp, conf, hand_t,
-        hand_w, wrist_targets, shard_seg, lambdas, settings.weight_hand_2d, settings.image_pass_iterations,
-        settings.image_pass_temporal_scale, *(torch.from_numpy(a) for a in table_camera(refined)[1:]),
-        settings.camera, hand_offsets, fit_wrists=settings.full_hand_targets, stencils=stencils)
-    return realign_forearms(global_orient, body_pose, wrist_targets, axes, use, settings.method,
-                            math.radians(settings.forearm_twist_limit_deg))
+    shard.body_pose, wrist_targets = image_consistency_pass(
+        shard.global_orient, shard.body_pose, shard.rest, torch.from_numpy(shard.transl_cam[:, :3]),
+        torch.from_numpy(cam), kp, conf, hand_t, hand_w, shard.wrist_targets, shard.shard_seg, shard.lambdas["body"],
+        settings.weight_hand_2d, settings.image_pass_iterations, settings.image_pass_temporal_scale,
+        *(torch.from_numpy(a) for a in table_camera(refined)[1:]), settings.camera, offsets,
+        fit_wrists=settings.full_hand_targets, stencils=shard.stencils)
+    shard.realign(wrist_targets)
 
 
-def _finger_pass(refined: pa.Table, hands: pa.Table, body_model: Any, settings: SmoothSettings,
-                 global_orient: torch.Tensor, body_pose: torch.Tensor, rest: torch.Tensor, transl_cam: np.ndarray,
-                 out: dict[str, Any], shard_seg: np.ndarray, lam: dict[str, np.ndarray], vids: np.ndarray,
-                 means: dict[str, np.ndarray], params: dict[str, np.ndarray], hand_weights: dict[str, np.ndarray],
-                 noise_scale: dict[str, np.ndarray],
-                 stencils: dict[int, np.ndarray] | None = None,
-                 times: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """The finger image pass (operators/smooth_fingers.py) on the final arms and wrists: {side: stored hand pose
-    (N, 15, 3) float32}, for the sides that have landmarks. params: the refined table's (`read_params`);
-    hand_weights, noise_scale: {side: (N,)} the smoother's finger data weights and lambda factors (the estimates'
-    noise is hand_reference_noise_deg x sqrt(factor), `hand_noise_scale`); stencils: the smoother's differences at
-    the frames' real times (`difference_stencils`); times: (N,) those times (`sampling_times`), for the landmark
-    noise."""
-
-    n = refined.num_rows
-    cam = transl_cam[:, 3:]
-    targets, weights = landmark_targets(hands, refined, settings.min_hand_score, HAND21_FROM_MEDIAPIPE, cam)
-    stored = {side: torch.from_numpy(out[f"{side}_hand_pose"].astype(np.float64).reshape(n, 45)) for side in SIDES}
-    rotmats = body_model.full_pose_rotmats(global_orient, body_pose.reshape(n, 63), None, stored["left"],
-                                           stored["right"])
-    glob, joints = body_model.joints_forward(rotmats, rest)
+def finger_pass(shard: Shard) -> None:
+    """Each hand's MCP and PIP rotations of all frames refitted to the hand estimator's 2D landmarks, at each
+    video's measured landmark noise, with the smoother's motion prior (operators/fit/finger_pass.py), on the final
+    arms and wrists; only the segments that hold landmarks of that hand."""
+    settings, refined, n = shard.settings, shard.refined, shard.num_frames
+    cam = shard.transl_cam[:, 3:]
+    targets, weights = landmark_targets(shard.hands, refined, settings.min_hand_score, HAND21_FROM_MEDIAPIPE, cam)
+    stored = {side: torch.from_numpy(shard.columns[f"{side}_hand_pose"].astype(np.float64).reshape(n, 45))
+              for side in SIDES}
+    rotmats = shard.body_model.full_pose_rotmats(shard.global_orient, shard.body_pose.reshape(n, 63), None,
+                                                 stored["left"], stored["right"])
+    glob, joints = shard.body_model.joints_forward(rotmats, shard.rest)
     _, focal, principal = (torch.from_numpy(a) for a in table_camera(refined))
     cam_t = torch.from_numpy(cam)
-    transl = torch.from_numpy(transl_cam[:, :3])
-    fitted: dict[str, np.ndarray] = {}
+    transl = torch.from_numpy(shard.transl_cam[:, :3])
     for k, side in enumerate(SIDES):
         w = weights[:, k]
         # Only the segments that hold landmarks of this hand: elsewhere the pass would return its start.
-        rows = np.flatnonzero(np.isin(shard_seg, shard_seg[w > 0]))
+        rows = np.flatnonzero(np.isin(shard.shard_seg, shard.shard_seg[w > 0]))
         if not rows.size:
             continue
         tree = list(HAND_JOINTS[side])
-        rest16 = rest[rows][:, tree]
-        # Fingertips on each distal bone's line at the template's tip-to-bone ratio (hand_ik.hand_skeleton).
-        template = hand_skeleton(body_model, side).rest_joints.numpy()
-        ratio = torch.from_numpy(np.linalg.norm(template[16:] - template[[3, 6, 9, 12, 15]], axis=-1)
-                                 / np.linalg.norm(template[[3, 6, 9, 12, 15]] - template[[2, 5, 8, 11, 14]], axis=-1))
-        distal, middle = rest16[:, [3, 6, 9, 12, 15]], rest16[:, [2, 5, 8, 11, 14]]
-        rest21 = torch.cat([rest16, distal + ratio[None, :, None] * (distal - middle)], dim=1)
+        rest21 = hand_rest_points(shard.body_model, side, shard.rest[rows][:, tree])
         wrist_glob = glob[rows, tree[0]]
         wrist_pos = joints[rows, tree[0]] + transl[rows]
-        full = torch.from_numpy(out[f"{side}_hand_pose"][rows].astype(np.float64).reshape(-1, 15, 3)
-                                + means[side])
+        full = torch.from_numpy(shard.columns[f"{side}_hand_pose"][rows].astype(np.float64).reshape(-1, 15, 3)
+                                + shard.means[side])
         lm = torch.from_numpy(targets[rows, k])
         if settings.camera != "perspective":
             # Weak perspective draws the hand at the torso's scale: the targets scaled about their wrist to the
-            # avatar hand's 2D size, as the arm pass does (arm_fit.hand_targets_at_scale).
+            # avatar hand's 2D size, as the arm pass does (evidence.hand_targets_at_scale).
             _, pts = hand_points(full, wrist_glob, wrist_pos, rest21)
             lm = hand_targets_at_scale(lm[:, None], (pts - wrist_pos[:, None])[:, None], cam_t[rows, 0])[:, 0]
-        noise = landmark_noise_hand_sizes(targets[rows, k], w[rows] > 0, vids[rows],
-                                          None if times is None else times[rows])
+        noise = landmark_noise_hand_sizes(targets[rows, k], w[rows] > 0, shard.vids[rows], shard.times[rows])
         reference = math.radians(settings.hand_reference_noise_deg)
-        mu = lam[f"{side}_hand"] / reference ** 2 * settings.finger_pass_temporal_scale
-        estimate = torch.from_numpy(params[f"{side}_hand_pose"][rows].reshape(-1, 15, 3) + means[side])
-        theta = finger_image_pass(full, estimate, hand_weights[side][rows], reference * np.sqrt(noise_scale[side][rows]),
-                                  wrist_glob, wrist_pos, rest21, lm.numpy(), w[rows], noise, shard_seg[rows],
-                                  mu, cam_t[rows], focal[rows], principal[rows], settings.camera,
-                                  settings.finger_pass_iterations,
-                                  None if stencils is None else take_stencils(stencils, rows))
-        pose = out[f"{side}_hand_pose"].astype(np.float32).copy()
-        pose[rows] = (theta.numpy() - means[side]).reshape(pose[rows].shape).astype(np.float32)
-        fitted[side] = pose
-    return fitted
+        mu = shard.lambdas[f"{side}_hand"] / reference ** 2 * settings.finger_pass_temporal_scale
+        estimate = torch.from_numpy(shard.params[f"{side}_hand_pose"][rows].reshape(-1, 15, 3) + shard.means[side])
+        theta = finger_image_pass(full, estimate, shard.weights[f"{side}_hand"][rows],
+                                  reference * np.sqrt(shard.noise_scale[side][rows]), wrist_glob, wrist_pos, rest21,
+                                  lm.numpy(), w[rows], noise, shard.shard_seg[rows], mu, cam_t[rows], focal[rows],
+                                  principal[rows], settings.camera, settings.finger_pass_iterations,
+                                  take_stencils(shard.stencils, rows))
+        pose = shard.columns[f"{side}_hand_pose"].astype(np.float32).copy()
+        pose[rows] = (theta.numpy() - shard.means[side]).reshape(pose[rows].shape).astype(np.float32)
+        shard.columns[f"{side}_hand_pose"] = pose
+
+
+def hand_rest_points(body_model: Any, side: str, rest16: torch.Tensor) -> torch.Tensor:
+    """(T, 21, 3) m: a hand's 16 rest joints rest16 (T, 16, 3) (MANO order) and its five fingertips, on each distal
+    bone's line at the template's tip-to-bone ratio (hand_ik.hand_skeleton)."""
+    template = hand_skeleton(body_model, side).rest_joints.numpy()
+    ratio = torch.from_numpy(np.linalg.norm(template[16:] - template[[3, 6, 9, 12, 15]], axis=-1)
+                             / np.linalg.norm(template[[3, 6, 9, 12, 15]] - template[[2, 5, 8, 11, 14]], axis=-1))
+    distal, middle = rest16[:, [3, 6, 9, 12, 15]], rest16[:, [2, 5, 8, 11, 14]]
+    return torch.cat([rest16, distal + ratio[None, :, None] * (distal - middle)], dim=1)
+
+
+def shard_columns(shard: Shard) -> dict[str, Any]:
+    """The `smoothed` table's columns after the passes."""
+    out, vids = shard.columns, shard.vids
+    out["global_orient"] = shard.global_orient.numpy().astype(np.float32)
+    out["body_pose"] = shard.body_pose.numpy().astype(np.float32)
+    out["transl"] = shard.transl_cam[:, :3].astype(np.float32)
+    out["camera_weak_perspective"] = shard.transl_cam[:, 3:].astype(np.float32)
+    for k, side in enumerate(SIDES):
+        out[f"{side}_wrist_twist_rad"] = shard.twist[:, k].numpy().astype(np.float32)
+    # Segment ids within each video: 0 at its first frame, +1 at every cut (detected, or a long gap).
+    first_of_video = np.maximum.accumulate(np.where(np.r_[True, vids[1:] != vids[:-1]], shard.shard_seg, 0))
+    out["segment_id"] = (shard.shard_seg - first_of_video).astype(np.int32)
+    out["smoothing_weight"] = shard.weights["body"].astype(np.float32)
+    return out
 
 
 class SmoothOperator(GeometryOperator):

@@ -6,6 +6,7 @@ import dataclasses
 import math
 
 import numpy as np
+import pyarrow
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
@@ -561,3 +562,13 @@ def test_wrists_take_the_image_pass_scale_when_the_pass_turns_them():
                                                    refine=RefineConfig(joints="arms"))):
         lam = settings.group_lambdas()
         np.testing.assert_array_equal(lam["right_wrist"], lam["right_hand"])
+
+
+def test_the_passes_are_the_ones_the_settings_and_the_evidence_ask_for():
+    table = pyarrow.table({"x": [1]})
+    on = sm.SmoothSettings.from_config()
+    assert sm.smoothing_passes(on, table, table) == [sm.whittaker_pass, sm.arm_image_pass, sm.finger_pass]
+    assert sm.smoothing_passes(on, None, table) == [sm.whittaker_pass, sm.finger_pass]
+    assert sm.smoothing_passes(on, table, None) == [sm.whittaker_pass, sm.arm_image_pass]
+    off = sm.SmoothSettings.from_config(sm.SmoothConfig(image_pass=False, finger_pass=False))
+    assert sm.smoothing_passes(off, table, table) == [sm.whittaker_pass]
