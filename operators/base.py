@@ -46,7 +46,7 @@ class OperatorContext:
     body_model: how to get the run's body model (`kinematics.body_model.body_model_for`);
     synthetic: the synthetic corpus settings, read only by the synthetic backends (they regenerate a video's
     ground truth from it and the video id);
-    camera, fov_deg: the run's camera model and field of view ([body] camera, fov_deg; operators/camera.py), for
+    camera, fov_deg: the run's camera model and field of view ([body] camera, fov_deg; operators/fit/camera.py), for
     backends that fit to the image under the camera the rest of the workflow projects with (the embedded hands).
     The defaults are [body]'s."""
     body_model: BodyModelConfig = field(default_factory=BodyModelConfig)

@@ -39,7 +39,7 @@ class BodyConfig:
                                           "its 2D landmark before the IK (0: world landmarks as they are; see "
                                           "operators/backends/body_ik.py for the measured trade-off)", min=0, max=1)
     camera: Literal["weak_perspective", "perspective"] = opt(
-        DEFAULT_CAMERA, "the run's camera (operators/camera.py): `perspective` (default: pinhole u = f x / z + cx with "
+        DEFAULT_CAMERA, "the run's camera (operators/fit/camera.py): `perspective` (default: pinhole u = f x / z + cx with "
                        "camera_focal_px / camera_principal_px; with refine.joints = arms the focal length is "
                        "estimated per video) or `weak_perspective` (the paper's: u = s x + tx); every stage fits "
                        "and projects with it")

@@ -1,4 +1,4 @@
-"""Image agreement of the avatar (issue 9): how far the final SMPL-X joints, projected with the table's own camera,
+"""Image agreement of the avatar: how far the final SMPL-X joints, projected with the table's own camera,
 land from the pipeline's OWN 2D detections.
 
 For any stage table that carries SMPL-X parameters and a camera (body, aligned, refined, smoothed, release):
@@ -16,7 +16,7 @@ For any stage table that carries SMPL-X parameters and a camera (body, aligned, 
   of the projected hand onto the landmarks, in hand sizes: what is left when placement, in-plane rotation and
   scale are factored out (the handshape).
 
-Projection (`project_points`): the run's camera (config `body.camera`, operators/camera.py) of camera-frame points
+Projection (`project_points`): the run's camera (config `body.camera`, operators/fit/camera.py) of camera-frame points
 with `transl` applied: `weak_perspective` u = s x + tx, v = s y + ty with `camera_weak_perspective` (s, tx, ty), or
 `perspective` u = fx x / z + cx, v = fy y / z + cy with `camera_focal_px` and `camera_principal_px`.
 
@@ -77,7 +77,7 @@ def table_joints(table: pa.Table, body_model: Any) -> np.ndarray:
 
 def project_points(points: np.ndarray, table: pa.Table, camera: str = "weak_perspective") -> np.ndarray:
     """(N, J, 2) px: camera-frame points (N, J, 3) metres projected with each row's camera (module docstring);
-    camera: the run's model (config body.camera; operators/camera.py)."""
+    camera: the run's model (config body.camera; operators/fit/camera.py)."""
     weak, focal, principal = (torch.from_numpy(a) for a in table_camera(table))
     return project(torch.from_numpy(np.asarray(points, np.float64)), weak, focal, principal, camera).numpy()
 
@@ -230,12 +230,12 @@ def landmark_noise(landmarks_2d: np.ndarray, detected: np.ndarray) -> dict[str, 
     below, however right the avatar.
 
     landmarks_2d: (N, 21, 2) px, MediaPipe order (anything where not detected); detected: (N,) bool. sigma per
-    coordinate is `smooth.hand_landmark_noise` (the robust scale of the landmarks' third differences over runs of
+    coordinate is `noise.hand_landmark_noise` (the robust scale of the landmarks' third differences over runs of
     detected frames, in the video's median hand size, normalised to white noise), with the second and fourth
     differences as a check: white noise gives the same sigma at every order, while real motion, which higher
     differences cancel better, makes it fall with the order. A noise-free avatar is then on average sqrt(pi / 2)
     sigma from each landmark (the mean length of a 2D Gaussian error). Returns {"sigma_k2", "sigma", "sigma_k4",
-    "noise_only_error"} in hand sizes (None with fewer than smooth.MIN_NOISE_WINDOWS windows)."""
+    "noise_only_error"} in hand sizes (None with fewer than noise.MIN_NOISE_WINDOWS windows)."""
     out: dict[str, float | None] = {"sigma_k2": None, "sigma": None, "sigma_k4": None, "noise_only_error": None}
     one_video = np.zeros(len(detected), np.int64)
     for key, order in (("sigma_k2", 2), ("sigma", 3), ("sigma_k4", 4)):

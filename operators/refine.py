@@ -8,74 +8,30 @@ everything else is fixed. Per frame
       + w_lim (relu(swing - swing_max)^2 + relu(|twist| - twist_max)^2)   (per shoulder, radians)
       + w_pose |z|^2                                             (only with a VPoser checkpoint)
 
-pi is the body estimator's weak-perspective camera (s px/m, tx, ty); k_j, c_j are the MediaPipe Pose keypoints and
-confidences (below `refine.min_keypoint_confidence` they count 0). Dividing by s puts the 2D term in metres at the
-signer, so the weights do not depend on the image resolution or the signer's size in the frame. Swing and twist
-are the shoulder's local rotation split about the rest-pose upper-arm axis.
+pi is the run's camera; k_j, c_j are the MediaPipe Pose keypoints and confidences (below
+`refine.min_keypoint_confidence`, outside the frame, or without a pose, body or camera they count 0:
+`fit.evidence.pose_targets`). Dividing by s puts the 2D term in metres at the signer, so the weights do not depend
+on the image resolution or the signer's size in the frame. Swing and twist are the shoulder's local rotation split
+about the rest-pose upper-arm axis.
 
-Speed: the frames are independent, so the sum over all N frames is minimised by one Adam over (N, 2, 3) at once
-(Adam's update is per element, so this equals N separate runs). Each step needs only the arm chain, and the
-shoulders' positions and parents' rotations do not depend on theta: they are computed once, and a step costs
-two small matmuls per arm (elbow = shoulder + G_sh d_upper, wrist = elbow + G_sh R_elbow d_forearm).
+The frames are independent, so the sum over all N frames is minimised by one Adam over (N, 2, 3) at once (Adam's
+update is per element, so this equals N separate runs). Each step needs only the arm chain, and the shoulders'
+positions and parents' rotations do not depend on theta: they are computed once, and a step costs two small matmuls
+per arm.
 
 Afterwards the forearm is re-solved in closed form (`operators.align.realign_forearms`, same method as `align`)
 for the new shoulder, so that wherever the hand came from the hand estimator (or was interpolated between two of
-its detections) the wrist's global rotation still equals the aligned one. Both forearm methods (`swing_twist`,
-`paper`) only turn the forearm about its own axis, so the re-solve keeps the elbow and wrist positions the
-optimiser fitted (before, `paper` re-solved the elbow's full rotation and moved the fitted wrist away again).
-`refine.joints`: `shoulders` is the paper's refinement above. `shoulders_elbows` frees the elbows too and adds the
-hand estimator's 2D wrist and four knuckles (MCPs) as targets (`refine_shoulders_elbows`). `arms` (the default;
-operators/arm_fit.py) frees the collars too (the shoulder joints move), takes all 16 of the hand estimator's hand
-landmarks as targets and, under the perspective camera, the root's position, the camera's scale and one focal
-length per video, solved by batched Levenberg-Marquardt. The wrist's global rotation and the zero wrist twist are
-kept exactly in all three (the forearm re-solve; tests/operators/test_image_agreement.py, test_arm_fit.py).
+its detections) the wrist's global rotation still equals the aligned one. Both forearm methods only turn the
+forearm about its own axis, so the re-solve keeps the elbow and wrist positions the optimiser fitted.
 
-The default (`arms`, with body.camera = `perspective`) was chosen by measurement, both cameras and all modes run:
-- synthetic ground truth (benchmarks/integration.py, 8 x 100 frames, stand-in model, mesh stride 4), final table,
-  old default (shoulders, weak perspective) -> shoulders + perspective -> arms + weak perspective -> arms +
-  perspective (the default, with the smoother's wrist turn): body PA-MPVPE 9.92 -> 8.60 -> 10.49 -> 8.14 mm;
-  camera-frame hand error (pelvis-aligned, not Procrustes) L 30.9 -> 22.3 -> 33.7 -> 22.0 mm, R 21.5 -> 16.9 ->
-  22.5 -> 16.5 mm; MPJPE 19.96 -> 16.02 -> 21.07 -> 15.66 mm; per-hand PA-MPVPE 2.10 / 2.14 mm in all; arm joints
-  with the shoulders perturbed by 15 degrees 70.9 -> 69.3 -> 53.6 -> 58.3 mm; jitter reduction 0.987 -> 0.984;
-  chain 680 -> 944 us/frame (one thread). `arms` under weak perspective breaks the 5 % bound on the body
-  (+5.7 %): a weak camera cannot draw a hand nearer than the torso at its size, so it is offered but not the
-  default. (The synthetic body estimator reports the filming camera's focal length, so there the focal prior is
-  right; on real video it is body.fov_deg's, and `arms` estimates the focal length per video.)
-- the shared real clips (benchmarks/realvideo.py, final table, embedded default), old default -> new default:
-  hand joints vs the hand estimator's landmarks asl_house 0.280 / 0.286 -> 0.146 / 0.122, asl_wrong_what R
-  0.317 -> 0.155, selfie_signing R 0.946 -> 0.279 hand sizes (refine table: 0.129 / 0.106, 0.130, 0.237); worst
-  arm joint vs the pose keypoints asl_house 2.26 / 2.52 -> 3.28 / 3.86, asl_wrong_what 1.94 / 4.12 -> 2.10 /
-  4.39, selfie_signing 5.45 / 4.27 -> 3.31 / 4.20 % of the signer box. The hands land 1.9-3.4x closer to where
-  they were seen; the wrists move towards the hand estimator's wrist, which MediaPipe Pose's wrist disagrees with
-  by 0.20-0.50 hand sizes on these clips (pose_wrist_vs_hand_wrist_hand_sizes), hence the asl arm figures.
-- `refine.estimate_shape` (default on, `arms` only): one step on each video's betas fitted with the arms
-  (operators/arm_fit.py, "The shape step"), because the avatar's elbows fell short of their keypoints along the
-  upper arm on five of the six clip sides. Shared clips, final table, without -> with: worst arm joint asl_house
-  3.28 / 3.86 -> 3.10 / 3.22, asl_wrong_what 2.10 / 4.39 -> 2.21 / 4.03, selfie_signing 3.31 / 4.20 -> 3.28 / 4.21
-  % of the box (elbows 0.4-0.6 % nearer on asl_house, shoulders 0.1-0.6 % on every side); hands 0.146 / 0.122,
-  0.155, 0.279 -> 0.145 / 0.120, 0.154, 0.279 hand sizes. Synthetic (benchmarks/integration.py, 20 x 150 frames,
-  mesh stride 4): body PA-MPVPE 7.65 -> 7.62 mm, per-hand PA-MPVPE unchanged (2.19 / 2.12), camera-frame hands
-  18.85 / 18.23 -> 18.78 / 18.35 mm, chain 587 -> 634 us/frame; every floor holds (on 8 x 100 frames: body 8.14 ->
-  8.13, chain 842 us/frame).
-- `refine.weight_shape` (default 1, arm_fit's w_shape): the shape prior's weight. Its default is the synthetic
-  benchmark's choice (20 x 150 frames, mesh stride 4), where the body estimator's betas are off by 0.15 ("good")
-  or 0.4 ("poor") shape-space standard deviations per video (synthetic/observations.py). For 1 / 0.3 / 0.1 /
-  0.005: body PA-MPVPE 7.48 / 7.51 / 7.56 / 11.06 mm (poor estimator 18.21 / 18.24 / 18.37 / 26.31), MPJPE 15.12 /
-  15.21 / 15.33 / 15.67 mm, arm joints after smoothing 16.59 / 16.74 / 16.89 / 17.12 mm: even the poor estimator's
-  shape is better kept than moved by the 2D arms. On the shared clips the embedded body backend's betas (from
-  MediaPipe's metric bone lengths) are further off: with 0.1 the fitted arm-length beta moves ~1.4 standard
-  deviations on both asl clips and the elbows come from 2.84 / 3.15 and 3.07 % of the box to 1.28 / 1.49 and
-  2.55 %, but asl_wrong_what's left wrist (a low-confidence keypoint at the frame's edge) goes from 1.62 to
-  3.44 %, so no clip reaches the arm floor either way. Kept at 1; an estimator whose shape is known to be further
-  off may want less.
-- `refine.off_image_keypoints` (default off): pose keypoints outside the frame count 0 in the 2D terms, here and
-  in the smoother's image pass (`supervision`; operators/keypoints.py says why). No constant: the frame's edge.
-  Shared clips, final table, arm joints against the in-frame keypoints, fitted -> left out (% of the box):
-  asl_house elbows 2.82 / 3.10 -> 2.82 / 2.83, wrists 3.61 / 2.71 -> 3.64 / 2.72; asl_wrong_what right elbow 3.07
-  -> 2.21, left elbow 1.41 -> 0.59, right wrist 3.33 -> 3.42; selfie_signing right wrist 3.35 -> 3.34 (its left
-  elbow and wrist are below the frame in every frame). Hands unchanged (within 0.001 hand sizes); the synthetic
-  benchmark, whose keypoints are all inside the frame, is identical.
-None of the arm_fit constants was chosen on these clips (operators/arm_fit.py says where each comes from).
+`refine.joints`: `shoulders` is the paper's refinement above. `shoulders_elbows` frees the elbows too and adds the
+hand estimator's 2D wrist and four knuckles as targets (`refine_shoulders_elbows`). `arms` (the default;
+operators/fit/arm_fit.py) frees the collars too (the shoulder joints move), takes all 16 of the hand estimator's
+hand landmarks as targets and, under the perspective camera, the root's position, the camera's scale and one focal
+length per video, solved by batched Levenberg-Marquardt; with `refine.estimate_shape` also one shape step per video,
+because no rotation makes a bone the length the image shows. The wrist's global rotation and the zero wrist twist are
+kept exactly in all three (the forearm re-solve). The measurements that chose these defaults are in
+docs/decisions.md (benchmarks/integration.py, benchmarks/realvideo.py).
 """
 from __future__ import annotations
 
@@ -135,18 +91,18 @@ class RefineConfig:
     joints: Literal["shoulders", "shoulders_elbows", "arms"] = opt(
         "arms", "joints the 2D refinement optimises: `arms` (default: collars, shoulders and elbows, and under a "
                 "perspective camera also the root's position and the camera's scale per frame and the focal length "
-                "per video, with the hand estimator's 16 hand landmarks as targets too; operators/arm_fit.py), "
+                "per video, with the hand estimator's 16 hand landmarks as targets too; operators/fit/arm_fit.py), "
                 "`shoulders` (the paper's: shoulders only, pose keypoints of shoulders, elbows, wrists) or "
                 "`shoulders_elbows` (shoulders and elbows, with the hand estimator's 2D wrist and knuckles as "
                 "targets too; operators/refine.py)")
     arms_iterations: int = opt(5, "arms: Levenberg-Marquardt iterations (converged in 5 on the shared clips and the "
-                                  "synthetic round trip; operators/arm_fit.py)", min=0, max=1000)
+                                  "synthetic round trip; operators/fit/arm_fit.py)", min=0, max=1000)
     estimate_focal: bool = opt(True, "arms + body.camera = perspective: estimate one focal length per video (prior: "
                                      "the body table's, from body.fov_deg)")
     estimate_shape: bool = opt(True, "arms: fit one body shape per video (a step on its 10 betas, prior 1 shape-space "
                                      "standard deviation around the body estimator's, clamped to +-3) to the 2D "
                                      "evidence, so that the avatar's upper arms, forearms and hands have the lengths "
-                                     "the image shows (operators/arm_fit.py)")
+                                     "the image shows (operators/fit/arm_fit.py)")
     weight_shape: float = opt(1.0, "arms + estimate_shape: weight of the shape step's prior |d beta|^2 (per video, "
                                    "betas in shape-space standard deviations) against the 2D terms (metres at the "
                                    "signer, summed over the video's frames); lower lets the image move the shape "
@@ -241,10 +197,8 @@ def supervision(keypoints: pa.Table, body_valid: np.ndarray, cam: np.ndarray, mi
     not finite, frames without a pose, a body or a camera, and (unless off_image) keypoints outside the frame.
 
     Why leave the off-frame ones out: MediaPipe still places a wrist the frame cuts off, from the visible body, and
-    its visibility there can pass min_conf; fitted, such a guess pulls the arm with the weight of a seen joint. On
-    the shared clips (benchmarks/realvideo.py, final table, arm joints against the in-frame keypoints, % of the
-    box) leaving them out brought asl_wrong_what's right elbow from 3.07 to 2.21 and asl_house's from 3.10 to 2.83.
-    """
+    its visibility there can pass min_conf; fitted, such a guess pulls the arm with the weight of a seen joint
+    (docs/decisions.md)."""
     kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)[:, list(SUPERVISED_MEDIAPIPE)]
     conf = schemas.column_to_numpy(keypoints, "keypoints_conf", np.float64)[:, list(SUPERVISED_MEDIAPIPE)]
     detected = keypoints.column("pose_detected").to_numpy(zero_copy_only=False).astype(bool)
@@ -513,7 +467,7 @@ def arm_fit_weights(settings: RefineSettings) -> ArmFitWeights:
 def _refine_arms(aligned: pa.Table, hands: pa.Table | None, params: dict[str, np.ndarray], rest: np.ndarray,
                  cam: np.ndarray, focal: np.ndarray, principal: np.ndarray, kp: np.ndarray, conf: np.ndarray,
                  body_model: Any, settings: RefineSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`refine.joints = "arms"` (operators/arm_fit.py). Updates params["transl"] and (estimate_shape) params["betas"]
+    """`refine.joints = "arms"` (operators/fit/arm_fit.py). Updates params["transl"] and (estimate_shape) params["betas"]
     in place; returns (body_pose (N, 21, 3), cam (N, 3) with the fitted scale, focal (N, 2) px)."""
     hand_uv, hand_w = hand_targets(hands, aligned, settings.min_hand_score, cam)
     ok = finite_rows(cam) & (cam[:, 0] > 0)

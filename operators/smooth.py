@@ -1,78 +1,44 @@
-"""smooth: multi-order Whittaker-Henderson smoothing of every SMPL-X parameter (paper step 5), solved exactly.
+"""smooth: temporal smoothing of every SMPL-X parameter (paper step 5), as an explicit list of passes over a shard.
 
-For each channel y (T,) of a segment, minimise
-    sum_t w_t (x_t - y_t)^2 + l1 |D1 x|^2 + l2 |D2 x|^2 + l3 |D3 x|^2
-(D_k the k-th finite difference, per frame). The normal equations (W + sum_k l_k D_k^T D_k) x = W y are
-symmetric positive definite and banded with bandwidth 3, so `scipy.linalg.solveh_banded` (banded Cholesky) gives
-the exact minimiser in O(T) per channel, and one factorisation serves every channel that shares the weights.
+`smoothing_passes` says the order:
+1. `whittaker_pass`: every parameter smoothed on its own by the exact multi-order Whittaker-Henderson smoother
+   (operators/fit/temporal.py: min sum_t w_t (x_t - y_t)^2 + sum_k l_k |D_k x|^2, banded Cholesky, O(T)), with
+   derivative weights per channel group and data weights per frame; then the forearms re-solved in closed form
+   (`operators.align.realign_forearms`) so that the smoothed wrists carry exactly the smoothed hand orientation and
+   the wrist twist stays anatomical;
+2. `arm_image_pass` (`smooth.image_pass`): the shoulders and elbows of all frames refitted to the 2D evidence the
+   refinement used, with the temporal penalty on the joint positions (operators/fit/arm_pass.py), because the arm
+   composed of separately smoothed rotations drifts off the image;
+3. `finger_pass` (`smooth.finger_pass`): each hand's MCP and PIP rotations refitted to the hand landmarks at each
+   video's measured noise, with the smoother's own motion prior (operators/fit/finger_pass.py), because a smoother
+   with the same weight in every direction smooths away the handshapes the image pins down.
 
-What each weight does. Far from segment ends and with a constant data weight w the smoother is a linear filter
-with gain H(f) = w / (w + sum_k l_k (2 sin(pi f / fps))^(2k)) at frequency f: 1 at f = 0, falling with f; the
--3 dB frequency (H = 1/sqrt(2)) is where sum_k l_k x^k = (sqrt(2) - 1) w, x = 4 sin^2(pi f / fps)
-(`cutoff_hz`). The l_k are configured per frame at 30 fps (REFERENCE_FPS), and every difference is taken at the
-frames' real times (`difference_stencils`: k! (1/30 s)^k times the k-th divided difference over each window's
-timestamps, `sampling_times`): at equal steps of 1 / fps that is each video's l_k x (fps / 30)^(2k)
-(`frame_rate_scale`, the same integral of squared derivatives), so every cut-off below holds in Hz at any frame
-rate: within 3 % from 24 to 60 fps for every group; at 15 fps (Nyquist 7.5 Hz) within 4 % for the 2.3-2.6 Hz groups,
-up to 21 % higher for the 4-4.5 Hz ones. Where the steps are not equal (a phone's variable frame rate, dropped
-frames) the differences are still the derivatives' estimates, so a dropped frame does not read as a jump in speed; a
-container clock's rounding (steps within STEP_ROUNDING_S of the median) is not taken for a change of rate. The
-velocity term l1 pulls towards a constant (a lone l1 = 1 has its -3 dB at 3.1 Hz at 30 fps, and it bends a straight
-line inside a gap towards the neighbours' mean), l2 towards straight lines, l3 towards parabolas (neither bends a
-line). Defaults at 30 fps, for w = 1 (a sure frame; a lower w lowers the cut-off):
+Derivative weights. The configured l_k are per frame at 30 fps (`temporal.REFERENCE_FPS`) and every difference is
+taken at the frames' real times (`temporal.difference_stencils`), so each group's -3 dB frequency
+(`temporal.cutoff_hz`) holds in Hz at any frame rate and across dropped frames; a container clock's rounding is not
+taken for a change of rate. The body's (l1, l2, l3) are `smooth.weight_velocity/acceleration/jerk`; the other groups
+take multiples of them: hands and the wrists' global rotations (hand_multiplier; under the arm pass with the 16
+hand landmarks, the wrists take the pass's scale instead), jaw and eyes (jaw_multiplier, for mouthings at the
+syllable rate of speech and blinks), expression (expression_multiplier, so a brief brow raise survives),
+translation + weak camera (translation_multiplier) and shape (shape_multiplier). With `smooth.hand_noise_adaptive`
+the finger weights are scaled per video and hand by (sigma / hand_reference_noise_deg)^2, at most 1, sigma the hand
+estimator's measured finger noise (`fit.noise.finger_noise_deg`): the lambda is a noise-to-signal variance ratio, so
+an estimator that jitters less is smoothed less. Where each default comes from: docs/decisions.md.
 
-| group (channels) | lambdas (l1, l2, l3) | -3 dB at 30 fps |
-|---|---|---|
-| body: pelvis + 21 body joints (6D) | smooth.weight_velocity/acceleration/jerk = (0, 2, 10) | 2.61 Hz |
-| hands: 15 finger joints per side, and the wrists' global rotations (6D) | body x hand_multiplier 2 | 2.27 Hz |
-| wrists, refine.joints = arms + image pass (it turns them) | hand x image_pass_temporal_scale 0.03 | 4.49 Hz |
-| jaw (6D) | body x jaw_multiplier 0.1 | 4.07 Hz |
-| expression (10 coefficients) | body x expression_multiplier 0.2 | 3.56 Hz |
-| translation + weak-perspective camera | body x translation_multiplier 1 | 2.61 Hz |
-| betas (shape) | body x shape_multiplier 100 | 0.97 Hz |
+Data weights per frame and group (`frame_weights`; a caller can hand its own to `smooth_tables(..., weights=...)`):
+body-like groups the body score where the body estimator found the signer, else 0; hands the hand score for
+hand-estimator frames, smooth.fallback_weight x the body weight for body-fallback hands, 0 for interpolated and
+missing hands (the smoother fills them from the neighbours); the jaw, eyes and expression the face operator's score
+where its fit counts, the body's weight where the body estimator gives the face, 0 for a neutral face.
 
-The body, hand, translation and shape weights are those measured on the synthetic benchmark before
-(benchmarks/integration.py, jitter reduction >= 80%). Jaw and expression have weights of their own, chosen from
-published rates, not from clips: mouthings and mouth gestures follow the syllable rate of speech (about 4-5 Hz),
-so the jaw (and the eyes, for blinks) keeps about 4 Hz; non-manual markers (brow raise/furrow, 100-300 ms onsets)
-keep 3.6 Hz, so that a 0.3 s brow raise survives (the shape's 0.97 Hz, used for the expression before, flattened it).
+Segments: the whole shard is one banded system; difference rows whose window crosses a video boundary or a cut are
+left out, so no information leaks across it. A cut is a signer track change, a signer box jump (centre or height
+change > `smooth.cut_threshold` x box height), a shape jump (|delta betas| > `smooth.betas_cut_threshold`), or a
+run of frames without a body longer than `smooth.max_gap_s`. Frames of such a run, and runs at the start or end of
+a segment, are passed through as they are; shorter runs inside a segment are filled from both sides.
 
-- The fingers' weights follow each video's measured noise (`smooth.hand_noise_adaptive`, default on): the
-  lambda is a noise-to-signal variance ratio, so the finger lambdas are scaled per video and hand by
-  (sigma / smooth.hand_reference_noise_deg)^2, at most 1, sigma the hand estimator's frame-to-frame finger noise
-  (`finger_noise_deg`: the MAD of the third differences over detected runs, / sqrt(20)). The configured weights
-  were chosen on the synthetic hand estimator, whose noise is 7 degrees per component (measured back by
-  finger_noise_deg: 7.1 / 6.9); the embedded MediaPipe hands measure 2.6 / 2.7 (asl_house), 1.2
-  (asl_wrong_what) and 6.6 degrees (selfie_signing, fast signing inflating it), so their fingers are smoothed
-  0.14x / 0.03x / 0.9x as hard. The reference is the synthetic estimator's (a statement about that benchmark,
-  not chosen on the shared clips).
-- The finger image pass (`smooth.finger_pass`, default on; operators/smooth_fingers.py) then re-fits each hand's
-  MCP and PIP rotations of all frames to the hand estimator's 2D landmarks: the per-frame estimates at their
-  measured noise (the same sigma as above), the landmarks at theirs (measured the same way, in hand sizes), and the
-  motion prior of these finger weights (lambda / hand_reference_noise^2). Without landmarks it is this smoother
-  again; with them, the directions the image sees keep the image's handshape. Shared clips
-  (benchmarks/realvideo.py, hand joints vs the landmarks after smoothing, hand sizes, pass off -> on): asl_house
-  0.120 / 0.105 -> 0.101 / 0.093, asl_wrong_what 0.117 -> 0.104, selfie_signing 0.200 -> 0.168; synthetic
-  (benchmarks/integration.py 20 x 150) hands PA-MPVPE 2.19 / 2.12 -> 1.99 / 1.97 mm.
-- Data weights per frame and group (`frame_weights`, the solver's per-frame input; a caller can hand its own to
-  `smooth_tables(..., weights=...)`): body-like groups w = body_score where the body estimator found the signer,
-  else 0; hands w = hand score for hand-estimator frames, smooth.fallback_weight x the body weight for
-  body-fallback hands, 0 for interpolated and missing hands (no evidence: the smoother fills them from the
-  neighbours; their values are never used).
-- Segments: the whole shard is one banded system; difference rows whose window crosses a video boundary or a
-  cut are left out, so no information leaks across it. A cut is a signer track change, a signer box jump (centre
-  or height change > `smooth.cut_threshold` x box height), a shape jump (|delta betas| >
-  `smooth.betas_cut_threshold`), or a run of frames without a body longer than `smooth.max_gap_s`. Frames of such
-  a run, and runs at the start or end of a segment (nothing to interpolate between), are passed through as they
-  are (no evidence, nothing to smooth); shorter runs inside a segment are filled by the smoother from both sides.
-- The face (issue 11): the jaw and the eye rotations (jaw group) and the expression (expression group) take the
-  face's data weights: the face operator's score where its fit counts, the body's weight where the body estimator
-  gives the face (face.source = "body"), 0 for a neutral (missing, poor, disabled) face, which the smoother fills
-  from its neighbours inside a segment (the frame keeps face_valid = false).
-- Rotations are smoothed as 6D (first two rotation-matrix columns, no double cover, continuous) and mapped back
-  to SO(3) by Gram-Schmidt; hand poses on the full pose (stored + hands_mean). The wrists' global rotations are
-  smoothed too (hand weights) and the forearms re-solved in closed form (`operators.align.realign_forearms`) so
-  that the smoothed wrists carry exactly the smoothed hand orientation and the wrist twist stays anatomical.
+Rotations are smoothed as 6D (first two rotation-matrix columns: no double cover, continuous) and mapped back to
+SO(3) by Gram-Schmidt; hand poses on the full pose (stored + hands_mean).
 """
 from __future__ import annotations
 
@@ -155,15 +121,15 @@ class SmoothConfig:
                                           "between consecutive frames", min=0)
     image_pass: bool = opt(True, "after smoothing, re-fit the shoulders and elbows of all frames to the 2D evidence "
                                  "the refinement used, with the smoother's temporal weights on the joint positions "
-                                 "(operators/smooth_image.py), so that smoothing does not undo the image fit")
+                                 "(operators/fit/arm_pass.py), so that smoothing does not undo the image fit")
     image_pass_iterations: int = opt(5, "Levenberg-Marquardt iterations of the image-consistency pass, at most "
                                          "(it stops when converged)", min=0, max=10000)
     image_pass_temporal_scale: float = opt(0.03, "the image-consistency pass's velocity/acceleration/jerk weights on "
                                                 "the joint positions = the body weights x this (chosen on the "
-                                                "synthetic ground truth; operators/smooth_image.py)", min=0)
+                                                "synthetic ground truth; operators/fit/arm_pass.py)", min=0)
     finger_pass: bool = opt(True, "after smoothing (and the image pass), re-fit each hand's MCP and PIP rotations "
                                   "(10 of its 15 finger joints) of all frames to the hand estimator's 2D landmarks, at each video's measured "
-                                  "landmark noise, with the smoother's motion prior (operators/smooth_fingers.py), "
+                                  "landmark noise, with the smoother's motion prior (operators/fit/finger_pass.py), "
                                   "so that smoothing keeps the handshapes the image shows")
     finger_pass_iterations: int = opt(2, "Gauss-Newton iterations of the finger image pass (it starts at the smoothed "
                                          "fingers; 4 changed no figure of benchmarks/realvideo.py by more than 0.001 "
@@ -202,7 +168,7 @@ class SmoothSettings:
     min_keypoint_confidence: float
     off_image_keypoints: bool
     hand_targets: bool
-    #: `refine.joints = "arms"`: the hand targets are the hand estimator's 16 hand landmarks (operators/arm_fit.py).
+    #: `refine.joints = "arms"`: the hand targets are the hand estimator's 16 hand landmarks (operators/fit/arm_fit.py).
     full_hand_targets: bool
     weight_hand_2d: float
     min_hand_score: float

@@ -1,5 +1,4 @@
-"""A hand's global rotation (and, `fit_hand_pose_2d`, its finger articulation) made consistent with its 2D landmarks
-(issue 9, part 2).
+"""A hand's global rotation (and, `fit_hand_pose_2d`, its finger articulation) made consistent with its 2D landmarks.
 
 MediaPipe Hands regresses its world landmarks (metres, from which `hand_ik.lift_hands` takes the wrist rotation)
 apart from its image landmarks, and the two disagree: the avatar's hand, drawn with the world-landmark rotation,
@@ -27,7 +26,7 @@ estimators' published accuracy, not on the shared clips):
 - GN_ITERATIONS = 12 Levenberg-Marquardt steps (converged to < 1e-9 rad on the synthetic round trip in
   tests/operators/test_hand_image_fit.py).
 Vectorised over hands (closed-form Jacobians of the weak projection, rotation updated on the left,
-R <- exp(delta) R); no loop over frames. ~1-2 ms per batch of 16 hands on one CPU thread.
+R <- exp(delta) R), damped Gauss-Newton steps (`fit.solvers.damped_gauss_newton_step`); no loop over frames.
 """
 from __future__ import annotations
 

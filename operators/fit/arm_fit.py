@@ -1,11 +1,9 @@
-"""The arm-chain fit of `refine.joints = "arms"` (issue 9): the whole arm and the camera put on the 2D evidence.
+"""The arm-chain fit of `refine.joints = "arms"`: the whole arm and the camera put on the 2D evidence.
 
 The paper's refinement frees the shoulders only; `shoulders_elbows` frees the elbows too. Neither can move the
 SHOULDER JOINTS (their positions hang from the collars and the camera), nor make the avatar's hand the size the
-image shows it. Measured on the shared clips (benchmarks/realvideo.py, refine table): the shoulders stay 3-8 px off
-their keypoints, and on the close-range selfie clip the avatar's hand is 38 px long where the hand estimator sees
-86 px, because a weak-perspective camera draws a hand 0.3 m in front of the torso at the torso's scale. This fit
-frees what those errors need, for all frames of a shard at once (independent except for the focal length):
+image shows it (a weak-perspective camera draws a hand 0.3 m in front of the torso at the torso's scale; the
+figures are in docs/decisions.md). This fit frees what those errors need, for all frames of a shard at once (independent except for the focal length):
 
     collars, shoulders, elbows: (N, 2, 3) local rotations   -> the shoulder joints move (collars), the arms aim
     `perspective` only: shift (N, 2) m, log s (N,)          -> the root's lateral position (transl x, y) and the
@@ -34,9 +32,8 @@ own 2D size (`hand_targets_at_scale`): the hand is placed and turned as seen, no
 have. Every term is in metres at the signer (pixels / s), so no weight depends on resolution or distance.
 
 The shape step. The body estimator's shape need not be the one the image shows: the embedded body backend fits its
-betas to MediaPipe's metric world landmarks, and on the shared clips the avatar's elbow then falls short of its
-keypoint ALONG the upper arm on five of the six clip sides (by 4-8 px at the refine stage with the hand targets off,
-6-11 px with them; sideways by 0.4-2 px): no rotation makes a bone longer. So the betas of each video get one step d
+betas to MediaPipe's metric world landmarks, and the avatar's elbow can then fall short of its keypoint ALONG the
+upper arm: no rotation makes a bone longer. So the betas of each video get one step d
 beta (all K = 10 by default), with a Gaussian prior of SHAPE_DELTA_SIGMA shape-space standard deviations around the
 estimator's and the betas clamped to +-SHAPE_BETA_LIMIT. It is exact, not linearised: the rest joints are linear in
 the betas (J_shapedirs) and FK at fixed rotations is linear in the rest skeleton, so every bone and the collars' posed
@@ -45,8 +42,7 @@ size is not observable from one view (a larger signer farther away looks the sam
 image shows move. The shape is fitted in a first pass on SHAPE_FRAMES_PER_VIDEO frames spread over each video
 (`spread_frames`; each standing for its share of the video's frames), with their arms and camera free too, then every
 frame is fitted on that shape: a per-video quantity needs a few views, and its K columns would double every frame's
-normal equations. On the shared clips it brings the elbows 0.4-0.7 % of the box nearer their keypoints and the
-shoulders 0.1-0.6 % (benchmarks/realvideo.py; figures in operators/refine.py).
+normal equations.
 
 Constants (chosen from anatomy and units, not on the shared clips):
 - w_hand = 1: each detected 2D point counts once, by its detector's confidence (a pose keypoint by its
@@ -63,8 +59,8 @@ Constants (chosen from anatomy and units, not on the shared clips):
   backend's); SHAPE_FRAMES_PER_VIDEO = 16 is a cost bound (the synthetic round trip recovers the bone lengths to
   4 mm from 16 frames).
 Solved by batched Levenberg-Marquardt (`_ChainProblem`): closed-form Jacobians, one small normal-equation block per
-frame, the focal length eliminated per video by its Schur complement; `iterations` steps (5 converge on the shared
-clips and on the synthetic round trips of tests/operators/test_arm_fit.py).
+frame, the per-video focal length and shape eliminated by their Schur complement (`solvers.solve_shared`), a step
+kept per video where it lowers the objective (`solvers.next_damping`); at most `iterations` steps.
 """
 from __future__ import annotations
 
@@ -93,8 +89,8 @@ ROBUST_EPS_PX = 1.0
 SHAPE_DELTA_SIGMA = 1.0
 SHAPE_BETA_LIMIT = 3.0
 #: Frames per video of the shape pass (`fit_arm_chains`), spread over the video: a cost bound (the shape's columns
-#: about double a frame's normal equations), not an accuracy one (the synthetic round trip recovers the bone lengths
-#: to 4 mm from 16 frames; tests/operators/test_arm_fit.py).
+#: about double a frame's normal equations), not an accuracy one (tests/operators/test_arm_fit.py recovers the bone
+#: lengths from 16 frames).
 SHAPE_FRAMES_PER_VIDEO = 16
 
 

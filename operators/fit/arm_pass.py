@@ -1,8 +1,8 @@
-"""The smoother's final image-consistency pass (issue 10, "smoothing must not undo the image fit").
+"""The smoother's arm image pass: smoothing must not undo the image fit.
 
 The Whittaker smoother (operators/smooth.py) smooths every rotation of the kinematic chain on its own; composed
-down the arm, the smoothed shoulders, elbows and wrists drift off the image evidence the refinement had fitted
-(selfie_signing: right wrist 16.7 px after refinement, 27.3 px after smoothing). This pass runs after it and
+down the arm, the smoothed shoulders, elbows and wrists drift off the image evidence the refinement had fitted.
+This pass runs after it and
 re-fits the arm chains of ALL frames of a shard at once, with the temporal penalty on what the image sees, the
 joint POSITIONS, instead of on each rotation:
 
@@ -13,11 +13,11 @@ joint POSITIONS, instead of on each rotation:
 
 - data: the pose keypoints of shoulders, elbows, wrists (confidence >= refine.min_keypoint_confidence) and, with
   `refine.joints = "shoulders_elbows"`, the hand estimator's wrist and knuckles (times refine.weight_hand_2d),
-  with `refine.joints = "arms"` its 16 hand landmarks (`arm_fit.hand_targets`) - the same targets and weights as
-  the refinement (`refine.supervision`, `refine.hand_supervision`);
+  with `refine.joints = "arms"` its 16 hand landmarks (`evidence.hand_targets`) - the same targets and weights as
+  the refinement (`refine.supervision`, `evidence.hand_supervision`);
 - temporal: the smoother's own body weights (smooth.weight_velocity / acceleration / jerk) times
   `smooth.image_pass_temporal_scale` (default 0.03), at each video's frame rate as the smoother's
-  (`smooth.difference_stencils`, the same in Hz at any rate); difference windows that cross a segment (cut or video
+  (`temporal.difference_stencils`, the same in Hz at any rate); difference windows that cross a segment (cut or video
   boundary) are left out, as in the smoother. Against a data weight c ~ 1, l2 = 2 x 0.03 and l3 = 10 x 0.03
   weigh as much as the data where l2 x^2 + l3 x^3 = 1, x = (2 sin(w / 2))^2: w = 1.28 rad/frame, 6.1 Hz at 30 fps
   (the parameter smoother's body jerk term alone: 3.2 Hz);
@@ -36,24 +36,16 @@ else is the smoother's.
 
 Solved by Levenberg-Marquardt over all frames at once (`solve_arm_pass`): additive steps on the rotation vectors
 through SO(3)'s right Jacobian (`point_jacobians`, closed form), and the temporal terms are M^T (P x I) M with P the
-smoother's own banded penalty (`smooth.penalty_bands`), so the Gauss-Newton normal equations of each arm are
+smoother's own banded penalty (`temporal.penalty_bands`), so the Gauss-Newton normal equations of each arm are
 block-banded (9 unknowns per frame, a frame coupled to the next three) and one `solveh_banded` call solves both
-arms exactly per iteration. `image_pass_cost` evaluates the objective directly (the tests check the normal
-equations against autograd of it). At most IMAGE_PASS_ITERATIONS = 5 iterations (`smooth.image_pass_iterations`);
-it stops early when a step gains less than CONVERGED of the objective. 5 give the figures of 10 and 40 to 3-4
-digits on the shared clips and the synthetic benchmark; the chain then takes 719 us/frame there (smooth 432).
+arms exactly per iteration (`solvers.banded_step`); a step is kept only where it lowers the objective
+(`solvers.next_damping`). `image_pass_cost` evaluates the objective directly (the tests check the normal equations
+against autograd of it). At most `smooth.image_pass_iterations` iterations; it stops early when a step gains less
+than CONVERGED of the objective.
 
-Why not Adam (the pass's first solver, 50 steps at lr 1e-2): it stopped far from the minimum, and the stop acted as
-an unstated prior towards the smoothed pose. Converged, the same objective with the old w_reg = 1e-3 fitted the 2D
-much better on the shared clips but moved the arms along what one view cannot see (synthetic ground truth,
-benchmarks/integration.py 20 x 150: body PA-MPVPE 7.62 -> 8.00 mm, MPJPE 15.41 -> 16.15 mm, arm joints 17.21 ->
-18.08 mm); w_reg = 1e-2 (from units, above) gives 7.51 mm, 15.19 mm and 16.69 mm, better than Adam on every figure,
-and 3e-2 7.53 / 15.25 / 16.81. The temporal scale was then chosen on the same synthetic benchmark (w_reg 1e-2):
-scale 0.1 / 0.03 / 0.01 -> body PA-MPVPE 7.51 / 7.48 / 7.50 mm, MPJPE 15.19 / 15.12 / 15.17 mm, arm joints 16.69 /
-16.59 / 16.63 mm, jitter reduction 0.985 / 0.979 / 0.970: 0.03, the lowest 3D error (the differences are small; the
-shared clips were not used to choose it). Shared clips after smoothing (benchmarks/realvideo.py, worst arm joint,
-% of the box; Adam -> this solver): asl_house 3.94 / 3.79 -> 3.13 / 3.15, asl_wrong_what right 4.26 -> 3.07,
-selfie_signing right 3.33 -> 3.05.
+Levenberg-Marquardt rather than a first-order solver: stopped early, a first-order solver acts as an unstated prior
+towards the smoothed pose; converged, the prior is the stated w_reg. The measurements that chose IMAGE_PASS_REG and
+`smooth.image_pass_temporal_scale` are in docs/decisions.md (benchmarks/integration.py).
 """
 from __future__ import annotations
 
@@ -101,11 +93,11 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
     global_orient (N, 3), body_pose (N, 21, 3) radians (the smoother's output, float64); rest_joints (N, 55, 3) m;
     transl (N, 3) m; cam (N, 3) (s px/m, tx, ty); keypoints_2d (N, 6, 2) px and conf (N, 6) from
     `refine.supervision` (SUPERVISED order); hand_targets (N, 2, 5, 2) px and hand_weights (N, 2) from
-    `refine.hand_supervision`; wrist_glob (N, 2, 3, 3) the wrists' (smoothed) global rotations; segment (N,) int
+    `evidence.hand_supervision`; wrist_glob (N, 2, 3, 3) the wrists' (smoothed) global rotations; segment (N,) int
     smoothing segments (one id per (video, segment) of the shard); lambdas (3,) velocity, acceleration, jerk.
     hand_offsets: (N, 2, K, 3) m, camera frame: the hand points' offsets from the wrist, when hand_targets are
     (N, 2, K, 2) other than the wrist and knuckles (`refine.joints = "arms"`: the 16 hand joints,
-    `arm_fit.hand_offsets`); None: the wrist and knuckles from the rest pose and wrist_glob.
+    `arm_chain.hand_offsets`); None: the wrist and knuckles from the rest pose and wrist_glob.
     fit_wrists: also turn each wrist's global rotation (a world-frame rotation per frame and side, the hand's
     points turning with it about the wrist) to the hand landmarks, with the same temporal terms: the smoother's
     wrist orientation, fitted to the image again (`refine.joints = "arms"`, whose targets pin the orientation down).
@@ -346,7 +338,7 @@ def normal_equations(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: 
     blocks[0] = (rows_w.transpose(-1, -2) @ rows).numpy()
     g = (rows_w.transpose(-1, -2) @ (uv - target).reshape(n, 2, -1, 1))[..., 0].numpy()   # (N, 2, q)
     # The temporal terms sum_k l_k |D_k M|^2 on the moving points M (the elbow and the followed hand points) are
-    # M^T (P x I) M with P = sum_k l_k D_k^T D_k, the smoother's banded penalty (`smooth.penalty_bands`, windows
+    # M^T (P x I) M with P = sum_k l_k D_k^T D_k, the smoother's banded penalty (`temporal.penalty_bands`, windows
     # inside one segment): linearised, H[t + d, t] += P[t + d, t] A_{t+d}^T A_t with A_t = d M_t / d x_t, and
     # g += A^T (P M).
     follow = [0] + [2 + i for i in problem.temporal_hand]

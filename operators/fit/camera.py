@@ -1,10 +1,9 @@
-"""The run's camera (issue 9, part 4): the paper's weak perspective, or a perspective pinhole for phone video.
+"""The run's camera: the paper's weak perspective, or a perspective pinhole for phone video.
 
 Config `body.camera`:
 - `weak_perspective` (the paper's): u = s x + tx, v = s y + ty with `camera_weak_perspective` (s px/m, tx, ty), for
   camera-frame points (transl applied). Depth does not change the image: a hand reaching towards the camera
-  keeps its size, which fails at close range (selfie video: the signer's hand 2x the size the torso's scale
-  predicts, measured on shared/selfie_signing).
+  keeps its size, which fails at close range (selfie video: the signer's hand is drawn far smaller than seen).
 - `perspective`: u = fx x / z + cx, v = fy y / z + cy with `camera_focal_px` (fx, fy) and `camera_principal_px`
   (cx, cy), the same points. The focal length comes from the body estimator when it gives one (SMPLer-X-style
   ONNX: its virtual camera scaled to the full image), else from `body.fov_deg`, the field of view along the
@@ -14,16 +13,10 @@ Config `body.camera`:
 In both, `camera_weak_perspective` is kept consistent: s = f / (pelvis depth), (tx, ty) = the principal point, so
 that the paper's weak projection is the perspective one linearised at the pelvis's depth.
 
-Measured (benchmarks/realvideo.py, embedded default, final table, worst arm joint % of the signer box / hand
-joints in hand sizes). With the paper's shoulder-only refinement, weak_perspective -> perspective: asl_house L
-2.26 / 0.281 -> 4.49 / 0.817, R 2.52 / 0.289 -> 4.21 / 0.762; asl_wrong_what L 1.94 -> 2.98, R 4.12 / 0.327 ->
-4.48 / 1.014; selfie_signing L 5.45 -> 3.34, R 4.27 / 0.960 -> 4.86 / 1.391: the embedded body estimator's 3D comes
-from MediaPipe's world landmarks, and through the nominal phone focal its hands land too near the camera (drawn
-1.4-1.7x their seen size). With `refine.joints = "arms"`, which estimates one focal length per video from how large
-the hands are seen against how far the arm can reach (operators/arm_fit.py), `perspective` wins: hands 0.146 /
-0.122, 0.155, 0.279 hand sizes (weak perspective with `arms`: 0.19 / 0.17, 0.29, 0.73), and on the synthetic
-ground truth the pinhole lowers every 3D error (operators/refine.py). So `perspective` is the default;
-`weak_perspective` stays for body estimators that only give a weak camera and for the paper's setting.
+`perspective` is the default: with `refine.joints = "arms"`, which estimates one focal length per video from how large
+the hands are seen against how far the arm can reach (operators/fit/arm_fit.py), the pinhole puts the hands where
+they are seen and lowers every 3D error on the synthetic ground truth (docs/decisions.md). `weak_perspective` stays
+for body estimators that only give a weak camera and for the paper's setting.
 
 Every function is vectorised over frames and keeps dtype.
 """

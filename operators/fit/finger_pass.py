@@ -1,10 +1,9 @@
-"""The smoother's finger image pass (issues 9 and 10: "smoothing that keeps handshapes").
+"""The smoother's finger image pass: smoothing that keeps the handshapes the image shows.
 
 The Whittaker smoother (operators/smooth.py) smooths each finger rotation on its own, with the same weight in every
 direction. But the image sees some directions of a finger's rotation (bending in the image plane) far better than
 others (bending towards the camera, twist about the bone), and a fast handshape change is then smoothed away where
-the image had pinned it: on the shared clips the 2D Procrustes-aligned hand error against the hand estimator's
-landmarks grew 20-120 % from refinement to smoothing. This pass runs after the arm pass (operators/smooth_image.py)
+the image had pinned it. This pass runs after the arm pass (operators/fit/arm_pass.py)
 and re-fits each hand's MCP and PIP rotations (10 of its 15 joints), over all frames of a shard at once, to the
 hand estimator's 2D landmarks together with the per-frame estimates the smoother smoothed, under the smoother's own
 motion prior:
@@ -16,25 +15,21 @@ motion prior:
 
 - 2D data: the landmarks of each finger's PIP and DIP joints (the knuckles and the wrist hang from the wrist, which
   this pass keeps), in the run's camera (weak perspective: the targets scaled about the wrist to the avatar hand's
-  2D size, `arm_fit.hand_targets_at_scale`, as the arm pass does); c_t the hand score where the hand came from the
-  hand estimator (`arm_fit.landmark_targets`), else 0; h_t the frame's 2D hand size (wrist -> middle knuckle, px).
+  2D size, `evidence.hand_targets_at_scale`, as the arm pass does); c_t the hand score where the hand came from the
+  hand estimator (`evidence.landmark_targets`), else 0; h_t the frame's 2D hand size (wrist -> middle knuckle, px).
   The DIP joint's rotation moves only the fingertip, which the avatar does not have (SMPL-X's hand joints end at the
   DIP; a tip is an extrapolation), so it keeps the smoother's value;
 - sigma_v: each video's and hand's own landmark noise per coordinate, in hand sizes (`landmark_noise_hand_sizes`,
-  `smooth.hand_landmark_noise`: the robust scale of the landmarks' third differences over detected runs, their image
-  positions over the video's median hand size - the residuals are against positions; the wrist-relative offsets
-  measured first counted the wrist's noise into every landmark's), clipped to [SIGMA_2D_FLOOR,
-  hand_image_fit.SIGMA_2D] (0.1 hand sizes, the per-frame fit's own assumption); fewer than MIN_NOISE_WINDOWS
-  windows: SIGMA_2D. Fast real motion would inflate the estimate (towards smoothing); on the shared clips the
-  second to fourth differences agree, i.e. the landmarks' jitter is white noise: asl_house 0.021 / 0.020,
-  asl_wrong_what 0.012, selfie_signing 0.071 (the wrist-relative estimate gave 0.025 / 0.023, 0.017, 0.11). On the
-  synthetic benchmark the change moved no figure by more than 0.01 mm; on the shared clips hands after smoothing
-  0.089 / 0.080, 0.095, 0.153 -> 0.088 / 0.078, 0.090, 0.147 hand sizes;
+  `noise.hand_landmark_noise`: the robust scale of the landmarks' third differences over detected runs, their image
+  positions over the video's median hand size - the residuals are against positions, and wrist-relative offsets
+  would count the wrist's noise into every landmark's), clipped to [noise.SIGMA_2D_FLOOR, noise.SIGMA_2D] (0.1 hand
+  sizes, the per-frame hand fit's own assumption); fewer than MIN_NOISE_WINDOWS windows: SIGMA_2D. Fast real motion
+  would inflate the estimate (towards smoothing);
 - the estimates: the refined table's finger rotations with the smoother's data weights e_t (the hand score, the
   fallback weight, 0 for interpolated and missing hands) and the smoother's noise estimate sigma_e
-  (`smooth.finger_noise_deg`, `hand_noise_scale`: hand_reference_noise_deg x sqrt(factor));
+  (`noise.finger_noise_deg`, `hand_noise_scale`: hand_reference_noise_deg x sqrt(factor));
 - motion prior mu = the smoother's finger lambdas / hand_reference_noise^2 x `smooth.finger_pass_temporal_scale`
-  (default 1), at each video's frame rate as the smoother's (`smooth.difference_stencils`): the smoother's cost
+  (default 1), at each video's frame rate as the smoother's (`temporal.difference_stencils`): the smoother's cost
   sum w |x - y|^2 + l |D x|^2 in units of its reference noise s (data weight 1 is a noise of s) is
   sum |x - y|^2 / s^2 + (l / s^2) |D x|^2, so l / s^2 is a statement about the motion alone
   (jerk standard deviation 1 / sqrt(mu_3) = 1.6 degrees per frame^3), re-used here. Without landmarks the pass IS
@@ -44,12 +39,9 @@ motion prior:
 Solved by Gauss-Newton on the rotation vectors (additive steps; the chain rule through the right Jacobian,
 `kinematics.rotations.so3_right_jacobian`), starting at the smoother's output: a finger's two fitted joints move only
 its own two points, so the normal equations split into five independent systems per hand, each banded (6 unknowns
-per frame, the motion prior coupling a frame to the next three); `scipy.linalg.solveh_banded` solves them exactly,
-O(T) per iteration, all fingers of a hand in one call. No loop over frames. ITERATIONS = 2: the start is close, and 4
-changed no shared-clip figure by more than 0.001 hand sizes. Measured (pass off -> on): shared clips, hand joints
-after smoothing 0.120 / 0.105, 0.117, 0.200 -> 0.101 / 0.093, 0.104, 0.168 hand sizes (asl_house, asl_wrong_what,
-selfie_signing); synthetic (benchmarks/integration.py 20 x 150) hands PA-MPVPE 2.19 / 2.12 -> 1.99 / 1.97 mm, body
-7.64 -> 7.62 mm, jitter reduction 0.983, chain 810 us/frame.
+per frame, the motion prior coupling a frame to the next three); one banded Cholesky (`solvers.banded_step`) solves
+them exactly, O(T) per iteration, all fingers of a hand in one call, with a small Levenberg shift
+(`solvers.levenberg_shift`). No loop over frames. ITERATIONS = 2: the start is close (docs/decisions.md).
 """
 from __future__ import annotations
 

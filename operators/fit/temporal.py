@@ -255,7 +255,7 @@ def smooth_rotations(rotmats: torch.Tensor, weights: np.ndarray, seg: np.ndarray
 def point_differences(points: torch.Tensor, segment: torch.Tensor, order: int,
                  stencil: np.ndarray | None = None) -> torch.Tensor:
     """k-th finite differences over frames of points (N, ...) with windows inside one segment: (N - k, ...).
-    stencil: optional (N - k, k + 1) coefficients per window (`smooth.difference_stencils`); None: the plain ones."""
+    stencil: optional (N - k, k + 1) coefficients per window (`temporal.difference_stencils`); None: the plain ones."""
     n = points.shape[0]
     c = torch.tensor(np.asarray(DIFFERENCE_STENCILS[order] if stencil is None else stencil, np.float64),
                      dtype=points.dtype).expand(n - order, order + 1)

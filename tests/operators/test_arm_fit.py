@@ -1,4 +1,4 @@
-"""Issue 9: the arm-chain fit of `refine.joints = "arms"` (operators/arm_fit.py) on exactly known synthetic inputs:
+"""Issue 9: the arm-chain fit of `refine.joints = "arms"` (operators/fit/arm_fit.py) on exactly known synthetic inputs:
 known pose and camera -> projections -> fit -> recovered, under both cameras, float32 and float64 inputs."""
 from __future__ import annotations
 

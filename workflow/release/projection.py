@@ -2,7 +2,7 @@
 
 `project_rows(points, cameras)` with `cameras = camera_arrays(table, model)` is what the release documents for a
 row's camera, for points in the camera frame (OpenCV axes, metres, transl applied), with the run's camera model
-(`body.camera`, recorded in run.json and the bundle's provenance.json; docs/contracts.md, operators/camera.py):
+(`body.camera`, recorded in run.json and the bundle's provenance.json; docs/contracts.md, operators/fit/camera.py):
 - `weak_perspective` (the paper's, the default): u = s*x + tx, v = s*y + ty with `camera_weak_perspective`
   = (s px/m, tx px, ty px);
 - `perspective`: u = fx*x/z + cx, v = fy*y/z + cy with `camera_focal_px` (fx, fy) and `camera_principal_px`
