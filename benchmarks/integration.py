@@ -62,8 +62,8 @@ from tamaththul3d.kinematics.rotations import (  # noqa: E402
     geodesic_distance, project_weak_perspective, rotmat_to_rotvec, rotvec_to_rotmat, twist_angle,
 )
 from tamaththul3d.kinematics.skeleton import L_ELBOW, L_SHOULDER, L_WRIST, R_ELBOW, R_SHOULDER, R_WRIST  # noqa: E402
-from tamaththul3d.operators.fit import indices as ix
-from tamaththul3d.operators.fit import arm_chain as ac
+from tamaththul3d.operators.fit import indices as ix  # noqa: E402
+from tamaththul3d.operators.fit import arm_chain as ac  # noqa: E402
 from tamaththul3d.operators import align as al  # noqa: E402
 from tamaththul3d.operators import metrics as m  # noqa: E402
 from tamaththul3d.operators import refine as rf  # noqa: E402
@@ -72,7 +72,7 @@ from tamaththul3d.synthetic import generate_corpus  # noqa: E402
 from tamaththul3d.synthetic.observations import ground_truth_table, observe  # noqa: E402
 from tamaththul3d.workflow.config import Config  # noqa: E402
 
-SIDES = ("left", "right")
+SIDES = ix.SIDES
 ARM_JOINTS = [L_ELBOW, R_ELBOW, L_WRIST, R_WRIST]
 
 

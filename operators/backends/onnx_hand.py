@@ -34,6 +34,7 @@ import torch
 from tamaththul3d import schemas
 from tamaththul3d.kinematics.rotations import rotmat_to_rotvec
 from tamaththul3d.operators.base import FrameBatch, ModelTimer, OperatorContext, OperatorStats
+from tamaththul3d.operators.fit.indices import SIDES
 
 from .onnx_common import (IMAGENET_MEAN, IMAGENET_STD, ModelSpec, affine_for_boxes, crop_patches, make_session,
                           onnx_identity, run_batched)
@@ -46,7 +47,7 @@ if TYPE_CHECKING:
 PATCH = 256
 FOCAL_LENGTH = 5000.0          # the networks' training focal length, for a 256 px crop
 BBOX_ASPECT = (192, 256)       # (w, h) the ViT backbone sees; boxes are expanded to it before squaring
-SIDES = ("left", "right")
+
 
 HAND_SPEC = ModelSpec(
     what="a WiLoR/HaMeR-style hand network",

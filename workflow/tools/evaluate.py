@@ -16,13 +16,12 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 from tamaththul3d.operators import metrics
+from tamaththul3d.operators.fit.indices import SIDES
 
 from tamaththul3d import schemas
 
 if TYPE_CHECKING:
     from tamaththul3d.kinematics.body_model import BodyModelConfig
-
-SIDES = ("left", "right")
 
 
 class EvaluationError(ValueError):
