@@ -262,8 +262,8 @@ def arm_fit_weights(settings: RefineSettings) -> ArmFitWeights:
 def _refine_arms(aligned: pa.Table, hands: pa.Table | None, params: dict[str, np.ndarray], rest: np.ndarray,
                  cam: np.ndarray, focal: np.ndarray, principal: np.ndarray, kp: np.ndarray, conf: np.ndarray,
                  body_model: Any, settings: RefineSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`refine.joints = "arms"` (operators/fit/arm_fit.py). Updates params["transl"] and (estimate_shape) params["betas"]
-    in place; returns (body_pose (N, 21, 3), cam (N, 3) with the fitted scale, focal (N, 2) px)."""
+    """`refine.joints = "arms"` (operators/fit/arm_fit.py). Updates params["transl"] and (estimate_shape)
+    params["betas"] in place; returns (body_pose (N, 21, 3), cam (N, 3) with the fitted scale, focal (N, 2) px)."""
     hand_uv, hand_w = hand_targets(hands, aligned, settings.min_hand_score, cam)
     ok = finite_rows(cam) & (cam[:, 0] > 0)
     # The hands as aligned: their offsets from the wrist depend only on the wrist's global rotation, the finger pose

@@ -258,7 +258,8 @@ def _private_names(path: Path) -> list[str]:
             if node.level or (node.module or "").startswith("tamaththul3d"):
                 module_aliases |= {a.asname or a.name for a in node.names}
         elif isinstance(node, ast.Import):
-            module_aliases |= {a.asname or a.name.split(".")[0] for a in node.names if a.name.startswith("tamaththul3d")}
+            module_aliases |= {a.asname or a.name.split(".")[0] for a in node.names
+                               if a.name.startswith("tamaththul3d")}
     for node in ast.walk(tree):
         if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in module_aliases
                 and node.attr.startswith("_") and not node.attr.startswith("__")):
