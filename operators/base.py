@@ -30,7 +30,7 @@ from tamaththul3d.kinematics.body_model import BodyModelConfig
 from tamaththul3d.media import FrameBatch
 from tamaththul3d.synthetic.motion import SyntheticConfig
 
-from .fit.camera import DEFAULT_CAMERA
+from .fit.camera import DEFAULT_CAMERA, DEFAULT_FOV_DEG
 
 if TYPE_CHECKING:
     from tamaththul3d.kinematics.body_model import BodyModel
@@ -52,7 +52,7 @@ class OperatorContext:
     body_model: BodyModelConfig = field(default_factory=BodyModelConfig)
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
     camera: str = DEFAULT_CAMERA
-    fov_deg: float = 69.4
+    fov_deg: float = DEFAULT_FOV_DEG
 
     @classmethod
     def of(cls, run_config: Any) -> "OperatorContext":

@@ -22,7 +22,7 @@ import pyarrow as pa
 from tamaththul3d.settings import opt
 
 from .base import FrameBatch, ImageOperator
-from .fit.camera import DEFAULT_CAMERA
+from .fit.camera import DEFAULT_CAMERA, DEFAULT_FOV_DEG
 from .keypoints import frame_key_columns
 
 
@@ -43,7 +43,7 @@ class BodyConfig:
                        "camera_focal_px / camera_principal_px; with refine.joints = arms the focal length is "
                        "estimated per video) or `weak_perspective` (the paper's: u = s x + tx); every stage fits "
                        "and projects with it")
-    fov_deg: float = opt(69.4, "field of view (degrees) along the image's longer side, for the focal length when the "
+    fov_deg: float = opt(DEFAULT_FOV_DEG, "field of view (degrees) along the image's longer side, for the focal length when the "
                                "body estimator gives none: f = max(W, H) / (2 tan(fov / 2)); default: a phone main "
                                "camera (26 mm full-frame equivalent)", min=1, max=170)
 

@@ -34,6 +34,8 @@ from tamaththul3d.kinematics.rotations import project_perspective, project_weak_
 
 CameraModel = Literal["weak_perspective", "perspective"]
 CAMERA_MODELS: tuple[str, ...] = ("weak_perspective", "perspective")
+#: [body] fov_deg's default: PHONE_FOV_DEG to the 0.1 degree the config states it in.
+DEFAULT_FOV_DEG = 69.4
 #: The run's camera unless [body] camera says otherwise: phone video is filmed at close range (the module docstring).
 DEFAULT_CAMERA: CameraModel = "perspective"
 #: A phone main camera: 26 mm full-frame-equivalent focal length -> 69.4 degrees along the 36 mm (long) side.

@@ -42,3 +42,8 @@ def test_an_overridden_section_reaches_the_settings():
         False, 0.5, False, "weak_perspective")
     r = operator_class("refine").from_run_config(run).settings
     assert (r.joints, r.camera) == ("shoulders", "weak_perspective")
+
+
+def test_the_operator_contexts_defaults_are_the_runs():
+    from tamaththul3d.operators.base import OperatorContext
+    assert OperatorContext() == OperatorContext.of(Config())
