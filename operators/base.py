@@ -30,6 +30,8 @@ from tamaththul3d.kinematics.body_model import BodyModelConfig
 from tamaththul3d.media import FrameBatch
 from tamaththul3d.synthetic.motion import SyntheticConfig
 
+from .fit.camera import DEFAULT_CAMERA, DEFAULT_FOV_DEG
+
 if TYPE_CHECKING:
     from tamaththul3d.kinematics.body_model import BodyModel
 
@@ -44,13 +46,13 @@ class OperatorContext:
     body_model: how to get the run's body model (`kinematics.body_model.body_model_for`);
     synthetic: the synthetic corpus settings, read only by the synthetic backends (they regenerate a video's
     ground truth from it and the video id);
-    camera, fov_deg: the run's camera model and field of view ([body] camera, fov_deg; operators/camera.py), for
+    camera, fov_deg: the run's camera model and field of view ([body] camera, fov_deg; operators/fit/camera.py), for
     backends that fit to the image under the camera the rest of the workflow projects with (the embedded hands).
     The defaults are [body]'s."""
     body_model: BodyModelConfig = field(default_factory=BodyModelConfig)
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
-    camera: str = "perspective"
-    fov_deg: float = 69.4
+    camera: str = DEFAULT_CAMERA
+    fov_deg: float = DEFAULT_FOV_DEG
 
     @classmethod
     def of(cls, run_config: Any) -> "OperatorContext":

@@ -8,77 +8,34 @@ everything else is fixed. Per frame
       + w_lim (relu(swing - swing_max)^2 + relu(|twist| - twist_max)^2)   (per shoulder, radians)
       + w_pose |z|^2                                             (only with a VPoser checkpoint)
 
-pi is the body estimator's weak-perspective camera (s px/m, tx, ty); k_j, c_j are the MediaPipe Pose keypoints and
-confidences (below `refine.min_keypoint_confidence` they count 0). Dividing by s puts the 2D term in metres at the
-signer, so the weights do not depend on the image resolution or the signer's size in the frame. Swing and twist
-are the shoulder's local rotation split about the rest-pose upper-arm axis.
+pi is the run's camera; k_j, c_j are the MediaPipe Pose keypoints and confidences (below
+`refine.min_keypoint_confidence`, outside the frame, or without a pose, body or camera they count 0:
+`fit.evidence.pose_targets`). Dividing by s puts the 2D term in metres at the signer, so the weights do not depend
+on the image resolution or the signer's size in the frame. Swing and twist are the shoulder's local rotation split
+about the rest-pose upper-arm axis.
 
-Speed: the frames are independent, so the sum over all N frames is minimised by one Adam over (N, 2, 3) at once
-(Adam's update is per element, so this equals N separate runs). Each step needs only the arm chain, and the
-shoulders' positions and parents' rotations do not depend on theta: they are computed once, and a step costs
-two small matmuls per arm (elbow = shoulder + G_sh d_upper, wrist = elbow + G_sh R_elbow d_forearm).
+The frames are independent, so the sum over all N frames is minimised by one Adam over (N, 2, 3) at once (Adam's
+update is per element, so this equals N separate runs). Each step needs only the arm chain, and the shoulders'
+positions and parents' rotations do not depend on theta: they are computed once, and a step costs two small matmuls
+per arm.
 
 Afterwards the forearm is re-solved in closed form (`operators.align.realign_forearms`, same method as `align`)
 for the new shoulder, so that wherever the hand came from the hand estimator (or was interpolated between two of
-its detections) the wrist's global rotation still equals the aligned one. Both forearm methods (`swing_twist`,
-`paper`) only turn the forearm about its own axis, so the re-solve keeps the elbow and wrist positions the
-optimiser fitted (before, `paper` re-solved the elbow's full rotation and moved the fitted wrist away again).
-`refine.joints`: `shoulders` is the paper's refinement above. `shoulders_elbows` frees the elbows too and adds the
-hand estimator's 2D wrist and four knuckles (MCPs) as targets (`refine_shoulders_elbows`). `arms` (the default;
-operators/arm_fit.py) frees the collars too (the shoulder joints move), takes all 16 of the hand estimator's hand
-landmarks as targets and, under the perspective camera, the root's position, the camera's scale and one focal
-length per video, solved by batched Levenberg-Marquardt. The wrist's global rotation and the zero wrist twist are
-kept exactly in all three (the forearm re-solve; tests/operators/test_image_agreement.py, test_arm_fit.py).
+its detections) the wrist's global rotation still equals the aligned one. Both forearm methods only turn the
+forearm about its own axis, so the re-solve keeps the elbow and wrist positions the optimiser fitted.
 
-The default (`arms`, with body.camera = `perspective`) was chosen by measurement, both cameras and all modes run:
-- synthetic ground truth (benchmarks/integration.py, 8 x 100 frames, stand-in model, mesh stride 4), final table,
-  old default (shoulders, weak perspective) -> shoulders + perspective -> arms + weak perspective -> arms +
-  perspective (the default, with the smoother's wrist turn): body PA-MPVPE 9.92 -> 8.60 -> 10.49 -> 8.14 mm;
-  camera-frame hand error (pelvis-aligned, not Procrustes) L 30.9 -> 22.3 -> 33.7 -> 22.0 mm, R 21.5 -> 16.9 ->
-  22.5 -> 16.5 mm; MPJPE 19.96 -> 16.02 -> 21.07 -> 15.66 mm; per-hand PA-MPVPE 2.10 / 2.14 mm in all; arm joints
-  with the shoulders perturbed by 15 degrees 70.9 -> 69.3 -> 53.6 -> 58.3 mm; jitter reduction 0.987 -> 0.984;
-  chain 680 -> 944 us/frame (one thread). `arms` under weak perspective breaks the 5 % bound on the body
-  (+5.7 %): a weak camera cannot draw a hand nearer than the torso at its size, so it is offered but not the
-  default. (The synthetic body estimator reports the filming camera's focal length, so there the focal prior is
-  right; on real video it is body.fov_deg's, and `arms` estimates the focal length per video.)
-- the shared real clips (benchmarks/realvideo.py, final table, embedded default), old default -> new default:
-  hand joints vs the hand estimator's landmarks asl_house 0.280 / 0.286 -> 0.146 / 0.122, asl_wrong_what R
-  0.317 -> 0.155, selfie_signing R 0.946 -> 0.279 hand sizes (refine table: 0.129 / 0.106, 0.130, 0.237); worst
-  arm joint vs the pose keypoints asl_house 2.26 / 2.52 -> 3.28 / 3.86, asl_wrong_what 1.94 / 4.12 -> 2.10 /
-  4.39, selfie_signing 5.45 / 4.27 -> 3.31 / 4.20 % of the signer box. The hands land 1.9-3.4x closer to where
-  they were seen; the wrists move towards the hand estimator's wrist, which MediaPipe Pose's wrist disagrees with
-  by 0.20-0.50 hand sizes on these clips (pose_wrist_vs_hand_wrist_hand_sizes), hence the asl arm figures.
-- `refine.estimate_shape` (default on, `arms` only): one step on each video's betas fitted with the arms
-  (operators/arm_fit.py, "The shape step"), because the avatar's elbows fell short of their keypoints along the
-  upper arm on five of the six clip sides. Shared clips, final table, without -> with: worst arm joint asl_house
-  3.28 / 3.86 -> 3.10 / 3.22, asl_wrong_what 2.10 / 4.39 -> 2.21 / 4.03, selfie_signing 3.31 / 4.20 -> 3.28 / 4.21
-  % of the box (elbows 0.4-0.6 % nearer on asl_house, shoulders 0.1-0.6 % on every side); hands 0.146 / 0.122,
-  0.155, 0.279 -> 0.145 / 0.120, 0.154, 0.279 hand sizes. Synthetic (benchmarks/integration.py, 20 x 150 frames,
-  mesh stride 4): body PA-MPVPE 7.65 -> 7.62 mm, per-hand PA-MPVPE unchanged (2.19 / 2.12), camera-frame hands
-  18.85 / 18.23 -> 18.78 / 18.35 mm, chain 587 -> 634 us/frame; every floor holds (on 8 x 100 frames: body 8.14 ->
-  8.13, chain 842 us/frame).
-- `refine.weight_shape` (default 1, arm_fit's w_shape): the shape prior's weight. Its default is the synthetic
-  benchmark's choice (20 x 150 frames, mesh stride 4), where the body estimator's betas are off by 0.15 ("good")
-  or 0.4 ("poor") shape-space standard deviations per video (synthetic/observations.py). For 1 / 0.3 / 0.1 /
-  0.005: body PA-MPVPE 7.48 / 7.51 / 7.56 / 11.06 mm (poor estimator 18.21 / 18.24 / 18.37 / 26.31), MPJPE 15.12 /
-  15.21 / 15.33 / 15.67 mm, arm joints after smoothing 16.59 / 16.74 / 16.89 / 17.12 mm: even the poor estimator's
-  shape is better kept than moved by the 2D arms. On the shared clips the embedded body backend's betas (from
-  MediaPipe's metric bone lengths) are further off: with 0.1 the fitted arm-length beta moves ~1.4 standard
-  deviations on both asl clips and the elbows come from 2.84 / 3.15 and 3.07 % of the box to 1.28 / 1.49 and
-  2.55 %, but asl_wrong_what's left wrist (a low-confidence keypoint at the frame's edge) goes from 1.62 to
-  3.44 %, so no clip reaches the arm floor either way. Kept at 1; an estimator whose shape is known to be further
-  off may want less.
-- `refine.off_image_keypoints` (default off): pose keypoints outside the frame count 0 in the 2D terms, here and
-  in the smoother's image pass (`supervision`; operators/keypoints.py says why). No constant: the frame's edge.
-  Shared clips, final table, arm joints against the in-frame keypoints, fitted -> left out (% of the box):
-  asl_house elbows 2.82 / 3.10 -> 2.82 / 2.83, wrists 3.61 / 2.71 -> 3.64 / 2.72; asl_wrong_what right elbow 3.07
-  -> 2.21, left elbow 1.41 -> 0.59, right wrist 3.33 -> 3.42; selfie_signing right wrist 3.35 -> 3.34 (its left
-  elbow and wrist are below the frame in every frame). Hands unchanged (within 0.001 hand sizes); the synthetic
-  benchmark, whose keypoints are all inside the frame, is identical.
-None of the arm_fit constants was chosen on these clips (operators/arm_fit.py says where each comes from).
+`refine.joints`: `shoulders` is the paper's refinement above. `shoulders_elbows` frees the elbows too and adds the
+hand estimator's 2D wrist and four knuckles as targets (both in operators/fit/shoulder_fit.py). `arms` (the default;
+operators/fit/arm_fit.py) frees the collars too (the shoulder joints move), takes all 16 of the hand estimator's
+hand landmarks as targets and, under the perspective camera, the root's position, the camera's scale and one focal
+length per video, solved by batched Levenberg-Marquardt; with `refine.estimate_shape` also one shape step per video,
+because no rotation makes a bone the length the image shows. The wrist's global rotation and the zero wrist twist are
+kept exactly in all three (the forearm re-solve). The measurements that chose these defaults are in
+docs/decisions.md (benchmarks/integration.py, benchmarks/realvideo.py).
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -86,39 +43,26 @@ from typing import Any, Literal
 import numpy as np
 import pyarrow as pa
 import torch
-from tamaththul3d.kinematics.fk import forward_kinematics
-from tamaththul3d.kinematics.rotations import rotvec_to_rotmat
-from tamaththul3d.kinematics.skeleton import (
-    L_ELBOW,
-    L_SHOULDER,
-    L_WRIST,
-    R_ELBOW,
-    R_SHOULDER,
-    R_WRIST,
-)
 
 from tamaththul3d import schemas
 from tamaththul3d.settings import opt
 
 from .align import (
-    ARM_SLOTS,
-    ARM_TREE_JOINTS,
-    ARM_TREE_PARENTS,
-    DEFAULT_FOREARM,
-    SIDES,
     AlignConfig,
     ForearmMethod,
-    arm_rest_bones,
     finite_rows,
-    local_arm_rotmats,
     read_params,
     realign_forearms,
     rest_joints_of,
-    wrist_glob_rotmats,
 )
-from .arm_fit import landmark_targets, shoulder_swing_twist_angles
 from .base import GeometryOperator, OperatorContext
-from .camera import CameraModel, project, table_camera
+from .fit.arm_chain import arm_points, arm_rest_bones, hand_offsets, hand_offsets_shape_jacobian, wrist_glob_rotmats
+from .fit.arm_fit import ArmFitWeights, fit_arm_chains
+from .fit.camera import DEFAULT_CAMERA, CameraModel, table_camera
+from .fit.evidence import hand_supervision, hand_targets, pose_targets
+from .fit.indices import SIDES, SUPERVISED_MEDIAPIPE
+from .fit.shoulder_fit import PosePrior, refine_shoulders, refine_shoulders_elbows, reprojection_error_px
+from .image_agreement import table_rotmats
 from .keypoints import landmarks_in_image
 from .tables import check_same_keys
 
@@ -130,18 +74,18 @@ class RefineConfig:
     joints: Literal["shoulders", "shoulders_elbows", "arms"] = opt(
         "arms", "joints the 2D refinement optimises: `arms` (default: collars, shoulders and elbows, and under a "
                 "perspective camera also the root's position and the camera's scale per frame and the focal length "
-                "per video, with the hand estimator's 16 hand landmarks as targets too; operators/arm_fit.py), "
+                "per video, with the hand estimator's 16 hand landmarks as targets too; operators/fit/arm_fit.py), "
                 "`shoulders` (the paper's: shoulders only, pose keypoints of shoulders, elbows, wrists) or "
                 "`shoulders_elbows` (shoulders and elbows, with the hand estimator's 2D wrist and knuckles as "
                 "targets too; operators/refine.py)")
     arms_iterations: int = opt(5, "arms: Levenberg-Marquardt iterations (converged in 5 on the shared clips and the "
-                                  "synthetic round trip; operators/arm_fit.py)", min=0, max=1000)
+                                  "synthetic round trip; operators/fit/arm_fit.py)", min=0, max=1000)
     estimate_focal: bool = opt(True, "arms + body.camera = perspective: estimate one focal length per video (prior: "
                                      "the body table's, from body.fov_deg)")
     estimate_shape: bool = opt(True, "arms: fit one body shape per video (a step on its 10 betas, prior 1 shape-space "
                                      "standard deviation around the body estimator's, clamped to +-3) to the 2D "
                                      "evidence, so that the avatar's upper arms, forearms and hands have the lengths "
-                                     "the image shows (operators/arm_fit.py)")
+                                     "the image shows (operators/fit/arm_fit.py)")
     weight_shape: float = opt(1.0, "arms + estimate_shape: weight of the shape step's prior |d beta|^2 (per video, "
                                    "betas in shape-space standard deviations) against the 2D terms (metres at the "
                                    "signer, summed over the video's frames); lower lets the image move the shape "
@@ -168,50 +112,43 @@ class RefineConfig:
     vposer_checkpoint: str | None = opt(None, "VPoser v2 checkpoint (.ckpt or .pt); unset: no learned prior")
 
 
-#: The six supervised joints, in this order: SMPL-X joint and MediaPipe Pose landmark (subject's own sides).
-SUPERVISED_SMPLX = (L_SHOULDER, R_SHOULDER, L_ELBOW, R_ELBOW, L_WRIST, R_WRIST)
-SUPERVISED_MEDIAPIPE = (11, 12, 13, 14, 15, 16)
-_SHOULDER_BODY_IDX = (L_SHOULDER - 1, R_SHOULDER - 1)
-_ELBOW_BODY_IDX = (L_ELBOW - 1, R_ELBOW - 1)
 RefineJoints = Literal["shoulders", "shoulders_elbows", "arms"]
 REFINE_JOINTS: tuple[str, ...] = ("shoulders", "shoulders_elbows", "arms")
-#: Hand-estimator 2D targets of `shoulders_elbows`: MediaPipe hand landmarks (wrist, index / middle / ring / pinky
-#: MCP) and the SMPL-X joints at the same places (wrist, index1, middle1, ring1, pinky1), per side. The knuckles
-#: hang from the wrist alone, so their positions follow from the wrist's position and global rotation (the hand
-#: estimator's, kept exactly) whatever the finger pose.
-HAND_TARGET_LANDMARKS = (0, 5, 9, 13, 17)
-HAND_TARGET_JOINTS = {"left": (L_WRIST, 25, 28, 34, 31), "right": (R_WRIST, 40, 43, 49, 46)}
 
 
 @dataclass(frozen=True)
 class RefineSettings:
-    iterations: int = 50
-    learning_rate: float = 1e-2
-    weight_reg: float = 1.0
-    weight_2d: float = 1.0
-    weight_pose_prior: float = 1e-3
-    weight_joint_limits: float = 10.0
-    min_keypoint_confidence: float = 0.3
-    off_image_keypoints: bool = False
-    shoulder_swing_limit_deg: float = 150.0
-    shoulder_twist_limit_deg: float = 90.0
-    method: ForearmMethod = DEFAULT_FOREARM
-    forearm_twist_limit_deg: float = 90.0
-    joints: RefineJoints = "shoulders"
-    weight_hand_2d: float = 1.0
-    min_hand_score: float = 0.3
-    camera: CameraModel = "weak_perspective"
-    estimate_focal: bool = True
-    estimate_shape: bool = True
-    weight_shape: float = 1.0
-    arms_iterations: int = 5
+    """What the refinement reads, built from the run's sections (`from_config`) and nowhere else: its defaults are
+    the sections' own, so a setting has one default."""
+    iterations: int
+    learning_rate: float
+    weight_reg: float
+    weight_2d: float
+    weight_pose_prior: float
+    weight_joint_limits: float
+    min_keypoint_confidence: float
+    off_image_keypoints: bool
+    shoulder_swing_limit_deg: float
+    shoulder_twist_limit_deg: float
+    method: ForearmMethod
+    forearm_twist_limit_deg: float
+    joints: RefineJoints
+    weight_hand_2d: float
+    min_hand_score: float
+    camera: CameraModel
+    estimate_focal: bool
+    estimate_shape: bool
+    weight_shape: float
+    arms_iterations: int
 
     @classmethod
-    def from_config(cls, r: RefineConfig, align: AlignConfig | None = None,
-                    camera: CameraModel = "weak_perspective") -> RefineSettings:
+    def from_config(cls, r: RefineConfig | None = None, align: AlignConfig | None = None,
+                    camera: CameraModel | None = None) -> RefineSettings:
         """The [refine] section, plus align's forearm method, twist limit and hand score threshold (the re-solve
-        and the hand targets use them) and the run's camera model ([body] camera)."""
+        and the hand targets use them) and the run's camera model ([body] camera); each one's default when None."""
+        r = r if r is not None else RefineConfig()
         align = align if align is not None else AlignConfig()
+        camera = camera if camera is not None else DEFAULT_CAMERA
         return cls(iterations=r.iterations, learning_rate=r.learning_rate, weight_reg=r.weight_reg,
                    weight_2d=r.weight_2d, weight_pose_prior=r.weight_pose_prior,
                    weight_joint_limits=r.weight_joint_limits, min_keypoint_confidence=r.min_keypoint_confidence,
@@ -223,246 +160,29 @@ class RefineSettings:
                    weight_shape=r.weight_shape, arms_iterations=r.arms_iterations)
 
 
-def arm_points(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints: torch.Tensor,
-               transl: torch.Tensor) -> torch.Tensor:
-    """Camera-frame positions (N, 6, 3) metres of the SUPERVISED_SMPLX joints, by joints-only FK on the arm tree.
-
-    global_orient (N, 3), body_pose (N, 21, 3) radians; rest_joints (N, 55, 3) metres; transl (N, 3) metres.
-    """
-    _, joints = forward_kinematics(local_arm_rotmats(global_orient, body_pose),
-                                   rest_joints[:, list(ARM_TREE_JOINTS)], ARM_TREE_PARENTS)
-    slots = [ARM_TREE_JOINTS.index(j) for j in SUPERVISED_SMPLX]
-    return joints[:, slots] + transl[:, None, :]
-
-
-def reprojection_error_px(points: torch.Tensor, cam: torch.Tensor, keypoints_2d: torch.Tensor,
-                          conf: torch.Tensor, focal: torch.Tensor | None = None, principal: torch.Tensor | None = None,
-                          camera: CameraModel = "weak_perspective") -> torch.Tensor:
-    """Confidence-weighted mean pixel distance (N,), NaN where no keypoint counts.
-
-    points (N, J, 3) m camera frame; cam (N, 3); keypoints_2d (N, J, 2) px; conf (N, J) (0 = ignored);
-    focal, principal (N, 2) px: the perspective camera (`camera = "perspective"` only).
-    """
-    dist = torch.linalg.vector_norm(project(points, cam, focal, principal, camera) - torch.nan_to_num(keypoints_2d),
-                                    dim=-1)
-    total = conf.sum(-1)
-    return torch.where(total > 0, (conf * dist).sum(-1) / total.clamp_min(1e-12), torch.full_like(total, math.nan))
-
-
 def supervision(keypoints: pa.Table, body_valid: np.ndarray, cam: np.ndarray, min_conf: float,
                 off_image: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """(keypoints_2d (N, 6, 2) px, conf (N, 6)) of the supervised joints; conf 0 where unusable: below min_conf,
     not finite, frames without a pose, a body or a camera, and (unless off_image) keypoints outside the frame.
 
     Why leave the off-frame ones out: MediaPipe still places a wrist the frame cuts off, from the visible body, and
-    its visibility there can pass min_conf; fitted, such a guess pulls the arm with the weight of a seen joint. On
-    the shared clips (benchmarks/realvideo.py, final table, arm joints against the in-frame keypoints, % of the
-    box) leaving them out brought asl_wrong_what's right elbow from 3.07 to 2.21 and asl_house's from 3.10 to 2.83.
-    """
+    its visibility there can pass min_conf; fitted, such a guess pulls the arm with the weight of a seen joint
+    (docs/decisions.md)."""
     kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)[:, list(SUPERVISED_MEDIAPIPE)]
     conf = schemas.column_to_numpy(keypoints, "keypoints_conf", np.float64)[:, list(SUPERVISED_MEDIAPIPE)]
     detected = keypoints.column("pose_detected").to_numpy(zero_copy_only=False).astype(bool)
     seen = (np.ones(conf.shape, bool) if off_image
             else landmarks_in_image(kp, keypoints.column("image_width").to_numpy(),
                                     keypoints.column("image_height").to_numpy()))
-    usable = (np.isfinite(kp).all(-1) & np.isfinite(conf) & (conf >= min_conf) & seen
-              & (detected & body_valid & finite_rows(cam) & (cam[:, 0] > 0))[:, None])
-    return np.where(usable[..., None], kp, 0.0), np.where(usable, conf, 0.0)
+    return pose_targets(kp, conf, detected, seen, body_valid, cam, min_conf)
 
 
-def _limits_and_prior(theta_sh: torch.Tensor, theta_el: torch.Tensor | None, upper_axis: torch.Tensor,
-                      body_pose: torch.Tensor, settings: RefineSettings, vposer: Any) -> torch.Tensor:
-    """The terms both refinements share: the shoulders' joint-limit penalty and, with a VPoser, the pose prior of
-    the full body pose with the optimised shoulders (and elbows, when given) substituted.
-
-    theta_sh, theta_el: (n, 2, 3) rotvecs; upper_axis: (n, 2, 3) rest upper-arm directions; body_pose: (n, 21, 3)."""
-    loss = torch.zeros((), dtype=theta_sh.dtype)
-    if settings.weight_joint_limits > 0:
-        swing_max = math.radians(settings.shoulder_swing_limit_deg)
-        twist_max = math.radians(settings.shoulder_twist_limit_deg)
-        swing_angle, twist = shoulder_swing_twist_angles(theta_sh, upper_axis)
-        loss = loss + settings.weight_joint_limits * (torch.relu(swing_angle - swing_max) ** 2
-                                                      + torch.relu(twist.abs() - twist_max) ** 2).sum()
-    if vposer is not None and settings.weight_pose_prior > 0:
-        from .vposer import prior_energy
-        full = body_pose.clone()
-        full[:, list(_SHOULDER_BODY_IDX)] = theta_sh
-        if theta_el is not None:
-            full[:, list(_ELBOW_BODY_IDX)] = theta_el
-        loss = loss + settings.weight_pose_prior * prior_energy(vposer, full.reshape(-1, 63)).sum()
-    return loss
-
-
-def refine_shoulders(params: dict[str, np.ndarray], rest_joints: np.ndarray, cam: np.ndarray,
-                     keypoints_2d: np.ndarray, conf: np.ndarray, settings: RefineSettings,
-                     vposer: Any = None, focal: np.ndarray | None = None,
-                     principal: np.ndarray | None = None) -> np.ndarray:
-    """Optimise the shoulders' local rotations of all frames at once; returns body_pose (N, 21, 3) float64.
-
-    params: read_params() arrays (float64); rest_joints (N, 55, 3) m; cam (N, 3); keypoints_2d (N, 6, 2) px and
-    conf (N, 6) from `supervision`. Frames without any usable keypoint keep their initial shoulders exactly.
-    focal, principal (N, 2) px: the perspective camera, used when settings.camera == "perspective".
-    """
-    go = torch.from_numpy(params["global_orient"])
-    body_pose = torch.from_numpy(params["body_pose"])
-    rest = torch.from_numpy(rest_joints)
-    transl = torch.from_numpy(params["transl"])
-    cam_t = torch.from_numpy(cam)
-    kp = torch.from_numpy(keypoints_2d)
-    conf_t = torch.from_numpy(conf)
-    focal_t, principal_t = _perspective(cam, focal, principal)
-    active = conf_t.sum(-1) > 0
-    if settings.iterations == 0 or not bool(active.any()):
-        return params["body_pose"].copy()
-    # Optimise only the frames that carry supervision (the others keep theta_init exactly).
-    idx = torch.nonzero(active)[:, 0]
-    go, body_pose, rest, transl, cam_t, kp, conf_t, focal_t, principal_t = (
-        t[idx] for t in (go, body_pose, rest, transl, cam_t, kp, conf_t, focal_t, principal_t))
-    local = local_arm_rotmats(go, body_pose)
-    glob, joints = forward_kinematics(local, rest[:, list(ARM_TREE_JOINTS)], ARM_TREE_PARENTS)
-    collar_glob = glob[:, list(ARM_SLOTS["collar"])]                      # (n, 2, 3, 3)
-    shoulder_pos = joints[:, list(ARM_SLOTS["shoulder"])] + transl[:, None]  # (n, 2, 3), independent of theta
-    elbow_rel = local[:, list(ARM_SLOTS["elbow"])]
-    bones = arm_rest_bones(rest)
-    upper_arm, forearm = bones["upper_arm"], bones["forearm"]
-    upper_axis = upper_arm / torch.linalg.vector_norm(upper_arm, dim=-1, keepdim=True)
-    theta_init = body_pose[:, list(_SHOULDER_BODY_IDX)].clone()
-    # The loop runs in float32 (the closed-form forearm re-solve afterwards is float64): half the memory traffic,
-    # and 50 Adam steps at lr 1e-2 do not need more than float32's 1e-7 relative precision.
-    loop = torch.float32
-    collar_glob, shoulder_pos, elbow_rel, upper_arm, forearm, upper_axis, cam_l, kp_l, conf_l, theta0 = (
-        t.to(loop) for t in (collar_glob, shoulder_pos, elbow_rel, upper_arm, forearm, upper_axis, cam_t, kp, conf_t,
-                             theta_init))
-    focal_l, principal_l = focal_t.to(loop), principal_t.to(loop)
-    elbow_forearm = (elbow_rel @ forearm[..., None])[..., 0]               # R_elbow d_forearm, fixed
-    theta = theta0.clone().requires_grad_(True)
-    weights_2d = settings.weight_2d * conf_l / cam_l[:, :1]                # c_j / s: the L1 in metres
-    optimiser = torch.optim.Adam([theta], lr=settings.learning_rate)
-    for _ in range(settings.iterations):
-        optimiser.zero_grad(set_to_none=True)
-        shoulder_rel = rotvec_to_rotmat(theta)
-        shoulder_glob = collar_glob @ shoulder_rel                          # (n, 2, 3, 3)
-        elbow_pos = shoulder_pos + (shoulder_glob @ upper_arm[..., None])[..., 0]
-        wrist_pos = elbow_pos + (shoulder_glob @ elbow_forearm[..., None])[..., 0]
-        points = torch.cat((shoulder_pos, elbow_pos, wrist_pos), dim=1)     # order of SUPERVISED_SMPLX
-        residual = (project(points, cam_l, focal_l, principal_l, settings.camera) - kp_l).abs().sum(-1)  # (n, 6) px
-        loss = (weights_2d * residual).sum() + settings.weight_reg * ((theta - theta0) ** 2).sum()
-        loss = loss + _limits_and_prior(theta, None, upper_axis, body_pose.to(loop), settings, vposer)
-        loss.backward()
-        optimiser.step()
-    out = params["body_pose"].copy()
-    refined = out[idx.numpy()]
-    refined[:, list(_SHOULDER_BODY_IDX)] = theta.detach().numpy()
-    out[idx.numpy()] = refined
-    return out
-
-
-def _perspective(cam: np.ndarray, focal: np.ndarray | None, principal: np.ndarray | None,
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(focal, principal) (N, 2) tensors; without a perspective camera, placeholders (the weak camera's centre)
-    that only `camera = "weak_perspective"` reads - i.e. never."""
-    n = len(cam)
-    f = np.ones((n, 2)) if focal is None else np.nan_to_num(focal, nan=1.0)
-    c = cam[:, 1:] if principal is None else np.nan_to_num(principal)
-    return torch.from_numpy(np.ascontiguousarray(f)), torch.from_numpy(np.ascontiguousarray(c))
-
-
-def hand_supervision(hands: pa.Table | None, aligned: pa.Table, cam: np.ndarray, min_score: float,
-                     ) -> tuple[np.ndarray, np.ndarray]:
-    """(targets (N, 2, 5, 2) px, weights (N, 2)) of the hand estimator's wrist and knuckles (HAND_TARGET_LANDMARKS).
-
-    A side counts (weight = its hand score) where its final hand came from the hand estimator, the score is at
-    least `min_score`, all five landmarks are finite and the frame has a camera; elsewhere weight 0 and targets 0.
-    """
-    return landmark_targets(hands, aligned, min_score, HAND_TARGET_LANDMARKS, cam)
-
-
-def refine_shoulders_elbows(params: dict[str, np.ndarray], rest_joints: np.ndarray, cam: np.ndarray,
-                            keypoints_2d: np.ndarray, conf: np.ndarray, hand_targets: np.ndarray,
-                            hand_weights: np.ndarray, wrist_glob: np.ndarray, settings: RefineSettings,
-                            vposer: Any = None, focal: np.ndarray | None = None,
-                            principal: np.ndarray | None = None) -> np.ndarray:
-    """`refine.joints = "shoulders_elbows"`: shoulders AND elbows free, hand-estimator targets added.
-
-    L = w_reg (|theta_sh - theta_sh0|^2 + |theta_el - theta_el0|^2) + w_lim (shoulder limits, as `shoulders`)
-      + w_2d sum_j c_j |pi(p_j) - k_j|_1 / s                              (pose shoulders, elbows, wrists)
-      + w_2d w_hand sum_side c_hand sum_m |pi(q_m) - h_m|_1 / s            (hand wrist + 4 knuckles)
-      (+ w_pose |z|^2 with VPoser)
-    with q_m = wrist + G_wrist (r_m - r_wrist): the knuckles hang from the wrist, whose GLOBAL rotation G_wrist is
-    the aligned table's (the hand estimator's where the hand came from it) and is kept: the forearm is re-solved
-    for it afterwards (`realign_forearms`, exact). Adam as in `refine_shoulders`, the learning rate decayed
-    linearly to a tenth over the iterations (an elbow moves the hand twice as far as the same shoulder angle, so
-    the last steps need to be finer).
-
-    params, rest_joints, cam, keypoints_2d, conf: as `refine_shoulders`; hand_targets (N, 2, 5, 2) px and
-    hand_weights (N, 2) from `hand_supervision`; wrist_glob (N, 2, 3, 3) the wrists' global rotations (camera).
-    Returns body_pose (N, 21, 3) float64; frames without any target keep their pose exactly.
-    """
-    go = torch.from_numpy(params["global_orient"])
-    body_pose = torch.from_numpy(params["body_pose"])
-    rest = torch.from_numpy(rest_joints)
-    transl = torch.from_numpy(params["transl"])
-    cam_t, kp, conf_t = torch.from_numpy(cam), torch.from_numpy(keypoints_2d), torch.from_numpy(conf)
-    hand_t, hand_w = torch.from_numpy(hand_targets), torch.from_numpy(hand_weights)
-    wrist_g = torch.from_numpy(wrist_glob)
-    focal_t, principal_t = _perspective(cam, focal, principal)
-    active = (conf_t.sum(-1) > 0) | (hand_w.sum(-1) > 0)
-    if settings.iterations == 0 or not bool(active.any()):
-        return params["body_pose"].copy()
-    idx = torch.nonzero(active)[:, 0]
-    go, body_pose, rest, transl, cam_t, kp, conf_t, hand_t, hand_w, wrist_g, focal_t, principal_t = (
-        t[idx] for t in (go, body_pose, rest, transl, cam_t, kp, conf_t, hand_t, hand_w, wrist_g, focal_t,
-                         principal_t))
-    local = local_arm_rotmats(go, body_pose)
-    glob, joints = forward_kinematics(local, rest[:, list(ARM_TREE_JOINTS)], ARM_TREE_PARENTS)
-    collar_glob = glob[:, list(ARM_SLOTS["collar"])]
-    shoulder_pos = joints[:, list(ARM_SLOTS["shoulder"])] + transl[:, None]
-    bones = arm_rest_bones(rest)
-    upper_arm, forearm = bones["upper_arm"], bones["forearm"]
-    upper_axis = upper_arm / torch.linalg.vector_norm(upper_arm, dim=-1, keepdim=True)
-    # Knuckle offsets from the wrist in the wrist's frame (rest pose; SMPL-X rest frames are the model frame).
-    offsets = torch.stack([rest[:, list(HAND_TARGET_JOINTS[s])] - rest[:, HAND_TARGET_JOINTS[s][0], None]
-                           for s in SIDES], dim=1)                                   # (n, 2, 5, 3)
-    hand_offsets = torch.einsum("nsij,nsmj->nsmi", wrist_g, offsets)                 # camera frame, fixed
-    theta_sh0 = body_pose[:, list(_SHOULDER_BODY_IDX)].clone()
-    theta_el0 = body_pose[:, list(_ELBOW_BODY_IDX)].clone()
-    loop = torch.float32
-    (collar_glob, shoulder_pos, upper_arm, forearm, upper_axis, cam_l, kp_l, conf_l, hand_l, hand_wl, hand_off,
-     theta_sh0, theta_el0) = (t.to(loop) for t in (collar_glob, shoulder_pos, upper_arm, forearm, upper_axis,
-                                                    cam_t, kp, conf_t, hand_t, hand_w, hand_offsets, theta_sh0,
-                                                    theta_el0))
-    focal_l, principal_l = focal_t.to(loop), principal_t.to(loop)
-    theta_sh = theta_sh0.clone().requires_grad_(True)
-    theta_el = theta_el0.clone().requires_grad_(True)
-    inv_s = 1.0 / cam_l[:, :1]
-    weights_2d = settings.weight_2d * conf_l * inv_s                                   # (n, 6)
-    weights_hand = (settings.weight_2d * settings.weight_hand_2d * hand_wl * inv_s)    # (n, 2)
-    optimiser = torch.optim.Adam([theta_sh, theta_el], lr=settings.learning_rate)
-    schedule = torch.optim.lr_scheduler.LinearLR(optimiser, 1.0, 0.1, total_iters=max(settings.iterations, 1))
-    for _ in range(settings.iterations):
-        optimiser.zero_grad(set_to_none=True)
-        shoulder_glob = collar_glob @ rotvec_to_rotmat(theta_sh)
-        elbow_glob = shoulder_glob @ rotvec_to_rotmat(theta_el)
-        elbow_pos = shoulder_pos + (shoulder_glob @ upper_arm[..., None])[..., 0]
-        wrist_pos = elbow_pos + (elbow_glob @ forearm[..., None])[..., 0]
-        points = torch.cat((shoulder_pos, elbow_pos, wrist_pos), dim=1)
-        residual = (project(points, cam_l, focal_l, principal_l, settings.camera) - kp_l).abs().sum(-1)
-        hand_points = wrist_pos[:, :, None] + hand_off                                 # (n, 2, 5, 3)
-        hand_uv = project(hand_points.reshape(len(idx), 10, 3), cam_l, focal_l, principal_l,
-                          settings.camera).reshape(-1, 2, 5, 2)
-        hand_res = (hand_uv - hand_l).abs().sum(-1).sum(-1)                            # (n, 2)
-        loss = ((weights_2d * residual).sum() + (weights_hand * hand_res).sum()
-                + settings.weight_reg * (((theta_sh - theta_sh0) ** 2).sum() + ((theta_el - theta_el0) ** 2).sum()))
-        loss = loss + _limits_and_prior(theta_sh, theta_el, upper_axis, body_pose.to(loop), settings, vposer)
-        loss.backward()
-        optimiser.step()
-        schedule.step()
-    out = params["body_pose"].copy()
-    refined = out[idx.numpy()]
-    refined[:, list(_SHOULDER_BODY_IDX)] = theta_sh.detach().numpy()
-    refined[:, list(_ELBOW_BODY_IDX)] = theta_el.detach().numpy()
-    out[idx.numpy()] = refined
-    return out
+def vposer_prior(vposer: Any) -> PosePrior | None:
+    """The pose prior of a loaded VPoser (|z|^2 of its encoder mean per body pose), or None without one."""
+    if vposer is None:
+        return None
+    from .vposer import prior_energy
+    return functools.partial(prior_energy, vposer)
 
 
 def refine_tables(aligned: pa.Table, keypoints: pa.Table, body_model: Any, settings: RefineSettings,
@@ -491,7 +211,7 @@ def refine_tables(aligned: pa.Table, keypoints: pa.Table, body_model: Any, setti
     # The hand estimator's wrist rotations, which the re-solved forearm must keep.
     targets = wrist_glob_rotmats(go, torch.from_numpy(params["body_pose"]))
     if settings.joints == "shoulders":
-        body_pose = refine_shoulders(params, rest, cam, kp, conf, settings, vposer, focal, principal)
+        body_pose = refine_shoulders(params, rest, cam, kp, conf, settings, vposer_prior(vposer), focal, principal)
     elif settings.joints == "arms":
         body_pose, cam, focal = _refine_arms(aligned, hands, params, rest, cam, focal, principal, kp, conf,
                                              body_model, settings)
@@ -503,7 +223,7 @@ def refine_tables(aligned: pa.Table, keypoints: pa.Table, body_model: Any, setti
     else:
         hand_targets, hand_weights = hand_supervision(hands, aligned, cam, settings.min_hand_score)
         body_pose = refine_shoulders_elbows(params, rest, cam, kp, conf, hand_targets, hand_weights,
-                                            targets.numpy(), settings, vposer, focal, principal)
+                                            targets.numpy(), settings, vposer_prior(vposer), focal, principal)
     # Hands the forearm must keep: the estimator's and the interpolated ones (align gave both the same treatment).
     use = torch.from_numpy(np.stack([np.isin(aligned.column(f"{s}_hand_source").to_numpy(zero_copy_only=False),
                                              ("hand_estimator", "interpolated")) for s in SIDES], axis=1))
@@ -528,14 +248,22 @@ def refine_tables(aligned: pa.Table, keypoints: pa.Table, body_model: Any, setti
     return out
 
 
+def arm_fit_weights(settings: RefineSettings) -> ArmFitWeights:
+    """The `arms` fit's weights from the refinement's settings (the fit's own constants as they are)."""
+    return ArmFitWeights(hand=settings.weight_hand_2d, reg=settings.weight_reg,
+                         joint_limits=settings.weight_joint_limits,
+                         shoulder_swing_limit_deg=settings.shoulder_swing_limit_deg,
+                         shoulder_twist_limit_deg=settings.shoulder_twist_limit_deg,
+                         iterations=settings.arms_iterations,
+                         estimate_focal=settings.estimate_focal, estimate_shape=settings.estimate_shape,
+                         shape=settings.weight_shape)
+
+
 def _refine_arms(aligned: pa.Table, hands: pa.Table | None, params: dict[str, np.ndarray], rest: np.ndarray,
                  cam: np.ndarray, focal: np.ndarray, principal: np.ndarray, kp: np.ndarray, conf: np.ndarray,
                  body_model: Any, settings: RefineSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`refine.joints = "arms"` (operators/arm_fit.py). Updates params["transl"] and (estimate_shape) params["betas"]
-    in place; returns (body_pose (N, 21, 3), cam (N, 3) with the fitted scale, focal (N, 2) px)."""
-    from .arm_fit import ArmFitWeights, fit_arm_chains, hand_offsets, hand_offsets_shape_jacobian, hand_targets
-    from .image_agreement import table_rotmats
-
+    """`refine.joints = "arms"` (operators/fit/arm_fit.py). Updates params["transl"] and (estimate_shape)
+    params["betas"] in place; returns (body_pose (N, 21, 3), cam (N, 3) with the fitted scale, focal (N, 2) px)."""
     hand_uv, hand_w = hand_targets(hands, aligned, settings.min_hand_score, cam)
     ok = finite_rows(cam) & (cam[:, 0] > 0)
     # The hands as aligned: their offsets from the wrist depend only on the wrist's global rotation, the finger pose
@@ -552,13 +280,7 @@ def _refine_arms(aligned: pa.Table, hands: pa.Table | None, params: dict[str, np
     _, groups = np.unique(videos, return_inverse=True)
     f = focal[:, 0]
     focal0 = np.array([np.median(f[groups == g]) for g in range(int(groups.max()) + 1)]) if len(f) else np.ones(0)
-    weights = ArmFitWeights(hand=settings.weight_hand_2d, reg=settings.weight_reg,
-                            joint_limits=settings.weight_joint_limits,
-                            shoulder_swing_limit_deg=settings.shoulder_swing_limit_deg,
-                            shoulder_twist_limit_deg=settings.shoulder_twist_limit_deg,
-                            iterations=settings.arms_iterations,
-                            estimate_focal=settings.estimate_focal, estimate_shape=settings.estimate_shape,
-                            shape=settings.weight_shape)
+    weights = arm_fit_weights(settings)
     fit = fit_arm_chains(torch.from_numpy(params["global_orient"]), torch.from_numpy(params["body_pose"]),
                          torch.from_numpy(rest), torch.from_numpy(params["transl"]),
                          torch.from_numpy(np.where(ok, cam[:, 0], 1.0)),
@@ -578,7 +300,7 @@ class RefineOperator(GeometryOperator):
     """Aligned + keypoints -> refined (see the module docstring).
 
     `align`: the run's [align] section, whose forearm method, twist limit and hand score threshold the re-solve and
-    the hand targets use (its defaults when None); `camera`: the run's camera model ([body] camera)."""
+    the hand targets use (its defaults when None); the camera model is the context's ([body] camera)."""
 
     name = "refine"
     inputs = ("aligned", "keypoints")
@@ -587,16 +309,15 @@ class RefineOperator(GeometryOperator):
     config_section = "refine"
 
     def __init__(self, config: RefineConfig, context: OperatorContext | None = None, *,
-                 align: AlignConfig | None = None, camera: CameraModel = "weak_perspective"):
+                 align: AlignConfig | None = None):
         super().__init__(config, context)
-        self.settings = RefineSettings.from_config(config, align, camera)
+        self.settings = RefineSettings.from_config(config, align, self.context.camera)
         self.enabled = bool(config.enabled)
         self.vposer_checkpoint = config.vposer_checkpoint
 
     @classmethod
     def from_run_config(cls, run_config: Any) -> RefineOperator:
-        return cls(run_config.refine, OperatorContext.of(run_config), align=run_config.align,
-                   camera=run_config.body.camera)
+        return cls(run_config.refine, OperatorContext.of(run_config), align=run_config.align)
 
     def setup(self) -> None:
         super().setup()

@@ -1,116 +1,79 @@
-"""smooth: multi-order Whittaker-Henderson smoothing of every SMPL-X parameter (paper step 5), solved exactly.
+"""smooth: temporal smoothing of every SMPL-X parameter (paper step 5), as an explicit list of passes over a shard.
 
-For each channel y (T,) of a segment, minimise
-    sum_t w_t (x_t - y_t)^2 + l1 |D1 x|^2 + l2 |D2 x|^2 + l3 |D3 x|^2
-(D_k the k-th finite difference, per frame). The normal equations (W + sum_k l_k D_k^T D_k) x = W y are
-symmetric positive definite and banded with bandwidth 3, so `scipy.linalg.solveh_banded` (banded Cholesky) gives
-the exact minimiser in O(T) per channel, and one factorisation serves every channel that shares the weights.
+`smoothing_passes` says the order:
+1. `whittaker_pass`: every parameter smoothed on its own by the exact multi-order Whittaker-Henderson smoother
+   (operators/fit/temporal.py: min sum_t w_t (x_t - y_t)^2 + sum_k l_k |D_k x|^2, banded Cholesky, O(T)), with
+   derivative weights per channel group and data weights per frame; then the forearms re-solved in closed form
+   (`operators.align.realign_forearms`) so that the smoothed wrists carry exactly the smoothed hand orientation and
+   the wrist twist stays anatomical;
+2. `arm_image_pass` (`smooth.image_pass`): the shoulders and elbows of all frames refitted to the 2D evidence the
+   refinement used, with the temporal penalty on the joint positions (operators/fit/arm_pass.py), because the arm
+   composed of separately smoothed rotations drifts off the image;
+3. `finger_pass` (`smooth.finger_pass`): each hand's MCP and PIP rotations refitted to the hand landmarks at each
+   video's measured noise, with the smoother's own motion prior (operators/fit/finger_pass.py), because a smoother
+   with the same weight in every direction smooths away the handshapes the image pins down.
 
-What each weight does. Far from segment ends and with a constant data weight w the smoother is a linear filter
-with gain H(f) = w / (w + sum_k l_k (2 sin(pi f / fps))^(2k)) at frequency f: 1 at f = 0, falling with f; the
--3 dB frequency (H = 1/sqrt(2)) is where sum_k l_k x^k = (sqrt(2) - 1) w, x = 4 sin^2(pi f / fps)
-(`cutoff_hz`). The l_k are configured per frame at 30 fps (REFERENCE_FPS), and every difference is taken at the
-frames' real times (`difference_stencils`: k! (1/30 s)^k times the k-th divided difference over each window's
-timestamps, `sampling_times`): at equal steps of 1 / fps that is each video's l_k x (fps / 30)^(2k)
-(`frame_rate_scale`, the same integral of squared derivatives), so every cut-off below holds in Hz at any frame
-rate: within 3 % from 24 to 60 fps for every group; at 15 fps (Nyquist 7.5 Hz) within 4 % for the 2.3-2.6 Hz groups,
-up to 21 % higher for the 4-4.5 Hz ones. Where the steps are not equal (a phone's variable frame rate, dropped
-frames) the differences are still the derivatives' estimates, so a dropped frame does not read as a jump in speed; a
-container clock's rounding (steps within STEP_ROUNDING_S of the median) is not taken for a change of rate. The
-velocity term l1 pulls towards a constant (a lone l1 = 1 has its -3 dB at 3.1 Hz at 30 fps, and it bends a straight
-line inside a gap towards the neighbours' mean), l2 towards straight lines, l3 towards parabolas (neither bends a
-line). Defaults at 30 fps, for w = 1 (a sure frame; a lower w lowers the cut-off):
+Derivative weights. The configured l_k are per frame at 30 fps (`temporal.REFERENCE_FPS`) and every difference is
+taken at the frames' real times (`temporal.difference_stencils`), so each group's -3 dB frequency
+(`temporal.cutoff_hz`) holds in Hz at any frame rate and across dropped frames; a container clock's rounding is not
+taken for a change of rate. The body's (l1, l2, l3) are `smooth.weight_velocity/acceleration/jerk`; the other groups
+take multiples of them: hands and the wrists' global rotations (hand_multiplier; under the arm pass with the 16
+hand landmarks, the wrists take the pass's scale instead), jaw and eyes (jaw_multiplier, for mouthings at the
+syllable rate of speech and blinks), expression (expression_multiplier, so a brief brow raise survives),
+translation + weak camera (translation_multiplier) and shape (shape_multiplier). With `smooth.hand_noise_adaptive`
+the finger weights are scaled per video and hand by (sigma / hand_reference_noise_deg)^2, at most 1, sigma the hand
+estimator's measured finger noise (`fit.noise.finger_noise_deg`): the lambda is a noise-to-signal variance ratio, so
+an estimator that jitters less is smoothed less. Where each default comes from: docs/decisions.md.
 
-| group (channels) | lambdas (l1, l2, l3) | -3 dB at 30 fps |
-|---|---|---|
-| body: pelvis + 21 body joints (6D) | smooth.weight_velocity/acceleration/jerk = (0, 2, 10) | 2.61 Hz |
-| hands: 15 finger joints per side, and the wrists' global rotations (6D) | body x hand_multiplier 2 | 2.27 Hz |
-| wrists, refine.joints = arms + image pass (it turns them) | hand x image_pass_temporal_scale 0.03 | 4.49 Hz |
-| jaw (6D) | body x jaw_multiplier 0.1 | 4.07 Hz |
-| expression (10 coefficients) | body x expression_multiplier 0.2 | 3.56 Hz |
-| translation + weak-perspective camera | body x translation_multiplier 1 | 2.61 Hz |
-| betas (shape) | body x shape_multiplier 100 | 0.97 Hz |
+Data weights per frame and group (`frame_weights`; a caller can hand its own to `smooth_tables(..., weights=...)`):
+body-like groups the body score where the body estimator found the signer, else 0; hands the hand score for
+hand-estimator frames, smooth.fallback_weight x the body weight for body-fallback hands, 0 for interpolated and
+missing hands (the smoother fills them from the neighbours); the jaw, eyes and expression the face operator's score
+where its fit counts, the body's weight where the body estimator gives the face, 0 for a neutral face.
 
-The body, hand, translation and shape weights are those measured on the synthetic benchmark before
-(benchmarks/integration.py, jitter reduction >= 80%). Jaw and expression have weights of their own, chosen from
-published rates, not from clips: mouthings and mouth gestures follow the syllable rate of speech (about 4-5 Hz),
-so the jaw (and the eyes, for blinks) keeps about 4 Hz; non-manual markers (brow raise/furrow, 100-300 ms onsets)
-keep 3.6 Hz, so that a 0.3 s brow raise survives (the shape's 0.97 Hz, used for the expression before, flattened it).
+Segments: the whole shard is one banded system; difference rows whose window crosses a video boundary or a cut are
+left out, so no information leaks across it. A cut is a signer track change, a signer box jump (centre or height
+change > `smooth.cut_threshold` x box height), a shape jump (|delta betas| > `smooth.betas_cut_threshold`), or a
+run of frames without a body longer than `smooth.max_gap_s`. Frames of such a run, and runs at the start or end of
+a segment, are passed through as they are; shorter runs inside a segment are filled from both sides.
 
-- The fingers' weights follow each video's measured noise (`smooth.hand_noise_adaptive`, default on): the
-  lambda is a noise-to-signal variance ratio, so the finger lambdas are scaled per video and hand by
-  (sigma / smooth.hand_reference_noise_deg)^2, at most 1, sigma the hand estimator's frame-to-frame finger noise
-  (`finger_noise_deg`: the MAD of the third differences over detected runs, / sqrt(20)). The configured weights
-  were chosen on the synthetic hand estimator, whose noise is 7 degrees per component (measured back by
-  finger_noise_deg: 7.1 / 6.9); the embedded MediaPipe hands measure 2.6 / 2.7 (asl_house), 1.2
-  (asl_wrong_what) and 6.6 degrees (selfie_signing, fast signing inflating it), so their fingers are smoothed
-  0.14x / 0.03x / 0.9x as hard. The reference is the synthetic estimator's (a statement about that benchmark,
-  not chosen on the shared clips).
-- The finger image pass (`smooth.finger_pass`, default on; operators/smooth_fingers.py) then re-fits each hand's
-  MCP and PIP rotations of all frames to the hand estimator's 2D landmarks: the per-frame estimates at their
-  measured noise (the same sigma as above), the landmarks at theirs (measured the same way, in hand sizes), and the
-  motion prior of these finger weights (lambda / hand_reference_noise^2). Without landmarks it is this smoother
-  again; with them, the directions the image sees keep the image's handshape. Shared clips
-  (benchmarks/realvideo.py, hand joints vs the landmarks after smoothing, hand sizes, pass off -> on): asl_house
-  0.120 / 0.105 -> 0.101 / 0.093, asl_wrong_what 0.117 -> 0.104, selfie_signing 0.200 -> 0.168; synthetic
-  (benchmarks/integration.py 20 x 150) hands PA-MPVPE 2.19 / 2.12 -> 1.99 / 1.97 mm.
-- Data weights per frame and group (`frame_weights`, the solver's per-frame input; a caller can hand its own to
-  `smooth_tables(..., weights=...)`): body-like groups w = body_score where the body estimator found the signer,
-  else 0; hands w = hand score for hand-estimator frames, smooth.fallback_weight x the body weight for
-  body-fallback hands, 0 for interpolated and missing hands (no evidence: the smoother fills them from the
-  neighbours; their values are never used).
-- Segments: the whole shard is one banded system; difference rows whose window crosses a video boundary or a
-  cut are left out, so no information leaks across it. A cut is a signer track change, a signer box jump (centre
-  or height change > `smooth.cut_threshold` x box height), a shape jump (|delta betas| >
-  `smooth.betas_cut_threshold`), or a run of frames without a body longer than `smooth.max_gap_s`. Frames of such
-  a run, and runs at the start or end of a segment (nothing to interpolate between), are passed through as they
-  are (no evidence, nothing to smooth); shorter runs inside a segment are filled by the smoother from both sides.
-- The face (issue 11): the jaw and the eye rotations (jaw group) and the expression (expression group) take the
-  face's data weights: the face operator's score where its fit counts, the body's weight where the body estimator
-  gives the face (face.source = "body"), 0 for a neutral (missing, poor, disabled) face, which the smoother fills
-  from its neighbours inside a segment (the frame keeps face_valid = false).
-- Rotations are smoothed as 6D (first two rotation-matrix columns, no double cover, continuous) and mapped back
-  to SO(3) by Gram-Schmidt; hand poses on the full pose (stored + hands_mean). The wrists' global rotations are
-  smoothed too (hand weights) and the forearms re-solved in closed form (`operators.align.realign_forearms`) so
-  that the smoothed wrists carry exactly the smoothed hand orientation and the wrist twist stays anatomical.
+Rotations are smoothed as 6D (first two rotation-matrix columns: no double cover, continuous) and mapped back to
+SO(3) by Gram-Schmidt; hand poses on the full pose (stored + hands_mean).
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any, Callable
 
 import numpy as np
 import pyarrow as pa
 import torch
-from scipy.linalg import solveh_banded
-from tamaththul3d.kinematics.rotations import (
-    rotmat_to_6d,
-    rotmat_to_rotvec,
-    rotvec_to_rotmat,
-    sixd_to_rotmat,
-)
+from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
 
 from tamaththul3d import schemas
 from tamaththul3d.settings import opt
 
 from .align import (
-    DEFAULT_FOREARM,
-    SIDES,
     AlignConfig,
     ForearmMethod,
-    arm_rest_bones,
     finite_rows,
     read_params,
     realign_forearms,
     rest_joints_of,
-    wrist_glob_rotmats,
 )
+from .backends.hand_ik import hand_skeleton
 from .base import GeometryOperator, OperatorContext
+from .fit.arm_chain import arm_rest_bones, hand_offsets, wrist_glob_rotmats
+from .fit.arm_pass import image_consistency_pass
+from .fit.camera import DEFAULT_CAMERA, table_camera
+from .fit.evidence import hand_supervision, hand_targets, hand_targets_at_scale, landmark_targets
+from .fit.finger_pass import finger_image_pass, hand_points
+from .fit.indices import HAND21_FROM_MEDIAPIPE, HAND_JOINTS, SIDES
+from .fit.noise import finger_noise_deg, hand_noise_scale, landmark_noise_hand_sizes
+from .fit.temporal import difference_stencils, sampling_times, smooth_rotations, take_stencils, whittaker_smooth
+from .refine import RefineConfig, supervision
 from .tables import check_same_keys
-
-if TYPE_CHECKING:
-    from .refine import RefineConfig
 
 
 #: The [smooth] config section; owned here, composed into the run's Config by workflow/config.py.
@@ -158,15 +121,15 @@ class SmoothConfig:
                                           "between consecutive frames", min=0)
     image_pass: bool = opt(True, "after smoothing, re-fit the shoulders and elbows of all frames to the 2D evidence "
                                  "the refinement used, with the smoother's temporal weights on the joint positions "
-                                 "(operators/smooth_image.py), so that smoothing does not undo the image fit")
+                                 "(operators/fit/arm_pass.py), so that smoothing does not undo the image fit")
     image_pass_iterations: int = opt(5, "Levenberg-Marquardt iterations of the image-consistency pass, at most "
                                          "(it stops when converged)", min=0, max=10000)
     image_pass_temporal_scale: float = opt(0.03, "the image-consistency pass's velocity/acceleration/jerk weights on "
                                                 "the joint positions = the body weights x this (chosen on the "
-                                                "synthetic ground truth; operators/smooth_image.py)", min=0)
+                                                "synthetic ground truth; operators/fit/arm_pass.py)", min=0)
     finger_pass: bool = opt(True, "after smoothing (and the image pass), re-fit each hand's MCP and PIP rotations "
                                   "(10 of its 15 finger joints) of all frames to the hand estimator's 2D landmarks, at each video's measured "
-                                  "landmark noise, with the smoother's motion prior (operators/smooth_fingers.py), "
+                                  "landmark noise, with the smoother's motion prior (operators/fit/finger_pass.py), "
                                   "so that smoothing keeps the handshapes the image shows")
     finger_pass_iterations: int = opt(2, "Gauss-Newton iterations of the finger image pass (it starts at the smoothed "
                                          "fingers; 4 changed no figure of benchmarks/realvideo.py by more than 0.001 "
@@ -176,50 +139,49 @@ class SmoothConfig:
                                                  "finger motion)", min=0)
 
 
-BANDWIDTH = 3
-#: Finite-difference stencils of orders 1..3.
-DIFFERENCE_STENCILS = {1: (-1.0, 1.0), 2: (1.0, -2.0, 1.0), 3: (-1.0, 3.0, -3.0, 1.0)}
-
-
 @dataclass(frozen=True)
 class SmoothSettings:
-    weight_velocity: float = 0.0
-    weight_acceleration: float = 2.0
-    weight_jerk: float = 10.0
-    hand_multiplier: float = 2.0
-    jaw_multiplier: float = 0.1
-    expression_multiplier: float = 0.2
-    translation_multiplier: float = 1.0
-    shape_multiplier: float = 100.0
-    fallback_weight: float = 0.3
-    hand_noise_adaptive: bool = False
-    hand_reference_noise_deg: float = 7.0
-    max_gap_s: float = 1.0
-    cut_threshold: float = 0.35
-    betas_cut_threshold: float = 1.5
-    method: ForearmMethod = DEFAULT_FOREARM
-    forearm_twist_limit_deg: float = 90.0
-    # The final image-consistency pass (operators/smooth_image.py) and the refinement targets it re-uses.
-    image_pass_iterations: int = 0
-    image_pass_temporal_scale: float = 1.0
-    finger_pass_iterations: int = 0
-    finger_pass_temporal_scale: float = 1.0
-    camera: str = "weak_perspective"
-    min_keypoint_confidence: float = 0.3
-    off_image_keypoints: bool = False
-    hand_targets: bool = False
-    #: `refine.joints = "arms"`: the hand targets are the hand estimator's 16 hand landmarks (operators/arm_fit.py).
-    full_hand_targets: bool = False
-    weight_hand_2d: float = 1.0
-    min_hand_score: float = 0.3
+    """What the smoother reads, built from the run's sections (`from_config`) and nowhere else: its defaults are
+    the sections' own, so a setting has one default."""
+    weight_velocity: float
+    weight_acceleration: float
+    weight_jerk: float
+    hand_multiplier: float
+    jaw_multiplier: float
+    expression_multiplier: float
+    translation_multiplier: float
+    shape_multiplier: float
+    fallback_weight: float
+    hand_noise_adaptive: bool
+    hand_reference_noise_deg: float
+    max_gap_s: float
+    cut_threshold: float
+    betas_cut_threshold: float
+    method: ForearmMethod
+    forearm_twist_limit_deg: float
+    # The image pass (operators/fit/arm_pass.py), the finger pass and the refinement targets they re-use.
+    image_pass_iterations: int
+    image_pass_temporal_scale: float
+    finger_pass_iterations: int
+    finger_pass_temporal_scale: float
+    camera: str
+    min_keypoint_confidence: float
+    off_image_keypoints: bool
+    hand_targets: bool
+    #: `refine.joints = "arms"`: the hand targets are the hand estimator's 16 hand landmarks (operators/fit/arm_fit.py).
+    full_hand_targets: bool
+    weight_hand_2d: float
+    min_hand_score: float
 
     @classmethod
-    def from_config(cls, s: SmoothConfig, align: AlignConfig | None = None, refine: RefineConfig | None = None,
-                    camera: str = "weak_perspective") -> SmoothSettings:
+    def from_config(cls, s: SmoothConfig | None = None, align: AlignConfig | None = None,
+                    refine: RefineConfig | None = None, camera: str | None = None) -> SmoothSettings:
         """The [smooth] section, plus align's forearm method, twist limit and hand score threshold (the forearm
-        re-solve), refine's 2D targets (the image pass re-uses them) and the run's camera model ([body] camera)."""
-        from .refine import RefineConfig
+        re-solve), refine's 2D targets (the image pass re-uses them) and the run's camera model ([body] camera);
+        each one's default when None."""
+        s = s if s is not None else SmoothConfig()
         align = align if align is not None else AlignConfig()
+        camera = camera if camera is not None else DEFAULT_CAMERA
         r = refine if refine is not None else RefineConfig()
         return cls(weight_velocity=s.weight_velocity, weight_acceleration=s.weight_acceleration,
                    weight_jerk=s.weight_jerk, hand_multiplier=s.hand_multiplier, jaw_multiplier=s.jaw_multiplier,
@@ -255,17 +217,8 @@ class SmoothSettings:
                 "betas": body * self.shape_multiplier, "expression": body * self.expression_multiplier}
 
 
-#: The frame rate the configured (per-frame) lambdas are given at; other rates scale them (`frame_rate_scale`,
-#: `difference_stencils`).
-REFERENCE_FPS = 30.0
-#: `sampling_times`: timestamp steps within this of a video's median step are its clock's rounding (seconds).
-STEP_ROUNDING_S = 0.0015
 #: The least data weight of a frame whose body the estimator found (its score may be 0): still evidence.
 MIN_BODY_WEIGHT = 0.01
-#: hand_noise_adaptive: the fewest third-difference windows (runs of 4 detected frames) that measure a video's finger
-#: noise (fewer: the configured weights), and the least factor on the finger lambdas (a 10x lower noise).
-MIN_NOISE_WINDOWS = 8
-MIN_HAND_NOISE_SCALE = 0.01
 
 #: Channel groups: each has its own derivative weights (SmoothSettings.group_lambdas) and data weights per frame
 #: (frame_weights). "translation" is transl + the weak-perspective camera.
@@ -273,215 +226,9 @@ GROUPS = ("body", "jaw", "left_hand", "right_hand", "left_wrist", "right_wrist",
           "expression")
 
 
-def cutoff_hz(lambdas: np.ndarray, fps: float, weight: float = 1.0) -> float:
-    """-3 dB frequency (Hz) of the smoother far from segment ends, for data weight `weight` at `fps` frames/s.
-
-    lambdas: (3,) l1, l2, l3 (per frame). Solves sum_k l_k x^k = (sqrt(2) - 1) weight for the smallest x in
-    (0, 4], x = 4 sin^2(pi f / fps) (module docstring). inf where no frequency up to Nyquist is damped that much.
-    """
-    l1, l2, l3 = (float(v) for v in lambdas)
-    roots = np.roots([l3, l2, l1, -(math.sqrt(2.0) - 1.0) * weight]) if (l1 or l2 or l3) else np.array([])
-    real = [r.real for r in np.atleast_1d(roots) if abs(r.imag) < 1e-9 and 0.0 < r.real <= 4.0]
-    if not real:
-        return math.inf
-    return 2.0 * math.asin(math.sqrt(min(real)) / 2.0) / (2.0 * math.pi) * fps
-
-
-def frame_rates(video_ids: np.ndarray, timestamps_s: np.ndarray) -> np.ndarray:
-    """(T,) float64 frames per second of each frame's video: 1 / the median positive timestamp step within the
-    video (the rate the frames were sampled at, after any stride); REFERENCE_FPS where a video has no step.
-
-    video_ids: (T,), frames of one video contiguous and in order; timestamps_s: (T,) seconds."""
-    vids = np.asarray(video_ids)
-    t = np.asarray(timestamps_s, np.float64)
-    fps = np.full(len(t), REFERENCE_FPS)
-    if len(t) < 2:
-        return fps
-    step = np.diff(t)
-    same = vids[1:] == vids[:-1]
-    for v in np.unique(vids):                       # a loop over videos, not frames
-        rows = vids == v
-        steps = step[same & rows[1:] & (step > 0) & np.isfinite(step)]
-        if steps.size:
-            fps[rows] = 1.0 / float(np.median(steps))
-    return fps
-
-
-def frame_rate_scale(fps: np.ndarray) -> np.ndarray:
-    """(T, 3) the factor on each order's lambda (velocity, acceleration, jerk) at frame rates fps (T,): (fps /
-    REFERENCE_FPS)^(2k) for order k. The configured lambdas are per frame at REFERENCE_FPS; a k-th difference
-    over frames is the k-th derivative times (1 / fps)^k, so scaling each lambda by fps^(2k) makes the penalty the
-    same integral of squared derivatives at every frame rate: one continuous-time smoother sampled at each video's
-    rate, whose -3 dB frequency in Hz stays (`cutoff_hz`: the body's 2.61 Hz at 30 fps is 2.72 / 2.62 / 2.58 Hz
-    at 15 / 25 / 60 fps, the hands' 2.27 Hz 2.34 / 2.28 / 2.25; with per-frame lambdas left as configured they
-    would be 1.30 / 2.17 / 5.21 Hz: a 15 fps video smoothed at half the Hz, a 60 fps one at twice).
-    At equal steps this is what `difference_stencils` gives (its rows are the plain stencils x (fps / 30)^k); the
-    smoother uses those, which also hold where the steps are not equal."""
-    ratio = np.asarray(fps, np.float64)[:, None] / REFERENCE_FPS
-    return ratio ** (2.0 * np.arange(1, 4))
-
-
-def sampling_times(video_ids: np.ndarray, timestamps_s: np.ndarray) -> np.ndarray:
-    """(T,) float64 seconds: the times the smoother's differences are taken at. Per video, a timestamp step within
-    STEP_ROUNDING_S of the video's median step (`frame_rates`) counts as that step: it is the container clock's
-    rounding, not a change of rate (a 29.97 fps video in a millisecond timescale has steps of 33 and 34 ms).
-    Larger departures are real and kept: a dropped frame (a step of two frames), the variable frame rate of a phone
-    recording in low light. Steps that are not positive and finite count as the median step. Each video starts at
-    its first timestamp (0 where it is not finite).
-
-    video_ids: (T,), frames of one video contiguous and in order; timestamps_s: (T,) seconds."""
-    vids = np.asarray(video_ids)
-    t = np.asarray(timestamps_s, np.float64)
-    n = len(t)
-    if n == 0:
-        return t.copy()
-    median = 1.0 / frame_rates(vids, t)                                     # (T,) each frame's video's step
-    first = np.r_[True, vids[1:] != vids[:-1]]
-    step = np.diff(t)
-    usable = np.isfinite(step) & (step > 0)
-    step = np.where(usable & (np.abs(step - median[1:]) > STEP_ROUNDING_S), step, median[1:])
-    elapsed = np.r_[0.0, np.cumsum(np.where(first[1:], 0.0, step))]
-    start = np.maximum.accumulate(np.where(first, np.arange(n), 0))        # each frame's video's first row
-    origin = np.where(np.isfinite(t[start]), t[start], 0.0)
-    return origin + elapsed - elapsed[start]
-
-
-def divided_difference_stencil(times_s: np.ndarray, order: int) -> np.ndarray:
-    """(T - k, k + 1) for k = order >= 1: the k-th difference of each window of k + 1 consecutive frames at
-    times_s (T,) seconds (`sampling_times`), in the per-frame units of the configured lambdas: k! h^k times the
-    k-th divided difference, h = 1 / REFERENCE_FPS, i.e. coefficient j = k! h^k / prod_{m != j} (t_j - t_m).
-
-    At equal steps of 1 / 30 s every row is the plain k-th difference ((-1)^(k - j) binomial(k, j);
-    DIFFERENCE_STENCILS for k <= 3); at equal steps of 1 / fps it is that times (fps / 30)^k (`frame_rate_scale`,
-    squared in the penalty); at unequal steps it is the k-th derivative's estimate over the real times, so a
-    dropped frame or a variable frame rate does not read as a jump in speed (a straight line at any times has zero
-    second and third differences, a parabola zero third ones). Windows whose times do not increase (they cross a
-    video boundary, which also ends every segment) get the plain stencil; `penalty_bands` leaves such windows out
-    anyway.
-    """
-    t = np.asarray(times_s, np.float64)
-    k = int(order)
-    rows = len(t) - k
-    if rows <= 0:
-        return np.zeros((0, k + 1))
-    window = np.stack([t[j:j + rows] for j in range(k + 1)], axis=1)                      # (rows, k + 1)
-    gaps = window[:, :, None] - window[:, None, :]                                         # t_j - t_m
-    prod = np.where(np.eye(k + 1, dtype=bool), 1.0, gaps).prod(-1)                         # prod over m != j
-    ok = (np.diff(window, axis=1) > 0).all(1)
-    coef = math.factorial(k) * (1.0 / REFERENCE_FPS) ** k / np.where(ok[:, None], prod, 1.0)
-    plain = np.array([(-1.0) ** (k - j) * math.comb(k, j) for j in range(k + 1)])
-    return np.where(ok[:, None], coef, plain)
-
-
-def difference_stencils(times_s: np.ndarray) -> dict[int, np.ndarray]:
-    """{k: (T - k, k + 1)} for k = 1, 2, 3: `divided_difference_stencil` of each order the smoother penalises."""
-    return {k: divided_difference_stencil(times_s, k) for k in (1, 2, 3)}
-
-
-def take_stencils(stencils: dict[int, np.ndarray], rows: np.ndarray) -> dict[int, np.ndarray]:
-    """The `difference_stencils` of the frames `rows` (sorted indices of whole segments, e.g. those that hold a
-    hand): a window of consecutive selected rows inside one segment is the window of the same frames in the full
-    sequence; one that crosses from one selected segment to the next is left out by `penalty_bands` (any row
-    serves)."""
-    out = {}
-    for k, coef in stencils.items():
-        start = np.asarray(rows[:-k] if len(rows) > k else rows[:0])
-        out[k] = coef[np.minimum(start, max(len(coef) - 1, 0))] if len(coef) else np.zeros((0, k + 1))
-    return out
-
-
 # ---------------------------------------------------------------------------------------------------------------
 # The banded solver
 # ---------------------------------------------------------------------------------------------------------------
-
-def penalty_bands(segment_ids: np.ndarray, lambdas: np.ndarray, scale: np.ndarray | None = None,
-                  stencils: dict[int, np.ndarray] | None = None) -> np.ndarray:
-    """sum_k l_k D_k^T D_k in LAPACK upper banded form (BANDWIDTH + 1, T), windows inside one segment only.
-
-    segment_ids: (T,) int, contiguous runs (equal ids mark one segment); lambdas: (3,) for orders 1, 2, 3;
-    scale: optional factor on every difference row starting at that frame, constant within a segment: (T,) > 0 for
-    every order (e.g. one per video, `hand_noise_scale`) or (T, 3) > 0 per order (`frame_rate_scale`, or its
-    product with a (T,) one). stencils: optional {k: (T - k, k + 1)} coefficients of each window's k-th
-    difference (`difference_stencils`: the frames' real times); None: the plain DIFFERENCE_STENCILS.
-    ab[BANDWIDTH + i - j, j] = A[i, j] for i <= j (scipy.linalg.solveh_banded's layout).
-    """
-    n = len(segment_ids)
-    ab = np.zeros((BANDWIDTH + 1, n))
-    for order, lam in zip((1, 2, 3), lambdas):
-        if lam == 0 or n <= order:
-            continue
-        rows = n - order
-        c = np.broadcast_to(np.asarray(DIFFERENCE_STENCILS[order] if stencils is None else stencils[order],
-                                       np.float64), (rows, order + 1))
-        # Row r of D_k spans frames r..r+k; keep it only if they all lie in one (contiguous) segment.
-        valid = (segment_ids[:-order] == segment_ids[order:]).astype(np.float64) * lam
-        if scale is not None:
-            valid = valid * (scale[:-order] if scale.ndim == 1 else scale[:-order, order - 1])
-        for a in range(order + 1):
-            for b in range(a, order + 1):
-                ab[BANDWIDTH + a - b, b:b + rows] += c[:, a] * c[:, b] * valid
-    return ab
-
-
-def banded_matvec(ab: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """A x for symmetric A (T, T) in upper banded form ab (4, T) (`penalty_bands`) and x (T, C)."""
-    y = ab[3][:, None] * x
-    for d in (1, 2, 3):
-        if d >= len(x):
-            break
-        a = ab[3 - d, d:][:, None]                       # A[i, i + d], i = 0 .. T - d - 1
-        y[:-d] += a * x[d:]
-        y[d:] += a * x[:-d]
-    return y
-
-
-def whittaker_smooth(values: np.ndarray, weights: np.ndarray, segment_ids: np.ndarray,
-                     lambdas: np.ndarray, scale: np.ndarray | None = None,
-                     stencils: dict[int, np.ndarray] | None = None) -> np.ndarray:
-    """Exact multi-order Whittaker-Henderson smoothing of many channels that share weights.
-
-    values: (T, C) float64 observations; NaN allowed where the weight is 0 (a frame without evidence carries no
-    value). weights: (T,) data weights >= 0 (0: no evidence; the solution there is filled from the neighbours).
-    segment_ids: (T,) int, contiguous runs; lambdas: (3,) velocity, acceleration, jerk (per frame); scale: optional
-    (T,) or (T, 3) > 0 factor on the lambdas (all orders, or per order), constant within a segment (`penalty_bands`);
-    stencils: optional per-window difference coefficients at the frames' real times (`difference_stencils`).
-    Returns (T, C) minimisers of sum_t w_t |x_t - y_t|^2 + sum_k l_k |D_k x|^2, segment by segment. A segment whose
-    weighted frames cannot pin the penalty's null space (fewer than k weighted frames where l_k is the lowest
-    non-zero order: constants, lines or parabolas pass the penalty free) is returned as it is.
-    """
-    values = np.asarray(values, dtype=np.float64)
-    w = np.asarray(weights, dtype=np.float64)
-    segment_ids = np.asarray(segment_ids)
-    if values.ndim != 2 or values.shape[0] != len(w) or len(w) != len(segment_ids):
-        raise ValueError(f"values (T, C), weights (T,), segment_ids (T,) must agree; got {values.shape}, "
-                         f"{np.shape(weights)}, {np.shape(segment_ids)}")
-    if values.shape[0] == 0:
-        return values.copy()
-    if (w < 0).any() or not np.isfinite(w).all():
-        raise ValueError("whittaker_smooth got negative or non-finite data weights; a frame without evidence has "
-                         "weight 0")
-    if not np.isfinite(values[w > 0]).all():
-        raise ValueError("whittaker_smooth got non-finite values at frames with a data weight > 0; give a frame "
-                         "without a value the weight 0")
-    lambdas = np.asarray(lambdas, dtype=np.float64)
-    nonzero = np.flatnonzero(lambdas > 0)
-    if not nonzero.size:
-        return values.copy()                              # no penalty: x = y
-    need = int(nonzero[0]) + 1
-    starts = np.r_[True, segment_ids[1:] != segment_ids[:-1]]
-    run = np.cumsum(starts) - 1
-    weighted_per_run = np.bincount(run, weights=(w > 0).astype(np.float64))
-    frozen = weighted_per_run[run] < need                 # segments that cannot be smoothed: left as they are
-    y = np.where((w > 0)[:, None], values, 0.0)
-    if frozen.any():
-        # A frozen frame is its own segment with weight 1: its row of the system is x_t = y_t.
-        segment_ids = np.where(frozen, -1 - np.arange(len(w)), run)
-        w = np.where(frozen, 1.0, w)
-        y = np.where(frozen[:, None], values, y)
-    ab = penalty_bands(segment_ids, lambdas, None if scale is None else np.asarray(scale, np.float64), stencils)
-    ab[BANDWIDTH] += w
-    out = solveh_banded(ab, w[:, None] * y, lower=False, check_finite=False)
-    return np.where(frozen[:, None], values, out)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -583,128 +330,96 @@ def evidence_segments(segment_ids_: np.ndarray, evidence: np.ndarray, timestamps
     return (np.cumsum(change) - 1).astype(np.int64), passed
 
 
-def third_difference_noise(values: np.ndarray, detected: np.ndarray, video_ids: np.ndarray, order: int = 3,
-                           times_s: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Per video: the frame-to-frame noise of a signal (its units), and how many windows it rests on.
-
-    values: (T, C) float; detected: (T,) bool, frames that carry a measurement; video_ids: (T,). The robust (MAD)
-    scale of the third differences over runs of four detected frames of one video, divided by sqrt(20) (the third
-    difference of white noise has 20 times its variance); motion up to a parabola in time cancels in a third
-    difference, so what is left is the measurement's noise plus the fastest real motion (an upper bound). order:
-    the k-th difference instead (runs of k + 1 frames, divided by sqrt(binomial(2k, k))): white noise gives the
-    same sigma at every order, real motion a sigma that falls with it. times_s: optional (T,) seconds
-    (`sampling_times`): each window's difference is then taken at its frames' times
-    (`divided_difference_stencil`, any order) and divided by its own coefficients' norm instead, which is the same
-    for white noise at any times and still cancels motion up to degree k - 1 across a dropped frame. Returns
-    (sigma per frame's video (T,), windows (T,)); NaN where a video has no window.
-    """
-    p = np.asarray(values, np.float64).reshape(len(detected), -1)
-    d = np.asarray(detected, bool)
-    vids = np.asarray(video_ids)
-    n = len(d)
-    sigma = np.full(n, np.nan)
-    windows = np.zeros(n, np.int64)
-    if n <= order:
-        return sigma, windows
-    ok = vids[order:] == vids[:n - order]
-    for i in range(order + 1):
-        ok = ok & d[i:n - order + i]
-    if times_s is None:
-        dk = np.abs(np.diff(p, n=order, axis=0))                                      # (T - k, C)
-        norm = math.sqrt(math.comb(2 * order, order))
-    else:
-        coef = divided_difference_stencil(times_s, order)                            # (T - k, k + 1)
-        dk = np.abs(sum(coef[:, i, None] * p[i:n - order + i] for i in range(order + 1)))
-        dk = dk / np.linalg.norm(coef, axis=1, keepdims=True)
-        norm = 1.0
-    _, video_index = np.unique(vids, return_inverse=True)
-    start_video = video_index[:n - order]
-    for v in np.unique(start_video[ok]):          # one robust scale per video (a loop over videos, not frames)
-        rows = ok & (start_video == v)
-        sigma[video_index == v] = 1.4826 * float(np.median(dk[rows])) / norm
-        windows[video_index == v] = int(rows.sum())
-    return sigma, windows
-
-
-def hand_landmark_noise(landmarks_2d: np.ndarray, detected: np.ndarray, video_ids: np.ndarray,
-                        size_points: tuple[int, int], order: int = 3,
-                        times_s: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Per video: a hand estimator's 2D landmark noise per coordinate, in hand sizes, and how many windows it rests
-    on. landmarks_2d: (T, P, 2) px (anything where not detected); detected: (T,) bool; video_ids: (T,);
-    size_points: the two landmarks whose distance is the hand size (wrist, middle knuckle). The landmarks' image
-    positions, divided by each video's median hand size, through `third_difference_noise` (order: the difference
-    order). Image positions, not wrist-relative ones: a residual against a landmark is against its position, and
-    the wrist-relative offsets would count the wrist's noise into every landmark's (twice the variance where they
-    are independent). times_s: the frames' times, as `third_difference_noise`'s. Returns (sigma (T,), windows
-    (T,)); NaN where a video has no window."""
-    lm = np.asarray(landmarks_2d, np.float64)
-    det = np.asarray(detected, bool) & np.isfinite(lm).all((-1, -2))
-    vids = np.asarray(video_ids)
-    size = np.linalg.norm(lm[:, size_points[1]] - lm[:, size_points[0]], axis=-1)
-    det = det & (size > 1e-6)
-    median = np.ones(len(det))
-    for v in np.unique(vids[det]):                # one hand size per video (a loop over videos, not frames)
-        rows = vids == v
-        median[rows] = np.median(size[rows & det])
-    values = np.where(det[:, None, None], lm / median[:, None, None], 0.0).reshape(len(det), -1)
-    return third_difference_noise(values, det, vids, order, times_s)
-
-
-def finger_noise_deg(hand_pose: np.ndarray, detected: np.ndarray, video_ids: np.ndarray,
-                     times_s: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Per video: the hand estimator's finger-rotation noise (degrees per rotation-vector component), and how many
-    windows it rests on.
-
-    hand_pose: (T, 15, 3) or (T, 45) radians, finger rotations; detected: (T,) bool, frames whose hand came from
-    the hand estimator; video_ids: (T,). `third_difference_noise` of the rotations (the robust scale
-    of their third differences over runs of four detected frames / sqrt(20): the estimator's frame-to-frame noise
-    plus the fastest real motion; times_s: the frames' times, as `third_difference_noise`'s). Returns (sigma per
-    frame's video (T,), windows (T,)); NaN where a video has no window.
-    """
-    sigma, windows = third_difference_noise(np.asarray(hand_pose, np.float64).reshape(len(detected), -1), detected,
-                                            video_ids, times_s=times_s)
-    return np.degrees(sigma), windows
-
-
-def hand_noise_scale(sigma_deg: np.ndarray, windows: np.ndarray, reference_deg: float,
-                     min_windows: int = MIN_NOISE_WINDOWS) -> np.ndarray:
-    """(T,) the factor on the finger lambdas: (sigma / reference)^2, clipped to [MIN_HAND_NOISE_SCALE, 1]; 1 where
-    fewer than `min_windows` windows measured it. The smoother's lambda is a noise-to-signal variance ratio, so at a
-    fixed prior on the motion it scales with the noise variance: a hand estimator that jitters a third as much is
-    smoothed a ninth as hard (its -3 dB frequency about 1.4x higher, jerk-dominated), and one measured at the
-    reference noise as configured. Never harder than configured."""
-    ratio = np.where(np.isfinite(sigma_deg) & (windows >= min_windows), (np.nan_to_num(sigma_deg) / reference_deg) ** 2,
-                     1.0)
-    return np.clip(ratio, MIN_HAND_NOISE_SCALE, 1.0)
-
-
 # ---------------------------------------------------------------------------------------------------------------
 # Rotations
 # ---------------------------------------------------------------------------------------------------------------
 
-def smooth_rotations(rotmats: torch.Tensor, weights: np.ndarray, seg: np.ndarray, lambdas: np.ndarray,
-                     scale: np.ndarray | None = None,
-                     stencils: dict[int, np.ndarray] | None = None) -> torch.Tensor:
-    """Smooth rotations (T, J, 3, 3) float64 in 6D and map back to SO(3) (Gram-Schmidt). Returns (T, J, 3, 3).
-    scale: optional (T,) or (T, 3) factor on the lambdas, constant within a segment; stencils: the differences at
-    the frames' real times (`whittaker_smooth`)."""
-    t, j = rotmats.shape[:2]
-    sixd = rotmat_to_6d(rotmats).reshape(t, j * 6).numpy()
-    smoothed = whittaker_smooth(sixd, weights, seg, lambdas, scale, stencils)
-    return sixd_to_rotmat(torch.from_numpy(smoothed).reshape(t, j, 6))
+
+@dataclass
+class Shard:
+    """A shard as the smoothing passes see it: the inputs, the segments, data weights, lambdas and times every pass
+    shares, and the values being smoothed, which each pass reads and replaces in turn.
+
+    params: the refined table's SMPL-X parameters (`read_params`, float64); vids (N,); shard_seg (N,) one id per
+    (video, segment) over the shard; passed (N,) bool, frames passed through as they are; weights {group: (N,)} and
+    lambdas {group: (3,)} (GROUPS); times (N,) s (`sampling_times`) and stencils their differences
+    (`difference_stencils`); means {side: (15, 3)} the model's hands_mean; columns: the output table being built.
+    After the Whittaker pass: global_orient (N, 3), body_pose (N, 21, 3), twist (N, 2) radians; wrist_targets
+    (N, 2, 3, 3) the wrists' smoothed global rotations; rest (N, 55, 3) m of the smoothed betas; forearm_axes,
+    use_wrist (N, 2): the forearm re-solve's axes and where it applies; transl_cam (N, 6) transl + weak camera;
+    noise_scale {side: (N,)} the finger lambdas' factors (`hand_noise_scale`)."""
+    refined: pa.Table
+    keypoints: pa.Table | None
+    hands: pa.Table | None
+    body_model: Any
+    settings: SmoothSettings
+    params: dict[str, np.ndarray]
+    vids: np.ndarray
+    shard_seg: np.ndarray
+    passed: np.ndarray
+    weights: dict[str, np.ndarray]
+    lambdas: dict[str, np.ndarray]
+    times: np.ndarray
+    stencils: dict[int, np.ndarray]
+    means: dict[str, np.ndarray]
+    columns: dict[str, Any]
+    global_orient: torch.Tensor | None = None
+    body_pose: torch.Tensor | None = None
+    twist: torch.Tensor | None = None
+    wrist_targets: torch.Tensor | None = None
+    rest: torch.Tensor | None = None
+    forearm_axes: torch.Tensor | None = None
+    use_wrist: torch.Tensor | None = None
+    transl_cam: np.ndarray | None = None
+    noise_scale: dict[str, np.ndarray] | None = None
+
+    @property
+    def num_frames(self) -> int:
+        return self.refined.num_rows
+
+    def realign(self, wrist_targets: torch.Tensor) -> None:
+        """The forearms re-solved (`realign_forearms`) so that the wrists carry wrist_targets (N, 2, 3, 3)."""
+        s = self.settings
+        self.body_pose, self.twist = realign_forearms(self.global_orient, self.body_pose, wrist_targets,
+                                                      self.forearm_axes, self.use_wrist, s.method,
+                                                      math.radians(s.forearm_twist_limit_deg))
+
+
+def smoothing_passes(settings: SmoothSettings, keypoints: pa.Table | None,
+                     hands: pa.Table | None) -> list[Callable[[Shard], None]]:
+    """The smoother's passes, in order: the Whittaker smoother of every parameter; then, where enabled and their
+    evidence is given, the arm image pass (the shoulders and elbows refitted to the 2D evidence over time) and the
+    finger pass (the MCP and PIP joints refitted to the hand landmarks)."""
+    passes: list[Callable[[Shard], None]] = [whittaker_pass]
+    if settings.image_pass_iterations > 0 and keypoints is not None:
+        passes.append(arm_image_pass)
+    if settings.finger_pass_iterations > 0 and hands is not None:
+        passes.append(finger_pass)
+    return passes
 
 
 def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, settings: SmoothSettings,
                   keypoints: pa.Table | None = None, hands: pa.Table | None = None,
                   weights: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
-    """The columns of the `smoothed` table (the operator's work, callable without an operator).
+    """The columns of the `smoothed` table (the operator's work, callable without an operator): the shard's
+    segments and weights (`prepare_shard`), then each of `smoothing_passes` in turn.
 
     weights: optional per-frame data weights {group: (T,) >= 0} that replace `frame_weights`' for the groups given
     (GROUPS), e.g. weights that follow the image evidence; 0 marks a frame without evidence for that group. The
     "body" group's zeros also decide the gaps (filled, or cut and passed through when longer than max_gap_s).
-    keypoints, hands: the 2D evidence of the final image-consistency pass (`operators.smooth_image`), run when
-    `settings.image_pass_iterations > 0` and keypoints are given (hands: only with `settings.hand_targets`).
+    keypoints, hands: the 2D evidence of the image passes (`smoothing_passes`; hands: arm targets only with
+    `settings.hand_targets`).
     """
+    shard = prepare_shard(refined, detections, body_model, settings, keypoints, hands, weights)
+    for smoothing_pass in smoothing_passes(settings, keypoints, hands):
+        smoothing_pass(shard)
+    return shard_columns(shard)
+
+
+def prepare_shard(refined: pa.Table, detections: pa.Table, body_model: Any, settings: SmoothSettings,
+                  keypoints: pa.Table | None, hands: pa.Table | None,
+                  weights: dict[str, np.ndarray] | None) -> Shard:
+    """The `Shard` of smooth_tables' arguments: segments (cuts, then long gaps), data weights, lambdas, times."""
     params = read_params(refined)
     if not finite_rows(*params.values()).all():
         raise ValueError("the refined table holds non-finite SMPL-X parameters; re-run align and refine")
@@ -724,197 +439,174 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
         w[group] = np.asarray(values, np.float64)
     timestamps = refined.column("timestamp_s").to_numpy()
     shard_seg, passed = evidence_segments(shard_seg, w["body"] > 0, timestamps, settings.max_gap_s)
-    lam = settings.group_lambdas()
     # The differences over each frame's real time: the same smoother in Hz whatever the video's frame rate, and
     # across dropped frames and variable frame rates (`difference_stencils`).
     times = sampling_times(vids, timestamps)
-    st = difference_stencils(times)
+    means = {"left": np.asarray(body_model.hands_mean_left, np.float64).reshape(15, 3),
+             "right": np.asarray(body_model.hands_mean_right, np.float64).reshape(15, 3)}
+    return Shard(refined, keypoints, hands, body_model, settings, params, vids, shard_seg, passed, w,
+                 settings.group_lambdas(), times, difference_stencils(times), means,
+                 {name: refined.column(name) for name in refined.schema.names})
 
-    out: dict[str, Any] = {name: refined.column(name) for name in refined.schema.names}
+
+def whittaker_pass(shard: Shard) -> None:
+    """Every parameter smoothed on its own (`whittaker_smooth`, rotations in 6D), then the forearms re-solved so
+    that the wrists carry the smoothed wrist orientations."""
+    settings, params, w, lam, st, seg = (shard.settings, shard.params, shard.weights, shard.lambdas, shard.stencils,
+                                         shard.shard_seg)
+    out, n = shard.columns, shard.num_frames
     # Body rotations: pelvis and 21 body joints. The face's rotations (jaw and both eyes) with the jaw's weights.
     body_rotvecs = np.concatenate((params["global_orient"][:, None], params["body_pose"]), axis=1)
     body_sm = rotmat_to_rotvec(smooth_rotations(rotvec_to_rotmat(torch.from_numpy(body_rotvecs)), w["body"],
-                                                shard_seg, lam["body"], stencils=st))
-    global_orient, body_pose = body_sm[:, 0], body_sm[:, 1:22]
-    face_rotvecs = np.stack([params["jaw_pose"]] + [schemas.column_to_numpy(refined, c, np.float64)
+                                                seg, lam["body"], stencils=st))
+    shard.global_orient, shard.body_pose = body_sm[:, 0], body_sm[:, 1:22]
+    face_rotvecs = np.stack([params["jaw_pose"]] + [schemas.column_to_numpy(shard.refined, c, np.float64)
                                                     for c in ("leye_pose", "reye_pose")], axis=1)
     face_sm = rotmat_to_rotvec(smooth_rotations(rotvec_to_rotmat(torch.from_numpy(face_rotvecs)), w["jaw"],
-                                                shard_seg, lam["jaw"], stencils=st))
-    jaw = face_sm[:, 0]
+                                                seg, lam["jaw"], stencils=st))
+    out["jaw_pose"] = face_sm[:, 0].numpy().astype(np.float32)
     out["leye_pose"] = face_sm[:, 1].numpy().astype(np.float32)
     out["reye_pose"] = face_sm[:, 2].numpy().astype(np.float32)
-    means = {"left": np.asarray(body_model.hands_mean_left, np.float64).reshape(15, 3),
-             "right": np.asarray(body_model.hands_mean_right, np.float64).reshape(15, 3)}
-    noise_scale: dict[str, np.ndarray] = {}
+    shard.noise_scale = {}
     for side in SIDES:
-        full = torch.from_numpy(params[f"{side}_hand_pose"] + means[side])
+        full = torch.from_numpy(params[f"{side}_hand_pose"] + shard.means[side])
         scale = None
         if settings.hand_noise_adaptive:
-            detected = refined.column(f"{side}_hand_source").to_numpy(zero_copy_only=False) == "hand_estimator"
-            scale = hand_noise_scale(*finger_noise_deg(params[f"{side}_hand_pose"], detected, vids, times),
-                                     settings.hand_reference_noise_deg)
-        noise_scale[side] = np.ones(n) if scale is None else scale
-        sm = rotmat_to_rotvec(smooth_rotations(rotvec_to_rotmat(full), w[f"{side}_hand"], shard_seg,
-                                               lam[f"{side}_hand"], noise_scale[side], st))
-        out[f"{side}_hand_pose"] = (sm.numpy() - means[side]).astype(np.float32)
+            detected = shard.refined.column(f"{side}_hand_source").to_numpy(zero_copy_only=False) == "hand_estimator"
+            scale = hand_noise_scale(*finger_noise_deg(params[f"{side}_hand_pose"], detected, shard.vids,
+                                                       shard.times), settings.hand_reference_noise_deg)
+        shard.noise_scale[side] = np.ones(n) if scale is None else scale
+        sm = rotmat_to_rotvec(smooth_rotations(rotvec_to_rotmat(full), w[f"{side}_hand"], seg,
+                                               lam[f"{side}_hand"], shard.noise_scale[side], st))
+        out[f"{side}_hand_pose"] = (sm.numpy() - shard.means[side]).astype(np.float32)
     # Wrist orientations: smoothed with the hands' weights, then the forearms re-solved to carry them.
     wrist_glob = wrist_glob_rotmats(torch.from_numpy(params["global_orient"]), torch.from_numpy(params["body_pose"]))
-    wrist_targets = torch.stack([smooth_rotations(wrist_glob[:, k:k + 1], w[f"{side}_wrist"], shard_seg,
-                                                  lam[f"{side}_wrist"], stencils=st)[:, 0]
-                                 for k, side in enumerate(SIDES)], dim=1)
-    betas = whittaker_smooth(params["betas"], w["betas"], shard_seg, lam["betas"], stencils=st)
-    rest = torch.from_numpy(rest_joints_of(body_model, betas))
-    axes = arm_rest_bones(rest)["forearm_axes"]
-    # Every frame of a smoothed segment (evidence, or a short gap filled from both sides) carries its wrists.
-    use = torch.from_numpy(np.repeat(~passed[:, None], 2, axis=1))
-    body_pose, twist = realign_forearms(global_orient, body_pose, wrist_targets, axes, use, settings.method,
-                                        math.radians(settings.forearm_twist_limit_deg))
-    transl_cam = np.concatenate((params["transl"],
-                                 schemas.column_to_numpy(refined, "camera_weak_perspective", np.float64)), axis=1)
-    transl_cam = whittaker_smooth(transl_cam, w["translation"], shard_seg, lam["translation"], stencils=st)
-    if settings.image_pass_iterations > 0 and keypoints is not None:
-        offsets = None
-        if settings.full_hand_targets:
-            from .arm_fit import hand_offsets
-            rotmats = body_model.full_pose_rotmats(
-                global_orient, body_pose.reshape(n, 63), None,
-                torch.from_numpy(out["left_hand_pose"].astype(np.float64).reshape(n, 45)),
-                torch.from_numpy(out["right_hand_pose"].astype(np.float64).reshape(n, 45)))
-            offsets = hand_offsets(body_model.joints_forward(rotmats, rest)[1].numpy())
-        body_pose, twist = _image_pass(refined, keypoints, hands, settings, global_orient, body_pose, rest,
-                                       transl_cam, wrist_targets, axes, use, shard_seg, lam["body"], offsets, st)
-
-    if settings.finger_pass_iterations > 0 and hands is not None:
-        for side, fingers in _finger_pass(refined, hands, body_model, settings, global_orient, body_pose, rest,
-                                          transl_cam, out, shard_seg, lam, vids, means, params,
-                                          {side: w[f"{side}_hand"] for side in SIDES}, noise_scale, st,
-                                          times).items():
-            out[f"{side}_hand_pose"] = fingers
-
-    out["global_orient"] = global_orient.numpy().astype(np.float32)
-    out["body_pose"] = body_pose.numpy().astype(np.float32)
-    out["jaw_pose"] = jaw.numpy().astype(np.float32)
+    shard.wrist_targets = torch.stack([smooth_rotations(wrist_glob[:, k:k + 1], w[f"{side}_wrist"], seg,
+                                                        lam[f"{side}_wrist"], stencils=st)[:, 0]
+                                       for k, side in enumerate(SIDES)], dim=1)
+    betas = whittaker_smooth(params["betas"], w["betas"], seg, lam["betas"], stencils=st)
     out["betas"] = betas.astype(np.float32)
-    out["expression"] = whittaker_smooth(params["expression"], w["expression"], shard_seg,
+    shard.rest = torch.from_numpy(rest_joints_of(shard.body_model, betas))
+    shard.forearm_axes = arm_rest_bones(shard.rest)["forearm_axes"]
+    # Every frame of a smoothed segment (evidence, or a short gap filled from both sides) carries its wrists.
+    shard.use_wrist = torch.from_numpy(np.repeat(~shard.passed[:, None], 2, axis=1))
+    shard.realign(shard.wrist_targets)
+    transl_cam = np.concatenate((params["transl"],
+                                 schemas.column_to_numpy(shard.refined, "camera_weak_perspective", np.float64)), axis=1)
+    shard.transl_cam = whittaker_smooth(transl_cam, w["translation"], seg, lam["translation"], stencils=st)
+    out["expression"] = whittaker_smooth(params["expression"], w["expression"], seg,
                                          lam["expression"], stencils=st).astype(np.float32)
-    out["transl"] = transl_cam[:, :3].astype(np.float32)
-    out["camera_weak_perspective"] = transl_cam[:, 3:].astype(np.float32)
-    for k, side in enumerate(SIDES):
-        out[f"{side}_wrist_twist_rad"] = twist[:, k].numpy().astype(np.float32)
-    # Segment ids within each video: 0 at its first frame, +1 at every cut (detected, or a long gap).
-    first_of_video = np.maximum.accumulate(np.where(np.r_[True, vids[1:] != vids[:-1]], shard_seg, 0))
-    out["segment_id"] = (shard_seg - first_of_video).astype(np.int32)
-    out["smoothing_weight"] = w["body"].astype(np.float32)
-    return out
 
 
-def _image_pass(refined: pa.Table, keypoints: pa.Table, hands: pa.Table | None, settings: SmoothSettings,
-                global_orient: torch.Tensor, body_pose: torch.Tensor, rest: torch.Tensor, transl_cam: np.ndarray,
-                wrist_targets: torch.Tensor, axes: torch.Tensor, use: torch.Tensor, shard_seg: np.ndarray,
-                lambdas: np.ndarray, hand_offsets: np.ndarray | None = None,
-                stencils: dict[int, np.ndarray] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """The final image-consistency pass on the smoothed arms, then the forearms re-solved for the smoothed wrists.
-    hand_offsets: (N, 2, 16, 3) m with `full_hand_targets` (the smoothed hands' joints from their wrists);
-    stencils: the smoother's differences at the frames' real times (`difference_stencils`)."""
-    from .camera import table_camera
-    from .refine import hand_supervision, supervision
-    from .smooth_image import image_consistency_pass
-
-    valid = refined.column("body_valid").to_numpy(zero_copy_only=False).astype(bool)
-    cam = transl_cam[:, 3:]
-    kp, conf = supervision(keypoints, valid, cam, settings.min_keypoint_confidence, settings.off_image_keypoints)
+def arm_image_pass(shard: Shard) -> None:
+    """The shoulders and elbows of all frames refitted to the 2D evidence the refinement used, with the smoother's
+    temporal weights on the joint positions (operators/fit/arm_pass.py), and the wrists turned onto the hand
+    landmarks with `full_hand_targets`; then the forearms re-solved for the wrists."""
+    settings, refined, hands, n = shard.settings, shard.refined, shard.hands, shard.num_frames
+    offsets = None
     if settings.full_hand_targets:
-        from .arm_fit import hand_targets
+        rotmats = shard.body_model.full_pose_rotmats(
+            shard.global_orient, shard.body_pose.reshape(n, 63), None,
+            torch.from_numpy(shard.columns["left_hand_pose"].astype(np.float64).reshape(n, 45)),
+            torch.from_numpy(shard.columns["right_hand_pose"].astype(np.float64).reshape(n, 45)))
+        offsets = hand_offsets(shard.body_model.joints_forward(rotmats, shard.rest)[1].numpy())
+    valid = refined.column("body_valid").to_numpy(zero_copy_only=False).astype(bool)
+    cam = shard.transl_cam[:, 3:]
+    kp, conf = supervision(shard.keypoints, valid, cam, settings.min_keypoint_confidence,
+                           settings.off_image_keypoints)
+    if settings.full_hand_targets:
         hand_t, hand_w = hand_targets(hands, refined, settings.min_hand_score, cam)
     else:
         hand_t, hand_w = hand_supervision(hands if settings.hand_targets else None, refined, cam,
                                           settings.min_hand_score)
-    body_pose, wrist_targets = image_consistency_pass(
-        global_orient, body_pose, rest, torch.from_numpy(transl_cam[:, :3]), torch.from_numpy(cam), kp, conf, hand_t,
-        hand_w, wrist_targets, shard_seg, lambdas, settings.weight_hand_2d, settings.image_pass_iterations,
-        settings.image_pass_temporal_scale, *(torch.from_numpy(a) for a in table_camera(refined)[1:]),
-        settings.camera, hand_offsets, fit_wrists=settings.full_hand_targets, stencils=stencils)
-    return realign_forearms(global_orient, body_pose, wrist_targets, axes, use, settings.method,
-                            math.radians(settings.forearm_twist_limit_deg))
+    shard.body_pose, wrist_targets = image_consistency_pass(
+        shard.global_orient, shard.body_pose, shard.rest, torch.from_numpy(shard.transl_cam[:, :3]),
+        torch.from_numpy(cam), kp, conf, hand_t, hand_w, shard.wrist_targets, shard.shard_seg, shard.lambdas["body"],
+        settings.weight_hand_2d, settings.image_pass_iterations, settings.image_pass_temporal_scale,
+        *(torch.from_numpy(a) for a in table_camera(refined)[1:]), settings.camera, offsets,
+        fit_wrists=settings.full_hand_targets, stencils=shard.stencils)
+    shard.realign(wrist_targets)
 
 
-def _finger_pass(refined: pa.Table, hands: pa.Table, body_model: Any, settings: SmoothSettings,
-                 global_orient: torch.Tensor, body_pose: torch.Tensor, rest: torch.Tensor, transl_cam: np.ndarray,
-                 out: dict[str, Any], shard_seg: np.ndarray, lam: dict[str, np.ndarray], vids: np.ndarray,
-                 means: dict[str, np.ndarray], params: dict[str, np.ndarray], hand_weights: dict[str, np.ndarray],
-                 noise_scale: dict[str, np.ndarray],
-                 stencils: dict[int, np.ndarray] | None = None,
-                 times: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """The finger image pass (operators/smooth_fingers.py) on the final arms and wrists: {side: stored hand pose
-    (N, 15, 3) float32}, for the sides that have landmarks. params: the refined table's (`read_params`);
-    hand_weights, noise_scale: {side: (N,)} the smoother's finger data weights and lambda factors (the estimates'
-    noise is hand_reference_noise_deg x sqrt(factor), `hand_noise_scale`); stencils: the smoother's differences at
-    the frames' real times (`difference_stencils`); times: (N,) those times (`sampling_times`), for the landmark
-    noise."""
-    from .arm_fit import hand_targets_at_scale, landmark_targets
-    from .backends.hand_ik import HAND21_FROM_MEDIAPIPE, hand_skeleton
-    from .camera import table_camera
-    from .image_agreement import HAND_JOINTS
-    from .smooth_fingers import finger_image_pass, landmark_noise_hand_sizes
-
-    n = refined.num_rows
-    cam = transl_cam[:, 3:]
-    targets, weights = landmark_targets(hands, refined, settings.min_hand_score, HAND21_FROM_MEDIAPIPE, cam)
-    stored = {side: torch.from_numpy(out[f"{side}_hand_pose"].astype(np.float64).reshape(n, 45)) for side in SIDES}
-    rotmats = body_model.full_pose_rotmats(global_orient, body_pose.reshape(n, 63), None, stored["left"],
-                                           stored["right"])
-    glob, joints = body_model.joints_forward(rotmats, rest)
+def finger_pass(shard: Shard) -> None:
+    """Each hand's MCP and PIP rotations of all frames refitted to the hand estimator's 2D landmarks, at each
+    video's measured landmark noise, with the smoother's motion prior (operators/fit/finger_pass.py), on the final
+    arms and wrists; only the segments that hold landmarks of that hand."""
+    settings, refined, n = shard.settings, shard.refined, shard.num_frames
+    cam = shard.transl_cam[:, 3:]
+    targets, weights = landmark_targets(shard.hands, refined, settings.min_hand_score, HAND21_FROM_MEDIAPIPE, cam)
+    stored = {side: torch.from_numpy(shard.columns[f"{side}_hand_pose"].astype(np.float64).reshape(n, 45))
+              for side in SIDES}
+    rotmats = shard.body_model.full_pose_rotmats(shard.global_orient, shard.body_pose.reshape(n, 63), None,
+                                                 stored["left"], stored["right"])
+    glob, joints = shard.body_model.joints_forward(rotmats, shard.rest)
     _, focal, principal = (torch.from_numpy(a) for a in table_camera(refined))
     cam_t = torch.from_numpy(cam)
-    transl = torch.from_numpy(transl_cam[:, :3])
-    fitted: dict[str, np.ndarray] = {}
+    transl = torch.from_numpy(shard.transl_cam[:, :3])
     for k, side in enumerate(SIDES):
         w = weights[:, k]
         # Only the segments that hold landmarks of this hand: elsewhere the pass would return its start.
-        rows = np.flatnonzero(np.isin(shard_seg, shard_seg[w > 0]))
+        rows = np.flatnonzero(np.isin(shard.shard_seg, shard.shard_seg[w > 0]))
         if not rows.size:
             continue
         tree = list(HAND_JOINTS[side])
-        rest16 = rest[rows][:, tree]
-        # Fingertips on each distal bone's line at the template's tip-to-bone ratio (hand_ik.hand_skeleton).
-        template = hand_skeleton(body_model, side).rest_joints.numpy()
-        ratio = torch.from_numpy(np.linalg.norm(template[16:] - template[[3, 6, 9, 12, 15]], axis=-1)
-                                 / np.linalg.norm(template[[3, 6, 9, 12, 15]] - template[[2, 5, 8, 11, 14]], axis=-1))
-        distal, middle = rest16[:, [3, 6, 9, 12, 15]], rest16[:, [2, 5, 8, 11, 14]]
-        rest21 = torch.cat([rest16, distal + ratio[None, :, None] * (distal - middle)], dim=1)
+        rest21 = hand_rest_points(shard.body_model, side, shard.rest[rows][:, tree])
         wrist_glob = glob[rows, tree[0]]
         wrist_pos = joints[rows, tree[0]] + transl[rows]
-        full = torch.from_numpy(out[f"{side}_hand_pose"][rows].astype(np.float64).reshape(-1, 15, 3)
-                                + means[side])
+        full = torch.from_numpy(shard.columns[f"{side}_hand_pose"][rows].astype(np.float64).reshape(-1, 15, 3)
+                                + shard.means[side])
         lm = torch.from_numpy(targets[rows, k])
         if settings.camera != "perspective":
             # Weak perspective draws the hand at the torso's scale: the targets scaled about their wrist to the
-            # avatar hand's 2D size, as the arm pass does (arm_fit.hand_targets_at_scale).
-            from .smooth_fingers import hand_points
+            # avatar hand's 2D size, as the arm pass does (evidence.hand_targets_at_scale).
             _, pts = hand_points(full, wrist_glob, wrist_pos, rest21)
             lm = hand_targets_at_scale(lm[:, None], (pts - wrist_pos[:, None])[:, None], cam_t[rows, 0])[:, 0]
-        noise = landmark_noise_hand_sizes(targets[rows, k], w[rows] > 0, vids[rows],
-                                          None if times is None else times[rows])
+        noise = landmark_noise_hand_sizes(targets[rows, k], w[rows] > 0, shard.vids[rows], shard.times[rows])
         reference = math.radians(settings.hand_reference_noise_deg)
-        mu = lam[f"{side}_hand"] / reference ** 2 * settings.finger_pass_temporal_scale
-        estimate = torch.from_numpy(params[f"{side}_hand_pose"][rows].reshape(-1, 15, 3) + means[side])
-        theta = finger_image_pass(full, estimate, hand_weights[side][rows], reference * np.sqrt(noise_scale[side][rows]),
-                                  wrist_glob, wrist_pos, rest21, lm.numpy(), w[rows], noise, shard_seg[rows],
-                                  mu, cam_t[rows], focal[rows], principal[rows], settings.camera,
-                                  settings.finger_pass_iterations,
-                                  None if stencils is None else take_stencils(stencils, rows))
-        pose = out[f"{side}_hand_pose"].astype(np.float32).copy()
-        pose[rows] = (theta.numpy() - means[side]).reshape(pose[rows].shape).astype(np.float32)
-        fitted[side] = pose
-    return fitted
+        mu = shard.lambdas[f"{side}_hand"] / reference ** 2 * settings.finger_pass_temporal_scale
+        estimate = torch.from_numpy(shard.params[f"{side}_hand_pose"][rows].reshape(-1, 15, 3) + shard.means[side])
+        theta = finger_image_pass(full, estimate, shard.weights[f"{side}_hand"][rows],
+                                  reference * np.sqrt(shard.noise_scale[side][rows]), wrist_glob, wrist_pos, rest21,
+                                  lm.numpy(), w[rows], noise, shard.shard_seg[rows], mu, cam_t[rows], focal[rows],
+                                  principal[rows], settings.camera, settings.finger_pass_iterations,
+                                  take_stencils(shard.stencils, rows))
+        pose = shard.columns[f"{side}_hand_pose"].astype(np.float32).copy()
+        pose[rows] = (theta.numpy() - shard.means[side]).reshape(pose[rows].shape).astype(np.float32)
+        shard.columns[f"{side}_hand_pose"] = pose
+
+
+def hand_rest_points(body_model: Any, side: str, rest16: torch.Tensor) -> torch.Tensor:
+    """(T, 21, 3) m: a hand's 16 rest joints rest16 (T, 16, 3) (MANO order) and its five fingertips, on each distal
+    bone's line at the template's tip-to-bone ratio (hand_ik.hand_skeleton)."""
+    template = hand_skeleton(body_model, side).rest_joints.numpy()
+    ratio = torch.from_numpy(np.linalg.norm(template[16:] - template[[3, 6, 9, 12, 15]], axis=-1)
+                             / np.linalg.norm(template[[3, 6, 9, 12, 15]] - template[[2, 5, 8, 11, 14]], axis=-1))
+    distal, middle = rest16[:, [3, 6, 9, 12, 15]], rest16[:, [2, 5, 8, 11, 14]]
+    return torch.cat([rest16, distal + ratio[None, :, None] * (distal - middle)], dim=1)
+
+
+def shard_columns(shard: Shard) -> dict[str, Any]:
+    """The `smoothed` table's columns after the passes."""
+    out, vids = shard.columns, shard.vids
+    out["global_orient"] = shard.global_orient.numpy().astype(np.float32)
+    out["body_pose"] = shard.body_pose.numpy().astype(np.float32)
+    out["transl"] = shard.transl_cam[:, :3].astype(np.float32)
+    out["camera_weak_perspective"] = shard.transl_cam[:, 3:].astype(np.float32)
+    for k, side in enumerate(SIDES):
+        out[f"{side}_wrist_twist_rad"] = shard.twist[:, k].numpy().astype(np.float32)
+    # Segment ids within each video: 0 at its first frame, +1 at every cut (detected, or a long gap).
+    first_of_video = np.maximum.accumulate(np.where(np.r_[True, vids[1:] != vids[:-1]], shard.shard_seg, 0))
+    out["segment_id"] = (shard.shard_seg - first_of_video).astype(np.int32)
+    out["smoothing_weight"] = shard.weights["body"].astype(np.float32)
+    return out
 
 
 class SmoothOperator(GeometryOperator):
     """Refined + detections -> smoothed (see the module docstring).
 
-    `align`, `refine`, `camera`: the run's [align] section (forearm method, twist limit, hand score threshold of the
-    forearm re-solve), [refine] section (the 2D targets the image pass re-uses) and camera model ([body] camera);
-    their defaults when None."""
+    `align`, `refine`: the run's [align] section (forearm method, twist limit, hand score threshold of the forearm
+    re-solve) and [refine] section (the 2D targets the image pass re-uses), their defaults when None; the camera
+    model is the context's ([body] camera)."""
 
     name = "smooth"
     inputs = ("refined", "detections")
@@ -924,16 +616,15 @@ class SmoothOperator(GeometryOperator):
     config_section = "smooth"
 
     def __init__(self, config: SmoothConfig, context: OperatorContext | None = None, *,
-                 align: AlignConfig | None = None, refine: RefineConfig | None = None,
-                 camera: str = "weak_perspective"):
+                 align: AlignConfig | None = None, refine: RefineConfig | None = None):
         super().__init__(config, context)
-        self.settings = SmoothSettings.from_config(config, align, refine, camera)
+        self.settings = SmoothSettings.from_config(config, align, refine, self.context.camera)
         self.enabled = bool(config.enabled)
 
     @classmethod
     def from_run_config(cls, run_config: Any) -> SmoothOperator:
         return cls(run_config.smooth, OperatorContext.of(run_config), align=run_config.align,
-                   refine=run_config.refine, camera=run_config.body.camera)
+                   refine=run_config.refine)
 
     def identity(self) -> dict[str, Any]:
         return {"operator": self.name, "enabled": self.enabled, **self.settings.__dict__}

@@ -1,8 +1,8 @@
-"""The smoother's final image-consistency pass (issue 10, "smoothing must not undo the image fit").
+"""The smoother's arm image pass: smoothing must not undo the image fit.
 
 The Whittaker smoother (operators/smooth.py) smooths every rotation of the kinematic chain on its own; composed
-down the arm, the smoothed shoulders, elbows and wrists drift off the image evidence the refinement had fitted
-(selfie_signing: right wrist 16.7 px after refinement, 27.3 px after smoothing). This pass runs after it and
+down the arm, the smoothed shoulders, elbows and wrists drift off the image evidence the refinement had fitted.
+This pass runs after it and
 re-fits the arm chains of ALL frames of a shard at once, with the temporal penalty on what the image sees, the
 joint POSITIONS, instead of on each rotation:
 
@@ -13,11 +13,11 @@ joint POSITIONS, instead of on each rotation:
 
 - data: the pose keypoints of shoulders, elbows, wrists (confidence >= refine.min_keypoint_confidence) and, with
   `refine.joints = "shoulders_elbows"`, the hand estimator's wrist and knuckles (times refine.weight_hand_2d),
-  with `refine.joints = "arms"` its 16 hand landmarks (`arm_fit.hand_targets`) - the same targets and weights as
-  the refinement (`refine.supervision`, `refine.hand_supervision`);
+  with `refine.joints = "arms"` its 16 hand landmarks (`evidence.hand_targets`) - the same targets and weights as
+  the refinement (`refine.supervision`, `evidence.hand_supervision`);
 - temporal: the smoother's own body weights (smooth.weight_velocity / acceleration / jerk) times
   `smooth.image_pass_temporal_scale` (default 0.03), at each video's frame rate as the smoother's
-  (`smooth.difference_stencils`, the same in Hz at any rate); difference windows that cross a segment (cut or video
+  (`temporal.difference_stencils`, the same in Hz at any rate); difference windows that cross a segment (cut or video
   boundary) are left out, as in the smoother. Against a data weight c ~ 1, l2 = 2 x 0.03 and l3 = 10 x 0.03
   weigh as much as the data where l2 x^2 + l3 x^3 = 1, x = (2 sin(w / 2))^2: w = 1.28 rad/frame, 6.1 Hz at 30 fps
   (the parameter smoother's body jerk term alone: 3.2 Hz);
@@ -36,24 +36,16 @@ else is the smoother's.
 
 Solved by Levenberg-Marquardt over all frames at once (`solve_arm_pass`): additive steps on the rotation vectors
 through SO(3)'s right Jacobian (`point_jacobians`, closed form), and the temporal terms are M^T (P x I) M with P the
-smoother's own banded penalty (`smooth.penalty_bands`), so the Gauss-Newton normal equations of each arm are
+smoother's own banded penalty (`temporal.penalty_bands`), so the Gauss-Newton normal equations of each arm are
 block-banded (9 unknowns per frame, a frame coupled to the next three) and one `solveh_banded` call solves both
-arms exactly per iteration. `image_pass_cost` evaluates the objective directly (the tests check the normal
-equations against autograd of it). At most IMAGE_PASS_ITERATIONS = 5 iterations (`smooth.image_pass_iterations`);
-it stops early when a step gains less than CONVERGED of the objective. 5 give the figures of 10 and 40 to 3-4
-digits on the shared clips and the synthetic benchmark; the chain then takes 719 us/frame there (smooth 432).
+arms exactly per iteration (`solvers.banded_step`); a step is kept only where it lowers the objective
+(`solvers.next_damping`). `image_pass_cost` evaluates the objective directly (the tests check the normal equations
+against autograd of it). At most `smooth.image_pass_iterations` iterations; it stops early when a step gains less
+than CONVERGED of the objective.
 
-Why not Adam (the pass's first solver, 50 steps at lr 1e-2): it stopped far from the minimum, and the stop acted as
-an unstated prior towards the smoothed pose. Converged, the same objective with the old w_reg = 1e-3 fitted the 2D
-much better on the shared clips but moved the arms along what one view cannot see (synthetic ground truth,
-benchmarks/integration.py 20 x 150: body PA-MPVPE 7.62 -> 8.00 mm, MPJPE 15.41 -> 16.15 mm, arm joints 17.21 ->
-18.08 mm); w_reg = 1e-2 (from units, above) gives 7.51 mm, 15.19 mm and 16.69 mm, better than Adam on every figure,
-and 3e-2 7.53 / 15.25 / 16.81. The temporal scale was then chosen on the same synthetic benchmark (w_reg 1e-2):
-scale 0.1 / 0.03 / 0.01 -> body PA-MPVPE 7.51 / 7.48 / 7.50 mm, MPJPE 15.19 / 15.12 / 15.17 mm, arm joints 16.69 /
-16.59 / 16.63 mm, jitter reduction 0.985 / 0.979 / 0.970: 0.03, the lowest 3D error (the differences are small; the
-shared clips were not used to choose it). Shared clips after smoothing (benchmarks/realvideo.py, worst arm joint,
-% of the box; Adam -> this solver): asl_house 3.94 / 3.79 -> 3.13 / 3.15, asl_wrong_what right 4.26 -> 3.07,
-selfie_signing right 3.33 -> 3.05.
+Levenberg-Marquardt rather than a first-order solver: stopped early, a first-order solver acts as an unstated prior
+towards the smoothed pose; converged, the prior is the stated w_reg. The measurements that chose IMAGE_PASS_REG and
+`smooth.image_pass_temporal_scale` are in docs/decisions.md (benchmarks/integration.py).
 """
 from __future__ import annotations
 
@@ -61,21 +53,15 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy.linalg import solveh_banded
 from tamaththul3d.kinematics.fk import forward_kinematics
 from tamaththul3d.kinematics.rotations import cross_rows, rotvec_to_rotmat, so3_right_jacobian
 
-from .align import (
-    ARM_SLOTS,
-    ARM_TREE_JOINTS,
-    ARM_TREE_PARENTS,
-    SIDES,
-    arm_rest_bones,
-    local_arm_rotmats,
-)
+from .arm_chain import arm_rest_bones, knuckle_offsets, local_arm_rotmats
 from .camera import CameraModel, pixel_jacobian, project
-from .refine import _ELBOW_BODY_IDX, _SHOULDER_BODY_IDX, HAND_TARGET_JOINTS
-from .smooth import DIFFERENCE_STENCILS, banded_matvec, penalty_bands
+from .evidence import hand_targets_at_scale
+from .indices import ARM_SLOTS, ARM_TREE_JOINTS, ARM_TREE_PARENTS, ELBOW_BODY_ROWS, SHOULDER_BODY_ROWS
+from .solvers import banded_step, next_damping
+from .temporal import banded_matvec, penalty_bands, point_differences
 
 #: Levenberg-Marquardt iterations at most (each solves all frames' normal equations exactly).
 IMAGE_PASS_ITERATIONS = 5
@@ -90,19 +76,6 @@ IMAGE_PASS_REG = 1e-2
 WRIST_TURN_REG = 1e-2
 #: With the 16 hand joints as targets (MANO order), the ones the temporal terms follow: wrist and 4 knuckles.
 TEMPORAL_HAND = (0, 1, 4, 7, 10)
-
-
-def _differences(points: torch.Tensor, segment: torch.Tensor, order: int,
-                 stencil: np.ndarray | None = None) -> torch.Tensor:
-    """k-th finite differences over frames of points (N, ...) with windows inside one segment: (N - k, ...).
-    stencil: optional (N - k, k + 1) coefficients per window (`smooth.difference_stencils`); None: the plain ones."""
-    n = points.shape[0]
-    c = torch.tensor(np.asarray(DIFFERENCE_STENCILS[order] if stencil is None else stencil, np.float64),
-                     dtype=points.dtype).expand(n - order, order + 1)
-    shape = (n - order,) + (1,) * (points.ndim - 1)
-    d = sum(c[:, i].reshape(shape) * points[i:n - order + i] for i in range(order + 1))
-    same = (segment[order:] == segment[:n - order]).to(points.dtype)
-    return d * same.reshape((-1,) + (1,) * (points.ndim - 1))
 
 
 def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints: torch.Tensor,
@@ -120,11 +93,11 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
     global_orient (N, 3), body_pose (N, 21, 3) radians (the smoother's output, float64); rest_joints (N, 55, 3) m;
     transl (N, 3) m; cam (N, 3) (s px/m, tx, ty); keypoints_2d (N, 6, 2) px and conf (N, 6) from
     `refine.supervision` (SUPERVISED order); hand_targets (N, 2, 5, 2) px and hand_weights (N, 2) from
-    `refine.hand_supervision`; wrist_glob (N, 2, 3, 3) the wrists' (smoothed) global rotations; segment (N,) int
+    `evidence.hand_supervision`; wrist_glob (N, 2, 3, 3) the wrists' (smoothed) global rotations; segment (N,) int
     smoothing segments (one id per (video, segment) of the shard); lambdas (3,) velocity, acceleration, jerk.
     hand_offsets: (N, 2, K, 3) m, camera frame: the hand points' offsets from the wrist, when hand_targets are
     (N, 2, K, 2) other than the wrist and knuckles (`refine.joints = "arms"`: the 16 hand joints,
-    `arm_fit.hand_offsets`); None: the wrist and knuckles from the rest pose and wrist_glob.
+    `arm_chain.hand_offsets`); None: the wrist and knuckles from the rest pose and wrist_glob.
     fit_wrists: also turn each wrist's global rotation (a world-frame rotation per frame and side, the hand's
     points turning with it about the wrist) to the hand landmarks, with the same temporal terms: the smoother's
     wrist orientation, fitted to the image again (`refine.joints = "arms"`, whose targets pin the orientation down).
@@ -146,8 +119,8 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
     turn = torch.zeros(n, 2, 3, dtype=torch.float64)
     theta_sh, theta_el, turn = solve_arm_pass(problem, theta_sh, theta_el, turn, iterations)
     out = body_pose.clone()
-    out[:, list(_SHOULDER_BODY_IDX)] = theta_sh.to(out.dtype)
-    out[:, list(_ELBOW_BODY_IDX)] = theta_el.to(out.dtype)
+    out[:, list(SHOULDER_BODY_ROWS)] = theta_sh.to(out.dtype)
+    out[:, list(ELBOW_BODY_ROWS)] = theta_el.to(out.dtype)
     wrists = wrist_glob.clone()
     if fit_wrists:
         wrists = rotvec_to_rotmat(turn.to(wrist_glob.dtype)) @ wrist_glob
@@ -170,15 +143,12 @@ def arm_pass_problem(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_
     bones = arm_rest_bones(rest)
     wg = wrist_glob.to(f64)
     if hand_offsets is None:
-        offsets = torch.stack([rest[:, list(HAND_TARGET_JOINTS[s])] - rest[:, HAND_TARGET_JOINTS[s][0], None]
-                               for s in SIDES], dim=1)                               # wrist frame
-        hand_off = torch.einsum("nsij,nsmj->nsmi", wg, offsets)                     # (N, 2, 5, 3) camera, fixed
+        hand_off = knuckle_offsets(rest, wg)                                        # (N, 2, 5, 3) camera, fixed
     else:
         hand_off = torch.from_numpy(np.asarray(hand_offsets, np.float64))          # (N, 2, K, 3) camera, fixed
     cam64 = cam.to(f64)
     hand_uv = torch.from_numpy(np.asarray(hand_targets, np.float64))
     if hand_offsets is not None and camera != "perspective":
-        from .arm_fit import hand_targets_at_scale  # the same targets as the `arms` refinement
         hand_uv = hand_targets_at_scale(hand_uv, hand_off, cam64[:, 0])
     inv_s2 = 1.0 / cam64[:, :1].clamp_min(1e-6) ** 2                                # metres at the signer
     kp = torch.from_numpy(np.asarray(keypoints_2d, np.float64)).reshape(n, 3, 2, 2)   # (joint, side) order
@@ -195,7 +165,7 @@ def arm_pass_problem(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_
         segment=np.asarray(segment), lambdas=tuple(float(v) * temporal_scale for v in lambdas),
         stencils=None if stencils is None else {k: np.asarray(v, np.float64) for k, v in stencils.items()},
         temporal_hand=tuple(range(k_hand)) if k_hand <= 5 else TEMPORAL_HAND,
-        theta_sh0=bp[:, list(_SHOULDER_BODY_IDX)].clone(), theta_el0=bp[:, list(_ELBOW_BODY_IDX)].clone(),
+        theta_sh0=bp[:, list(SHOULDER_BODY_ROWS)].clone(), theta_el0=bp[:, list(ELBOW_BODY_ROWS)].clone(),
         fit_wrists=fit_wrists)
 
 
@@ -213,8 +183,8 @@ def solve_arm_pass(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: to
             blocks, g = normal_equations(problem, theta_sh, theta_el, turn)
             banded = _lower_band(blocks)
         lower = banded.copy()
-        lower[0] += damping * lower[0] + 1e-12
-        step = solveh_banded(lower, -g.transpose(1, 0, 2).reshape(-1), lower=True, check_finite=False)
+        lower[0] += damping * lower[0] + 1e-12                                     # Marquardt, on the diagonal
+        step = banded_step(lower, g.transpose(1, 0, 2).reshape(-1))
         step = torch.from_numpy(step.reshape(2, n, q).transpose(1, 0, 2))            # (N, 2, q)
         cand = (theta_sh + step[..., 0:3], theta_el + step[..., 3:6],
                 turn + step[..., 6:9] if problem.fit_wrists else turn)
@@ -223,9 +193,9 @@ def solve_arm_pass(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: to
             theta_sh, theta_el, turn = cand
             if cost - cand_cost <= CONVERGED * cost:
                 break
-            cost, damping, banded = cand_cost, max(damping * 0.3, 1e-9), None
+            cost, damping, banded = cand_cost, next_damping(damping, True, 1e-9), None
         else:
-            damping *= 10.0
+            damping = next_damping(damping, False, 1e-9)
     return theta_sh, theta_el, turn
 
 
@@ -305,7 +275,7 @@ def image_pass_cost(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: t
     seg = torch.from_numpy(np.asarray(problem.segment))
     n = moving.shape[0]
     st = problem.stencils or {}
-    temporal = sum(lam * (_differences(moving, seg, k + 1, st.get(k + 1)) ** 2).sum()
+    temporal = sum(lam * (point_differences(moving, seg, k + 1, st.get(k + 1)) ** 2).sum()
                    for k, lam in enumerate(problem.lambdas) if lam > 0 and n > k + 1)
     reg = IMAGE_PASS_REG * (((theta_sh - problem.theta_sh0) ** 2).sum() + ((theta_el - problem.theta_el0) ** 2).sum())
     if problem.fit_wrists:
@@ -368,7 +338,7 @@ def normal_equations(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: 
     blocks[0] = (rows_w.transpose(-1, -2) @ rows).numpy()
     g = (rows_w.transpose(-1, -2) @ (uv - target).reshape(n, 2, -1, 1))[..., 0].numpy()   # (N, 2, q)
     # The temporal terms sum_k l_k |D_k M|^2 on the moving points M (the elbow and the followed hand points) are
-    # M^T (P x I) M with P = sum_k l_k D_k^T D_k, the smoother's banded penalty (`smooth.penalty_bands`, windows
+    # M^T (P x I) M with P = sum_k l_k D_k^T D_k, the smoother's banded penalty (`temporal.penalty_bands`, windows
     # inside one segment): linearised, H[t + d, t] += P[t + d, t] A_{t+d}^T A_t with A_t = d M_t / d x_t, and
     # g += A^T (P M).
     follow = [0] + [2 + i for i in problem.temporal_hand]

@@ -1,10 +1,9 @@
-"""The smoother's finger image pass (issues 9 and 10: "smoothing that keeps handshapes").
+"""The smoother's finger image pass: smoothing that keeps the handshapes the image shows.
 
 The Whittaker smoother (operators/smooth.py) smooths each finger rotation on its own, with the same weight in every
 direction. But the image sees some directions of a finger's rotation (bending in the image plane) far better than
 others (bending towards the camera, twist about the bone), and a fast handshape change is then smoothed away where
-the image had pinned it: on the shared clips the 2D Procrustes-aligned hand error against the hand estimator's
-landmarks grew 20-120 % from refinement to smoothing. This pass runs after the arm pass (operators/smooth_image.py)
+the image had pinned it. This pass runs after the arm pass (operators/fit/arm_pass.py)
 and re-fits each hand's MCP and PIP rotations (10 of its 15 joints), over all frames of a shard at once, to the
 hand estimator's 2D landmarks together with the per-frame estimates the smoother smoothed, under the smoother's own
 motion prior:
@@ -16,25 +15,21 @@ motion prior:
 
 - 2D data: the landmarks of each finger's PIP and DIP joints (the knuckles and the wrist hang from the wrist, which
   this pass keeps), in the run's camera (weak perspective: the targets scaled about the wrist to the avatar hand's
-  2D size, `arm_fit.hand_targets_at_scale`, as the arm pass does); c_t the hand score where the hand came from the
-  hand estimator (`arm_fit.landmark_targets`), else 0; h_t the frame's 2D hand size (wrist -> middle knuckle, px).
+  2D size, `evidence.hand_targets_at_scale`, as the arm pass does); c_t the hand score where the hand came from the
+  hand estimator (`evidence.landmark_targets`), else 0; h_t the frame's 2D hand size (wrist -> middle knuckle, px).
   The DIP joint's rotation moves only the fingertip, which the avatar does not have (SMPL-X's hand joints end at the
   DIP; a tip is an extrapolation), so it keeps the smoother's value;
 - sigma_v: each video's and hand's own landmark noise per coordinate, in hand sizes (`landmark_noise_hand_sizes`,
-  `smooth.hand_landmark_noise`: the robust scale of the landmarks' third differences over detected runs, their image
-  positions over the video's median hand size - the residuals are against positions; the wrist-relative offsets
-  measured first counted the wrist's noise into every landmark's), clipped to [SIGMA_2D_FLOOR,
-  hand_image_fit.SIGMA_2D] (0.1 hand sizes, the per-frame fit's own assumption); fewer than MIN_NOISE_WINDOWS
-  windows: SIGMA_2D. Fast real motion would inflate the estimate (towards smoothing); on the shared clips the
-  second to fourth differences agree, i.e. the landmarks' jitter is white noise: asl_house 0.021 / 0.020,
-  asl_wrong_what 0.012, selfie_signing 0.071 (the wrist-relative estimate gave 0.025 / 0.023, 0.017, 0.11). On the
-  synthetic benchmark the change moved no figure by more than 0.01 mm; on the shared clips hands after smoothing
-  0.089 / 0.080, 0.095, 0.153 -> 0.088 / 0.078, 0.090, 0.147 hand sizes;
+  `noise.hand_landmark_noise`: the robust scale of the landmarks' third differences over detected runs, their image
+  positions over the video's median hand size - the residuals are against positions, and wrist-relative offsets
+  would count the wrist's noise into every landmark's), clipped to [noise.SIGMA_2D_FLOOR, noise.SIGMA_2D] (0.1 hand
+  sizes, the per-frame hand fit's own assumption); fewer than MIN_NOISE_WINDOWS windows: SIGMA_2D. Fast real motion
+  would inflate the estimate (towards smoothing);
 - the estimates: the refined table's finger rotations with the smoother's data weights e_t (the hand score, the
   fallback weight, 0 for interpolated and missing hands) and the smoother's noise estimate sigma_e
-  (`smooth.finger_noise_deg`, `hand_noise_scale`: hand_reference_noise_deg x sqrt(factor));
+  (`noise.finger_noise_deg`, `hand_noise_scale`: hand_reference_noise_deg x sqrt(factor));
 - motion prior mu = the smoother's finger lambdas / hand_reference_noise^2 x `smooth.finger_pass_temporal_scale`
-  (default 1), at each video's frame rate as the smoother's (`smooth.difference_stencils`): the smoother's cost
+  (default 1), at each video's frame rate as the smoother's (`temporal.difference_stencils`): the smoother's cost
   sum w |x - y|^2 + l |D x|^2 in units of its reference noise s (data weight 1 is a noise of s) is
   sum |x - y|^2 / s^2 + (l / s^2) |D x|^2, so l / s^2 is a statement about the motion alone
   (jerk standard deviation 1 / sqrt(mu_3) = 1.6 degrees per frame^3), re-used here. Without landmarks the pass IS
@@ -44,38 +39,27 @@ motion prior:
 Solved by Gauss-Newton on the rotation vectors (additive steps; the chain rule through the right Jacobian,
 `kinematics.rotations.so3_right_jacobian`), starting at the smoother's output: a finger's two fitted joints move only
 its own two points, so the normal equations split into five independent systems per hand, each banded (6 unknowns
-per frame, the motion prior coupling a frame to the next three); `scipy.linalg.solveh_banded` solves them exactly,
-O(T) per iteration, all fingers of a hand in one call. No loop over frames. ITERATIONS = 2: the start is close, and 4
-changed no shared-clip figure by more than 0.001 hand sizes. Measured (pass off -> on): shared clips, hand joints
-after smoothing 0.120 / 0.105, 0.117, 0.200 -> 0.101 / 0.093, 0.104, 0.168 hand sizes (asl_house, asl_wrong_what,
-selfie_signing); synthetic (benchmarks/integration.py 20 x 150) hands PA-MPVPE 2.19 / 2.12 -> 1.99 / 1.97 mm, body
-7.64 -> 7.62 mm, jitter reduction 0.983, chain 810 us/frame.
+per frame, the motion prior coupling a frame to the next three); one banded Cholesky (`solvers.banded_step`) solves
+them exactly, O(T) per iteration, all fingers of a hand in one call, with a small Levenberg shift
+(`solvers.levenberg_shift`). No loop over frames. ITERATIONS = 2: the start is close (docs/decisions.md).
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
-from scipy.linalg import solveh_banded
 from tamaththul3d.kinematics.fk import forward_kinematics
 from tamaththul3d.kinematics.rotations import rotvec_to_rotmat, so3_right_jacobian
 
-from .backends.hand_ik import HAND21_PARENTS
-from .backends.hand_image_fit import SIGMA_2D
 from .camera import CameraModel, pixel_jacobian, project
-from .smooth import banded_matvec, hand_landmark_noise, penalty_bands
+from .indices import HAND21_PARENTS, HAND21_SIZE_POINTS
+from .solvers import banded_step, levenberg_shift
+from .temporal import banded_matvec, penalty_bands
 
-#: The least landmark noise the pass assumes, in hand sizes (~1 px on a 100 px hand): below it the measured scale
-#: is the estimator's quantisation, not a noise to fit through.
-SIGMA_2D_FLOOR = 0.01
-#: The fewest third-difference windows (runs of four detected frames) that measure a video's landmark noise.
-MIN_NOISE_WINDOWS = 8
 ITERATIONS = 2
 #: Information (per rad^2) that only pins a frame no other term reaches (1e-6: a 1000 rad move costs 1).
 RIDGE = 1e-6
 #: Levenberg-Marquardt damping, relative to the mean diagonal of the normal equations.
 DAMPING = 1e-6
-#: Hand-size landmarks in the 21-point tree (wrist -> middle knuckle).
-SIZE_POINTS = (0, 4)
 #: Per finger (MANO order: index, middle, pinky, ring, thumb): the joints the pass fits, in the 21-point tree
 #: (operators/backends/hand_ik.py: 16 MANO joints, then the five tips), and the points they move: the MCP and PIP
 #: joints, which move the PIP and DIP joints. The avatar has no fingertip (SMPL-X's 55 joints end at the DIP; a tip
@@ -88,19 +72,6 @@ _MOVES = np.array([[1, 0], [1, 1]], np.float64)
 #: Fitted joints among the 15 finger rotations (0-based), and unknowns per finger and frame.
 FITTED = tuple(j - 1 for f in FINGER_JOINTS for j in f)
 UNKNOWNS = 3 * 2
-
-
-def landmark_noise_hand_sizes(landmarks_2d: np.ndarray, detected: np.ndarray, video_ids: np.ndarray,
-                              times_s: np.ndarray | None = None) -> np.ndarray:
-    """(T,) each frame's video's hand-landmark noise in hand sizes (`smooth.hand_landmark_noise`), clipped to
-    [SIGMA_2D_FLOOR, SIGMA_2D] (SIGMA_2D where fewer than MIN_NOISE_WINDOWS windows measure it).
-
-    landmarks_2d: (T, 21, 2) px in the 21-point tree order (NaN or anything where not detected); detected: (T,)
-    bool; times_s: optional (T,) the frames' times (`smooth.sampling_times`; differences across a dropped frame
-    are taken at the real times)."""
-    sigma, windows = hand_landmark_noise(landmarks_2d, detected, video_ids, SIZE_POINTS, times_s=times_s)
-    sigma = np.where(np.isfinite(sigma) & (windows >= MIN_NOISE_WINDOWS), sigma, SIGMA_2D)
-    return np.clip(sigma, SIGMA_2D_FLOOR, SIGMA_2D)
 
 
 def hand_points(finger_rotvecs: torch.Tensor, wrist_glob: torch.Tensor, wrist_pos: torch.Tensor,
@@ -176,7 +147,7 @@ def finger_image_pass(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tens
     # Per frame: the estimates' information c / sigma^2, plus a ridge that only pins a frame no term reaches.
     info = np.asarray(estimate_weights, np.float64) / np.asarray(estimate_noise_rad, np.float64) ** 2 + RIDGE
     u = torch.from_numpy(np.where((w > 0)[:, None, None], np.asarray(landmarks_2d, np.float64), 0.0))
-    size = torch.linalg.vector_norm(u[:, SIZE_POINTS[1]] - u[:, SIZE_POINTS[0]], dim=-1)
+    size = torch.linalg.vector_norm(u[:, HAND21_SIZE_POINTS[1]] - u[:, HAND21_SIZE_POINTS[0]], dim=-1)
     use = torch.from_numpy(w > 0) & (size > 1e-6)
     # Residual weight per frame: sqrt(c_t) / (sigma_v h_t), 0 where there are no landmarks.
     scale = torch.where(use, torch.sqrt(torch.from_numpy(w)) / (torch.from_numpy(np.asarray(noise_hand_sizes))
@@ -209,9 +180,8 @@ def finger_image_pass(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tens
         for e in range(1, k):    # the frame's 6 x 6 block below its diagonal: offset e (band rows, not frames)
             lower[e, :, :, :k - e] += hess[:, :, np.arange(e, k), np.arange(k - e)].transpose(1, 0, 2)
         lower[0] += hess[:, :, np.arange(k), np.arange(k)].transpose(1, 0, 2)
-        lower[0] += DAMPING * (float(lower[0].mean()) + 1.0)
-        step = solveh_banded(lower.reshape(band + 1, 5 * n * k), -grad.transpose(1, 0, 2).reshape(-1), lower=True,
-                             check_finite=False)
+        lower[0] += levenberg_shift(float(lower[0].mean()), DAMPING)
+        step = banded_step(lower.reshape(band + 1, 5 * n * k), grad.transpose(1, 0, 2).reshape(-1))
         theta = theta.clone()
         theta[:, fitted] += torch.from_numpy(step.reshape(5, n, k).transpose(1, 0, 2).reshape(n, 10, 3))
     return theta
@@ -226,7 +196,7 @@ def finger_pass_cost(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tenso
     """The pass's objective at finger_rotvecs (module docstring; the ridge left out), evaluated directly."""
     w = np.asarray(weights, np.float64)
     u = torch.from_numpy(np.where((w > 0)[:, None, None], np.asarray(landmarks_2d, np.float64), 0.0))
-    size = torch.linalg.vector_norm(u[:, SIZE_POINTS[1]] - u[:, SIZE_POINTS[0]], dim=-1)
+    size = torch.linalg.vector_norm(u[:, HAND21_SIZE_POINTS[1]] - u[:, HAND21_SIZE_POINTS[0]], dim=-1)
     _, points = hand_points(finger_rotvecs, wrist_glob, wrist_pos, rest_points)
     uv = project(points, cam, focal, principal, camera)
     pts = [p for f in FINGER_POINTS for p in f]

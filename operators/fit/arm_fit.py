@@ -1,11 +1,9 @@
-"""The arm-chain fit of `refine.joints = "arms"` (issue 9): the whole arm and the camera put on the 2D evidence.
+"""The arm-chain fit of `refine.joints = "arms"`: the whole arm and the camera put on the 2D evidence.
 
 The paper's refinement frees the shoulders only; `shoulders_elbows` frees the elbows too. Neither can move the
 SHOULDER JOINTS (their positions hang from the collars and the camera), nor make the avatar's hand the size the
-image shows it. Measured on the shared clips (benchmarks/realvideo.py, refine table): the shoulders stay 3-8 px off
-their keypoints, and on the close-range selfie clip the avatar's hand is 38 px long where the hand estimator sees
-86 px, because a weak-perspective camera draws a hand 0.3 m in front of the torso at the torso's scale. This fit
-frees what those errors need, for all frames of a shard at once (independent except for the focal length):
+image shows it (a weak-perspective camera draws a hand 0.3 m in front of the torso at the torso's scale; the
+figures are in docs/decisions.md). This fit frees what those errors need, for all frames of a shard at once (independent except for the focal length):
 
     collars, shoulders, elbows: (N, 2, 3) local rotations   -> the shoulder joints move (collars), the arms aim
     `perspective` only: shift (N, 2) m, log s (N,)          -> the root's lateral position (transl x, y) and the
@@ -34,9 +32,8 @@ own 2D size (`hand_targets_at_scale`): the hand is placed and turned as seen, no
 have. Every term is in metres at the signer (pixels / s), so no weight depends on resolution or distance.
 
 The shape step. The body estimator's shape need not be the one the image shows: the embedded body backend fits its
-betas to MediaPipe's metric world landmarks, and on the shared clips the avatar's elbow then falls short of its
-keypoint ALONG the upper arm on five of the six clip sides (by 4-8 px at the refine stage with the hand targets off,
-6-11 px with them; sideways by 0.4-2 px): no rotation makes a bone longer. So the betas of each video get one step d
+betas to MediaPipe's metric world landmarks, and the avatar's elbow can then fall short of its keypoint ALONG the
+upper arm: no rotation makes a bone longer. So the betas of each video get one step d
 beta (all K = 10 by default), with a Gaussian prior of SHAPE_DELTA_SIGMA shape-space standard deviations around the
 estimator's and the betas clamped to +-SHAPE_BETA_LIMIT. It is exact, not linearised: the rest joints are linear in
 the betas (J_shapedirs) and FK at fixed rotations is linear in the rest skeleton, so every bone and the collars' posed
@@ -45,8 +42,7 @@ size is not observable from one view (a larger signer farther away looks the sam
 image shows move. The shape is fitted in a first pass on SHAPE_FRAMES_PER_VIDEO frames spread over each video
 (`spread_frames`; each standing for its share of the video's frames), with their arms and camera free too, then every
 frame is fitted on that shape: a per-video quantity needs a few views, and its K columns would double every frame's
-normal equations. On the shared clips it brings the elbows 0.4-0.7 % of the box nearer their keypoints and the
-shoulders 0.1-0.6 % (benchmarks/realvideo.py; figures in operators/refine.py).
+normal equations.
 
 Constants (chosen from anatomy and units, not on the shared clips):
 - w_hand = 1: each detected 2D point counts once, by its detector's confidence (a pose keypoint by its
@@ -63,8 +59,8 @@ Constants (chosen from anatomy and units, not on the shared clips):
   backend's); SHAPE_FRAMES_PER_VIDEO = 16 is a cost bound (the synthetic round trip recovers the bone lengths to
   4 mm from 16 frames).
 Solved by batched Levenberg-Marquardt (`_ChainProblem`): closed-form Jacobians, one small normal-equation block per
-frame, the focal length eliminated per video by its Schur complement; `iterations` steps (5 converge on the shared
-clips and on the synthetic round trips of tests/operators/test_arm_fit.py).
+frame, the per-video focal length and shape eliminated by their Schur complement (`solvers.solve_shared`), a step
+kept per video where it lowers the objective (`solvers.next_damping`); at most `iterations` steps.
 """
 from __future__ import annotations
 
@@ -72,34 +68,20 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import pyarrow as pa
 import torch
 from tamaththul3d.kinematics.fk import forward_kinematics
-from tamaththul3d.kinematics.body_model import HAND_PARENTS
-from tamaththul3d.kinematics.skeleton import descendant_mask
 from tamaththul3d.kinematics.rotations import cross_rows, rotmat_to_rotvec, rotvec_to_rotmat
 
-from tamaththul3d import schemas
-
-from .align import (
-    ARM_SLOTS,
-    ARM_TREE_JOINTS,
-    ARM_TREE_PARENTS,
-    SIDES,
-    arm_rest_bones,
-    local_arm_rotmats,
-)
-from .camera import CameraModel, project
-from .image_agreement import HAND_JOINTS, MANO_FROM_MEDIAPIPE
+from .arm_chain import arm_rest_bones, local_arm_rotmats, shoulder_swing_twist_angles
+from .camera import CameraModel, pixel_jacobian, project
+from .evidence import hand_targets_at_scale
+from .indices import ARM_SLOTS, ARM_TREE_JOINTS, ARM_TREE_PARENTS, COLLAR_BODY_ROWS, ELBOW_BODY_ROWS, SHOULDER_BODY_ROWS
+from .solvers import marquardt, next_damping, solve_shared
 
 FOCAL_LOG_SIGMA = 0.5
 MIN_FIT_DEPTH_M = 0.15
 #: The data term's smooth core (px): below it the residual counts quadratically (`_robust_px`).
 ROBUST_EPS_PX = 1.0
-#: Body-pose indices (0-based into body_pose (21, 3)) of the collars, shoulders, elbows (left, right).
-COLLAR_IDX = (12, 13)
-SHOULDER_IDX = (15, 16)
-ELBOW_IDX = (17, 18)
 #: The per-video shape step's prior (`estimate_shape`): a Gaussian of this many shape-space standard deviations per
 #: beta around the body estimator's betas (the betas are unit-variance over the training population, so 1 says "the
 #: estimator may be off by about one population spread"), and the clamp of the betas themselves (as the embedded
@@ -107,25 +89,34 @@ ELBOW_IDX = (17, 18)
 SHAPE_DELTA_SIGMA = 1.0
 SHAPE_BETA_LIMIT = 3.0
 #: Frames per video of the shape pass (`fit_arm_chains`), spread over the video: a cost bound (the shape's columns
-#: about double a frame's normal equations), not an accuracy one (the synthetic round trip recovers the bone lengths
-#: to 4 mm from 16 frames; tests/operators/test_arm_fit.py).
+#: about double a frame's normal equations), not an accuracy one (tests/operators/test_arm_fit.py recovers the bone
+#: lengths from 16 frames).
 SHAPE_FRAMES_PER_VIDEO = 16
+
+
+#: The fit's own prior weights (module docstring: chosen from units): the collars' rotations, the camera's log
+#: scale and the focal length's log prior.
+COLLAR_WEIGHT = 4.0
+SCALE_WEIGHT = 1.0
+FOCAL_WEIGHT = 1.0
 
 
 @dataclass(frozen=True)
 class ArmFitWeights:
-    hand: float = 1.0
-    reg: float = 1.0
-    collar: float = 4.0
-    scale: float = 1.0
-    focal: float = 1.0
-    joint_limits: float = 10.0
-    shoulder_swing_limit_deg: float = 150.0
-    shoulder_twist_limit_deg: float = 90.0
-    iterations: int = 5
-    estimate_focal: bool = True
-    estimate_shape: bool = True
-    shape: float = 1.0
+    """The fit's weights. The first nine come from the [refine] section (refine builds them: `arm_fit_weights`),
+    so they have no default here; the last five are the fit's own constants."""
+    hand: float
+    reg: float
+    joint_limits: float
+    shoulder_swing_limit_deg: float
+    shoulder_twist_limit_deg: float
+    iterations: int
+    estimate_focal: bool
+    estimate_shape: bool
+    shape: float
+    collar: float = COLLAR_WEIGHT
+    scale: float = SCALE_WEIGHT
+    focal: float = FOCAL_WEIGHT
     shape_sigma: float = SHAPE_DELTA_SIGMA
     shape_limit: float = SHAPE_BETA_LIMIT
 
@@ -152,102 +143,6 @@ def spread_frames(active: np.ndarray, groups: np.ndarray, per_group: int) -> np.
     return out
 
 
-def landmark_targets(hands: pa.Table | None, aligned: pa.Table, min_score: float, landmarks: tuple[int, ...],
-                     cam: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(targets (N, 2, K, 2) px, weights (N, 2)): the hand estimator's 2D landmarks `landmarks` (MediaPipe hand
-    indices, K of them) per side, where the final hand came from the hand estimator, its score is at least
-    `min_score`, all K landmarks are finite and (with `cam` (N, 3)) the frame has a camera (weight = the score);
-    elsewhere weight 0 and targets 0."""
-    n = aligned.num_rows
-    targets, weights = np.zeros((n, 2, len(landmarks), 2)), np.zeros((n, 2))
-    if hands is None:
-        return targets, weights
-    has_camera = np.ones(n, bool) if cam is None else (np.isfinite(cam).all(-1) & (cam[:, 0] > 0))
-    for k, side in enumerate(SIDES):
-        lm = schemas.column_to_numpy(hands, f"{side}_keypoints_2d", np.float64)[:, list(landmarks)]
-        score = np.nan_to_num(hands.column(f"{side}_score").to_numpy(zero_copy_only=False).astype(np.float64))
-        used = aligned.column(f"{side}_hand_source").to_numpy(zero_copy_only=False) == "hand_estimator"
-        ok = used & (score >= min_score) & np.isfinite(lm).all((-1, -2)) & has_camera
-        targets[ok, k] = lm[ok]
-        weights[ok, k] = score[ok]
-    return targets, weights
-
-
-def hand_targets(hands: pa.Table | None, aligned: pa.Table, min_score: float, cam: np.ndarray | None = None,
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """`landmark_targets` of the 16 hand joints (MANO order, `image_agreement.MANO_FROM_MEDIAPIPE`):
-    (N, 2, 16, 2) px and (N, 2)."""
-    return landmark_targets(hands, aligned, min_score, MANO_FROM_MEDIAPIPE, cam)
-
-
-def hand_offsets(joints: np.ndarray) -> np.ndarray:
-    """(N, 2, 16, 3, ...) metres, camera frame: the 16 hand joints (HAND_JOINTS) minus the wrist, from posed joints
-    (N, 55, 3, ...) (trailing axes kept). They depend only on the wrist's global rotation, the finger pose and the
-    shape; the fit keeps the first two (their derivative by the betas: `hand_offsets_shape_jacobian`)."""
-    return np.stack([joints[:, list(HAND_JOINTS[s])] - joints[:, HAND_JOINTS[s][0], None] for s in SIDES], axis=1)
-
-
-def hand_offsets_shape_jacobian(glob_rotmats: torch.Tensor, shape_dirs: np.ndarray) -> np.ndarray:
-    """(N, 2, 16, 3, K) float64 m per unit beta: how the camera-frame hand offsets (`hand_offsets`) move with each
-    of K betas at fixed rotations. glob_rotmats: (N, 55, 3, 3) the posed global rotations (`joints_forward`);
-    shape_dirs: (55, 3, K) the rest joints' shape directions (`BodyModel.J_shapedirs[..., :K]`).
-
-    Exact, not linearised: the rest joints are linear in the betas and a hand joint's offset from its wrist is the
-    sum, down its finger, of each rest bone (joint - parent) turned by its parent's global rotation, so each
-    offset's derivative is the same sum over the bones' shape directions."""
-    dirs = torch.as_tensor(np.array(shape_dirs, np.float64), dtype=glob_rotmats.dtype)
-    # Offset m is the sum of the bones of the finger joints from the wrist down to m (MANO order, the wrist's
-    # column dropped: it has no bone of its own here).
-    ancestry = torch.as_tensor(descendant_mask(HAND_PARENTS)[:, 1:], dtype=glob_rotmats.dtype)      # (16, 15)
-    out = []
-    for side in SIDES:
-        joints = np.asarray(HAND_JOINTS[side])                     # wrist + 15 finger joints, SMPL-X indices
-        fingers, parents = list(joints[1:]), list(joints[HAND_PARENTS[1:]])
-        bones = dirs[fingers] - dirs[parents]                      # (15, 3, K) rest bone directions
-        turned = glob_rotmats[:, parents] @ bones                  # (N, 15, 3, K)
-        out.append(torch.einsum("ab,nbck->nack", ancestry, turned))
-    return torch.stack(out, dim=1).numpy()
-
-
-def hand_targets_at_scale(hand_uv: torch.Tensor, hand_off: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    """Weak perspective only: the hand landmarks (..., 2, K, 2) px scaled about their wrist (landmark 0) to the
-    avatar hand's own 2D size, the 2D Procrustes scale of its projected offsets hand_off (..., 2, K, 3) m at the
-    camera scale `scale` (...,) px/m onto the landmarks (clamped to [1/4, 4]).
-
-    Weak perspective draws every joint at the root's scale, so a hand nearer the camera than the torso (the
-    close-range case: 2.3x on shared/selfie_signing) is drawn smaller than it is seen, and no placement fixes that.
-    Matched to the scaled landmarks, the hand is put where its wrist was seen and turned as it was seen, the camera
-    keeps the torso's scale, and the arm is not dragged towards the fingers of a hand drawn too small.
-    """
-    proj = hand_off[..., :2] * scale[..., None, None, None]
-    a = proj - proj.mean(-2, keepdim=True)
-    b = hand_uv - hand_uv.mean(-2, keepdim=True)
-    ratio = torch.sqrt((a * a).sum((-1, -2)) / (b * b).sum((-1, -2)).clamp_min(1e-12)).clamp(0.25, 4.0)
-    wrist_uv = hand_uv[..., :1, :]
-    return wrist_uv + (hand_uv - wrist_uv) * ratio[..., None, None]
-
-
-def shoulder_swing_twist_angles(rotvecs: torch.Tensor, axes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Swing angle [0, pi] and signed twist angle of rotations given as rotation vectors, about unit `axes`.
-
-    rotvecs, axes: (..., 3). Straight from the quaternion q = (v, w) = (sin(a/2) u, cos(a/2)) with w >= 0:
-    twist = 2 atan2(v.f, w) and, since the swing's scalar part is sqrt(w^2 + (v.f)^2),
-    swing = 2 atan2(|v - (v.f) f|, sqrt(w^2 + (v.f)^2)). Cheaper than a matrix swing-twist inside the Adam loop,
-    and equal to `kinematics.rotations.swing_twist`'s split (tested). Gradients are finite at the identity.
-    """
-    angle = torch.linalg.vector_norm(rotvecs, dim=-1, keepdim=True)
-    # sin(a/2)/a = sinc(a / (2 pi)) / 2 with torch.sinc(x) = sin(pi x)/(pi x), smooth at 0.
-    v = rotvecs * (0.5 * torch.sinc(angle / (2 * math.pi)))
-    w = torch.cos(0.5 * angle)[..., 0]
-    sign = torch.where(w < 0, -1.0, 1.0).to(w.dtype)      # |a| > pi: use -q (same rotation) so that w >= 0
-    v, w = v * sign[..., None], w * sign
-    along = (v * axes).sum(-1)
-    perp = torch.linalg.vector_norm(v - along[..., None] * axes, dim=-1)
-    twist = 2.0 * torch.atan2(along, w)
-    swing = 2.0 * torch.atan2(perp, torch.sqrt(w * w + along * along))
-    return swing, twist
-
-
 def _robust_px(residual: torch.Tensor) -> torch.Tensor:
     """Per-point robust distance (...,) px of 2D residuals (..., 2): the Charbonnier sqrt(|r|^2 + eps^2) - eps with
     eps = ROBUST_EPS_PX, i.e. L1-like (the paper's) beyond a pixel, so an outlier pulls with a bounded force, and
@@ -261,7 +156,7 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
                    hand_w: np.ndarray, hand_off: np.ndarray, groups: np.ndarray, focal0: np.ndarray,
                    weights: ArmFitWeights, shape_dirs: torch.Tensor | None = None,
                    hand_off_shape: np.ndarray | None = None, betas0: np.ndarray | None = None,
-                   _shape_pass: bool = False) -> dict[str, np.ndarray]:
+                   ) -> dict[str, np.ndarray]:
     """Fit collars, shoulders, elbows, camera scale and root shift of every frame (module docstring).
 
     global_orient (N, 3), body_pose (N, 21, 3) radians; rest_joints (N, 55, 3) m; transl (N, 3) m; scale (N,) px/m
@@ -285,19 +180,16 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     num_groups = int(groups.max()) + 1 if n else 0
     pose_w_t, hand_w_t = torch.from_numpy(pose_w), torch.from_numpy(hand_w)
     active = ((pose_w_t > 0).sum(-1) >= 2) | (hand_w_t.sum(-1) > 0)
-    body_out = body_pose.clone()
-    transl_out, scale_out, focal_out = transl.clone(), scale.clone(), focal.clone()
-    estimate_focal = weights.estimate_focal and camera == "perspective"
     fit_shape = weights.estimate_shape and shape_dirs is not None and hand_off_shape is not None
     num_shape = int(shape_dirs.shape[-1]) if fit_shape else 0
     if fit_shape and (betas0 is None or np.shape(betas0)[0] != n or np.shape(betas0)[1] < num_shape):
         raise ValueError(f"the shape step needs betas0 (N={n}, >= {num_shape}) with shape_dirs; got "
                          f"{None if betas0 is None else np.shape(betas0)}")
-    delta_out = np.zeros((n, num_shape), dtype=body_pose.numpy().dtype)
     if weights.iterations == 0 or not bool(active.any()):
-        return {"body_pose": body_out.numpy(), "transl": transl_out.numpy(), "scale": scale_out.numpy(),
-                "focal": focal_out.numpy(), "betas_delta": delta_out}
-    if fit_shape and not _shape_pass:
+        return {"body_pose": body_pose.clone().numpy(), "transl": transl.clone().numpy(),
+                "scale": scale.clone().numpy(), "focal": focal.clone().numpy(),
+                "betas_delta": np.zeros((n, num_shape), dtype=body_pose.numpy().dtype)}
+    if fit_shape:
         # Two passes: the shape on SHAPE_FRAMES_PER_VIDEO frames spread over each video (with the arms and camera of
         # those frames free too), then every frame on that shape. One shape per video is pinned by a few views of
         # the arms, and the shape's K columns in the per-frame blocks would otherwise double the fit's cost.
@@ -307,18 +199,44 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
         num_active = np.bincount(groups, weights=active.numpy(), minlength=num_groups)
         num_chosen = np.bincount(groups, weights=sel, minlength=num_groups)
         stand_for = np.where(sel, num_active[groups] / np.maximum(num_chosen[groups], 1), 0.0)[:, None]
-        first = fit_arm_chains(global_orient, body_pose, rest_joints, transl, scale, principal, focal, camera,
-                               pose_uv, pose_w * stand_for, hand_uv, hand_w * stand_for, hand_off, groups, focal0,
-                               weights, shape_dirs, hand_off_shape, betas0, _shape_pass=True)
+        first = _fit_pass(global_orient, body_pose, rest_joints, transl, scale, principal, focal, camera,
+                          pose_uv, pose_w * stand_for, hand_uv, hand_w * stand_for, hand_off, groups, focal0,
+                          weights, shape_dirs, hand_off_shape, betas0)
         d = torch.from_numpy(first["betas_delta"]).to(rest_joints.dtype)                  # (N, K)
         dirs = shape_dirs.to(rest_joints.dtype)
         rest_shaped = rest_joints + (dirs[None] * d[:, None, None, :]).sum(-1)
         off_shaped = hand_off + (np.asarray(hand_off_shape) * first["betas_delta"][:, None, None, None, :]).sum(-1)
-        out = fit_arm_chains(global_orient, body_pose, rest_shaped, transl, scale, principal, focal, camera,
-                             pose_uv, pose_w, hand_uv, hand_w, off_shaped.astype(hand_off.dtype), groups, focal0,
-                             weights)
+        out = _fit_pass(global_orient, body_pose, rest_shaped, transl, scale, principal, focal, camera,
+                        pose_uv, pose_w, hand_uv, hand_w, off_shaped.astype(hand_off.dtype), groups, focal0, weights)
         out["betas_delta"] = first["betas_delta"]
         return out
+    return _fit_pass(global_orient, body_pose, rest_joints, transl, scale, principal, focal, camera, pose_uv, pose_w,
+                     hand_uv, hand_w, hand_off, groups, focal0, weights)
+
+
+def _fit_pass(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints: torch.Tensor,
+              transl: torch.Tensor, scale: torch.Tensor, principal: torch.Tensor, focal: torch.Tensor,
+              camera: CameraModel, pose_uv: np.ndarray, pose_w: np.ndarray, hand_uv: np.ndarray,
+              hand_w: np.ndarray, hand_off: np.ndarray, groups: np.ndarray, focal0: np.ndarray,
+              weights: ArmFitWeights, shape_dirs: torch.Tensor | None = None,
+              hand_off_shape: np.ndarray | None = None, betas0: np.ndarray | None = None,
+              ) -> dict[str, np.ndarray]:
+    """One Levenberg-Marquardt fit of every active frame (`fit_arm_chains`' arguments and result); with
+    shape_dirs, hand_off_shape and betas0 (and weights.estimate_shape) one shape step per group too."""
+    n = body_pose.shape[0]
+    groups = np.asarray(groups, dtype=np.int64)
+    num_groups = int(groups.max()) + 1 if n else 0
+    pose_w_t, hand_w_t = torch.from_numpy(pose_w), torch.from_numpy(hand_w)
+    active = ((pose_w_t > 0).sum(-1) >= 2) | (hand_w_t.sum(-1) > 0)
+    body_out = body_pose.clone()
+    transl_out, scale_out, focal_out = transl.clone(), scale.clone(), focal.clone()
+    estimate_focal = weights.estimate_focal and camera == "perspective"
+    fit_shape = weights.estimate_shape and shape_dirs is not None and hand_off_shape is not None
+    num_shape = int(shape_dirs.shape[-1]) if fit_shape else 0
+    delta_out = np.zeros((n, num_shape), dtype=body_pose.numpy().dtype)
+    if weights.iterations == 0 or not bool(active.any()):
+        return {"body_pose": body_out.numpy(), "transl": transl_out.numpy(), "scale": scale_out.numpy(),
+                "focal": focal_out.numpy(), "betas_delta": delta_out}
     idx = torch.nonzero(active)[:, 0]
     # float32: the fit converges to the same pose as in float64 (test_arm_fit.py runs both input dtypes).
     loop = torch.float32
@@ -334,7 +252,8 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     bones = arm_rest_bones(rest)
     upper_arm, forearm = bones["upper_arm"].to(loop), bones["forearm"].to(loop)
     upper_axis = upper_arm / torch.linalg.vector_norm(upper_arm, dim=-1, keepdim=True)
-    theta_c0, theta_s0, theta_e0 = (bp[:, list(i)].to(loop) for i in (COLLAR_IDX, SHOULDER_IDX, ELBOW_IDX))
+    theta_c0, theta_s0, theta_e0 = (bp[:, list(rows)].to(loop)
+                                    for rows in (COLLAR_BODY_ROWS, SHOULDER_BODY_ROWS, ELBOW_BODY_ROWS))
     log_s0 = torch.log(scale[idx].clamp_min(1e-6)).to(loop)
     grp = torch.from_numpy(groups)[idx]
     log_f0 = torch.log(torch.from_numpy(np.asarray(focal0, np.float64))).to(loop)
@@ -348,25 +267,8 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     m = len(idx)
     shape_terms = None
     if fit_shape:
-        # The rest skeleton is linear in the betas and FK is linear in the rest skeleton at fixed rotations, so the
-        # collars' posed positions (rotations above them are not fitted) move by forward_kinematics of the shape
-        # directions, and each rest bone by the difference of its ends' directions: exact, not linearised.
-        dirs = shape_dirs.to(glob.dtype)[list(ARM_TREE_JOINTS)].permute(2, 0, 1)[:, None]  # (K, 1, T, 3)
-        collar_dirs = forward_kinematics(local, dirs.expand(-1, len(idx), -1, -1), ARM_TREE_PARENTS)[1]
-        bone_dirs = dirs[:, 0]                                                            # (K, T, 3)
-        elbow_slots, wrist_slots = list(ARM_SLOTS["elbow"]), list(ARM_SLOTS["wrist"])
-        shape_terms = {
-            "collar_pos": collar_dirs[:, :, collar_slots].permute(1, 2, 3, 0).to(loop),        # (m, 2, 3, K)
-            "collar_bone": (bone_dirs[:, shoulder_slots] - bone_dirs[:, collar_slots]).permute(1, 2, 0).to(loop),
-            "upper_arm": (bone_dirs[:, elbow_slots] - bone_dirs[:, shoulder_slots]).permute(1, 2, 0).to(loop),
-            "forearm": (bone_dirs[:, wrist_slots] - bone_dirs[:, elbow_slots]).permute(1, 2, 0).to(loop),
-            "hand_off": torch.from_numpy(hand_off_shape)[idx].to(loop),                         # (m, 2, 16, 3, K)
-        }
-        b0 = torch.from_numpy(np.asarray(betas0, np.float64)[:, :num_shape])
-        counts = torch.zeros(num_groups, dtype=torch.float64).index_add_(0, torch.from_numpy(groups),
-                                                                         torch.ones(n, dtype=torch.float64))
-        shape_terms["betas0"] = (torch.zeros(num_groups, num_shape, dtype=torch.float64).index_add_(
-            0, torch.from_numpy(groups), b0) / counts.clamp_min(1)[:, None]).to(loop)         # (G, K) video means
+        shape_terms = _shape_terms(local, idx, glob.dtype, shape_dirs, hand_off_shape, betas0, groups, num_groups,
+                                   num_shape, loop)
     state = _ChainState(rotvec_to_rotmat(torch.cat((theta_c0, theta_s0, theta_e0), dim=1)).contiguous(),
                         torch.zeros(m, 2, dtype=loop), log_s0.clone(), log_f.clone(),
                         torch.zeros(num_groups, num_shape, dtype=loop))
@@ -381,7 +283,7 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     theta_c, theta_s, theta_e = rotvecs[:, 0:2], rotvecs[:, 2:4], rotvecs[:, 4:6]
     log_s, shift, log_f = state.log_s, state.shift, state.log_f
     fitted = bp.clone()
-    for slots, theta in ((COLLAR_IDX, theta_c), (SHOULDER_IDX, theta_s), (ELBOW_IDX, theta_e)):
+    for slots, theta in ((COLLAR_BODY_ROWS, theta_c), (SHOULDER_BODY_ROWS, theta_s), (ELBOW_BODY_ROWS, theta_e)):
         fitted[:, list(slots)] = theta.to(fitted.dtype)
     body_out[idx] = fitted
     scale_out[idx] = torch.exp(log_s).to(scale_out.dtype)
@@ -393,6 +295,38 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
         delta_out = state.shape.to(body_out.dtype)[torch.from_numpy(groups)].numpy()
     return {"body_pose": body_out.numpy(), "transl": transl_out.numpy(), "scale": scale_out.numpy(),
             "focal": focal_out.numpy(), "betas_delta": delta_out}
+
+
+
+def _shape_terms(local: torch.Tensor, idx: torch.Tensor, dtype: torch.dtype, shape_dirs: torch.Tensor,
+                 hand_off_shape: np.ndarray, betas0: np.ndarray, groups: np.ndarray, num_groups: int, num_shape: int,
+                 loop: torch.dtype) -> dict[str, torch.Tensor]:
+    """How the fit's fixed skeleton moves with the shape step (d / d beta, K = num_shape betas), in `loop` dtype:
+    the collars' posed positions (m, 2, 3, K), the collar bones, upper arms and forearms (2, 3, K), the hand offsets
+    (m, 2, 16, 3, K), and each group's mean betas "betas0" (G, K). local: (m, 12, 3, 3) the active frames' arm-tree
+    rotations; idx: (m,) their rows; dtype: the rest joints' dtype."""
+    n = len(groups)
+    collar_slots, shoulder_slots = list(ARM_SLOTS["collar"]), list(ARM_SLOTS["shoulder"])
+    # The rest skeleton is linear in the betas and FK is linear in the rest skeleton at fixed rotations, so the
+    # collars' posed positions (rotations above them are not fitted) move by forward_kinematics of the shape
+    # directions, and each rest bone by the difference of its ends' directions: exact, not linearised.
+    dirs = shape_dirs.to(dtype)[list(ARM_TREE_JOINTS)].permute(2, 0, 1)[:, None]  # (K, 1, T, 3)
+    collar_dirs = forward_kinematics(local, dirs.expand(-1, len(idx), -1, -1), ARM_TREE_PARENTS)[1]
+    bone_dirs = dirs[:, 0]                                                            # (K, T, 3)
+    elbow_slots, wrist_slots = list(ARM_SLOTS["elbow"]), list(ARM_SLOTS["wrist"])
+    terms = {
+        "collar_pos": collar_dirs[:, :, collar_slots].permute(1, 2, 3, 0).to(loop),        # (m, 2, 3, K)
+        "collar_bone": (bone_dirs[:, shoulder_slots] - bone_dirs[:, collar_slots]).permute(1, 2, 0).to(loop),
+        "upper_arm": (bone_dirs[:, elbow_slots] - bone_dirs[:, shoulder_slots]).permute(1, 2, 0).to(loop),
+        "forearm": (bone_dirs[:, wrist_slots] - bone_dirs[:, elbow_slots]).permute(1, 2, 0).to(loop),
+        "hand_off": torch.from_numpy(hand_off_shape)[idx].to(loop),                         # (m, 2, 16, 3, K)
+    }
+    b0 = torch.from_numpy(np.asarray(betas0, np.float64)[:, :num_shape])
+    counts = torch.zeros(num_groups, dtype=torch.float64).index_add_(0, torch.from_numpy(groups),
+                                                                     torch.ones(n, dtype=torch.float64))
+    terms["betas0"] = (torch.zeros(num_groups, num_shape, dtype=torch.float64).index_add_(
+        0, torch.from_numpy(groups), b0) / counts.clamp_min(1)[:, None]).to(loop)         # (G, K) video means
+    return terms
 
 
 @dataclass(frozen=True)
@@ -535,16 +469,9 @@ class _ChainProblem:
         pts, uv, s, f = out["points"], out["uv"], out["s"], out["f"]
         err = uv - self.targets                                                           # (m, 2, 19, 2)
         irls = (self.data_weights / s[:, None, None]) / torch.sqrt((err * err).sum(-1) + ROBUST_EPS_PX ** 2)
-        if self.persp:
-            z = pts[..., 2].clamp_min(1e-6)
-            fz = f[:, None, None] / z
-            zero = torch.zeros_like(z)
-            rows = torch.stack((torch.stack((fz, zero, -fz * pts[..., 0] / z), -1),
-                                torch.stack((zero, fz, -fz * pts[..., 1] / z), -1)), -2)   # du/dp (m, 2, 19, 2, 3)
-        else:
-            rows = torch.zeros(m, 2, 19, 2, 3, dtype=dtype)
-            rows[..., 0, 0] = s[:, None, None]
-            rows[..., 1, 1] = s[:, None, None]
+        # du/dp (m, 2, 19, 2, 3); the depth guard keeps the points in front, so no clamp is active at a solution.
+        rows = pixel_jacobian(pts, s[:, None, None].expand(m, 2, 3), torch.stack((f, f), -1)[:, None].expand(m, 2, 2),
+                              self.camera, min_depth=1e-6, zero_clamped=False)
         cols = []
         for joint in range(3):                       # collar, shoulder, elbow: the only loop, over the tree
             lever = out["anchors"] - out["pivots"][:, joint][:, :, None]                   # (m, 2, 19, 3)
@@ -664,7 +591,6 @@ class _ChainProblem:
         # shape step's (0, shape_sigma), as precisions (Q,).
         prior = torch.tensor([2.0 * w.focal / FOCAL_LOG_SIGMA ** 2] * int(self.estimate_focal)
                              + [2.0 * w.shape / w.shape_sigma ** 2] * self.num_shape, dtype=dtype)
-        eye = torch.eye(self.num_free, dtype=dtype)
 
         def video_offset(state: _ChainState) -> torch.Tensor:
             parts = ([(state.log_f - self.log_f0)[:, None]] if self.estimate_focal else []) + [state.shape]
@@ -674,25 +600,16 @@ class _ChainProblem:
             t = torch.zeros(num_lm, dtype=dtype).index_add_(0, lm_groups, costs)
             return t + 0.5 * (prior * video_offset(state) ** 2).sum(-1) if per_video else t
 
-        def group_sum(values: torch.Tensor) -> torch.Tensor:
-            return torch.zeros((num_lm,) + values.shape[1:], dtype=dtype).index_add_(0, lm_groups, values)
-
         costs, out = self.frame_costs(st)
         total = totals(st, costs)
         damping = torch.full((num_lm,), 1e-3, dtype=dtype)
         for _ in range(w.iterations):          # LM iterations, every frame and video in one batched step
             hxx, grad, hxv, hvv, gv = self.normal_equations(st, out)
-            a = hxx + damping[lm_groups][:, None, None] * torch.diagonal(hxx, dim1=1, dim2=2).diag_embed() \
-                + 1e-9 * eye
+            a = marquardt(hxx, damping[lm_groups], ridge=1e-9)
             if hxv is not None:
-                # Bundle adjustment's Schur complement: the per-frame blocks eliminated, one (Q, Q) system per video.
-                solved = torch.linalg.solve(a, torch.cat((grad[..., None], hxv), -1))
-                a_g, a_b = solved[..., 0], solved[..., 1:]                                # (m, P), (m, P, Q)
-                schur = group_sum(hvv - hxv.transpose(-1, -2) @ a_b) + torch.diag(prior)
-                rhs = group_sum(gv - (hxv.transpose(-1, -2) @ a_g[..., None])[..., 0]) + prior * video_offset(st)
-                damped = schur + damping[:, None, None] * torch.diagonal(schur, dim1=1, dim2=2).diag_embed()
-                delta_v = -torch.linalg.solve(damped, rhs[..., None])[..., 0]              # (G, Q)
-                delta = -(a_g + (a_b @ delta_v[self.groups][..., None])[..., 0])
+                # The per-frame blocks eliminated (Schur complement), one (Q, Q) system per video.
+                delta, delta_v = solve_shared(a, grad, hxv, hvv, gv, self.groups, num_lm, prior, video_offset(st),
+                                              damping)
             else:
                 delta = -torch.linalg.solve(a, grad[..., None])[..., 0]
                 delta_v = torch.zeros(st.log_f.shape[0], 0, dtype=dtype)
@@ -709,5 +626,5 @@ class _ChainProblem:
             costs = torch.where(keep, cand_costs, costs)
             out = {k: torch.where(keep.reshape((m,) + (1,) * (v.ndim - 1)), cand_out[k], v) for k, v in out.items()}
             total = torch.where(better, cand_total, total)
-            damping = torch.where(better, damping * 0.3, damping * 10.0).clamp(1e-8, 1e8)
+            damping = next_damping(damping, better, 1e-8, 1e8)
         return st
