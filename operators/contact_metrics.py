@@ -30,8 +30,8 @@ import torch
 from tamaththul3d import schemas
 from tamaththul3d.kinematics.surface import part_vertex_ids, signed_distances, vertex_normals
 
-from .backends.hand_ik import TIPS_FROM_MEDIAPIPE
-from .image_agreement import HAND_SIZE_LANDMARKS, MIN_KEYPOINT_CONF, SIDES
+from .fit.indices import HAND_SIZE_LANDMARKS, SIDES, TIPS_FROM_MEDIAPIPE
+from .image_agreement import MIN_KEYPOINT_CONF
 
 #: Hand landmarks (MediaPipe order) whose presence in a region counts as contact in 2D: the five fingertips.
 TIP_LANDMARKS = tuple(sorted(TIPS_FROM_MEDIAPIPE))

@@ -26,7 +26,7 @@ with `transl` applied: `weak_perspective` u = s x + tx, v = s y + ty with `camer
 Smoothing bound (`smoothing_bound`): the smoother may move a joint group away from the clip's own detections by
 what their noise explains: smooth <= max(refine + `SMOOTH_NOISE_FACTOR` sigma, `SMOOTH_RATIO` refine +
 `SMOOTH_SLACK_PX`), sigma the clip's white-noise estimate of that group's detections per coordinate in px
-(`detection_noise_px`: `smooth.third_difference_noise` of the pose keypoints, `smooth.hand_landmark_noise` of the
+(`detection_noise_px`: `fit.noise.third_difference_noise` of the pose keypoints, `fit.noise.hand_landmark_noise` of the
 hand landmarks as the finger pass measures them).
 
 Everything is vectorised over frames; joints come from the project's joints-only FK (`BodyModel.joints_forward`),
@@ -47,7 +47,8 @@ from tamaththul3d.kinematics.skeleton import L_ELBOW, L_SHOULDER, L_WRIST, R_ELB
 
 from .fit.camera import project, table_camera
 from .fit.indices import HAND_JOINTS, HAND_SIZE_LANDMARKS, MANO_FROM_MEDIAPIPE, SIDES
-from .fit.noise import MIN_NOISE_WINDOWS, hand_landmark_noise
+from .fit.noise import MIN_NOISE_WINDOWS, hand_landmark_noise, third_difference_noise
+from .fit.temporal import sampling_times
 from .keypoints import landmarks_in_image
 
 #: SMPL-X arm joints and their MediaPipe Pose landmarks, per side: (shoulder, elbow, wrist).
@@ -267,13 +268,12 @@ def detection_noise_px(keypoints: pa.Table, hands: pa.Table, min_conf: float = M
     """Per side and joint group (`BOUND_GROUPS`): the clip's white-noise estimate of the detections that group is
     scored against, px per coordinate (None with fewer than smooth.MIN_NOISE_WINDOWS windows).
 
-    One video's tables (same frames, same order). Shoulders and elbows: `smooth.third_difference_noise` of the
+    One video's tables (same frames, same order). Shoulders and elbows: `fit.noise.third_difference_noise` of the
     pose keypoints over frames where they are seen (confidence >= min_conf, inside the frame); the wrist: of the
     hand estimator's wrist landmark over the frames it found the hand, the pose wrist's where that has too few
-    windows (the targets `image_agreement` scores the wrist against); the hand: `smooth.hand_landmark_noise` (the
+    windows (the targets `image_agreement` scores the wrist against); the hand: `fit.noise.hand_landmark_noise` (the
     finger pass's estimate, in hand sizes) times the clip's median hand size. Differences are taken at the frames'
-    times (`smooth.sampling_times`)."""
-    from .smooth import MIN_NOISE_WINDOWS, hand_landmark_noise, sampling_times, third_difference_noise
+    times (`fit.temporal.sampling_times`)."""
 
     n = keypoints.num_rows
     video = np.zeros(n, np.int64)
