@@ -51,7 +51,7 @@ def run(frames: int = 100, width: int = 320, height: int = 240, repeats: int = 1
     fx.IMAGE_W, fx.IMAGE_H = width, height  # smoothed_table reads these module globals
     from tamaththul3d.kinematics.body_model import load_body_model
     from tamaththul3d.kinematics.standin import write_standin_model
-    from tamaththul3d.workflow.release.export import _mesh_vertices, smplx_parameters
+    from tamaththul3d.workflow.release.export import mesh_vertices, smplx_parameters
     from tamaththul3d.workflow.release.projection import project_rows
     from tamaththul3d.workflow.tools import raster
     from tamaththul3d.workflow.tools.preview import load_video_rows, preview
@@ -97,7 +97,7 @@ def run(frames: int = 100, width: int = 320, height: int = 240, repeats: int = 1
         table, _ = load_video_rows(run_dir.base, "vid000")
         sample = table.slice(0, 10)
         params = smplx_parameters(sample)
-        uv, depth = project_rows(_mesh_vertices(body_model, params), params)
+        uv, depth = project_rows(mesh_vertices(body_model, params), params)
         faces = np.asarray(body_model.faces)
         times, covered = [], []
         for i in range(sample.num_rows):

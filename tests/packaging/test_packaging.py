@@ -267,17 +267,10 @@ def _private_names(path: Path) -> list[str]:
     return bad
 
 
-#: Private names still imported across modules, as "file: name". Both are defined in workflow/release/export.py,
-#: which another branch is restructuring at the same time; the coordinator makes them public after merging both
-#: branches and empties this set.
-PRIVATE_IMPORT_ALLOWLIST = {"workflow/release/verify.py: _sha256_file", "workflow/tools/preview.py: _mesh_vertices"}
-
-
 def test_no_module_imports_another_modules_private_name():
     # A leading underscore says "this module's own": a caller elsewhere ties itself to what may change unannounced.
     bad = [b for name, path in sorted(_our_modules().items())
-           for b in _private_imports(path, name, path.name == "__init__.py")
-           if f"{b.split(':')[0]}: {b.split()[-1]}" not in PRIVATE_IMPORT_ALLOWLIST]
+           for b in _private_imports(path, name, path.name == "__init__.py")]
     assert not bad, "private names used across modules:\n" + "\n".join(bad)
 
 
@@ -300,13 +293,6 @@ def test_the_fitting_wing_imports_no_operator():
 
 #: The longest a function may be, in lines from its `def` to its last line (docstring and comments included).
 MAX_FUNCTION_LINES = 120
-#: Functions still longer, as "file:function". Each is being split on another branch at the same time; the
-#: coordinator empties this set after merging those branches.
-LONG_FUNCTION_ALLOWLIST = {
-    "workflow/run/scheduler.py:run_shards",
-    "workflow/release/export.py:export_bundle",
-    "workflow/release/dataset_card.py:render_card",
-}
 
 
 def long_functions(path: Path, limit: int = MAX_FUNCTION_LINES) -> list[tuple[str, int]]:
@@ -328,7 +314,7 @@ def long_functions(path: Path, limit: int = MAX_FUNCTION_LINES) -> list[tuple[st
 
 def test_no_function_is_longer_than_the_limit():
     bad = [f"{path.relative_to(ROOT)}:{name} ({lines} lines)" for path in sorted(_our_modules().values())
-           for name, lines in long_functions(path) if f"{path.relative_to(ROOT)}:{name}" not in LONG_FUNCTION_ALLOWLIST]
+           for name, lines in long_functions(path)]
     assert not bad, f"functions longer than {MAX_FUNCTION_LINES} lines:\n" + "\n".join(bad)
 
 

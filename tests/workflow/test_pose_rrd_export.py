@@ -201,13 +201,13 @@ def test_mesh_in_blocks_equals_the_whole_mesh(tmp_path, body_model, monkeypatch)
     from bundle_fixtures import smoothed_table
     from rerun.chunk import RrdReader
 
-    from tamaththul3d.workflow.release.export import _mesh_vertices
+    from tamaththul3d.workflow.release.export import mesh_vertices
 
     monkeypatch.setattr(rrd_writer, "MESH_BLOCK", 4)
     table = smoothed_table("blk", 9, seed=2)
     params = smplx_parameters(table)
     joints, _ = forward_joints(body_model, params)
-    whole = _mesh_vertices(body_model, params)
+    whole = mesh_vertices(body_model, params)
     calls = []
 
     def blocks(a, b):

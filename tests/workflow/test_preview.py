@@ -103,7 +103,7 @@ def _green_video(path, frames=12):
 def test_shaded_mesh_covers_its_silhouette(run_and_bundle, tmp_path, body_model):
     """With --mesh the overlay shows the shaded mesh exactly where the mesh projects: the pixels that differ from
     the (flat green) source frame against OpenCV's fill of every projected triangle, away from the legend."""
-    from tamaththul3d.workflow.release.export import _mesh_vertices
+    from tamaththul3d.workflow.release.export import mesh_vertices
     from tamaththul3d.workflow.release.projection import project_rows
 
     run, _ = run_and_bundle
@@ -111,7 +111,7 @@ def test_shaded_mesh_covers_its_silhouette(run_and_bundle, tmp_path, body_model)
     images = dict(render_video_frames(table, body_model, video_path=str(_green_video(tmp_path / "g.mp4")),
                                       mesh=True, side_by_side=True))
     params = smplx_parameters(table)
-    uv, _ = project_rows(_mesh_vertices(body_model, params), params)
+    uv, _ = project_rows(mesh_vertices(body_model, params), params)
     faces = np.asarray(body_model.faces)
     legend = np.zeros((IMAGE_H, IMAGE_W), bool)
     legend[:50, :170] = True        # frame label and this frame's hand sources

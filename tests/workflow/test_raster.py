@@ -133,12 +133,12 @@ def test_smplx_mesh_silhouette_matches_polygon_fill(body_model):
     (the silhouette of thin fingers has a long boundary, hence IoU ~0.93 rather than ~1)."""
     from bundle_fixtures import IMAGE_H, IMAGE_W, smoothed_table
 
-    from tamaththul3d.workflow.release.export import _mesh_vertices, smplx_parameters
+    from tamaththul3d.workflow.release.export import mesh_vertices, smplx_parameters
     from tamaththul3d.workflow.release.projection import project_rows
 
     table = smoothed_table("v", 3, seed=5)
     params = smplx_parameters(table)
-    uv, depth = project_rows(_mesh_vertices(body_model, params), params)
+    uv, depth = project_rows(mesh_vertices(body_model, params), params)
     faces = np.asarray(body_model.faces)
     for i in range(3):
         r = rasterize(uv[i], depth[i], faces, IMAGE_W, IMAGE_H)

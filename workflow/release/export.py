@@ -291,7 +291,7 @@ def _run_config(run_info: Mapping[str, Any], fallback: Config) -> Config:
         return fallback
 
 
-def _sha256_file(path: Path) -> str:
+def sha256_file(path: Path) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -305,7 +305,7 @@ def write_checksums(out: Path) -> dict[str, int]:
     sizes, lines = {}, []
     for p in files:
         rel = p.relative_to(out).as_posix()
-        lines.append(f"{_sha256_file(p)}  {rel}")
+        lines.append(f"{sha256_file(p)}  {rel}")
         sizes[rel] = p.stat().st_size
     (out / SUMS_NAME).write_text("\n".join(lines) + "\n")
     sizes[SUMS_NAME] = (out / SUMS_NAME).stat().st_size
@@ -367,7 +367,7 @@ def _video_files(ctx: _VideoFormats, split: str, video: pa.Table, params: Mappin
         files["rrd_file"] = f"{rrd_writer.RRD_DIR}/{split}/{stem}.rrd"
         # The mesh in blocks of frames (unless the MCAP already has it whole): bounded memory.
         mesh = vertices if vertices is not None else (
-            lambda a, b, p=params: _mesh_vertices(ctx.body_model, {k: v[a:b] for k, v in p.items()}))
+            lambda a, b, p=params: mesh_vertices(ctx.body_model, {k: v[a:b] for k, v in p.items()}))
         rrd_writer.write_video_rrd(
             out / files["rrd_file"], video, joints, geometry=ctx.config.export.rrd_geometry,
             vertices=mesh if ctx.rrd_mesh else None,
@@ -483,7 +483,7 @@ def _export_shard(rd: Any, shard: str, ctx: _VideoFormats, done: set[str], ledge
         joints, glob_rotmats = shard_joints[start:start + count], shard_glob_rotmats[start:start + count]
         quality = video_quality_row(video, joints, broken_wrist_rad, video_image_agreement(
             evidence, video_id, video, joints, ctx.body_model, ctx.run_config.body.camera))
-        vertices = _mesh_vertices(ctx.body_model, params) if ctx.faces is not None else None
+        vertices = mesh_vertices(ctx.body_model, params) if ctx.faces is not None else None
         mcap_part = None
         if "mcap" in ctx.formats:
             mcap_part = files.add_motion(mcap_writer.VideoMotion(
@@ -671,7 +671,7 @@ def _observed_stages(rd: Any, shard: str) -> tuple[pa.Table | None, pa.Table | N
     return out[0], out[1]
 
 
-def _mesh_vertices(model: Any, params: Mapping[str, np.ndarray]) -> np.ndarray:
+def mesh_vertices(model: Any, params: Mapping[str, np.ndarray]) -> np.ndarray:
     mesh_params = {k: v for k, v in params.items() if k != "camera_weak_perspective"}
     vertices, _joints = model.mesh_forward(mesh_params)
     return _numpy(vertices).astype(np.float64)

@@ -49,7 +49,7 @@ from tamaththul3d.workflow.release.export import (
     PROVENANCE_NAME,
     QUALITY_PATH,
     SUMS_NAME,
-    _sha256_file,  # one checksum routine for writing and checking
+    sha256_file,  # one checksum routine for writing and checking
     parse_file_name,
 )
 from tamaththul3d.workflow.release.quality import video_runs as _video_runs
@@ -118,7 +118,7 @@ def _check_checksums(root: Path, problems: list[str]) -> None:
         path = root / rel
         if not path.is_file():
             problems.append(f"{rel}: listed in {SUMS_NAME} but missing")
-        elif _sha256_file(path) != digest:
+        elif sha256_file(path) != digest:
             problems.append(f"{rel}: sha256 mismatch (corrupted, truncated or modified after export)")
     for rel in sorted(present - set(listed)):
         problems.append(f"{rel}: present but not listed in {SUMS_NAME} (added after export?)")

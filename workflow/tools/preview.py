@@ -388,8 +388,8 @@ def render_video_frames(table: pa.Table, body_model: Any, *, video_path: str | N
     frames = table.column("frame_index").to_numpy()
     view = None
     if mesh:
-        from tamaththul3d.workflow.release.export import _mesh_vertices
-        vertices = _mesh_vertices(body_model, params)                 # (T, V, 3) metres, camera frame
+        from tamaththul3d.workflow.release.export import mesh_vertices
+        vertices = mesh_vertices(body_model, params)                 # (T, V, 3) metres, camera frame
         screen, depth = project_rows(vertices, cameras)               # (T, V, 2) px, (T, V) m
         faces = np.asarray(body_model.faces, np.int64)
         regions = vertex_regions(body_model.lbs_weights)
