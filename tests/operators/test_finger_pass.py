@@ -1,4 +1,4 @@
-"""operators.smooth_fingers: the smoother's finger image pass (Jacobians, the banded Gauss-Newton solve, the
+"""operators.fit.finger_pass: the smoother's finger image pass (Jacobians, the banded Gauss-Newton solve, the
 landmark noise estimate) against finite differences, the dense Whittaker solution and synthetic ground truth."""
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""operators.smooth_image: the smoother's arm image pass (its Gauss-Newton normal equations against autograd on the
+"""operators.fit.arm_pass: the smoother's arm image pass (its Gauss-Newton normal equations against autograd on the
 directly evaluated objective, the banded layout, and a synthetic round trip under both cameras and dtypes)."""
 from __future__ import annotations
 
