@@ -98,7 +98,7 @@ def solve_pnp(model_points: torch.Tensor, pixels: torch.Tensor, weights: torch.T
     model_points: (..., K, 3) m, object frame; pixels: (..., K, 2) px (NaN where unseen: weight 0 there);
     weights: (..., K) >= 0 relative precisions (1 = the common noise level); focal, principal: (..., 2) px;
     init_rotmats (..., 3, 3), init_transl (..., 3) m: the start (e.g. the estimator's rotation and
-    `operators.camera.fit_translation`). A step is kept only where it lowers the cost (the damping then falls
+    `operators.fit.camera.fit_translation`). A step is kept only where it lowers the cost (the damping then falls
     tenfold, else it grows tenfold). Fewer than 4 weighted points (6 parameters need more than 6 residuals) give
     NaN. Returns a PnPFit (module docstring for the covariance).
     """

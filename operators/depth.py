@@ -41,7 +41,7 @@ from tamaththul3d.settings import opt
 from . import contact
 from .align import SIDES, convert_hands, read_params
 from .base import GeometryOperator, OperatorContext
-from .camera import table_camera
+from .fit.camera import table_camera
 from .face_align import fit_settings, per_video_median
 from .hand_depth import CONTACT_LANDMARKS, DepthEstimate, hand_depth, head_depth, landmarks_in_frame
 

@@ -42,7 +42,7 @@ class HandConfig:
                                 "the next detection of the same hand, same video) is filled by SO(3) interpolation "
                                 "of the finger rotations and the wrist's global rotation (operators/align.py; "
                                 "source `interpolated`); longer holes use the body fallback. 0: never fill. "
-                                "Default 0.3 s (9 frames at 30 fps), the length issue 10 names, not tuned on clips",
+                                "Default 0.3 s (9 frames at 30 fps): a hold between two signs is longer; not tuned on clips",
                            min=0, max=5)
     fallback_blend_s: float = opt(0.1, "a fallback run next to a detection is entered and left by a geodesic blend "
                                        "over this long (s) from the detected hand to the fallback hand, so the "

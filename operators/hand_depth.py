@@ -27,7 +27,7 @@ import torch
 from tamaththul3d.kinematics.pnp import PnPFit, ray_std, solve_pnp
 from tamaththul3d.kinematics.rotations import cross_rows
 
-from .camera import fit_translation
+from .fit.camera import fit_translation
 
 #: The hand's 2D size: wrist (MediaPipe 0) to middle-finger knuckle (9), the project's hand-size unit.
 HAND_SIZE_LANDMARKS = (0, 9)
@@ -82,7 +82,7 @@ def object_depth(model_points: torch.Tensor, pixels: torch.Tensor, weights: torc
     model_points (..., K, 3) m in the object's frame (origin = the reported position); pixels (..., K, 2) px (NaN:
     unseen); weights (..., K) >= 0; focal, principal (..., 2) px; init_rotmats (..., 3, 3) object -> camera;
     size_px (...,) the object's size in the image (reported only); init_transl (..., 3) m or None (then the
-    closed-form translation for the start rotation, `operators.camera.fit_translation`).
+    closed-form translation for the start rotation, `operators.fit.camera.fit_translation`).
     """
     dtype = torch.float64
     model_points, pixels, weights = model_points.to(dtype), pixels.to(dtype), weights.to(dtype)

@@ -73,7 +73,7 @@ def smplx_param_fields() -> list[pa.Field]:
 
 
 def camera_fields() -> list[pa.Field]:
-    # Which of the two cameras projects is the run's `body.camera` (provenance config; operators/camera.py).
+    # Which of the two cameras projects is the run's `body.camera` (provenance config; operators/fit/camera.py).
     return [
         vec("camera_weak_perspective", (3,), unit="px/m, px, px", frame=IMAGE_FRAME,
             convention="(s, tx, ty): u = s*x + tx, v = s*y + ty for camera-frame points (transl applied); the "

@@ -10,7 +10,7 @@ _HOW = ("the release table's joints (joints-only FK of its SMPL-X parameters, tr
 
 
 def _image_agreement(side: str) -> list[pa.Field]:
-    """Per-side image agreement of the final avatar with the run's own 2D detections (issue 9)."""
+    """Per-side image agreement of the final avatar with the run's own 2D detections."""
     return [
         scalar(f"{side}_arm_image_error_px", pa.float32(), unit="px", nullable=True, convention=_HOW,
                doc=f"mean distance of the {side} shoulder and elbow from the pose keypoints (confidence >= 0.5, "

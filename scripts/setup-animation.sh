@@ -1,7 +1,5 @@
 #!/usr/bin/env bash
 # What the glTF / BVH / HTML-preview tests need beyond the project's venv (called by scripts/setup.sh):
-# - pygltflib (the independent glTF reader of the tests) and playwright (drives the browser; no browser download:
-#   the tests point it at Debian's chromium-headless-shell);
 # - .venv-blender: Blender as a Python module (bpy 5.0.1, Python 3.11), in a venv of its own because bpy pins
 #   numpy < 2; the Blender import test runs it as a subprocess;
 # - chromium-headless-shell from Debian's apt (needs root; skipped with a message when apt-get is not usable);
@@ -9,7 +7,6 @@
 #   Khronos glTF validator.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-.venv/bin/python -m pip install -q "pygltflib==1.16.5" "playwright==1.66.1"
 if [ ! -x .venv-blender/bin/python ]; then
   "${PYTHON:-python3}" -m venv .venv-blender
 fi

@@ -649,7 +649,7 @@ def ground_truth_table(seq: SyntheticSequence, body_model=None) -> pa.Table:
 
 
 def _ground_truth_face(n: int) -> dict:
-    """Face columns of a ground-truth table (issue 11): the face is the sequence's own (valid, no eye rotation, no
+    """Face columns of a ground-truth table: the face is the sequence's own (valid, no eye rotation, no
     landmark features, no fit error)."""
     from tamaththul3d.schemas.faces import neutral_face_columns
     cols = neutral_face_columns(n, "face_operator")

@@ -408,8 +408,8 @@ def body_from_keypoints(keypoints: "pa.Table", model: "BodyModel", betas: torch.
     frames of one size). betas: (B,) float64, the shape of these frames (B <= the model's; the table stores
     the first 10, zero-padded). image_plane_weight: see `image_consistent_landmarks` (None: IMAGE_PLANE_WEIGHT).
     camera: "weak_perspective" (the camera fit of the module docstring) or "perspective" (transl fitted in closed
-    form under the pinhole of focal `operators.camera.focal_from_fov(width, height, fov_deg)`, principal point the
-    image centre; `operators.camera.fit_translation`). fov_deg None: the nominal f = max(W, H) (53 degrees)."""
+    form under the pinhole of focal `operators.fit.camera.focal_from_fov(width, height, fov_deg)`, principal point the
+    image centre; `operators.fit.camera.fit_translation`). fov_deg None: the nominal f = max(W, H) (53 degrees)."""
     if image_plane_weight is None:
         image_plane_weight = IMAGE_PLANE_WEIGHT
     betas = torch.as_tensor(betas, dtype=torch.float64)

@@ -45,8 +45,10 @@ from tamaththul3d.operators.base import FrameBatch, ModelTimer, OperatorContext,
 
 from .litert_runtime import (LandmarkModel, rects_from_alignment_points, rects_from_hand_landmarks,
                              rotated_square_maps, transform_rects, wheel_model_path)
-from .mediapipe_hands import (DUPLICATE_DISTANCE, LABEL_DISAGREES_COST, MISSING_SIDE_COST, SIDES, Candidate,
-                              hand_columns, run_pinhole)
+from tamaththul3d.operators.fit.indices import SIDES
+
+from .mediapipe_hands import (DUPLICATE_DISTANCE, LABEL_DISAGREES_COST, MISSING_SIDE_COST, Candidate, hand_columns,
+                              run_pinhole)
 from .onnx_common import crop_patches, patch_to_image
 
 if TYPE_CHECKING:

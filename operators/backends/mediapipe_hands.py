@@ -62,6 +62,7 @@ import torch
 
 from tamaththul3d import schemas
 from tamaththul3d.operators.base import FrameBatch, ModelTimer, OperatorContext, OperatorStats
+from tamaththul3d.operators.fit.indices import SIDES
 
 from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
 
@@ -81,7 +82,6 @@ if TYPE_CHECKING:
 
     from ..hand import HandConfig
 
-SIDES = ("left", "right")
 POSE_WRIST = {"left": 15, "right": 16}      # MediaPipe Pose landmarks (the subject's own sides)
 CROP_SIZE = 256                              # px, square crops given to the static detector
 #: Pose wrists below this visibility are not used to assign sides.
@@ -274,7 +274,7 @@ def run_pinhole(context: OperatorContext, frames: FrameBatch) -> tuple[float, tu
     length of body.fov_deg), or None under the weak-perspective camera: what `hand_columns` fits under."""
     if context.camera != "perspective":
         return None
-    from tamaththul3d.operators.camera import focal_from_fov
+    from tamaththul3d.operators.fit.camera import focal_from_fov
 
     w, h = frames.original_width, frames.original_height
     return focal_from_fov(w, h, context.fov_deg), (w / 2.0, h / 2.0)

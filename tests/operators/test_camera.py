@@ -1,4 +1,4 @@
-"""operators.camera: the perspective camera against OpenCV, the translation fit round trip, the FoV default."""
+"""operators.fit.camera: the perspective camera against OpenCV, the translation fit round trip, the FoV default."""
 from __future__ import annotations
 
 import math

@@ -10,14 +10,25 @@ from tamaththul3d.operators.fit.camera import DEFAULT_CAMERA
 from tamaththul3d.workflow.config import Config
 
 
-@pytest.mark.parametrize("name", sorted(OPERATORS))
+def _settings(name: str):
+    """The settings object operator `name` builds from Config(), or None where it reads its section directly."""
+    return getattr(operator_class(name).from_run_config(Config()), "settings", None)
+
+
+#: The operators that turn their config sections into a settings object (the others read the section itself, so
+#: they hold no second copy of a default).
+WITH_SETTINGS = [name for name in sorted(OPERATORS) if _settings(name) is not None]
+
+
+def test_the_fitting_operators_build_settings():
+    assert {"refine", "smooth"} <= set(WITH_SETTINGS)
+
+
+@pytest.mark.parametrize("name", WITH_SETTINGS)
 def test_settings_have_no_defaults_of_their_own(name):
     # A settings object built from Config() equals the one its class builds from the sections' defaults, and none
     # of its fields has a default that could disagree with the config's.
-    op = operator_class(name).from_run_config(Config())
-    settings = getattr(op, "settings", None)
-    if settings is None:
-        pytest.skip(f"{name} reads its config section directly")
+    settings = _settings(name)
     own = [f.name for f in dataclasses.fields(settings)
            if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING]
     assert not own, f"{type(settings).__name__} has defaults of its own: {own}"

@@ -96,8 +96,7 @@ def test_pose_files_round_trip_through_the_project_reader(bundle, body_model):
         assert (body_conf[~valid] == 0).all() and (body_conf[valid] == 1).all()
 
 
-@pytest.mark.skipif(not HAVE_POSE_FORMAT, reason="pose-format is not installed (optional: it pulls PyAV)")
-@pytest.mark.skip_ok_in_ci("pose-format is optional (pulls PyAV)")
+@pytest.mark.skipif(not HAVE_POSE_FORMAT, reason="pose-format is not installed (the dev extra has it)")
 def test_pose_files_read_by_pose_format(bundle):
     from pose_format import Pose
 

@@ -6,7 +6,7 @@ row's camera, for points in the camera frame (OpenCV axes, metres, transl applie
 - `weak_perspective` (the paper's, the default): u = s*x + tx, v = s*y + ty with `camera_weak_perspective`
   = (s px/m, tx px, ty px);
 - `perspective`: u = fx*x/z + cx, v = fy*y/z + cy with `camera_focal_px` (fx, fy) and `camera_principal_px`
-  (cx, cy) (rows without them use the weak camera's pinhole at the pelvis depth, `operators.camera.table_camera`).
+  (cx, cy) (rows without them use the weak camera's pinhole at the pelvis depth, `operators.fit.camera.table_camera`).
 The preview's mesh overlay, the Rerun recording's image-plane joints and the `.pose` export's 2D joints all call
 it, so what a viewer shows is what the numbers say.
 """
@@ -20,7 +20,7 @@ import pyarrow as pa
 #: The parameter column(s) `project_rows` always reads, and the camera models it knows (body.camera).
 CAMERA_COLUMNS = ("camera_weak_perspective",)
 CAMERA_MODELS = ("weak_perspective", "perspective")
-#: Points are never projected from closer than this (metres), as operators.camera does.
+#: Points are never projected from closer than this (metres), as operators.fit.camera does.
 MIN_DEPTH_M = 0.05
 CAMERA_DOC = ("weak perspective: u = s*x + tx, v = s*y + ty with camera_weak_perspective = (s px/m, tx px, ty px); "
               "perspective: u = fx*x/z + cx, v = fy*y/z + cy with camera_focal_px, camera_principal_px; for "

@@ -58,7 +58,7 @@ from tamaththul3d import schemas
 
 log = logging.getLogger(__name__)
 
-#: Manifest columns added after the first bundles were released (issue 14): an older bundle lacks them.
+#: Manifest columns added after the first bundles were released: an older bundle lacks them.
 ADDED_MANIFEST_COLUMNS = ("pose_file", "pose3d_file", "rrd_file", "glb_file", "bvh_file", "fbx_file")
 #: The first bytes of a binary FBX file.
 FBX_MAGIC = b"Kaydara FBX Binary  \x00"
