@@ -93,7 +93,7 @@ def surface_depth_at(pixels: np.ndarray, surface_pixels: np.ndarray, surface_dep
     ok = np.isfinite(dist) & np.isfinite(surface_depth)[..., None, :] & np.isfinite(surface_std)[..., None, :]
     dist = np.where(ok, dist, np.inf)
     k = min(neighbours, dist.shape[-1])
-    idx = np.argsort(dist, axis=-1)[..., :k]
+    idx = np.argpartition(dist, k - 1, axis=-1)[..., :k]   # the k nearest, in any order (a weighted mean)
     near = np.take_along_axis(dist, idx, -1)
     w = np.where(np.isfinite(near), 1.0 / np.maximum(near, 1e-3) ** 2, 0.0)
     total = w.sum(-1)

@@ -325,7 +325,12 @@ def finger_contact(overlap: np.ndarray | None, tip_px: np.ndarray, tip_z: np.nda
     n = len(tip_z)
     if overlap is None or surface is None:
         return np.zeros(n, bool), np.full(n, np.nan), np.full(n, np.nan)
-    depth, std = contact.surface_depth_at(tip_px, *surface, neighbours=cfg.surface_neighbours)
+    # Only frames where a landmark overlaps the surface in the image can touch it (nearest_gap is NaN elsewhere).
+    rows = overlap.any(-1)
+    depth, std = np.full(tip_z.shape, np.nan), np.full(tip_z.shape, np.nan)
+    if rows.any():
+        depth[rows], std[rows] = contact.surface_depth_at(tip_px[rows], *(a[rows] for a in surface),
+                                                          neighbours=cfg.surface_neighbours)
     gap = tip_z - depth
     gap_std = np.sqrt(tip_std ** 2 + std ** 2 + (cfg.size_std * tip_z) ** 2 + (cfg.size_std * depth) ** 2)
     touch = overlap & contact.touching(gap, gap_std, slack, cfg.contact_z_score, cfg.resolved_gap_m)
