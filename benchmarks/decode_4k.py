@@ -24,24 +24,14 @@ import os
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCE = ROOT / "../shared/data/videos/selfie_signing.mp4"
 
-
-class RssSampler(threading.Thread):
-    def __init__(self, every_s: float = 0.1):
-        super().__init__(daemon=True)
-        import psutil
-        self.proc, self.every_s, self.peak, self.stop = psutil.Process(), every_s, 0, threading.Event()
-
-    def run(self) -> None:
-        while not self.stop.is_set():
-            self.peak = max(self.peak, self.proc.memory_info().rss)
-            time.sleep(self.every_s)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from long_video import RssSampler  # noqa: E402  (one peak-RSS sampler for the benchmarks)
 
 
 def make_clip(path: Path, width: int, height: int, loops: int) -> float:
@@ -69,7 +59,7 @@ def measure(video: Path, work: Path, estimators: str) -> dict:
     from tamaththul3d.workflow.run.runner import ShardWorker
 
     write_standin_model(work / "model")
-    sampler = RssSampler()
+    sampler = RssSampler(every_s=0.1)
     sampler.start()
     t0 = time.perf_counter()
     stream = iter_frame_batches(video, load_config())

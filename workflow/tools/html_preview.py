@@ -147,18 +147,12 @@ def html_preview(source: str | Path, video_id: str, out: str | Path, video_path:
                  frames: Any = None, max_frames: int | None = None) -> Path:
     """Write the page of `video_id` from `source` (a run directory or bundle) to `out` (an .html file); returns
     it. video_path: the source video (default: the manifest's path); frames / max_frames as `preview.preview`."""
-    from tamaththul3d.workflow.tools.preview import (load_video_rows, select_rows, source_body_model_config,
-                                                     source_camera_model)
+    from tamaththul3d.workflow.tools.preview import preview_rows, source_camera_model
     out = Path(out)
     if out.suffix.lower() not in (".html", ".htm"):
         raise PreviewError(f"--out {out}: preview --html writes one .html file; give a path ending in .html")
-    table, manifest_path = load_video_rows(source, video_id)
-    if table.num_rows == 0:
-        raise PreviewError(f"video {video_id!r} has no rows in {source} (failed or not annotated yet)")
-    table = select_rows(table, frames, max_frames)
-    if body_model is None:
-        from tamaththul3d.kinematics.body_model import body_model_for
-        body_model = body_model_for(body_model_config or source_body_model_config(source))
+    table, manifest_path, body_model = preview_rows(source, video_id, frames, max_frames, body_model,
+                                                    body_model_config)
     page = build_page(table, body_model, video_path or manifest_path, camera=source_camera_model(source))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(page, encoding="utf-8")

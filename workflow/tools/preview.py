@@ -413,6 +413,20 @@ def render_video_frames(table: pa.Table, body_model: Any, *, video_path: str | N
             mesh_view=mesh_view, left_source=left_src[i], right_source=right_src[i], sources=sources or ["(none)"])
 
 
+
+def preview_rows(source: str | Path, video_id: str, frames: str | None, max_frames: int | None, body_model: Any,
+                 body_model_config: Any) -> tuple[pa.Table, str | None, Any]:
+    """(the video's selected release rows, the video path its manifest names, the body model) for a preview of
+    `video_id` in a run or bundle: the model given, else the one the source was made with."""
+    table, manifest_path = load_video_rows(source, video_id)
+    if table.num_rows == 0:
+        raise PreviewError(f"video {video_id!r} has no rows in {source} (failed or not annotated yet)")
+    table = select_rows(table, frames, max_frames)
+    if body_model is None:
+        from tamaththul3d.kinematics.body_model import body_model_for
+        body_model = body_model_for(body_model_config or source_body_model_config(source))
+    return table, manifest_path, body_model
+
 def preview(source: str | Path, video_id: str, out: str | Path, video_path: str | None = None, *,
             body_model: Any = None, body_model_config: "BodyModelConfig | None" = None, mesh: bool = False,
             side_by_side: bool = False, frames: str | tuple[int | None, int | None] | None = None,
@@ -436,13 +450,8 @@ def preview(source: str | Path, video_id: str, out: str | Path, video_path: str 
             return preview(local, video_id, out, video_path, body_model=body_model,
                            body_model_config=body_model_config, mesh=mesh, side_by_side=side_by_side,
                            frames=frames, png=png, max_frames=max_frames)
-    table, manifest_path = load_video_rows(source, video_id)
-    if table.num_rows == 0:
-        raise PreviewError(f"video {video_id!r} has no rows in {source} (failed or not annotated yet)")
-    table = select_rows(table, frames, max_frames)
-    if body_model is None:
-        from tamaththul3d.kinematics.body_model import body_model_for
-        body_model = body_model_for(body_model_config or source_body_model_config(source))
+    table, manifest_path, body_model = preview_rows(source, video_id, frames, max_frames, body_model,
+                                                    body_model_config)
     images = render_video_frames(table, body_model, video_path=video_path or manifest_path, mesh=mesh,
                                  side_by_side=side_by_side, label=video_id, camera=source_camera_model(source))
     out = Path(out)
