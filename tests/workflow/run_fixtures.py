@@ -2,9 +2,11 @@
 every frame is present exactly once, Ray environment, and a pixel-gated body estimator plugin."""
 from __future__ import annotations
 
+import contextlib
 import os
+import tempfile
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 import numpy as np
 import pyarrow as pa
@@ -87,6 +89,23 @@ def ray_environment(tmp_dir: Path) -> dict[str, str]:
             "PYTHONPATH": os.pathsep.join(p for p in (str(HERE), str(HERE.parents[1]),
                                                       os.environ.get("PYTHONPATH", "")) if p)}
 
+
+
+@contextlib.contextmanager
+def local_ray(prefix: str, extra_env: Mapping[str, str] | None = None) -> Iterator[Path]:
+    """A local Ray (2 CPUs) with `ray_environment` (plus `extra_env`) set before Ray starts, so its processes and
+    workers inherit it; yields the temp folder. Ray is shut down and the environment restored on exit."""
+    tmp = Path(tempfile.mkdtemp(prefix=prefix))
+    saved = dict(os.environ)
+    os.environ.update({**ray_environment(tmp), **(extra_env or {})})
+    import ray
+    ray.init(num_cpus=2, include_dashboard=False, _temp_dir=str(tmp / "ray"), log_to_driver=False)
+    try:
+        yield tmp
+    finally:
+        ray.shutdown()
+        os.environ.clear()
+        os.environ.update(saved)
 
 class UniformFrameBody:
     """[body] plugin for the fault tests: the synthetic body estimator, except that like MediaPipe on a uniform grey

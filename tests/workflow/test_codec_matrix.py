@@ -4,9 +4,6 @@ a message that says what to do; no other video of the run is lost."""
 from __future__ import annotations
 
 import io
-import os
-import tempfile
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -14,7 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from phone_clips import expected_presented_frames, ffmpeg_exe, make_matrix
-from run_fixtures import ledger_by_video, ray_environment, stage_table, synthetic_config
+from run_fixtures import ledger_by_video, local_ray as local_ray_session, stage_table, synthetic_config
 from tamaththul3d.workflow.run import driver
 from tamaththul3d.workflow.run.frames import FramesConfig, VideoError, iter_frame_batches, probe_video
 from tamaththul3d.workflow.run.rundir import RunDir
@@ -76,15 +73,8 @@ def test_timestamps_keep_a_variable_frame_rate_and_60_fps(matrix):
 
 @pytest.fixture(scope="module")
 def local_ray():
-    tmp = Path(tempfile.mkdtemp(prefix="t3d-codec-"))
-    saved = dict(os.environ)
-    os.environ.update(ray_environment(tmp))
-    import ray
-    ray.init(num_cpus=2, include_dashboard=False, _temp_dir=str(tmp / "ray"), log_to_driver=False)
-    yield
-    ray.shutdown()
-    os.environ.clear()
-    os.environ.update(saved)
+    with local_ray_session("t3d-codec-"):
+        yield
 
 
 @pytest.mark.ray

@@ -3,16 +3,14 @@ system failures, the lock, a changed config, status and the progress line."""
 from __future__ import annotations
 
 import io
-import os
 import re
-import tempfile
 from pathlib import Path
 
 import pytest
 
 from run_fixtures import (
-    assert_every_frame_once, frames_of, ledger_by_video, ray_environment, synthetic_config, synthetic_uris,
-)
+    assert_every_frame_once, frames_of, ledger_by_video, local_ray as local_ray_session, synthetic_config,
+    synthetic_uris)
 from tamaththul3d.workflow.run import driver
 from tamaththul3d.workflow.run import scheduler
 from tamaththul3d.workflow.run.lock import LockHeldError
@@ -24,15 +22,8 @@ pytestmark = [pytest.mark.ray, pytest.mark.slow]
 @pytest.fixture(scope="module")
 def local_ray():
     """One local Ray (2 CPUs) for the module; the driver sees it initialised and leaves it running."""
-    tmp = Path(tempfile.mkdtemp(prefix="t3d-drv-"))
-    saved = dict(os.environ)
-    os.environ.update(ray_environment(tmp))  # before `import ray`: it reads RAY_AUTH_MODE then
-    import ray
-    ray.init(num_cpus=2, include_dashboard=False, _temp_dir=str(tmp / "ray"), log_to_driver=False)
-    yield
-    ray.shutdown()
-    os.environ.clear()
-    os.environ.update(saved)
+    with local_ray_session("t3d-drv-"):
+        yield
 
 
 @pytest.fixture(scope="module")

@@ -6,12 +6,12 @@ from __future__ import annotations
 import io
 import os
 import subprocess
-import tempfile
 from pathlib import Path
 
 import pytest
 
-from run_fixtures import assert_every_frame_once, frames_of, ray_environment, synthetic_config, synthetic_uris
+from run_fixtures import (
+    assert_every_frame_once, frames_of, local_ray as local_ray_session, synthetic_config, synthetic_uris)
 from tamaththul3d.workflow.run import driver
 from tamaththul3d.workflow.run.rundir import RunDir
 
@@ -33,15 +33,8 @@ def small_disk(tmp_path):
 
 @pytest.fixture(scope="module")
 def local_ray():
-    tmp = Path(tempfile.mkdtemp(prefix="t3d-disk-"))
-    saved = dict(os.environ)
-    os.environ.update(ray_environment(tmp))
-    import ray
-    ray.init(num_cpus=2, include_dashboard=False, _temp_dir=str(tmp / "ray"), log_to_driver=False)
-    yield
-    ray.shutdown()
-    os.environ.clear()
-    os.environ.update(saved)
+    with local_ray_session("t3d-disk-"):
+        yield
 
 
 def _fill(folder: Path, leave: int) -> Path:

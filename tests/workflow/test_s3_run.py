@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import io
-import os
 import tempfile
 from pathlib import Path
 
@@ -12,7 +11,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from run_fixtures import assert_every_frame_once, frames_of, ledger_by_video, ray_environment, synthetic_config
+from run_fixtures import (
+    assert_every_frame_once, frames_of, ledger_by_video, local_ray as local_ray_session, synthetic_config)
 from tamaththul3d import storage
 from tamaththul3d.workflow.run import driver
 from tamaththul3d.workflow.run.rundir import RunDir
@@ -23,15 +23,8 @@ pytestmark = [pytest.mark.ray, pytest.mark.s3, pytest.mark.slow]
 @pytest.fixture(scope="module")
 def s3_ray(s3_server):
     """A local Ray whose processes see the S3 server's endpoint and credentials (AWS_* variables)."""
-    tmp = Path(tempfile.mkdtemp(prefix="t3d-s3-"))
-    saved = dict(os.environ)
-    os.environ.update({**ray_environment(tmp), **s3_server.env()})
-    import ray
-    ray.init(num_cpus=2, include_dashboard=False, _temp_dir=str(tmp / "ray"), log_to_driver=False)
-    yield s3_server
-    ray.shutdown()
-    os.environ.clear()
-    os.environ.update(saved)
+    with local_ray_session("t3d-s3-", s3_server.env()):
+        yield s3_server
 
 
 def _put_video(fs, path: str, frames: int = 10) -> None:
