@@ -12,6 +12,8 @@ from collections import Counter
 
 import pytest
 
+from shared_data import SHARED_CLIPS, clip_path
+
 #: CI=true (any non-empty value but 0/false/no) turns environment skips into failures.
 STRICT_CI = os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
 _SKIPS: Counter[str] = Counter()
@@ -80,9 +82,6 @@ def body_model(standin_model_dir):
     return load_body_model(standin_model_dir)
 
 
-#: The shared real sample clips the real-video tests run the default workflow on.
-SHARED_VIDEOS = (os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "videos"))
-SHARED_CLIPS = ("asl_house", "asl_wrong_what", "selfie_signing")
 
 
 @pytest.fixture(scope="session")
@@ -98,6 +97,6 @@ def default_runs_on_shared_clips(standin_model_dir, tmp_path_factory):
     worker = ShardWorker(Config().replace(body_model={"path": str(standin_model_dir), "allow_standin": False}))
     out = {}
     for clip in SHARED_CLIPS:
-        result = worker.annotate_video(clip, os.path.join(SHARED_VIDEOS, f"{clip}.mp4"))
+        result = worker.annotate_video(clip, str(clip_path(clip)))
         out[clip] = {**result.tables, **worker.run_geometry(result.tables)}
     return out

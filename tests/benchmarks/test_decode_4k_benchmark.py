@@ -7,11 +7,12 @@ from pathlib import Path
 
 import pytest
 
-BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
-SOURCE = (BENCHMARKS.parent / "../shared/data/videos/selfie_signing.mp4").resolve()
+from shared_data import clip_path, realvideo_marks
 
-pytestmark = [pytest.mark.slow, pytest.mark.realdata,
-              pytest.mark.skipif(not SOURCE.exists(), reason=f"the shared clip {SOURCE} is absent")]
+BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
+SOURCE = clip_path("selfie_signing")
+
+pytestmark = realvideo_marks(("selfie_signing",))
 
 
 def test_decode_4k_benchmark_small(tmp_path):

@@ -13,11 +13,10 @@ import pytest
 from tamaththul3d.workflow.config import Config, FramesConfig
 from tamaththul3d.workflow.run.frames import (FrameStream, VideoError, _Timestamps, downscale_factor, iter_frame_batches,
                              parse_synthetic, probe_video)
+from shared_data import needs_clips, shared_videos
 
-SHARED_DATA = (Path(__file__).resolve().parents[2] / "../shared/data").resolve()
-SHARED_VIDEOS = sorted((SHARED_DATA / "videos").glob("*.mp4"))
-needs_shared = pytest.mark.skipif(not SHARED_VIDEOS, reason=f"real sample videos not found under {SHARED_DATA} "
-                                  "(../shared/data next to the project root); they are not part of the repository")
+SHARED_VIDEOS = shared_videos()
+needs_shared = needs_clips()
 
 W, H, FPS = 64, 48, 10.0
 

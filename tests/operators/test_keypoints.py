@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pickle
 import struct
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -16,12 +15,11 @@ from tamaththul3d.operators.base import FrameBatch
 from tamaththul3d.operators.keypoints import KeypointsOperator, landmarks_in_image, rows_for_frames
 from tamaththul3d.workflow.config import Config
 from tamaththul3d.workflow.run.frames import iter_frame_batches
+from shared_data import SHARED_DATA, needs_clips, shared_videos
 
-SHARED_DATA = (Path(__file__).resolve().parents[2] / "../shared/data").resolve()
-SHARED_VIDEOS = sorted((SHARED_DATA / "videos").glob("*.mp4"))
+SHARED_VIDEOS = shared_videos()
 SHARED_POSES = sorted((SHARED_DATA / "poses").glob("*.pose"))
-needs_videos = pytest.mark.skipif(not SHARED_VIDEOS, reason=f"real sample videos not found under {SHARED_DATA} "
-                                  "(../shared/data next to the project root); they are not part of the repository")
+needs_videos = needs_clips()
 needs_poses = pytest.mark.skipif(not SHARED_POSES, reason=f"real .pose files not found under {SHARED_DATA}")
 
 HOLISTIC = (("POSE_LANDMARKS", 33), ("FACE_LANDMARKS", 5), ("LEFT_HAND_LANDMARKS", 21),

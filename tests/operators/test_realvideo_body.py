@@ -14,7 +14,6 @@ towards MediaPipe's 2D landmarks in the image plane, so that the final joints re
 """
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -28,12 +27,10 @@ from tamaththul3d.operators.detect import DetectOperator
 from tamaththul3d.operators.keypoints import KeypointsOperator
 from tamaththul3d.workflow.config import Config
 from tamaththul3d.workflow.run.frames import iter_frame_batches
+from shared_data import realvideo_marks, shared_videos
 
-SHARED_DATA = (Path(__file__).resolve().parents[2] / "../shared/data").resolve()
-SHARED_VIDEOS = sorted((SHARED_DATA / "videos").glob("*.mp4"))
-pytestmark = [pytest.mark.realdata, pytest.mark.slow, pytest.mark.skipif(
-    not SHARED_VIDEOS, reason=f"real sample videos not found under {SHARED_DATA} (../shared/data next to the project "
-                              "root); they are not part of the repository")]
+SHARED_VIDEOS = shared_videos()
+pytestmark = realvideo_marks()
 
 ARM_JOINTS = (16, 17, 18, 19, 20, 21)     # SMPL-X shoulders, elbows, wrists
 ARM_LANDMARKS = (11, 12, 13, 14, 15, 16)  # MediaPipe

@@ -9,23 +9,16 @@ benchmarks/hand_depth.py prints the figures (docs/depth_and_contact.md).
 """
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tamaththul3d import schemas
+from shared_data import SHARED_CLIPS as CLIPS, realvideo_marks
 
-SHARED_VIDEOS = (Path(__file__).resolve().parents[2] / "../shared/data/videos").resolve()
-CLIPS = ("asl_house", "asl_wrong_what", "selfie_signing")
 CHIN_FRAMES = (38, 71)
 
-pytestmark = [
-    pytest.mark.realdata, pytest.mark.slow,
-    pytest.mark.skipif(not all((SHARED_VIDEOS / f"{c}.mp4").is_file() for c in CLIPS),
-                       reason=f"real sample videos not found under {SHARED_VIDEOS} (../shared/data next to the "
-                              "project root); they are not part of the repository"),
-]
+pytestmark = realvideo_marks(CLIPS)
 
 
 def _contact(table, side: str) -> np.ndarray:

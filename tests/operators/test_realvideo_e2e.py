@@ -13,7 +13,6 @@ Checks what the pipeline finally delivers:
 """
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -21,9 +20,8 @@ import pytest
 import torch
 
 from tamaththul3d import schemas
+from shared_data import SHARED_CLIPS as CLIPS, realvideo_marks
 
-SHARED_VIDEOS = (Path(__file__).resolve().parents[2] / "../shared/data/videos").resolve()
-CLIPS = ("asl_house", "asl_wrong_what", "selfie_signing")
 #: SOURCES.md: MediaPipe Hands (tracking, full frame) frames with >= 1 hand / with 2 hands (no figure for
 #: asl_wrong_what there).
 HANDS_FLOORS = {"asl_house": (38, 33), "selfie_signing": (22, 0)}
@@ -34,12 +32,7 @@ ARM_LANDMARKS = (11, 12, 13, 14, 15, 16)    # the same on MediaPipe Pose (the su
 MIN_CONF = 0.5
 MAX_REPROJECTION_SHARE = 0.03               # of the signer box height
 
-pytestmark = [
-    pytest.mark.realdata, pytest.mark.slow,
-    pytest.mark.skipif(not all((SHARED_VIDEOS / f"{c}.mp4").is_file() for c in CLIPS),
-                       reason=f"real sample videos not found under {SHARED_VIDEOS} (../shared/data next to the "
-                              "project root); they are not part of the repository"),
-]
+pytestmark = realvideo_marks(CLIPS)
 
 
 @pytest.fixture(scope="module")

@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 from tamaththul3d import schemas
+from shared_data import clip_path
 
-SOURCE = (Path(__file__).resolve().parents[2] / "../shared/data/videos/asl_house.mp4").resolve()
+SOURCE = clip_path("asl_house")
 
 pytestmark = [
     pytest.mark.realdata, pytest.mark.slow,

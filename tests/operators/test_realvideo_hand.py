@@ -5,7 +5,6 @@ reproduce MediaPipe's 3D landmarks."""
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -16,17 +15,12 @@ from tamaththul3d import schemas
 from tamaththul3d.kinematics.fk import forward_kinematics
 from tamaththul3d.kinematics.rotations import rotvec_to_rotmat
 from tamaththul3d.operators.backends.hand_ik import HAND21_PARENTS, MEDIAPIPE_FROM_HAND21, hand_skeleton, lift_hands
+from shared_data import clip_path, realvideo_marks
 
-SHARED_VIDEOS = (Path(__file__).resolve().parents[2] / "../shared/data/videos").resolve()
 CLIPS = ("asl_house", "selfie_signing", "asl_wrong_what")
 #: SOURCES.md: MediaPipe Hands (tracking, full frame) frames with >= 1 hand / with 2 hands.
 FLOORS = {"asl_house": (38, 33), "selfie_signing": (22, 0)}
-pytestmark = [
-    pytest.mark.realdata, pytest.mark.slow,
-    pytest.mark.skipif(not all((SHARED_VIDEOS / f"{c}.mp4").is_file() for c in CLIPS),
-                       reason=f"real sample videos not found under {SHARED_VIDEOS} (../shared/data next to the "
-                              "project root); they are not part of the repository"),
-]
+pytestmark = realvideo_marks(CLIPS)
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +41,7 @@ def runs(tmp_path_factory):
     out = {}
     for clip in CLIPS:
         kp_parts, hand_parts = [], []
-        for frames in iter_frame_batches(str(SHARED_VIDEOS / f"{clip}.mp4"), cfg, clip):
+        for frames in iter_frame_batches(str(clip_path(clip)), cfg, clip):
             keypoints = keypoints_op({}, frames)
             detections = detect_op({"keypoints": keypoints}, frames)
             hand_parts.append(hand_op({"keypoints": keypoints, "detections": detections}, frames))

@@ -14,23 +14,16 @@ worse, and the wrists keep the hand estimator's rotation.
 """
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_data import SHARED_CLIPS as CLIPS, realvideo_marks
 
-SHARED_VIDEOS = (Path(__file__).resolve().parents[2] / "../shared/data/videos").resolve()
-CLIPS = ("asl_house", "asl_wrong_what", "selfie_signing")
 FLOOR_HAND_SIZES = 0.15
 FLOOR_ARM_SHARE = 0.025
 SMOOTH_TOLERANCE = 1.10
 
-pytestmark = [
-    pytest.mark.realdata, pytest.mark.slow,
-    pytest.mark.skipif(not all((SHARED_VIDEOS / f"{c}.mp4").is_file() for c in CLIPS),
-                       reason=f"real sample videos not found under {SHARED_VIDEOS} (../shared/data next to the "
-                              "project root); they are not part of the repository"),
-]
+pytestmark = realvideo_marks(CLIPS)
 
 
 @pytest.fixture(scope="module")

@@ -16,8 +16,10 @@ from pathlib import Path
 
 import pytest
 
+from shared_data import clip_path
+
 ROOT = Path(__file__).resolve().parents[2]
-SHARED_CLIP = (ROOT / "../shared/data/videos/asl_wrong_what.mp4").resolve()
+SHARED_CLIP = clip_path("asl_wrong_what")
 
 
 def ffmpeg_exe() -> str:
