@@ -9,9 +9,9 @@ Per frame, every frame of a shard at once:
 1. hands (operators/hand_depth.py `hand_depth`): the body model's hand with the video's shape (per-video median
    betas of the aligned table), posed with the hands table's finger rotations, fitted by perspective-n-point to
    the 21 landmarks inside the frame, started at the hand estimator's wrist rotation;
-2. head (`head_depth`): the SMPL-X face fitted to the face landmarks (kinematics/face_fit.py, the [face]
-   section's settings, as align does), then by perspective-n-point on its 51 inner landmarks, started at f / s;
-   only where align accepted the face fit (face_valid);
+2. head (`head_depth`): align's SMPL-X face fit (kinematics/face_fit.py; its jaw, expression and weak camera are
+   in the aligned table), refitted by perspective-n-point on its 51 inner landmarks, started at the fit's head
+   rotation and at depth f / s; only where align accepted the face fit (face_valid);
 3. contact (operators/contact.py): a finger landmark (a fingertip or a knuckle: `CONTACT_LANDMARKS`) seen over
    the face oval, the other hand or the torso outline whose depth agrees with that surface's within
    `[depth] contact_z_score` standard deviations plus a finger's radius. Each depth's standard deviation there is
@@ -31,10 +31,11 @@ import pyarrow as pa
 import torch
 
 from tamaththul3d import schemas
-from tamaththul3d.kinematics.face_fit import face_landmarks_local, face_model_from_body_model, fit_face_in_chunks
+from tamaththul3d.kinematics.face_fit import contour_view, face_landmarks_local, face_model_from_body_model
 from tamaththul3d.kinematics.face_landmarks import NUM_CONTOUR, mediapipe_to_ibug68
 from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
 from tamaththul3d.kinematics.skeleton import HEAD, PELVIS, SPINE1, SPINE2, SPINE3
+from tamaththul3d.kinematics.surface import vertex_normals as surface_vertex_normals
 from tamaththul3d.schemas.hand_depth import CONTACT_CLASSES
 from tamaththul3d.settings import opt
 
@@ -42,7 +43,7 @@ from . import contact
 from .align import SIDES, convert_hands, read_params
 from .base import GeometryOperator, OperatorContext
 from .fit.camera import table_camera
-from .face_align import fit_settings, per_video_median
+from .face_align import per_video_median
 from .hand_depth import CONTACT_LANDMARKS, DepthEstimate, hand_depth, head_depth, landmarks_in_frame
 
 if TYPE_CHECKING:
@@ -179,26 +180,34 @@ class DepthOperator(GeometryOperator):
 
     def _head_estimate(self, aligned: pa.Table, faces: pa.Table | None, focal: np.ndarray, principal: np.ndarray,
                        ) -> tuple[DepthEstimate | None, np.ndarray | None]:
-        """(the head's DepthEstimate, the face oval's observed pixels (N, 36, 2)); (None, None) without faces."""
+        """(the head's DepthEstimate, the face oval's observed pixels (N, 36, 2)); (None, None) without faces.
+
+        The face is align's fit, read back from the aligned table: its jaw and expression (the face's shape),
+        and its weak camera (face_fit_* columns: the head rotation and scale that start the perspective fit)."""
         if faces is None or not self.face.enabled:
             return None, None
         fm = face_model_from_body_model(self._heavy_body_model, num_expression=self.face.num_expression)
         lm = schemas.column_to_numpy(faces, "face_landmarks_3d", np.float64)
         score = faces.column("face_score").to_numpy(zero_copy_only=False).astype(np.float64)
+        head_rotvecs = schemas.column_to_numpy(aligned, "face_fit_head_orient", np.float64)
+        scale = aligned.column("face_fit_scale").to_numpy(zero_copy_only=False).astype(np.float64)
+        transl = schemas.column_to_numpy(aligned, "face_fit_transl_px", np.float64)
         valid = aligned.column("face_valid").to_numpy(zero_copy_only=False).astype(bool)
         valid &= faces.column("face_detected").to_numpy(zero_copy_only=False).astype(bool)
+        valid &= np.isfinite(head_rotvecs).all(-1) & np.isfinite(scale) & (scale > 0) & np.isfinite(transl).all(-1)
         observed = torch.from_numpy(mediapipe_to_ibug68(lm))
-        conf = torch.from_numpy(np.where(valid, np.clip(score, 0, 1), 0.0)[:, None].repeat(observed.shape[1], 1))
-        betas = torch.from_numpy(self._video_betas(aligned))
-        fit = fit_face_in_chunks(fm, observed, conf, betas, fit_settings(self.face))
-        local = face_landmarks_local(fm, betas, fit.expression, rotvec_to_rotmat(fit.jaw_rotvecs), fit.views)
-        inner = conf.clone()
+        inner = torch.from_numpy(np.where(valid, np.clip(score, 0, 1), 0.0)[:, None].repeat(observed.shape[1], 1))
         inner[:, :NUM_CONTOUR] = 0.0          # the contour is the silhouette, which moves with the view
+        head_rotmats = rotvec_to_rotmat(torch.from_numpy(np.where(valid[:, None], head_rotvecs, 0.0)))
+        views = contour_view(head_rotmats) if fm.has_contour else torch.zeros(len(valid), dtype=torch.int64)
+        jaw = rotvec_to_rotmat(torch.from_numpy(schemas.column_to_numpy(aligned, "jaw_pose", np.float64)))
+        expression = torch.from_numpy(schemas.column_to_numpy(aligned, "expression", np.float64))
+        local = face_landmarks_local(fm, torch.from_numpy(self._video_betas(aligned)), expression, jaw, views)
         box = schemas.column_to_numpy(faces, "face_box", np.float64)
         size = np.sqrt(np.clip(box[:, 2] - box[:, 0], 0, None) * np.clip(box[:, 3] - box[:, 1], 0, None))
-        est = head_depth(local, fit.head_rotmats, observed[..., :2], inner, fit.scale, fit.transl,
-                         torch.from_numpy(focal), torch.from_numpy(principal), torch.from_numpy(size),
-                         iterations=self.config.iterations)
+        est = head_depth(local, head_rotmats, observed[..., :2], inner, torch.from_numpy(np.where(valid, scale, 1.0)),
+                         torch.from_numpy(np.where(valid[:, None], transl, 0.0)), torch.from_numpy(focal),
+                         torch.from_numpy(principal), torch.from_numpy(size), iterations=self.config.iterations)
         oval = schemas.column_to_numpy(faces, "face_landmarks_2d", np.float64)[:, list(contact.FACE_OVAL)]
         return est, np.where(valid[:, None, None], oval, np.nan)
 
@@ -256,18 +265,25 @@ class DepthOperator(GeometryOperator):
         for px, r in tips.values():
             near |= contact.polygon_overlap(px, outline, r).any(-1)
         near &= head.valid.numpy()
-        ids = torso_vertex_ids(body_model)
-        surface = (np.full((len(outline), len(ids), 2), np.nan), np.full((len(outline), len(ids)), np.nan),
-                   np.full((len(outline), len(ids)), np.nan))
+        patch = self._torso_patch()
+        count = len(patch.surface)
+        surface = (np.full((len(outline), count, 2), np.nan), np.full((len(outline), count), np.nan),
+                   np.full((len(outline), count), np.nan))
         rows = np.flatnonzero(near)
         if rows.size:
             params = {k: v[rows].reshape(len(rows), -1) for k, v in read_params(aligned).items()}
-            vertices, joints = body_model.mesh_forward(params, dtype=torch.float64)
-            px, z, std = front_surface(vertices.numpy(), np.asarray(body_model.faces), ids, joints[:, HEAD].numpy(),
+            vertices, joints = patch_forward(body_model, patch, params)
+            px, z, std = front_surface(vertices.numpy(), patch.faces, patch.surface, joints[:, HEAD].numpy(),
                                        head.position_m[rows].numpy(), head.ray_std_m[rows].numpy(), focal[rows],
                                        principal[rows])
             surface[0][rows], surface[1][rows], surface[2][rows] = px, z, std
         return outline, surface
+
+    def _torso_patch(self) -> "MeshPatch":
+        """The torso's MeshPatch of this worker's body model, built once."""
+        if getattr(self, "_heavy_torso_patch", None) is None:
+            self._heavy_torso_patch = mesh_patch(self._heavy_body_model, torso_vertex_ids(self._heavy_body_model))
+        return self._heavy_torso_patch
 
 
 def torso_vertex_ids(body_model: Any) -> np.ndarray:
@@ -276,16 +292,78 @@ def torso_vertex_ids(body_model: Any) -> np.ndarray:
     return np.flatnonzero(np.isin(owner, TORSO_JOINTS))
 
 
+@dataclass(frozen=True)
+class MeshPatch:
+    """A part of the body model's mesh that can be posed without the rest of it (`patch_forward`).
+
+    vertex_ids (P,) int64: the mesh vertices posed: the part's, those of the triangles touching it (its normals need
+    them) and those the joint regressor reads (the joints need them); surface (S,) int64: the part's vertices as
+    indices into vertex_ids; faces (F, 3) int64: the triangles touching the part, as indices into vertex_ids. Each
+    part vertex's normal from these triangles is its normal on the whole mesh. The rest are the body model's
+    arrays restricted to vertex_ids, as `smplx.lbs.lbs` takes them (float64): v_template (P, 3), shapedirs (P, 3, B)
+    and exprdirs (P, 3, E), posedirs (486, 3 P), J_regressor (55, P), lbs_weights (P, 55)."""
+    vertex_ids: np.ndarray
+    surface: np.ndarray
+    faces: np.ndarray
+    v_template: torch.Tensor
+    shapedirs: torch.Tensor
+    exprdirs: torch.Tensor
+    posedirs: torch.Tensor
+    J_regressor: torch.Tensor
+    lbs_weights: torch.Tensor
+
+
+def mesh_patch(body_model: Any, part_ids: np.ndarray) -> MeshPatch:
+    """The MeshPatch of the body model's vertices part_ids (S,) (class docstring)."""
+    faces = np.asarray(body_model.faces, np.int64)
+    touching = faces[np.isin(faces, part_ids).any(-1)]
+    regressed = np.flatnonzero(np.abs(np.asarray(body_model.J_regressor)).sum(0) > 0)
+    ids = np.union1d(np.union1d(part_ids, touching.ravel()), regressed)
+    f64 = lambda a: torch.from_numpy(np.array(a, np.float64))  # noqa: E731
+    posedirs = np.asarray(body_model.posedirs)[ids]
+    return MeshPatch(vertex_ids=ids, surface=np.searchsorted(ids, part_ids), faces=np.searchsorted(ids, touching),
+                     v_template=f64(np.asarray(body_model.v_template)[ids]),
+                     shapedirs=f64(np.asarray(body_model.shapedirs)[ids]),
+                     exprdirs=f64(np.asarray(body_model.exprdirs)[ids]),
+                     posedirs=f64(posedirs.reshape(-1, posedirs.shape[-1]).T),
+                     J_regressor=f64(np.asarray(body_model.J_regressor)[:, ids]),
+                     lbs_weights=f64(np.asarray(body_model.lbs_weights)[ids]))
+
+
+#: Frames posed at once by `patch_forward` (its skinning transforms take ~4 KB per vertex and 256 frames).
+PATCH_CHUNK_FRAMES = 256
+
+
+def patch_forward(body_model: Any, patch: MeshPatch, params: dict[str, np.ndarray],
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(vertices (N, P, 3) of patch.vertex_ids, joints (N, 55, 3)) m, float64: the body model's mesh forward
+    (smplx's linear blend skinning, `smplx.lbs.lbs`, as `BodyModel.mesh_forward` runs it) on the patch alone.
+
+    params: `operators.align.read_params` arrays with N rows (global_orient (N, 3), body_pose (N, 21, 3) or (N, 63),
+    hand poses in the stored convention, jaw_pose, betas (N, B), expression (N, E), transl (N, 3)); eyes at rest."""
+    from smplx.lbs import lbs
+
+    t = {k: torch.from_numpy(np.asarray(v, np.float64).reshape(len(v), -1)) for k, v in params.items()}
+    pose = body_model.full_pose_rotvecs(t["global_orient"], t["body_pose"], t["jaw_pose"], t["left_hand_pose"],
+                                        t["right_hand_pose"]).flatten(1)
+    nb, ne = t["betas"].shape[1], t["expression"].shape[1]
+    shapedirs = torch.cat([patch.shapedirs[..., :nb], patch.exprdirs[..., :ne]], -1)
+    components = torch.cat([t["betas"], t["expression"]], -1)
+    parents = torch.from_numpy(np.array(body_model.parents, np.int64))
+    vertices, joints = [], []
+    for a in range(0, len(pose), PATCH_CHUNK_FRAMES):  # chunks of frames bound the memory, not a loop per frame
+        b = slice(a, a + PATCH_CHUNK_FRAMES)
+        v, j = lbs(components[b], pose[b], patch.v_template, shapedirs, patch.posedirs, patch.J_regressor, parents,
+                   patch.lbs_weights)
+        vertices.append(v + t["transl"][b, None])
+        joints.append(j + t["transl"][b, None])
+    return torch.cat(vertices), torch.cat(joints)
+
+
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(N, V, 3) unit area-weighted vertex normals of meshes (N, V, 3) with triangles (F, 3) (outward for the
-    body model's counter-clockwise faces)."""
-    v = torch.from_numpy(vertices)
-    f = torch.from_numpy(np.array(faces, np.int64))
-    tri = torch.linalg.cross(v[:, f[:, 1]] - v[:, f[:, 0]], v[:, f[:, 2]] - v[:, f[:, 0]])       # (N, F, 3)
-    normals = torch.zeros_like(v)
-    for corner in range(3):  # the triangle's three corners, not frames
-        normals.index_add_(1, f[:, corner], tri)
-    return (normals / torch.linalg.vector_norm(normals, dim=-1, keepdim=True).clamp_min(1e-12)).numpy()
+    body model's counter-clockwise faces): `kinematics.surface.vertex_normals` on numpy arrays."""
+    return surface_vertex_normals(torch.from_numpy(vertices), faces).numpy()
 
 
 def front_surface(vertices: np.ndarray, faces: np.ndarray, ids: np.ndarray, model_head: np.ndarray,

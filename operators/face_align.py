@@ -24,7 +24,7 @@ import torch
 from tamaththul3d import schemas
 from tamaththul3d.schemas.faces import neutral_face_columns  # noqa: F401  (align and tests use it from here)
 from tamaththul3d.kinematics.face_fit import (
-    FaceFitSettings, eye_rotvecs, face_model_from_body_model, fit_face_in_chunks, reprojection_error,
+    FaceFit, FaceFitSettings, eye_rotvecs, face_model_from_body_model, fit_face_in_chunks, reprojection_error,
 )
 from tamaththul3d.kinematics.face_landmarks import mediapipe_to_ibug68
 from tamaththul3d.kinematics.fk import local_to_global
@@ -83,7 +83,7 @@ def align_face(params: dict[str, np.ndarray], body_valid: np.ndarray, faces: pa.
     n = len(body_valid)
     params = dict(params)
     if faces is None or face.source == "body":
-        cols = neutral_face_columns(n, "body_estimator")
+        cols = {**neutral_face_columns(n, "body_estimator"), **face_fit_columns(None, np.zeros(n, bool))}
         cols["face_valid"] = np.asarray(body_valid, bool).copy()
         if faces is not None:
             cols.update(_copied_face_columns(faces))
@@ -91,7 +91,7 @@ def align_face(params: dict[str, np.ndarray], body_valid: np.ndarray, faces: pa.
     if not face.enabled:
         params["jaw_pose"] = np.zeros_like(params["jaw_pose"])
         params["expression"] = np.zeros_like(params["expression"])
-        return params, neutral_face_columns(n, "disabled")
+        return params, {**neutral_face_columns(n, "disabled"), **face_fit_columns(None, np.zeros(n, bool))}
 
     detected = faces.column("face_detected").to_numpy(zero_copy_only=False).astype(bool)
     score = faces.column("face_score").to_numpy(zero_copy_only=False).astype(np.float64)
@@ -133,7 +133,25 @@ def align_face(params: dict[str, np.ndarray], body_valid: np.ndarray, faces: pa.
     cols["face_valid"] = valid
     cols["face_fit_error"] = pa.array(np.where(detected & finite, error, np.nan).astype(np.float32),
                                       mask=~(detected & finite))
+    cols.update(face_fit_columns(fit, detected & finite))
     return params, cols
+
+
+def face_fit_columns(fit: FaceFit | None, keep: np.ndarray) -> dict[str, np.ndarray]:
+    """The aligned table's face-fit columns (schemas/aligned.py FACE_FIT_FIELDS): the fit's head rotation (N, 3)
+    rad, scale (N,) px/m and image translation (N, 2) px where `keep` (N,) bool, NaN elsewhere (and everywhere
+    without a fit)."""
+    n = len(keep)
+    if fit is None:
+        return {"face_fit_head_orient": np.full((n, 3), np.nan, np.float32),
+                "face_fit_scale": np.full(n, np.nan, np.float32),
+                "face_fit_transl_px": np.full((n, 2), np.nan, np.float32)}
+    ok = keep & torch.isfinite(fit.head_rotmats).all((-1, -2)).numpy() & torch.isfinite(fit.scale).numpy() \
+        & torch.isfinite(fit.transl[:, :2]).all(-1).numpy()
+    orient = rotmat_to_rotvec(torch.nan_to_num(fit.head_rotmats.to(torch.float64))).numpy()
+    return {"face_fit_head_orient": np.where(ok[:, None], orient, np.nan).astype(np.float32),
+            "face_fit_scale": np.where(ok, fit.scale.numpy(), np.nan).astype(np.float32),
+            "face_fit_transl_px": np.where(ok[:, None], fit.transl[:, :2].numpy(), np.nan).astype(np.float32)}
 
 
 def per_video_median(betas: np.ndarray, video_ids: np.ndarray, valid: np.ndarray) -> np.ndarray:

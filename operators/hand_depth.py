@@ -10,8 +10,9 @@ residuals):
   rotation. The object's origin is the wrist joint. Solving the rotation matters: the ratio of a palm's 2D size to
   its metric size takes a palm seen edge-on for a far one (foreshortening);
 - the head: the SMPL-X face (jaw, expression and head rotation from `kinematics.face_fit`, which the align operator
-  also runs) as its 51 inner iBUG landmarks in the head frame, against the face operator's landmarks; the face
-  fit's weak-perspective scale s px/m starts the depth at f / s. The object's origin is the head joint.
+  runs and whose result the aligned table keeps) as its 51 inner iBUG landmarks in the head frame, against the face
+  operator's landmarks; the face fit's weak-perspective scale s px/m starts the depth at f / s. The object's origin
+  is the head joint.
 Both use the same focal length, so the ratio of their depths does not depend on it (to first order in the
 objects' depth extent over their distance: the fitted depth of an object's landmarks scales with f).
 
@@ -137,7 +138,7 @@ def head_start(face_scale: torch.Tensor, face_transl_px: torch.Tensor, focal: to
                principal: torch.Tensor) -> torch.Tensor:
     """(..., 3) m: the head joint's position that starts the head's fit, from the face fit's weak camera.
 
-    face_scale (...,) px/m and face_transl_px (..., 3) px (x, y used: where the head joint projects) of
+    face_scale (...,) px/m and face_transl_px (..., 2 or 3) px (x, y used: where the head joint projects) of
     `kinematics.face_fit.FaceFit`: a weak camera of scale s is the pinhole at depth z = f / s (mean of fx, fy)."""
     depth = focal.mean(-1) / face_scale
     xy = (face_transl_px[..., :2] - principal) / focal * depth[..., None]
@@ -153,7 +154,7 @@ def head_depth(face_points: torch.Tensor, head_rotmats: torch.Tensor, face_landm
     face_points: (..., K, 3) m, the face model's landmarks in the head frame (model axes, origin at the head joint:
     `kinematics.face_fit.face_landmarks_local` with the fit's jaw and expression); head_rotmats (..., 3, 3) the face
     fit's head rotation (head frame -> camera); face_landmarks_2d (..., K, 2) px the observed landmarks;
-    weights (..., K); face_scale (...,), face_transl_px (..., 3) the face fit's weak camera (`head_start`);
+    weights (..., K); face_scale (...,), face_transl_px (..., 2 or 3) the face fit's weak camera (`head_start`);
     focal, principal (..., 2) px; size_px (...,) the face's size in the image (reported). The position is the head
     joint's.
     """

@@ -22,7 +22,9 @@ import pyarrow.compute as pc
 #:        video_quality gains the per-side surface contact fields (face / hand contact frames, hand-head and
 #:        hand-hand surface distances, penetration) and scores the wrist against the hand estimator's wrist landmark.
 #:        the hand_depth table; release gains left_hand_contact / right_hand_contact.
-SCHEMA_VERSION = "1.3.0"
+#: 1.4.0: aligned gains the face fit's weak camera (face_fit_head_orient, face_fit_scale, face_fit_transl_px), which
+#:        the depth operator starts the head's perspective fit from; refined, smoothed and the release do not carry it.
+SCHEMA_VERSION = "1.4.0"
 TABLE_KEY = b"tamaththul3d.table"
 VERSION_KEY = b"tamaththul3d.schema_version"
 PROVENANCE_KEY = b"tamaththul3d.provenance"

@@ -157,6 +157,48 @@ def test_face_through_align_and_smooth_recovers_the_ground_truth(synthetic_run, 
     assert torch.rad2deg(geodesic_distance(got[:, 5], truth[:, 5])).mean() < 3.0
 
 
+def test_aligned_keeps_the_face_fit_and_depth_starts_from_it(synthetic_run, body_model):
+    """The aligned table's face_fit_* columns are align's fit: its weak camera s R L + t reprojects the stored jaw
+    and expression to the face_fit_error align measured, and the head's global rotation is the stored one. The
+    depth operator's head from them is the head from a fresh face fit (the path it replaces), to float32 rounding."""
+    from tamaththul3d.kinematics.face_fit import (contour_view, face_landmarks_local, face_model_from_body_model,
+                                                  fit_face_in_chunks, reprojection_error)
+    from tamaththul3d.kinematics.rotations import geodesic_distance
+    from tamaththul3d.operators.face_align import fit_settings, head_rotmats, per_video_median
+    from tamaththul3d.operators.fit.camera import table_camera
+    from tamaththul3d.operators.hand_depth import head_depth
+    config, geo, image = synthetic_run()
+    aligned, faces, depth = geo["aligned"], image["faces"], geo["hand_depth"]
+    valid = aligned.column("face_valid").to_numpy(zero_copy_only=False).astype(bool)
+    assert valid.all()
+    col = lambda t, c: torch.from_numpy(schemas.column_to_numpy(t, c, np.float64))  # noqa: E731
+    rot = rotvec_to_rotmat(col(aligned, "face_fit_head_orient"))
+    scale, transl = col(aligned, "face_fit_scale"), col(aligned, "face_fit_transl_px")
+    head = head_rotmats(col(aligned, "global_orient"), col(aligned, "body_pose"))[:, 5]
+    assert torch.rad2deg(geodesic_distance(head, rot)).max() < 1e-3
+    fm = face_model_from_body_model(body_model, num_expression=config.face.num_expression)
+    betas = torch.from_numpy(per_video_median(schemas.column_to_numpy(aligned, "betas", np.float64),
+                                              aligned.column("video_id").to_numpy(zero_copy_only=False), valid))
+    local = face_landmarks_local(fm, betas, col(aligned, "expression"), rotvec_to_rotmat(col(aligned, "jaw_pose")),
+                                 contour_view(rot))
+    q = scale[:, None, None] * torch.einsum("nij,nlj->nli", rot, local)[..., :2] + transl[:, None]
+    observed = torch.from_numpy(mediapipe_to_ibug68(schemas.column_to_numpy(faces, "face_landmarks_3d", np.float64)))
+    conf = col(faces, "face_score")[:, None].clamp(0, 1).expand(-1, 68)
+    box = schemas.column_to_numpy(faces, "face_box", np.float64)
+    size = torch.from_numpy(np.sqrt((box[:, 2] - box[:, 0]) * (box[:, 3] - box[:, 1])))
+    np.testing.assert_allclose(reprojection_error(q, observed[..., :2], conf, size).numpy(),
+                               aligned.column("face_fit_error").to_numpy(), rtol=1e-3, atol=1e-6)
+    fit = fit_face_in_chunks(fm, observed, conf, betas, fit_settings(config.face))
+    _, focal, principal = table_camera(aligned)
+    inner = conf.clone()
+    inner[:, :17] = 0.0
+    fresh = head_depth(face_landmarks_local(fm, betas, fit.expression, rotvec_to_rotmat(fit.jaw_rotvecs), fit.views),
+                       fit.head_rotmats, observed[..., :2], inner, fit.scale, fit.transl,
+                       torch.from_numpy(focal), torch.from_numpy(principal), size)
+    np.testing.assert_allclose(col(depth, "head_position_m").numpy(), fresh.position_m.numpy(), atol=2e-5)
+    np.testing.assert_allclose(depth.column("head_ray_std_m").to_numpy(), fresh.ray_std_m.numpy(), rtol=1e-3)
+
+
 def test_face_disabled_releases_neutral_flagged_values(synthetic_run):
     _, geo, image = synthetic_run(face={"enabled": False})
     smoothed = geo["smoothed"]

@@ -379,3 +379,26 @@ def test_depth_operator_disabled_writes_nan_and_none(synthetic_depth_run):
     _, table = synthetic_depth_run(depth={"enabled": False})
     assert np.isnan(table.column("right_hand_ray_std_m").to_numpy()).all()
     assert set(table.column("left_hand_contact").to_pylist()) == {"none"}
+
+
+def test_torso_patch_poses_as_the_full_mesh(body_model):
+    """The depth operator's torso patch (its vertices alone through smplx's skinning) against the full-mesh forward
+    (the slow twin): the same vertices, joints and vertex normals for random poses, shapes and expressions."""
+    from tamaththul3d.operators.depth import mesh_patch, patch_forward, torso_vertex_ids, vertex_normals
+    rng = np.random.default_rng(3)
+    n = 6
+    params = {"global_orient": rng.normal(0, 0.5, (n, 3)), "body_pose": rng.normal(0, 0.3, (n, 21, 3)),
+              "left_hand_pose": rng.normal(0, 0.3, (n, 15, 3)), "right_hand_pose": rng.normal(0, 0.3, (n, 15, 3)),
+              "jaw_pose": rng.normal(0, 0.1, (n, 3)), "betas": rng.normal(0, 1, (n, 10)),
+              "expression": rng.normal(0, 1, (n, 10)), "transl": rng.normal(0, 1, (n, 3))}
+    ids = torso_vertex_ids(body_model)
+    patch = mesh_patch(body_model, ids)
+    assert len(patch.vertex_ids) < body_model.num_vertices / 2
+    vertices, joints = patch_forward(body_model, patch, params)
+    full_vertices, full_joints = body_model.mesh_forward({k: v.reshape(n, -1) for k, v in params.items()},
+                                                         dtype=torch.float64)
+    np.testing.assert_allclose(vertices.numpy()[:, patch.surface], full_vertices.numpy()[:, ids], atol=1e-6)
+    np.testing.assert_allclose(joints.numpy(), full_joints.numpy(), atol=1e-6)
+    normals = vertex_normals(vertices.numpy(), patch.faces)[:, patch.surface]
+    full_normals = vertex_normals(full_vertices.numpy(), np.asarray(body_model.faces))[:, ids]
+    np.testing.assert_allclose(normals, full_normals, atol=1e-4)
