@@ -90,6 +90,53 @@ def _normal_equations(weights: torch.Tensor, jac: torch.Tensor, res: torch.Tenso
     return weighted.transpose(-1, -2) @ rows, (weighted.transpose(-1, -2) @ res.flatten(-2)[..., None])[..., 0]
 
 
+#: A frame leaves the Levenberg-Marquardt loop once its proposed step is below this (radians, and relative to its
+#: depth): the iterations left would move it by less than that, far below any landmark's precision.
+STEP_TOLERANCE = 1e-10
+
+
+def _levenberg_marquardt(xyz: torch.Tensor, obs: torch.Tensor, w: torch.Tensor, focal: torch.Tensor,
+                         principal: torch.Tensor, rot: torch.Tensor, t: torch.Tensor, usable: torch.Tensor,
+                         iterations: int, damping: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The iterations of `solve_pnp` on a flat batch B: xyz (B, K, 3), obs (B, K, 2), w (B, K), focal, principal
+    (B, 2), the start rot (B, 3, 3) and t (B, 3), usable (B,). Each iteration works on the frames still moving
+    (usable, and their last proposed step above STEP_TOLERANCE), so that converged frames cost nothing. Returns
+    (rot, t)."""
+    rot, t = rot.clone(), t.clone()
+    lam = torch.full(usable.shape, damping, dtype=xyz.dtype)
+    eye6 = torch.eye(6, dtype=xyz.dtype)
+
+    def cost_of(r: torch.Tensor, tr: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        pts = xyz[a] @ r.transpose(-1, -2) + tr[..., None, :]
+        res = project_points(pts, focal[a], principal[a]) - obs[a]
+        return (w[a] * (res ** 2).sum(-1)).sum(-1)
+
+    active = torch.nonzero(usable).reshape(-1)
+    cost = torch.zeros(usable.shape, dtype=xyz.dtype)
+    cost[active] = cost_of(rot[active], t[active], active)
+    for _ in range(iterations):  # Levenberg-Marquardt iterations, never the batch
+        if active.numel() == 0:
+            break
+        a = active
+        points, jac = pose_jacobian(xyz[a], rot[a], t[a], focal[a])
+        res = project_points(points, focal[a], principal[a]) - obs[a]                      # (A, K, 2)
+        jtwj, jtwr = _normal_equations(w[a], jac, res)
+        diag = torch.diag_embed(jtwj.diagonal(dim1=-2, dim2=-1))
+        step = -torch.linalg.solve(jtwj + lam[a, None, None] * (diag + 1e-12 * eye6), jtwr)
+        rot_new = rotvec_to_rotmat(step[..., :3]) @ rot[a]
+        t_new = t[a] + step[..., 3:]
+        cost_new = cost_of(rot_new, t_new, a)
+        better = torch.isfinite(cost_new) & (cost_new <= cost[a]) & (t_new[..., 2] > MIN_DEPTH_M)
+        rot[a] = torch.where(better[..., None, None], rot_new, rot[a])
+        t[a] = torch.where(better[..., None], t_new, t[a])
+        cost[a] = torch.where(better, cost_new, cost[a])
+        lam[a] = torch.where(better, lam[a] / 10, lam[a] * 10).clamp(1e-9, 1e9)
+        moving = (step[..., :3].norm(dim=-1) >= STEP_TOLERANCE) \
+            | (step[..., 3:].norm(dim=-1) >= STEP_TOLERANCE * t[a, 2].abs())
+        active = a[moving | ~torch.isfinite(step).all(-1)]   # a failed solve retries with more damping
+    return rot, t
+
+
 def solve_pnp(model_points: torch.Tensor, pixels: torch.Tensor, weights: torch.Tensor, focal: torch.Tensor,
               principal: torch.Tensor, init_rotmats: torch.Tensor, init_transl: torch.Tensor,
               iterations: int = 12, damping: float = 1e-3) -> PnPFit:
@@ -116,31 +163,12 @@ def solve_pnp(model_points: torch.Tensor, pixels: torch.Tensor, weights: torch.T
     usable = (count >= 4) & torch.isfinite(init_transl).all(-1) & torch.isfinite(init_rotmats).all((-1, -2))
     rot = torch.where(usable[..., None, None], init_rotmats.to(dtype), torch.eye(3, dtype=dtype))
     t = torch.where(usable[..., None], init_transl.to(dtype), torch.tensor([0.0, 0.0, 1.0], dtype=dtype))
-    lam = torch.full(count.shape, damping, dtype=dtype)
     eye6 = torch.eye(6, dtype=dtype)
-
-    def cost_of(r: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
-        pts = xyz @ r.transpose(-1, -2) + tr[..., None, :]
-        res = project_points(pts, focal, principal) - obs
-        return (w * (res ** 2).sum(-1)).sum(-1)
-
-    cost = cost_of(rot, t)
-    for _ in range(iterations):  # Levenberg-Marquardt iterations, never the batch
-        points, jac = pose_jacobian(xyz, rot, t, focal)
-        res = project_points(points, focal, principal) - obs                              # (..., K, 2)
-        jtwj, jtwr = _normal_equations(w, jac, res)
-        diag = torch.diag_embed(jtwj.diagonal(dim1=-2, dim2=-1))
-        system = jtwj + lam[..., None, None] * (diag + 1e-12 * eye6)
-        step = -torch.linalg.solve(torch.where(usable[..., None, None], system, eye6),
-                                   torch.where(usable[..., None], jtwr, torch.zeros_like(jtwr)))
-        rot_new = rotvec_to_rotmat(step[..., :3]) @ rot
-        t_new = t + step[..., 3:]
-        cost_new = cost_of(rot_new, t_new)
-        better = usable & torch.isfinite(cost_new) & (cost_new <= cost) & (t_new[..., 2] > MIN_DEPTH_M)
-        rot = torch.where(better[..., None, None], rot_new, rot)
-        t = torch.where(better[..., None], t_new, t)
-        cost = torch.where(better, cost_new, cost)
-        lam = torch.where(better, lam / 10, lam * 10).clamp(1e-9, 1e9)
+    batch = count.shape
+    flat = [a.expand(*batch, *a.shape[len(a.shape) - tail:]).reshape(-1, *a.shape[len(a.shape) - tail:])
+            for a, tail in ((xyz, 2), (obs, 2), (w, 1), (focal, 1), (principal, 1), (rot, 2), (t, 1))]
+    rot, t = _levenberg_marquardt(*flat, usable.reshape(-1), iterations, damping)
+    rot, t = rot.reshape(*batch, 3, 3), t.reshape(*batch, 3)
     points, jac = pose_jacobian(xyz, rot, t, focal)
     res = project_points(points, focal, principal) - obs
     jtwj, jtwr = _normal_equations(w, jac, res)

@@ -89,17 +89,20 @@ def surface_depth_at(pixels: np.ndarray, surface_pixels: np.ndarray, surface_dep
     (..., S) (NaN: absent). The depth at a pixel is the inverse-square-distance weighted mean of the `neighbours`
     surface points nearest in the image; its standard deviation the same mean of theirs (the points share one pose
     fit, so their errors are correlated: no averaging down)."""
-    dist = np.linalg.norm(pixels[..., :, None, :] - surface_pixels[..., None, :, :], axis=-1)   # (..., Q, S)
-    ok = np.isfinite(dist) & np.isfinite(surface_depth)[..., None, :] & np.isfinite(surface_std)[..., None, :]
-    dist = np.where(ok, dist, np.inf)
-    k = min(neighbours, dist.shape[-1])
-    idx = np.argpartition(dist, k - 1, axis=-1)[..., :k]   # the k nearest, in any order (a weighted mean)
-    near = np.take_along_axis(dist, idx, -1)
+    # Squared image distances (..., Q, S), from the two coordinates apart (no (..., Q, S, 2) intermediate); the
+    # nearest are the same as by distance, whose square root is taken for the k chosen only.
+    dist2 = ((pixels[..., :, None, 0] - surface_pixels[..., None, :, 0]) ** 2
+             + (pixels[..., :, None, 1] - surface_pixels[..., None, :, 1]) ** 2)
+    ok = np.isfinite(dist2) & (np.isfinite(surface_depth) & np.isfinite(surface_std))[..., None, :]
+    dist2 = np.where(ok, dist2, np.inf)
+    k = min(neighbours, dist2.shape[-1])
+    idx = np.argpartition(dist2, k - 1, axis=-1)[..., :k]   # the k nearest, in any order (a weighted mean)
+    near = np.sqrt(np.take_along_axis(dist2, idx, -1))
     w = np.where(np.isfinite(near), 1.0 / np.maximum(near, 1e-3) ** 2, 0.0)
     total = w.sum(-1)
 
     def gather(values: np.ndarray) -> np.ndarray:
-        full = np.broadcast_to(values[..., None, :], dist.shape)
+        full = np.broadcast_to(values[..., None, :], dist2.shape)
         with np.errstate(invalid="ignore"):
             return (w * np.nan_to_num(np.take_along_axis(full, idx, -1))).sum(-1) / np.where(total > 0, total, np.nan)
 
