@@ -186,7 +186,10 @@ class DepthOperator(GeometryOperator):
         and its weak camera (face_fit_* columns: the head rotation and scale that start the perspective fit)."""
         if faces is None or not self.face.enabled:
             return None, None
-        fm = face_model_from_body_model(self._heavy_body_model, num_expression=self.face.num_expression)
+        if getattr(self, "_heavy_face_model", None) is None:
+            self._heavy_face_model = face_model_from_body_model(self._heavy_body_model,
+                                                                num_expression=self.face.num_expression)
+        fm = self._heavy_face_model
         lm = schemas.column_to_numpy(faces, "face_landmarks_3d", np.float64)
         score = faces.column("face_score").to_numpy(zero_copy_only=False).astype(np.float64)
         head_rotvecs = schemas.column_to_numpy(aligned, "face_fit_head_orient", np.float64)

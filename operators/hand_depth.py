@@ -91,8 +91,11 @@ def object_depth(model_points: torch.Tensor, pixels: torch.Tensor, weights: torc
     rotated = torch.nan_to_num(model_points) @ torch.nan_to_num(init_rotmats).transpose(-1, -2)
     if init_transl is None:
         init_transl = fit_translation(rotated, pixels, weights, focal, principal)
-    fit = solve_pnp(model_points, pixels, weights, focal, principal, init_rotmats, init_transl.to(dtype),
-                    iterations=iterations)
+    # Points without weight in any frame (the face's contour) add nothing to the fit: it runs without them.
+    fitted = (weights > 0).reshape(-1, weights.shape[-1]).any(0)
+    fitted = fitted if fitted.any() else torch.ones_like(fitted)
+    fit = solve_pnp(model_points[..., fitted, :], pixels[..., fitted, :], weights[..., fitted], focal, principal,
+                    init_rotmats, init_transl.to(dtype), iterations=iterations)
     points = model_points @ fit.rotmats.transpose(-1, -2) + fit.transl[..., None, :]
     cov_points = point_covariances(model_points, fit)
     w = torch.where(torch.isfinite(pixels).all(-1), weights.clamp_min(0), torch.zeros((), dtype=dtype))
