@@ -5,7 +5,7 @@
 
 Each worker is a process of its own that runs exactly what a shard worker runs (`workflow.run.runner.ShardWorker`:
 `annotate_video` = decode once + keypoints -> detect -> body, hand over the frame batches, then `run_geometry` =
-align -> refine -> smooth), with torch and OpenCV on one thread each (one worker per core). Workers load their
+align -> depth -> refine -> smooth), with torch and OpenCV on one thread each (one worker per core). Workers load their
 models first (`setup`, timed apart); then each pass hands the videos out, longest first, to whichever worker is
 free, and its wall time runs from handing out the first video to receiving the last result.
 
@@ -46,7 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 DEFAULT_VIDEOS = Path(__file__).resolve().parents[1] / "../shared/data/videos"
 IMAGE_STAGES = ("keypoints", "detect", "body", "hand", "face")
-GEOMETRY_STAGES = ("align", "refine", "smooth")
+GEOMETRY_STAGES = ("align", "depth", "refine", "smooth")
 FLOOR_FRAMES_PER_S = 15.0
 FLOOR_OUTSIDE_INFERENCE = 0.15
 
