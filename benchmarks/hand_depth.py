@@ -18,12 +18,15 @@ known camera-frame positions, focal 1000 px, Gaussian landmark noise; start rota
 bin and noise level the hand's size, the median ray std, the coverage of |error along the ray| < 1.96 std, and
 the change of the hand / face depth ratio when solved with focal 800 or 1250 px.
 Nothing here is tuned: every constant of [depth] is its default (operators/depth.py says which data chose it).
-`--cache DIR` keeps the image tables as parquet, so a second run skips MediaPipe.
+`--cache DIR` keeps the image tables as parquet, so a second run skips MediaPipe. `ms_per_frame`: align's and
+depth's time over all the clips' frames (one thread, the operators set up before the first clip, as a worker does),
+with the 1-minute load average (the figures rise when other work shares the cores).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -207,18 +210,25 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(json.dumps(out, indent=None if args.json else 1))
         return out
     graph = pipeline()
-    per_clip, seconds = {}, {}
+    for name in ("align", "depth"):
+        worker.operators[name].ensure_setup()   # loaded once per worker in a run: not charged to the clips
+    per_clip, seconds, op_seconds, frames = {}, {}, {"align": 0.0, "depth": 0.0}, 0
     for path in clip_paths(args.videos):
         tables = image_tables(worker, path, args.cache)
         t0 = time.perf_counter()
         for name in ("align", "depth"):
             op = graph.operators[graph.names.index(name)]
+            t_op = time.perf_counter()
             tables[op.output] = worker.operators[name]({t: tables[t] for t in graph.inputs_of(op)})
+            op_seconds[name] += time.perf_counter() - t_op
         seconds[path.stem] = round(time.perf_counter() - t0, 2)
+        frames += tables["aligned"].num_rows
         per_clip[path.stem] = clip_figures(path.stem, tables, body_model)
     out = {"benchmark": "depth from apparent size and contact on the shared real clips (embedded default)",
            "body_model": str(body_model.identity), "depth_config": config.to_dict()["depth"],
-           "align_and_depth_seconds": seconds, "per_clip": per_clip}
+           "align_and_depth_seconds": seconds,
+           "ms_per_frame": {k: round(v / max(frames, 1) * 1000, 2) for k, v in op_seconds.items()},
+           "load_average_1min": round(os.getloadavg()[0], 2), "per_clip": per_clip}
     print(json.dumps(out, indent=None if args.json else 1))
     return out
 

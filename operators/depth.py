@@ -102,6 +102,22 @@ class DepthOperator(GeometryOperator):
     def from_run_config(cls, run_config: Any) -> "DepthOperator":
         return cls(run_config.depth, OperatorContext.of(run_config), face=run_config.face)
 
+    def setup(self) -> None:
+        """The body model, and what every shard reuses: the torso's mesh patch and the face fit's landmark model
+        (left to the first shard with faces where the body model has no face landmark embedding, which then says
+        so)."""
+        import smplx.lbs  # noqa: F401  (patch_forward's skinning: imported here, not on the first shard)
+
+        from tamaththul3d.kinematics.face_fit import FaceModelError
+
+        super().setup()
+        self._heavy_torso_patch = mesh_patch(self._heavy_body_model, torso_vertex_ids(self._heavy_body_model))
+        try:
+            self._heavy_face_model = face_model_from_body_model(self._heavy_body_model,
+                                                                num_expression=self.face.num_expression)
+        except FaceModelError:
+            self._heavy_face_model = None
+
     def process(self, inputs: dict[str, pa.Table], frames: Any = None) -> pa.Table:
         from .tables import check_same_keys
 
@@ -186,10 +202,8 @@ class DepthOperator(GeometryOperator):
         and its weak camera (face_fit_* columns: the head rotation and scale that start the perspective fit)."""
         if faces is None or not self.face.enabled:
             return None, None
-        if getattr(self, "_heavy_face_model", None) is None:
-            self._heavy_face_model = face_model_from_body_model(self._heavy_body_model,
-                                                                num_expression=self.face.num_expression)
-        fm = self._heavy_face_model
+        fm = getattr(self, "_heavy_face_model", None) or face_model_from_body_model(
+            self._heavy_body_model, num_expression=self.face.num_expression)
         lm = schemas.column_to_numpy(faces, "face_landmarks_3d", np.float64)
         score = faces.column("face_score").to_numpy(zero_copy_only=False).astype(np.float64)
         head_rotvecs = schemas.column_to_numpy(aligned, "face_fit_head_orient", np.float64)
@@ -268,7 +282,7 @@ class DepthOperator(GeometryOperator):
         for px, r in tips.values():
             near |= contact.polygon_overlap(px, outline, r).any(-1)
         near &= head.valid.numpy()
-        patch = self._torso_patch()
+        patch = getattr(self, "_heavy_torso_patch", None) or mesh_patch(body_model, torso_vertex_ids(body_model))
         count = len(patch.surface)
         surface = (np.full((len(outline), count, 2), np.nan), np.full((len(outline), count), np.nan),
                    np.full((len(outline), count), np.nan))
@@ -281,12 +295,6 @@ class DepthOperator(GeometryOperator):
                                        principal[rows])
             surface[0][rows], surface[1][rows], surface[2][rows] = px, z, std
         return outline, surface
-
-    def _torso_patch(self) -> "MeshPatch":
-        """The torso's MeshPatch of this worker's body model, built once."""
-        if getattr(self, "_heavy_torso_patch", None) is None:
-            self._heavy_torso_patch = mesh_patch(self._heavy_body_model, torso_vertex_ids(self._heavy_body_model))
-        return self._heavy_torso_patch
 
 
 def torso_vertex_ids(body_model: Any) -> np.ndarray:
