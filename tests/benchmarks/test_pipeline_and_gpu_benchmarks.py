@@ -19,7 +19,7 @@ def _load(name: str):
 
 
 def _video(pid, video_id, frames, start, end, model_share):
-    names = ("keypoints", "detect", "body", "hand", "face", "align", "refine", "smooth")
+    names = ("keypoints", "detect", "body", "hand", "face", "align", "depth", "refine", "smooth")
     seconds = end - start
     op = {n: 0.0 for n in names}
     op["keypoints"], op["hand"], op["refine"] = 0.5 * seconds, 0.4 * seconds, 0.05 * seconds
