@@ -86,10 +86,12 @@ class RefineConfig:
                                      "standard deviation around the body estimator's, clamped to +-3) to the 2D "
                                      "evidence, so that the avatar's upper arms, forearms and hands have the lengths "
                                      "the image shows (operators/fit/arm_fit.py)")
-    weight_shape: float = opt(1.0, "arms + estimate_shape: weight of the shape step's prior |d beta|^2 (per video, "
-                                   "betas in shape-space standard deviations) against the 2D terms (metres at the "
-                                   "signer, summed over the video's frames); lower lets the image move the shape "
-                                   "further from the body estimator's", min=0)
+    weight_shape: float = opt(0.25, "arms + estimate_shape: weight of the shape step's prior |d beta|^2 (per video, "
+                                    "betas in shape-space standard deviations) against the 2D terms (metres at the "
+                                    "signer, summed over the video's frames); lower lets the image move the shape "
+                                    "further from the body estimator's. Chosen by benchmarks/shape_prior.py: the "
+                                    "lowest held-out elbow error within 1 % of the best synthetic PA-MPVPE "
+                                    "(docs/decisions.md)", min=0)
     weight_hand_2d: float = opt(1.0, "shoulders_elbows and arms: weight of each hand-estimator target (wrist and 4 "
                                      "knuckles, or the 16 hand joints; times the hand score) relative to a pose "
                                      "keypoint", min=0)
