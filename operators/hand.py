@@ -4,8 +4,9 @@ Backends (chosen by `[hand] backend`):
 - `mediapipe` (default, embedded): MediaPipe Hands landmarks lifted by closed-form IK on the body model's hands
   (backends/mediapipe_hands.py, backends/hand_ik.py);
 - `litert`: MediaPipe Holistic's hand path on the wheel's networks run directly (hand regions from the pose
-  landmarks, refined by hand_recrop, then hand_landmark_full, batched; no palm detector), the same IK and image
-  fits (backends/litert_hands.py);
+  landmarks, refined by hand_recrop, tracked from frame to frame as Holistic does, then hand_landmark_full or
+  _lite, both sides of a frame in one call; no palm detector), the same IK and image fits
+  (backends/litert_hands.py);
 - `onnx`: a WiLoR/HaMeR-style network exported to ONNX (backends/onnx_hand.py);
 - `python`: a user's class, e.g. the original PyTorch WiLoR (backends/python_plugin.py);
 - `synthetic`: hands from the synthetic ground truth (backends/synthetic.py).
@@ -55,9 +56,10 @@ class HandConfig:
                 "else litert")
     landmark_model: Literal["full", "lite"] = opt("full", "litert backend: the wheel's hand landmark network, "
                                                           "hand_landmark_full or the smaller hand_landmark_lite")
-    landmark_refine: bool = opt(True, "litert backend: look at every hand found once more in the region its own "
-                                      "landmarks give (MediaPipe's tracking region): closer to MediaPipe Hands' "
-                                      "landmarks, a second landmark-network call per hand")
+    landmark_refine: bool = opt(True, "litert backend: a hand found from the pose's region (where a track starts) is "
+                                      "looked at once more in the region its own landmarks give (MediaPipe's "
+                                      "tracking region): closer to MediaPipe Hands' landmarks, one more "
+                                      "landmark-network call per track start")
     batch_size: int = opt(16, "inference batch", min=1)
     providers: list[str] = opt([], "ONNX Runtime providers in order; empty: CUDA if present, else CPU")
     intra_op_threads: int = opt(0, "ONNX Runtime threads per operator (0: its default, one per core)", min=0)

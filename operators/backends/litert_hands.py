@@ -15,26 +15,34 @@ hand_recrop_by_roi), so no palm detector runs:
    in the crop's frame; rotated here by the region's rotation into the camera-aligned frame, as MediaPipe's
    WorldLandmarkProjectionCalculator does).
    A hand counts where presence >= `[hand] min_detection_confidence`.
-Every crop of a batch (both sides of every frame) goes through the landmark network in ONE call (`LandmarkModel`,
-LiteRT or, for the GPU path, the same file converted to ONNX under `[hand] landmark_runtime`); the small re-crop
-network runs one crop per call (its graph does not take a resized batch, see litert_runtime). There is no
-frame-to-frame tracking state: each frame's regions come from its own pose (and, for a missed side, from its
-neighbours in the same batch), so videos can be batched freely.
+Tracking, as Holistic's HandTracking graph does it (modules/holistic_landmark/hand_tracking.pbtxt): a side found
+in one of the last `NEIGHBOUR_FRAMES` frames is looked at in the region of its last landmarks
+(`litert_runtime.rects_from_hand_landmarks`, MediaPipe's HandLandmarksToRoi) instead of the re-crop region, while
+that region agrees with this frame's re-crop region (`tracking_holds`: RoiTrackingCalculator's rotation,
+translation, scale and landmark requirements), so the landmarks follow the hand as MediaPipe Hands' tracking does
+and a track that drifts off the hand is dropped for the pose's region. The re-crop network (small) runs on every
+region; the landmark network once per side and frame, both sides of a frame in one call (`LandmarkModel`, LiteRT
+or, for the GPU path, the same file converted to ONNX under `[hand] landmark_runtime`). Frames are taken in order
+and the tracks carry from one batch to the next of the same video (`VideoTracks`; never across videos).
+A side missed in a frame is looked for once more there: in the re-crop region where its track missed, else in the
+region of the landmarks the re-crop region returned; after the batch, a side still missed is looked for in the
+region tracked back from the same side's hand in the next `NEIGHBOUR_FRAMES` frames.
 
 Sides come from the pose, not from the handedness output. Where both sides' regions found the same image hand
 (hands together or crossed: mean landmark distance < `mediapipe_hands.DUPLICATE_DISTANCE` hand sizes) the side
 whose pose wrist is nearer (in hand sizes, plus `LABEL_DISAGREES_COST` where the handedness names the other side)
 keeps it. A hand whose wrist lies farther than `MISSING_SIDE_COST` hand sizes from its side's pose wrist is not
 kept (the region saw another hand or none).
-4. With `[hand] landmark_refine` (default on) every hand found is looked at once more, in the region its own
-   landmarks give (`litert_runtime.rects_from_hand_landmarks`: the region MediaPipe's tracking takes into the next
-   frame), and kept from there where it is still present: a second landmark call per hand, for landmarks closer to
-   the MediaPipe Hands solution's (which tracks in that region).
+4. With `[hand] landmark_refine` (default on) a hand found from the pose's region (not from a track) is looked at
+   once more, in the region its own landmarks give (the region tracking takes into the next frame), and kept from
+   there where it is still present: one more landmark call where a track starts, for landmarks closer to the
+   MediaPipe Hands solution's.
 The IK and the fits to the image are the MediaPipe backend's (`mediapipe_hands.hand_columns`).
 """
 from __future__ import annotations
 
 import contextlib
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
@@ -68,14 +76,68 @@ RECROP_SIZE, LANDMARK_SIZE = 256, 224
 #: The handedness output is above this for the subject's own right hand on unmirrored video (as the pose's sides
 #: on the shared clips show: ~0.95 on the right, ~0.05 on the left).
 HANDEDNESS_RIGHT_ABOVE = 0.5
-#: A side the first pass missed in a frame is looked for again in the region tracked from the same side's hand
-#: in the nearest frame of the batch at most this many frames away (else from the first pass's own landmarks).
-#: 2 frames (~0.07 s at 30 fps): a round choice, not fitted to any data.
+#: A side's track (the region of its last landmarks, MediaPipe Hands' tracking) is used for at most this many
+#: frames after the frame it was found in; a side missed in a frame is looked for, after the batch, in the region
+#: tracked back from the same side's hand in the nearest of this many frames after it. 2 frames (~0.07 s at
+#: 30 fps): a round choice, not fitted to any data.
 NEIGHBOUR_FRAMES = 2
-#: How many times a missed side is looked for again that way (each pass runs the landmark network once, batched,
-#: on the sides still missing; a later pass can start from a neighbour the pass before found). Chosen on the
-#: shared clips: a second pass found one more frame on asl_house (left) and on selfie_signing than one pass did.
-RETRY_PASSES = 2
+
+
+#: Holistic's HandTracking graph (RoiTrackingCalculator options of modules/holistic_landmark/hand_tracking.pbtxt): a
+#: track's region is used instead of the frame's re-crop region while it differs from it by at most this rotation
+#: (degrees), this translation and this change of side (fractions of the re-crop region's side, along its axes), and
+#: the track's landmarks lie inside the re-crop region shrunk by this margin (a fraction of its side).
+TRACK_MAX_ROTATION_DEG, TRACK_MAX_TRANSLATION, TRACK_MAX_SCALE, TRACK_RECROP_MARGIN = 40.0, 0.2, 0.4, -0.1
+
+
+def tracking_holds(track_landmarks: np.ndarray, track_rects: tuple[np.ndarray, np.ndarray, np.ndarray],
+                   recrop_rects: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    """Holistic's RoiTrackingCalculator (rect and landmarks requirements) for M tracks: (M,) bool, True where the
+    region tracked from the last landmarks may stand for this frame's re-crop region.
+
+    track_landmarks (M, 21, 2) px; track_rects, recrop_rects: (centres (M, 2) px, sides (M,) px, rotations (M,)
+    rad) of the square regions. Translations and landmarks are compared in the re-crop region's own axes."""
+    t_centre, t_side, t_rot = (np.asarray(a, np.float64) for a in track_rects)
+    r_centre, r_side, r_rot = (np.asarray(a, np.float64) for a in recrop_rects)
+    turn = np.abs((t_rot - r_rot + np.pi) % (2 * np.pi) - np.pi)
+    cos, sin = np.cos(r_rot)[:, None], np.sin(r_rot)[:, None]
+
+    def own_axes(points: np.ndarray) -> np.ndarray:  # R(rotation)^T (points - recrop centre), (M, ..., 2)
+        d = points - r_centre.reshape(len(r_side), *([1] * (points.ndim - 2)), 2)
+        c, s_ = cos.reshape(-1, *([1] * (d.ndim - 2))), sin.reshape(-1, *([1] * (d.ndim - 2)))
+        return np.stack([c * d[..., 0] + s_ * d[..., 1], -s_ * d[..., 0] + c * d[..., 1]], -1)
+
+    shift = np.abs(own_axes(t_centre))
+    holds = (turn <= np.deg2rad(TRACK_MAX_ROTATION_DEG)) & (shift <= TRACK_MAX_TRANSLATION * r_side[:, None]).all(-1)
+    holds &= np.abs(t_side - r_side) <= TRACK_MAX_SCALE * r_side
+    half = 0.5 * r_side * (1.0 + TRACK_RECROP_MARGIN)
+    return holds & (np.abs(own_axes(np.asarray(track_landmarks, np.float64))) < half[:, None, None]).all((-1, -2))
+
+
+@dataclass(frozen=True)
+class Track:
+    """The last hand found on one side of a video: its frame index and its (21, 2) landmarks, processed px."""
+    frame_index: int
+    landmarks_px: np.ndarray
+
+
+class VideoTracks:
+    """The tracks of the video being processed, carried from one batch to the next; a new video, or frames of the
+    same video starting again, start with none (a track never crosses videos)."""
+
+    def __init__(self) -> None:
+        self.video_id: str | None = None
+        self.last_index = -1
+        self.sides: dict[str, Track] = {}
+
+    def for_frames(self, frames: FrameBatch) -> dict[str, Track]:
+        """The side -> Track dict to read and update for these frames (in place)."""
+        if not len(frames):
+            return {}
+        if frames.video_id != self.video_id or int(frames.frame_indices[0]) <= self.last_index:
+            self.sides = {}
+        self.video_id, self.last_index = frames.video_id, int(frames.frame_indices[-1])
+        return self.sides
 
 
 def pose_hand_regions(kp2d: np.ndarray, kp_conf: np.ndarray, side: str, image_size: tuple[int, int]
@@ -181,9 +243,10 @@ class LiteRTHandsBackend:
         self.runtime = config.landmark_runtime
         self.landmark_file = f"hand_landmark_{config.landmark_model}"
         self._heavy: dict[str, Any] = {}
+        self._tracks = VideoTracks()
 
     def __getstate__(self) -> dict[str, Any]:
-        return {**self.__dict__, "_heavy": {}}
+        return {**self.__dict__, "_heavy": {}, "_tracks": VideoTracks()}
 
     def _runtime(self) -> str:
         if self.runtime != "auto":
@@ -227,7 +290,8 @@ class LiteRTHandsBackend:
 
     def find_hands(self, frames: FrameBatch, inputs: Mapping[str, "pa.Table"], stats: OperatorStats
                    ) -> list[dict[str, Candidate]]:
-        """Per frame of the batch, the hand found on each side (processed-image px)."""
+        """Per frame of the batch, the hand found on each side (processed-image px), frame by frame in order (the
+        tracked regions carry from one frame, and one batch, to the next of the same video)."""
         from tamaththul3d.operators.keypoints import rows_for_frames
 
         if not self._heavy:
@@ -237,61 +301,94 @@ class LiteRTHandsBackend:
         kp_conf = schemas.column_to_numpy(kp_rows, "keypoints_conf", np.float64)
         height, width = frames.images.shape[1:3]
         regions = {side: pose_hand_regions(kp2d, kp_conf, side, (width, height)) for side in SIDES}
-        sides = np.array([side for side in SIDES for _ in np.flatnonzero(regions[side][0])])
-        ids = np.concatenate([np.flatnonzero(regions[side][0]) for side in SIDES])
-        found: list[dict[str, Candidate]] = [{} for _ in range(len(frames))]
-        if not len(ids):
-            return found
         pose_wrists = {s: kp2d[:, POSE_HAND_POINTS[s][0]] for s in SIDES}
-        pick = [np.concatenate([regions[s][k][regions[s][0]] for s in SIDES]) for k in (1, 2, 3)]
-        hand_rects = recrop_regions(frames.images, ids, *pick, self._heavy["recrop"], stats)
-        first = landmarks_in_regions(frames.images, ids, *hand_rects, self._heavy["landmark"], stats)
-        kept = self._keep(first, sides, ids, pose_wrists)
-        for k in np.flatnonzero(kept):
-            found[ids[k]][sides[k]] = self._candidate(first, k)
-        missed, last = np.flatnonzero(~kept), first["landmarks_px"][~kept]
-        for _ in range(RETRY_PASSES):
-            if not missed.size:
-                break
-            source = last.copy()
-            for row, k in enumerate(missed):  # the region tracked from the nearest frame with this side's hand
-                near = [j for j in range(ids[k] - NEIGHBOUR_FRAMES, ids[k] + NEIGHBOUR_FRAMES + 1)
-                        if 0 <= j < len(found) and sides[k] in found[j]]
+        tracks = self._tracks.for_frames(frames)
+        found: list[dict[str, Candidate]] = [{} for _ in range(len(frames))]
+        for i in range(len(frames)):  # in order: a frame's regions come from the frame before
+            index = int(frames.frame_indices[i])
+            pose_rois = {s: tuple(part[i] for part in regions[s][1:]) for s in SIDES if regions[s][0][i]}
+            if pose_rois:
+                wrists = {s: pose_wrists[s][i] for s in SIDES}
+                tracked = {s: t.landmarks_px for s in pose_rois if (t := tracks.get(s)) is not None
+                           and index - t.frame_index <= NEIGHBOUR_FRAMES}
+                found[i] = resolve_duplicates(self._frame_hands(frames.images[i], tracked, pose_rois, wrists, stats),
+                                              wrists)
+            for side, cand in found[i].items():
+                tracks[side] = Track(index, cand.landmarks_px)
+        self._look_back(frames.images, regions, pose_wrists, found, stats)
+        return found
+
+    def _frame_hands(self, image: np.ndarray, tracked: Mapping[str, np.ndarray],
+                     pose_rois: Mapping[str, tuple[np.ndarray, float, float]], wrists: Mapping[str, np.ndarray],
+                     stats: OperatorStats) -> dict[str, Candidate]:
+        """The hands of one frame (steps 2-4 of the module docstring, with Holistic's tracking).
+
+        image (H, W, 3) uint8; tracked: side -> (21, 2) px, its last landmarks; pose_rois: side -> (centre (2,) px,
+        side px, rotation rad) for every side whose pose region is valid here; wrists: side -> (2,) pose wrist px."""
+        images = image[None]
+        sides = list(pose_rois)
+        centres, sizes, rotations = (np.array([pose_rois[s][k] for s in sides]) for k in range(3))
+        recrop = recrop_regions(images, np.zeros(len(sides), int), centres, sizes, rotations, self._heavy["recrop"],
+                                stats)
+        rects = tuple(np.array(part) for part in recrop)
+        use_track = np.zeros(len(sides), bool)
+        rows = [k for k, s in enumerate(sides) if s in tracked]
+        if rows:
+            track_lm = np.stack([tracked[sides[k]] for k in rows])
+            track_rects = rects_from_hand_landmarks(track_lm)
+            use_track[rows] = tracking_holds(track_lm, track_rects, tuple(part[rows] for part in recrop))
+            for part, track_part in zip(rects, track_rects):
+                part[np.array(rows)[use_track[rows]]] = track_part[use_track[rows]]
+        kept, landmarks = self._look(images, sides, rects, wrists, stats)
+        # a missed side once more: in the re-crop region where its track missed, else in the region of the
+        # landmarks the re-crop region returned
+        missed = [k for k, s in enumerate(sides) if s not in kept]
+        if missed:
+            from_landmarks = rects_from_hand_landmarks(np.stack([landmarks[sides[k]] for k in missed]))
+            again = tuple(np.where(use_track[missed].reshape(-1, *[1] * (r.ndim - 1)), r[missed], lm)
+                          for r, lm in zip(recrop, from_landmarks))
+            kept.update(self._look(images, [sides[k] for k in missed], again, wrists, stats)[0])
+            use_track[missed] = False
+        fresh = [s for k, s in enumerate(sides) if s in kept and not use_track[k]]
+        if self.hand_config.landmark_refine and fresh:
+            rects = rects_from_hand_landmarks(np.stack([kept[s].landmarks_px for s in fresh]))
+            kept.update(self._look(images, fresh, rects, wrists, stats)[0])
+        return kept
+
+    def _look_back(self, images: np.ndarray, regions: Mapping[str, tuple[np.ndarray, ...]],
+                   pose_wrists: Mapping[str, np.ndarray], found: list[dict[str, Candidate]],
+                   stats: OperatorStats) -> None:
+        """A side missed in a frame whose pose region is valid, found in one of the NEIGHBOUR_FRAMES frames after
+        it in the batch, is looked for in the region tracked back from the nearest of them; last frame first, so a
+        hand found so extends further back. In place."""
+        for i in range(len(found) - 1, -1, -1):
+            sources = {}
+            for side in SIDES:
+                if side in found[i] or not regions[side][0][i]:
+                    continue
+                near = [j for j in range(i + 1, min(i + NEIGHBOUR_FRAMES + 1, len(found))) if side in found[j]]
                 if near:
-                    source[row] = found[min(near, key=lambda j: abs(j - ids[k]))][sides[k]].landmarks_px
-            again = landmarks_in_regions(frames.images, ids[missed], *rects_from_hand_landmarks(source),
-                                         self._heavy["landmark"], stats)
-            ok = self._keep(again, sides[missed], ids[missed], pose_wrists)
-            for row in np.flatnonzero(ok):
-                found[ids[missed[row]]][sides[missed[row]]] = self._candidate(again, row)
-            missed, last = missed[~ok], again["landmarks_px"][~ok]
-        if self.hand_config.landmark_refine:
-            self._refine(frames, found, pose_wrists, stats)
-        return [resolve_duplicates(f, {s: pose_wrists[s][i] for s in SIDES}) for i, f in enumerate(found)]
+                    sources[side] = found[near[0]][side].landmarks_px
+            if not sources:
+                continue
+            wrists = {s: pose_wrists[s][i] for s in SIDES}
+            rects = rects_from_hand_landmarks(np.stack(list(sources.values())))
+            kept = self._look(images[i:i + 1], list(sources), rects, wrists, stats)[0]
+            found[i] = resolve_duplicates(found[i] | kept, wrists)
 
-    def _refine(self, frames: FrameBatch, found: list[dict[str, Candidate]], pose_wrists: Mapping[str, np.ndarray],
-                stats: OperatorStats) -> None:
-        """Every hand found, looked at again in the region its own landmarks give (as MediaPipe's tracking does
-        from frame to frame); kept where the hand is still present there, in place."""
-        rows = [(i, side) for i, f in enumerate(found) for side in f]
-        if not rows:
-            return
-        ids = np.array([i for i, _ in rows])
-        sides = np.array([side for _, side in rows])
-        source = np.stack([found[i][side].landmarks_px for i, side in rows])
-        again = landmarks_in_regions(frames.images, ids, *rects_from_hand_landmarks(source),
-                                     self._heavy["landmark"], stats)
-        for k in np.flatnonzero(self._keep(again, sides, ids, pose_wrists)):
-            found[ids[k]][sides[k]] = self._candidate(again, k)
-
-    def _keep(self, out: Mapping[str, np.ndarray], sides: np.ndarray, ids: np.ndarray,
-              pose_wrists: Mapping[str, np.ndarray]) -> np.ndarray:
-        """(M,) bool: present (presence >= [hand] min_detection_confidence) and near its side's pose wrist."""
-        lm = out["landmarks_px"]
-        size = np.maximum(np.linalg.norm(lm[:, 9] - lm[:, 0], axis=-1), 1.0)
-        wrists = np.stack([pose_wrists[s][i] for s, i in zip(sides, ids)])
-        near = np.linalg.norm(lm[:, 0] - wrists, axis=-1) / size <= MISSING_SIDE_COST
-        return (out["presence"] >= self.hand_config.min_detection_confidence) & near
+    def _look(self, images: np.ndarray, sides: list[str], rects: tuple[np.ndarray, np.ndarray, np.ndarray],
+              wrists: Mapping[str, np.ndarray], stats: OperatorStats
+              ) -> tuple[dict[str, Candidate], dict[str, np.ndarray]]:
+        """The landmark network on one region per side of one image (one batched call). images (1, H, W, 3);
+        rects: (centres (M, 2), sides (M,), rotations (M,)) px, rad. Returns (side -> Candidate where kept,
+        side -> (21, 2) px landmarks of every region)."""
+        out = landmarks_in_regions(images, np.zeros(len(sides), int), *rects, self._heavy["landmark"], stats)
+        size = np.maximum(np.linalg.norm(out["landmarks_px"][:, 9] - out["landmarks_px"][:, 0], axis=-1), 1.0)
+        near = np.array([np.linalg.norm(out["landmarks_px"][k, 0] - wrists[s]) / size[k] <= MISSING_SIDE_COST
+                         for k, s in enumerate(sides)])
+        keep = (out["presence"] >= self.hand_config.min_detection_confidence) & near
+        kept = {s: self._candidate(out, k) for k, s in enumerate(sides) if keep[k]}
+        return kept, {s: out["landmarks_px"][k] for k, s in enumerate(sides)}
 
     @staticmethod
     def _candidate(out: Mapping[str, np.ndarray], k: int) -> Candidate:

@@ -112,6 +112,65 @@ def test_pose_regions_gate_unseen_and_off_image_wrists():
     assert np.isfinite(centres).all() and np.isfinite(rotations).all()
 
 
+def _hand_on_rect(centre, side, rotation):
+    """(21, 2) px landmarks spread over the middle of a rotated square (what a found hand looks like in it)."""
+    grid = np.random.default_rng(5).uniform(-0.3, 0.3, (21, 2)) * side
+    rot = np.array([[np.cos(rotation), -np.sin(rotation)], [np.sin(rotation), np.cos(rotation)]])
+    return centre + grid @ rot.T
+
+
+@pytest.mark.parametrize("change,holds", [
+    ({}, True),
+    ({"rotation": np.deg2rad(39.0)}, True), ({"rotation": np.deg2rad(41.0)}, False),
+    ({"shift": (0.19, 0.0)}, True), ({"shift": (0.0, 0.21)}, False),
+    ({"scale": 1.39}, True), ({"scale": 0.59}, False),
+])
+def test_tracking_holds_within_holistics_rect_requirements(change, holds):
+    from tamaththul3d.operators.backends.litert_hands import tracking_holds
+
+    centre, side, rotation = np.array([160.0, 120.0]), 60.0, 0.4
+    rot = np.array([[np.cos(rotation), -np.sin(rotation)], [np.sin(rotation), np.cos(rotation)]])
+    track_centre = centre + rot @ np.asarray(change.get("shift", (0.0, 0.0))) * side   # along the recrop's axes
+    track = (track_centre[None], np.array([side * change.get("scale", 1.0)]),
+             np.array([rotation + change.get("rotation", 0.0)]))
+    landmarks = _hand_on_rect(centre, side * 0.5, rotation)[None]      # well inside the re-crop region
+    recrop = (centre[None], np.array([side]), np.array([rotation]))
+    assert tracking_holds(landmarks, track, recrop).tolist() == [holds]
+
+
+def test_tracking_is_dropped_when_the_last_landmarks_leave_the_recrop_region():
+    from tamaththul3d.operators.backends.litert_hands import TRACK_RECROP_MARGIN, tracking_holds
+
+    centre, side, rotation = np.array([100.0, 100.0]), 50.0, -2.0
+    recrop = (centre[None], np.array([side]), np.array([rotation]))
+    landmarks = _hand_on_rect(centre, side * 0.5, rotation)
+    rot = np.array([[np.cos(rotation), -np.sin(rotation)], [np.sin(rotation), np.cos(rotation)]])
+    edge = 0.5 * side * (1 + TRACK_RECROP_MARGIN)
+    inside, outside = landmarks.copy(), landmarks.copy()
+    inside[3] = centre + rot @ [edge - 0.5, 0.0]
+    outside[3] = centre + rot @ [0.0, edge + 0.5]                       # past the shrunk edge, in its own axes
+    both = tracking_holds(np.stack([inside, outside]), tuple(np.repeat(p, 2, 0) for p in recrop),
+                          tuple(np.repeat(p, 2, 0) for p in recrop))
+    assert both.tolist() == [True, False]
+
+
+def test_tracks_carry_over_batches_of_one_video_and_never_across_videos():
+    from tamaththul3d.media import FrameBatch
+    from tamaththul3d.operators.backends.litert_hands import Track, VideoTracks
+
+    def batch(video, start):
+        return FrameBatch(video_id=video, frame_indices=np.arange(start, start + 4),
+                          timestamps_s=np.arange(start, start + 4) / 30.0, images=np.zeros((4, 8, 8, 3), np.uint8),
+                          original_width=8, original_height=8)
+
+    tracks = VideoTracks()
+    tracks.for_frames(batch("a", 0))["left"] = Track(3, np.zeros((21, 2)))
+    assert "left" in tracks.for_frames(batch("a", 4))            # the next batch of the same video
+    assert tracks.for_frames(batch("b", 8)) == {}                # another video
+    tracks.for_frames(batch("b", 12))["right"] = Track(15, np.zeros((21, 2)))
+    assert tracks.for_frames(batch("b", 0)) == {}                # the same video from its start again
+
+
 # ---- runtimes ---------------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("module,name,batchable", [("hand_landmark", "hand_landmark_full", True),
