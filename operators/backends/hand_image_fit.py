@@ -144,7 +144,8 @@ def fit_hand_pose_2d(landmarks_2d: torch.Tensor, init_rotmats: torch.Tensor, ini
     fitted under weak perspective is then drawn distorted by the pinhole the rest of the workflow projects with.
     landmarks_2d: (N, K, 2) px, finite; init_rotmats: (N, 3, 3) wrist rotation, hand frame -> camera frame;
     init_hand_pose: (N, 15, 3) axis-angle radians, the lifted finger rotations (parent frames, MANO joints 1..15);
-    rest_joints: (T, 3) metres, the hand tree's rest joints (wrist first, its 16 joints then any tips);
+    rest_joints: (T, 3) or (N, T, 3) metres, the hand tree's rest joints (wrist first, its 16 joints then any tips), one
+        tree for every hand or one per hand;
     parents: (T,) the tree (tips have identity rotations); points: (K,) the tree point of each landmark.
     Closed-form Jacobians: a step exp(delta_j) on joint j's global rotation turns every point below it,
     d p_k = delta_j x (p_k - p_j); the local rotations take the step as L_j <- exp(G_parent^T delta_j) L_j (a

@@ -284,7 +284,8 @@ def hand_columns(found: list[dict[str, Candidate]], frames: FrameBatch,
                  skeletons: Mapping[str, HandSkeleton], orient_from_image: bool = True,
                  fingers_from_image: bool = True,
                  pinhole: tuple[float, tuple[float, float]] | None = None) -> dict[str, np.ndarray]:
-    """The hand table's side columns from the chosen candidates; IK in one batched call per side.
+    """The hand table's side columns from the chosen candidates; the IK in one batched call per side, the fit to
+    the image in one batched call for both sides (every hand is fitted on its own; batching only saves calls).
 
     orient_from_image: re-fit each hand's wrist rotation to its 2D landmarks (`hand_image_fit`), the lifted
     articulation kept; False keeps the world landmarks' rotation. fingers_from_image (with orient_from_image):
@@ -294,46 +295,71 @@ def hand_columns(found: list[dict[str, Candidate]], frames: FrameBatch,
     """
     fingers_from_image = fingers_from_image and orient_from_image
     n = len(found)
+    lifted = {}
+    for side in SIDES:
+        rows = np.flatnonzero([side in f for f in found])
+        if rows.size:
+            cands = [found[r][side] for r in rows]
+            world = np.stack([c.world for c in cands])
+            world = world - world[:, :1]
+            lift = lift_hands(torch.from_numpy(world), skeletons[side])
+            lifted[side] = {"rows": rows, "cands": cands, "world": world, "orient": lift.global_orient,
+                            "hand_pose": lift.hand_pose,
+                            "landmarks_px": np.stack([c.landmarks_px for c in cands]) / frames.scale}
+    if orient_from_image and lifted:
+        _fit_to_image(lifted, skeletons, fingers_from_image, pinhole)
     out: dict[str, np.ndarray] = {}
     for side in SIDES:
-        present = np.array([side in f for f in found], bool)
-        rows = np.flatnonzero(present)
         score = np.zeros(n, np.float32)
         global_orient = np.zeros((n, 3), np.float32)
         hand_pose = np.zeros((n, 15, 3), np.float32)
         kp3d = np.full((n, 21, 3), np.nan, np.float32)
         kp2d = np.full((n, 21, 2), np.nan, np.float32)
         box = np.full((n, 4), np.nan, np.float32)
-        if rows.size:
-            cands = [found[r][side] for r in rows]
-            world = np.stack([c.world for c in cands])
-            world = world - world[:, :1]
-            lift = lift_hands(torch.from_numpy(world), skeletons[side])
-            landmarks_px = np.stack([c.landmarks_px for c in cands]) / frames.scale
-            orient, finger_pose = lift.global_orient, lift.hand_pose
-            if fingers_from_image:
-                # Wrist rotation and finger articulation fitted to the image landmarks together, the lift kept as
-                # the prior (hand_image_fit.fit_hand_pose_2d).
-                cam = {} if pinhole is None else {
-                    "focal": torch.full((len(rows),), float(pinhole[0]), dtype=torch.float64),
-                    "principal": torch.tensor([pinhole[1]], dtype=torch.float64).expand(len(rows), 2)}
-                rotmats, finger_pose, _ = fit_hand_pose_2d(
-                    torch.from_numpy(landmarks_px), rotvec_to_rotmat(orient), lift.hand_pose,
-                    skeletons[side].rest_joints, HAND21_PARENTS, MEDIAPIPE_FROM_HAND21, **cam)
-                orient = rotmat_to_rotvec(rotmats)
-            elif orient_from_image:
-                # The lifted hand in its own frame (identity wrist), then the wrist rotation that puts it on the
-                # image landmarks, starting from (and held near) the world landmarks' rotation.
-                local = hand_keypoints_fk(torch.zeros_like(orient), lift.hand_pose, skeletons[side])
-                rotmats, _ = fit_hand_rotation_2d(torch.from_numpy(landmarks_px), local, rotvec_to_rotmat(orient))
-                orient = rotmat_to_rotvec(rotmats)
-            global_orient[rows] = orient.numpy()
-            hand_pose[rows] = finger_pose.numpy()
-            kp3d[rows] = world
-            kp2d[rows] = landmarks_px
-            box[rows] = np.stack([c.box for c in cands]) / frames.scale
-            score[rows] = [c.score for c in cands]
-        out.update({f"{side}_present": present, f"{side}_score": score, f"{side}_global_orient": global_orient,
-                    f"{side}_hand_pose": hand_pose, f"{side}_betas": np.zeros((n, 10), np.float32),
-                    f"{side}_keypoints_3d": kp3d, f"{side}_keypoints_2d": kp2d, f"{side}_box": box})
+        if side in lifted:
+            hands = lifted[side]
+            rows = hands["rows"]
+            global_orient[rows] = hands["orient"].numpy()
+            hand_pose[rows] = hands["hand_pose"].numpy()
+            kp3d[rows] = hands["world"]
+            kp2d[rows] = hands["landmarks_px"]
+            box[rows] = np.stack([c.box for c in hands["cands"]]) / frames.scale
+            score[rows] = [c.score for c in hands["cands"]]
+        out.update({f"{side}_present": np.array([side in f for f in found], bool), f"{side}_score": score,
+                    f"{side}_global_orient": global_orient, f"{side}_hand_pose": hand_pose,
+                    f"{side}_betas": np.zeros((n, 10), np.float32), f"{side}_keypoints_3d": kp3d,
+                    f"{side}_keypoints_2d": kp2d, f"{side}_box": box})
     return out
+
+
+def _fit_to_image(lifted: dict[str, dict[str, Any]], skeletons: Mapping[str, HandSkeleton],
+                  fingers_from_image: bool, pinhole: tuple[float, tuple[float, float]] | None) -> None:
+    """`hand_columns`' fit of the lifted hands to their image landmarks, every hand of both sides in one call;
+    replaces each side's "orient" (and with fingers_from_image its "hand_pose") in place.
+
+    lifted: side -> {"orient" (M, 3) and "hand_pose" (M, 15, 3) float64 tensors, axis-angle radians, the lift;
+    "landmarks_px" (M, 21, 2) original-frame px}; skeletons: side -> its template hand."""
+    sides = list(lifted)
+    counts = [len(lifted[s]["rows"]) for s in sides]
+    landmarks_px = torch.from_numpy(np.concatenate([lifted[s]["landmarks_px"] for s in sides]))
+    orient = torch.cat([lifted[s]["orient"] for s in sides])
+    lifted_pose = torch.cat([lifted[s]["hand_pose"] for s in sides])
+    if fingers_from_image:
+        # Wrist rotation and finger articulation fitted to the image landmarks together, the lift kept as the
+        # prior (hand_image_fit.fit_hand_pose_2d); each hand on its own side's template.
+        rest = torch.cat([skeletons[s].rest_joints.expand(c, -1, -1) for s, c in zip(sides, counts)])
+        cam = {} if pinhole is None else {
+            "focal": torch.full((len(orient),), float(pinhole[0]), dtype=torch.float64),
+            "principal": torch.tensor([pinhole[1]], dtype=torch.float64).expand(len(orient), 2)}
+        rotmats, hand_pose, _ = fit_hand_pose_2d(landmarks_px, rotvec_to_rotmat(orient), lifted_pose, rest,
+                                                 HAND21_PARENTS, MEDIAPIPE_FROM_HAND21, **cam)
+        for side, part in zip(sides, hand_pose.split(counts)):
+            lifted[side]["hand_pose"] = part
+    else:
+        # The lifted hand in its own frame (identity wrist), then the wrist rotation that puts it on the image
+        # landmarks, starting from (and held near) the world landmarks' rotation.
+        local = torch.cat([hand_keypoints_fk(torch.zeros_like(lifted[s]["orient"]), lifted[s]["hand_pose"],
+                                             skeletons[s]) for s in sides])
+        rotmats, _ = fit_hand_rotation_2d(landmarks_px, local, rotvec_to_rotmat(orient))
+    for side, part in zip(sides, rotmat_to_rotvec(rotmats).split(counts)):
+        lifted[side]["orient"] = part

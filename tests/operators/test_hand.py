@@ -155,3 +155,36 @@ def test_registry_and_pickling():
     assert clone.backend._heavy == {} and not clone._ready
     with pytest.raises(ValueError, match=r"\[hand\] backend = 'nope'|not allowed"):
         HandOperator.from_run_config(Config().replace(hand={"backend": "nope"}))
+
+
+@pytest.mark.parametrize("fingers_from_image,pinhole", [(True, None), (True, (500.0, (160.0, 120.0))),
+                                                        (False, None)])
+def test_both_sides_fitted_together_equal_each_side_fitted_alone(body_model, fingers_from_image, pinhole):
+    """hand_columns fits every hand of both sides in one call; each hand's result must be its own fit's."""
+    import torch
+
+    from tamaththul3d.operators.backends.hand_ik import hand_keypoints_fk, hand_skeleton
+    from tamaththul3d.operators.backends.mediapipe_hands import hand_columns
+
+    rng = np.random.default_rng(12)
+    skeletons = {side: hand_skeleton(body_model, side) for side in ("left", "right")}
+    n = 6
+    found: list[dict[str, Candidate]] = [{} for _ in range(n)]
+    for side, frames_with_hand in (("left", [0, 1, 3, 4]), ("right", [1, 2, 3, 5])):
+        orient = torch.from_numpy(rng.normal(0, 0.6, (len(frames_with_hand), 3)))
+        pose = torch.from_numpy(rng.normal(0, 0.3, (len(frames_with_hand), 15, 3)))
+        world = hand_keypoints_fk(orient, pose, skeletons[side]).numpy()
+        for k, i in enumerate(frames_with_hand):
+            px = 2000.0 * world[k, :, :2] + rng.normal(0, 1.0, (21, 2)) + [160.0, 120.0]
+            found[i][side] = Candidate(px, world[k] + rng.normal(0, 0.002, (21, 3)), side, 0.9,
+                                       np.r_[px.min(0), px.max(0)])
+    frames = FrameBatch(video_id="v", frame_indices=np.arange(n), timestamps_s=np.arange(n) / 30.0,
+                        images=np.zeros((n, 240, 320, 3), np.uint8), original_width=320, original_height=240)
+    together = hand_columns(found, frames, skeletons, fingers_from_image=fingers_from_image, pinhole=pinhole)
+    for side in ("left", "right"):
+        alone = hand_columns([{s: c for s, c in f.items() if s == side} for f in found], frames, skeletons,
+                             fingers_from_image=fingers_from_image, pinhole=pinhole)
+        assert together[f"{side}_present"].sum() == 4
+        for key in ("global_orient", "hand_pose", "keypoints_2d", "score"):
+            np.testing.assert_allclose(together[f"{side}_{key}"], alone[f"{side}_{key}"], atol=1e-6)
+        assert np.abs(together[f"{side}_hand_pose"]).max() > 0.05       # fitted, not zeros
