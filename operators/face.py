@@ -3,6 +3,9 @@
 Backends (chosen by `[face] backend`):
 - `mediapipe` (default, embedded): the legacy Face Mesh solution (refine_landmarks=True) in tracking mode on a face
   crop derived from the pose landmarks (backends/mediapipe_face.py);
+- `litert`: the wheel's face_landmark (468 points) and iris_landmark networks run directly under LiteRT on a
+  pose-derived face region, tracked from frame to frame, irises and eye contours as MediaPipe's iris graph adds them
+  (backends/litert_face.py);
 - `pose_file`: the FACE_LANDMARKS of MediaPipe Holistic `.pose` files (backends/face_pose_file.py), as the
   keypoints operator's pose_file backend reads the body;
 - `synthetic`: landmarks of the synthetic ground truth's SMPL-X face (backends/synthetic_face.py), for tests.
@@ -38,7 +41,9 @@ class FaceConfig:
                               "'disabled'")
     source: Literal["face", "body"] = opt("face", "where jaw/expression/eyes come from: `face` = the face operator's "
                                                   "fit, `body` = the body estimator's own (e.g. SMPLer-X's)")
-    backend: Literal["mediapipe", "pose_file", "synthetic"] = opt("mediapipe", "face landmark backend")
+    backend: Literal["mediapipe", "litert", "pose_file", "synthetic"] = opt(
+        "mediapipe", "face landmark backend: `mediapipe` (Face Mesh with the iris, the solution), `litert` (the "
+                     "wheel's face_landmark + iris_landmark networks under LiteRT, tracked; no face detector)")
     pose_dir: str | None = opt(None, "pose_file backend: folder with <video_id>.pose files (MediaPipe Holistic "
                                      "layout); unset: [keypoints] pose_dir, then <stem>.pose next to the video")
     min_detection_confidence: float = opt(0.5, "MediaPipe Face Mesh detection threshold", min=0, max=1)
@@ -100,6 +105,7 @@ class FaceOperator(ImageOperator):
     config_section = "face"
     BACKENDS = {
         "mediapipe": "tamaththul3d.operators.backends.mediapipe_face:MediapipeFaceBackend",
+        "litert": "tamaththul3d.operators.backends.litert_face:LiteRTFaceBackend",
         "pose_file": "tamaththul3d.operators.backends.face_pose_file:FacePoseFileBackend",
         "synthetic": "tamaththul3d.operators.backends.synthetic_face:SyntheticFaceBackend",
     }
