@@ -56,6 +56,10 @@ class HandConfig:
                 "else litert")
     landmark_model: Literal["full", "lite"] = opt("full", "litert backend: the wheel's hand landmark network, "
                                                           "hand_landmark_full or the smaller hand_landmark_lite")
+    landmark_tracking: bool = opt(True, "litert backend: look at a hand found in the frame before in the region of its "
+                                        "last landmarks while that region agrees with the frame's re-crop region "
+                                        "(Holistic's hand tracking; one landmark-network call per hand and frame); "
+                                        "false: every frame from the pose's region (re-crop, then the refine pass)")
     landmark_refine: bool = opt(True, "litert backend: a hand found from the pose's region (where a track starts) is "
                                       "looked at once more in the region its own landmarks give (MediaPipe's "
                                       "tracking region): closer to MediaPipe Hands' landmarks, one more "

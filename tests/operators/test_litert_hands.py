@@ -266,6 +266,8 @@ def both_backends(tmp_path_factory):
     cfg = Config().replace(body_model={"path": str(write_standin_model(tmp_path_factory.mktemp("standin")))})
     keypoints_op, detect_op = KeypointsOperator.from_run_config(cfg), DetectOperator.from_run_config(cfg)
     hand_ops = {b: HandOperator.from_run_config(cfg.replace(hand={"backend": b})) for b in ("mediapipe", "litert")}
+    hand_ops["litert_lite"] = HandOperator.from_run_config(cfg.replace(hand={"backend": "litert",
+                                                                            "landmark_model": "lite"}))
     out = {}
     for clip in CLIPS:
         parts = {"keypoints": [], **{b: [] for b in hand_ops}}
@@ -293,27 +295,31 @@ def _wrist_in_view(keypoints, side):
 @pytest.mark.slow
 @pytest.mark.parametrize("clip", CLIPS)
 def test_litert_hands_agree_with_mediapipe_hands_where_both_see_the_hand(both_backends, clip):
+    """hand_landmark_full: coverage at most one frame below the solution's and landmarks within the bound;
+    hand_landmark_lite (`[hand] landmark_model = "lite"`): landmarks within the same bound (its coverage is
+    printed, not held to the solution's: it finds fewer hands on selfie_signing, docs/litert_hands.md)."""
     from tamaththul3d import schemas
 
     tables = both_backends[clip]
     for side in ("left", "right"):
         present = {b: tables[b].column(f"{side}_present").to_numpy(zero_copy_only=False).astype(bool)
-                   for b in ("mediapipe", "litert")}
+                   for b in ("mediapipe", "litert", "litert_lite")}
         view = _wrist_in_view(tables["keypoints"], side)
         covered = {b: int((p & view).sum()) for b, p in present.items()}
-        both = present["mediapipe"] & present["litert"]
-        print(f"{clip} {side}: wrist in view {int(view.sum())}, hand found {covered}, both {int(both.sum())}")
+        print(f"{clip} {side}: wrist in view {int(view.sum())}, hand found {covered}")
         # at most one frame fewer than the solution (see README: the one frame on asl_house)
         assert covered["litert"] >= covered["mediapipe"] - 1
-        if both.sum() < 5:
-            continue
-        ref = schemas.column_to_numpy(tables["mediapipe"], f"{side}_keypoints_2d", np.float64)[both]
-        got = schemas.column_to_numpy(tables["litert"], f"{side}_keypoints_2d", np.float64)[both]
-        size = np.linalg.norm(ref[:, 9] - ref[:, 0], axis=-1)
-        distance = np.linalg.norm(got - ref, axis=-1).mean(-1) / size
-        print(f"   landmark distance, hand sizes: median {np.median(distance):.3f}, "
-              f"px median {np.median(distance * size):.2f}")
-        assert np.median(distance) <= AGREEMENT_MEDIAN_HAND_SIZES
+        for b in ("litert", "litert_lite"):
+            both = present["mediapipe"] & present[b]
+            if both.sum() < 5:
+                continue
+            ref = schemas.column_to_numpy(tables["mediapipe"], f"{side}_keypoints_2d", np.float64)[both]
+            got = schemas.column_to_numpy(tables[b], f"{side}_keypoints_2d", np.float64)[both]
+            size = np.linalg.norm(ref[:, 9] - ref[:, 0], axis=-1)
+            distance = np.linalg.norm(got - ref, axis=-1).mean(-1) / size
+            print(f"   {b} landmark distance, hand sizes: median {np.median(distance):.3f}, "
+                  f"p90 {np.percentile(distance, 90):.3f}, px median {np.median(distance * size):.2f}")
+            assert np.median(distance) <= AGREEMENT_MEDIAN_HAND_SIZES
 
 
 @pytest.mark.realdata
