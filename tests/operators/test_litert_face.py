@@ -160,3 +160,18 @@ def test_litert_face_agrees_with_face_mesh_where_both_see_the_face(both_face_bac
         assert np.median(distance) <= MESH_MEDIAN_BOX and np.percentile(distance, 95) <= MESH_P95_BOX
     score = tables["litert"].column("face_score").to_numpy()
     assert ((score[found["litert"]] >= 0.5) & (score[found["litert"]] <= 1)).all()
+
+
+def test_backend_pickles_without_its_interpreters_or_track():
+    pytest.importorskip("ai_edge_litert", reason="pip install ai-edge-litert (a project dependency)")
+    import pickle
+
+    from tamaththul3d.operators.face import FaceOperator
+    from tamaththul3d.workflow.config import Config
+
+    op = FaceOperator.from_run_config(Config().replace(face={"backend": "litert"}))
+    op.backend.setup()
+    op.backend._track.update(video="v", mesh=np.zeros((468, 3)), index=3)
+    clone = pickle.loads(pickle.dumps(op))
+    assert clone.backend._heavy == {} and clone.backend._track["mesh"] is None
+    assert clone.identity()["backend"] == "litert"
