@@ -16,15 +16,15 @@ hand_recrop_by_roi), so no palm detector runs:
    WorldLandmarkProjectionCalculator does).
    A hand counts where presence >= `[hand] min_detection_confidence`.
 Tracking (`[hand] landmark_tracking`, default on), as Holistic's HandTracking graph does it
-(modules/holistic_landmark/hand_tracking.pbtxt): a side found in one of the last `NEIGHBOUR_FRAMES` frames is looked at in the region of its last landmarks
-(`litert_runtime.rects_from_hand_landmarks`, MediaPipe's HandLandmarksToRoi) instead of the re-crop region, while
-that region agrees with this frame's re-crop region (`tracking_holds`: RoiTrackingCalculator's rotation,
-translation, scale and landmark requirements), so the landmarks follow the hand as MediaPipe Hands' tracking does
-and a track that drifts off the hand is dropped for the pose's region. The re-crop network (small) runs on every
-region; the landmark network once per side and frame, both sides of a frame in one call (`LandmarkModel`, LiteRT
-or, for the GPU path, the same file converted to ONNX under `[hand] landmark_runtime`). Frames are taken in order
-and the tracks carry from one batch to the next of the same video (`VideoTracks`; never across videos). Without
-tracking every frame starts from the pose's region.
+(modules/holistic_landmark/hand_tracking.pbtxt): a side found in one of the last `NEIGHBOUR_FRAMES` frames is looked
+at in the region of its last landmarks (`litert_runtime.rects_from_hand_landmarks`, MediaPipe's HandLandmarksToRoi)
+instead of the re-crop region, while that region agrees with this frame's re-crop region (`tracking_holds`:
+RoiTrackingCalculator's rotation, translation, scale and landmark requirements), so the landmarks follow the hand
+as MediaPipe Hands' tracking does and a track that drifts off the hand is dropped for the pose's region. The
+re-crop network (small) runs on every region; the landmark network once per side and frame, both sides of a frame
+in one call (`LandmarkModel`, LiteRT or, for the GPU path, the same file converted to ONNX under
+`[hand] landmark_runtime`). Frames are taken in order and the tracks carry from one batch to the next of the same
+video (`VideoTracks`; never across videos). Without tracking every frame starts from the pose's region.
 A side missed in a frame is looked for once more there: in the re-crop region where its track missed, else in the
 region of the landmarks the re-crop region returned; after the batch, a side still missed is looked for in the
 region tracked back from the same side's hand in the next `NEIGHBOUR_FRAMES` frames.
