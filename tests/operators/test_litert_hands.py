@@ -109,6 +109,65 @@ def test_pose_regions_gate_unseen_and_off_image_wrists():
     assert np.isfinite(centres).all() and np.isfinite(rotations).all()
 
 
+def _hand_on_rect(centre, side, rotation):
+    """(21, 2) px landmarks spread over the middle of a rotated square (what a found hand looks like in it)."""
+    grid = np.random.default_rng(5).uniform(-0.3, 0.3, (21, 2)) * side
+    rot = np.array([[np.cos(rotation), -np.sin(rotation)], [np.sin(rotation), np.cos(rotation)]])
+    return centre + grid @ rot.T
+
+
+@pytest.mark.parametrize("change,holds", [
+    ({}, True),
+    ({"rotation": np.deg2rad(39.0)}, True), ({"rotation": np.deg2rad(41.0)}, False),
+    ({"shift": (0.19, 0.0)}, True), ({"shift": (0.0, 0.21)}, False),
+    ({"scale": 1.39}, True), ({"scale": 0.59}, False),
+])
+def test_tracking_holds_within_holistics_rect_requirements(change, holds):
+    from tamaththul3d.operators.backends.litert_hands import tracking_holds
+
+    centre, side, rotation = np.array([160.0, 120.0]), 60.0, 0.4
+    rot = np.array([[np.cos(rotation), -np.sin(rotation)], [np.sin(rotation), np.cos(rotation)]])
+    track_centre = centre + rot @ np.asarray(change.get("shift", (0.0, 0.0))) * side   # along the recrop's axes
+    track = (track_centre[None], np.array([side * change.get("scale", 1.0)]),
+             np.array([rotation + change.get("rotation", 0.0)]))
+    landmarks = _hand_on_rect(centre, side * 0.5, rotation)[None]      # well inside the re-crop region
+    recrop = (centre[None], np.array([side]), np.array([rotation]))
+    assert tracking_holds(landmarks, track, recrop).tolist() == [holds]
+
+
+def test_tracking_is_dropped_when_the_last_landmarks_leave_the_recrop_region():
+    from tamaththul3d.operators.backends.litert_hands import TRACK_RECROP_MARGIN, tracking_holds
+
+    centre, side, rotation = np.array([100.0, 100.0]), 50.0, -2.0
+    recrop = (centre[None], np.array([side]), np.array([rotation]))
+    landmarks = _hand_on_rect(centre, side * 0.5, rotation)
+    rot = np.array([[np.cos(rotation), -np.sin(rotation)], [np.sin(rotation), np.cos(rotation)]])
+    edge = 0.5 * side * (1 + TRACK_RECROP_MARGIN)
+    inside, outside = landmarks.copy(), landmarks.copy()
+    inside[3] = centre + rot @ [edge - 0.5, 0.0]
+    outside[3] = centre + rot @ [0.0, edge + 0.5]                       # past the shrunk edge, in its own axes
+    both = tracking_holds(np.stack([inside, outside]), tuple(np.repeat(p, 2, 0) for p in recrop),
+                          tuple(np.repeat(p, 2, 0) for p in recrop))
+    assert both.tolist() == [True, False]
+
+
+def test_tracks_carry_over_batches_of_one_video_and_never_across_videos():
+    from tamaththul3d.media import FrameBatch
+    from tamaththul3d.operators.backends.litert_hands import Track, VideoTracks
+
+    def batch(video, start):
+        return FrameBatch(video_id=video, frame_indices=np.arange(start, start + 4),
+                          timestamps_s=np.arange(start, start + 4) / 30.0, images=np.zeros((4, 8, 8, 3), np.uint8),
+                          original_width=8, original_height=8)
+
+    tracks = VideoTracks()
+    tracks.for_frames(batch("a", 0))["left"] = Track(3, np.zeros((21, 2)))
+    assert "left" in tracks.for_frames(batch("a", 4))            # the next batch of the same video
+    assert tracks.for_frames(batch("b", 8)) == {}                # another video
+    tracks.for_frames(batch("b", 12))["right"] = Track(15, np.zeros((21, 2)))
+    assert tracks.for_frames(batch("b", 0)) == {}                # the same video from its start again
+
+
 # ---- runtimes ---------------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("module,name,batchable", [("hand_landmark", "hand_landmark_full", True),
@@ -203,6 +262,8 @@ def both_backends(tmp_path_factory):
     cfg = Config().replace(body_model={"path": str(write_standin_model(tmp_path_factory.mktemp("standin")))})
     keypoints_op, detect_op = KeypointsOperator.from_run_config(cfg), DetectOperator.from_run_config(cfg)
     hand_ops = {b: HandOperator.from_run_config(cfg.replace(hand={"backend": b})) for b in ("mediapipe", "litert")}
+    hand_ops["litert_lite"] = HandOperator.from_run_config(cfg.replace(hand={"backend": "litert",
+                                                                            "landmark_model": "lite"}))
     out = {}
     for clip in CLIPS:
         parts = {"keypoints": [], **{b: [] for b in hand_ops}}
@@ -230,27 +291,31 @@ def _wrist_in_view(keypoints, side):
 @pytest.mark.slow
 @pytest.mark.parametrize("clip", CLIPS)
 def test_litert_hands_agree_with_mediapipe_hands_where_both_see_the_hand(both_backends, clip):
+    """hand_landmark_full: coverage at most one frame below the solution's and landmarks within the bound;
+    hand_landmark_lite (`[hand] landmark_model = "lite"`): landmarks within the same bound (its coverage is
+    printed, not held to the solution's: it finds fewer hands on selfie_signing, docs/litert_hands.md)."""
     from tamaththul3d import schemas
 
     tables = both_backends[clip]
     for side in ("left", "right"):
         present = {b: tables[b].column(f"{side}_present").to_numpy(zero_copy_only=False).astype(bool)
-                   for b in ("mediapipe", "litert")}
+                   for b in ("mediapipe", "litert", "litert_lite")}
         view = _wrist_in_view(tables["keypoints"], side)
         covered = {b: int((p & view).sum()) for b, p in present.items()}
-        both = present["mediapipe"] & present["litert"]
-        print(f"{clip} {side}: wrist in view {int(view.sum())}, hand found {covered}, both {int(both.sum())}")
+        print(f"{clip} {side}: wrist in view {int(view.sum())}, hand found {covered}")
         # at most one frame fewer than the solution (see README: the one frame on asl_house)
         assert covered["litert"] >= covered["mediapipe"] - 1
-        if both.sum() < 5:
-            continue
-        ref = schemas.column_to_numpy(tables["mediapipe"], f"{side}_keypoints_2d", np.float64)[both]
-        got = schemas.column_to_numpy(tables["litert"], f"{side}_keypoints_2d", np.float64)[both]
-        size = np.linalg.norm(ref[:, 9] - ref[:, 0], axis=-1)
-        distance = np.linalg.norm(got - ref, axis=-1).mean(-1) / size
-        print(f"   landmark distance, hand sizes: median {np.median(distance):.3f}, "
-              f"px median {np.median(distance * size):.2f}")
-        assert np.median(distance) <= AGREEMENT_MEDIAN_HAND_SIZES
+        for b in ("litert", "litert_lite"):
+            both = present["mediapipe"] & present[b]
+            if both.sum() < 5:
+                continue
+            ref = schemas.column_to_numpy(tables["mediapipe"], f"{side}_keypoints_2d", np.float64)[both]
+            got = schemas.column_to_numpy(tables[b], f"{side}_keypoints_2d", np.float64)[both]
+            size = np.linalg.norm(ref[:, 9] - ref[:, 0], axis=-1)
+            distance = np.linalg.norm(got - ref, axis=-1).mean(-1) / size
+            print(f"   {b} landmark distance, hand sizes: median {np.median(distance):.3f}, "
+                  f"p90 {np.percentile(distance, 90):.3f}, px median {np.median(distance * size):.2f}")
+            assert np.median(distance) <= AGREEMENT_MEDIAN_HAND_SIZES
 
 
 @pytest.mark.realdata
