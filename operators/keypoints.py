@@ -2,6 +2,8 @@
 
 Backends (chosen by `[keypoints] backend`):
 - `mediapipe` (default, embedded): the legacy MediaPipe Pose solution run on the frames (backends/mediapipe_pose.py);
+- `litert`: the same graph (detector, tracked landmark network, smoothing) run directly on the wheel's networks under
+  LiteRT (backends/litert_pose.py);
 - `pose_file`: landmarks read from pose-format `.pose` files of MediaPipe Holistic layout (backends/pose_file.py);
 - `synthetic`: landmarks from the synthetic ground truth (backends/synthetic.py), for tests without pixels.
 
@@ -41,10 +43,10 @@ from .base import FrameBatch, ImageOperator
 #: The [keypoints] config section; owned here, composed into the run's Config by workflow/config.py.
 @dataclass(frozen=True)
 class KeypointsConfig:
-    backend: Literal["mediapipe", "pose_file", "synthetic"] = opt("mediapipe", "2D keypoint backend")
+    backend: Literal["mediapipe", "litert", "pose_file", "synthetic"] = opt("mediapipe", "2D keypoint backend")
     pose_dir: str | None = opt(None, "pose_file backend: folder with <video_id>.pose files (pose-format v0.x)")
-    min_detection_confidence: float = opt(0.5, "MediaPipe Pose detection threshold", min=0, max=1)
-    min_tracking_confidence: float = opt(0.5, "MediaPipe Pose tracking threshold", min=0, max=1)
+    min_detection_confidence: float = opt(0.5, "MediaPipe Pose detection threshold (mediapipe, litert)", min=0, max=1)
+    min_tracking_confidence: float = opt(0.5, "MediaPipe Pose tracking threshold (mediapipe, litert)", min=0, max=1)
 
 
 NUM_LANDMARKS = 33
@@ -127,6 +129,7 @@ class KeypointsOperator(ImageOperator):
     config_section = "keypoints"
     BACKENDS = {
         "mediapipe": "tamaththul3d.operators.backends.mediapipe_pose:MediapipePoseBackend",
+        "litert": "tamaththul3d.operators.backends.litert_pose:LiteRTPoseBackend",
         "pose_file": "tamaththul3d.operators.backends.pose_file:PoseFileBackend",
         "synthetic": "tamaththul3d.operators.backends.synthetic:SyntheticKeypointsBackend",
     }
