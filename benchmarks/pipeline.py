@@ -20,14 +20,16 @@ Prints ONE JSON object:
   (no network) outside inference too (body_ik_seconds is its time); model_seconds_share_of_wall: the same over workers x wall
   (counts a worker idling at the end of a pass as outside inference too);
 - operator_seconds: per operator (and decode, and the rest of the worker's loop: "other") seconds summed over the
-  workers, and operator_share: each as a fraction of the busy time; setup_seconds per worker; the face operator
+  workers, and operator_share: each as a fraction of the busy time; ms_per_frame: each / the pass's frames (one
+  worker's ms per frame, whatever the number of workers); setup_seconds per worker; the face operator
   (issue 11) is `face`; its SMPL-X face fit runs inside `align` (benchmarks/face.py times it apart);
 - per_clip: frames, size, seconds, frames_per_s (one worker), model share, per-operator seconds;
 - floors: frames_per_s_320x240 >= 15 and outside_inference_share <= 0.15 in every pass (issue 4, 2-core machine);
 - machine: cores, and the 1-minute load average before and after (the figures drop when other work shares the
   cores: read them against it);
 - config_overrides: the `--set section.key=value` changes (as benchmarks/realvideo.py takes them), e.g.
-  `--set hand.backend=litert` for the hand backend that runs the wheel's networks directly.
+  `--set hand.backend=litert` for the hand backend that runs the wheel's networks directly, `--set
+  keypoints.backend=litert` for the keypoints backend that does.
 """
 from __future__ import annotations
 
@@ -151,6 +153,7 @@ def summarise(done: list[dict[str, Any]], wall: float) -> dict[str, Any]:
         "model_seconds_share_of_wall": round(model / (workers * wall), 4),
         "operator_seconds": {n: round(s, 3) for n, s in op_seconds.items()},
         "operator_share": {n: round(s / busy, 4) for n, s in op_seconds.items()},
+        "ms_per_frame": {n: round(1e3 * s / frames, 2) for n, s in op_seconds.items()},
         "per_clip": per_clip,
     }
 

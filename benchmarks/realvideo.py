@@ -2,6 +2,7 @@
 
     python benchmarks/realvideo.py --json [--videos ../shared/data/videos] [--model-dir DIR]
                                    [--set refine.joints=shoulders_elbows ...] [--hand-backends mediapipe,litert]
+                                   [--keypoints-backends mediapipe,litert]
 
 Runs the embedded default through the shard worker's own code path (`ShardWorker.annotate_video` then
 `run_geometry`, one process, one thread), then for each clip and each stage table (body, align, refine, smooth)
@@ -51,8 +52,10 @@ arm floors are kept beside them (`*_pose_wrist`).
 options. `--hand-backends a,b` runs everything once per hand backend (`[hand] backend`) and prints each run under
 `per_hand_backend`, with `hand_backend_comparison`: per clip and side, the frames whose pose wrist is in view
 (inside the frame, visibility >= 0.5), how many of them have a hand from the hand estimator, the final hand and
-arm figures and the final hand_coverage, side by side. The stand-in body model is used unless --model-dir names a
-folder with smplx/SMPLX_NEUTRAL.npz.
+arm figures and the final hand_coverage, side by side. `--keypoints-backends a,b` does the same per keypoints
+backend (`[keypoints] backend`), under `per_keypoints_backend` and `keypoints_backend_comparison` (each run's arm
+figures are scored against its own keypoints, the hand figures against its own hands). The stand-in body model
+is used unless --model-dir names a folder with smplx/SMPLX_NEUTRAL.npz.
 """
 from __future__ import annotations
 
@@ -352,12 +355,23 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     help="config override (repeatable)")
     ap.add_argument("--hand-backends", default=None, metavar="A,B",
                     help="run once per hand backend ([hand] backend) and compare them, e.g. mediapipe,litert")
+    ap.add_argument("--keypoints-backends", default=None, metavar="A,B",
+                    help="run once per keypoints backend ([keypoints] backend) and compare them, e.g. mediapipe,litert")
     ap.add_argument("--json", action="store_true", help="print the JSON object only, on one line")
     args = ap.parse_args(argv)
+    if args.hand_backends is not None and args.keypoints_backends is not None:
+        ap.error("give --hand-backends or --keypoints-backends, not both (each compares one operator's backends)")
 
     videos = clip_paths(args.videos)
     overrides = parse_sets(args.set)
-    if args.hand_backends is None:
+    if args.keypoints_backends is not None:
+        runs = {name: run_clips(videos, args.model_dir, {**overrides, "keypoints": {
+                    **overrides.get("keypoints", {}), "backend": name}})
+                for name in (b.strip() for b in args.keypoints_backends.split(",") if b.strip())}
+        out = {"benchmark": "image agreement of the avatar on the shared real clips, per keypoints backend",
+               "config_overrides": overrides, "keypoints_backend_comparison": compare_hand_backends(runs),
+               "per_keypoints_backend": runs}
+    elif args.hand_backends is None:
         out = run_clips(videos, args.model_dir, overrides)
     else:
         runs = {name: run_clips(videos, args.model_dir, {**overrides, "hand": {**overrides.get("hand", {}),
