@@ -47,6 +47,12 @@ class KeypointsConfig:
     pose_dir: str | None = opt(None, "pose_file backend: folder with <video_id>.pose files (pose-format v0.x)")
     min_detection_confidence: float = opt(0.5, "MediaPipe Pose detection threshold (mediapipe, litert)", min=0, max=1)
     min_tracking_confidence: float = opt(0.5, "MediaPipe Pose tracking threshold (mediapipe, litert)", min=0, max=1)
+    landmark_runtime: Literal["auto", "litert", "onnxruntime"] = opt(
+        "auto", "litert backend: what runs the pose landmark network; `litert` (LiteRT, CPU), `onnxruntime` "
+                "(converted to ONNX once, cached, run with `providers`: the GPU path; the detector stays on LiteRT), "
+                "`auto`: onnxruntime where it offers CUDA, else litert")
+    providers: list[str] = opt([], "litert backend, onnxruntime runtime: ONNX Runtime providers in order; empty: "
+                                   "CUDA if present, else CPU")
 
 
 NUM_LANDMARKS = 33

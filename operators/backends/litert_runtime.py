@@ -87,6 +87,7 @@ def convert_to_onnx(tflite_path: str | os.PathLike, cache_dir: str | os.PathLike
                           "pip install 'tamaththul3d[landmarks-onnx]' (or set the runtime to litert)") from e
     folder.mkdir(parents=True, exist_ok=True)
     scratch = target.with_suffix(f".{os.getpid()}.tmp.onnx")
+    fix_tflite2onnx_shared_pads()
     tflite2onnx.convert(str(tflite_path), str(scratch))
     try:
         _check_conversion(tflite_path, scratch)
@@ -186,7 +187,8 @@ class LandmarkModel:
         names = [o.name for o in session.get_outputs()]
         nchw = np.ascontiguousarray(images.transpose(0, 3, 1, 2))
         parts = [session.run(names, {name: nchw[i:i + 1]}) for i in range(len(nchw))]  # batch fixed to 1
-        return {k: np.concatenate([p[j].reshape(1, -1) for p in parts]) for j, k in enumerate(names)}
+        return {k: np.concatenate([onnx_output_as_tflite(p[j]).reshape(1, -1) for p in parts])
+                for j, k in enumerate(names)}
 
     # -- both -----------------------------------------------------------------------------------------------------
     @property
@@ -274,3 +276,36 @@ def rects_from_hand_landmarks(landmarks_px: np.ndarray, scale: float = 2.0, shif
     # shift along the rect's y axis by shift_y x its height (before it is made square), as RectTransformation does
     shift = np.stack([-sin[:, 0], cos[:, 0]], -1) * (shift_y * (v.max(1) - v.min(1)))[:, None]
     return centres + shift, sides * scale, rotations
+
+
+# ---- tflite2onnx's two gaps on the wheel's models --------------------------------------------------------------
+
+def fix_tflite2onnx_shared_pads() -> None:
+    """Make tflite2onnx (0.4.1) convert models whose PAD operators share one paddings constant (pose_landmark_full):
+    its Padding.transform rewrites the shared constant in place, from TFLite's (n, 2) to ONNX's flat layout, so the
+    next PAD on it finds a flat array and fails ("too many indices"). Patched to transform each constant once.
+    Idempotent; a no-op for models without shared paddings."""
+    from tflite2onnx.op import padding
+
+    if getattr(padding.Padding.transform, "transforms_shared_pads_once", False):
+        return
+    original = padding.Padding.transform
+
+    def transform(self: Any) -> None:
+        pads = self.inputs[1]
+        if getattr(pads, "transformed_for_onnx", False):
+            return
+        original(self)
+        pads.transformed_for_onnx = True
+
+    transform.transforms_shared_pads_once = True
+    padding.Padding.transform = transform
+
+
+def onnx_output_as_tflite(value: np.ndarray) -> np.ndarray:
+    """An output of a converted graph in the layout of the `.tflite` file's: tflite2onnx turns 4-D image outputs
+    (heatmaps, masks) from NHWC into NCHW; those are turned back, so both runtimes return the same arrays."""
+    return np.ascontiguousarray(np.moveaxis(value, 1, -1)) if value.ndim == 4 else value
+
+
+__all__ += ["fix_tflite2onnx_shared_pads", "onnx_output_as_tflite"]

@@ -293,6 +293,43 @@ def test_resources_identity_and_pickling():
     assert clone.backend._heavy == {} and clone.backend._track == {}
 
 
+def test_resources_declare_a_gpu_only_for_a_gpu_provider():
+    from tamaththul3d.operators.keypoints import KeypointsOperator
+    from tamaththul3d.workflow.config import Config
+
+    def resources(**keypoints):
+        config = Config().replace(keypoints={"backend": "litert", **keypoints})
+        return KeypointsOperator.from_run_config(config).resources()
+
+    assert resources(landmark_runtime="litert") == {"CPU": 1.0}
+    assert resources(landmark_runtime="onnxruntime", providers=["CUDAExecutionProvider"]) == {"CPU": 1.0, "GPU": 1.0}
+    assert resources(landmark_runtime="onnxruntime", providers=["CPUExecutionProvider"]) == {"CPU": 1.0}
+
+
+@pytest.mark.slow
+def test_the_landmark_network_converts_to_onnx_and_runs_as_under_litert(tmp_path, monkeypatch):
+    """tflite2onnx needs litert_runtime's two fixes for pose_landmark_full: shared paddings, NCHW heatmaps."""
+    _wheel_or_skip()
+    pytest.importorskip("tflite2onnx", reason="pip install 'tamaththul3d[landmarks-onnx]' (in the dev extra)")
+    from tamaththul3d.operators.backends.litert_runtime import LandmarkModel, convert_to_onnx, wheel_model_path
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    path = wheel_model_path("pose_landmark", "pose_landmark_full")
+    assert convert_to_onnx(path).is_file()
+    images = np.random.default_rng(9).random((2, 256, 256, 3), dtype=np.float32)
+    want = LandmarkModel(path, "litert").run(images)
+    got = LandmarkModel(path, "onnxruntime", providers=["CPUExecutionProvider"]).run(images)
+    assert set(got) == set(want)
+    for key, value in want.items():
+        if key == "Identity_2":     # the segmentation logits: unused (the solution runs without segmentation)
+            continue
+        np.testing.assert_allclose(got[key], value, atol=2e-3 * max(float(np.abs(value).max()), 1.0))
+    rotations = np.zeros(2)
+    maps = rotated_square_maps(np.full((2, 2), 128.0), np.full(2, 256.0), rotations, 256)
+    np.testing.assert_allclose(lp.decode_landmarks(got, maps, rotations)["landmarks_px"],
+                               lp.decode_landmarks(want, maps, rotations)["landmarks_px"], atol=0.05)
+
+
 def test_a_missing_litert_is_a_clear_error(monkeypatch):
     import importlib.util
 
