@@ -44,6 +44,8 @@ def test_pipeline_summary_figures():
     # The per-operator split covers the busy time exactly ("other" is the rest of the worker loop).
     assert sum(out["operator_seconds"].values()) == pytest.approx(8.0, abs=1e-3)
     assert out["per_clip"]["b"]["frames_per_s_one_worker"] == pytest.approx(20.0)
+    # ms per frame of each operator: its seconds over all workers / the pass's frames
+    assert out["ms_per_frame"]["keypoints"] == pytest.approx(1e3 * 0.5 * 8.0 / 180, abs=0.01)
     # A worker idling at the end counts against the wall share, not the busy share.
     idle = pipeline.summarise(done, wall=6.0)
     assert idle["model_seconds_share"] == out["model_seconds_share"]
