@@ -195,6 +195,20 @@ def pose_regions(centre_px: np.ndarray, scale_px: np.ndarray) -> tuple[np.ndarra
     return centres, sides, rotations
 
 
+#: A region narrower than this (px) is no region: its alignment points coincide (a degenerate detection or
+#: landmarks), and the crop map would not invert. Not MediaPipe's (its graph would divide by zero there).
+MIN_REGION_SIDE_PX = 1.0
+
+
+def region_from_points(centre_px: np.ndarray, scale_px: np.ndarray) -> tuple[np.ndarray, float, float] | None:
+    """`pose_regions` of one pair of alignment points (2,) px: (centre (2,) px, side px, rotation rad), or None
+    where the points are not finite or the side is below MIN_REGION_SIDE_PX."""
+    centres, sides, rotations = pose_regions(np.asarray(centre_px)[None], np.asarray(scale_px)[None])
+    if not (np.isfinite(centres).all() and np.isfinite(sides).all() and sides[0] >= MIN_REGION_SIDE_PX):
+        return None
+    return centres[0], float(sides[0]), float(rotations[0])
+
+
 # ---- landmarks -------------------------------------------------------------------------------------------------
 
 def refine_from_heatmap(xy_unit: np.ndarray, heatmap: np.ndarray, kernel: int = HEATMAP_KERNEL,
@@ -403,7 +417,7 @@ class LiteRTPoseBackend:
     def detect(self, image: np.ndarray, stats: OperatorStats | None = None
                ) -> tuple[np.ndarray, float, float] | None:
         """The pose detector on one image (H, W, 3) uint8: the region (centre (2,) px, side px, rotation rad) of
-        its best detection, or None where nothing scores `min_detection_confidence`."""
+        its best detection, or None where nothing scores `min_detection_confidence` (or its region degenerates)."""
         import cv2
 
         height, width = image.shape[:2]
@@ -416,8 +430,7 @@ class LiteRTPoseBackend:
         if best is None:
             return None
         points = patch_to_image(best[1][None, :2] * DETECTION_SIZE, maps)[0]
-        centres, sides, rotations = pose_regions(points[None, 0], points[None, 1])
-        return centres[0], float(sides[0]), float(rotations[0])
+        return region_from_points(points[0], points[1])
 
     def landmarks(self, image: np.ndarray, region: tuple[np.ndarray, float, float],
                   stats: OperatorStats | None = None) -> dict[str, np.ndarray]:
@@ -443,8 +456,7 @@ class LiteRTPoseBackend:
             return None
         pose, visibility, world, aux = track["filter"].apply(found["landmarks_px"], found["visibility"],
                                                              found["world"])
-        centres, sides, rotations = pose_regions(aux[None, 0], aux[None, 1])
-        track["region"] = (centres[0], float(sides[0]), float(rotations[0]))
+        track["region"] = region_from_points(aux[0], aux[1])   # None: the next frame runs the detector
         return pose, visibility, world
 
     def predict(self, frames: FrameBatch, inputs: Mapping[str, "pa.Table"], stats: OperatorStats) -> dict[str, Any]:

@@ -153,6 +153,13 @@ def test_a_region_round_trip_puts_the_centre_mid_crop_and_the_scale_point_straig
     np.testing.assert_allclose(patch_to_image(in_crop, maps), points, atol=1e-9)
 
 
+def test_coinciding_or_missing_alignment_points_give_no_region():
+    assert lp.region_from_points(np.array([10.0, 20.0]), np.array([10.0, 20.0])) is None
+    assert lp.region_from_points(np.array([np.nan, 20.0]), np.array([10.0, 50.0])) is None
+    centre, side, rotation = lp.region_from_points(np.array([10.0, 20.0]), np.array([10.0, 0.0]))
+    assert centre.tolist() == [10.0, 20.0] and side == pytest.approx(50.0) and rotation == pytest.approx(0.0)
+
+
 # ---- landmarks ---------------------------------------------------------------------------------------------------
 
 def _refine_slow(xy, heatmap, kernel, min_confidence):
