@@ -13,9 +13,8 @@ import pytest
 from tamaththul3d.operators.backends import litert_pose as lp
 from tamaththul3d.operators.backends.litert_runtime import rotated_square_maps
 from tamaththul3d.operators.backends.onnx_common import patch_to_image
+from shared_data import SHARED_CLIPS as CLIPS, clip_path, missing_reason
 
-SHARED_VIDEOS = (Path(__file__).resolve().parents[2] / "../shared/data/videos").resolve()
-CLIPS = ("asl_house", "asl_wrong_what", "selfie_signing")
 
 
 def _wheel_or_skip():
@@ -28,11 +27,9 @@ def _wheel_or_skip():
 
 
 def _clip_or_skip(clip: str) -> Path:
-    path = SHARED_VIDEOS / f"{clip}.mp4"
-    if not path.is_file():
-        pytest.skip(f"real sample video {path.name} not found under {SHARED_VIDEOS} (../shared/data next to the "
-                    "project root); it is not part of the repository")
-    return path
+    if missing_reason((clip,)):
+        pytest.skip(missing_reason((clip,)))
+    return clip_path(clip)
 
 
 # ---- detection ---------------------------------------------------------------------------------------------------
