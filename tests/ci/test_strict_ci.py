@@ -24,6 +24,7 @@ def test_needs_a_gpu():
 
 def _run(tmp_path: Path, ci: str | None) -> subprocess.CompletedProcess:
     shutil.copy(ROOT / "tests" / "conftest.py", tmp_path / "conftest.py")
+    shutil.copy(ROOT / "tests" / "shared_data.py", tmp_path / "shared_data.py")  # the conftest imports it
     shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")  # the same markers and options
     (tmp_path / "test_generated.py").write_text(TESTS)
     env = {k: v for k, v in os.environ.items() if k != "CI"}
