@@ -36,6 +36,7 @@ from tamaththul3d import schemas
 from tamaththul3d.settings import opt
 
 from .base import FrameBatch, ImageOperator
+from .fit.evidence import landmarks_in_image  # noqa: F401  (re-exported: the one in-frame rule)
 
 
 #: The [keypoints] config section; owned here, composed into the run's Config by workflow/config.py.
@@ -95,22 +96,6 @@ def rows_for_frames(table: pa.Table, frames: FrameBatch, name: str) -> pa.Table:
         raise ValueError(f"input table {name!r} has no rows for video {frames.video_id!r} frame(s) "
                          f"{missing.tolist()}...; it must come from the same decode (same [frames] settings)")
     return sub.take(pa.array(order[pos]))
-
-
-def landmarks_in_image(points_2d: np.ndarray, image_width: np.ndarray, image_height: np.ndarray) -> np.ndarray:
-    """Which 2D points lie inside their frame: 0 <= x < width and 0 <= y < height (pixels of the original frame,
-    origin at the top-left pixel's corner, as keypoints_2d).
-
-    points_2d: (N, ..., 2) px; image_width, image_height: (N,) px, one frame size per row. Returns (N, ...) bool;
-    False where a point is not finite (NaN landmarks of frames without a pose) or the size is unknown (<= 0).
-    """
-    pts = np.asarray(points_2d, np.float64)
-    extra = (1,) * (pts.ndim - 2)
-    w = np.asarray(image_width, np.float64).reshape((-1,) + extra)
-    h = np.asarray(image_height, np.float64).reshape((-1,) + extra)
-    x, y = pts[..., 0], pts[..., 1]
-    with np.errstate(invalid="ignore"):
-        return (x >= 0) & (x < w) & (y >= 0) & (y < h) & (w > 0) & (h > 0)
 
 
 def table_landmarks_in_image(keypoints: pa.Table) -> np.ndarray:

@@ -45,6 +45,8 @@ import pyarrow as pa
 import torch
 
 from tamaththul3d import schemas
+from tamaththul3d.kinematics.skeleton import HEAD, L_WRIST, R_WRIST
+from tamaththul3d.kinematics.surface import part_vertex_ids
 from tamaththul3d.settings import opt
 
 from .align import (
@@ -56,9 +58,11 @@ from .align import (
     rest_joints_of,
 )
 from .base import GeometryOperator, OperatorContext
+from .depth import DepthConfig
 from .fit.arm_chain import arm_points, arm_rest_bones, hand_offsets, hand_offsets_shape_jacobian, wrist_glob_rotmats
 from .fit.arm_fit import ArmFitWeights, fit_arm_chains
 from .fit.camera import DEFAULT_CAMERA, CameraModel, table_camera
+from .fit.depth_terms import ContactSurfaces, DepthTargets, contact_codes, contact_surfaces, read_depth_targets
 from .fit.evidence import hand_supervision, hand_targets, pose_targets
 from .fit.indices import SIDES, SUPERVISED_MEDIAPIPE
 from .fit.shoulder_fit import PosePrior, refine_shoulders, refine_shoulders_elbows, reprojection_error_px
@@ -140,15 +144,18 @@ class RefineSettings:
     estimate_shape: bool
     weight_shape: float
     arms_iterations: int
+    depth_size_std: float
 
     @classmethod
     def from_config(cls, r: RefineConfig | None = None, align: AlignConfig | None = None,
-                    camera: CameraModel | None = None) -> RefineSettings:
+                    camera: CameraModel | None = None, depth: DepthConfig | None = None) -> RefineSettings:
         """The [refine] section, plus align's forearm method, twist limit and hand score threshold (the re-solve
-        and the hand targets use them) and the run's camera model ([body] camera); each one's default when None."""
+        and the hand targets use them), the run's camera model ([body] camera) and the [depth] section's size
+        std (the depth targets' size error); each one's default when None."""
         r = r if r is not None else RefineConfig()
         align = align if align is not None else AlignConfig()
         camera = camera if camera is not None else DEFAULT_CAMERA
+        depth = depth if depth is not None else DepthConfig()
         return cls(iterations=r.iterations, learning_rate=r.learning_rate, weight_reg=r.weight_reg,
                    weight_2d=r.weight_2d, weight_pose_prior=r.weight_pose_prior,
                    weight_joint_limits=r.weight_joint_limits, min_keypoint_confidence=r.min_keypoint_confidence,
@@ -157,7 +164,7 @@ class RefineSettings:
                    forearm_twist_limit_deg=align.forearm_twist_limit_deg, joints=r.joints,
                    weight_hand_2d=r.weight_hand_2d, min_hand_score=align.min_hand_score, camera=camera,
                    estimate_focal=r.estimate_focal, estimate_shape=r.estimate_shape,
-                   weight_shape=r.weight_shape, arms_iterations=r.arms_iterations)
+                   weight_shape=r.weight_shape, arms_iterations=r.arms_iterations, depth_size_std=depth.size_std)
 
 
 def supervision(keypoints: pa.Table, body_valid: np.ndarray, cam: np.ndarray, min_conf: float,
@@ -186,10 +193,13 @@ def vposer_prior(vposer: Any) -> PosePrior | None:
 
 
 def refine_tables(aligned: pa.Table, keypoints: pa.Table, body_model: Any, settings: RefineSettings,
-                  vposer: Any = None, hands: pa.Table | None = None) -> dict[str, Any]:
+                  vposer: Any = None, hands: pa.Table | None = None,
+                  hand_depth: pa.Table | None = None) -> dict[str, Any]:
     """The columns of the `refined` table (the operator's work, callable without an operator).
 
     hands: the hand table (its 2D landmarks are targets of `joints = "shoulders_elbows"`; unused by "shoulders").
+    hand_depth: the depth operator's table (`joints = "arms"` under the perspective camera: the wrists' and the
+    head's depths and the hands' contacts as targets; operators/fit/depth_terms.py).
     """
     if settings.joints not in REFINE_JOINTS:
         raise ValueError(f"unknown refine.joints {settings.joints!r}; choose one of {REFINE_JOINTS}")
@@ -214,7 +224,7 @@ def refine_tables(aligned: pa.Table, keypoints: pa.Table, body_model: Any, setti
         body_pose = refine_shoulders(params, rest, cam, kp, conf, settings, vposer_prior(vposer), focal, principal)
     elif settings.joints == "arms":
         body_pose, cam, focal = _refine_arms(aligned, hands, params, rest, cam, focal, principal, kp, conf,
-                                             body_model, settings)
+                                             body_model, settings, hand_depth)
         if settings.estimate_shape:                               # the video's fitted shape
             rest = rest_joints_of(body_model, params["betas"])
             rest_t = torch.from_numpy(rest)
@@ -261,7 +271,8 @@ def arm_fit_weights(settings: RefineSettings) -> ArmFitWeights:
 
 def _refine_arms(aligned: pa.Table, hands: pa.Table | None, params: dict[str, np.ndarray], rest: np.ndarray,
                  cam: np.ndarray, focal: np.ndarray, principal: np.ndarray, kp: np.ndarray, conf: np.ndarray,
-                 body_model: Any, settings: RefineSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 body_model: Any, settings: RefineSettings, hand_depth: pa.Table | None = None,
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`refine.joints = "arms"` (operators/fit/arm_fit.py). Updates params["transl"] and (estimate_shape)
     params["betas"] in place; returns (body_pose (N, 21, 3), cam (N, 3) with the fitted scale, focal (N, 2) px)."""
     hand_uv, hand_w = hand_targets(hands, aligned, settings.min_hand_score, cam)
@@ -287,13 +298,47 @@ def _refine_arms(aligned: pa.Table, hands: pa.Table | None, params: dict[str, np
                          torch.from_numpy(np.ascontiguousarray(principal if settings.camera == "perspective"
                                                                else cam[:, 1:])),
                          torch.from_numpy(f), settings.camera, kp, conf, hand_uv, hand_w, offsets, groups, focal0,
-                         weights, shape_dirs, offsets_shape, params["betas"])
+                         weights, shape_dirs, offsets_shape, params["betas"],
+                         fit_depth_targets(hand_depth, params, joints.numpy(), body_model, focal, principal,
+                                           settings.depth_size_std) if settings.camera == "perspective" else None)
     params["transl"] = fit["transl"]
     if settings.estimate_shape:
         params["betas"] = params["betas"] + fit["betas_delta"]
     cam = cam.copy()
     cam[ok, 0] = fit["scale"][ok]
     return fit["body_pose"], cam, np.stack([fit["focal"], fit["focal"]], -1)
+
+
+def fit_depth_targets(hand_depth: pa.Table | None, params: dict[str, np.ndarray], joints: np.ndarray,
+                      body_model: Any, focal: np.ndarray, principal: np.ndarray, size_std: float,
+                      ) -> DepthTargets | None:
+    """The arm fit's depth targets (operators/fit/depth_terms.py) from the hand_depth table, or None without one.
+
+    params: the table's SMPL-X parameters (N rows); joints (N, 55, 3) m: the avatar's posed joints without transl;
+    focal, principal (N, 2) px. The contact samples come from the avatar's mesh on the frames whose hands touch
+    something (the mesh forward only there)."""
+    if hand_depth is None:
+        return None
+    codes = contact_codes(hand_depth)
+    gap_std = np.stack([schemas.column_to_numpy(hand_depth, f"{s}_contact_gap_std_m", np.float64) for s in SIDES], 1)
+    touching = np.flatnonzero((codes > 0).any(1))
+    contact = None
+    if touching.size:
+        rows = {k: v[touching] for k, v in params.items()}
+        vertices, posed = body_model.mesh_forward({k: v.reshape(len(touching), -1) for k, v in rows.items()},
+                                                  dtype=torch.float64)
+        part = contact_surfaces(vertices.numpy(), posed.numpy(), rows["transl"], np.asarray(body_model.faces),
+                                part_vertex_ids(body_model), codes[touching], gap_std[touching], focal[touching],
+                                principal[touching], (L_WRIST, R_WRIST))
+        n = len(codes)
+        full = ContactSurfaces(np.full((n,) + part.hand_points.shape[1:], np.nan),
+                               np.full((n,) + part.surface_points.shape[1:], np.nan),
+                               np.full((n,) + part.surface_normals.shape[1:], np.nan), np.zeros((n, 2), np.int64),
+                               np.full((n, 2), np.nan))
+        for name in ("hand_points", "surface_points", "surface_normals", "anchor", "gap_std_m"):
+            getattr(full, name)[touching] = getattr(part, name)
+        contact = full
+    return read_depth_targets(hand_depth, joints[:, HEAD], size_std, contact)
 
 
 class RefineOperator(GeometryOperator):
@@ -304,20 +349,21 @@ class RefineOperator(GeometryOperator):
 
     name = "refine"
     inputs = ("aligned", "keypoints")
-    optional_inputs = ("hands",)
+    optional_inputs = ("hands", "hand_depth")
     output = "refined"
     config_section = "refine"
 
     def __init__(self, config: RefineConfig, context: OperatorContext | None = None, *,
-                 align: AlignConfig | None = None):
+                 align: AlignConfig | None = None, depth: DepthConfig | None = None):
         super().__init__(config, context)
-        self.settings = RefineSettings.from_config(config, align, self.context.camera)
+        self.settings = RefineSettings.from_config(config, align, self.context.camera, depth)
         self.enabled = bool(config.enabled)
         self.vposer_checkpoint = config.vposer_checkpoint
 
     @classmethod
     def from_run_config(cls, run_config: Any) -> RefineOperator:
-        return cls(run_config.refine, OperatorContext.of(run_config), align=run_config.align)
+        return cls(run_config.refine, OperatorContext.of(run_config), align=run_config.align,
+                   depth=run_config.depth)
 
     def setup(self) -> None:
         super().setup()
@@ -333,13 +379,15 @@ class RefineOperator(GeometryOperator):
                 "arms_iterations": self.settings.arms_iterations, "estimate_focal": self.settings.estimate_focal,
                 "estimate_shape": self.settings.estimate_shape,
                 "off_image_keypoints": self.settings.off_image_keypoints,
-                "learning_rate": self.settings.learning_rate, "vposer": self.vposer_checkpoint or None}
+                "learning_rate": self.settings.learning_rate, "vposer": self.vposer_checkpoint or None,
+                "depth_size_std": self.settings.depth_size_std}
 
     def compute(self, inputs: dict[str, pa.Table]) -> dict[str, Any]:
         settings = self.settings if self.enabled else RefineSettings(**{**self.settings.__dict__, "iterations": 0,
                                                                            "arms_iterations": 0})
-        hands = inputs.get("hands")
-        if hands is not None:
-            check_same_keys(inputs["aligned"], hands, "aligned", "hands")
+        hands, hand_depth = inputs.get("hands"), inputs.get("hand_depth")
+        for name, table in (("hands", hands), ("hand_depth", hand_depth)):
+            if table is not None:
+                check_same_keys(inputs["aligned"], table, "aligned", name)
         return refine_tables(inputs["aligned"], inputs["keypoints"], self._heavy_body_model, settings,
-                             self._heavy_vposer, hands)
+                             self._heavy_vposer, hands, hand_depth)

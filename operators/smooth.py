@@ -66,7 +66,9 @@ from .backends.hand_ik import hand_skeleton
 from .base import GeometryOperator, OperatorContext
 from .fit.arm_chain import arm_rest_bones, hand_offsets, wrist_glob_rotmats
 from .fit.arm_pass import image_consistency_pass
+from .depth import DepthConfig
 from .fit.camera import DEFAULT_CAMERA, table_camera
+from .fit.depth_terms import ray_targets, read_depth_targets
 from .fit.evidence import hand_supervision, hand_targets, hand_targets_at_scale, landmark_targets
 from .fit.finger_pass import finger_image_pass, hand_points
 from .fit.indices import HAND21_FROM_MEDIAPIPE, HAND_JOINTS, SIDES
@@ -172,14 +174,17 @@ class SmoothSettings:
     full_hand_targets: bool
     weight_hand_2d: float
     min_hand_score: float
+    depth_size_std: float
 
     @classmethod
     def from_config(cls, s: SmoothConfig | None = None, align: AlignConfig | None = None,
-                    refine: RefineConfig | None = None, camera: str | None = None) -> SmoothSettings:
+                    refine: RefineConfig | None = None, camera: str | None = None,
+                    depth: DepthConfig | None = None) -> SmoothSettings:
         """The [smooth] section, plus align's forearm method, twist limit and hand score threshold (the forearm
-        re-solve), refine's 2D targets (the image pass re-uses them) and the run's camera model ([body] camera);
-        each one's default when None."""
+        re-solve), refine's 2D targets (the image pass re-uses them), the run's camera model ([body] camera) and
+        the [depth] section's size std (the wrists' depth targets); each one's default when None."""
         s = s if s is not None else SmoothConfig()
+        depth = depth if depth is not None else DepthConfig()
         align = align if align is not None else AlignConfig()
         camera = camera if camera is not None else DEFAULT_CAMERA
         r = refine if refine is not None else RefineConfig()
@@ -197,7 +202,8 @@ class SmoothSettings:
                    min_keypoint_confidence=r.min_keypoint_confidence, off_image_keypoints=r.off_image_keypoints,
                    hand_targets=r.joints in ("shoulders_elbows", "arms"),
                    full_hand_targets=r.joints == "arms",
-                   weight_hand_2d=r.weight_hand_2d, min_hand_score=align.min_hand_score)
+                   weight_hand_2d=r.weight_hand_2d, min_hand_score=align.min_hand_score,
+                   depth_size_std=depth.size_std)
 
     @property
     def body_lambdas(self) -> np.ndarray:
@@ -372,6 +378,7 @@ class Shard:
     use_wrist: torch.Tensor | None = None
     transl_cam: np.ndarray | None = None
     noise_scale: dict[str, np.ndarray] | None = None
+    hand_depth: pa.Table | None = None
 
     @property
     def num_frames(self) -> int:
@@ -400,7 +407,8 @@ def smoothing_passes(settings: SmoothSettings, keypoints: pa.Table | None,
 
 def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, settings: SmoothSettings,
                   keypoints: pa.Table | None = None, hands: pa.Table | None = None,
-                  weights: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+                  weights: dict[str, np.ndarray] | None = None,
+                  hand_depth: pa.Table | None = None) -> dict[str, Any]:
     """The columns of the `smoothed` table (the operator's work, callable without an operator): the shard's
     segments and weights (`prepare_shard`), then each of `smoothing_passes` in turn.
 
@@ -408,9 +416,11 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
     (GROUPS), e.g. weights that follow the image evidence; 0 marks a frame without evidence for that group. The
     "body" group's zeros also decide the gaps (filled, or cut and passed through when longer than max_gap_s).
     keypoints, hands: the 2D evidence of the image passes (`smoothing_passes`; hands: arm targets only with
-    `settings.hand_targets`).
+    `settings.hand_targets`). hand_depth: the depth operator's table, whose wrist depths the arm image pass takes
+    as targets along their rays under the perspective camera (operators/fit/depth_terms.py).
     """
     shard = prepare_shard(refined, detections, body_model, settings, keypoints, hands, weights)
+    shard.hand_depth = hand_depth
     for smoothing_pass in smoothing_passes(settings, keypoints, hands):
         smoothing_pass(shard)
     return shard_columns(shard)
@@ -519,12 +529,18 @@ def arm_image_pass(shard: Shard) -> None:
     else:
         hand_t, hand_w = hand_supervision(hands if settings.hand_targets else None, refined, cam,
                                           settings.min_hand_score)
+    rays = None
+    if shard.hand_depth is not None and settings.camera == "perspective":
+        d = read_depth_targets(shard.hand_depth, np.zeros((n, 3)), settings.depth_size_std)
+        f = torch.from_numpy(table_camera(refined)[1][:, 0])
+        rays = ray_targets(torch.from_numpy(d.hand_position_m), torch.from_numpy(d.hand_ray_std_m),
+                           torch.from_numpy(d.focal_px)[:, None], f[:, None], settings.depth_size_std)
     shard.body_pose, wrist_targets = image_consistency_pass(
         shard.global_orient, shard.body_pose, shard.rest, torch.from_numpy(shard.transl_cam[:, :3]),
         torch.from_numpy(cam), kp, conf, hand_t, hand_w, shard.wrist_targets, shard.shard_seg, shard.lambdas["body"],
         settings.weight_hand_2d, settings.image_pass_iterations, settings.image_pass_temporal_scale,
         *(torch.from_numpy(a) for a in table_camera(refined)[1:]), settings.camera, offsets,
-        fit_wrists=settings.full_hand_targets, stencils=shard.stencils)
+        fit_wrists=settings.full_hand_targets, stencils=shard.stencils, depth_rays=rays)
     shard.realign(wrist_targets)
 
 
@@ -544,9 +560,10 @@ def finger_pass(shard: Shard) -> None:
     cam_t = torch.from_numpy(cam)
     transl = torch.from_numpy(shard.transl_cam[:, :3])
     for k, side in enumerate(SIDES):
-        w = weights[:, k]
+        w = weights[:, k]                                                               # (N, 21) per landmark
+        seen = w.max(-1) > 0
         # Only the segments that hold landmarks of this hand: elsewhere the pass would return its start.
-        rows = np.flatnonzero(np.isin(shard.shard_seg, shard.shard_seg[w > 0]))
+        rows = np.flatnonzero(np.isin(shard.shard_seg, shard.shard_seg[seen]))
         if not rows.size:
             continue
         tree = list(HAND_JOINTS[side])
@@ -561,7 +578,7 @@ def finger_pass(shard: Shard) -> None:
             # avatar hand's 2D size, as the arm pass does (evidence.hand_targets_at_scale).
             _, pts = hand_points(full, wrist_glob, wrist_pos, rest21)
             lm = hand_targets_at_scale(lm[:, None], (pts - wrist_pos[:, None])[:, None], cam_t[rows, 0])[:, 0]
-        noise = landmark_noise_hand_sizes(targets[rows, k], w[rows] > 0, shard.vids[rows], shard.times[rows])
+        noise = landmark_noise_hand_sizes(targets[rows, k], seen[rows], shard.vids[rows], shard.times[rows])
         reference = math.radians(settings.hand_reference_noise_deg)
         mu = shard.lambdas[f"{side}_hand"] / reference ** 2 * settings.finger_pass_temporal_scale
         estimate = torch.from_numpy(shard.params[f"{side}_hand_pose"][rows].reshape(-1, 15, 3) + shard.means[side])
@@ -611,20 +628,21 @@ class SmoothOperator(GeometryOperator):
     name = "smooth"
     inputs = ("refined", "detections")
     #: The 2D evidence of the final image-consistency pass (smooth.image_pass).
-    optional_inputs = ("keypoints", "hands")
+    optional_inputs = ("keypoints", "hands", "hand_depth")
     output = "smoothed"
     config_section = "smooth"
 
     def __init__(self, config: SmoothConfig, context: OperatorContext | None = None, *,
-                 align: AlignConfig | None = None, refine: RefineConfig | None = None):
+                 align: AlignConfig | None = None, refine: RefineConfig | None = None,
+                 depth: DepthConfig | None = None):
         super().__init__(config, context)
-        self.settings = SmoothSettings.from_config(config, align, refine, self.context.camera)
+        self.settings = SmoothSettings.from_config(config, align, refine, self.context.camera, depth)
         self.enabled = bool(config.enabled)
 
     @classmethod
     def from_run_config(cls, run_config: Any) -> SmoothOperator:
         return cls(run_config.smooth, OperatorContext.of(run_config), align=run_config.align,
-                   refine=run_config.refine)
+                   refine=run_config.refine, depth=run_config.depth)
 
     def identity(self) -> dict[str, Any]:
         return {"operator": self.name, "enabled": self.enabled, **self.settings.__dict__}
@@ -636,8 +654,9 @@ class SmoothOperator(GeometryOperator):
                                          "weight_jerk": 0.0, "image_pass_iterations": 0,
                                          "finger_pass_iterations": 0})
         refined, detections = inputs["refined"], inputs["detections"]
-        keypoints, hands = inputs.get("keypoints"), inputs.get("hands")
-        for name, table in (("keypoints", keypoints), ("hands", hands)):
+        keypoints, hands, hand_depth = inputs.get("keypoints"), inputs.get("hands"), inputs.get("hand_depth")
+        for name, table in (("keypoints", keypoints), ("hands", hands), ("hand_depth", hand_depth)):
             if table is not None:
                 check_same_keys(refined, table, "refined", name)
-        return smooth_tables(refined, detections, self._heavy_body_model, settings, keypoints, hands)
+        return smooth_tables(refined, detections, self._heavy_body_model, settings, keypoints, hands,
+                             hand_depth=hand_depth)

@@ -74,7 +74,8 @@ from tamaththul3d.kinematics.rotations import cross_rows, rotmat_to_rotvec, rotv
 
 from .arm_chain import arm_rest_bones, local_arm_rotmats, shoulder_swing_twist_angles
 from .camera import CameraModel, pixel_jacobian, project
-from .evidence import hand_targets_at_scale
+from .depth_terms import ANCHOR_OTHER_WRIST, DepthTargets, nearest_signed_gap, ray_targets
+from .evidence import hand_targets_at_scale, per_landmark
 from .indices import ARM_SLOTS, ARM_TREE_JOINTS, ARM_TREE_PARENTS, COLLAR_BODY_ROWS, ELBOW_BODY_ROWS, SHOULDER_BODY_ROWS
 from .solvers import marquardt, next_damping, solve_shared
 
@@ -156,19 +157,21 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
                    hand_w: np.ndarray, hand_off: np.ndarray, groups: np.ndarray, focal0: np.ndarray,
                    weights: ArmFitWeights, shape_dirs: torch.Tensor | None = None,
                    hand_off_shape: np.ndarray | None = None, betas0: np.ndarray | None = None,
-                   ) -> dict[str, np.ndarray]:
+                   depth: DepthTargets | None = None) -> dict[str, np.ndarray]:
     """Fit collars, shoulders, elbows, camera scale and root shift of every frame (module docstring).
 
     global_orient (N, 3), body_pose (N, 21, 3) radians; rest_joints (N, 55, 3) m; transl (N, 3) m; scale (N,) px/m
     (the weak camera's s); principal (N, 2) px: the weak camera's (tx, ty) / the pinhole's centre (u = s (x +
     transl_x) + tx under weak perspective); focal (N,) px; camera: the run's model; pose_uv (N, 6, 2) px and pose_w
     (N, 6) (refine.SUPERVISED order: shoulders, elbows, wrists; weight 0 = unused); hand_uv (N, 2, 16, 2) px,
-    hand_w (N, 2) (`hand_targets`); hand_off (N, 2, 16, 3) m (`hand_offsets`); groups (N,) int: frames of one video
+    hand_w (N, 2, 16) per landmark, or (N, 2) per side (`hand_targets`); hand_off (N, 2, 16, 3) m (`hand_offsets`); groups (N,) int: frames of one video
     share one focal length (and one shape); focal0 (G,) px: each group's prior focal length.
     With `weights.estimate_shape` and shape_dirs given, each group also gets one shape step: shape_dirs (55, 3, K)
     m per unit beta, the rest joints' shape directions (`BodyModel.J_shapedirs[..., :K]`); hand_off_shape
     (N, 2, 16, 3, K) m, the derivative of hand_off by the betas (`hand_offsets_shape_jacobian`);
     betas0 (N, K), the frames' betas (for the clamp +- weights.shape_limit on betas0 + the step).
+    depth: the depth operator's targets (`depth_terms.DepthTargets`; perspective only): each wrist and the head
+    along their rays, and the touching hands' contacts, as whitened rows beside the 2D rows.
     Returns arrays in the inputs' dtype: body_pose (N, 21, 3), transl (N, 3) (transl_z = f / s), scale (N,),
     focal (N,) (each video's fitted focal length; the input where it is not estimated), betas_delta (N, K) (the
     step added to each frame's betas, one per video; zeros where not estimated, K = 0 without shape_dirs).
@@ -178,8 +181,9 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     n = body_pose.shape[0]
     groups = np.asarray(groups, dtype=np.int64)
     num_groups = int(groups.max()) + 1 if n else 0
+    hand_w = per_landmark(np.asarray(hand_w), hand_off.shape[2])
     pose_w_t, hand_w_t = torch.from_numpy(pose_w), torch.from_numpy(hand_w)
-    active = ((pose_w_t > 0).sum(-1) >= 2) | (hand_w_t.sum(-1) > 0)
+    active = ((pose_w_t > 0).sum(-1) >= 2) | (hand_w_t.sum((-1, -2)) > 0)
     fit_shape = weights.estimate_shape and shape_dirs is not None and hand_off_shape is not None
     num_shape = int(shape_dirs.shape[-1]) if fit_shape else 0
     if fit_shape and (betas0 is None or np.shape(betas0)[0] != n or np.shape(betas0)[1] < num_shape):
@@ -200,18 +204,20 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
         num_chosen = np.bincount(groups, weights=sel, minlength=num_groups)
         stand_for = np.where(sel, num_active[groups] / np.maximum(num_chosen[groups], 1), 0.0)[:, None]
         first = _fit_pass(global_orient, body_pose, rest_joints, transl, scale, principal, focal, camera,
-                          pose_uv, pose_w * stand_for, hand_uv, hand_w * stand_for, hand_off, groups, focal0,
-                          weights, shape_dirs, hand_off_shape, betas0)
+                          pose_uv, pose_w * stand_for, hand_uv, hand_w * stand_for[..., None], hand_off, groups, focal0,
+                          weights, shape_dirs, hand_off_shape, betas0,
+                          None if depth is None else depth.weighted(stand_for[:, 0]))
         d = torch.from_numpy(first["betas_delta"]).to(rest_joints.dtype)                  # (N, K)
         dirs = shape_dirs.to(rest_joints.dtype)
         rest_shaped = rest_joints + (dirs[None] * d[:, None, None, :]).sum(-1)
         off_shaped = hand_off + (np.asarray(hand_off_shape) * first["betas_delta"][:, None, None, None, :]).sum(-1)
         out = _fit_pass(global_orient, body_pose, rest_shaped, transl, scale, principal, focal, camera,
-                        pose_uv, pose_w, hand_uv, hand_w, off_shaped.astype(hand_off.dtype), groups, focal0, weights)
+                        pose_uv, pose_w, hand_uv, hand_w, off_shaped.astype(hand_off.dtype), groups, focal0, weights,
+                        depth=depth)
         out["betas_delta"] = first["betas_delta"]
         return out
     return _fit_pass(global_orient, body_pose, rest_joints, transl, scale, principal, focal, camera, pose_uv, pose_w,
-                     hand_uv, hand_w, hand_off, groups, focal0, weights)
+                     hand_uv, hand_w, hand_off, groups, focal0, weights, depth=depth)
 
 
 def _fit_pass(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints: torch.Tensor,
@@ -220,14 +226,14 @@ def _fit_pass(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints:
               hand_w: np.ndarray, hand_off: np.ndarray, groups: np.ndarray, focal0: np.ndarray,
               weights: ArmFitWeights, shape_dirs: torch.Tensor | None = None,
               hand_off_shape: np.ndarray | None = None, betas0: np.ndarray | None = None,
-              ) -> dict[str, np.ndarray]:
+              depth: DepthTargets | None = None) -> dict[str, np.ndarray]:
     """One Levenberg-Marquardt fit of every active frame (`fit_arm_chains`' arguments and result); with
     shape_dirs, hand_off_shape and betas0 (and weights.estimate_shape) one shape step per group too."""
     n = body_pose.shape[0]
     groups = np.asarray(groups, dtype=np.int64)
     num_groups = int(groups.max()) + 1 if n else 0
     pose_w_t, hand_w_t = torch.from_numpy(pose_w), torch.from_numpy(hand_w)
-    active = ((pose_w_t > 0).sum(-1) >= 2) | (hand_w_t.sum(-1) > 0)
+    active = ((pose_w_t > 0).sum(-1) >= 2) | (hand_w_t.sum((-1, -2)) > 0)
     body_out = body_pose.clone()
     transl_out, scale_out, focal_out = transl.clone(), scale.clone(), focal.clone()
     estimate_focal = weights.estimate_focal and camera == "perspective"
@@ -276,8 +282,9 @@ def _fit_pass(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints:
                             tr_xy0, centre, grp, camera, estimate_focal,
                             torch.cat((pose_uv_t.reshape(m, 3, 2, 2).transpose(1, 2), hand_uv_t), dim=2),
                             torch.cat((pose_wl.reshape(m, 3, 2).transpose(1, 2),
-                                       weights.hand * hand_wl[..., None].expand(m, 2, 16)), dim=2),
-                            torch.cat((theta_c0, theta_s0, theta_e0), dim=1), log_s0, log_f0, weights, shape_terms)
+                                       weights.hand * hand_wl), dim=2),
+                            torch.cat((theta_c0, theta_s0, theta_e0), dim=1), log_s0, log_f0, weights, shape_terms,
+                            _depth_tensors(depth, idx.numpy(), loop) if camera == "perspective" else None)
     state = problem.solve(state, num_groups)
     rotvecs = rotmat_to_rotvec(state.local)                                             # (m, 6, 3)
     theta_c, theta_s, theta_e = rotvecs[:, 0:2], rotvecs[:, 2:4], rotvecs[:, 4:6]
@@ -296,6 +303,22 @@ def _fit_pass(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints:
     return {"body_pose": body_out.numpy(), "transl": transl_out.numpy(), "scale": scale_out.numpy(),
             "focal": focal_out.numpy(), "betas_delta": delta_out}
 
+
+
+def _depth_tensors(depth: DepthTargets | None, rows: np.ndarray, dtype: torch.dtype) -> dict[str, torch.Tensor] | None:
+    """The depth targets of the active frames `rows` as tensors of the fit's dtype, or None without targets."""
+    if depth is None:
+        return None
+    d = depth.take(rows)
+    t = lambda a: torch.from_numpy(np.asarray(a, np.float64)).to(dtype)                # noqa: E731
+    out = {"hand": t(d.hand_position_m), "hand_std": t(d.hand_ray_std_m), "head": t(d.head_position_m),
+           "head_std": t(d.head_ray_std_m), "head_off": t(d.head_offset_m), "focal0": t(d.focal_px),
+           "weight": torch.sqrt(t(np.ones(len(rows)) if d.weight is None else d.weight)), "size_std": d.size_std}
+    c = d.contact
+    if c is not None and np.isfinite(c.gap_std_m).any():
+        out.update(c_hand=t(c.hand_points), c_surface=t(c.surface_points), c_normals=t(c.surface_normals),
+                   c_other=torch.from_numpy(c.anchor == ANCHOR_OTHER_WRIST), c_std=t(c.gap_std_m))
+    return out
 
 
 def _shape_terms(local: torch.Tensor, idx: torch.Tensor, dtype: torch.dtype, shape_dirs: torch.Tensor,
@@ -360,7 +383,9 @@ class _ChainProblem:
 
     def __init__(self, spine3_glob, collar_pos, collar_bone, upper_arm, forearm, upper_axis, hand_off, root_xy,
                  centre, groups, camera, estimate_focal, targets, data_weights, theta0, log_s0, log_f0,
-                 weights: ArmFitWeights, shape_terms: dict[str, torch.Tensor] | None = None):
+                 weights: ArmFitWeights, shape_terms: dict[str, torch.Tensor] | None = None,
+                 depth: dict[str, torch.Tensor] | None = None):
+        self.depth = depth
         self.spine3, self.collar_pos, self.collar_bone = spine3_glob, collar_pos, collar_bone
         self.upper_arm, self.forearm, self.upper_axis, self.hand_off = upper_arm, forearm, upper_axis, hand_off
         self.root_xy, self.centre, self.groups = root_xy, centre, groups
@@ -411,7 +436,7 @@ class _ChainProblem:
                      self.camera).reshape(m, 2, 19, 2)
         pivots = torch.stack((collar_pos, shoulder, elbow), dim=1)                           # (m, 3, 2, 3)
         return {"collar_g": collar_g, "shoulder_g": shoulder_g, "elbow_g": elbow_g, "pivots": pivots,
-                "anchors": anchors, "points": points, "uv": uv, "s": s, "f": f}
+                "anchors": anchors, "points": points, "uv": uv, "s": s, "f": f, "root": root}
 
     def shape_jacobian(self, out: dict[str, torch.Tensor]) -> torch.Tensor:
         """(m, 2, 19, 3, K): d points / d shape step at the current rotations (module docstring's points)."""
@@ -452,7 +477,69 @@ class _ChainProblem:
             cost = cost + 0.5 * ((self.GUARD * torch.relu(MIN_FIT_DEPTH_M - out["points"][..., 2])) ** 2).sum((-1, -2))
         if self.weights.joint_limits > 0:
             cost = cost + 0.5 * (self._limits(theta[:, 6:12]) ** 2).sum(-1)
+        if self.depth is not None:
+            cost = cost + 0.5 * (self.depth_rows(out)[1] ** 2).sum(-1)
         return cost, out
+
+    def _point_jacobians(self, out: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(wrists (m, 2, 3, P), root (m, 3, P)): the camera-frame wrist joints' and the root's derivatives by all
+        of a frame's parameters (side-major rotations, then the shared ones: `normal_equations`' order)."""
+        m, dtype = out["s"].shape[0], out["s"].dtype
+        nc = (3 if self.persp else 0) + int(self.estimate_focal) + self.num_shape
+        wrist_j = torch.zeros(m, 2, 3, 18 + nc, dtype=dtype)
+        root_j = torch.zeros(m, 3, 18 + nc, dtype=dtype)
+        eye = torch.eye(3, dtype=dtype).expand(m, 2, 3, 3)
+        for joint in range(3):
+            lever = out["anchors"][:, :, 2] - out["pivots"][:, joint]                        # (m, 2, 3)
+            block = cross_rows(lever, eye)                                                   # (m, 2, 3, 3)
+            for side in range(2):
+                wrist_j[:, side, :, 9 * side + 3 * joint:9 * side + 3 * joint + 3] = block[:, side]
+        depth = out["f"] / out["s"]
+        col = 18
+        if self.persp:
+            root_j[:, 0, 18], root_j[:, 1, 19], root_j[:, 2, 20] = 1.0, 1.0, -depth
+            col = 21
+        if self.estimate_focal:
+            root_j[:, 2, col] = depth
+            col += 1
+        wrist_j = wrist_j + root_j[:, None]
+        if self.num_shape:
+            wrist_j[..., col:] = self.shape_jacobian(out)[:, :, 2]
+        return wrist_j, root_j
+
+    def depth_rows(self, out: dict[str, torch.Tensor], jacobian: bool = False
+                   ) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """The depth targets' whitened rows (depth_terms module docstring): (J (m, 5, P) or None, r (m, 5)), rows
+        left wrist, right wrist and head along their rays, then each side's contact; 0 where a term is absent."""
+        d, f = self.depth, out["f"]
+        wrist, root = out["points"][:, :, 2], out["root"]                                   # (m, 2, 3), (m, 3)
+        t_hand, a_hand = ray_targets(d["hand"], d["hand_std"], d["focal0"][:, None], f[:, None], d["size_std"])
+        t_head, a_head = ray_targets(d["head"], d["head_std"], d["focal0"], f, d["size_std"])
+        res = [((wrist - t_hand) * a_hand).sum(-1), ((root + d["head_off"] - t_head) * a_head).sum(-1)[:, None]]
+        contact = "c_std" in d
+        if contact:
+            k = f / d["focal0"]
+            anchor = torch.where(d["c_other"][..., None], wrist.flip(1), root[:, None])     # (m, 2, 3)
+            gap, direction = nearest_signed_gap(wrist[:, :, None] + d["c_hand"], anchor[:, :, None] + d["c_surface"],
+                                                d["c_normals"])
+            scale = k[:, None] * d["c_std"]
+            use = torch.isfinite(gap) & torch.isfinite(scale) & (scale > 0)
+            inv = torch.where(use, 1.0 / torch.where(use, scale, 1.0), torch.zeros((), dtype=f.dtype))
+            res.append(torch.nan_to_num(gap) * inv)
+        w = d["weight"][:, None]
+        r = torch.cat(res, dim=1) * w
+        if not jacobian:
+            return None, r
+        wrist_j, root_j = self._point_jacobians(out)
+        rows = [(a_hand[..., None] * wrist_j).sum(-2), (a_head[..., None] * root_j).sum(-2)[:, None]]
+        if self.estimate_focal:                      # the targets scale with the focal length: d(D p) / d log f
+            col = 21
+            rows[0][..., col] -= a_hand[..., 2] * t_hand[..., 2]
+            rows[1][..., col] -= a_head[:, None, 2] * t_head[:, None, 2]
+        if contact:
+            other = torch.where(d["c_other"][..., None, None], wrist_j.flip(1), root_j[:, None])
+            rows.append((direction[..., None] * (wrist_j - other)).sum(-2) * inv[..., None])
+        return torch.cat(rows, dim=1) * w[..., None], r
 
     # ---- linearisation --------------------------------------------------------------------------------------
     def normal_equations(self, st: _ChainState, out: dict[str, torch.Tensor]
@@ -548,6 +635,10 @@ class _ChainProblem:
                     ix = torch.tensor(list(range(9 * side, 9 * side + 9)) + list(range(18, 18 + nc)))
                     h[:, ix[:, None], ix[None, :]] += hz[:, side]
                     g[:, ix] += gz[:, side]
+        if self.depth is not None:
+            jd, rd = self.depth_rows(out, jacobian=True)
+            h = h + jd.transpose(-1, -2) @ jd
+            g = g + (jd.transpose(-1, -2) @ rd[..., None])[..., 0]
         p = self.num_free                                   # the per-video variables follow, from index p
         if self.num_video:
             return h[:, :p, :p], g[:, :p], h[:, :p, p:], h[:, p:, p:], g[:, p:]

@@ -58,7 +58,7 @@ from tamaththul3d.kinematics.rotations import cross_rows, rotvec_to_rotmat, so3_
 
 from .arm_chain import arm_rest_bones, knuckle_offsets, local_arm_rotmats
 from .camera import CameraModel, pixel_jacobian, project
-from .evidence import hand_targets_at_scale
+from .evidence import hand_targets_at_scale, per_landmark
 from .indices import ARM_SLOTS, ARM_TREE_JOINTS, ARM_TREE_PARENTS, ELBOW_BODY_ROWS, SHOULDER_BODY_ROWS
 from .solvers import banded_step, next_damping
 from .temporal import banded_matvec, penalty_bands, point_differences
@@ -87,13 +87,15 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
                            camera: CameraModel = "weak_perspective",
                            hand_offsets: np.ndarray | None = None,
                            fit_wrists: bool = False,
-                           stencils: dict[int, np.ndarray] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                           stencils: dict[int, np.ndarray] | None = None,
+                           depth_rays: tuple[torch.Tensor, torch.Tensor] | None = None,
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
     """Re-fit the shoulders' and elbows' local rotations of all frames to the 2D evidence (module docstring).
 
     global_orient (N, 3), body_pose (N, 21, 3) radians (the smoother's output, float64); rest_joints (N, 55, 3) m;
     transl (N, 3) m; cam (N, 3) (s px/m, tx, ty); keypoints_2d (N, 6, 2) px and conf (N, 6) from
-    `refine.supervision` (SUPERVISED order); hand_targets (N, 2, 5, 2) px and hand_weights (N, 2) from
-    `evidence.hand_supervision`; wrist_glob (N, 2, 3, 3) the wrists' (smoothed) global rotations; segment (N,) int
+    `refine.supervision` (SUPERVISED order); hand_targets (N, 2, 5, 2) px and hand_weights (N, 2, 5) per
+    landmark (or (N, 2) per side) from `evidence.hand_supervision`; wrist_glob (N, 2, 3, 3) the wrists' (smoothed) global rotations; segment (N,) int
     smoothing segments (one id per (video, segment) of the shard); lambdas (3,) velocity, acceleration, jerk.
     hand_offsets: (N, 2, K, 3) m, camera frame: the hand points' offsets from the wrist, when hand_targets are
     (N, 2, K, 2) other than the wrist and knuckles (`refine.joints = "arms"`: the 16 hand joints,
@@ -103,6 +105,8 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
     wrist orientation, fitted to the image again (`refine.joints = "arms"`, whose targets pin the orientation down).
     stencils: optional {k: (N - k, k + 1)} difference coefficients at the frames' real times (the smoother's
     `difference_stencils`: the same temporal terms in Hz at every frame rate, and across dropped frames).
+    depth_rays: optional (target, row) (N, 2, 3) of the wrists' depth targets (`depth_terms.ray_targets` at the
+    run's focal length; row 0 where a frame has none): each adds its whitened ray residual to the objective.
     Returns (body_pose (N, 21, 3) float64 with new shoulder and elbow rotations, wrist_glob (N, 2, 3, 3) float64:
     the wrists' global rotations after the pass, = the input unless fit_wrists); the forearm re-solve for them is
     the caller's.
@@ -114,7 +118,8 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
         return body_pose.clone(), wrist_glob.clone()
     problem = arm_pass_problem(global_orient, body_pose, rest_joints, transl, cam, keypoints_2d, conf, hand_targets,
                                hand_weights, wrist_glob, segment, lambdas, weight_hand_2d, temporal_scale, focal,
-                               principal, camera, hand_offsets, fit_wrists, stencils=stencils)
+                               principal, camera, hand_offsets, fit_wrists, stencils=stencils,
+                               depth_rays=depth_rays)
     theta_sh, theta_el = problem.theta_sh0.clone(), problem.theta_el0.clone()
     turn = torch.zeros(n, 2, 3, dtype=torch.float64)
     theta_sh, theta_el, turn = solve_arm_pass(problem, theta_sh, theta_el, turn, iterations)
@@ -133,7 +138,8 @@ def arm_pass_problem(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_
                      segment: np.ndarray, lambdas: np.ndarray, weight_hand_2d: float, temporal_scale: float = 1.0,
                      focal: torch.Tensor | None = None, principal: torch.Tensor | None = None,
                      camera: CameraModel = "weak_perspective", hand_offsets: np.ndarray | None = None,
-                     fit_wrists: bool = False, stencils: dict[int, np.ndarray] | None = None) -> ArmPassProblem:
+                     fit_wrists: bool = False, stencils: dict[int, np.ndarray] | None = None,
+                     depth_rays: tuple[torch.Tensor, torch.Tensor] | None = None) -> ArmPassProblem:
     """The pass's fixed inputs (`ArmPassProblem`) from `image_consistency_pass`'s arguments, float64."""
     f64 = torch.float64
     n = body_pose.shape[0]
@@ -159,14 +165,16 @@ def arm_pass_problem(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_
         shoulder_pos=joints[:, list(ARM_SLOTS["shoulder"])] + transl.to(f64)[:, None],
         upper_arm=bones["upper_arm"].to(f64), forearm=bones["forearm"].to(f64), hand_off=hand_off,
         shoulder_uv=kp[:, 0], elbow_uv=kp[:, 1], wrist_uv=kp[:, 2], pose_w=pose_w, hand_uv=hand_uv,
-        hand_w=weight_hand_2d * torch.from_numpy(np.asarray(hand_weights, np.float64)) * inv_s2,
+        hand_w=weight_hand_2d * torch.from_numpy(per_landmark(np.asarray(hand_weights, np.float64),
+                                                              hand_off.shape[2])) * inv_s2[..., None],
         cam=cam64, focal=(torch.ones(n, 2, dtype=f64) if focal is None else focal.to(f64)),
         principal=(cam64[:, 1:] if principal is None else principal.to(f64)), camera=camera,
         segment=np.asarray(segment), lambdas=tuple(float(v) * temporal_scale for v in lambdas),
         stencils=None if stencils is None else {k: np.asarray(v, np.float64) for k, v in stencils.items()},
         temporal_hand=tuple(range(k_hand)) if k_hand <= 5 else TEMPORAL_HAND,
         theta_sh0=bp[:, list(SHOULDER_BODY_ROWS)].clone(), theta_el0=bp[:, list(ELBOW_BODY_ROWS)].clone(),
-        fit_wrists=fit_wrists)
+        fit_wrists=fit_wrists, depth_target=None if depth_rays is None else depth_rays[0].to(f64),
+        depth_row=None if depth_rays is None else depth_rays[1].to(f64))
 
 
 def solve_arm_pass(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: torch.Tensor, turn: torch.Tensor,
@@ -207,11 +215,13 @@ class ArmPassProblem:
     included); upper_arm, forearm (N, 2, 3) m the rest bones in their parents' frames; hand_off (N, 2, K, 3) m
     camera frame, the hand points' offsets from the wrist (the wrist's own offset is 0 where it is a point);
     shoulder_uv, elbow_uv, wrist_uv (N, 2, 2) px the pose keypoints and pose_w (N, 2, 3) their weights (confidence /
-    s^2: metres at the signer); hand_uv (N, 2, K, 2) px and hand_w (N, 2) (weight_hand_2d x score / s^2);
+    s^2: metres at the signer); hand_uv (N, 2, K, 2) px and hand_w (N, 2, K) (weight_hand_2d x score / s^2);
     cam (N, 3), focal (N, 2), principal (N, 2): the run's camera; segment (N,) int; lambdas (3,) the temporal
     weights (already x temporal_scale); temporal_hand: the hand points the temporal terms follow (with the elbow);
     theta_sh0, theta_el0 (N, 2, 3) the smoother's local rotation vectors; fit_wrists: the wrist turns are free;
-    stencils: optional per-window difference coefficients (the smoother's `difference_stencils`)."""
+    stencils: optional per-window difference coefficients (the smoother's `difference_stencils`); depth_target,
+    depth_row (N, 2, 3): the wrists' ray targets (`depth_terms.ray_targets`: the whitened residual of a wrist w is
+    (w - target) . row; row 0 where a frame has no estimate), or None."""
     collar_glob: torch.Tensor
     shoulder_pos: torch.Tensor
     upper_arm: torch.Tensor
@@ -234,6 +244,8 @@ class ArmPassProblem:
     theta_el0: torch.Tensor
     fit_wrists: bool
     stencils: dict[int, np.ndarray] | None = None
+    depth_target: torch.Tensor | None = None
+    depth_row: torch.Tensor | None = None
 
     @property
     def unknowns(self) -> int:
@@ -269,7 +281,7 @@ def image_pass_cost(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: t
     pose_pts = torch.stack((problem.shoulder_pos, chain["elbow"], chain["wrist"]), dim=2)      # (N, 2, 3, 3)
     pose_uv = torch.stack((problem.shoulder_uv, problem.elbow_uv, problem.wrist_uv), dim=2)
     data = (problem.pose_w * ((_project(problem, pose_pts) - pose_uv) ** 2).sum(-1)).sum()
-    data = data + (problem.hand_w[..., None] * ((_project(problem, chain["hand"]) - problem.hand_uv) ** 2).sum(-1)
+    data = data + (problem.hand_w * ((_project(problem, chain["hand"]) - problem.hand_uv) ** 2).sum(-1)
                    ).sum()
     moving = torch.cat((chain["elbow"][:, :, None], chain["hand"][:, :, list(problem.temporal_hand)]), dim=2)
     seg = torch.from_numpy(np.asarray(problem.segment))
@@ -280,6 +292,8 @@ def image_pass_cost(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: t
     reg = IMAGE_PASS_REG * (((theta_sh - problem.theta_sh0) ** 2).sum() + ((theta_el - problem.theta_el0) ** 2).sum())
     if problem.fit_wrists:
         reg = reg + WRIST_TURN_REG * (turn ** 2).sum()
+    if problem.depth_row is not None:
+        data = data + (((chain["wrist"] - problem.depth_target) * problem.depth_row).sum(-1) ** 2).sum()
     return float(data + temporal + reg)
 
 
@@ -330,13 +344,18 @@ def normal_equations(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: 
     uv = _project(problem, points)                                                  # (N, 2, 2 + K, 2)
     target = torch.cat((problem.elbow_uv[:, :, None], problem.wrist_uv[:, :, None], problem.hand_uv), dim=2)
     k_hand = problem.hand_off.shape[2]
-    w = torch.cat((problem.pose_w[..., 1:], problem.hand_w[..., None].expand(n, 2, k_hand)), dim=2)
+    w = torch.cat((problem.pose_w[..., 1:], problem.hand_w), dim=2)
     rows = (pixel_jacobian(points, problem.cam[:, None], problem.focal[:, None], problem.camera) @ jac
             ).reshape(n, 2, -1, q)                                                  # (N, 2, 2 (2 + K), q)
     rows_w = rows * w.repeat_interleave(2, dim=2)[..., None]
     blocks = np.zeros((4, n, 2, q, q))
     blocks[0] = (rows_w.transpose(-1, -2) @ rows).numpy()
     g = (rows_w.transpose(-1, -2) @ (uv - target).reshape(n, 2, -1, 1))[..., 0].numpy()   # (N, 2, q)
+    if problem.depth_row is not None:            # the wrists' whitened ray rows (depth_terms module docstring)
+        ray = (problem.depth_row[..., None] * jac[:, :, 1]).sum(-2)                    # (N, 2, q)
+        r = ((chain["wrist"] - problem.depth_target) * problem.depth_row).sum(-1)     # (N, 2)
+        blocks[0] += (ray[..., :, None] * ray[..., None, :]).numpy()
+        g += (ray * r[..., None]).numpy()
     # The temporal terms sum_k l_k |D_k M|^2 on the moving points M (the elbow and the followed hand points) are
     # M^T (P x I) M with P = sum_k l_k D_k^T D_k, the smoother's banded penalty (`temporal.penalty_bands`, windows
     # inside one segment): linearised, H[t + d, t] += P[t + d, t] A_{t+d}^T A_t with A_t = d M_t / d x_t, and

@@ -129,8 +129,8 @@ def finger_image_pass(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tens
     (T, 15, 3) the per-frame estimates the smoother smoothed (FULL, the refined table's), estimate_weights (T,) >= 0
     their data weights (the smoother's), estimate_noise_rad (T,) their noise per component; wrist_glob
     (T, 3, 3), wrist_pos (T, 3) m camera frame, rest_points (T, 21, 3) m: as `hand_points`; landmarks_2d
-    (T, 21, 2) px in the 21-point tree order (any value where the weight is 0); weights (T,) >= 0 (the hand score
-    where the landmarks count, else 0); noise_hand_sizes (T,) the landmark noise sigma_v (`landmark_noise_hand_sizes`);
+    (T, 21, 2) px in the 21-point tree order (any value where the weight is 0); weights (T, 21) per landmark, or
+    (T,) per frame, >= 0 (the hand score where a landmark counts, else 0); noise_hand_sizes (T,) the landmark noise sigma_v (`landmark_noise_hand_sizes`);
     segment (T,) int smoothing segments (no motion prior across a change); mu (3,) the motion prior's velocity,
     acceleration and jerk weights per rad^2; cam (T, 3), focal (T, 2), principal (T, 2): the run's camera;
     stencils: optional {k: (T - k, k + 1)} difference coefficients at the frames' real times (the smoother's
@@ -138,7 +138,7 @@ def finger_image_pass(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tens
     """
     theta0 = finger_rotvecs.to(torch.float64)
     n = theta0.shape[0]
-    w = np.asarray(weights, np.float64)
+    w = _landmark_weights(weights)
     if n == 0 or iterations == 0 or not (w > 0).any():
         return theta0.clone()
     fitted = list(FITTED)
@@ -146,13 +146,14 @@ def finger_image_pass(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tens
     est = estimate_rotvecs.to(torch.float64)[:, fitted].reshape(n, 5, k).numpy()
     # Per frame: the estimates' information c / sigma^2, plus a ridge that only pins a frame no term reaches.
     info = np.asarray(estimate_weights, np.float64) / np.asarray(estimate_noise_rad, np.float64) ** 2 + RIDGE
-    u = torch.from_numpy(np.where((w > 0)[:, None, None], np.asarray(landmarks_2d, np.float64), 0.0))
+    u = torch.from_numpy(np.where((w > 0).any(-1)[:, None, None], np.asarray(landmarks_2d, np.float64), 0.0))
     size = torch.linalg.vector_norm(u[:, HAND21_SIZE_POINTS[1]] - u[:, HAND21_SIZE_POINTS[0]], dim=-1)
-    use = torch.from_numpy(w > 0) & (size > 1e-6)
-    # Residual weight per frame: sqrt(c_t) / (sigma_v h_t), 0 where there are no landmarks.
+    use = torch.from_numpy(w > 0) & (size > 1e-6)[:, None]
+    # Residual weight per frame and landmark: sqrt(c_t) / (sigma_v h_t), 0 where a landmark does not count.
     scale = torch.where(use, torch.sqrt(torch.from_numpy(w)) / (torch.from_numpy(np.asarray(noise_hand_sizes))
-                                                                 * size.clamp_min(1e-6)), torch.zeros(()))
+                                                                 * size.clamp_min(1e-6))[:, None], torch.zeros(()))
     pts = torch.tensor(FINGER_POINTS)                                                 # (5, 2)
+    point_scale = scale[:, pts]                                                       # (T, 5, 2)
     temporal = penalty_bands(np.asarray(segment), np.asarray(mu, np.float64), stencils=stencils)  # (4, T) upper
     # Finger f's unknowns are columns f * 6T + 6 t + c (c: joint x component): five independent blocks, each banded
     # with the motion prior at offsets 6, 12, 18 (the same component 1-3 frames on) and the frame's own 6 x 6; in
@@ -167,9 +168,9 @@ def finger_image_pass(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tens
     for _ in range(iterations):
         glob, points = hand_points(theta, wg, wp, rest)
         uv = project(points, cam, focal, principal, camera)                           # (T, 21, 2)
-        res = ((uv - u)[:, pts] * scale[:, None, None, None]).reshape(n, 5, 4)        # (T, 5, 4) hand sizes / sigma
+        res = ((uv - u)[:, pts] * point_scale[..., None]).reshape(n, 5, 4)            # (T, 5, 4) hand sizes / sigma
         jac = finger_jacobians(theta, glob, points, pixel_jacobian(points, cam, focal, camera))
-        jac = jac * scale[:, None, None, None]                                        # (T, 5, 4, 6)
+        jac = jac * point_scale.repeat_interleave(2, dim=-1)[..., None]               # (T, 5, 4, 6)
         hess = (jac.transpose(-1, -2) @ jac).numpy()                                  # (T, 5, 6, 6)
         grad = (jac.transpose(-1, -2) @ res[..., None])[..., 0].numpy()               # (T, 5, 6)
         x = theta[:, fitted].reshape(n, 5, k).numpy()
@@ -187,6 +188,12 @@ def finger_image_pass(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tens
     return theta
 
 
+def _landmark_weights(weights: np.ndarray) -> np.ndarray:
+    """(T, 21) float64 landmark weights from (T, 21) per landmark or (T,) per frame (repeated over the 21)."""
+    w = np.asarray(weights, np.float64)
+    return np.repeat(w[:, None], 21, axis=1) if w.ndim == 1 else w
+
+
 def finger_pass_cost(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tensor, estimate_weights: np.ndarray,
                      estimate_noise_rad: np.ndarray, wrist_glob: torch.Tensor, wrist_pos: torch.Tensor,
                      rest_points: torch.Tensor, landmarks_2d: np.ndarray, weights: np.ndarray,
@@ -194,14 +201,14 @@ def finger_pass_cost(finger_rotvecs: torch.Tensor, estimate_rotvecs: torch.Tenso
                      focal: torch.Tensor, principal: torch.Tensor, camera: CameraModel = "perspective",
                      stencils: dict[int, np.ndarray] | None = None) -> float:
     """The pass's objective at finger_rotvecs (module docstring; the ridge left out), evaluated directly."""
-    w = np.asarray(weights, np.float64)
-    u = torch.from_numpy(np.where((w > 0)[:, None, None], np.asarray(landmarks_2d, np.float64), 0.0))
+    w = _landmark_weights(weights)
+    u = torch.from_numpy(np.where((w > 0).any(-1)[:, None, None], np.asarray(landmarks_2d, np.float64), 0.0))
     size = torch.linalg.vector_norm(u[:, HAND21_SIZE_POINTS[1]] - u[:, HAND21_SIZE_POINTS[0]], dim=-1)
     _, points = hand_points(finger_rotvecs, wrist_glob, wrist_pos, rest_points)
     uv = project(points, cam, focal, principal, camera)
     pts = [p for f in FINGER_POINTS for p in f]
-    data = (((uv - u)[:, pts] ** 2).sum((-1, -2)) / (torch.from_numpy(np.asarray(noise_hand_sizes)) * size
-                                                     .clamp_min(1e-6)) ** 2 * torch.from_numpy(w)).sum()
+    data = ((((uv - u)[:, pts] ** 2).sum(-1) * torch.from_numpy(w[:, pts])).sum(-1)
+            / (torch.from_numpy(np.asarray(noise_hand_sizes)) * size.clamp_min(1e-6)) ** 2).sum()
     est = (((finger_rotvecs - estimate_rotvecs) ** 2).sum((-1, -2)) * torch.from_numpy(
         np.asarray(estimate_weights, np.float64) / np.asarray(estimate_noise_rad, np.float64) ** 2)).sum()
     x = finger_rotvecs.reshape(len(w), 45).numpy()

@@ -19,6 +19,7 @@ from tamaththul3d.kinematics.rotations import rotvec_to_rotmat
 
 from .arm_chain import arm_rest_bones, knuckle_offsets, local_arm_rotmats, shoulder_swing_twist_angles
 from .camera import CameraModel, project
+from .evidence import per_landmark
 from .indices import ARM_SLOTS, ARM_TREE_JOINTS, ARM_TREE_PARENTS, ELBOW_BODY_ROWS, SHOULDER_BODY_ROWS
 
 #: A prior on whole body poses: (n, 63) radians -> (n,) energy.
@@ -153,7 +154,8 @@ def refine_shoulders_elbows(params: dict[str, np.ndarray], rest_joints: np.ndarr
     the last steps need to be finer).
 
     params, rest_joints, cam, keypoints_2d, conf: as `refine_shoulders`; hand_targets (N, 2, 5, 2) px and
-    hand_weights (N, 2) from `hand_supervision`; wrist_glob (N, 2, 3, 3) the wrists' global rotations (camera).
+    hand_weights (N, 2, 5) per landmark (or (N, 2) per side) from `hand_supervision`; wrist_glob (N, 2, 3, 3)
+    the wrists' global rotations (camera).
     Returns body_pose (N, 21, 3) float64; frames without any target keep their pose exactly.
     """
     go = torch.from_numpy(params["global_orient"])
@@ -161,10 +163,11 @@ def refine_shoulders_elbows(params: dict[str, np.ndarray], rest_joints: np.ndarr
     rest = torch.from_numpy(rest_joints)
     transl = torch.from_numpy(params["transl"])
     cam_t, kp, conf_t = torch.from_numpy(cam), torch.from_numpy(keypoints_2d), torch.from_numpy(conf)
-    hand_t, hand_w = torch.from_numpy(hand_targets), torch.from_numpy(hand_weights)
+    hand_t = torch.from_numpy(hand_targets)
+    hand_w = torch.from_numpy(per_landmark(np.asarray(hand_weights), hand_targets.shape[2]))
     wrist_g = torch.from_numpy(wrist_glob)
     focal_t, principal_t = _perspective(cam, focal, principal)
-    active = (conf_t.sum(-1) > 0) | (hand_w.sum(-1) > 0)
+    active = (conf_t.sum(-1) > 0) | (hand_w.sum((-1, -2)) > 0)
     if settings.iterations == 0 or not bool(active.any()):
         return params["body_pose"].copy()
     idx = torch.nonzero(active)[:, 0]
@@ -191,7 +194,7 @@ def refine_shoulders_elbows(params: dict[str, np.ndarray], rest_joints: np.ndarr
     theta_el = theta_el0.clone().requires_grad_(True)
     inv_s = 1.0 / cam_l[:, :1]
     weights_2d = settings.weight_2d * conf_l * inv_s                                   # (n, 6)
-    weights_hand = (settings.weight_2d * settings.weight_hand_2d * hand_wl * inv_s)    # (n, 2)
+    weights_hand = (settings.weight_2d * settings.weight_hand_2d * hand_wl * inv_s[..., None])    # (n, 2, 5)
     optimiser = torch.optim.Adam([theta_sh, theta_el], lr=settings.learning_rate)
     schedule = torch.optim.lr_scheduler.LinearLR(optimiser, 1.0, 0.1, total_iters=max(settings.iterations, 1))
     for _ in range(settings.iterations):
@@ -205,7 +208,7 @@ def refine_shoulders_elbows(params: dict[str, np.ndarray], rest_joints: np.ndarr
         hand_points = wrist_pos[:, :, None] + hand_off                                 # (n, 2, 5, 3)
         hand_uv = project(hand_points.reshape(len(idx), 10, 3), cam_l, focal_l, principal_l,
                           settings.camera).reshape(-1, 2, 5, 2)
-        hand_res = (hand_uv - hand_l).abs().sum(-1).sum(-1)                            # (n, 2)
+        hand_res = (hand_uv - hand_l).abs().sum(-1)                                    # (n, 2, 5)
         loss = ((weights_2d * residual).sum() + (weights_hand * hand_res).sum()
                 + settings.weight_reg * (((theta_sh - theta_sh0) ** 2).sum() + ((theta_el - theta_el0) ** 2).sum()))
         loss = loss + _limits_and_prior(theta_sh, theta_el, upper_axis, body_pose.to(loop), settings, pose_prior)

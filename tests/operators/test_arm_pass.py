@@ -13,9 +13,12 @@ CAMERAS = ("perspective", "weak_perspective")
 
 
 def make_problem(n: int, camera: str, fit_wrists: bool, k_hand: int = 16, seed: int = 0,
-                 lambdas=(0.0, 2.0, 10.0), segments: int = 2, noise_px: float = 0.0, stencils=None):
+                 lambdas=(0.0, 2.0, 10.0), segments: int = 2, noise_px: float = 0.0, stencils=None,
+                 depth: bool = False):
     """A signer 2.5 m from an 800 px pinhole (or the weak camera of the same scale, 320 px/m), both arms moving;
-    the targets are the truth's projections (+ noise). Returns (problem at the start, truth (sh, el, turn))."""
+    the targets are the truth's projections (+ noise), each hand landmark with its own weight; with `depth`, each
+    wrist also a ray target 5 cm off its truth (ray std 2 cm; frame 0 without). Returns (problem at the start,
+    truth (sh, el, turn))."""
     rng = np.random.default_rng(seed)
     t = np.arange(n) / 30.0
     f64 = torch.float64
@@ -40,7 +43,8 @@ def make_problem(n: int, camera: str, fit_wrists: bool, k_hand: int = 16, seed: 
                 fit_wrists=fit_wrists, stencils=stencils)
     zeros2, zeros3 = torch.zeros(n, 2, 2, dtype=f64), torch.zeros(n, 2, 3, dtype=f64)
     probe = si.ArmPassProblem(shoulder_uv=zeros2, elbow_uv=zeros2, wrist_uv=zeros2, pose_w=zeros3,
-                              hand_uv=torch.zeros(n, 2, k_hand, 2, dtype=f64), hand_w=torch.zeros(n, 2, dtype=f64),
+                              hand_uv=torch.zeros(n, 2, k_hand, 2, dtype=f64),
+                              hand_w=torch.zeros(n, 2, k_hand, dtype=f64),
                               theta_sh0=truth_sh, theta_el0=truth_el, **base)
     chain = si.arm_chain(probe, truth_sh, truth_el, truth_turn)
     uv = si._project(probe, torch.cat((shoulder[:, :, None], chain["elbow"][:, :, None], chain["wrist"][:, :, None],
@@ -52,8 +56,17 @@ def make_problem(n: int, camera: str, fit_wrists: bool, k_hand: int = 16, seed: 
     inv_s2 = 1.0 / 320.0 ** 2
     problem = si.ArmPassProblem(shoulder_uv=uv[:, :, 0], elbow_uv=uv[:, :, 1], wrist_uv=uv[:, :, 2],
                                 pose_w=torch.from_numpy(rng.uniform(0.5, 1.0, size=(n, 2, 3)) * inv_s2),
-                                hand_uv=uv[:, :, 3:], hand_w=torch.from_numpy(rng.uniform(0.5, 1.0, (n, 2)) * inv_s2),
+                                hand_uv=uv[:, :, 3:],
+                                hand_w=torch.from_numpy(rng.uniform(0.5, 1.0, (n, 2, k_hand)) * inv_s2),
                                 theta_sh0=start_sh, theta_el0=start_el, **base)
+    if depth:
+        from dataclasses import replace
+
+        from tamaththul3d.operators.fit.depth_terms import ray_targets
+        position = chain["wrist"] + torch.from_numpy(rng.normal(size=(n, 2, 3)) * 0.05)
+        position[0] = float("nan")
+        target, row = ray_targets(position, torch.full((n, 2), 0.02, dtype=f64), focal[:, :1], focal[:, :1], 0.05)
+        problem = replace(problem, depth_target=target, depth_row=row)
     return problem, (truth_sh, truth_el, truth_turn)
 
 
@@ -79,10 +92,12 @@ def stacked_residuals(problem, x: torch.Tensor) -> torch.Tensor:
     pose = torch.stack((chain["elbow"], chain["wrist"]), dim=2)
     r_pose = (si._project(problem, pose) - torch.stack((problem.elbow_uv, problem.wrist_uv), 2)) \
         * problem.pose_w[..., 1:, None].sqrt()
-    r_hand = (si._project(problem, chain["hand"]) - problem.hand_uv) * problem.hand_w[..., None, None].sqrt()
+    r_hand = (si._project(problem, chain["hand"]) - problem.hand_uv) * problem.hand_w[..., None].sqrt()
     moving = torch.cat((chain["elbow"][:, :, None], chain["hand"][:, :, list(problem.temporal_hand)]), dim=2)
     seg = torch.from_numpy(problem.segment)
     parts = [r_pose.reshape(-1), r_hand.reshape(-1)]
+    if problem.depth_row is not None:
+        parts.append(((chain["wrist"] - problem.depth_target) * problem.depth_row).sum(-1).reshape(-1))
     stencils = problem.stencils or {}
     for k, lam in enumerate(problem.lambdas):
         if lam > 0:
@@ -99,13 +114,13 @@ def stacked_residuals(problem, x: torch.Tensor) -> torch.Tensor:
 @pytest.mark.parametrize("timed", (False, True))
 def test_normal_equations_match_autograd_of_the_objective(camera, fit_wrists, timed):
     """timed: the differences at real frame times (smooth.difference_stencils): the first segment at 15 fps, the
-    second at 60 fps with a dropped frame."""
+    second at 60 fps with a dropped frame; timed runs also carry the wrists' depth rows."""
     from tamaththul3d.operators.smooth import difference_stencils
 
     n = 9
     times = np.r_[np.arange(5) / 15.0, 1.0 + np.array([0, 1, 3, 4]) / 60.0]
     problem, _ = make_problem(n, camera, fit_wrists, k_hand=16 if fit_wrists else 5, lambdas=(0.5, 2.0, 10.0),
-                              stencils=difference_stencils(times) if timed else None)
+                              stencils=difference_stencils(times) if timed else None, depth=timed)
     q = problem.unknowns
     # A state away from the start, so that the priors and every rotation-vector Jacobian are exercised.
     x0 = torch.from_numpy(np.random.default_rng(3).normal(size=(n, 2, q)) * 0.1)

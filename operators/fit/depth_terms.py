@@ -1,0 +1,205 @@
+"""3D evidence of the fits: the depth operator's hand and head positions as whitened targets along their viewing
+rays, and the contact surfaces a touching hand is brought to (docs/depth_and_contact.md, part 2).
+
+Ray targets. The `hand_depth` table's positions p (camera frame, m) were solved with the focal length f_0; under
+the fit's own focal length f = k f_0 the point seen at the same pixel lies at D p, D = diag(1, 1, k). A target
+enters a fit as the whitened residual along its ray,
+
+    r = (x - D p) . u / s,     u = D p / |D p|,     s^2 = (k ray_std)^2 + (size_std z)^2,
+
+with x the avatar's point (the wrist joint, or the head joint), ray_std the table's standard deviation along the
+ray and size_std x depth the error of the metric model's size, which no residual of the depth fit shows
+(`[depth] size_std`, one source). Across the ray the table says what the 2D rows already say, so only the
+component along it counts. r is in standard deviations: it goes into the normal equations as it is, with no
+weight of its own.
+
+Contact. Where the table classifies a hand as touching (`face`, `hand`, `body`), the nearest pair of a sample of
+the hand's surface and the surface it touches (the head, the other hand, the torso) is brought together: the
+residual is their signed distance (outside: the distance, inside: minus the depth along the surface's normal,
+`kinematics.surface.signed_distances`' rule) over the gap's standard deviation (`*_contact_gap_std_m`, times k).
+Both surfaces are sampled by mesh vertices, so the touch is at distance 0 (the finger radius is in the mesh).
+The samples are offsets from the point they move with in the fits (the hand's from its wrist, whose global
+rotation the fits keep; the head's and torso's from the root; the other hand's from its wrist), fixed per frame.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pyarrow as pa
+import torch
+
+from tamaththul3d import schemas
+from tamaththul3d.kinematics.surface import vertex_normals
+from tamaththul3d.schemas.hand_depth import CONTACT_CLASSES
+
+from .indices import SIDES
+
+#: Contact surfaces of `ContactSurfaces.anchor`: what a surface's sample moves with.
+ANCHOR_ROOT, ANCHOR_OTHER_WRIST = 0, 1
+
+
+@dataclass(frozen=True)
+class DepthTargets:
+    """The depth operator's estimates for the fits, per frame (N) and side (left, right).
+
+    hand_position_m (N, 2, 3) and head_position_m (N, 3) m camera frame at the focal length focal_px (N,) they were
+    solved with; hand_ray_std_m (N, 2), head_ray_std_m (N,) m along their rays; NaN where there is no estimate.
+    head_offset_m (N, 3) m: the avatar's head joint minus its root translation (camera frame; the arm fit moves the
+    head rigidly with the root). size_std: `[depth] size_std`. contact: the touching hands' surfaces, or None.
+    weight (N,): a frame's share of the evidence (1; the arm fit's shape pass lets a frame stand for several)."""
+    hand_position_m: np.ndarray
+    hand_ray_std_m: np.ndarray
+    head_position_m: np.ndarray
+    head_ray_std_m: np.ndarray
+    head_offset_m: np.ndarray
+    focal_px: np.ndarray
+    size_std: float
+    contact: ContactSurfaces | None = None
+    weight: np.ndarray | None = None
+
+    def take(self, rows: np.ndarray) -> DepthTargets:
+        """The targets of frames `rows` (an index array)."""
+        return DepthTargets(self.hand_position_m[rows], self.hand_ray_std_m[rows], self.head_position_m[rows],
+                            self.head_ray_std_m[rows], self.head_offset_m[rows], self.focal_px[rows], self.size_std,
+                            None if self.contact is None else self.contact.take(rows),
+                            None if self.weight is None else self.weight[rows])
+
+    def weighted(self, weight: np.ndarray) -> DepthTargets:
+        """The same targets with each frame standing for `weight` (N,) frames."""
+        return replace(self, weight=np.asarray(weight, np.float64))
+
+
+@dataclass(frozen=True)
+class ContactSurfaces:
+    """Per frame and side (N, 2): the touching hand's sample points hand_points (N, 2, P, 3), offsets from its
+    own wrist; the touched surface's sample surface_points and its unit outward normals surface_normals
+    (N, 2, S, 3), offsets from its anchor (N, 2) (ANCHOR_ROOT: head or torso; ANCHOR_OTHER_WRIST: the other
+    hand); gap_std_m (N, 2) the gap's standard deviation at the table's focal length, NaN where the hand touches
+    nothing. Camera frame, m."""
+    hand_points: np.ndarray
+    surface_points: np.ndarray
+    surface_normals: np.ndarray
+    anchor: np.ndarray
+    gap_std_m: np.ndarray
+
+    def take(self, rows: np.ndarray) -> ContactSurfaces:
+        return ContactSurfaces(self.hand_points[rows], self.surface_points[rows], self.surface_normals[rows],
+                               self.anchor[rows], self.gap_std_m[rows])
+
+
+def read_depth_targets(hand_depth: pa.Table, head_offset_m: np.ndarray, size_std: float,
+                       contact: ContactSurfaces | None = None) -> DepthTargets:
+    """`DepthTargets` from a hand_depth table (rows in the fit's order; schemas/hand_depth.py)."""
+    col = lambda name: schemas.column_to_numpy(hand_depth, name, np.float64)                   # noqa: E731
+    return DepthTargets(np.stack([col(f"{s}_hand_position_m") for s in SIDES], axis=1),
+                        np.stack([col(f"{s}_hand_ray_std_m") for s in SIDES], axis=1),
+                        col("head_position_m"), col("head_ray_std_m"), np.asarray(head_offset_m, np.float64),
+                        col("camera_focal_px")[:, 0], float(size_std), contact)
+
+
+def contact_codes(hand_depth: pa.Table) -> np.ndarray:
+    """(N, 2) int: each side's contact class, an index into CONTACT_CLASSES (0: none)."""
+    out = np.zeros((hand_depth.num_rows, 2), np.int64)
+    for k, side in enumerate(SIDES):
+        names = np.asarray(hand_depth.column(f"{side}_hand_contact").to_numpy(zero_copy_only=False), object)
+        for code, name in enumerate(CONTACT_CLASSES):
+            out[names == name, k] = code
+    return out
+
+
+def ray_targets(position_m: torch.Tensor, ray_std_m: torch.Tensor, focal0_px: torch.Tensor, focal_px: torch.Tensor,
+                size_std: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(target (..., 3) m, row (..., 3) 1/m): the table's position D p at the fit's focal length and u / s, so that
+    the whitened residual of a point x is (x - target) . row (module docstring). position_m (..., 3), ray_std_m
+    (...) at focal0_px (...); focal_px (...) the fit's. Both 0 where the estimate is missing (no term)."""
+    k = focal_px / focal0_px
+    target = torch.cat((position_m[..., :2], (k * position_m[..., 2])[..., None]), dim=-1)
+    std2 = (k * ray_std_m) ** 2 + (size_std * target[..., 2]) ** 2
+    ok = torch.isfinite(target).all(-1) & torch.isfinite(std2) & (std2 > 0) & (target[..., 2] > 0)
+    target = torch.where(ok[..., None], target, torch.zeros((), dtype=target.dtype))
+    norm = torch.linalg.vector_norm(target, dim=-1, keepdim=True).clamp_min(1e-9)
+    row = torch.where(ok[..., None], target / norm / torch.sqrt(torch.where(ok, std2, 1.0))[..., None],
+                      torch.zeros((), dtype=target.dtype))
+    return target, row
+
+
+def nearest_signed_gap(hand: torch.Tensor, surface: torch.Tensor, normals: torch.Tensor,
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(gap (...), direction (..., 3)): the smallest signed distance of the hand's points (..., P, 3) to a
+    surface sampled by points (..., S, 3) with unit outward normals (..., S, 3) (each hand point's nearest surface
+    point: outside the distance, inside minus the depth along its normal), and its gradient by the hand point
+    (the unit offset outside, the normal inside). NaN surface points are left out; gap NaN where none is finite."""
+    diff = hand[..., :, None, :] - surface[..., None, :, :]                              # (..., P, S, 3)
+    dist = torch.linalg.vector_norm(diff, dim=-1)
+    dist = torch.where(torch.isfinite(dist), dist, torch.full((), float("inf"), dtype=dist.dtype))
+    near = dist.argmin(-1, keepdim=True)                                                 # (..., P, 1)
+    d = torch.take_along_dim(dist, near, -1)[..., 0]
+    offset = torch.take_along_dim(diff, near[..., None], -2)[..., 0, :]                  # (..., P, 3)
+    normal = torch.take_along_dim(normals[..., None, :, :].expand(diff.shape), near[..., None], -2)[..., 0, :]
+    along = (offset * normal).sum(-1)
+    signed = torch.where(along < 0, along, d)
+    best = signed.argmin(-1, keepdim=True)                                               # (..., 1)
+    gap = torch.take_along_dim(signed, best, -1)[..., 0]
+    inside = torch.take_along_dim(along, best, -1)[..., 0] < 0
+    off = torch.take_along_dim(offset, best[..., None], -2)[..., 0, :]
+    nrm = torch.take_along_dim(normal, best[..., None], -2)[..., 0, :]
+    direction = torch.where(inside[..., None], nrm, off / torch.linalg.vector_norm(off, dim=-1, keepdim=True)
+                            .clamp_min(1e-12))
+    gap = torch.where(torch.isfinite(gap), gap, torch.full((), float("nan"), dtype=gap.dtype))
+    return gap, torch.nan_to_num(direction)
+
+
+#: Sample sizes of a contact (`contact_surfaces`): the hand's vertices seen nearest the touched surface in the
+#: image and the touched surface's vertices seen nearest the hand. A cost bound (the pair search is P x S per
+#: frame and iteration), not an accuracy one: the pair is re-chosen at every linearisation among them.
+CONTACT_HAND_POINTS = 64
+CONTACT_SURFACE_POINTS = 128
+
+
+def contact_surfaces(vertices: np.ndarray, joints: np.ndarray, transl: np.ndarray, faces: np.ndarray,
+                     part_ids: dict[str, np.ndarray], codes: np.ndarray, gap_std_m: np.ndarray, focal: np.ndarray,
+                     principal: np.ndarray, wrist_joints: tuple[int, int]) -> ContactSurfaces:
+    """The contact samples (`ContactSurfaces`) of frames whose hands touch something.
+
+    vertices (N, V, 3), joints (N, 55, 3) m camera frame: the avatar's mesh and joints (transl (N, 3) included);
+    faces (F, 3); part_ids: `kinematics.surface.part_vertex_ids` (head, torso, left_hand, right_hand); codes
+    (N, 2) int into CONTACT_CLASSES (none, face, hand, body); gap_std_m (N, 2) the table's gap std; focal,
+    principal (N, 2) px; wrist_joints: the left and right wrist joints' indices. Frames and sides that touch
+    nothing get NaN. The touched surface's sample keeps only vertices that face the camera (the side of it the
+    hand is seen over)."""
+    n = len(vertices)
+    hp, sp = CONTACT_HAND_POINTS, CONTACT_SURFACE_POINTS
+    out = ContactSurfaces(np.full((n, 2, hp, 3), np.nan), np.full((n, 2, sp, 3), np.nan),
+                          np.full((n, 2, sp, 3), np.nan), np.zeros((n, 2), np.int64), np.full((n, 2), np.nan))
+    if n == 0:
+        return out
+    normals = vertex_normals(torch.from_numpy(np.asarray(vertices, np.float64)), faces).numpy()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        pixels = focal[:, None] * vertices[..., :2] / vertices[..., 2:] + principal[:, None]          # (N, V, 2)
+    surfaces = {1: "head", 2: None, 3: "torso"}
+    for k, side in enumerate(SIDES):
+        other = SIDES[1 - k]
+        hand_ids = part_ids[f"{side}_hand"]
+        for code, part in surfaces.items():
+            rows = np.flatnonzero((codes[:, k] == code) & np.isfinite(gap_std_m[:, k]))
+            if not rows.size:
+                continue
+            ids = part_ids[f"{other}_hand"] if part is None else part_ids[part]
+            for row in rows:          # one frame at a time: the (H, S) pixel distances of a frame are ~10 MB
+                v, nrm = vertices[row], normals[row]
+                facing = np.ones(len(ids), bool) if part is None else (nrm[ids] * v[ids]).sum(-1) < 0
+                if not facing.any():
+                    continue
+                surf_ids = ids[facing]
+                d2 = np.linalg.norm(pixels[row][hand_ids][:, None] - pixels[row][surf_ids][None], axis=-1)
+                d2 = np.nan_to_num(d2, nan=np.inf)
+                near_s = surf_ids[np.argsort(d2.min(0))[:sp]]
+                near_h = hand_ids[np.argsort(d2.min(1))[:hp]]
+                anchor = joints[row, wrist_joints[1 - k]] if part is None else transl[row]
+                out.surface_points[row, k, :len(near_s)] = v[near_s] - anchor
+                out.surface_normals[row, k, :len(near_s)] = nrm[near_s]
+                out.hand_points[row, k, :len(near_h)] = v[near_h] - joints[row, wrist_joints[k]]
+                out.anchor[row, k] = ANCHOR_ROOT if part is not None else ANCHOR_OTHER_WRIST
+                out.gap_std_m[row, k] = gap_std_m[row, k]
+    return out

@@ -1,0 +1,182 @@
+"""The fits' 3D evidence (operators/fit/depth_terms.py): ray targets under a changed focal length, the arm fit's
+wrist, head and contact rows on synthetic ground truth, and the per-landmark in-frame weights of the hand
+targets (operators/fit/evidence.py)."""
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+import pytest
+import torch
+from test_arm_fit import _scene, _targets, arm_weights
+
+from tamaththul3d.kinematics.skeleton import HEAD, R_WRIST
+from tamaththul3d.operators.fit import arm_chain as ac
+from tamaththul3d.operators.fit import arm_fit as af
+from tamaththul3d.operators.fit import depth_terms as dt
+from tamaththul3d.operators.fit import evidence as ev
+from tamaththul3d.operators.fit import indices as ix
+from tamaththul3d.operators.fit.finger_pass import finger_pass_cost
+
+CENTRE = np.array([320.0, 240.0])
+
+
+def test_ray_targets_follow_the_focal_length():
+    """Under a focal k times the table's the point seen at the same pixel is (x, y, k z), and the row is the unit
+    ray over s, s^2 = (k ray_std)^2 + (size_std z')^2."""
+    p = torch.tensor([[0.1, -0.2, 0.8]], dtype=torch.float64)
+    std = torch.tensor([0.01], dtype=torch.float64)
+    target, row = dt.ray_targets(p, std, torch.tensor([500.0]), torch.tensor([750.0]), 0.05)
+    k = 1.5
+    np.testing.assert_allclose(target.numpy(), [[0.1, -0.2, 1.2]])
+    s = np.sqrt((k * 0.01) ** 2 + (0.05 * 1.2) ** 2)
+    np.testing.assert_allclose(row.numpy(), target.numpy() / np.linalg.norm(target.numpy()) / s)
+    # The pixel of the target is the table's pixel at the new focal length.
+    np.testing.assert_allclose(750.0 * target[0, :2] / target[0, 2], 500.0 * p[0, :2] / p[0, 2])
+    missing, row_missing = dt.ray_targets(torch.full((1, 3), float("nan"), dtype=torch.float64), std,
+                                          torch.tensor([500.0]), torch.tensor([500.0]), 0.05)
+    assert torch.equal(row_missing, torch.zeros_like(row_missing)) and torch.isfinite(missing).all()
+
+
+def _depth(n, hand=None, head=None, head_off=None, focal=600.0, std=0.005, contact=None):
+    nan3 = np.full((n, 3), np.nan)
+    return dt.DepthTargets(np.stack([nan3, nan3], 1) if hand is None else hand, np.full((n, 2), std),
+                           nan3 if head is None else head, np.full(n, std),
+                           np.zeros((n, 3)) if head_off is None else head_off, np.full(n, focal), 0.0, contact)
+
+
+def _fit(params, rest, joints, pose_uv, hand_uv, focal, depth, **weights):
+    n = len(rest)
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a, np.float64))                 # noqa: E731
+    z = params["transl"][:, 2]
+    return af.fit_arm_chains(
+        t(params["global_orient"]), t(params["body_pose"]), t(rest), t(params["transl"]), t(focal / z),
+        t(np.tile(CENTRE, (n, 1))), t(np.full(n, focal)), "perspective", pose_uv, np.full((n, 6), 0.9), hand_uv,
+        np.full((n, 2), 0.9), ac.hand_offsets(joints), np.zeros(n, np.int64), np.array([focal]),
+        arm_weights(**{"iterations": 30, "estimate_focal": False, **weights}), depth=depth)
+
+
+def _wrists(params, rest, fit):
+    pts = ac.arm_points(torch.from_numpy(params["global_orient"]), torch.from_numpy(fit["body_pose"]),
+                        torch.from_numpy(rest), torch.from_numpy(fit["transl"])).numpy()
+    return pts[:, list(ix.SUPERVISED_SMPLX).index(R_WRIST)]
+
+
+def test_a_wrist_depth_target_moves_the_wrist_along_its_ray(body_model):
+    """The truth's 2D evidence leaves the wrist where it is; a target 8 cm farther along the wrist's ray, tight
+    (5 mm), brings it most of the way there, and its pixel stays (the row is along the ray only)."""
+    params, rest, joints = _scene(body_model, n=8, depth=0.9)
+    focal = 600.0
+    pose_uv, hand_uv = _targets(joints, "perspective", focal / params["transl"][:, 2], focal, CENTRE)
+    wrist = joints[:, R_WRIST]
+    ray = wrist / np.linalg.norm(wrist, axis=-1, keepdims=True)
+    hand = np.full((len(rest), 2, 3), np.nan)
+    hand[:, 1] = wrist + 0.08 * ray
+    without = _wrists(params, rest, _fit(params, rest, joints, pose_uv, hand_uv, focal, None))
+    with_depth = _wrists(params, rest, _fit(params, rest, joints, pose_uv, hand_uv, focal, _depth(len(rest), hand)))
+    along = lambda w: ((w - wrist) * ray).sum(-1)                                         # noqa: E731
+    assert np.abs(along(without)).max() < 0.01, along(without)
+    assert (along(with_depth) > 0.05).all(), along(with_depth)
+    px = lambda w: focal * w[:, :2] / w[:, 2:]                                            # noqa: E731
+    assert np.linalg.norm(px(with_depth) - px(wrist), axis=-1).max() < 10.0
+
+
+def test_a_head_depth_target_moves_the_root(body_model):
+    """The head moves rigidly with the root in the arm fit: a head target 10 cm farther along its ray moves the
+    root's depth (transl_z = f / s) towards it."""
+    params, rest, joints = _scene(body_model, n=6, depth=0.9)
+    focal = 600.0
+    pose_uv, hand_uv = _targets(joints, "perspective", focal / params["transl"][:, 2], focal, CENTRE)
+    head = joints[:, HEAD]
+    ray = head / np.linalg.norm(head, axis=-1, keepdims=True)
+    depth = _depth(len(rest), head=head + 0.10 * ray, head_off=head - params["transl"])
+    fit = _fit(params, rest, joints, pose_uv, hand_uv, focal, depth)
+    moved = fit["transl"][:, 2] - params["transl"][:, 2]
+    assert (moved > 0.05).all(), moved
+
+
+def test_contact_brings_the_hand_to_the_surface_it_touches(body_model):
+    """A flat surface 6 cm behind the right wrist (moving with the root, facing the camera), classified as
+    touched: the contact row brings the wrist to it; without the contact the wrist stays."""
+    params, rest, joints = _scene(body_model, n=6, depth=0.9)
+    focal, n = 600.0, 6
+    pose_uv, hand_uv = _targets(joints, "perspective", focal / params["transl"][:, 2], focal, CENTRE)
+    wrist = joints[:, R_WRIST]
+    grid = np.stack(np.meshgrid(np.linspace(-0.1, 0.1, 11), np.linspace(-0.1, 0.1, 11)), -1).reshape(-1, 2)
+    plane = np.concatenate([wrist[:, None, :2] + grid[None], np.repeat(wrist[:, None, 2:] + 0.06, len(grid), 1)], -1)
+    surface = np.full((n, 2, len(grid), 3), np.nan)
+    surface[:, 1] = plane - params["transl"][:, None]
+    normals = np.zeros_like(surface)
+    normals[..., 2] = -1.0
+    hand_points = np.full((n, 2, 1, 3), np.nan)
+    hand_points[:, 1] = 0.0
+    gap_std = np.full((n, 2), np.nan)
+    gap_std[:, 1] = 0.01
+    contact = dt.ContactSurfaces(hand_points, surface, normals, np.zeros((n, 2), np.int64), gap_std)
+    fit = _fit(params, rest, joints, pose_uv, hand_uv, focal, _depth(n, contact=contact))
+    moved_plane = plane[:, 0, 2] + fit["transl"][:, 2] - params["transl"][:, 2]           # it moves with the root
+    gap = moved_plane - _wrists(params, rest, fit)[:, 2]
+    assert (np.abs(gap) < 0.02).all(), gap
+    still = _fit(params, rest, joints, pose_uv, hand_uv, focal, _depth(n))
+    assert (plane[:, 0, 2] + still["transl"][:, 2] - params["transl"][:, 2] - _wrists(params, rest, still)[:, 2]
+            > 0.05).all()
+
+
+def test_nearest_signed_gap_is_negative_inside():
+    surface = torch.tensor([[[0.0, 0.0, 1.0], [0.1, 0.0, 1.0]]], dtype=torch.float64)
+    normals = torch.tensor([[[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]]], dtype=torch.float64)
+    hand = torch.tensor([[[0.0, 0.0, 0.9], [0.1, 0.0, 1.03]]], dtype=torch.float64)
+    gap, direction = dt.nearest_signed_gap(hand, surface, normals)
+    np.testing.assert_allclose(gap.numpy(), [-0.03])
+    np.testing.assert_allclose(direction.numpy(), [[0.0, 0.0, -1.0]])
+
+
+def _hand_tables(points, width=100, height=80, score=0.9):
+    """A hands table and an aligned table of one frame per row, both sides' landmarks `points` (N, 21, 2)."""
+    n = len(points)
+    flat = pa.FixedSizeListArray.from_arrays(pa.array(points.reshape(-1).astype(np.float32)), 42)
+    fields = [pa.field(f"{s}_keypoints_2d", flat.type, metadata={"shape": "21,2"}) for s in ix.SIDES]
+    hands = pa.Table.from_arrays([flat, flat] + [pa.array(np.full(n, score, np.float32))] * 2,
+                                 schema=pa.schema(fields + [pa.field(f"{s}_score", pa.float32()) for s in ix.SIDES]))
+    aligned = pa.table({f"{s}_hand_source": pa.array(["hand_estimator"] * n) for s in ix.SIDES}
+                       | {"image_width": pa.array(np.full(n, width, np.int32)),
+                          "image_height": pa.array(np.full(n, height, np.int32))})
+    return hands, aligned
+
+
+def test_hand_landmarks_outside_the_frame_get_weight_zero_each():
+    rng = np.random.default_rng(0)
+    points = rng.uniform(10, 70, (3, 21, 2))
+    points[1, 8] = [120.0, 40.0]          # the index tip beyond the right edge
+    points[2, :, 1] += 50.0               # the hand half below the frame
+    hands, aligned = _hand_tables(points)
+    targets, weights = ev.landmark_targets(hands, aligned, 0.5, tuple(range(21)))
+    assert weights.shape == (3, 2, 21)
+    np.testing.assert_allclose(weights[0], 0.9, rtol=1e-6)
+    assert weights[1, 0, 8] == 0.0 and (np.delete(weights[1, 0], 8) > 0).all()
+    np.testing.assert_array_equal(weights[2, 0] > 0, points[2, :, 1] < 80)
+    np.testing.assert_allclose(targets[1, 0], points[1], rtol=1e-6)   # targets kept: the hand's size needs them
+
+
+def test_per_landmark_weights_equal_to_the_hands_change_nothing():
+    """Per-frame weights and the same weight on each landmark give the same finger-pass objective, and a landmark
+    at weight 0 does not count."""
+    rng = np.random.default_rng(1)
+    n = 5
+    theta = torch.from_numpy(rng.normal(0, 0.2, (n, 15, 3)))
+    wrist_glob = torch.eye(3, dtype=torch.float64).expand(n, 3, 3)
+    wrist_pos = torch.tensor([0.0, 0.0, 0.6], dtype=torch.float64).expand(n, 3)
+    rest = torch.from_numpy(rng.normal(0, 0.05, (n, 21, 3)))
+    lm = rng.uniform(200, 400, (n, 21, 2))
+    cam = torch.tensor([[600.0, 320.0, 240.0]], dtype=torch.float64).expand(n, 3)
+    focal = torch.full((n, 2), 600.0, dtype=torch.float64)
+    principal = torch.tensor([[320.0, 240.0]], dtype=torch.float64).expand(n, 2)
+    args = (theta, theta, np.ones(n), np.ones(n), wrist_glob, wrist_pos, rest, lm)
+    tail = (np.full(n, 0.02), np.zeros(n, np.int64), np.zeros(3), cam, focal, principal)
+    per_frame = finger_pass_cost(*args, np.full(n, 0.8), *tail)
+    per_landmark = finger_pass_cost(*args, np.full((n, 21), 0.8), *tail)
+    assert per_frame == pytest.approx(per_landmark, rel=1e-12)
+    moved = lm.copy()
+    moved[:, 8] += 100.0
+    w = np.full((n, 21), 0.8)
+    w[:, 8] = 0.0
+    assert finger_pass_cost(*args[:-1], moved, w, *tail) == pytest.approx(finger_pass_cost(*args, w, *tail))
