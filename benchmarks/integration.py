@@ -76,6 +76,7 @@ from tamaththul3d.kinematics.skeleton import L_ELBOW, L_SHOULDER, L_WRIST, R_ELB
 from tamaththul3d.operators.fit import indices as ix  # noqa: E402
 from tamaththul3d.operators.fit import arm_chain as ac  # noqa: E402
 from tamaththul3d.operators import align as al  # noqa: E402
+from tamaththul3d.operators import depth as dp  # noqa: E402
 from tamaththul3d.operators import metrics as m  # noqa: E402
 from tamaththul3d.operators import refine as rf  # noqa: E402
 from tamaththul3d.operators import smooth as sm  # noqa: E402
@@ -171,8 +172,8 @@ def contact_figures(body_model, ops, seed: int, scenes: int) -> dict[str, Any]:
 
 
 def make_operators(config: Config, body_model) -> dict[str, Any]:
-    ops = {"align": al.AlignOperator.from_run_config(config), "refine": rf.RefineOperator.from_run_config(config),
-           "smooth": sm.SmoothOperator.from_run_config(config)}
+    ops = {"align": al.AlignOperator.from_run_config(config), "depth": dp.DepthOperator.from_run_config(config),
+           "refine": rf.RefineOperator.from_run_config(config), "smooth": sm.SmoothOperator.from_run_config(config)}
     for op in ops.values():
         op._heavy_body_model = body_model  # the same model for every stage, loaded once
         op._heavy_vposer = None
@@ -183,9 +184,13 @@ def make_operators(config: Config, body_model) -> dict[str, Any]:
 
 def run_chain(ops, tables) -> dict[str, pa.Table]:
     aligned = ops["align"]({"body": tables["body"], "hands": tables["hands"], "keypoints": tables["keypoints"]})
-    refined = ops["refine"]({"aligned": aligned, "keypoints": tables["keypoints"], "hands": tables["hands"]})
-    smoothed = ops["smooth"](smooth_inputs(refined, tables))
-    return {"aligned": aligned, "refined": refined, "smoothed": smoothed}
+    # The depth operator as the pipeline runs it (after align, before refine); the observations have no faces
+    # table, so it gives the hands' depths and hand-hand contacts only.
+    hand_depth = ops["depth"]({"aligned": aligned, "hands": tables["hands"], "keypoints": tables["keypoints"]})
+    refined = ops["refine"]({"aligned": aligned, "keypoints": tables["keypoints"], "hands": tables["hands"],
+                             "hand_depth": hand_depth})
+    smoothed = ops["smooth"]({**smooth_inputs(refined, tables), "hand_depth": hand_depth})
+    return {"aligned": aligned, "hand_depth": hand_depth, "refined": refined, "smoothed": smoothed}
 
 
 def smooth_inputs(refined: pa.Table, tables: dict[str, pa.Table]) -> dict[str, pa.Table]:

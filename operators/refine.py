@@ -45,8 +45,7 @@ import pyarrow as pa
 import torch
 
 from tamaththul3d import schemas
-from tamaththul3d.kinematics.skeleton import HEAD, L_WRIST, R_WRIST
-from tamaththul3d.kinematics.surface import part_vertex_ids
+from tamaththul3d.kinematics.skeleton import HEAD
 from tamaththul3d.settings import opt
 
 from .align import (
@@ -62,7 +61,7 @@ from .depth import DepthConfig
 from .fit.arm_chain import arm_points, arm_rest_bones, hand_offsets, hand_offsets_shape_jacobian, wrist_glob_rotmats
 from .fit.arm_fit import ArmFitWeights, fit_arm_chains
 from .fit.camera import DEFAULT_CAMERA, CameraModel, table_camera
-from .fit.depth_terms import ContactSurfaces, DepthTargets, contact_codes, contact_surfaces, read_depth_targets
+from .fit.depth_terms import DepthTargets, read_depth_targets, touching_surfaces
 from .fit.evidence import hand_supervision, hand_targets, pose_targets
 from .fit.indices import SIDES, SUPERVISED_MEDIAPIPE
 from .fit.shoulder_fit import PosePrior, refine_shoulders, refine_shoulders_elbows, reprojection_error_px
@@ -145,13 +144,14 @@ class RefineSettings:
     weight_shape: float
     arms_iterations: int
     depth_size_std: float
+    depth_finger_radius_m: float
 
     @classmethod
     def from_config(cls, r: RefineConfig | None = None, align: AlignConfig | None = None,
                     camera: CameraModel | None = None, depth: DepthConfig | None = None) -> RefineSettings:
         """The [refine] section, plus align's forearm method, twist limit and hand score threshold (the re-solve
         and the hand targets use them), the run's camera model ([body] camera) and the [depth] section's size
-        std (the depth targets' size error); each one's default when None."""
+        std and finger radius (the depth and contact targets); each one's default when None."""
         r = r if r is not None else RefineConfig()
         align = align if align is not None else AlignConfig()
         camera = camera if camera is not None else DEFAULT_CAMERA
@@ -164,7 +164,8 @@ class RefineSettings:
                    forearm_twist_limit_deg=align.forearm_twist_limit_deg, joints=r.joints,
                    weight_hand_2d=r.weight_hand_2d, min_hand_score=align.min_hand_score, camera=camera,
                    estimate_focal=r.estimate_focal, estimate_shape=r.estimate_shape,
-                   weight_shape=r.weight_shape, arms_iterations=r.arms_iterations, depth_size_std=depth.size_std)
+                   weight_shape=r.weight_shape, arms_iterations=r.arms_iterations, depth_size_std=depth.size_std,
+                   depth_finger_radius_m=depth.finger_radius_m)
 
 
 def supervision(keypoints: pa.Table, body_valid: np.ndarray, cam: np.ndarray, min_conf: float,
@@ -300,7 +301,7 @@ def _refine_arms(aligned: pa.Table, hands: pa.Table | None, params: dict[str, np
                          torch.from_numpy(f), settings.camera, kp, conf, hand_uv, hand_w, offsets, groups, focal0,
                          weights, shape_dirs, offsets_shape, params["betas"],
                          fit_depth_targets(hand_depth, params, joints.numpy(), body_model, focal, principal,
-                                           settings.depth_size_std) if settings.camera == "perspective" else None)
+                                           settings) if settings.camera == "perspective" else None)
     params["transl"] = fit["transl"]
     if settings.estimate_shape:
         params["betas"] = params["betas"] + fit["betas_delta"]
@@ -310,35 +311,16 @@ def _refine_arms(aligned: pa.Table, hands: pa.Table | None, params: dict[str, np
 
 
 def fit_depth_targets(hand_depth: pa.Table | None, params: dict[str, np.ndarray], joints: np.ndarray,
-                      body_model: Any, focal: np.ndarray, principal: np.ndarray, size_std: float,
+                      body_model: Any, focal: np.ndarray, principal: np.ndarray, settings: RefineSettings,
                       ) -> DepthTargets | None:
     """The arm fit's depth targets (operators/fit/depth_terms.py) from the hand_depth table, or None without one.
 
     params: the table's SMPL-X parameters (N rows); joints (N, 55, 3) m: the avatar's posed joints without transl;
-    focal, principal (N, 2) px. The contact samples come from the avatar's mesh on the frames whose hands touch
-    something (the mesh forward only there)."""
+    focal, principal (N, 2) px."""
     if hand_depth is None:
         return None
-    codes = contact_codes(hand_depth)
-    gap_std = np.stack([schemas.column_to_numpy(hand_depth, f"{s}_contact_gap_std_m", np.float64) for s in SIDES], 1)
-    touching = np.flatnonzero((codes > 0).any(1))
-    contact = None
-    if touching.size:
-        rows = {k: v[touching] for k, v in params.items()}
-        vertices, posed = body_model.mesh_forward({k: v.reshape(len(touching), -1) for k, v in rows.items()},
-                                                  dtype=torch.float64)
-        part = contact_surfaces(vertices.numpy(), posed.numpy(), rows["transl"], np.asarray(body_model.faces),
-                                part_vertex_ids(body_model), codes[touching], gap_std[touching], focal[touching],
-                                principal[touching], (L_WRIST, R_WRIST))
-        n = len(codes)
-        full = ContactSurfaces(np.full((n,) + part.hand_points.shape[1:], np.nan),
-                               np.full((n,) + part.surface_points.shape[1:], np.nan),
-                               np.full((n,) + part.surface_normals.shape[1:], np.nan), np.zeros((n, 2), np.int64),
-                               np.full((n, 2), np.nan))
-        for name in ("hand_points", "surface_points", "surface_normals", "anchor", "gap_std_m"):
-            getattr(full, name)[touching] = getattr(part, name)
-        contact = full
-    return read_depth_targets(hand_depth, joints[:, HEAD], size_std, contact)
+    contact = touching_surfaces(body_model, params, hand_depth, focal, principal, settings.depth_finger_radius_m)
+    return read_depth_targets(hand_depth, joints[:, HEAD], settings.depth_size_std, contact)
 
 
 class RefineOperator(GeometryOperator):
@@ -380,7 +362,8 @@ class RefineOperator(GeometryOperator):
                 "estimate_shape": self.settings.estimate_shape,
                 "off_image_keypoints": self.settings.off_image_keypoints,
                 "learning_rate": self.settings.learning_rate, "vposer": self.vposer_checkpoint or None,
-                "depth_size_std": self.settings.depth_size_std}
+                "depth_size_std": self.settings.depth_size_std,
+                "depth_finger_radius_m": self.settings.depth_finger_radius_m}
 
     def compute(self, inputs: dict[str, pa.Table]) -> dict[str, Any]:
         settings = self.settings if self.enabled else RefineSettings(**{**self.settings.__dict__, "iterations": 0,

@@ -50,6 +50,7 @@ import numpy as np
 import pyarrow as pa
 import torch
 from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
+from tamaththul3d.kinematics.skeleton import HEAD
 
 from tamaththul3d import schemas
 from tamaththul3d.settings import opt
@@ -68,7 +69,7 @@ from .fit.arm_chain import arm_rest_bones, hand_offsets, wrist_glob_rotmats
 from .fit.arm_pass import image_consistency_pass
 from .depth import DepthConfig
 from .fit.camera import DEFAULT_CAMERA, table_camera
-from .fit.depth_terms import ray_targets, read_depth_targets
+from .fit.depth_terms import ANCHOR_OTHER_WRIST, read_depth_targets, touching_surfaces, wrist_targets
 from .fit.evidence import hand_supervision, hand_targets, hand_targets_at_scale, landmark_targets
 from .fit.finger_pass import finger_image_pass, hand_points
 from .fit.indices import HAND21_FROM_MEDIAPIPE, HAND_JOINTS, SIDES
@@ -175,6 +176,7 @@ class SmoothSettings:
     weight_hand_2d: float
     min_hand_score: float
     depth_size_std: float
+    depth_finger_radius_m: float
 
     @classmethod
     def from_config(cls, s: SmoothConfig | None = None, align: AlignConfig | None = None,
@@ -182,7 +184,8 @@ class SmoothSettings:
                     depth: DepthConfig | None = None) -> SmoothSettings:
         """The [smooth] section, plus align's forearm method, twist limit and hand score threshold (the forearm
         re-solve), refine's 2D targets (the image pass re-uses them), the run's camera model ([body] camera) and
-        the [depth] section's size std (the wrists' depth targets); each one's default when None."""
+        the [depth] section's size std and finger radius (the depth and contact targets); each one's default when
+        None."""
         s = s if s is not None else SmoothConfig()
         depth = depth if depth is not None else DepthConfig()
         align = align if align is not None else AlignConfig()
@@ -203,7 +206,7 @@ class SmoothSettings:
                    hand_targets=r.joints in ("shoulders_elbows", "arms"),
                    full_hand_targets=r.joints == "arms",
                    weight_hand_2d=r.weight_hand_2d, min_hand_score=align.min_hand_score,
-                   depth_size_std=depth.size_std)
+                   depth_size_std=depth.size_std, depth_finger_radius_m=depth.finger_radius_m)
 
     @property
     def body_lambdas(self) -> np.ndarray:
@@ -529,19 +532,50 @@ def arm_image_pass(shard: Shard) -> None:
     else:
         hand_t, hand_w = hand_supervision(hands if settings.hand_targets else None, refined, cam,
                                           settings.min_hand_score)
-    rays = None
+    rays, contact = None, None
     if shard.hand_depth is not None and settings.camera == "perspective":
-        d = read_depth_targets(shard.hand_depth, np.zeros((n, 3)), settings.depth_size_std)
-        f = torch.from_numpy(table_camera(refined)[1][:, 0])
-        rays = ray_targets(torch.from_numpy(d.hand_position_m), torch.from_numpy(d.hand_ray_std_m),
-                           torch.from_numpy(d.focal_px)[:, None], f[:, None], settings.depth_size_std)
+        rays, contact = arm_pass_depth(shard)
     shard.body_pose, wrist_targets = image_consistency_pass(
         shard.global_orient, shard.body_pose, shard.rest, torch.from_numpy(shard.transl_cam[:, :3]),
         torch.from_numpy(cam), kp, conf, hand_t, hand_w, shard.wrist_targets, shard.shard_seg, shard.lambdas["body"],
         settings.weight_hand_2d, settings.image_pass_iterations, settings.image_pass_temporal_scale,
         *(torch.from_numpy(a) for a in table_camera(refined)[1:]), settings.camera, offsets,
-        fit_wrists=settings.full_hand_targets, stencils=shard.stencils, depth_rays=rays)
+        fit_wrists=settings.full_hand_targets, stencils=shard.stencils, depth_rays=rays, contact=contact)
     shard.realign(wrist_targets)
+
+
+def arm_pass_depth(shard: Shard) -> tuple[tuple[torch.Tensor, torch.Tensor], dict[str, torch.Tensor] | None]:
+    """The arm image pass's 3D rows from the shard's hand_depth table (operators/fit/depth_terms.py): the wrists'
+    ray targets (target, row) (N, 2, 3) (`wrist_targets`: relative to the avatar's head as the Whittaker pass
+    left it, at the refined table's focal length where a frame has no head estimate), and the touching hands'
+    contact samples of that avatar (`ArmPassProblem.contact`), or None where no hand touches anything."""
+    n, refined, settings = shard.num_frames, shard.refined, shard.settings
+    _, focal, principal = table_camera(refined)
+    transl = shard.transl_cam[:, :3]
+    params = {"global_orient": shard.global_orient.numpy(), "body_pose": shard.body_pose.numpy().reshape(n, 63),
+              "transl": transl, **{name: np.asarray(shard.columns[name], np.float64).reshape(n, -1) for name in (
+                  "jaw_pose", "leye_pose", "reye_pose", "left_hand_pose", "right_hand_pose", "betas", "expression")}}
+    rotmats = shard.body_model.full_pose_rotmats(*(torch.from_numpy(params[k]) for k in (
+        "global_orient", "body_pose", "jaw_pose", "left_hand_pose", "right_hand_pose", "leye_pose", "reye_pose")))
+    head_z = shard.body_model.joints_forward(rotmats, shard.rest)[1][:, HEAD, 2] + torch.from_numpy(transl[:, 2])
+    d = read_depth_targets(shard.hand_depth, np.zeros((n, 3)), settings.depth_size_std)
+    t = torch.from_numpy
+    target, row = wrist_targets(t(d.hand_position_m), t(d.hand_ray_std_m), t(d.head_position_m)[:, None],
+                                   t(d.head_ray_std_m)[:, None], head_z[:, None], t(d.focal_px)[:, None],
+                                   t(focal[:, :1]), settings.depth_size_std)
+    surfaces = touching_surfaces(shard.body_model, params, shard.hand_depth, focal, principal,
+                                 settings.depth_finger_radius_m)
+    if surfaces is None:
+        return (target, row), None
+    other = t(surfaces.anchor == ANCHOR_OTHER_WRIST)
+    points = t(surfaces.surface_points)
+    # Head and torso samples are offsets from the root, which the pass keeps: camera-frame points.
+    points = torch.where(other[..., None, None], points, points + t(transl)[:, None, None])
+    std = t(focal[:, 0] / d.focal_px)[:, None] * t(surfaces.gap_std_m)
+    inv = torch.where(torch.isfinite(std) & (std > 0), 1.0 / std, torch.zeros((), dtype=std.dtype))
+    contact = {"hand": t(surfaces.hand_points), "surface": points, "other": other, "inv_std": inv,
+               "radius": torch.tensor(surfaces.radius_m, dtype=torch.float64)}
+    return (target, row), contact
 
 
 def finger_pass(shard: Shard) -> None:

@@ -20,8 +20,16 @@ figures are in docs/decisions.md). This fit frees what those errors need, for al
       + w_reg (|d theta_sh|^2 + |d theta_el|^2) + w_collar |d theta_collar|^2      (d: from the aligned pose)
       + w_scale (d log s)^2 + w_focal ((log f - log f0) / sigma_f)^2 + depth guard + the shoulders' joint limits
       + w_shape |d beta / sigma_beta|^2                        (per video)
+      + 1/2 sum_side (r_ray^2 + r_contact^2) / s              the depth operator's evidence (`depth`, perspective)
 
 rho(e) = sqrt(|e|^2 + eps^2) - eps (Charbonnier, eps = 1 px): the paper's L1 beyond a pixel, smooth at 0.
+r_ray: each wrist along its viewing ray against the hand_depth table's position, relative to the head where the
+frame has a head estimate, whitened by its standard deviation (`depth_terms.wrist_targets`); r_contact: where the
+table says a hand touches the face, the other hand or the torso, the depth gap to the surface it is seen over,
+whitened by the gap's standard deviation (`depth_terms.seen_over_gap`). Both are in standard deviations, with no
+weight of their own, and enter at the exchange the 2D rows make in their core (one standard deviation costs what
+one pixel does: / s); both are taken with the root and the focal length where the fit started: they move the
+arms (and the shape), and the torso's placement stays the 2D evidence's.
 q_m = wrist + o_m: the hand's joints hang from the wrist with the camera-frame offsets o_m of the aligned table
 (its wrist GLOBAL rotation and finger pose, both kept: the forearm is re-solved for that rotation afterwards), so
 the hand moves rigidly with the wrist and the fit places it. Under `perspective` its 2D size is its depth: the
@@ -74,7 +82,7 @@ from tamaththul3d.kinematics.rotations import cross_rows, rotmat_to_rotvec, rotv
 
 from .arm_chain import arm_rest_bones, local_arm_rotmats, shoulder_swing_twist_angles
 from .camera import CameraModel, pixel_jacobian, project
-from .depth_terms import ANCHOR_OTHER_WRIST, DepthTargets, nearest_signed_gap, ray_targets
+from .depth_terms import ANCHOR_OTHER_WRIST, DepthTargets, seen_over_gap, wrist_targets
 from .evidence import hand_targets_at_scale, per_landmark
 from .indices import ARM_SLOTS, ARM_TREE_JOINTS, ARM_TREE_PARENTS, COLLAR_BODY_ROWS, ELBOW_BODY_ROWS, SHOULDER_BODY_ROWS
 from .solvers import marquardt, next_damping, solve_shared
@@ -313,10 +321,10 @@ def _depth_tensors(depth: DepthTargets | None, rows: np.ndarray, dtype: torch.dt
     t = lambda a: torch.from_numpy(np.asarray(a, np.float64)).to(dtype)                # noqa: E731
     out = {"hand": t(d.hand_position_m), "hand_std": t(d.hand_ray_std_m), "head": t(d.head_position_m),
            "head_std": t(d.head_ray_std_m), "head_off": t(d.head_offset_m), "focal0": t(d.focal_px),
-           "weight": torch.sqrt(t(np.ones(len(rows)) if d.weight is None else d.weight)), "size_std": d.size_std}
+           "weight": t(np.ones(len(rows)) if d.weight is None else d.weight), "size_std": d.size_std}
     c = d.contact
     if c is not None and np.isfinite(c.gap_std_m).any():
-        out.update(c_hand=t(c.hand_points), c_surface=t(c.surface_points), c_normals=t(c.surface_normals),
+        out.update(c_hand=t(c.hand_points), c_surface=t(c.surface_points), c_radius=c.radius_m,
                    c_other=torch.from_numpy(c.anchor == ANCHOR_OTHER_WRIST), c_std=t(c.gap_std_m))
     return out
 
@@ -386,6 +394,7 @@ class _ChainProblem:
                  weights: ArmFitWeights, shape_terms: dict[str, torch.Tensor] | None = None,
                  depth: dict[str, torch.Tensor] | None = None):
         self.depth = depth
+        self.root0 = torch.cat((root_xy, (torch.exp(log_f0)[groups] / torch.exp(log_s0))[:, None]), dim=-1)
         self.spine3, self.collar_pos, self.collar_bone = spine3_glob, collar_pos, collar_bone
         self.upper_arm, self.forearm, self.upper_axis, self.hand_off = upper_arm, forearm, upper_axis, hand_off
         self.root_xy, self.centre, self.groups = root_xy, centre, groups
@@ -481,63 +490,59 @@ class _ChainProblem:
             cost = cost + 0.5 * (self.depth_rows(out)[1] ** 2).sum(-1)
         return cost, out
 
-    def _point_jacobians(self, out: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """(wrists (m, 2, 3, P), root (m, 3, P)): the camera-frame wrist joints' and the root's derivatives by all
-        of a frame's parameters (side-major rotations, then the shared ones: `normal_equations`' order)."""
+    def _wrist_jacobians(self, out: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(m, 2, 3, P): the wrist joints' derivatives by all of a frame's parameters (side-major rotations, then
+        the shared ones, `normal_equations`' order) at a fixed root: the rotations' and the shape step's only."""
         m, dtype = out["s"].shape[0], out["s"].dtype
         nc = (3 if self.persp else 0) + int(self.estimate_focal) + self.num_shape
         wrist_j = torch.zeros(m, 2, 3, 18 + nc, dtype=dtype)
-        root_j = torch.zeros(m, 3, 18 + nc, dtype=dtype)
         eye = torch.eye(3, dtype=dtype).expand(m, 2, 3, 3)
         for joint in range(3):
             lever = out["anchors"][:, :, 2] - out["pivots"][:, joint]                        # (m, 2, 3)
             block = cross_rows(lever, eye)                                                   # (m, 2, 3, 3)
             for side in range(2):
                 wrist_j[:, side, :, 9 * side + 3 * joint:9 * side + 3 * joint + 3] = block[:, side]
-        depth = out["f"] / out["s"]
-        col = 18
-        if self.persp:
-            root_j[:, 0, 18], root_j[:, 1, 19], root_j[:, 2, 20] = 1.0, 1.0, -depth
-            col = 21
-        if self.estimate_focal:
-            root_j[:, 2, col] = depth
-            col += 1
-        wrist_j = wrist_j + root_j[:, None]
         if self.num_shape:
-            wrist_j[..., col:] = self.shape_jacobian(out)[:, :, 2]
-        return wrist_j, root_j
+            wrist_j[..., 18 + nc - self.num_shape:] = self.shape_jacobian(out)[:, :, 2]
+        return wrist_j
 
     def depth_rows(self, out: dict[str, torch.Tensor], jacobian: bool = False
                    ) -> tuple[torch.Tensor | None, torch.Tensor]:
-        """The depth targets' whitened rows (depth_terms module docstring): (J (m, 5, P) or None, r (m, 5)), rows
-        left wrist, right wrist and head along their rays, then each side's contact; 0 where a term is absent."""
-        d, f = self.depth, out["f"]
-        wrist, root = out["points"][:, :, 2], out["root"]                                   # (m, 2, 3), (m, 3)
-        t_hand, a_hand = ray_targets(d["hand"], d["hand_std"], d["focal0"][:, None], f[:, None], d["size_std"])
-        t_head, a_head = ray_targets(d["head"], d["head_std"], d["focal0"], f, d["size_std"])
-        res = [((wrist - t_hand) * a_hand).sum(-1), ((root + d["head_off"] - t_head) * a_head).sum(-1)[:, None]]
+        """The depth targets' whitened rows (depth_terms module docstring): (J (m, 4, P) or None, r (m, 4)), rows
+        left and right wrist along their rays (`depth_terms.wrist_targets`), then each side's contact; 0 where a
+        term is absent.
+
+        The rows place the arms, not the torso: they are taken with the root and the focal length where the fit
+        started (the wrist as the arm chain puts it from the starting root), so the root's position, the camera's
+        scale and the focal length stay the 2D torso's and hands' to decide, and the depth evidence, which says
+        where a hand is relative to the head, moves the arms."""
+        d, root0 = self.depth, self.root0
+        wrist = out["points"][:, :, 2] - out["root"][:, None] + root0[:, None]               # (m, 2, 3)
+        head_z = root0[:, 2] + d["head_off"][:, 2]
+        f0 = torch.exp(self.log_f0)[self.groups]
+        target, row = wrist_targets(d["hand"], d["hand_std"], d["head"][:, None], d["head_std"][:, None],
+                                       head_z[:, None], d["focal0"][:, None], f0[:, None], d["size_std"])
+        res = [((wrist - target) * row).sum(-1)]
         contact = "c_std" in d
         if contact:
-            k = f / d["focal0"]
-            anchor = torch.where(d["c_other"][..., None], wrist.flip(1), root[:, None])     # (m, 2, 3)
-            gap, direction = nearest_signed_gap(wrist[:, :, None] + d["c_hand"], anchor[:, :, None] + d["c_surface"],
-                                                d["c_normals"])
-            scale = k[:, None] * d["c_std"]
+            anchor = torch.where(d["c_other"][..., None], wrist.flip(1), root0[:, None])     # (m, 2, 3)
+            gap, direction = seen_over_gap(wrist[:, :, None] + d["c_hand"], anchor[:, :, None] + d["c_surface"],
+                                           d["c_radius"])
+            scale = (f0 / d["focal0"])[:, None] * d["c_std"]
             use = torch.isfinite(gap) & torch.isfinite(scale) & (scale > 0)
-            inv = torch.where(use, 1.0 / torch.where(use, scale, 1.0), torch.zeros((), dtype=f.dtype))
+            inv = torch.where(use, 1.0 / torch.where(use, scale, 1.0), torch.zeros((), dtype=scale.dtype))
             res.append(torch.nan_to_num(gap) * inv)
-        w = d["weight"][:, None]
+        # In the fit's units: a 2D row costs c rho(e) / s, i.e. |e|^2 / (2 s) for e within the Charbonnier core of
+        # ROBUST_EPS_PX = 1 px, so a residual whitened at one pixel enters over s; the whitened 3D rows do too (one
+        # standard deviation costs what one pixel does), and a frame standing for several counts as many.
+        w = torch.sqrt(d["weight"] / torch.exp(self.log_s0))[:, None]
         r = torch.cat(res, dim=1) * w
         if not jacobian:
             return None, r
-        wrist_j, root_j = self._point_jacobians(out)
-        rows = [(a_hand[..., None] * wrist_j).sum(-2), (a_head[..., None] * root_j).sum(-2)[:, None]]
-        if self.estimate_focal:                      # the targets scale with the focal length: d(D p) / d log f
-            col = 21
-            rows[0][..., col] -= a_hand[..., 2] * t_hand[..., 2]
-            rows[1][..., col] -= a_head[:, None, 2] * t_head[:, None, 2]
+        wrist_j = self._wrist_jacobians(out)
+        rows = [(row[..., None] * wrist_j).sum(-2)]
         if contact:
-            other = torch.where(d["c_other"][..., None, None], wrist_j.flip(1), root_j[:, None])
+            other = torch.where(d["c_other"][..., None, None], wrist_j.flip(1), torch.zeros((), dtype=r.dtype))
             rows.append((direction[..., None] * (wrist_j - other)).sum(-2) * inv[..., None])
         return torch.cat(rows, dim=1) * w[..., None], r
 

@@ -26,6 +26,9 @@ joint POSITIONS, instead of on each rotation:
   arm_fit's priors make, and WRIST_TURN_REG's. It holds what the image pins least - the depth of an elbow or a hand
   (a monocular view sees it only through the hand's 2D size and the bone lengths), the elbow's twist (it moves no
   supervised point) and frames without 2D evidence - at the smoothed pose;
+- depth (with the depth operator's table, perspective): each wrist's ray target and each touching hand's contact
+  gap as the refinement takes them (`depth_rows`), whitened, then at one pixel's worth (over s, like the 2D rows):
+  the refinement has placed the arms in depth, and this holds them there against the smoothing;
 - the wrists' smoothed GLOBAL rotations are kept (the knuckles hang from them), and the forearms are re-solved for
   them afterwards (`align.realign_forearms`), so the hand orientation, the exact wrist alignment and the zero
   wrist twist of the smoother's output all hold after this pass too.
@@ -58,6 +61,7 @@ from tamaththul3d.kinematics.rotations import cross_rows, rotvec_to_rotmat, so3_
 
 from .arm_chain import arm_rest_bones, knuckle_offsets, local_arm_rotmats
 from .camera import CameraModel, pixel_jacobian, project
+from .depth_terms import seen_over_gap
 from .evidence import hand_targets_at_scale, per_landmark
 from .indices import ARM_SLOTS, ARM_TREE_JOINTS, ARM_TREE_PARENTS, ELBOW_BODY_ROWS, SHOULDER_BODY_ROWS
 from .solvers import banded_step, next_damping
@@ -89,6 +93,7 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
                            fit_wrists: bool = False,
                            stencils: dict[int, np.ndarray] | None = None,
                            depth_rays: tuple[torch.Tensor, torch.Tensor] | None = None,
+                           contact: dict[str, torch.Tensor] | None = None,
                            ) -> tuple[torch.Tensor, torch.Tensor]:
     """Re-fit the shoulders' and elbows' local rotations of all frames to the 2D evidence (module docstring).
 
@@ -106,7 +111,8 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
     stencils: optional {k: (N - k, k + 1)} difference coefficients at the frames' real times (the smoother's
     `difference_stencils`: the same temporal terms in Hz at every frame rate, and across dropped frames).
     depth_rays: optional (target, row) (N, 2, 3) of the wrists' depth targets (`depth_terms.ray_targets` at the
-    run's focal length; row 0 where a frame has none): each adds its whitened ray residual to the objective.
+    run's focal length; row 0 where a frame has none): each adds its whitened ray residual to the objective;
+    contact: the touching hands' samples (`ArmPassProblem.contact`), each touch a whitened gap residual.
     Returns (body_pose (N, 21, 3) float64 with new shoulder and elbow rotations, wrist_glob (N, 2, 3, 3) float64:
     the wrists' global rotations after the pass, = the input unless fit_wrists); the forearm re-solve for them is
     the caller's.
@@ -119,7 +125,7 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
     problem = arm_pass_problem(global_orient, body_pose, rest_joints, transl, cam, keypoints_2d, conf, hand_targets,
                                hand_weights, wrist_glob, segment, lambdas, weight_hand_2d, temporal_scale, focal,
                                principal, camera, hand_offsets, fit_wrists, stencils=stencils,
-                               depth_rays=depth_rays)
+                               depth_rays=depth_rays, contact=contact)
     theta_sh, theta_el = problem.theta_sh0.clone(), problem.theta_el0.clone()
     turn = torch.zeros(n, 2, 3, dtype=torch.float64)
     theta_sh, theta_el, turn = solve_arm_pass(problem, theta_sh, theta_el, turn, iterations)
@@ -139,7 +145,8 @@ def arm_pass_problem(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_
                      focal: torch.Tensor | None = None, principal: torch.Tensor | None = None,
                      camera: CameraModel = "weak_perspective", hand_offsets: np.ndarray | None = None,
                      fit_wrists: bool = False, stencils: dict[int, np.ndarray] | None = None,
-                     depth_rays: tuple[torch.Tensor, torch.Tensor] | None = None) -> ArmPassProblem:
+                     depth_rays: tuple[torch.Tensor, torch.Tensor] | None = None,
+                     contact: dict[str, torch.Tensor] | None = None) -> ArmPassProblem:
     """The pass's fixed inputs (`ArmPassProblem`) from `image_consistency_pass`'s arguments, float64."""
     f64 = torch.float64
     n = body_pose.shape[0]
@@ -174,7 +181,9 @@ def arm_pass_problem(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_
         temporal_hand=tuple(range(k_hand)) if k_hand <= 5 else TEMPORAL_HAND,
         theta_sh0=bp[:, list(SHOULDER_BODY_ROWS)].clone(), theta_el0=bp[:, list(ELBOW_BODY_ROWS)].clone(),
         fit_wrists=fit_wrists, depth_target=None if depth_rays is None else depth_rays[0].to(f64),
-        depth_row=None if depth_rays is None else depth_rays[1].to(f64))
+        depth_row=None if depth_rays is None else depth_rays[1].to(f64),
+        contact=None if contact is None else {k: v.to(f64) if v.is_floating_point() else v
+                                              for k, v in contact.items()})
 
 
 def solve_arm_pass(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: torch.Tensor, turn: torch.Tensor,
@@ -221,7 +230,10 @@ class ArmPassProblem:
     theta_sh0, theta_el0 (N, 2, 3) the smoother's local rotation vectors; fit_wrists: the wrist turns are free;
     stencils: optional per-window difference coefficients (the smoother's `difference_stencils`); depth_target,
     depth_row (N, 2, 3): the wrists' ray targets (`depth_terms.ray_targets`: the whitened residual of a wrist w is
-    (w - target) . row; row 0 where a frame has no estimate), or None."""
+    (w - target) . row; row 0 where a frame has no estimate), or None; contact: the touching hands' samples
+    (`depth_terms.ContactSurfaces` as tensors: "hand" (N, 2, P, 3) offsets from the wrist, "surface" (N, 2, S, 3)
+    camera-frame points, or offsets from the other wrist where "other" (N, 2) is True, "inv_std" (N, 2) 1 / the
+    gap's std, 0 where a hand touches nothing, "radius" () the finger radius), or None."""
     collar_glob: torch.Tensor
     shoulder_pos: torch.Tensor
     upper_arm: torch.Tensor
@@ -246,6 +258,7 @@ class ArmPassProblem:
     stencils: dict[int, np.ndarray] | None = None
     depth_target: torch.Tensor | None = None
     depth_row: torch.Tensor | None = None
+    contact: dict[str, torch.Tensor] | None = None
 
     @property
     def unknowns(self) -> int:
@@ -292,9 +305,34 @@ def image_pass_cost(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: t
     reg = IMAGE_PASS_REG * (((theta_sh - problem.theta_sh0) ** 2).sum() + ((theta_el - problem.theta_el0) ** 2).sum())
     if problem.fit_wrists:
         reg = reg + WRIST_TURN_REG * (turn ** 2).sum()
-    if problem.depth_row is not None:
-        data = data + (((chain["wrist"] - problem.depth_target) * problem.depth_row).sum(-1) ** 2).sum()
+    for r, _ in depth_rows(problem, chain):
+        data = data + (r ** 2).sum()
     return float(data + temporal + reg)
+
+
+def depth_rows(problem: ArmPassProblem, chain: dict[str, torch.Tensor]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """The 3D rows on the wrists (depth_terms module docstring): per term (r (N, 2), v (N, 2, 3)), the residual and
+    its derivative by the wrist's position (the contact samples ride on the wrist: the wrist turn is left out of
+    them, in the objective and its derivative alike).
+
+    In the pass's own units: its 2D rows are squared pixels over s^2 (metres at the signer), i.e. residuals
+    whitened at one pixel, so a whitened 3D residual enters over s as well (one standard deviation costs what one
+    pixel does). The pass starts from the refinement's arms, which the depth evidence has already placed; here it
+    holds them there against the smoothing, as the 2D rows hold the image."""
+    out = []
+    wrist = chain["wrist"]
+    unit = 1.0 / problem.cam[:, :1].clamp_min(1e-6)                                       # (N, 1) m per px
+    if problem.depth_row is not None:
+        row = problem.depth_row * unit[..., None]
+        out.append((((wrist - problem.depth_target) * row).sum(-1), row))
+    c = problem.contact
+    if c is not None:
+        anchor = torch.where(c["other"][..., None], wrist.flip(1), torch.zeros((), dtype=wrist.dtype))
+        gap, direction = seen_over_gap(wrist[:, :, None] + c["hand"], anchor[:, :, None] + c["surface"],
+                                       float(c["radius"]))
+        inv = c["inv_std"] * unit
+        out.append((torch.nan_to_num(gap) * inv, direction * inv[..., None]))
+    return out
 
 
 def point_jacobians(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: torch.Tensor, turn: torch.Tensor,
@@ -351,11 +389,10 @@ def normal_equations(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: 
     blocks = np.zeros((4, n, 2, q, q))
     blocks[0] = (rows_w.transpose(-1, -2) @ rows).numpy()
     g = (rows_w.transpose(-1, -2) @ (uv - target).reshape(n, 2, -1, 1))[..., 0].numpy()   # (N, 2, q)
-    if problem.depth_row is not None:            # the wrists' whitened ray rows (depth_terms module docstring)
-        ray = (problem.depth_row[..., None] * jac[:, :, 1]).sum(-2)                    # (N, 2, q)
-        r = ((chain["wrist"] - problem.depth_target) * problem.depth_row).sum(-1)     # (N, 2)
-        blocks[0] += (ray[..., :, None] * ray[..., None, :]).numpy()
-        g += (ray * r[..., None]).numpy()
+    for r, v in depth_rows(problem, chain):       # the wrists' whitened 3D rows (depth_terms module docstring)
+        row = (v[..., None] * jac[:, :, 1]).sum(-2)                                    # (N, 2, q)
+        blocks[0] += (row[..., :, None] * row[..., None, :]).numpy()
+        g += (row * r[..., None]).numpy()
     # The temporal terms sum_k l_k |D_k M|^2 on the moving points M (the elbow and the followed hand points) are
     # M^T (P x I) M with P = sum_k l_k D_k^T D_k, the smoother's banded penalty (`temporal.penalty_bands`, windows
     # inside one segment): linearised, H[t + d, t] += P[t + d, t] A_{t+d}^T A_t with A_t = d M_t / d x_t, and

@@ -13,24 +13,29 @@ ray and size_std x depth the error of the metric model's size, which no residual
 component along it counts. r is in standard deviations: it goes into the normal equations as it is, with no
 weight of its own.
 
-Contact. Where the table classifies a hand as touching (`face`, `hand`, `body`), the nearest pair of a sample of
-the hand's surface and the surface it touches (the head, the other hand, the torso) is brought together: the
-residual is their signed distance (outside: the distance, inside: minus the depth along the surface's normal,
-`kinematics.surface.signed_distances`' rule) over the gap's standard deviation (`*_contact_gap_std_m`, times k).
-Both surfaces are sampled by mesh vertices, so the touch is at distance 0 (the finger radius is in the mesh).
+Contact. Where the table classifies a hand as touching (`face`, `hand`, `body`), the hand is brought onto the
+surface it is seen over (the head, the other hand, the torso): the residual is the depth gap, along the viewing
+ray of the hand's point nearest to touching, between that point and the surface point seen behind it
+(`seen_over_gap`), over the gap's standard deviation (`*_contact_gap_std_m`, times k). Along the ray only, as
+the depth evidence it comes from: where the hand is in the image is the 2D rows' to say. The gap is signed, so
+the same row pushes the touching point back out where it went in. Both surfaces are sampled by mesh vertices,
+so the touch is at gap 0 (the finger's radius is in the mesh; `[depth] finger_radius_m` is the reach across the
+ray within which a hand point counts as seen over the surface).
 The samples are offsets from the point they move with in the fits (the hand's from its wrist, whose global
 rotation the fits keep; the head's and torso's from the root; the other hand's from its wrist), fixed per frame.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
 import torch
 
 from tamaththul3d import schemas
-from tamaththul3d.kinematics.surface import vertex_normals
+from tamaththul3d.kinematics.skeleton import L_WRIST, R_WRIST
+from tamaththul3d.kinematics.surface import part_vertex_ids, vertex_normals
 from tamaththul3d.schemas.hand_depth import CONTACT_CLASSES
 
 from .indices import SIDES
@@ -73,19 +78,19 @@ class DepthTargets:
 @dataclass(frozen=True)
 class ContactSurfaces:
     """Per frame and side (N, 2): the touching hand's sample points hand_points (N, 2, P, 3), offsets from its
-    own wrist; the touched surface's sample surface_points and its unit outward normals surface_normals
-    (N, 2, S, 3), offsets from its anchor (N, 2) (ANCHOR_ROOT: head or torso; ANCHOR_OTHER_WRIST: the other
-    hand); gap_std_m (N, 2) the gap's standard deviation at the table's focal length, NaN where the hand touches
-    nothing. Camera frame, m."""
+    own wrist; the touched surface's sample surface_points (N, 2, S, 3), offsets from its anchor (N, 2)
+    (ANCHOR_ROOT: head or torso; ANCHOR_OTHER_WRIST: the other hand); gap_std_m (N, 2) the gap's standard
+    deviation at the table's focal length, NaN where the hand touches nothing; radius_m: the finger radius
+    (`seen_over_gap`). Camera frame, m."""
     hand_points: np.ndarray
     surface_points: np.ndarray
-    surface_normals: np.ndarray
     anchor: np.ndarray
     gap_std_m: np.ndarray
+    radius_m: float
 
     def take(self, rows: np.ndarray) -> ContactSurfaces:
-        return ContactSurfaces(self.hand_points[rows], self.surface_points[rows], self.surface_normals[rows],
-                               self.anchor[rows], self.gap_std_m[rows])
+        return ContactSurfaces(self.hand_points[rows], self.surface_points[rows], self.anchor[rows],
+                               self.gap_std_m[rows], self.radius_m)
 
 
 def read_depth_targets(hand_depth: pa.Table, head_offset_m: np.ndarray, size_std: float,
@@ -124,30 +129,60 @@ def ray_targets(position_m: torch.Tensor, ray_std_m: torch.Tensor, focal0_px: to
     return target, row
 
 
-def nearest_signed_gap(hand: torch.Tensor, surface: torch.Tensor, normals: torch.Tensor,
-                       ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(gap (...), direction (..., 3)): the smallest signed distance of the hand's points (..., P, 3) to a
-    surface sampled by points (..., S, 3) with unit outward normals (..., S, 3) (each hand point's nearest surface
-    point: outside the distance, inside minus the depth along its normal), and its gradient by the hand point
-    (the unit offset outside, the normal inside). NaN surface points are left out; gap NaN where none is finite."""
-    diff = hand[..., :, None, :] - surface[..., None, :, :]                              # (..., P, S, 3)
-    dist = torch.linalg.vector_norm(diff, dim=-1)
-    dist = torch.where(torch.isfinite(dist), dist, torch.full((), float("inf"), dtype=dist.dtype))
-    near = dist.argmin(-1, keepdim=True)                                                 # (..., P, 1)
-    d = torch.take_along_dim(dist, near, -1)[..., 0]
-    offset = torch.take_along_dim(diff, near[..., None], -2)[..., 0, :]                  # (..., P, 3)
-    normal = torch.take_along_dim(normals[..., None, :, :].expand(diff.shape), near[..., None], -2)[..., 0, :]
-    along = (offset * normal).sum(-1)
-    signed = torch.where(along < 0, along, d)
-    best = signed.argmin(-1, keepdim=True)                                               # (..., 1)
-    gap = torch.take_along_dim(signed, best, -1)[..., 0]
-    inside = torch.take_along_dim(along, best, -1)[..., 0] < 0
-    off = torch.take_along_dim(offset, best[..., None], -2)[..., 0, :]
-    nrm = torch.take_along_dim(normal, best[..., None], -2)[..., 0, :]
-    direction = torch.where(inside[..., None], nrm, off / torch.linalg.vector_norm(off, dim=-1, keepdim=True)
-                            .clamp_min(1e-12))
-    gap = torch.where(torch.isfinite(gap), gap, torch.full((), float("nan"), dtype=gap.dtype))
-    return gap, torch.nan_to_num(direction)
+def wrist_targets(hand_m: torch.Tensor, hand_ray_std_m: torch.Tensor, head_m: torch.Tensor,
+                  head_ray_std_m: torch.Tensor, avatar_head_depth_m: torch.Tensor, focal0_px: torch.Tensor,
+                  focal_px: torch.Tensor, size_std: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(target (..., 3) m, row (..., 3) 1/m): the wrists' ray targets relative to the head where the frame has a
+    head estimate, else at the fit's focal length (`ray_targets`).
+
+    Relative to the head: the hand's and the face's depths share the focal length and the scene's scale, so their
+    ratio is what the image measures best; the table's hand position scaled about the camera centre by the
+    avatar's head depth over the table's head depth, c = z_avatar / z_head (which leaves its pixel where it is),
+    is the target, and s^2 = (c ray_std)^2 + (z' head_ray_std / z_head)^2 + 2 (size_std z')^2 (the hand's and the
+    face's metric sizes each off by size_std). The avatar's head then keeps the depth its torso's 2D size gives it
+    and the arms reach to where the image puts the hands relative to it.
+    hand_m (..., 3), hand_ray_std_m (...) at focal0_px; head_m (..., 3), head_ray_std_m (...) the table's head;
+    avatar_head_depth_m (...) the avatar's head joint's depth; focal_px (...) the fit's; shapes broadcast."""
+    absolute, abs_row = ray_targets(hand_m, hand_ray_std_m, focal0_px, focal_px, size_std)
+    z_head = head_m[..., 2]
+    scale = avatar_head_depth_m / z_head
+    target = scale[..., None] * hand_m
+    z = target[..., 2]
+    std2 = (scale * hand_ray_std_m) ** 2 + (z * head_ray_std_m / z_head) ** 2 + 2.0 * (size_std * z) ** 2
+    ok = (torch.isfinite(target).all(-1) & torch.isfinite(std2) & (std2 > 0) & (z > 0) & (z_head > 0)
+          & torch.isfinite(avatar_head_depth_m))
+    zero = torch.zeros((), dtype=target.dtype)
+    norm = torch.linalg.vector_norm(torch.where(ok[..., None], target, zero), dim=-1, keepdim=True).clamp_min(1e-9)
+    row = torch.where(ok[..., None], target / norm / torch.sqrt(torch.where(ok, std2, 1.0))[..., None], abs_row)
+    return torch.where(ok[..., None], target, absolute), row
+
+
+def seen_over_gap(hand: torch.Tensor, surface: torch.Tensor, radius_m: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(gap (...) m, direction (..., 3)): how far behind the hand's nearest-to-touching point the surface it is
+    seen over lies, along that point's viewing ray, and the gap's derivative by that point (minus its ray).
+
+    hand (..., P, 3), surface (..., S, 3) m camera frame (NaN: absent). Each hand point is seen over the surface
+    point nearest its ray; its gap is that surface point's depth along the ray minus its own (> 0: the hand is in
+    front). Of the hand points seen over the surface (one within radius_m of their ray; all of them where none
+    is), the smallest gap decides: the point that touches first as the hand moves back, and whose penetration
+    (gap < 0) the same row undoes. NaN where nothing is finite."""
+    u = hand / torch.linalg.vector_norm(hand, dim=-1, keepdim=True).clamp_min(1e-9)      # (..., P, 3)
+    rel = surface[..., None, :, :] - hand[..., :, None, :]                              # (..., P, S, 3)
+    along = (rel * u[..., :, None, :]).sum(-1)                                           # (..., P, S)
+    lateral = torch.linalg.vector_norm(rel - along[..., None] * u[..., :, None, :], dim=-1)
+    inf = torch.full((), float("inf"), dtype=hand.dtype)
+    lateral = torch.where(torch.isfinite(lateral), lateral, inf)
+    near = lateral.argmin(-1, keepdim=True)
+    lat = torch.take_along_dim(lateral, near, -1)[..., 0]                               # (..., P)
+    gap = torch.take_along_dim(along, near, -1)[..., 0]
+    seen = lat <= radius_m
+    candidates = torch.where(seen.any(-1, keepdim=True), seen, torch.isfinite(lat))
+    score = torch.where(candidates & torch.isfinite(gap), gap, inf)
+    best = score.argmin(-1, keepdim=True)
+    out = torch.take_along_dim(score, best, -1)[..., 0]
+    direction = -torch.take_along_dim(u, best[..., None], -2)[..., 0, :]
+    out = torch.where(torch.isfinite(out), out, torch.full((), float("nan"), dtype=out.dtype))
+    return out, torch.nan_to_num(direction)
 
 
 #: Sample sizes of a contact (`contact_surfaces`): the hand's vertices seen nearest the touched surface in the
@@ -159,19 +194,20 @@ CONTACT_SURFACE_POINTS = 128
 
 def contact_surfaces(vertices: np.ndarray, joints: np.ndarray, transl: np.ndarray, faces: np.ndarray,
                      part_ids: dict[str, np.ndarray], codes: np.ndarray, gap_std_m: np.ndarray, focal: np.ndarray,
-                     principal: np.ndarray, wrist_joints: tuple[int, int]) -> ContactSurfaces:
+                     principal: np.ndarray, wrist_joints: tuple[int, int], radius_m: float) -> ContactSurfaces:
     """The contact samples (`ContactSurfaces`) of frames whose hands touch something.
 
     vertices (N, V, 3), joints (N, 55, 3) m camera frame: the avatar's mesh and joints (transl (N, 3) included);
     faces (F, 3); part_ids: `kinematics.surface.part_vertex_ids` (head, torso, left_hand, right_hand); codes
     (N, 2) int into CONTACT_CLASSES (none, face, hand, body); gap_std_m (N, 2) the table's gap std; focal,
-    principal (N, 2) px; wrist_joints: the left and right wrist joints' indices. Frames and sides that touch
+    principal (N, 2) px; wrist_joints: the left and right wrist joints' indices; radius_m: the finger radius.
+    Frames and sides that touch
     nothing get NaN. The touched surface's sample keeps only vertices that face the camera (the side of it the
     hand is seen over)."""
     n = len(vertices)
     hp, sp = CONTACT_HAND_POINTS, CONTACT_SURFACE_POINTS
     out = ContactSurfaces(np.full((n, 2, hp, 3), np.nan), np.full((n, 2, sp, 3), np.nan),
-                          np.full((n, 2, sp, 3), np.nan), np.zeros((n, 2), np.int64), np.full((n, 2), np.nan))
+                          np.zeros((n, 2), np.int64), np.full((n, 2), np.nan), radius_m)
     if n == 0:
         return out
     normals = vertex_normals(torch.from_numpy(np.asarray(vertices, np.float64)), faces).numpy()
@@ -198,8 +234,31 @@ def contact_surfaces(vertices: np.ndarray, joints: np.ndarray, transl: np.ndarra
                 near_h = hand_ids[np.argsort(d2.min(1))[:hp]]
                 anchor = joints[row, wrist_joints[1 - k]] if part is None else transl[row]
                 out.surface_points[row, k, :len(near_s)] = v[near_s] - anchor
-                out.surface_normals[row, k, :len(near_s)] = nrm[near_s]
                 out.hand_points[row, k, :len(near_h)] = v[near_h] - joints[row, wrist_joints[k]]
                 out.anchor[row, k] = ANCHOR_ROOT if part is not None else ANCHOR_OTHER_WRIST
                 out.gap_std_m[row, k] = gap_std_m[row, k]
     return out
+
+
+def touching_surfaces(body_model: Any, params: dict[str, np.ndarray], hand_depth: pa.Table, focal: np.ndarray,
+                      principal: np.ndarray, radius_m: float) -> ContactSurfaces | None:
+    """`contact_surfaces` of the avatar `params` (SMPL-X parameters in the table layout, N rows, transl included)
+    on the frames the hand_depth table classifies as touching; the mesh forward only there. None where no hand
+    touches anything. body_model: a `kinematics.body_model.BodyModel`; focal, principal (N, 2) px; radius_m:
+    `[depth] finger_radius_m`."""
+    codes = contact_codes(hand_depth)
+    gap_std = np.stack([schemas.column_to_numpy(hand_depth, f"{s}_contact_gap_std_m", np.float64) for s in SIDES], 1)
+    touching = np.flatnonzero(((codes > 0) & np.isfinite(gap_std)).any(1))
+    if not touching.size:
+        return None
+    rows = {k: np.asarray(v)[touching].reshape(len(touching), -1) for k, v in params.items()}
+    vertices, joints = body_model.mesh_forward(rows, dtype=torch.float64)
+    part = contact_surfaces(vertices.numpy(), joints.numpy(), rows["transl"], np.asarray(body_model.faces),
+                            part_vertex_ids(body_model), codes[touching], gap_std[touching], focal[touching],
+                            principal[touching], (L_WRIST, R_WRIST), radius_m)
+    n = len(codes)
+    full = ContactSurfaces(*(np.full((n,) + a.shape[1:], np.nan) for a in (part.hand_points, part.surface_points)),
+                           np.zeros((n, 2), np.int64), np.full((n, 2), np.nan), radius_m)
+    for name in ("hand_points", "surface_points", "anchor", "gap_std_m"):
+        getattr(full, name)[touching] = getattr(part, name)
+    return full

@@ -97,7 +97,9 @@ def stacked_residuals(problem, x: torch.Tensor) -> torch.Tensor:
     seg = torch.from_numpy(problem.segment)
     parts = [r_pose.reshape(-1), r_hand.reshape(-1)]
     if problem.depth_row is not None:
-        parts.append(((chain["wrist"] - problem.depth_target) * problem.depth_row).sum(-1).reshape(-1))
+        # whitened, then over s: one standard deviation costs what one pixel does
+        parts.append((((chain["wrist"] - problem.depth_target) * problem.depth_row).sum(-1)
+                      / problem.cam[:, :1]).reshape(-1))
     stencils = problem.stencils or {}
     for k, lam in enumerate(problem.lambdas):
         if lam > 0:
