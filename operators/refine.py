@@ -30,8 +30,10 @@ operators/fit/arm_fit.py) frees the collars too (the shoulder joints move), take
 hand landmarks as targets and, under the perspective camera, the root's position, the camera's scale and one focal
 length per video, solved by batched Levenberg-Marquardt; with `refine.estimate_shape` also one shape step per video,
 because no rotation makes a bone the length the image shows. The wrist's global rotation and the zero wrist twist are
-kept exactly in all three (the forearm re-solve). The measurements that chose these defaults are in
-docs/decisions.md (benchmarks/integration.py, benchmarks/realvideo.py).
+kept exactly in all three (the forearm re-solve). With the depth operator's `hand_depth` table (an optional
+input) and the perspective camera, `arms` also takes each wrist's depth along its viewing ray and each touching
+hand's contact as whitened rows (operators/fit/depth_terms.py, docs/depth_and_contact.md). The measurements that
+chose these defaults are in docs/decisions.md (benchmarks/integration.py, benchmarks/realvideo.py).
 """
 from __future__ import annotations
 

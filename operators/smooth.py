@@ -8,7 +8,9 @@
    the wrist twist stays anatomical;
 2. `arm_image_pass` (`smooth.image_pass`): the shoulders and elbows of all frames refitted to the 2D evidence the
    refinement used, with the temporal penalty on the joint positions (operators/fit/arm_pass.py), because the arm
-   composed of separately smoothed rotations drifts off the image;
+   composed of separately smoothed rotations drifts off the image; with the depth operator's `hand_depth` table
+   (an optional input) also the wrists' depths along their rays and the touching hands' contacts, as the
+   refinement takes them (`arm_pass_depth`, operators/fit/depth_terms.py);
 3. `finger_pass` (`smooth.finger_pass`): each hand's MCP and PIP rotations refitted to the hand landmarks at each
    video's measured noise, with the smoother's own motion prior (operators/fit/finger_pass.py), because a smoother
    with the same weight in every direction smooths away the handshapes the image pins down.

@@ -188,3 +188,17 @@ def test_per_landmark_weights_equal_to_the_hands_change_nothing():
     w = np.full((n, 21), 0.8)
     w[:, 8] = 0.0
     assert finger_pass_cost(*args[:-1], moved, w, *tail) == pytest.approx(finger_pass_cost(*args, w, *tail))
+
+
+def test_the_arm_fit_with_per_landmark_weights_equal_to_the_hands_is_the_same_fit(body_model):
+    params, rest, joints = _scene(body_model, n=4, depth=0.9)
+    focal, n = 600.0, 4
+    pose_uv, hand_uv = _targets(joints, "perspective", focal / params["transl"][:, 2], focal, CENTRE)
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a, np.float64))                 # noqa: E731
+    fits = [af.fit_arm_chains(
+        t(params["global_orient"]), t(params["body_pose"]), t(rest), t(params["transl"]),
+        t(focal / params["transl"][:, 2]), t(np.tile(CENTRE, (n, 1))), t(np.full(n, focal)), "perspective", pose_uv,
+        np.full((n, 6), 0.9), hand_uv, w, ac.hand_offsets(joints), np.zeros(n, np.int64), np.array([focal]),
+        arm_weights(iterations=5)) for w in (np.full((n, 2), 0.7), np.full((n, 2, 16), 0.7))]
+    for key in ("body_pose", "transl", "focal"):
+        np.testing.assert_array_equal(fits[0][key], fits[1][key])
