@@ -52,8 +52,9 @@ def test_penetration_p95_within_5_mm_on_every_clip(contact):
     assert all(v <= 5.0 for v in p95.values()), p95
 
 
-@pytest.mark.xfail(strict=True, reason="the avatar's hand floats in front of the face: median 199 mm on the "
-                                       "labelled chin frames after smoothing (docs/depth_and_contact.md)")
+@pytest.mark.xfail(strict=True, reason="the avatar's hand floats in front of the face: median 180 mm on the "
+                                       "labelled chin frames after smoothing, with the depth targets at the 2D "
+                                       "rows' exchange (docs/depth_and_contact.md, part 2)")
 def test_hand_head_distance_on_the_labelled_chin_frames_within_30_mm(contact, default_runs_on_shared_clips):
     clip, side, first, last = LABELLED
     frames = default_runs_on_shared_clips[clip]["smoothed"].column("frame_index").to_numpy()

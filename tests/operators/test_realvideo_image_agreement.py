@@ -126,8 +126,8 @@ def test_floor_hand_joints_within_0_15_hand_sizes(figures, clip):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 9 floor not met yet on every clip (in-frame keypoints: "
-                                       "asl_house left wrist 3.6 %, right elbow 2.8 %, asl_wrong_what right wrist "
-                                       "3.4 %, selfie_signing right wrist 3.3 %: the two detectors' wrists 2.9-4.8 "
+                                       "asl_house left wrist 3.6 %, right elbow 3.0 %, asl_wrong_what right wrist "
+                                       "3.5 %, selfie_signing right wrist 3.3 %: the two detectors' wrists 2.9-4.8 "
                                        "% of the box apart, and the upper arms' reach; issue 9 note)")
 def test_floor_every_arm_joint_within_2_5_percent_of_the_box(figures):
     worst = {}
@@ -138,7 +138,7 @@ def test_floor_every_arm_joint_within_2_5_percent_of_the_box(figures):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 10 bound not met yet on selfie_signing (right hand "
-                                       "6.2 -> 10.5 px, right elbow 3.8 -> 5.7 px); the other clips hold it (see "
+                                       "6.2 -> 10.5 px, right elbow 3.7 -> 5.6 px); the other clips hold it (see "
                                        "the issue 9 note)")
 def test_smoothing_keeps_the_image_fit_within_10_percent(figures):
     bad = []
