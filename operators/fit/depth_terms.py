@@ -7,11 +7,12 @@ enters a fit as the whitened residual along its ray,
 
     r = (x - D p) . u / s,     u = D p / |D p|,     s^2 = (k ray_std)^2 + (size_std z)^2,
 
-with x the avatar's point (the wrist joint, or the head joint), ray_std the table's standard deviation along the
-ray and size_std x depth the error of the metric model's size, which no residual of the depth fit shows
-(`[depth] size_std`, one source). Across the ray the table says what the 2D rows already say, so only the
-component along it counts. r is in standard deviations: it goes into the normal equations as it is, with no
-weight of its own.
+with x the avatar's wrist joint, ray_std the table's standard deviation along the ray and size_std x depth the
+error of the metric model's size, which no residual of the depth fit shows (`[depth] size_std`, one source).
+Across the ray the table says what the 2D rows already say, so only the component along it counts. Where the
+frame has a head estimate the target is taken relative to the head instead (`wrist_targets`): the depth ratio,
+which does not depend on the focal length. r is in standard deviations, with no weight of its own; each fit
+takes it at the exchange its 2D rows make (one standard deviation costs what one pixel does).
 
 Contact. Where the table classifies a hand as touching (`face`, `hand`, `body`), the hand is brought onto the
 surface it is seen over (the head, the other hand, the torso): the residual is the depth gap, along the viewing
