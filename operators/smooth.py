@@ -8,7 +8,9 @@
    the wrist twist stays anatomical;
 2. `arm_image_pass` (`smooth.image_pass`): the shoulders and elbows of all frames refitted to the 2D evidence the
    refinement used, with the temporal penalty on the joint positions (operators/fit/arm_pass.py), because the arm
-   composed of separately smoothed rotations drifts off the image;
+   composed of separately smoothed rotations drifts off the image; with the depth operator's `hand_depth` table
+   (an optional input) also the wrists' depths along their rays and the touching hands' contacts, as the
+   refinement takes them (`arm_pass_depth`, operators/fit/depth_terms.py);
 3. `finger_pass` (`smooth.finger_pass`): each hand's MCP and PIP rotations refitted to the hand landmarks at each
    video's measured noise, with the smoother's own motion prior (operators/fit/finger_pass.py), because a smoother
    with the same weight in every direction smooths away the handshapes the image pins down.
@@ -50,6 +52,7 @@ import numpy as np
 import pyarrow as pa
 import torch
 from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
+from tamaththul3d.kinematics.skeleton import HEAD
 
 from tamaththul3d import schemas
 from tamaththul3d.settings import opt
@@ -66,7 +69,9 @@ from .backends.hand_ik import hand_skeleton
 from .base import GeometryOperator, OperatorContext
 from .fit.arm_chain import arm_rest_bones, hand_offsets, wrist_glob_rotmats
 from .fit.arm_pass import image_consistency_pass
+from .depth import DepthConfig
 from .fit.camera import DEFAULT_CAMERA, table_camera
+from .fit.depth_terms import ANCHOR_OTHER_WRIST, read_depth_targets, touching_surfaces, wrist_targets
 from .fit.evidence import hand_supervision, hand_targets, hand_targets_at_scale, landmark_targets
 from .fit.finger_pass import finger_image_pass, hand_points
 from .fit.indices import HAND21_FROM_MEDIAPIPE, HAND_JOINTS, SIDES
@@ -172,14 +177,19 @@ class SmoothSettings:
     full_hand_targets: bool
     weight_hand_2d: float
     min_hand_score: float
+    depth_size_std: float
+    depth_finger_radius_m: float
 
     @classmethod
     def from_config(cls, s: SmoothConfig | None = None, align: AlignConfig | None = None,
-                    refine: RefineConfig | None = None, camera: str | None = None) -> SmoothSettings:
+                    refine: RefineConfig | None = None, camera: str | None = None,
+                    depth: DepthConfig | None = None) -> SmoothSettings:
         """The [smooth] section, plus align's forearm method, twist limit and hand score threshold (the forearm
-        re-solve), refine's 2D targets (the image pass re-uses them) and the run's camera model ([body] camera);
-        each one's default when None."""
+        re-solve), refine's 2D targets (the image pass re-uses them), the run's camera model ([body] camera) and
+        the [depth] section's size std and finger radius (the depth and contact targets); each one's default when
+        None."""
         s = s if s is not None else SmoothConfig()
+        depth = depth if depth is not None else DepthConfig()
         align = align if align is not None else AlignConfig()
         camera = camera if camera is not None else DEFAULT_CAMERA
         r = refine if refine is not None else RefineConfig()
@@ -197,7 +207,8 @@ class SmoothSettings:
                    min_keypoint_confidence=r.min_keypoint_confidence, off_image_keypoints=r.off_image_keypoints,
                    hand_targets=r.joints in ("shoulders_elbows", "arms"),
                    full_hand_targets=r.joints == "arms",
-                   weight_hand_2d=r.weight_hand_2d, min_hand_score=align.min_hand_score)
+                   weight_hand_2d=r.weight_hand_2d, min_hand_score=align.min_hand_score,
+                   depth_size_std=depth.size_std, depth_finger_radius_m=depth.finger_radius_m)
 
     @property
     def body_lambdas(self) -> np.ndarray:
@@ -372,6 +383,7 @@ class Shard:
     use_wrist: torch.Tensor | None = None
     transl_cam: np.ndarray | None = None
     noise_scale: dict[str, np.ndarray] | None = None
+    hand_depth: pa.Table | None = None
 
     @property
     def num_frames(self) -> int:
@@ -400,7 +412,8 @@ def smoothing_passes(settings: SmoothSettings, keypoints: pa.Table | None,
 
 def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, settings: SmoothSettings,
                   keypoints: pa.Table | None = None, hands: pa.Table | None = None,
-                  weights: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+                  weights: dict[str, np.ndarray] | None = None,
+                  hand_depth: pa.Table | None = None) -> dict[str, Any]:
     """The columns of the `smoothed` table (the operator's work, callable without an operator): the shard's
     segments and weights (`prepare_shard`), then each of `smoothing_passes` in turn.
 
@@ -408,9 +421,11 @@ def smooth_tables(refined: pa.Table, detections: pa.Table, body_model: Any, sett
     (GROUPS), e.g. weights that follow the image evidence; 0 marks a frame without evidence for that group. The
     "body" group's zeros also decide the gaps (filled, or cut and passed through when longer than max_gap_s).
     keypoints, hands: the 2D evidence of the image passes (`smoothing_passes`; hands: arm targets only with
-    `settings.hand_targets`).
+    `settings.hand_targets`). hand_depth: the depth operator's table, whose wrist depths the arm image pass takes
+    as targets along their rays under the perspective camera (operators/fit/depth_terms.py).
     """
     shard = prepare_shard(refined, detections, body_model, settings, keypoints, hands, weights)
+    shard.hand_depth = hand_depth
     for smoothing_pass in smoothing_passes(settings, keypoints, hands):
         smoothing_pass(shard)
     return shard_columns(shard)
@@ -519,13 +534,50 @@ def arm_image_pass(shard: Shard) -> None:
     else:
         hand_t, hand_w = hand_supervision(hands if settings.hand_targets else None, refined, cam,
                                           settings.min_hand_score)
+    rays, contact = None, None
+    if shard.hand_depth is not None and settings.camera == "perspective":
+        rays, contact = arm_pass_depth(shard)
     shard.body_pose, wrist_targets = image_consistency_pass(
         shard.global_orient, shard.body_pose, shard.rest, torch.from_numpy(shard.transl_cam[:, :3]),
         torch.from_numpy(cam), kp, conf, hand_t, hand_w, shard.wrist_targets, shard.shard_seg, shard.lambdas["body"],
         settings.weight_hand_2d, settings.image_pass_iterations, settings.image_pass_temporal_scale,
         *(torch.from_numpy(a) for a in table_camera(refined)[1:]), settings.camera, offsets,
-        fit_wrists=settings.full_hand_targets, stencils=shard.stencils)
+        fit_wrists=settings.full_hand_targets, stencils=shard.stencils, depth_rays=rays, contact=contact)
     shard.realign(wrist_targets)
+
+
+def arm_pass_depth(shard: Shard) -> tuple[tuple[torch.Tensor, torch.Tensor], dict[str, torch.Tensor] | None]:
+    """The arm image pass's 3D rows from the shard's hand_depth table (operators/fit/depth_terms.py): the wrists'
+    ray targets (target, row) (N, 2, 3) (`wrist_targets`: relative to the avatar's head as the Whittaker pass
+    left it, at the refined table's focal length where a frame has no head estimate), and the touching hands'
+    contact samples of that avatar (`ArmPassProblem.contact`), or None where no hand touches anything."""
+    n, refined, settings = shard.num_frames, shard.refined, shard.settings
+    _, focal, principal = table_camera(refined)
+    transl = shard.transl_cam[:, :3]
+    params = {"global_orient": shard.global_orient.numpy(), "body_pose": shard.body_pose.numpy().reshape(n, 63),
+              "transl": transl, **{name: np.asarray(shard.columns[name], np.float64).reshape(n, -1) for name in (
+                  "jaw_pose", "leye_pose", "reye_pose", "left_hand_pose", "right_hand_pose", "betas", "expression")}}
+    rotmats = shard.body_model.full_pose_rotmats(*(torch.from_numpy(params[k]) for k in (
+        "global_orient", "body_pose", "jaw_pose", "left_hand_pose", "right_hand_pose", "leye_pose", "reye_pose")))
+    head_z = shard.body_model.joints_forward(rotmats, shard.rest)[1][:, HEAD, 2] + torch.from_numpy(transl[:, 2])
+    d = read_depth_targets(shard.hand_depth, np.zeros((n, 3)), settings.depth_size_std)
+    t = torch.from_numpy
+    target, row = wrist_targets(t(d.hand_position_m), t(d.hand_ray_std_m), t(d.head_position_m)[:, None],
+                                   t(d.head_ray_std_m)[:, None], head_z[:, None], t(d.focal_px)[:, None],
+                                   t(focal[:, :1]), settings.depth_size_std)
+    surfaces = touching_surfaces(shard.body_model, params, shard.hand_depth, focal, principal,
+                                 settings.depth_finger_radius_m)
+    if surfaces is None:
+        return (target, row), None
+    other = t(surfaces.anchor == ANCHOR_OTHER_WRIST)
+    points = t(surfaces.surface_points)
+    # Head and torso samples are offsets from the root, which the pass keeps: camera-frame points.
+    points = torch.where(other[..., None, None], points, points + t(transl)[:, None, None])
+    std = t(focal[:, 0] / d.focal_px)[:, None] * t(surfaces.gap_std_m)
+    inv = torch.where(torch.isfinite(std) & (std > 0), 1.0 / std, torch.zeros((), dtype=std.dtype))
+    contact = {"hand": t(surfaces.hand_points), "surface": points, "other": other, "inv_std": inv,
+               "radius": torch.tensor(surfaces.radius_m, dtype=torch.float64)}
+    return (target, row), contact
 
 
 def finger_pass(shard: Shard) -> None:
@@ -544,9 +596,10 @@ def finger_pass(shard: Shard) -> None:
     cam_t = torch.from_numpy(cam)
     transl = torch.from_numpy(shard.transl_cam[:, :3])
     for k, side in enumerate(SIDES):
-        w = weights[:, k]
+        w = weights[:, k]                                                               # (N, 21) per landmark
+        seen = w.max(-1) > 0
         # Only the segments that hold landmarks of this hand: elsewhere the pass would return its start.
-        rows = np.flatnonzero(np.isin(shard.shard_seg, shard.shard_seg[w > 0]))
+        rows = np.flatnonzero(np.isin(shard.shard_seg, shard.shard_seg[seen]))
         if not rows.size:
             continue
         tree = list(HAND_JOINTS[side])
@@ -561,7 +614,7 @@ def finger_pass(shard: Shard) -> None:
             # avatar hand's 2D size, as the arm pass does (evidence.hand_targets_at_scale).
             _, pts = hand_points(full, wrist_glob, wrist_pos, rest21)
             lm = hand_targets_at_scale(lm[:, None], (pts - wrist_pos[:, None])[:, None], cam_t[rows, 0])[:, 0]
-        noise = landmark_noise_hand_sizes(targets[rows, k], w[rows] > 0, shard.vids[rows], shard.times[rows])
+        noise = landmark_noise_hand_sizes(targets[rows, k], seen[rows], shard.vids[rows], shard.times[rows])
         reference = math.radians(settings.hand_reference_noise_deg)
         mu = shard.lambdas[f"{side}_hand"] / reference ** 2 * settings.finger_pass_temporal_scale
         estimate = torch.from_numpy(shard.params[f"{side}_hand_pose"][rows].reshape(-1, 15, 3) + shard.means[side])
@@ -611,20 +664,21 @@ class SmoothOperator(GeometryOperator):
     name = "smooth"
     inputs = ("refined", "detections")
     #: The 2D evidence of the final image-consistency pass (smooth.image_pass).
-    optional_inputs = ("keypoints", "hands")
+    optional_inputs = ("keypoints", "hands", "hand_depth")
     output = "smoothed"
     config_section = "smooth"
 
     def __init__(self, config: SmoothConfig, context: OperatorContext | None = None, *,
-                 align: AlignConfig | None = None, refine: RefineConfig | None = None):
+                 align: AlignConfig | None = None, refine: RefineConfig | None = None,
+                 depth: DepthConfig | None = None):
         super().__init__(config, context)
-        self.settings = SmoothSettings.from_config(config, align, refine, self.context.camera)
+        self.settings = SmoothSettings.from_config(config, align, refine, self.context.camera, depth)
         self.enabled = bool(config.enabled)
 
     @classmethod
     def from_run_config(cls, run_config: Any) -> SmoothOperator:
         return cls(run_config.smooth, OperatorContext.of(run_config), align=run_config.align,
-                   refine=run_config.refine)
+                   refine=run_config.refine, depth=run_config.depth)
 
     def identity(self) -> dict[str, Any]:
         return {"operator": self.name, "enabled": self.enabled, **self.settings.__dict__}
@@ -636,8 +690,9 @@ class SmoothOperator(GeometryOperator):
                                          "weight_jerk": 0.0, "image_pass_iterations": 0,
                                          "finger_pass_iterations": 0})
         refined, detections = inputs["refined"], inputs["detections"]
-        keypoints, hands = inputs.get("keypoints"), inputs.get("hands")
-        for name, table in (("keypoints", keypoints), ("hands", hands)):
+        keypoints, hands, hand_depth = inputs.get("keypoints"), inputs.get("hands"), inputs.get("hand_depth")
+        for name, table in (("keypoints", keypoints), ("hands", hands), ("hand_depth", hand_depth)):
             if table is not None:
                 check_same_keys(refined, table, "refined", name)
-        return smooth_tables(refined, detections, self._heavy_body_model, settings, keypoints, hands)
+        return smooth_tables(refined, detections, self._heavy_body_model, settings, keypoints, hands,
+                             hand_depth=hand_depth)

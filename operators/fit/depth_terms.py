@@ -1,0 +1,265 @@
+"""3D evidence of the fits: the depth operator's hand and head positions as whitened targets along their viewing
+rays, and the contact surfaces a touching hand is brought to (docs/depth_and_contact.md, part 2).
+
+Ray targets. The `hand_depth` table's positions p (camera frame, m) were solved with the focal length f_0; under
+the fit's own focal length f = k f_0 the point seen at the same pixel lies at D p, D = diag(1, 1, k). A target
+enters a fit as the whitened residual along its ray,
+
+    r = (x - D p) . u / s,     u = D p / |D p|,     s^2 = (k ray_std)^2 + (size_std z)^2,
+
+with x the avatar's wrist joint, ray_std the table's standard deviation along the ray and size_std x depth the
+error of the metric model's size, which no residual of the depth fit shows (`[depth] size_std`, one source).
+Across the ray the table says what the 2D rows already say, so only the component along it counts. Where the
+frame has a head estimate the target is taken relative to the head instead (`wrist_targets`): the depth ratio,
+which does not depend on the focal length. r is in standard deviations, with no weight of its own; each fit
+takes it at the exchange its 2D rows make (one standard deviation costs what one pixel does).
+
+Contact. Where the table classifies a hand as touching (`face`, `hand`, `body`), the hand is brought onto the
+surface it is seen over (the head, the other hand, the torso): the residual is the depth gap, along the viewing
+ray of the hand's point nearest to touching, between that point and the surface point seen behind it
+(`seen_over_gap`), over the gap's standard deviation (`*_contact_gap_std_m`, times k). Along the ray only, as
+the depth evidence it comes from: where the hand is in the image is the 2D rows' to say. The gap is signed, so
+the same row pushes the touching point back out where it went in. Both surfaces are sampled by mesh vertices,
+so the touch is at gap 0 (the finger's radius is in the mesh; `[depth] finger_radius_m` is the reach across the
+ray within which a hand point counts as seen over the surface).
+The samples are offsets from the point they move with in the fits (the hand's from its wrist, whose global
+rotation the fits keep; the head's and torso's from the root; the other hand's from its wrist), fixed per frame.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import torch
+
+from tamaththul3d import schemas
+from tamaththul3d.kinematics.skeleton import L_WRIST, R_WRIST
+from tamaththul3d.kinematics.surface import part_vertex_ids, vertex_normals
+from tamaththul3d.schemas.hand_depth import CONTACT_CLASSES
+
+from .indices import SIDES
+
+#: Contact surfaces of `ContactSurfaces.anchor`: what a surface's sample moves with.
+ANCHOR_ROOT, ANCHOR_OTHER_WRIST = 0, 1
+
+
+@dataclass(frozen=True)
+class DepthTargets:
+    """The depth operator's estimates for the fits, per frame (N) and side (left, right).
+
+    hand_position_m (N, 2, 3) and head_position_m (N, 3) m camera frame at the focal length focal_px (N,) they were
+    solved with; hand_ray_std_m (N, 2), head_ray_std_m (N,) m along their rays; NaN where there is no estimate.
+    head_offset_m (N, 3) m: the avatar's head joint minus its root translation (camera frame; the arm fit moves the
+    head rigidly with the root). size_std: `[depth] size_std`. contact: the touching hands' surfaces, or None.
+    weight (N,): a frame's share of the evidence (1; the arm fit's shape pass lets a frame stand for several)."""
+    hand_position_m: np.ndarray
+    hand_ray_std_m: np.ndarray
+    head_position_m: np.ndarray
+    head_ray_std_m: np.ndarray
+    head_offset_m: np.ndarray
+    focal_px: np.ndarray
+    size_std: float
+    contact: ContactSurfaces | None = None
+    weight: np.ndarray | None = None
+
+    def take(self, rows: np.ndarray) -> DepthTargets:
+        """The targets of frames `rows` (an index array)."""
+        return DepthTargets(self.hand_position_m[rows], self.hand_ray_std_m[rows], self.head_position_m[rows],
+                            self.head_ray_std_m[rows], self.head_offset_m[rows], self.focal_px[rows], self.size_std,
+                            None if self.contact is None else self.contact.take(rows),
+                            None if self.weight is None else self.weight[rows])
+
+    def weighted(self, weight: np.ndarray) -> DepthTargets:
+        """The same targets with each frame standing for `weight` (N,) frames."""
+        return replace(self, weight=np.asarray(weight, np.float64))
+
+
+@dataclass(frozen=True)
+class ContactSurfaces:
+    """Per frame and side (N, 2): the touching hand's sample points hand_points (N, 2, P, 3), offsets from its
+    own wrist; the touched surface's sample surface_points (N, 2, S, 3), offsets from its anchor (N, 2)
+    (ANCHOR_ROOT: head or torso; ANCHOR_OTHER_WRIST: the other hand); gap_std_m (N, 2) the gap's standard
+    deviation at the table's focal length, NaN where the hand touches nothing; radius_m: the finger radius
+    (`seen_over_gap`). Camera frame, m."""
+    hand_points: np.ndarray
+    surface_points: np.ndarray
+    anchor: np.ndarray
+    gap_std_m: np.ndarray
+    radius_m: float
+
+    def take(self, rows: np.ndarray) -> ContactSurfaces:
+        return ContactSurfaces(self.hand_points[rows], self.surface_points[rows], self.anchor[rows],
+                               self.gap_std_m[rows], self.radius_m)
+
+
+def read_depth_targets(hand_depth: pa.Table, head_offset_m: np.ndarray, size_std: float,
+                       contact: ContactSurfaces | None = None) -> DepthTargets:
+    """`DepthTargets` from a hand_depth table (rows in the fit's order; schemas/hand_depth.py)."""
+    col = lambda name: schemas.column_to_numpy(hand_depth, name, np.float64)                   # noqa: E731
+    return DepthTargets(np.stack([col(f"{s}_hand_position_m") for s in SIDES], axis=1),
+                        np.stack([col(f"{s}_hand_ray_std_m") for s in SIDES], axis=1),
+                        col("head_position_m"), col("head_ray_std_m"), np.asarray(head_offset_m, np.float64),
+                        col("camera_focal_px")[:, 0], float(size_std), contact)
+
+
+def contact_codes(hand_depth: pa.Table) -> np.ndarray:
+    """(N, 2) int: each side's contact class, an index into CONTACT_CLASSES (0: none)."""
+    out = np.zeros((hand_depth.num_rows, 2), np.int64)
+    for k, side in enumerate(SIDES):
+        names = np.asarray(hand_depth.column(f"{side}_hand_contact").to_numpy(zero_copy_only=False), object)
+        for code, name in enumerate(CONTACT_CLASSES):
+            out[names == name, k] = code
+    return out
+
+
+def ray_targets(position_m: torch.Tensor, ray_std_m: torch.Tensor, focal0_px: torch.Tensor, focal_px: torch.Tensor,
+                size_std: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(target (..., 3) m, row (..., 3) 1/m): the table's position D p at the fit's focal length and u / s, so that
+    the whitened residual of a point x is (x - target) . row (module docstring). position_m (..., 3), ray_std_m
+    (...) at focal0_px (...); focal_px (...) the fit's. Both 0 where the estimate is missing (no term)."""
+    k = focal_px / focal0_px
+    target = torch.cat((position_m[..., :2], (k * position_m[..., 2])[..., None]), dim=-1)
+    std2 = (k * ray_std_m) ** 2 + (size_std * target[..., 2]) ** 2
+    ok = torch.isfinite(target).all(-1) & torch.isfinite(std2) & (std2 > 0) & (target[..., 2] > 0)
+    target = torch.where(ok[..., None], target, torch.zeros((), dtype=target.dtype))
+    norm = torch.linalg.vector_norm(target, dim=-1, keepdim=True).clamp_min(1e-9)
+    row = torch.where(ok[..., None], target / norm / torch.sqrt(torch.where(ok, std2, 1.0))[..., None],
+                      torch.zeros((), dtype=target.dtype))
+    return target, row
+
+
+def wrist_targets(hand_m: torch.Tensor, hand_ray_std_m: torch.Tensor, head_m: torch.Tensor,
+                  head_ray_std_m: torch.Tensor, avatar_head_depth_m: torch.Tensor, focal0_px: torch.Tensor,
+                  focal_px: torch.Tensor, size_std: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(target (..., 3) m, row (..., 3) 1/m): the wrists' ray targets relative to the head where the frame has a
+    head estimate, else at the fit's focal length (`ray_targets`).
+
+    Relative to the head: the hand's and the face's depths share the focal length and the scene's scale, so their
+    ratio is what the image measures best; the table's hand position scaled about the camera centre by the
+    avatar's head depth over the table's head depth, c = z_avatar / z_head (which leaves its pixel where it is),
+    is the target, and s^2 = (c ray_std)^2 + (z' head_ray_std / z_head)^2 + 2 (size_std z')^2 (the hand's and the
+    face's metric sizes each off by size_std). The avatar's head then keeps the depth its torso's 2D size gives it
+    and the arms reach to where the image puts the hands relative to it.
+    hand_m (..., 3), hand_ray_std_m (...) at focal0_px; head_m (..., 3), head_ray_std_m (...) the table's head;
+    avatar_head_depth_m (...) the avatar's head joint's depth; focal_px (...) the fit's; shapes broadcast."""
+    absolute, abs_row = ray_targets(hand_m, hand_ray_std_m, focal0_px, focal_px, size_std)
+    z_head = head_m[..., 2]
+    scale = avatar_head_depth_m / z_head
+    target = scale[..., None] * hand_m
+    z = target[..., 2]
+    std2 = (scale * hand_ray_std_m) ** 2 + (z * head_ray_std_m / z_head) ** 2 + 2.0 * (size_std * z) ** 2
+    ok = (torch.isfinite(target).all(-1) & torch.isfinite(std2) & (std2 > 0) & (z > 0) & (z_head > 0)
+          & torch.isfinite(avatar_head_depth_m))
+    zero = torch.zeros((), dtype=target.dtype)
+    norm = torch.linalg.vector_norm(torch.where(ok[..., None], target, zero), dim=-1, keepdim=True).clamp_min(1e-9)
+    row = torch.where(ok[..., None], target / norm / torch.sqrt(torch.where(ok, std2, 1.0))[..., None], abs_row)
+    return torch.where(ok[..., None], target, absolute), row
+
+
+def seen_over_gap(hand: torch.Tensor, surface: torch.Tensor, radius_m: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(gap (...) m, direction (..., 3)): how far behind the hand's nearest-to-touching point the surface it is
+    seen over lies, along that point's viewing ray, and the gap's derivative by that point (minus its ray).
+
+    hand (..., P, 3), surface (..., S, 3) m camera frame (NaN: absent). Each hand point is seen over the surface
+    point nearest its ray; its gap is that surface point's depth along the ray minus its own (> 0: the hand is in
+    front). Of the hand points seen over the surface (one within radius_m of their ray; all of them where none
+    is), the smallest gap decides: the point that touches first as the hand moves back, and whose penetration
+    (gap < 0) the same row undoes. NaN where nothing is finite."""
+    u = hand / torch.linalg.vector_norm(hand, dim=-1, keepdim=True).clamp_min(1e-9)      # (..., P, 3)
+    rel = surface[..., None, :, :] - hand[..., :, None, :]                              # (..., P, S, 3)
+    along = (rel * u[..., :, None, :]).sum(-1)                                           # (..., P, S)
+    lateral = torch.linalg.vector_norm(rel - along[..., None] * u[..., :, None, :], dim=-1)
+    inf = torch.full((), float("inf"), dtype=hand.dtype)
+    lateral = torch.where(torch.isfinite(lateral), lateral, inf)
+    near = lateral.argmin(-1, keepdim=True)
+    lat = torch.take_along_dim(lateral, near, -1)[..., 0]                               # (..., P)
+    gap = torch.take_along_dim(along, near, -1)[..., 0]
+    seen = lat <= radius_m
+    candidates = torch.where(seen.any(-1, keepdim=True), seen, torch.isfinite(lat))
+    score = torch.where(candidates & torch.isfinite(gap), gap, inf)
+    best = score.argmin(-1, keepdim=True)
+    out = torch.take_along_dim(score, best, -1)[..., 0]
+    direction = -torch.take_along_dim(u, best[..., None], -2)[..., 0, :]
+    out = torch.where(torch.isfinite(out), out, torch.full((), float("nan"), dtype=out.dtype))
+    return out, torch.nan_to_num(direction)
+
+
+#: Sample sizes of a contact (`contact_surfaces`): the hand's vertices seen nearest the touched surface in the
+#: image and the touched surface's vertices seen nearest the hand. A cost bound (the pair search is P x S per
+#: frame and iteration), not an accuracy one: the pair is re-chosen at every linearisation among them.
+CONTACT_HAND_POINTS = 64
+CONTACT_SURFACE_POINTS = 128
+
+
+def contact_surfaces(vertices: np.ndarray, joints: np.ndarray, transl: np.ndarray, faces: np.ndarray,
+                     part_ids: dict[str, np.ndarray], codes: np.ndarray, gap_std_m: np.ndarray, focal: np.ndarray,
+                     principal: np.ndarray, wrist_joints: tuple[int, int], radius_m: float) -> ContactSurfaces:
+    """The contact samples (`ContactSurfaces`) of frames whose hands touch something.
+
+    vertices (N, V, 3), joints (N, 55, 3) m camera frame: the avatar's mesh and joints (transl (N, 3) included);
+    faces (F, 3); part_ids: `kinematics.surface.part_vertex_ids` (head, torso, left_hand, right_hand); codes
+    (N, 2) int into CONTACT_CLASSES (none, face, hand, body); gap_std_m (N, 2) the table's gap std; focal,
+    principal (N, 2) px; wrist_joints: the left and right wrist joints' indices; radius_m: the finger radius.
+    Frames and sides that touch
+    nothing get NaN. The touched surface's sample keeps only vertices that face the camera (the side of it the
+    hand is seen over)."""
+    n = len(vertices)
+    hp, sp = CONTACT_HAND_POINTS, CONTACT_SURFACE_POINTS
+    out = ContactSurfaces(np.full((n, 2, hp, 3), np.nan), np.full((n, 2, sp, 3), np.nan),
+                          np.zeros((n, 2), np.int64), np.full((n, 2), np.nan), radius_m)
+    if n == 0:
+        return out
+    normals = vertex_normals(torch.from_numpy(np.asarray(vertices, np.float64)), faces).numpy()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        pixels = focal[:, None] * vertices[..., :2] / vertices[..., 2:] + principal[:, None]          # (N, V, 2)
+    surfaces = {1: "head", 2: None, 3: "torso"}
+    for k, side in enumerate(SIDES):
+        other = SIDES[1 - k]
+        hand_ids = part_ids[f"{side}_hand"]
+        for code, part in surfaces.items():
+            rows = np.flatnonzero((codes[:, k] == code) & np.isfinite(gap_std_m[:, k]))
+            if not rows.size:
+                continue
+            ids = part_ids[f"{other}_hand"] if part is None else part_ids[part]
+            for row in rows:          # one frame at a time: the (H, S) pixel distances of a frame are ~10 MB
+                v, nrm = vertices[row], normals[row]
+                facing = np.ones(len(ids), bool) if part is None else (nrm[ids] * v[ids]).sum(-1) < 0
+                if not facing.any():
+                    continue
+                surf_ids = ids[facing]
+                d2 = np.linalg.norm(pixels[row][hand_ids][:, None] - pixels[row][surf_ids][None], axis=-1)
+                d2 = np.nan_to_num(d2, nan=np.inf)
+                near_s = surf_ids[np.argsort(d2.min(0))[:sp]]
+                near_h = hand_ids[np.argsort(d2.min(1))[:hp]]
+                anchor = joints[row, wrist_joints[1 - k]] if part is None else transl[row]
+                out.surface_points[row, k, :len(near_s)] = v[near_s] - anchor
+                out.hand_points[row, k, :len(near_h)] = v[near_h] - joints[row, wrist_joints[k]]
+                out.anchor[row, k] = ANCHOR_ROOT if part is not None else ANCHOR_OTHER_WRIST
+                out.gap_std_m[row, k] = gap_std_m[row, k]
+    return out
+
+
+def touching_surfaces(body_model: Any, params: dict[str, np.ndarray], hand_depth: pa.Table, focal: np.ndarray,
+                      principal: np.ndarray, radius_m: float) -> ContactSurfaces | None:
+    """`contact_surfaces` of the avatar `params` (SMPL-X parameters in the table layout, N rows, transl included)
+    on the frames the hand_depth table classifies as touching; the mesh forward only there. None where no hand
+    touches anything. body_model: a `kinematics.body_model.BodyModel`; focal, principal (N, 2) px; radius_m:
+    `[depth] finger_radius_m`."""
+    codes = contact_codes(hand_depth)
+    gap_std = np.stack([schemas.column_to_numpy(hand_depth, f"{s}_contact_gap_std_m", np.float64) for s in SIDES], 1)
+    touching = np.flatnonzero(((codes > 0) & np.isfinite(gap_std)).any(1))
+    if not touching.size:
+        return None
+    rows = {k: np.asarray(v)[touching].reshape(len(touching), -1) for k, v in params.items()}
+    vertices, joints = body_model.mesh_forward(rows, dtype=torch.float64)
+    part = contact_surfaces(vertices.numpy(), joints.numpy(), rows["transl"], np.asarray(body_model.faces),
+                            part_vertex_ids(body_model), codes[touching], gap_std[touching], focal[touching],
+                            principal[touching], (L_WRIST, R_WRIST), radius_m)
+    n = len(codes)
+    full = ContactSurfaces(*(np.full((n,) + a.shape[1:], np.nan) for a in (part.hand_points, part.surface_points)),
+                           np.zeros((n, 2), np.int64), np.full((n, 2), np.nan), radius_m)
+    for name in ("hand_points", "surface_points", "anchor", "gap_std_m"):
+        getattr(full, name)[touching] = getattr(part, name)
+    return full
