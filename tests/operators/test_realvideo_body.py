@@ -14,7 +14,6 @@ towards MediaPipe's 2D landmarks in the image plane, so that the final joints re
 """
 from __future__ import annotations
 
-
 import numpy as np
 import pyarrow as pa
 import pytest

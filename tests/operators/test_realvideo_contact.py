@@ -8,7 +8,6 @@
 """
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 from shared_data import SHARED_CLIPS as CLIPS, realvideo_marks
@@ -45,7 +44,7 @@ def test_penetration_p95_within_5_mm_on_every_clip(contact):
     assert all(v <= 5.0 for v in p95.values()), p95
 
 
-@pytest.mark.xfail(strict=True, reason="the avatar's hand floats in front of the face: median 180 mm on the "
+@pytest.mark.xfail(strict=True, reason="the avatar's hand floats in front of the face: median 187 mm on the "
                                        "labelled chin frames after smoothing, with the depth targets at the 2D "
                                        "rows' exchange (docs/depth_and_contact.md, part 2)")
 def test_hand_head_distance_on_the_labelled_chin_frames_within_30_mm(contact, default_runs_on_shared_clips):

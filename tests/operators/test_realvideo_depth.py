@@ -9,7 +9,6 @@ benchmarks/hand_depth.py prints the figures (docs/depth_and_contact.md).
 """
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 

@@ -13,7 +13,6 @@ Checks what the pipeline finally delivers:
 """
 from __future__ import annotations
 
-
 import numpy as np
 import pyarrow as pa
 import pytest
