@@ -167,10 +167,14 @@ def seen_over_gap(hand: torch.Tensor, surface: torch.Tensor, radius_m: float) ->
     front). Of the hand points seen over the surface (one within radius_m of their ray; all of them where none
     is), the smallest gap decides: the point that touches first as the hand moves back, and whose penetration
     (gap < 0) the same row undoes. NaN where nothing is finite."""
+    # Pair quantities by matrix products, without the (..., P, S, 3) differences: along = u . (s - h),
+    # |s - h|^2 = |s|^2 + |h|^2 - 2 h . s, lateral^2 = |s - h|^2 - along^2 (clamped at 0 against rounding).
     u = hand / torch.linalg.vector_norm(hand, dim=-1, keepdim=True).clamp_min(1e-9)      # (..., P, 3)
-    rel = surface[..., None, :, :] - hand[..., :, None, :]                              # (..., P, S, 3)
-    along = (rel * u[..., :, None, :]).sum(-1)                                           # (..., P, S)
-    lateral = torch.linalg.vector_norm(rel - along[..., None] * u[..., :, None, :], dim=-1)
+    surface_t = surface.transpose(-1, -2)                                                # (..., 3, S)
+    along = u @ surface_t - (u * hand).sum(-1, keepdim=True)                             # (..., P, S)
+    dist2 = ((surface * surface).sum(-1)[..., None, :] + (hand * hand).sum(-1, keepdim=True)
+             - 2.0 * (hand @ surface_t))
+    lateral = torch.sqrt((dist2 - along * along).clamp_min(0.0))
     inf = torch.full((), float("inf"), dtype=hand.dtype)
     lateral = torch.where(torch.isfinite(lateral), lateral, inf)
     near = lateral.argmin(-1, keepdim=True)
@@ -191,6 +195,22 @@ def seen_over_gap(hand: torch.Tensor, surface: torch.Tensor, radius_m: float) ->
 #: frame and iteration), not an accuracy one: the pair is re-chosen at every linearisation among them.
 CONTACT_HAND_POINTS = 64
 CONTACT_SURFACE_POINTS = 128
+
+
+def nearest_pixel_distances(a_px: np.ndarray, b_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(b_to_a (B,), a_to_b (A,)) px: each point of b's image distance to the nearest finite point of a, and each
+    point of a's to the nearest finite point of b (inf for a non-finite point, or where the other set has none).
+    a_px (A, 2), b_px (B, 2) px. KD-trees, so the A x B distances are never formed."""
+    from scipy.spatial import cKDTree
+
+    def nearest(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
+        out = np.full(len(queries), np.inf)
+        ok_p, ok_q = np.isfinite(points).all(-1), np.isfinite(queries).all(-1)
+        if ok_p.any() and ok_q.any():
+            out[ok_q] = cKDTree(points[ok_p]).query(queries[ok_q])[0]
+        return out
+
+    return nearest(a_px, b_px), nearest(b_px, a_px)
 
 
 def contact_surfaces(vertices: np.ndarray, joints: np.ndarray, transl: np.ndarray, faces: np.ndarray,
@@ -223,16 +243,15 @@ def contact_surfaces(vertices: np.ndarray, joints: np.ndarray, transl: np.ndarra
             if not rows.size:
                 continue
             ids = part_ids[f"{other}_hand"] if part is None else part_ids[part]
-            for row in rows:          # one frame at a time: the (H, S) pixel distances of a frame are ~10 MB
+            for row in rows:          # one frame at a time: a KD-tree per frame and part
                 v, nrm = vertices[row], normals[row]
                 facing = np.ones(len(ids), bool) if part is None else (nrm[ids] * v[ids]).sum(-1) < 0
                 if not facing.any():
                     continue
                 surf_ids = ids[facing]
-                d2 = np.linalg.norm(pixels[row][hand_ids][:, None] - pixels[row][surf_ids][None], axis=-1)
-                d2 = np.nan_to_num(d2, nan=np.inf)
-                near_s = surf_ids[np.argsort(d2.min(0))[:sp]]
-                near_h = hand_ids[np.argsort(d2.min(1))[:hp]]
+                to_hand, to_surface = nearest_pixel_distances(pixels[row][hand_ids], pixels[row][surf_ids])
+                near_s = surf_ids[np.argsort(to_hand)[:sp]]
+                near_h = hand_ids[np.argsort(to_surface)[:hp]]
                 anchor = joints[row, wrist_joints[1 - k]] if part is None else transl[row]
                 out.surface_points[row, k, :len(near_s)] = v[near_s] - anchor
                 out.hand_points[row, k, :len(near_h)] = v[near_h] - joints[row, wrist_joints[k]]

@@ -138,6 +138,59 @@ def test_seen_over_gap_is_the_depth_behind_the_point_nearest_to_touching():
     assert torch.isfinite(dt.seen_over_gap(far, surface, 0.008)[0]).all()
 
 
+def _seen_over_gap_by_differences(hand, surface, radius_m):
+    """The obvious twin of `seen_over_gap`: every hand-surface difference formed, lateral distances by norms."""
+    u = hand / torch.linalg.vector_norm(hand, dim=-1, keepdim=True).clamp_min(1e-9)
+    rel = surface[..., None, :, :] - hand[..., :, None, :]
+    along = (rel * u[..., :, None, :]).sum(-1)
+    lateral = torch.linalg.vector_norm(rel - along[..., None] * u[..., :, None, :], dim=-1)
+    inf = torch.full((), float("inf"), dtype=hand.dtype)
+    lateral = torch.where(torch.isfinite(lateral), lateral, inf)
+    near = lateral.argmin(-1, keepdim=True)
+    lat = torch.take_along_dim(lateral, near, -1)[..., 0]
+    gap = torch.take_along_dim(along, near, -1)[..., 0]
+    seen = lat <= radius_m
+    candidates = torch.where(seen.any(-1, keepdim=True), seen, torch.isfinite(lat))
+    score = torch.where(candidates & torch.isfinite(gap), gap, inf)
+    best = score.argmin(-1, keepdim=True)
+    out = torch.take_along_dim(score, best, -1)[..., 0]
+    direction = -torch.take_along_dim(u, best[..., None], -2)[..., 0, :]
+    return torch.where(torch.isfinite(out), out, torch.full((), float("nan"), dtype=out.dtype)), direction
+
+
+def test_seen_over_gap_matches_its_obvious_twin():
+    """Random hands in front of, behind and beside random surfaces (some samples absent): the same gap and ray as
+    the twin that forms every difference."""
+    g = torch.Generator().manual_seed(0)
+    surface = torch.rand((6, 2, 40, 3), generator=g, dtype=torch.float64) * 0.2 + torch.tensor([0.0, 0.0, 1.0],
+                                                                                                dtype=torch.float64)
+    hand = torch.rand((6, 2, 16, 3), generator=g, dtype=torch.float64) * 0.3 + torch.tensor([0.0, 0.0, 0.9],
+                                                                                             dtype=torch.float64)
+    surface[0, 1, 5:] = float("nan")
+    hand[1, 0, :3] = float("nan")
+    surface[2, 0] = float("nan")                     # a frame with no surface: NaN gap
+    for radius in (0.002, 0.008, 0.05):
+        gap, direction = dt.seen_over_gap(hand, surface, radius)
+        gap_twin, dir_twin = _seen_over_gap_by_differences(hand, surface, radius)
+        np.testing.assert_allclose(gap.numpy(), gap_twin.numpy(), atol=1e-12)
+        finite = torch.isfinite(gap_twin)
+        np.testing.assert_allclose(direction[finite].numpy(), dir_twin[finite].numpy(), atol=1e-12)
+        assert not torch.isfinite(gap[2, 0])
+
+
+def test_nearest_pixel_distances_match_the_full_distance_matrix():
+    rng = np.random.default_rng(0)
+    a, b = rng.uniform(0, 300, (200, 2)), rng.uniform(0, 300, (90, 2))
+    a[:7] = np.nan
+    b[3] = np.nan
+    full = np.nan_to_num(np.linalg.norm(a[:, None] - b[None], axis=-1), nan=np.inf)
+    b_to_a, a_to_b = dt.nearest_pixel_distances(a, b)
+    np.testing.assert_allclose(b_to_a, full.min(0))
+    np.testing.assert_allclose(a_to_b, full.min(1))
+    none = dt.nearest_pixel_distances(np.full((4, 2), np.nan), b)
+    assert np.isinf(none[0]).all() and np.isinf(none[1]).all()
+
+
 def _hand_tables(points, width=100, height=80, score=0.9):
     """A hands table and an aligned table of one frame per row, both sides' landmarks `points` (N, 21, 2)."""
     n = len(points)
