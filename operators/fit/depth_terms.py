@@ -166,7 +166,22 @@ def seen_over_gap(hand: torch.Tensor, surface: torch.Tensor, radius_m: float) ->
     point nearest its ray; its gap is that surface point's depth along the ray minus its own (> 0: the hand is in
     front). Of the hand points seen over the surface (one within radius_m of their ray; all of them where none
     is), the smallest gap decides: the point that touches first as the hand moves back, and whose penetration
-    (gap < 0) the same row undoes. NaN where nothing is finite."""
+    (gap < 0) the same row undoes. NaN (and a zero direction) where nothing is finite.
+
+    Only the batch rows with a finite hand point and a finite surface point are computed (most frames touch
+    nothing)."""
+    batch = hand.shape[:-2]
+    hand_rows, surface_rows = hand.reshape(-1, *hand.shape[-2:]), surface.reshape(-1, *surface.shape[-2:])
+    active = torch.isfinite(hand_rows).all(-1).any(-1) & torch.isfinite(surface_rows).all(-1).any(-1)
+    gap = torch.full((hand_rows.shape[0],), float("nan"), dtype=hand.dtype)
+    direction = torch.zeros((hand_rows.shape[0], 3), dtype=hand.dtype)
+    if bool(active.any()):
+        gap[active], direction[active] = _gap_of_rows(hand_rows[active], surface_rows[active], radius_m)
+    return gap.reshape(batch), direction.reshape(*batch, 3)
+
+
+def _gap_of_rows(hand: torch.Tensor, surface: torch.Tensor, radius_m: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """`seen_over_gap` of rows hand (R, P, 3), surface (R, S, 3): (gap (R,), direction (R, 3))."""
     # Pair quantities by matrix products, without the (..., P, S, 3) differences: along = u . (s - h),
     # |s - h|^2 = |s|^2 + |h|^2 - 2 h . s, lateral^2 = |s - h|^2 - along^2 (clamped at 0 against rounding).
     u = hand / torch.linalg.vector_norm(hand, dim=-1, keepdim=True).clamp_min(1e-9)      # (..., P, 3)
