@@ -35,6 +35,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from tamaththul3d import schemas
+from tamaththul3d.schemas.keypoints import NUM_LANDMARKS
 from tamaththul3d.settings import opt
 
 from .base import FrameBatch, ImageOperator
@@ -55,8 +56,6 @@ class KeypointsConfig:
     providers: list[str] = opt([], "litert backend, onnxruntime runtime: ONNX Runtime providers in order; empty: "
                                    "CUDA if present, else CPU")
 
-
-NUM_LANDMARKS = 33
 
 # MediaPipe Pose landmark indices (the subject's own left/right).
 NOSE = 0

@@ -8,7 +8,7 @@ NAME = "keypoints"
 NUM_LANDMARKS = 33
 SCHEMA = declare(NAME, key_fields() + image_size_fields() + [
     scalar("pose_detected", pa.bool_(), doc="a pose was found; when false the landmarks are NaN and conf 0"),
-    vec("keypoints_2d", (33, 2), unit="px", frame=IMAGE_FRAME,
+    vec("keypoints_2d", (NUM_LANDMARKS, 2), unit="px", frame=IMAGE_FRAME,
         convention="MediaPipe Pose order: 0 nose, 11/12 shoulders (subject's left/right), 13/14 elbows, 15/16 wrists, "
                    "23/24 hips", doc="NaN where not detected"),
     vec("keypoints_conf", (33,), unit="", convention="MediaPipe visibility in [0, 1]; 0 where not detected"),

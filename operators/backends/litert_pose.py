@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Any, Mapping
 import numpy as np
 
 from ..base import FrameBatch, ModelTimer, OperatorContext, OperatorStats
+from .pose_landmarks import NUM_LANDMARKS, no_pose
 from .litert_runtime import (LandmarkModel, rects_from_alignment_points, rotated_square_maps, transform_rects,
                              wheel_model_path)
 from .onnx_common import patch_to_image
@@ -48,7 +49,6 @@ if TYPE_CHECKING:
 
     from ..keypoints import KeypointsConfig
 
-NUM_LANDMARKS = 33
 
 # -- pose_detection_cpu.pbtxt --------------------------------------------------------------------------------------
 #: ImageToTensorCalculator: the whole frame letterboxed (keep_aspect_ratio, BORDER_ZERO) to this square, [-1, 1].
@@ -461,12 +461,11 @@ class LiteRTPoseBackend:
 
     def predict(self, frames: FrameBatch, inputs: Mapping[str, "pa.Table"], stats: OperatorStats) -> dict[str, Any]:
         n = len(frames)
-        detected = np.zeros(n, bool)
-        kp2d = np.full((n, NUM_LANDMARKS, 2), np.nan, np.float32)
-        conf = np.zeros((n, NUM_LANDMARKS), np.float32)
-        world = np.full((n, NUM_LANDMARKS, 3), np.nan, np.float32)
+        out = no_pose(n)
         if n == 0:
-            return dict(pose_detected=detected, keypoints_2d=kp2d, keypoints_conf=conf, world_landmarks=world)
+            return out
+        detected, kp2d, conf, world = (out[k] for k in ("pose_detected", "keypoints_2d", "keypoints_conf",
+                                                        "world_landmarks"))
         if not self._heavy:
             self.setup()
         track = self._tracking_for(frames)

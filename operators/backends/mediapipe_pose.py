@@ -18,13 +18,13 @@ from typing import TYPE_CHECKING, Any, Mapping
 import numpy as np
 
 from ..base import FrameBatch, ModelTimer, OperatorContext, OperatorStats
+from .pose_landmarks import no_pose
 
 if TYPE_CHECKING:
     import pyarrow as pa
 
     from ..keypoints import KeypointsConfig
 
-NUM_LANDMARKS = 33
 
 
 def _landmarks_array(landmark_list, with_visibility: bool) -> np.ndarray:
@@ -93,12 +93,11 @@ class MediapipePoseBackend:
 
     def predict(self, frames: FrameBatch, inputs: Mapping[str, "pa.Table"], stats: OperatorStats) -> dict[str, Any]:
         n = len(frames)
-        detected = np.zeros(n, bool)
-        kp2d = np.full((n, NUM_LANDMARKS, 2), np.nan, np.float32)
-        conf = np.zeros((n, NUM_LANDMARKS), np.float32)
-        world = np.full((n, NUM_LANDMARKS, 3), np.nan, np.float32)
+        out = no_pose(n)
         if n == 0:
-            return dict(pose_detected=detected, keypoints_2d=kp2d, keypoints_conf=conf, world_landmarks=world)
+            return out
+        detected, kp2d, conf, world = (out[k] for k in ("pose_detected", "keypoints_2d", "keypoints_conf",
+                                                        "world_landmarks"))
         pose = self._graph_for(frames)
         size = np.array([frames.original_width, frames.original_height], np.float32)
         for i in range(n):

@@ -38,13 +38,13 @@ from urllib.parse import urlparse
 import numpy as np
 
 from ..base import FrameBatch, ModelTimer, OperatorContext, OperatorStats
+from .pose_landmarks import NUM_LANDMARKS
 
 if TYPE_CHECKING:
     import pyarrow as pa
 
     from ..keypoints import KeypointsConfig
 
-NUM_LANDMARKS = 33
 POSE_COMPONENT = "POSE_LANDMARKS"
 WORLD_COMPONENT = "POSE_WORLD_LANDMARKS"
 

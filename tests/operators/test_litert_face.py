@@ -10,7 +10,7 @@ from tamaththul3d.operators.backends.litert_face import (EYE_CONTOUR_MESH_POINTS
                                                          mirrored, pose_face_regions)
 from tamaththul3d.operators.backends.litert_runtime import rotated_square_maps
 from tamaththul3d.operators.backends.onnx_common import crop_patches, patch_to_image
-from shared_data import SHARED_CLIPS as CLIPS, clip_path, missing_reason
+from shared_data import SHARED_CLIPS as CLIPS, clip_path, missing_reason, wheel_model_or_skip
 
 
 
@@ -83,12 +83,9 @@ def test_index_facts_are_consistent():
 
 @pytest.mark.parametrize("module,name", [("face_landmark", "face_landmark"), ("iris_landmark", "iris_landmark")])
 def test_face_networks_run_batched_as_single_calls_do(module, name):
-    pytest.importorskip("ai_edge_litert", reason="pip install ai-edge-litert (a project dependency)")
-    from tamaththul3d.operators.backends.litert_runtime import LandmarkModel, wheel_model_path
-    try:
-        path = wheel_model_path(module, name)
-    except FileNotFoundError as e:
-        pytest.skip(str(e))
+    from tamaththul3d.operators.backends.litert_runtime import LandmarkModel
+
+    path = wheel_model_or_skip(module, name)
     model = LandmarkModel(path, "litert", batchable=True)
     images = np.random.default_rng(3).random((2, *model.input_hw, 3), dtype=np.float32)
     together = model.run(images)

@@ -11,16 +11,11 @@ import pytest
 from tamaththul3d.operators.backends.litert_runtime import (rects_from_alignment_points, rects_from_hand_landmarks,
                                                             rotated_square_maps, transform_rects)
 from tamaththul3d.operators.backends.onnx_common import crop_patches, patch_to_image
-from shared_data import SHARED_CLIPS as CLIPS, clip_path, missing_reason
+from shared_data import SHARED_CLIPS as CLIPS, clip_path, missing_reason, wheel_model_or_skip
 
 
 def _wheel_or_skip():
-    pytest.importorskip("ai_edge_litert", reason="pip install ai-edge-litert (a project dependency)")
-    from tamaththul3d.operators.backends.litert_runtime import wheel_model_path
-    try:
-        wheel_model_path("hand_landmark", "hand_landmark_full")
-    except FileNotFoundError as e:
-        pytest.skip(str(e))
+    wheel_model_or_skip("hand_landmark", "hand_landmark_full")
 
 
 # ---- geometry ---------------------------------------------------------------------------------------------------

@@ -13,17 +13,11 @@ import pytest
 from tamaththul3d.operators.backends import litert_pose as lp
 from tamaththul3d.operators.backends.litert_runtime import rotated_square_maps
 from tamaththul3d.operators.backends.onnx_common import patch_to_image
-from shared_data import SHARED_CLIPS as CLIPS, clip_path, missing_reason
-
+from shared_data import SHARED_CLIPS as CLIPS, clip_path, missing_reason, wheel_model_or_skip
 
 
 def _wheel_or_skip():
-    pytest.importorskip("ai_edge_litert", reason="pip install ai-edge-litert (a project dependency)")
-    from tamaththul3d.operators.backends.litert_runtime import wheel_model_path
-    try:
-        wheel_model_path("pose_landmark", "pose_landmark_full")
-    except FileNotFoundError as e:
-        pytest.skip(str(e))
+    wheel_model_or_skip("pose_landmark", "pose_landmark_full")
 
 
 def _clip_or_skip(clip: str) -> Path:
