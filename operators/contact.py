@@ -22,9 +22,10 @@ from __future__ import annotations
 
 import numpy as np
 
-#: Contact classes, in the order of precedence; codes are the indices.
-CONTACT_CLASSES = ("none", "face", "hand", "body")
-NONE, FACE, HAND, BODY = range(4)
+from tamaththul3d.schemas.hand_depth import CONTACT_CLASSES  # noqa: F401  (re-exported) the classes, in precedence
+
+#: Codes: indices into CONTACT_CLASSES.
+NONE, FACE, HAND, BODY = (CONTACT_CLASSES.index(c) for c in ("none", "face", "hand", "body"))
 
 #: MediaPipe Face Mesh's face oval (its FACEMESH_FACE_OVAL connections walked in order): the face's outline.
 FACE_OVAL = (10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365, 379, 378, 400, 377, 152, 148, 176,

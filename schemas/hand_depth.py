@@ -14,7 +14,8 @@ from . import declare
 from ._fields import AXIS_ANGLE, CAMERA_FRAME, IMAGE_FRAME, key_fields, scalar, vec
 
 NAME = "hand_depth"
-#: Contact classes of `*_hand_contact` (operators/contact.py CONTACT_CLASSES, the same order).
+#: Contact classes of `*_hand_contact`, in order of precedence (operators/contact.py decides them; the codes are
+#: the indices).
 CONTACT_CLASSES = ("none", "face", "hand", "body")
 CONTACT_DOC = ("what the hand touches: `face` (a finger landmark, tip or knuckle, seen on the face whose depth "
                "agrees with the face's within their uncertainty), `hand` (on the other hand), `body` (on the "
