@@ -112,16 +112,12 @@ def test_disabled_operator_runs_no_backend():
 def synthetic_run(standin_model_dir):
     import sys
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "workflow"))
-    from run_fixtures import synthetic_config
+    from run_fixtures import synthetic_image_stage
     from tamaththul3d.operators.backends import synthetic as sb
-    from tamaththul3d.workflow.run.runner import ShardWorker
     sb.clear_cache()
 
     def run(**sections):
-        config = synthetic_config(standin_model_dir, **sections)
-        worker = ShardWorker(config)
-        uri = "synthetic://face-v?frames=90&width=640&height=480&fps=30"
-        image = worker.annotate_video("face-v", uri)
+        config, worker, image = synthetic_image_stage(standin_model_dir, "face-v", 90, **sections)
         return config, worker.run_geometry(image.tables), image.tables
     return run
 

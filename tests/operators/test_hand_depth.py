@@ -332,16 +332,12 @@ def synthetic_depth_run(standin_model_dir):
     import sys
     from pathlib import Path
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "workflow"))
-    from run_fixtures import synthetic_config
+    from run_fixtures import synthetic_image_stage
     from tamaththul3d.operators.backends import synthetic as sb
-    from tamaththul3d.workflow.run.runner import ShardWorker
     sb.clear_cache()
 
     def run(**sections):
-        config = synthetic_config(standin_model_dir, **sections)
-        worker = ShardWorker(config)
-        uri = "synthetic://depth-v?frames=40&width=640&height=480&fps=30"
-        image = worker.annotate_video("depth-v", uri)
+        config, worker, image = synthetic_image_stage(standin_model_dir, "depth-v", 40, **sections)
         aligned = worker.operators["align"]({t: image.tables[t] for t in ("body", "hands", "keypoints", "faces")})
         inputs = {"aligned": aligned, **{t: image.tables[t] for t in ("hands", "faces", "keypoints")}}
         return config, worker.operators["depth"](inputs)

@@ -27,6 +27,18 @@ def synthetic_config(standin_model_dir: Path, **sections: Mapping[str, Any]) -> 
     return load_config(overrides=overrides)
 
 
+def synthetic_image_stage(standin_model_dir: Path, video_id: str, frames: int, **sections: Mapping[str, Any],
+                          ) -> tuple[Config, Any, Any]:
+    """(config, worker, image result): one 640x480, 30 fps synthetic video of `frames` frames through a shard
+    worker's image operators under `synthetic_config(standin_model_dir, **sections)`."""
+    from tamaththul3d.workflow.run.runner import ShardWorker
+
+    config = synthetic_config(standin_model_dir, **sections)
+    worker = ShardWorker(config)
+    image = worker.annotate_video(video_id, f"synthetic://{video_id}?frames={frames}&width=640&height=480&fps=30")
+    return config, worker, image
+
+
 def config_toml(config: Config) -> str:
     """A TOML file for `config` (the keys that differ from the defaults), for CLI tests."""
     import json
