@@ -9,9 +9,14 @@ align -> depth -> refine -> smooth), with torch and OpenCV on one thread each (o
 models first (`setup`, timed apart); then each pass hands the videos out, longest first, to whichever worker is
 free, and its wall time runs from handing out the first video to receiving the last result.
 
-Passes: `320x240` (the clips of that size: the floor of issue 4) and `all` (every video found).
+Passes: `320x240` (the clips of that size: the floor of issue 4), `all` (every video found) and `shard` (every video
+`--shard-repeats` times, default 4, each copy a video of its own). With a handful of videos of unequal length the
+`all` pass mostly measures load imbalance (two workers, three clips: one worker idles while the other finishes the
+last clip); a shard of a real corpus holds hundreds of videos, so `shard` is the throughput a cluster worker pair
+sees, and `all` stays as the figure earlier runs printed.
 Prints ONE JSON object:
-- frames_per_s: frames of the `all` pass / its wall time (all workers together); frames_per_s_320x240 likewise;
+- frames_per_s: frames of the `all` pass / its wall time (all workers together); frames_per_s_320x240 and
+  frames_per_s_shard likewise, for their passes; worker_idle_share per pass: 1 - busy time / (workers x wall);
   frames_per_s_including_setup charges the workers' start-up (model loading) to the `all` pass;
 - model_seconds_share: time inside estimator inference (the operators' stats.model_seconds, measured with
   ModelTimer: MediaPipe Pose and Hands graph calls, and the closed-form body IK, which is the embedded body
@@ -100,12 +105,13 @@ def _video_size(path: Path) -> tuple[int, int, int]:
         cap.release()
 
 
-def _run_pass(videos: list[Path], tasks: "mp.Queue", results: "mp.Queue") -> dict[str, Any]:
-    """Hand `videos` out (longest first) and collect their results; wall time from first hand-out to last result."""
-    order = sorted(videos, key=lambda p: -_video_size(p)[2])
+def _run_pass(videos: list[Path], tasks: "mp.Queue", results: "mp.Queue", repeats: int = 1) -> dict[str, Any]:
+    """Hand `videos` out `repeats` times over (longest first) and collect their results; wall time from the first
+    hand-out to the last result."""
+    order = sorted(videos, key=lambda p: -_video_size(p)[2]) * repeats
     t0 = time.perf_counter()
-    for path in order:
-        tasks.put((path.stem, str(path)))
+    for copy, path in enumerate(order):
+        tasks.put((path.stem if repeats == 1 else f"{path.stem}#{copy}", str(path)))
     done = [results.get() for _ in order]
     wall = time.perf_counter() - t0
     errors = [d for d in done if d["kind"] != "video"]
@@ -145,6 +151,7 @@ def summarise(done: list[dict[str, Any]], wall: float) -> dict[str, Any]:
     return {
         "videos": len(done), "workers_used": workers, "frames": frames, "wall_seconds": round(wall, 3),
         "frames_per_s": round(frames / wall, 2), "busy_seconds": round(busy, 3),
+        "worker_idle_share": round(1 - busy / (workers * wall), 4),
         "model_seconds": round(model, 3), "model_seconds_share": round(model / busy, 4),
         "outside_inference_share": round(1 - model / busy, 4),
         "body_ik_seconds": round(body_ik, 3),
@@ -166,6 +173,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     help="folder with smplx/SMPLX_NEUTRAL.npz (default: a fresh stand-in in a temp folder)")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="config override (repeatable), e.g. hand.backend=litert")
+    ap.add_argument("--shard-repeats", type=int, default=4,
+                    help="copies of the video set in the `shard` pass (0: no shard pass)")
     ap.add_argument("--json", action="store_true", help="print the JSON object only")
     args = ap.parse_args(argv)
     from tamaththul3d.workflow.cli import parse_overrides
@@ -196,6 +205,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if small:
             passes["320x240"] = _run_pass(small, tasks, results)
         passes["all"] = _run_pass(videos, tasks, results)
+        if args.shard_repeats > 0:
+            passes["shard"] = _run_pass(videos, tasks, results, args.shard_repeats)
     finally:
         for _ in procs:
             tasks.put(None)
@@ -215,6 +226,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "setup_seconds": [round(r["setup_seconds"], 3) for r in ready],
         "frames_per_s": main_pass["frames_per_s"],
         "frames_per_s_320x240": small_pass["frames_per_s"] if small_pass else None,
+        "frames_per_s_shard": passes["shard"]["frames_per_s"] if "shard" in passes else None,
         # The same, charging one worker start-up (model loading, in parallel on every worker) to the `all` pass.
         "frames_per_s_including_setup": round(main_pass["frames"] / (main_pass["wall_seconds"]
                                                                      + max(r["setup_seconds"] for r in ready)), 2),

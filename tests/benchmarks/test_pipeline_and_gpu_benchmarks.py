@@ -50,6 +50,7 @@ def test_pipeline_summary_figures():
     idle = pipeline.summarise(done, wall=6.0)
     assert idle["model_seconds_share"] == out["model_seconds_share"]
     assert idle["model_seconds_share_of_wall"] < out["model_seconds_share_of_wall"]
+    assert out["worker_idle_share"] == pytest.approx(0.0) and idle["worker_idle_share"] == pytest.approx(1 - 8 / 12, abs=1e-4)
 
 
 @pytest.mark.slow
