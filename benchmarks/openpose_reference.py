@@ -13,7 +13,11 @@ torso height, with the frames it rests on:
   15 finger joints, MANO order) against OpenPose's hand points of the same landmarks, mean over the joints;
 - `mediapipe`: the run's own inputs: MediaPipe Pose's shoulders, elbows and wrists (confidence >= 0.5, inside the
   frame, as the image agreement judges them), `wrist_hand_landmark` the hand estimator's wrist landmark, and
-  `hand` its 16 landmarks of the same joints.
+  `hand` its 16 landmarks of the same joints;
+- `avatar_on_mediapipe_frames`, per stage: the avatar's figures on only the frames where the MediaPipe figure of
+  the same joint counts (its keypoint confident and inside the frame; for `wrist` and `hand`, where the hand
+  estimator found that hand). MediaPipe is scored on the frames where it sees the joint and the avatar on every
+  frame OpenPose does, so `avatar` against `mediapipe` mixes frames; this pair compares like with like.
 OpenPose points count where their confidence reaches OpenPose's own default render thresholds
 (`OPENPOSE_BODY_THRESHOLD` 0.05, `OPENPOSE_HAND_THRESHOLD` 0.2), the detector's documented defaults.
 
@@ -108,6 +112,12 @@ def _score(pred: np.ndarray, ref: np.ndarray, torso_px: float, box_px: np.ndarra
             "box_percent": round(float(100.0 * np.nanmean(d[ok] / box_px[ok])), 3), "frames": int(ok.sum())}
 
 
+def _on_frames(points: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """points ((T, 2) or (T, J, 2) px) with the frames outside `frames` ((T,) bool) set to NaN."""
+    shape = (len(frames),) + (1,) * (points.ndim - 1)
+    return np.where(frames.reshape(shape), points, np.nan)
+
+
 def score_clip(tables: dict[str, Any], openpose: dict[str, np.ndarray], body_model: Any, camera: str,
                stages: tuple[str, ...]) -> dict[str, Any]:
     """The figures of the module docstring for one annotated clip (tables by name, as the shard worker returns)."""
@@ -130,7 +140,9 @@ def score_clip(tables: dict[str, Any], openpose: dict[str, np.ndarray], body_mod
         & landmarks_in_image(kp, keypoints.column("image_width").to_numpy(), keypoints.column("image_height").to_numpy())
     kp = np.where(seen[..., None], kp, np.nan)
     mano = list(ia.MANO_FROM_MEDIAPIPE)
-    out: dict[str, Any] = {"frames": n, "torso_height": torso, "avatar": {}, "mediapipe": {}}
+    out: dict[str, Any] = {"frames": n, "torso_height": torso, "avatar": {}, "mediapipe": {},
+                           "avatar_on_mediapipe_frames": {}}
+    mp_frames: dict[str, dict[str, np.ndarray]] = {}
     for side in ia.SIDES:
         ref_arm = openpose["body"][:, list(OPENPOSE_ARM[side]), :2]
         ref_hand = openpose[f"{side}_hand"][:, mano, :2]
@@ -142,17 +154,25 @@ def score_clip(tables: dict[str, Any], openpose: dict[str, np.ndarray], body_mod
         mp["wrist_hand_landmark"] = _score(lm[:, 0], ref_arm[:, 2], torso["px"], box_px)
         mp["hand"] = _score(lm[:, mano], ref_hand, torso["px"], box_px)
         out["mediapipe"][side] = mp
+        mp_frames[side] = {name: np.isfinite(kp[:, landmark]).all(-1)
+                           for name, landmark in zip(ia.ARM_NAMES, ia.ARM_LANDMARKS[side])}
+        mp_frames[side]["wrist"] = found
+        mp_frames[side]["hand"] = found
     for stage in stages:
         table = tables[TABLE_OF[stage]]
         uv = ia.project_points(ia.table_joints(table, body_model), table, camera)
-        out["avatar"][stage] = {}
+        out["avatar"][stage], out["avatar_on_mediapipe_frames"][stage] = {}, {}
         for side in ia.SIDES:
             ref_arm = openpose["body"][:, list(OPENPOSE_ARM[side]), :2]
-            figures = {name: _score(uv[:, joint], ref_arm[:, j], torso["px"], box_px)
-                       for j, (name, joint) in enumerate(zip(ia.ARM_NAMES, ia.ARM_JOINTS[side]))}
-            figures["hand"] = _score(uv[:, list(ia.HAND_JOINTS[side])], openpose[f"{side}_hand"][:, mano, :2],
-                                     torso["px"], box_px)
-            out["avatar"][stage][side] = figures
+            points = {name: uv[:, joint] for name, joint in zip(ia.ARM_NAMES, ia.ARM_JOINTS[side])}
+            points["hand"] = uv[:, list(ia.HAND_JOINTS[side])]
+            refs = {name: ref_arm[:, j] for j, name in enumerate(ia.ARM_NAMES)}
+            refs["hand"] = openpose[f"{side}_hand"][:, mano, :2]
+            out["avatar"][stage][side] = {name: _score(points[name], refs[name], torso["px"], box_px)
+                                          for name in points}
+            out["avatar_on_mediapipe_frames"][stage][side] = {
+                name: _score(_on_frames(points[name], mp_frames[side][name]), refs[name], torso["px"], box_px)
+                for name in points}
     return out
 
 

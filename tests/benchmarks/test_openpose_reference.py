@@ -58,3 +58,18 @@ def test_read_openpose_takes_the_larger_person_and_the_torso_height(tmp_path, bo
 def test_read_openpose_says_what_to_pass_without_files(tmp_path):
     with pytest.raises(SystemExit, match="--clip"):
         _load().read_openpose(tmp_path)
+
+
+def test_avatar_is_scored_on_mediapipe_frames_only_where_asked():
+    """`_on_frames` keeps the chosen frames of a (T, 2) or (T, J, 2) track and blanks the others, so `_score` then
+    rests on exactly those frames."""
+    bench = _load()
+    rng = np.random.default_rng(3)
+    track, hand = rng.normal(size=(6, 2)), rng.normal(size=(6, 16, 2))
+    frames = np.array([True, False, True, True, False, False])
+    kept, kept_hand = bench._on_frames(track, frames), bench._on_frames(hand, frames)
+    np.testing.assert_array_equal(kept[frames], track[frames])
+    np.testing.assert_array_equal(kept_hand[frames], hand[frames])
+    assert np.isnan(kept[~frames]).all() and np.isnan(kept_hand[~frames]).all()
+    box = np.full(6, 100.0)
+    assert bench._score(kept, np.zeros((6, 2)), 50.0, box)["frames"] == 3
