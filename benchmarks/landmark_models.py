@@ -7,7 +7,8 @@ two warm-up calls; per model and batch size it prints the median ms per call and
 `.tflite` files as shipped; where a model is not batchable (litert_runtime: hand_recrop) only batch 1 is timed;
 a model LiteRT cannot run gets its error instead (face_landmark_with_attention uses MediaPipe's own custom
 operators, e.g. Landmarks2TransformMatrix, which plain LiteRT lacks).
-`--onnx` adds ONNX Runtime on CPU for the files tflite2onnx converts (the GPU path's graphs; batch 1).
+`--onnx` adds ONNX Runtime on CPU for the converted graphs the GPU path runs (litert_runtime.convert_to_onnx), at
+every batch size where the conversion freed the graph's batch (`batch_free`), else at batch 1.
 `machine.load_average_1min_*` says how loaded the cores were: the figures grow with other work on the machine.
 """
 from __future__ import annotations
@@ -32,8 +33,8 @@ MODELS = (("hand_landmark", "hand_landmark_full", True), ("hand_landmark", "hand
           ("palm_detection", "palm_detection_full", True),
           ("face_landmark", "face_landmark", True), ("face_landmark", "face_landmark_with_attention", True),
           ("iris_landmark", "iris_landmark", True))
-#: The models whose tflite2onnx conversion matches LiteRT (pose_landmark_full fails to convert).
-ONNX_MODELS = ("hand_landmark_full", "hand_recrop")
+#: The models the onnxruntime runtime runs (face_landmark does not convert with tflite2onnx 0.4.1).
+ONNX_MODELS = ("hand_landmark_full", "hand_landmark_lite", "hand_recrop", "pose_landmark_full", "iris_landmark")
 
 
 def time_model(model: Any, batch: int, repeats: int) -> dict[str, float]:
@@ -54,7 +55,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=30, help="timed calls per model and batch size")
     ap.add_argument("--batches", default="1,2,8", help="batch sizes for the batchable models")
-    ap.add_argument("--onnx", action="store_true", help="also ONNX Runtime (CPU) on the converted hand models")
+    ap.add_argument("--onnx", action="store_true", help="also ONNX Runtime (CPU) on the converted graphs")
     ap.add_argument("--json", action="store_true", help="print the JSON object only, on one line")
     args = ap.parse_args(argv)
     from tamaththul3d.operators.backends.litert_runtime import LandmarkModel, wheel_model_path
@@ -72,12 +73,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {"benchmark": "wheel landmark networks, invoke time on their own, one thread",
                            "litert": litert}
     if args.onnx:
+        import onnx as onnx_format
+
+        from tamaththul3d.operators.backends.litert_runtime import BATCH_FREE, BATCH_MARK_KEY, convert_to_onnx
         onnx = {}
         for module, name, _ in MODELS:
             if name in ONNX_MODELS:
-                model = LandmarkModel(wheel_model_path(module, name), "onnxruntime",
-                                      providers=["CPUExecutionProvider"])
-                onnx[name] = {"batch_1": time_model(model, 1, args.repeats)}
+                path = wheel_model_path(module, name)
+                graph = convert_to_onnx(path)
+                free = {p.key: p.value for p in onnx_format.load(str(graph)).metadata_props}.get(
+                    BATCH_MARK_KEY) == BATCH_FREE
+                model = LandmarkModel(path, "onnxruntime", providers=["CPUExecutionProvider"], onnx_path=graph,
+                                      batchable=free)
+                onnx[name] = {"batch_free": free} | {f"batch_{b}": time_model(model, b, args.repeats)
+                                                     for b in (batches if free else [1])}
         out["onnxruntime_cpu"] = onnx
     out["machine"] = {"cpus": os.cpu_count(), "python": platform.python_version(),
                       "load_average_1min_before": load_before, "load_average_1min_after": round(os.getloadavg()[0], 2)}

@@ -12,9 +12,12 @@ Runtimes (`LandmarkModel`):
   call; tests/operators/test_litert_hands.py checks batched against single runs for each model used.
 - `onnxruntime`: the same file converted to ONNX once (`tflite2onnx`, cached next to the run's other caches under
   `$XDG_CACHE_HOME/tamaththul3d/onnx/`, keyed by the file's hash) and run by ONNX Runtime with the configured
-  providers (CUDA where present): the GPU path. The converted graph takes NCHW input with a batch of 1 (its
-  reshapes are fixed to it), so crops run one at a time; `convert_to_onnx` checks the conversion against LiteRT on
-  a seeded input before caching it.
+  providers (CUDA where present): the GPU path. tflite2onnx fixes the batch to 1 (the input's and outputs' first
+  dimension, and reshape targets that start with 1); `convert_to_onnx` checks the conversion against LiteRT on
+  a seeded input, then frees the batch (`free_onnx_batch`) and keeps the freed graph where a batch of two still
+  matches LiteRT sample by sample (hand_landmark, iris_landmark), else the batch-1 graph (pose_landmark_full resizes
+  to constant sizes, hand_recrop mixes samples); the cached graph's metadata says which, and a `batchable` model
+  on a freed graph runs every crop of a batch in one call.
 Both take and return the same arrays: inputs (N, H, W, 3) float32 in [0, 1] (MediaPipe's `output_tensor_float_range
 {min: 0 max: 1}`), outputs {output name: (N, ...) float32}.
 
@@ -43,6 +46,13 @@ MAX_INTERPRETERS = 4
 #: Largest absolute difference allowed between the converted ONNX graph and LiteRT on the check input, relative to
 #: the output's own range (the wheel's weights are float16; the runtimes sum in different orders).
 ONNX_CHECK_RTOL = 1e-3
+#: Part of a converted graph's cache name: a conversion made by other code (another version of these steps) is not
+#: taken for this one's.
+ONNX_CONVERSION = "b1"
+#: The converted graph's metadata entry that says whether its batch dimension is free (`free_onnx_batch` passed the
+#: batched check) or fixed to 1.
+BATCH_MARK_KEY = "tamaththul3d.batch"
+BATCH_FREE, BATCH_FIXED = "free", "fixed"
 
 
 def wheel_model_path(module: str, name: str) -> Path:
@@ -77,7 +87,7 @@ def convert_to_onnx(tflite_path: str | os.PathLike, cache_dir: str | os.PathLike
     RuntimeError (the converter mis-handled an operator) and nothing is cached."""
     tflite_path = Path(tflite_path)
     folder = Path(cache_dir) if cache_dir is not None else onnx_cache_dir()
-    target = folder / f"{tflite_path.stem}-{_file_digest(tflite_path)}.onnx"
+    target = folder / f"{tflite_path.stem}-{_file_digest(tflite_path)}-{ONNX_CONVERSION}.onnx"
     if target.is_file():
         return target
     try:
@@ -89,26 +99,92 @@ def convert_to_onnx(tflite_path: str | os.PathLike, cache_dir: str | os.PathLike
     scratch = target.with_suffix(f".{os.getpid()}.tmp.onnx")
     fix_tflite2onnx_shared_pads()
     tflite2onnx.convert(str(tflite_path), str(scratch))
+    freed = scratch.with_suffix(".batch.onnx")
     try:
         _check_conversion(tflite_path, scratch)
+        free_onnx_batch(scratch, freed)
+        import onnxruntime as ort
+
+        ort.set_default_logger_severity(4)  # a graph that cannot take the batch fails loudly in its kernels
+        try:
+            _check_conversion(tflite_path, freed, batch=2)
+            os.replace(freed, scratch)
+        except Exception:  # noqa: BLE001 - any failure of the freed graph: keep the checked batch-1 graph
+            _mark_batch_fixed(scratch)
+        finally:
+            ort.set_default_logger_severity(2)
         os.replace(scratch, target)  # atomic: a concurrent worker sees the whole file or none
     finally:
         scratch.unlink(missing_ok=True)
+        freed.unlink(missing_ok=True)
     return target
 
 
-def _check_conversion(tflite_path: Path, onnx_path: Path) -> None:
+def free_onnx_batch(onnx_path: Path, out_path: Path) -> None:
+    """Write to out_path the converted graph with its batch (first) dimension free: the graph's inputs and outputs
+    get a symbolic first dimension, every Reshape whose constant target starts with 1 keeps the input's first
+    dimension instead (target 0: ONNX's "copy this dimension"), and the converter's inferred intermediate shapes,
+    fixed to a batch of 1, are dropped for ONNX Runtime to infer again. Whether the result is right for N > 1 is
+    `_check_conversion`'s to say (a graph that resizes to constant sizes, or mixes samples, is not)."""
+    import onnx
+    from onnx import numpy_helper
+
+    model = onnx.load(str(onnx_path))
+    graph = model.graph
+    for value in list(graph.input) + list(graph.output):
+        dims = value.type.tensor_type.shape.dim
+        if len(dims):
+            dims[0].ClearField("dim_value")
+            dims[0].dim_param = "batch"
+    constants = {init.name: init for init in graph.initializer}
+    for node in graph.node:
+        target = constants.get(node.input[1]) if node.op_type == "Reshape" and len(node.input) > 1 else None
+        if target is None:
+            continue
+        shape = numpy_helper.to_array(target).copy()
+        if shape.ndim == 1 and len(shape) > 1 and shape[0] == 1:
+            shape[0] = 0
+            target.CopyFrom(numpy_helper.from_array(shape.astype(np.int64), target.name))
+    del graph.value_info[:]
+    _set_batch_mark(model, BATCH_FREE)
+    onnx.save(model, str(out_path))
+
+
+def _set_batch_mark(model: Any, mark: str) -> None:
+    for prop in model.metadata_props:
+        if prop.key == BATCH_MARK_KEY:
+            prop.value = mark
+            return
+    model.metadata_props.add(key=BATCH_MARK_KEY, value=mark)
+
+
+def _mark_batch_fixed(onnx_path: Path) -> None:
+    import onnx
+
+    model = onnx.load(str(onnx_path))
+    _set_batch_mark(model, BATCH_FIXED)
+    onnx.save(model, str(onnx_path))
+
+
+def _check_conversion(tflite_path: Path, onnx_path: Path, batch: int = 1) -> None:
+    """The converted graph against LiteRT on seeded input: `batch` samples in one call (batch 1: the graph as
+    converted; 2: a freed batch, whose second sample is checked against its own LiteRT run, so a graph that mixes
+    the samples of a batch fails). Raises RuntimeError (or ONNX Runtime's error) where they differ."""
     reference = LandmarkModel(tflite_path, "litert")
-    converted = LandmarkModel(tflite_path, "onnxruntime", onnx_path=onnx_path, providers=["CPUExecutionProvider"])
+    converted = LandmarkModel(tflite_path, "onnxruntime", onnx_path=onnx_path, providers=["CPUExecutionProvider"],
+                              batchable=batch > 1)
     h, w = reference.input_hw
-    sample = np.random.default_rng(0).random((1, h, w, 3), dtype=np.float32)
-    want, got = reference.run(sample), converted.run(sample)
-    for name, value in want.items():
-        scale = max(float(np.abs(value).max()), 1.0)
-        err = float(np.abs(got[name].reshape(value.shape) - value).max())
-        if err > ONNX_CHECK_RTOL * scale:
-            raise RuntimeError(f"the ONNX conversion of {tflite_path.name} differs from LiteRT on output {name!r} "
-                               f"by {err:.3g} (> {ONNX_CHECK_RTOL} x {scale:.3g}); use the litert runtime")
+    samples = np.random.default_rng(0).random((batch, h, w, 3), dtype=np.float32)
+    got = converted.run(samples)
+    for k in range(batch):
+        for name, value in reference.run(samples[k:k + 1]).items():
+            scale = max(float(np.abs(value).max()), 1.0)
+            err = float(np.abs(got[name][k:k + 1].reshape(value.shape) - value).max())
+            if err > ONNX_CHECK_RTOL * scale:
+                where = f" (sample {k + 1} of a batch of {batch})" if batch > 1 else ""
+                raise RuntimeError(f"the ONNX conversion of {tflite_path.name} differs from LiteRT on output {name!r}"
+                                   f"{where} by {err:.3g} (> {ONNX_CHECK_RTOL} x {scale:.3g}); use the litert "
+                                   "runtime")
 
 
 class LandmarkModel:
@@ -117,7 +193,7 @@ class LandmarkModel:
     runtime `litert`: LiteRT with `num_threads` threads (1: one worker per core), all N in one call where
     `batchable` (only for a model whose batched output equals its single runs), else one call per sample;
     `onnxruntime`: the converted graph (`onnx_path`, else `convert_to_onnx`) with `providers` (empty: CUDA if
-    onnxruntime offers it, else CPU), one call per sample.
+    onnxruntime offers it, else CPU), all N in one call where `batchable`, else one call per sample.
     Heavy state is made on first use, so the object is cheap to build and to pickle before a worker's setup."""
 
     def __init__(self, tflite_path: str | os.PathLike, runtime: Runtime = "litert", num_threads: int = 1,
@@ -186,8 +262,10 @@ class LandmarkModel:
         name = session.get_inputs()[0].name
         names = [o.name for o in session.get_outputs()]
         nchw = np.ascontiguousarray(images.transpose(0, 3, 1, 2))
-        parts = [session.run(names, {name: nchw[i:i + 1]}) for i in range(len(nchw))]  # batch fixed to 1
-        return {k: np.concatenate([onnx_output_as_tflite(p[j]).reshape(1, -1) for p in parts])
+        batch_free = session.get_modelmeta().custom_metadata_map.get(BATCH_MARK_KEY) == BATCH_FREE
+        step = len(nchw) if self.batchable and batch_free else 1
+        parts = [session.run(names, {name: nchw[i:i + step]}) for i in range(0, len(nchw), max(step, 1))]
+        return {k: np.concatenate([onnx_output_as_tflite(p[j]).reshape(len(p[j]), -1) for p in parts])
                 for j, k in enumerate(names)}
 
     # -- both -----------------------------------------------------------------------------------------------------
@@ -308,4 +386,4 @@ def onnx_output_as_tflite(value: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.moveaxis(value, 1, -1)) if value.ndim == 4 else value
 
 
-__all__ += ["fix_tflite2onnx_shared_pads", "onnx_output_as_tflite"]
+__all__ += ["fix_tflite2onnx_shared_pads", "onnx_output_as_tflite", "free_onnx_batch"]

@@ -211,6 +211,38 @@ def test_onnx_conversion_matches_litert_and_is_cached(tmp_path, monkeypatch):
     assert onnx.providers_in_use() == ["CPUExecutionProvider"]
 
 
+def _batch_mark(path) -> str:
+    import onnx
+
+    from tamaththul3d.operators.backends.litert_runtime import BATCH_MARK_KEY
+    return {p.key: p.value for p in onnx.load(str(path)).metadata_props}[BATCH_MARK_KEY]
+
+
+def test_onnx_conversion_frees_the_batch_only_where_a_batch_still_matches_litert(tmp_path, monkeypatch):
+    """hand_landmark's freed graph runs three crops in one call, each as LiteRT runs it alone; hand_recrop's graph
+    mixes the samples of a batch (as under LiteRT), so its batch stays fixed and its crops run one per call."""
+    _wheel_or_skip()
+    pytest.importorskip("tflite2onnx", reason="pip install 'tamaththul3d[landmarks-onnx]' (in the dev extra)")
+    import onnxruntime as ort
+
+    from tamaththul3d.operators.backends.litert_runtime import (BATCH_FIXED, BATCH_FREE, LandmarkModel,
+                                                                convert_to_onnx, wheel_model_path)
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    landmark = wheel_model_path("hand_landmark", "hand_landmark_full")
+    freed = convert_to_onnx(landmark)
+    assert _batch_mark(freed) == BATCH_FREE
+    session = ort.InferenceSession(str(freed), providers=["CPUExecutionProvider"])
+    assert isinstance(session.get_inputs()[0].shape[0], str)                         # symbolic batch
+    images = np.random.default_rng(5).random((3, 224, 224, 3), dtype=np.float32)
+    got = LandmarkModel(landmark, "onnxruntime", providers=["CPUExecutionProvider"], batchable=True).run(images)
+    reference = LandmarkModel(landmark, "litert")
+    for i in range(3):
+        for key, value in reference.run(images[i:i + 1]).items():
+            np.testing.assert_allclose(got[key][i:i + 1], value, atol=1e-3 * max(float(np.abs(value).max()), 1.0))
+    assert _batch_mark(convert_to_onnx(wheel_model_path("holistic_landmark", "hand_recrop"))) == BATCH_FIXED
+
+
 def test_resources_declare_a_gpu_only_for_a_gpu_provider():
     from tamaththul3d.operators.hand import HandOperator
     from tamaththul3d.workflow.config import Config

@@ -313,7 +313,13 @@ def test_the_landmark_network_converts_to_onnx_and_runs_as_under_litert(tmp_path
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     path = wheel_model_path("pose_landmark", "pose_landmark_full")
-    assert convert_to_onnx(path).is_file()
+    converted = convert_to_onnx(path)
+    assert converted.is_file()
+    import onnx
+
+    from tamaththul3d.operators.backends.litert_runtime import BATCH_FIXED, BATCH_MARK_KEY
+    # Its upsampling resizes to constant sizes, so a freed batch fails ONNX Runtime's check: the batch stays 1.
+    assert {p.key: p.value for p in onnx.load(str(converted)).metadata_props}[BATCH_MARK_KEY] == BATCH_FIXED
     images = np.random.default_rng(9).random((2, 256, 256, 3), dtype=np.float32)
     want = LandmarkModel(path, "litert").run(images)
     got = LandmarkModel(path, "onnxruntime", providers=["CPUExecutionProvider"]).run(images)
