@@ -33,8 +33,9 @@ MODELS = (("hand_landmark", "hand_landmark_full", True), ("hand_landmark", "hand
           ("palm_detection", "palm_detection_full", True),
           ("face_landmark", "face_landmark", True), ("face_landmark", "face_landmark_with_attention", True),
           ("iris_landmark", "iris_landmark", True))
-#: The models the onnxruntime runtime runs (face_landmark does not convert with tflite2onnx 0.4.1).
-ONNX_MODELS = ("hand_landmark_full", "hand_landmark_lite", "hand_recrop", "pose_landmark_full", "iris_landmark")
+#: The models the onnxruntime runtime runs.
+ONNX_MODELS = ("hand_landmark_full", "hand_landmark_lite", "hand_recrop", "pose_landmark_full", "face_landmark",
+               "iris_landmark")
 
 
 def time_model(model: Any, batch: int, repeats: int) -> dict[str, float]:

@@ -44,6 +44,12 @@ class FaceConfig:
     backend: Literal["mediapipe", "litert", "pose_file", "synthetic"] = opt(
         "mediapipe", "face landmark backend: `mediapipe` (Face Mesh with the iris, the solution), `litert` (the "
                      "wheel's face_landmark + iris_landmark networks under LiteRT, tracked; no face detector)")
+    landmark_runtime: Literal["auto", "litert", "onnxruntime"] = opt(
+        "auto", "litert backend: what runs the face and iris networks; `litert` (LiteRT, CPU), `onnxruntime` "
+                "(converted to ONNX once, cached, run with `providers`: the GPU path), `auto`: onnxruntime where it "
+                "offers CUDA, else litert")
+    providers: list[str] = opt([], "litert backend, onnxruntime runtime: ONNX Runtime providers in order; empty: "
+                                   "CUDA if present, else CPU")
     pose_dir: str | None = opt(None, "pose_file backend: folder with <video_id>.pose files (MediaPipe Holistic "
                                      "layout); unset: [keypoints] pose_dir, then <stem>.pose next to the video")
     min_detection_confidence: float = opt(0.5, "MediaPipe Face Mesh detection threshold", min=0, max=1)

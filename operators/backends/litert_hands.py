@@ -53,7 +53,8 @@ from tamaththul3d import schemas
 from tamaththul3d.operators.base import FrameBatch, ModelTimer, OperatorContext, OperatorStats
 
 from .litert_runtime import (LandmarkModel, rects_from_alignment_points, rects_from_hand_landmarks,
-                             rotated_square_maps, transform_rects, wheel_model_path)
+                             resolve_runtime, rotated_square_maps, runtime_resources, transform_rects,
+                             wheel_model_path)
 from tamaththul3d.operators.fit.indices import SIDES
 
 from .mediapipe_hands import (DUPLICATE_DISTANCE, LABEL_DISAGREES_COST, MISSING_SIDE_COST, Candidate, hand_columns,
@@ -249,19 +250,11 @@ class LiteRTHandsBackend:
     def __getstate__(self) -> dict[str, Any]:
         return {**self.__dict__, "_heavy": {}, "_tracks": VideoTracks()}
 
-    def _runtime(self) -> str:
-        if self.runtime != "auto":
-            return self.runtime
-        import onnxruntime as ort  # a dependency of the project
-
-        wants_gpu = not self.hand_config.providers or "CUDAExecutionProvider" in self.hand_config.providers
-        return "onnxruntime" if wants_gpu and "CUDAExecutionProvider" in ort.get_available_providers() else "litert"
-
     def setup(self) -> None:
         from .hand_ik import hand_skeleton
 
         torch.set_num_threads(1)  # one worker per core, as the MediaPipe backend
-        runtime = self._runtime()
+        runtime = resolve_runtime(self.runtime, self.hand_config.providers)
         threads = self.hand_config.intra_op_threads or 1
         providers = self.hand_config.providers
         models = {"recrop": LandmarkModel(wheel_model_path("holistic_landmark", "hand_recrop"), runtime, threads,
@@ -273,10 +266,7 @@ class LiteRTHandsBackend:
                        "skeletons": {side: hand_skeleton(body_model, side) for side in SIDES}}
 
     def resources(self) -> dict[str, float]:
-        from .onnx_common import provider_resources
-        if self.runtime == "litert":
-            return {"CPU": 1.0}
-        return provider_resources(self.hand_config.providers)
+        return runtime_resources(self.runtime, self.hand_config.providers)
 
     def identity(self) -> dict[str, Any]:
         heavy = self._heavy

@@ -40,8 +40,8 @@ import numpy as np
 
 from ..base import FrameBatch, ModelTimer, OperatorContext, OperatorStats
 from .pose_landmarks import NUM_LANDMARKS, no_pose
-from .litert_runtime import (LandmarkModel, rects_from_alignment_points, rotated_square_maps, transform_rects,
-                             wheel_model_path)
+from .litert_runtime import (LandmarkModel, rects_from_alignment_points, resolve_runtime, rotated_square_maps,
+                             runtime_resources, transform_rects, wheel_model_path)
 from .onnx_common import patch_to_image
 
 if TYPE_CHECKING:
@@ -358,19 +358,11 @@ class LiteRTPoseBackend:
     def __getstate__(self) -> dict[str, Any]:
         return {**self.__dict__, "_heavy": {}, "_track": {}}
 
-    def _runtime(self) -> str:
-        if self.runtime != "auto":
-            return self.runtime
-        import onnxruntime as ort  # a dependency of the project
-
-        wants_gpu = not self.providers or "CUDAExecutionProvider" in self.providers
-        return "onnxruntime" if wants_gpu and "CUDAExecutionProvider" in ort.get_available_providers() else "litert"
-
     def setup(self) -> None:
         if importlib.util.find_spec("ai_edge_litert") is None:
             raise ImportError("the litert keypoints backend runs MediaPipe's pose networks with LiteRT, which is "
                               "not installed: pip install ai-edge-litert (or set [keypoints] backend = mediapipe)")
-        runtime = self._runtime()
+        runtime = resolve_runtime(self.runtime, self.providers)
         # tflite2onnx cannot convert the detector (its sparse weights: DENSIFY); it runs once per track on LiteRT
         detector = LandmarkModel(wheel_model_path("pose_detection", "pose_detection"), "litert")
         landmark = LandmarkModel(wheel_model_path("pose_landmark", "pose_landmark_full"), runtime,
@@ -384,10 +376,7 @@ class LiteRTPoseBackend:
         self._heavy = {"detector": detector, "landmark": landmark, "runtime": runtime, "anchors": ssd_anchors()}
 
     def resources(self) -> dict[str, float]:
-        from .onnx_common import provider_resources
-        if self.runtime == "litert":
-            return {"CPU": 1.0}
-        return provider_resources(self.providers)
+        return runtime_resources(self.runtime, self.providers)
 
     def identity(self) -> dict[str, Any]:
         try:

@@ -98,6 +98,7 @@ def convert_to_onnx(tflite_path: str | os.PathLike, cache_dir: str | os.PathLike
     folder.mkdir(parents=True, exist_ok=True)
     scratch = target.with_suffix(f".{os.getpid()}.tmp.onnx")
     fix_tflite2onnx_shared_pads()
+    fix_tflite2onnx_low_rank_layouts()
     tflite2onnx.convert(str(tflite_path), str(scratch))
     freed = scratch.with_suffix(".batch.onnx")
     try:
@@ -356,7 +357,7 @@ def rects_from_hand_landmarks(landmarks_px: np.ndarray, scale: float = 2.0, shif
     return centres + shift, sides * scale, rotations
 
 
-# ---- tflite2onnx's two gaps on the wheel's models --------------------------------------------------------------
+# ---- tflite2onnx's gaps on the wheel's models --------------------------------------------------------------
 
 def fix_tflite2onnx_shared_pads() -> None:
     """Make tflite2onnx (0.4.1) convert models whose PAD operators share one paddings constant (pose_landmark_full):
@@ -380,10 +381,55 @@ def fix_tflite2onnx_shared_pads() -> None:
     padding.Padding.transform = transform
 
 
+def fix_tflite2onnx_low_rank_layouts() -> None:
+    """Make tflite2onnx (0.4.1) convert models with constants of lower rank than the image tensors they broadcast
+    against (face_landmark: PReLU slopes of shape (1, 1, C) beside NHWC activations): it gives such a constant the
+    activations' 4-D layout and then permutes its 3 axes by a 4-axis permutation ("list index out of range").
+    Patched to first prepend size-1 axes up to the layout's rank (the broadcast NumPy and TFLite already apply), so
+    (1, 1, C) becomes (1, 1, 1, C) NHWC and then (1, C, 1, 1) NCHW. Idempotent; tensors of full rank are untouched."""
+    from tflite2onnx import tensor
+
+    if getattr(tensor.Tensor.transform, "pads_low_rank_layouts", False):
+        return
+    original = tensor.Tensor.transform
+
+    def transform(self: Any) -> None:
+        rank = len(self.layout.source) if self.layout is not None else 0
+        if 0 < len(self.shape) < rank:
+            shape = [1] * (rank - len(self.shape)) + list(self.shape)
+            if self.isInitializer:
+                self.data = self.data.reshape(shape)
+            self.shape = shape
+        original(self)
+
+    transform.pads_low_rank_layouts = True
+    tensor.Tensor.transform = transform
+
+
+def resolve_runtime(runtime: str, providers: Sequence[str]) -> Runtime:
+    """The runtime a litert backend's `landmark_runtime` option names: `litert` or `onnxruntime` as given; `auto`:
+    onnxruntime where ONNX Runtime offers CUDA and `providers` (empty: "CUDA if present") allow it, else litert."""
+    if runtime != "auto":
+        return runtime  # type: ignore[return-value]
+    import onnxruntime as ort  # a dependency of the project
+
+    wants_gpu = not providers or "CUDAExecutionProvider" in providers
+    return "onnxruntime" if wants_gpu and "CUDAExecutionProvider" in ort.get_available_providers() else "litert"
+
+
+def runtime_resources(runtime: str, providers: Sequence[str]) -> dict[str, float]:
+    """What a litert backend needs of a worker (Ray resource names): one CPU under LiteRT, else what its ONNX
+    Runtime providers need (`onnx_common.provider_resources`: a GPU where they name one)."""
+    from .onnx_common import provider_resources
+
+    return {"CPU": 1.0} if runtime == "litert" else provider_resources(providers)
+
+
 def onnx_output_as_tflite(value: np.ndarray) -> np.ndarray:
     """An output of a converted graph in the layout of the `.tflite` file's: tflite2onnx turns 4-D image outputs
     (heatmaps, masks) from NHWC into NCHW; those are turned back, so both runtimes return the same arrays."""
     return np.ascontiguousarray(np.moveaxis(value, 1, -1)) if value.ndim == 4 else value
 
 
-__all__ += ["fix_tflite2onnx_shared_pads", "onnx_output_as_tflite", "free_onnx_batch"]
+__all__ += ["fix_tflite2onnx_shared_pads", "fix_tflite2onnx_low_rank_layouts", "onnx_output_as_tflite",
+            "free_onnx_batch", "resolve_runtime", "runtime_resources"]
