@@ -21,6 +21,9 @@ Prints one JSON object. Everything runs on one thread (torch.set_num_threads(1))
   broken_wrist_rate_aligned: the final (smoothed) table's wrist twists. Threshold 45 degrees.
 - jitter_reduction = 1 - jitter(smoothed) / jitter(refined), all 55 joints, camera frame, windows inside one
   segment; mpjpe_mm_unsmoothed / _smoothed: pelvis-relative MPJPE of refined / smoothed against the truth.
+- refined_arm_noise_deg: the refined arms' rotation noise per video (`fit.noise.arm_noise_deg`), min / median /
+  max over the corpus, beside `smooth.body_reference_noise_deg` (the noise the body weights hold at; it is chosen
+  at or below the min, so the body-noise-adaptive smoother smooths every synthetic video as configured).
 - ablation: PA-MPVPE per region (mm) against the synthetic truth for body_only (the body estimator as is),
   coord_conversion (hand estimator's fingers converted and substituted, wrist untouched), geometric_alignment,
   refinement, full (smoothed); and cam_mpvpe_l/rhand_mm, the hands' vertex error in the camera frame after pelvis
@@ -74,6 +77,8 @@ from tamaththul3d.kinematics.rotations import (  # noqa: E402
 )
 from tamaththul3d.kinematics.skeleton import L_ELBOW, L_SHOULDER, L_WRIST, R_ELBOW, R_SHOULDER, R_WRIST  # noqa: E402
 from tamaththul3d.operators.fit import indices as ix  # noqa: E402
+from tamaththul3d.operators.fit.noise import arm_noise_deg  # noqa: E402
+from tamaththul3d.operators.fit.temporal import sampling_times  # noqa: E402
 from tamaththul3d.operators.fit import arm_chain as ac  # noqa: E402
 from tamaththul3d.operators import align as al  # noqa: E402
 from tamaththul3d.operators import depth as dp  # noqa: E402
@@ -225,6 +230,19 @@ def timed_chain(ops, tables, warmup_rows: int = 150) -> tuple[dict[str, pa.Table
 # ---------------------------------------------------------------------------------------------------------------
 # Figures
 # ---------------------------------------------------------------------------------------------------------------
+
+def arm_noise_figures(refined: pa.Table, reference_deg: float) -> dict[str, float]:
+    """The refined arms' rotation noise per video (`fit.noise.arm_noise_deg`, degrees per component and frame):
+    min / median / max over the corpus, beside `smooth.body_reference_noise_deg`, which must not exceed the min
+    (then every synthetic video is smoothed as configured)."""
+    vids = refined.column("video_id").to_numpy(zero_copy_only=False)
+    valid = refined.column("body_valid").to_numpy(zero_copy_only=False).astype(bool)
+    sigma, _ = arm_noise_deg(schemas.column_to_numpy(refined, "body_pose", np.float64), valid, vids,
+                             sampling_times(vids, refined.column("timestamp_s").to_numpy()))
+    per_video = np.array([sigma[vids == v][0] for v in np.unique(vids)])
+    return {"min": float(np.nanmin(per_video)), "median": float(np.nanmedian(per_video)),
+            "max": float(np.nanmax(per_video)), "body_reference_noise_deg": reference_deg}
+
 
 def hand_targets(tables, body_model):
     """(N, 2, 3, 3) hand-estimator wrist rotations (subject's frame) and (N, 2) masks of usable hands."""
@@ -581,6 +599,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                                  "ground_truth": m.jitter(gt_joints, seq, fps)["mm_per_frame3"]},
         "jitter_m_per_s3": {"refined": jit_refined["m_per_s3"], "smoothed": jit_smoothed["m_per_s3"]},
         "jitter_reduction": 1.0 - jit_smoothed["mm_per_frame3"] / jit_refined["mm_per_frame3"],
+        "refined_arm_noise_deg": arm_noise_figures(out["refined"], config.smooth.body_reference_noise_deg),
         "mpjpe_mm_unsmoothed": float(m.mpjpe_mm(joints_refined, gt_joints).mean()),
         "mpjpe_mm_smoothed": float(m.mpjpe_mm(joints_smoothed, gt_joints).mean()),
         "pa_mpjpe_mm_smoothed": float(m.pa_mpjpe_mm(joints_smoothed, gt_joints).mean()),

@@ -25,7 +25,11 @@ syllable rate of speech and blinks), expression (expression_multiplier, so a bri
 translation + weak camera (translation_multiplier) and shape (shape_multiplier). With `smooth.hand_noise_adaptive`
 the finger weights are scaled per video and hand by (sigma / hand_reference_noise_deg)^2, at most 1, sigma the hand
 estimator's measured finger noise (`fit.noise.finger_noise_deg`): the lambda is a noise-to-signal variance ratio, so
-an estimator that jitters less is smoothed less. Where each default comes from: docs/decisions.md.
+an estimator that jitters less is smoothed less. With `smooth.body_noise_adaptive` the body's and the translation's
+weights are scaled per video the same way by (sigma / body_reference_noise_deg)^2, sigma the refined arms' measured
+rotation noise (`fit.noise.arm_noise_deg`), so that a body estimator quieter than the synthetic one the weights were
+chosen on keeps its fast true arm motion (and a hand-held camera's shake of the root) instead of flattening it.
+Where each default comes from: docs/decisions.md (the body reference: docs/depth_and_contact.md).
 
 Data weights per frame and group (`frame_weights`; a caller can hand its own to `smooth_tables(..., weights=...)`):
 body-like groups the body score where the body estimator found the signer, else 0; hands the hand score for
@@ -75,10 +79,22 @@ from .fit.depth_terms import ANCHOR_OTHER_WRIST, read_depth_targets, touching_su
 from .fit.evidence import hand_supervision, hand_targets, hand_targets_at_scale, landmark_targets
 from .fit.finger_pass import finger_image_pass, hand_points
 from .fit.indices import HAND21_FROM_MEDIAPIPE, HAND_JOINTS, SIDES
-from .fit.noise import finger_noise_deg, hand_noise_scale, landmark_noise_hand_sizes
+from .fit.noise import (
+    arm_noise_deg,
+    finger_noise_deg,
+    hand_noise_scale,
+    landmark_noise_hand_sizes,
+    noise_lambda_scale,
+)
 from .fit.temporal import difference_stencils, sampling_times, smooth_rotations, take_stencils, whittaker_smooth
 from .refine import RefineConfig, supervision
 from .tables import check_same_keys
+
+
+#: The refined arms' rotation noise (degrees per component and frame, `fit.noise.arm_noise_deg`) of the synthetic
+#: body estimator the body weights were chosen on (benchmarks/integration.py's corpus, "good" body): the least of
+#: its videos', so that every synthetic video is smoothed as configured.
+BODY_REFERENCE_NOISE_DEG = 3.0
 
 
 #: The [smooth] config section; owned here, composed into the run's Config by workflow/config.py.
@@ -114,6 +130,17 @@ class SmoothConfig:
                                                "at which hand_multiplier's weights hold: the synthetic hand "
                                                "estimator's (benchmarks/integration.py), on which they were chosen",
                                           min=0.01)
+    body_noise_adaptive: bool = opt(True, "scale the body's and the translation's derivative weights per video by "
+                                          "(the refined arms' measured rotation noise / body_reference_noise_deg)"
+                                          "^2, at most 1 (never harder than configured): a body estimator that "
+                                          "jitters less is smoothed less, so fast true arm motion is kept "
+                                          "(operators/fit/noise.py arm_noise_deg)")
+    body_reference_noise_deg: float = opt(BODY_REFERENCE_NOISE_DEG, "the arms' rotation noise (degrees per "
+                                                                    "rotation-vector component, per frame) at which "
+                                                                    "the body weights hold: the synthetic body "
+                                                                    "estimator's after refinement "
+                                                                    "(benchmarks/integration.py), on which they "
+                                                                    "were chosen", min=0.01)
     fallback_weight: float = opt(0.3, "data weight of a hand that came from the body fallback, x the body weight "
                                       "(interpolated and missing hands have 0)", min=0, max=1)
     max_gap_s: float = opt(1.0, "a run of frames without a body longer than this (s) cuts the segment and is left "
@@ -159,6 +186,8 @@ class SmoothSettings:
     fallback_weight: float
     hand_noise_adaptive: bool
     hand_reference_noise_deg: float
+    body_noise_adaptive: bool
+    body_reference_noise_deg: float
     max_gap_s: float
     cut_threshold: float
     betas_cut_threshold: float
@@ -198,6 +227,7 @@ class SmoothSettings:
                    expression_multiplier=s.expression_multiplier, translation_multiplier=s.translation_multiplier,
                    shape_multiplier=s.shape_multiplier, fallback_weight=s.fallback_weight, max_gap_s=s.max_gap_s,
                    hand_noise_adaptive=s.hand_noise_adaptive, hand_reference_noise_deg=s.hand_reference_noise_deg,
+                   body_noise_adaptive=s.body_noise_adaptive, body_reference_noise_deg=s.body_reference_noise_deg,
                    cut_threshold=s.cut_threshold, betas_cut_threshold=s.betas_cut_threshold,
                    method=align.forearm, forearm_twist_limit_deg=align.forearm_twist_limit_deg,
                    image_pass_iterations=s.image_pass_iterations if s.image_pass else 0,
@@ -471,9 +501,13 @@ def whittaker_pass(shard: Shard) -> None:
                                          shard.shard_seg)
     out, n = shard.columns, shard.num_frames
     # Body rotations: pelvis and 21 body joints. The face's rotations (jaw and both eyes) with the jaw's weights.
+    body_scale = None
+    if settings.body_noise_adaptive:
+        body_scale = noise_lambda_scale(*arm_noise_deg(params["body_pose"], w["body"] > 0, shard.vids, shard.times),
+                                        settings.body_reference_noise_deg)
     body_rotvecs = np.concatenate((params["global_orient"][:, None], params["body_pose"]), axis=1)
     body_sm = rotmat_to_rotvec(smooth_rotations(rotvec_to_rotmat(torch.from_numpy(body_rotvecs)), w["body"],
-                                                seg, lam["body"], stencils=st))
+                                                seg, lam["body"], body_scale, st))
     shard.global_orient, shard.body_pose = body_sm[:, 0], body_sm[:, 1:22]
     face_rotvecs = np.stack([params["jaw_pose"]] + [schemas.column_to_numpy(shard.refined, c, np.float64)
                                                     for c in ("leye_pose", "reye_pose")], axis=1)
@@ -508,7 +542,8 @@ def whittaker_pass(shard: Shard) -> None:
     shard.realign(shard.wrist_targets)
     transl_cam = np.concatenate((params["transl"],
                                  schemas.column_to_numpy(shard.refined, "camera_weak_perspective", np.float64)), axis=1)
-    shard.transl_cam = whittaker_smooth(transl_cam, w["translation"], seg, lam["translation"], stencils=st)
+    shard.transl_cam = whittaker_smooth(transl_cam, w["translation"], seg, lam["translation"], body_scale,
+                                        stencils=st)
     out["expression"] = whittaker_smooth(params["expression"], w["expression"], seg,
                                          lam["expression"], stencils=st).astype(np.float32)
 

@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from .indices import HAND21_SIZE_POINTS
+from .indices import ELBOW_BODY_ROWS, HAND21_SIZE_POINTS, SHOULDER_BODY_ROWS
 from .temporal import divided_difference_stencil
 
 #: A hand estimator's 2D landmark error, in hand sizes (wrist -> middle knuckle): MediaPipe Hands' error is a few
@@ -19,8 +19,8 @@ SIGMA_2D = 0.1
 #: The fewest difference windows (runs of k + 1 detected frames) that measure a video's noise; fewer: the noise is
 #: not measured (the configured finger weights, SIGMA_2D for the landmarks).
 MIN_NOISE_WINDOWS = 8
-#: The least factor on the finger lambdas (`hand_noise_scale`: a 10x lower noise than the reference).
-MIN_HAND_NOISE_SCALE = 0.01
+#: The least factor on a smoother's lambdas (`noise_lambda_scale`: a 10x lower noise than the reference).
+MIN_NOISE_SCALE = 0.01
 #: The least landmark noise the finger pass assumes, in hand sizes (~1 px on a 100 px hand): below it the measured
 #: scale is the estimator's quantisation, not a noise to fit through.
 SIGMA_2D_FLOOR = 0.01
@@ -109,16 +109,40 @@ def finger_noise_deg(hand_pose: np.ndarray, detected: np.ndarray, video_ids: np.
     return np.degrees(sigma), windows
 
 
+def arm_noise_deg(body_pose: np.ndarray, detected: np.ndarray, video_ids: np.ndarray,
+                  times_s: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per video: the body's frame-to-frame rotation noise (degrees per rotation-vector component) on the joints
+    the image fits, the shoulders and elbows, and how many windows it rests on.
+
+    body_pose: (T, 21, 3) or (T, 63) radians (SMPL-X body_pose); detected: (T,) bool, frames whose body the
+    estimator found; video_ids: (T,); times_s: the frames' times, as `third_difference_noise`'s. The robust scale
+    of the rotations' third differences (`third_difference_noise`): the estimator's noise plus the fastest real
+    motion, an upper bound. The legs and the spine are left out: in signing video the frame rarely shows them, and
+    an estimator that holds them still would read as noise-free. Returns (sigma per frame's video (T,), windows
+    (T,)); NaN where a video has no window."""
+    rows = list(SHOULDER_BODY_ROWS) + list(ELBOW_BODY_ROWS)
+    arms = np.asarray(body_pose, np.float64).reshape(len(detected), 21, 3)[:, rows].reshape(len(detected), -1)
+    sigma, windows = third_difference_noise(arms, detected, video_ids, times_s=times_s)
+    return np.degrees(sigma), windows
+
+
+def noise_lambda_scale(sigma: np.ndarray, windows: np.ndarray, reference: float,
+                       min_windows: int = MIN_NOISE_WINDOWS) -> np.ndarray:
+    """(T,) the factor on a smoother's lambdas at a measured noise sigma (T,) (any unit; reference in the same):
+    (sigma / reference)^2, clipped to [MIN_NOISE_SCALE, 1]; 1 where fewer than `min_windows` windows
+    (T,) measured it. A smoother's lambda is a noise-to-signal variance ratio, so at a fixed prior on the motion it
+    scales with the noise variance: an estimator that jitters a third as much is smoothed a ninth as hard (its -3 dB
+    frequency about 1.4x higher, jerk-dominated), and one measured at the reference noise as configured. Never
+    harder than configured."""
+    ratio = np.where(np.isfinite(sigma) & (windows >= min_windows), (np.nan_to_num(sigma) / reference) ** 2, 1.0)
+    return np.clip(ratio, MIN_NOISE_SCALE, 1.0)
+
+
 def hand_noise_scale(sigma_deg: np.ndarray, windows: np.ndarray, reference_deg: float,
                      min_windows: int = MIN_NOISE_WINDOWS) -> np.ndarray:
-    """(T,) the factor on the finger lambdas: (sigma / reference)^2, clipped to [MIN_HAND_NOISE_SCALE, 1]; 1 where
-    fewer than `min_windows` windows measured it. The smoother's lambda is a noise-to-signal variance ratio, so at a
-    fixed prior on the motion it scales with the noise variance: a hand estimator that jitters a third as much is
-    smoothed a ninth as hard (its -3 dB frequency about 1.4x higher, jerk-dominated), and one measured at the
-    reference noise as configured. Never harder than configured."""
-    ratio = np.where(np.isfinite(sigma_deg) & (windows >= min_windows), (np.nan_to_num(sigma_deg) / reference_deg) ** 2,
-                     1.0)
-    return np.clip(ratio, MIN_HAND_NOISE_SCALE, 1.0)
+    """(T,) the factor on the finger lambdas at the measured finger noise sigma_deg (T,) (`finger_noise_deg`):
+    `noise_lambda_scale` against reference_deg."""
+    return noise_lambda_scale(sigma_deg, windows, reference_deg, min_windows)
 
 
 def landmark_noise_hand_sizes(landmarks_2d: np.ndarray, detected: np.ndarray, video_ids: np.ndarray,

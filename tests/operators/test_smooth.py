@@ -15,6 +15,7 @@ from tamaththul3d import schemas
 from tamaththul3d.kinematics.rotations import geodesic_distance, is_rotation_matrix, rotvec_to_rotmat
 from tamaththul3d.operators.fit import temporal as tp
 from tamaththul3d.operators.fit import noise as fn
+from tamaththul3d.operators.fit.indices import ELBOW_BODY_ROWS, SHOULDER_BODY_ROWS
 from tamaththul3d.operators import align as al
 from tamaththul3d.operators import smooth as sm
 
@@ -22,11 +23,11 @@ from geometry_cases import SIDES, fill_table, make_case, make_detections, run_op
 
 
 def smoother_alone(**changes) -> sm.SmoothSettings:
-    """The Whittaker smoother of the config's defaults alone: no image or finger pass, the configured finger weights
-    (not scaled by the measured noise), no hand targets, the weak-perspective camera; with `changes`."""
+    """The Whittaker smoother of the config's defaults alone: no image or finger pass, the configured finger and
+    body weights (not scaled by the measured noise), no hand targets, the weak-perspective camera; with `changes`."""
     return dataclasses.replace(sm.SmoothSettings.from_config(camera="weak_perspective"), hand_noise_adaptive=False,
-                               image_pass_iterations=0, finger_pass_iterations=0, hand_targets=False,
-                               full_hand_targets=False, **changes)
+                               body_noise_adaptive=False, image_pass_iterations=0, finger_pass_iterations=0,
+                               hand_targets=False, full_hand_targets=False, **changes)
 
 
 def dense_solution(y, w, seg, lambdas):
@@ -523,7 +524,7 @@ def test_finger_noise_is_measured_through_the_motion_and_scales_the_lambdas():
     np.testing.assert_allclose(scale[0], (sigma[0] / 7.0) ** 2)
     assert scale[150] == pytest.approx(min(1.0, (sigma[150] / 7.0) ** 2))
     assert scale[-1] == 1.0                                    # 7 windows < MIN_NOISE_WINDOWS: as configured
-    assert fn.hand_noise_scale(np.array([0.01]), np.array([50]), 7.0)[0] == fn.MIN_HAND_NOISE_SCALE
+    assert fn.hand_noise_scale(np.array([0.01]), np.array([50]), 7.0)[0] == fn.MIN_NOISE_SCALE
 
 
 def test_hand_noise_adaptive_smooths_a_quiet_hand_less(body_model):
@@ -546,6 +547,67 @@ def test_hand_noise_adaptive_smooths_a_quiet_hand_less(body_model):
     raw = np.abs(quiet - clean).mean()
     # Adaptive: the motion kept, about the noise left; configured (for 7 degrees): the 2.5 Hz motion flattened.
     assert err[True] < 0.5 * err[False] and err[True] < 1.5 * raw, (err, raw)
+
+
+def test_arm_noise_is_measured_on_the_shoulders_and_elbows_only():
+    """White noise of 0.5 degrees on the shoulders and elbows over a motion that a third difference (nearly)
+    cancels, 5 degrees on every other body joint: the MAD scale recovers the arms' 0.5 per video (the legs and the
+    spine are not counted), and the lambda factor is (sigma / reference)^2, never above 1."""
+    rng = np.random.default_rng(4)
+    t = np.arange(150) / 30.0
+    motion = 0.4 * np.sin(2 * np.pi * 0.7 * t)[:, None, None] + 0.1 * t[:, None, None] ** 2
+    arms = list(SHOULDER_BODY_ROWS) + list(ELBOW_BODY_ROWS)
+    pose = np.broadcast_to(motion, (150, 21, 3)) + np.deg2rad(5.0) * rng.normal(size=(150, 21, 3))
+    pose[:, arms] = motion + np.deg2rad(0.5) * rng.normal(size=(150, 4, 3))
+    pose = np.concatenate([pose, pose[:, :, ::-1] * 0.5])          # a second video, same arm noise / 2
+    vids = np.repeat(["a", "b"], 150)
+    sigma, windows = fn.arm_noise_deg(pose, np.ones(300, bool), vids)
+    assert abs(sigma[0] - 0.5) < 0.06 and abs(sigma[-1] - 0.25) < 0.04, (sigma[0], sigma[-1])
+    assert windows[0] == windows[-1] == 147
+    scale = fn.noise_lambda_scale(sigma, windows, 3.0)
+    np.testing.assert_allclose(scale, np.maximum((sigma / 3.0) ** 2, fn.MIN_NOISE_SCALE))
+    assert fn.noise_lambda_scale(np.array([4.0]), np.array([50]), 3.0)[0] == 1.0
+
+
+def quiet_body_case(body_model, noise_deg: float, n: int = 90, seed: int = 6):
+    """The refined table of a signer whose arms swing at 2.5 Hz (fast signing), every body joint with white noise of
+    noise_deg."""
+    body, hands, _ = make_case(body_model, n=n, seed=seed, max_twist=0.3)
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / 30.0
+    clean = np.repeat(schemas.column_to_numpy(body, "body_pose", np.float64).reshape(n, 21, 3)[:1], n, axis=0)
+    arms = list(SHOULDER_BODY_ROWS) + list(ELBOW_BODY_ROWS)
+    clean[:, arms] += 0.3 * np.sin(2 * np.pi * 2.5 * t[:, None, None] + rng.uniform(0, 6, (1, 4, 3)))
+    body = set_column(body, "body_pose", (clean + np.deg2rad(noise_deg) * rng.normal(size=clean.shape))
+                      .reshape(n, 63).astype(np.float32))
+    body = set_column(body, "betas", np.repeat(schemas.column_to_numpy(body, "betas")[:1], n, axis=0))
+    aligned = run_operator(al.AlignOperator, body_model, {"body": body, "hands": hands})
+    return fill_table("refined", n, {c: aligned.column(c) for c in aligned.schema.names})
+
+
+def test_body_noise_adaptive_keeps_the_fast_arm_motion_of_a_quiet_body_estimator(body_model):
+    """Arms swinging at 2.5 Hz with 0.3 degrees of jitter: the adaptive weights keep the shoulders' swing, the
+    configured ones (made for the synthetic estimator's 3 degrees) flatten it; at 5 degrees of jitter (above the
+    reference) both are the configured smoother, to the bit. (The elbows are re-solved for the smoothed wrist
+    orientations afterwards, which the hand's weights smooth: the shoulders show the body weights alone.)"""
+    arms = list(SHOULDER_BODY_ROWS)
+    det = make_detections(90)
+    for noise_deg in (0.3, 5.0):
+        refined = quiet_body_case(body_model, noise_deg)
+        out = {flag: run_operator(sm.SmoothOperator, body_model, {"refined": refined, "detections": det},
+                                  smooth={"body_noise_adaptive": flag}) for flag in (True, False)}
+        pose = {flag: schemas.column_to_numpy(t, "body_pose", np.float64).reshape(90, 21, 3)[:, arms]
+                for flag, t in out.items()}
+        if noise_deg > sm.SmoothConfig().body_reference_noise_deg:
+            for column in ("body_pose", "global_orient", "transl", "camera_weak_perspective"):
+                np.testing.assert_array_equal(schemas.column_to_numpy(out[True], column),
+                                              schemas.column_to_numpy(out[False], column))
+            continue
+        # Against the smoother's input (a 0.3-degree jitter leaves it within a hair of its motion): the swing
+        # kept, not flattened.
+        given = schemas.column_to_numpy(refined, "body_pose", np.float64).reshape(90, 21, 3)[:, arms]
+        moved = {flag: float(np.abs(p - given).mean()) for flag, p in pose.items()}
+        assert moved[True] < moved[False] / 3 and moved[True] < np.deg2rad(1.0), moved
 
 
 def test_wrists_take_the_image_pass_scale_when_the_pass_turns_them():
