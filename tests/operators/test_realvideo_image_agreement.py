@@ -125,8 +125,6 @@ def test_floor_every_arm_joint_within_2_5_percent_of_the_box(figures):
     assert all(v <= FLOOR_ARM_SHARE for v in worst.values()), worst
 
 
-@pytest.mark.xfail(strict=True, reason="selfie_signing's right elbow: refine 4.08 px, smooth 6.05 px, bound 5.49 px "
-                                       "(docs/depth_and_contact.md); every other clip, side and group within")
 def test_smoothing_keeps_every_joint_group_within_its_noise_bound(figures):
     from tamaththul3d.operators import image_agreement as ia
 
