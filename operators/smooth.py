@@ -92,8 +92,8 @@ from .tables import check_same_keys
 
 
 #: The refined arms' rotation noise (degrees per component and frame, `fit.noise.arm_noise_deg`) of the synthetic
-#: body estimator the body weights were chosen on (benchmarks/integration.py's corpus, "good" body): the least of
-#: its videos', so that every synthetic video is smoothed as configured.
+#: body estimator the body weights were chosen on (benchmarks/integration.py's corpus, "good" body, its
+#: `refined_arm_noise_deg`): its least video's, rounded down, so that every synthetic video is smoothed as configured.
 BODY_REFERENCE_NOISE_DEG = 3.0
 
 
