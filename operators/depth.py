@@ -62,8 +62,11 @@ class DepthConfig:
                                       "nearer the camera by more than this many standard deviations of the gap "
                                       "(plus the finger radius); 2: a two-sided 95 % test of a normal gap", min=0)
     finger_radius_m: float = opt(0.008, "radius of a finger (m): from a landmark on the finger's axis to the skin; "
-                                        "adult distal finger breadths are 14-18 mm (hand anthropometry). Also the "
-                                        "2D margin around a surface's outline", min=0, max=0.05)
+                                        "adult distal finger breadths are 14-18 mm (hand anthropometry; not "
+                                        "fitted to any clip). Also the 2D margin around a surface's outline, and "
+                                        "in refine's and smooth's arm fits the standard deviation of a touching "
+                                        "hand's gap and of a hand vertex's depth inside the head, torso or other "
+                                        "hand (how well the meshes model the skin)", min=0, max=0.05)
     size_std: float = opt(0.05, "relative standard deviation of a metric model's size against the person's (hand "
                                 "and face): a depth error that no residual shows (landmarks of a larger object fit "
                                 "exactly at a nearer depth), added to each depth's std in the contact test as "

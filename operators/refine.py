@@ -63,7 +63,7 @@ from .depth import DepthConfig
 from .fit.arm_chain import arm_points, arm_rest_bones, hand_offsets, hand_offsets_shape_jacobian, wrist_glob_rotmats
 from .fit.arm_fit import ArmFitWeights, fit_arm_chains
 from .fit.camera import DEFAULT_CAMERA, CameraModel, table_camera
-from .fit.depth_terms import DepthTargets, read_depth_targets, touching_surfaces
+from .fit.depth_terms import DepthTargets, penetration_surfaces, read_depth_targets, touching_surfaces
 from .fit.evidence import hand_supervision, hand_targets, pose_targets
 from .fit.indices import SIDES, SUPERVISED_MEDIAPIPE
 from .fit.shoulder_fit import PosePrior, refine_shoulders, refine_shoulders_elbows, reprojection_error_px
@@ -149,13 +149,15 @@ class RefineSettings:
     arms_iterations: int
     depth_size_std: float
     depth_finger_radius_m: float
+    depth_contact_z_score: float
 
     @classmethod
     def from_config(cls, r: RefineConfig | None = None, align: AlignConfig | None = None,
                     camera: CameraModel | None = None, depth: DepthConfig | None = None) -> RefineSettings:
         """The [refine] section, plus align's forearm method, twist limit and hand score threshold (the re-solve
         and the hand targets use them), the run's camera model ([body] camera) and the [depth] section's size
-        std and finger radius (the depth and contact targets); each one's default when None."""
+        std, finger radius and contact z-score (the depth, contact and non-penetration rows); each one's default
+        when None."""
         r = r if r is not None else RefineConfig()
         align = align if align is not None else AlignConfig()
         camera = camera if camera is not None else DEFAULT_CAMERA
@@ -169,7 +171,7 @@ class RefineSettings:
                    weight_hand_2d=r.weight_hand_2d, min_hand_score=align.min_hand_score, camera=camera,
                    estimate_focal=r.estimate_focal, estimate_shape=r.estimate_shape,
                    weight_shape=r.weight_shape, arms_iterations=r.arms_iterations, depth_size_std=depth.size_std,
-                   depth_finger_radius_m=depth.finger_radius_m)
+                   depth_finger_radius_m=depth.finger_radius_m, depth_contact_z_score=depth.contact_z_score)
 
 
 def supervision(keypoints: pa.Table, body_valid: np.ndarray, cam: np.ndarray, min_conf: float,
@@ -323,8 +325,11 @@ def fit_depth_targets(hand_depth: pa.Table | None, params: dict[str, np.ndarray]
     focal, principal (N, 2) px."""
     if hand_depth is None:
         return None
-    contact = touching_surfaces(body_model, params, hand_depth, focal, principal, settings.depth_finger_radius_m)
-    return read_depth_targets(hand_depth, joints[:, HEAD], settings.depth_size_std, contact)
+    contact = touching_surfaces(body_model, params, hand_depth, focal, principal, settings.depth_finger_radius_m,
+                                settings.depth_contact_z_score)
+    penetration = penetration_surfaces(body_model, params, joints + np.asarray(params["transl"])[:, None],
+                                       settings.depth_finger_radius_m, contact)
+    return read_depth_targets(hand_depth, joints[:, HEAD], settings.depth_size_std, contact, penetration)
 
 
 class RefineOperator(GeometryOperator):
@@ -367,7 +372,8 @@ class RefineOperator(GeometryOperator):
                 "off_image_keypoints": self.settings.off_image_keypoints,
                 "learning_rate": self.settings.learning_rate, "vposer": self.vposer_checkpoint or None,
                 "depth_size_std": self.settings.depth_size_std,
-                "depth_finger_radius_m": self.settings.depth_finger_radius_m}
+                "depth_finger_radius_m": self.settings.depth_finger_radius_m,
+                "depth_contact_z_score": self.settings.depth_contact_z_score}
 
     def compute(self, inputs: dict[str, pa.Table]) -> dict[str, Any]:
         settings = self.settings if self.enabled else RefineSettings(**{**self.settings.__dict__, "iterations": 0,

@@ -71,7 +71,8 @@ from .fit.arm_chain import arm_rest_bones, hand_offsets, wrist_glob_rotmats
 from .fit.arm_pass import image_consistency_pass
 from .depth import DepthConfig
 from .fit.camera import DEFAULT_CAMERA, table_camera
-from .fit.depth_terms import ANCHOR_OTHER_WRIST, read_depth_targets, touching_surfaces, wrist_targets
+from .fit.depth_terms import (ANCHOR_OTHER_WRIST, penetration_surfaces, read_depth_targets, touching_surfaces,
+                              wrist_targets)
 from .fit.evidence import hand_supervision, hand_targets, hand_targets_at_scale, landmark_targets
 from .fit.finger_pass import finger_image_pass, hand_points
 from .fit.indices import HAND21_FROM_MEDIAPIPE, HAND_JOINTS, SIDES
@@ -179,6 +180,7 @@ class SmoothSettings:
     min_hand_score: float
     depth_size_std: float
     depth_finger_radius_m: float
+    depth_contact_z_score: float
 
     @classmethod
     def from_config(cls, s: SmoothConfig | None = None, align: AlignConfig | None = None,
@@ -208,7 +210,8 @@ class SmoothSettings:
                    hand_targets=r.joints in ("shoulders_elbows", "arms"),
                    full_hand_targets=r.joints == "arms",
                    weight_hand_2d=r.weight_hand_2d, min_hand_score=align.min_hand_score,
-                   depth_size_std=depth.size_std, depth_finger_radius_m=depth.finger_radius_m)
+                   depth_size_std=depth.size_std, depth_finger_radius_m=depth.finger_radius_m,
+                   depth_contact_z_score=depth.contact_z_score)
 
     @property
     def body_lambdas(self) -> np.ndarray:
@@ -534,23 +537,26 @@ def arm_image_pass(shard: Shard) -> None:
     else:
         hand_t, hand_w = hand_supervision(hands if settings.hand_targets else None, refined, cam,
                                           settings.min_hand_score)
-    rays, contact = None, None
+    rays, contact, penetration = None, None, None
     if shard.hand_depth is not None and settings.camera == "perspective":
-        rays, contact = arm_pass_depth(shard)
+        rays, contact, penetration = arm_pass_depth(shard)
     shard.body_pose, wrist_targets = image_consistency_pass(
         shard.global_orient, shard.body_pose, shard.rest, torch.from_numpy(shard.transl_cam[:, :3]),
         torch.from_numpy(cam), kp, conf, hand_t, hand_w, shard.wrist_targets, shard.shard_seg, shard.lambdas["body"],
         settings.weight_hand_2d, settings.image_pass_iterations, settings.image_pass_temporal_scale,
         *(torch.from_numpy(a) for a in table_camera(refined)[1:]), settings.camera, offsets,
-        fit_wrists=settings.full_hand_targets, stencils=shard.stencils, depth_rays=rays, contact=contact)
+        fit_wrists=settings.full_hand_targets, stencils=shard.stencils, depth_rays=rays, contact=contact,
+        penetration=penetration)
     shard.realign(wrist_targets)
 
 
-def arm_pass_depth(shard: Shard) -> tuple[tuple[torch.Tensor, torch.Tensor], dict[str, torch.Tensor] | None]:
+def arm_pass_depth(shard: Shard) -> tuple[tuple[torch.Tensor, torch.Tensor], dict[str, torch.Tensor] | None,
+                                          dict[str, torch.Tensor] | None]:
     """The arm image pass's 3D rows from the shard's hand_depth table (operators/fit/depth_terms.py): the wrists'
     ray targets (target, row) (N, 2, 3) (`wrist_targets`: relative to the avatar's head as the Whittaker pass
-    left it, at the refined table's focal length where a frame has no head estimate), and the touching hands'
-    contact samples of that avatar (`ArmPassProblem.contact`), or None where no hand touches anything."""
+    left it, at the refined table's focal length where a frame has no head estimate), the touching hands'
+    contact samples of that avatar (`ArmPassProblem.contact`, or None where no hand touches anything) and its
+    non-penetration samples (`ArmPassProblem.penetration`, or None where no hand is near a part)."""
     n, refined, settings = shard.num_frames, shard.refined, shard.settings
     _, focal, principal = table_camera(refined)
     transl = shard.transl_cam[:, :3]
@@ -559,25 +565,38 @@ def arm_pass_depth(shard: Shard) -> tuple[tuple[torch.Tensor, torch.Tensor], dic
                   "jaw_pose", "leye_pose", "reye_pose", "left_hand_pose", "right_hand_pose", "betas", "expression")}}
     rotmats = shard.body_model.full_pose_rotmats(*(torch.from_numpy(params[k]) for k in (
         "global_orient", "body_pose", "jaw_pose", "left_hand_pose", "right_hand_pose", "leye_pose", "reye_pose")))
-    head_z = shard.body_model.joints_forward(rotmats, shard.rest)[1][:, HEAD, 2] + torch.from_numpy(transl[:, 2])
+    joints = shard.body_model.joints_forward(rotmats, shard.rest)[1] + torch.from_numpy(transl)[:, None]
+    head_z = joints[:, HEAD, 2]
     d = read_depth_targets(shard.hand_depth, np.zeros((n, 3)), settings.depth_size_std)
     t = torch.from_numpy
     target, row = wrist_targets(t(d.hand_position_m), t(d.hand_ray_std_m), t(d.head_position_m)[:, None],
                                    t(d.head_ray_std_m)[:, None], head_z[:, None], t(d.focal_px)[:, None],
                                    t(focal[:, :1]), settings.depth_size_std)
     surfaces = touching_surfaces(shard.body_model, params, shard.hand_depth, focal, principal,
-                                 settings.depth_finger_radius_m)
+                                 settings.depth_finger_radius_m, settings.depth_contact_z_score)
+    samples = penetration_surfaces(shard.body_model, params, joints.numpy(), settings.depth_finger_radius_m,
+                                   surfaces)
+    penetration = None
+    if samples is not None:
+        # Head and torso samples are offsets from the root, which the pass keeps: camera-frame points.
+        on_other = t(samples.other)
+        penetration = {"hand": t(samples.hand_points), "other": on_other, "normals": t(samples.surface_normals),
+                       "surface": torch.where(on_other[..., None], t(samples.surface_points),
+                                              t(samples.surface_points) + t(transl)[:, None, None]),
+                       "std": torch.tensor(samples.std_m, dtype=torch.float64)}
     if surfaces is None:
-        return (target, row), None
+        return (target, row), None, penetration
     other = t(surfaces.anchor == ANCHOR_OTHER_WRIST)
     points = t(surfaces.surface_points)
-    # Head and torso samples are offsets from the root, which the pass keeps: camera-frame points.
     points = torch.where(other[..., None, None], points, points + t(transl)[:, None, None])
-    std = t(focal[:, 0] / d.focal_px)[:, None] * t(surfaces.gap_std_m)
-    inv = torch.where(torch.isfinite(std) & (std > 0), 1.0 / std, torch.zeros((), dtype=std.dtype))
-    contact = {"hand": t(surfaces.hand_points), "surface": points, "other": other, "inv_std": inv,
+    # Given the touch (the table's decision: a finite gap std), the gap is 0 up to the finger's radius.
+    touch = np.isfinite(surfaces.gap_std_m)
+    inv = t(np.where(touch, 1.0 / surfaces.radius_m, 0.0))
+    core = t(np.where(touch, focal[:, :1] / d.focal_px[:, None] * np.nan_to_num(surfaces.tolerance_m, nan=1.0)
+                      / surfaces.radius_m, 1.0))
+    contact = {"hand": t(surfaces.hand_points), "surface": points, "other": other, "inv_std": inv, "core": core,
                "radius": torch.tensor(surfaces.radius_m, dtype=torch.float64)}
-    return (target, row), contact
+    return (target, row), contact, penetration
 
 
 def finger_pass(shard: Shard) -> None:

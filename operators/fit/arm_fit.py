@@ -20,16 +20,22 @@ figures are in docs/decisions.md). This fit frees what those errors need, for al
       + w_reg (|d theta_sh|^2 + |d theta_el|^2) + w_collar |d theta_collar|^2      (d: from the aligned pose)
       + w_scale (d log s)^2 + w_focal ((log f - log f0) / sigma_f)^2 + depth guard + the shoulders' joint limits
       + w_shape |d beta / sigma_beta|^2                        (per video)
-      + 1/2 sum_side (r_ray^2 + r_contact^2) / s              the depth operator's evidence (`depth`, perspective)
+      + sum_side (r_ray^2 / 2 + rho_1(r_contact) + |r_pen|^2 / 2) / s   the depth operator's evidence (`depth`,
+                                                                       perspective) and non-penetration
 
-rho(e) = sqrt(|e|^2 + eps^2) - eps (Charbonnier, eps = 1 px): the paper's L1 beyond a pixel, smooth at 0.
+rho(e) = sqrt(|e|^2 + eps^2) - eps (Charbonnier, eps = 1 px): the paper's L1 beyond a pixel, smooth at 0; rho_1
+the same in standard deviations (`depth_terms.charbonnier`, core one standard deviation).
 r_ray: each wrist along its viewing ray against the hand_depth table's position, relative to the head where the
 frame has a head estimate, whitened by its standard deviation (`depth_terms.wrist_targets`); r_contact: where the
-table says a hand touches the face, the other hand or the torso, the depth gap to the surface it is seen over,
-whitened by the gap's standard deviation (`depth_terms.seen_over_gap`). Both are in standard deviations, with no
-weight of their own, and enter at the exchange the 2D rows make in their core (one standard deviation costs what
-one pixel does: / s); both are taken with the root and the focal length where the fit started: they move the
-arms (and the shape), and the torso's placement stays the 2D evidence's.
+table says a hand touches the face, the other hand or the torso, the depth gap to the surface it is seen over
+(`depth_terms.seen_over_gap`), whitened by the surfaces' own standard deviation, `[depth] finger_radius_m`
+(given the touch, the gap is 0 up to how well the meshes model the skin), robust beyond the largest gap the
+decision could call a touch (a contact far from closing pulls with a bounded force); r_pen: each sampled hand
+vertex's depth inside the head, torso or other hand (`depth_terms.penetration_depths`), over the same radius, on
+every frame with samples. All are in standard deviations, with no weight of their own, and enter at the exchange
+the 2D rows make in their core (one standard deviation costs what one pixel does: / s); all are taken with the
+root and the focal length where the fit started: they move the arms (the rays also the shape; the contact and
+non-penetration rows are left out of the shape pass), and the torso's placement stays the 2D evidence's.
 q_m = wrist + o_m: the hand's joints hang from the wrist with the camera-frame offsets o_m of the aligned table
 (its wrist GLOBAL rotation and finger pose, both kept: the forearm is re-solved for that rotation afterwards), so
 the hand moves rigidly with the wrist and the fit places it. Under `perspective` its 2D size is its depth: the
@@ -82,7 +88,8 @@ from tamaththul3d.kinematics.rotations import cross_rows, rotmat_to_rotvec, rotv
 
 from .arm_chain import arm_rest_bones, local_arm_rotmats, shoulder_swing_twist_angles
 from .camera import CameraModel, pixel_jacobian, project
-from .depth_terms import ANCHOR_OTHER_WRIST, DepthTargets, seen_over_gap, wrist_targets
+from .depth_terms import (ANCHOR_OTHER_WRIST, DepthTargets, charbonnier, penetration_depths, seen_over_gap,
+                          wrist_targets)
 from .evidence import hand_targets_at_scale, per_landmark
 from .indices import ARM_SLOTS, ARM_TREE_JOINTS, ARM_TREE_PARENTS, COLLAR_BODY_ROWS, ELBOW_BODY_ROWS, SHOULDER_BODY_ROWS
 from .solvers import marquardt, next_damping, solve_shared
@@ -206,7 +213,10 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
         # those frames free too), then every frame on that shape. One shape per video is pinned by a few views of
         # the arms, and the shape's K columns in the per-frame blocks would otherwise double the fit's cost.
         # Each chosen frame stands for the video's active frames around it (weight = active / chosen), so that the
-        # shape's prior weighs against the whole video's evidence, as in a fit on every frame.
+        # shape's prior weighs against the whole video's evidence, as in a fit on every frame. The shape pass takes
+        # the depth rays but not the contact and non-penetration rows: a touch on a few frames must not set the
+        # arm lengths of the whole video (shortened to reach a chin, they move every other frame's elbows off
+        # their keypoints; docs/depth_and_contact.md); the contact moves each frame's arm rotations.
         sel = spread_frames(active.numpy(), groups, SHAPE_FRAMES_PER_VIDEO)
         num_active = np.bincount(groups, weights=active.numpy(), minlength=num_groups)
         num_chosen = np.bincount(groups, weights=sel, minlength=num_groups)
@@ -214,7 +224,7 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
         first = _fit_pass(global_orient, body_pose, rest_joints, transl, scale, principal, focal, camera,
                           pose_uv, pose_w * stand_for, hand_uv, hand_w * stand_for[..., None], hand_off, groups, focal0,
                           weights, shape_dirs, hand_off_shape, betas0,
-                          None if depth is None else depth.weighted(stand_for[:, 0]))
+                          None if depth is None else depth.weighted(stand_for[:, 0]).without_surfaces())
         d = torch.from_numpy(first["betas_delta"]).to(rest_joints.dtype)                  # (N, K)
         dirs = shape_dirs.to(rest_joints.dtype)
         rest_shaped = rest_joints + (dirs[None] * d[:, None, None, :]).sum(-1)
@@ -325,7 +335,12 @@ def _depth_tensors(depth: DepthTargets | None, rows: np.ndarray, dtype: torch.dt
     c = d.contact
     if c is not None and np.isfinite(c.gap_std_m).any():
         out.update(c_hand=t(c.hand_points), c_surface=t(c.surface_points), c_radius=c.radius_m,
-                   c_other=torch.from_numpy(c.anchor == ANCHOR_OTHER_WRIST), c_std=t(c.gap_std_m))
+                   c_other=torch.from_numpy(c.anchor == ANCHOR_OTHER_WRIST), c_std=t(c.gap_std_m),
+                   c_tol=t(c.tolerance_m if c.tolerance_m is not None else np.full(c.gap_std_m.shape, c.radius_m)))
+    p = d.penetration
+    if p is not None:
+        out.update(p_hand=t(p.hand_points), p_surface=t(p.surface_points), p_normals=t(p.surface_normals),
+                   p_other=torch.from_numpy(np.asarray(p.other, bool)), p_std=p.std_m)
     return out
 
 
@@ -487,7 +502,7 @@ class _ChainProblem:
         if self.weights.joint_limits > 0:
             cost = cost + 0.5 * (self._limits(theta[:, 6:12]) ** 2).sum(-1)
         if self.depth is not None:
-            cost = cost + 0.5 * (self.depth_rows(out)[1] ** 2).sum(-1)
+            cost = cost + self.depth_rows(out)[2]
         return cost, out
 
     def _wrist_jacobians(self, out: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -507,10 +522,11 @@ class _ChainProblem:
         return wrist_j
 
     def depth_rows(self, out: dict[str, torch.Tensor], jacobian: bool = False
-                   ) -> tuple[torch.Tensor | None, torch.Tensor]:
-        """The depth targets' whitened rows (depth_terms module docstring): (J (m, 4, P) or None, r (m, 4)), rows
-        left and right wrist along their rays (`depth_terms.wrist_targets`), then each side's contact; 0 where a
-        term is absent.
+                   ) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor]:
+        """The depth targets' whitened rows (depth_terms module docstring): (J (m, R, P) or None, r (m, R), cost
+        (m,)): rows left and right wrist along their rays (`depth_terms.wrist_targets`), each side's contact
+        (robust: J and r carry the square root of its reweighting, the cost its Charbonnier), then each side's
+        penetration depths (`depth_terms.penetration_depths`); 0 where a term is absent.
 
         The rows place the arms, not the torso: they are taken with the root and the focal length where the fit
         started (the wrist as the arm chain puts it from the starting root), so the root's position, the camera's
@@ -523,28 +539,49 @@ class _ChainProblem:
         target, row = wrist_targets(d["hand"], d["hand_std"], d["head"][:, None], d["head_std"][:, None],
                                        head_z[:, None], d["focal0"][:, None], f0[:, None], d["size_std"])
         res = [((wrist - target) * row).sum(-1)]
-        contact = "c_std" in d
+        # In the fit's units: a 2D row costs c rho(e) / s, i.e. |e|^2 / (2 s) for e within the Charbonnier core of
+        # ROBUST_EPS_PX = 1 px, so a residual whitened at one pixel enters over s; the whitened 3D rows do too (one
+        # standard deviation costs what one pixel does), and a frame standing for several counts as many.
+        w2 = d["weight"] / torch.exp(self.log_s0)
+        cost = 0.5 * w2 * (res[0] ** 2).sum(-1)
+        contact, penetration = "c_std" in d, "p_hand" in d
         if contact:
             anchor = torch.where(d["c_other"][..., None], wrist.flip(1), root0[:, None])     # (m, 2, 3)
             gap, direction = seen_over_gap(wrist[:, :, None] + d["c_hand"], anchor[:, :, None] + d["c_surface"],
                                            d["c_radius"])
-            scale = (f0 / d["focal0"])[:, None] * d["c_std"]
-            use = torch.isfinite(gap) & torch.isfinite(scale) & (scale > 0)
-            inv = torch.where(use, 1.0 / torch.where(use, scale, 1.0), torch.zeros((), dtype=scale.dtype))
-            res.append(torch.nan_to_num(gap) * inv)
-        # In the fit's units: a 2D row costs c rho(e) / s, i.e. |e|^2 / (2 s) for e within the Charbonnier core of
-        # ROBUST_EPS_PX = 1 px, so a residual whitened at one pixel enters over s; the whitened 3D rows do too (one
-        # standard deviation costs what one pixel does), and a frame standing for several counts as many.
-        w = torch.sqrt(d["weight"] / torch.exp(self.log_s0))[:, None]
+            use = torch.isfinite(gap) & torch.isfinite(d["c_std"])
+            inv = torch.where(use, torch.full((), 1.0 / d["c_radius"], dtype=gap.dtype),
+                              torch.zeros((), dtype=gap.dtype))
+            whitened = torch.nan_to_num(gap) * inv
+            core = torch.where(use, (f0 / d["focal0"])[:, None] * torch.nan_to_num(d["c_tol"], 1.0) / d["c_radius"],
+                               torch.ones((), dtype=gap.dtype))
+            robust, irls = charbonnier(whitened, core)
+            cost = cost + w2 * robust.sum(-1)
+            inv = inv * torch.sqrt(irls)
+            res.append(whitened * torch.sqrt(irls))
+        if penetration:
+            anchor = torch.where(d["p_other"][..., None], wrist.flip(1)[:, :, None], root0[:, None, None])
+            depth, normal, near = penetration_depths(wrist[:, :, None] + d["p_hand"], anchor + d["p_surface"],
+                                                     d["p_normals"])
+            pen = depth / d["p_std"]                                                          # (m, 2, P)
+            cost = cost + 0.5 * w2 * (pen ** 2).sum((-1, -2))
+            res.append(pen.reshape(len(pen), -1))
+        w = torch.sqrt(w2)[:, None]
         r = torch.cat(res, dim=1) * w
         if not jacobian:
-            return None, r
-        wrist_j = self._wrist_jacobians(out)
+            return None, r, cost
+        wrist_j = self._wrist_jacobians(out)                                                 # (m, 2, 3, P)
         rows = [(row[..., None] * wrist_j).sum(-2)]
         if contact:
             other = torch.where(d["c_other"][..., None, None], wrist_j.flip(1), torch.zeros((), dtype=r.dtype))
             rows.append((direction[..., None] * (wrist_j - other)).sum(-2) * inv[..., None])
-        return torch.cat(rows, dim=1) * w[..., None], r
+        if penetration:
+            # depth = -(h - v) . n inside: by the own wrist -n, by the other wrist +n where the sample rides on it.
+            rides = torch.take_along_dim(d["p_other"], near, -1).to(r.dtype)                 # (m, 2, P)
+            own = -(normal[..., None] * wrist_j[:, :, None]).sum(-2)                          # (m, 2, P, Q)
+            oth = (normal[..., None] * wrist_j.flip(1)[:, :, None]).sum(-2) * rides[..., None]
+            rows.append(((own + oth) / d["p_std"]).reshape(len(pen), -1, wrist_j.shape[-1]))
+        return torch.cat(rows, dim=1) * w[..., None], r, cost
 
     # ---- linearisation --------------------------------------------------------------------------------------
     def normal_equations(self, st: _ChainState, out: dict[str, torch.Tensor]
@@ -641,7 +678,7 @@ class _ChainProblem:
                     h[:, ix[:, None], ix[None, :]] += hz[:, side]
                     g[:, ix] += gz[:, side]
         if self.depth is not None:
-            jd, rd = self.depth_rows(out, jacobian=True)
+            jd, rd, _ = self.depth_rows(out, jacobian=True)
             h = h + jd.transpose(-1, -2) @ jd
             g = g + (jd.transpose(-1, -2) @ rd[..., None])[..., 0]
         p = self.num_free                                   # the per-video variables follow, from index p

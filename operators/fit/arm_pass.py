@@ -26,8 +26,9 @@ joint POSITIONS, instead of on each rotation:
   arm_fit's priors make, and WRIST_TURN_REG's. It holds what the image pins least - the depth of an elbow or a hand
   (a monocular view sees it only through the hand's 2D size and the bone lengths), the elbow's twist (it moves no
   supervised point) and frames without 2D evidence - at the smoothed pose;
-- depth (with the depth operator's table, perspective): each wrist's ray target and each touching hand's contact
-  gap as the refinement takes them (`depth_rows`), whitened, then at one pixel's worth (over s, like the 2D rows):
+- depth (with the depth operator's table, perspective): each wrist's ray target, each touching hand's contact
+  gap (robust, over the finger radius) and every sampled hand vertex's depth inside the head, torso or other hand,
+  as the refinement takes them (`depth_rows`), whitened, then at one pixel's worth (over s, like the 2D rows):
   the refinement has placed the arms in depth, and this holds them there against the smoothing;
 - the wrists' smoothed GLOBAL rotations are kept (the knuckles hang from them), and the forearms are re-solved for
   them afterwards (`align.realign_forearms`), so the hand orientation, the exact wrist alignment and the zero
@@ -61,7 +62,7 @@ from tamaththul3d.kinematics.rotations import cross_rows, rotvec_to_rotmat, so3_
 
 from .arm_chain import arm_rest_bones, knuckle_offsets, local_arm_rotmats
 from .camera import CameraModel, pixel_jacobian, project
-from .depth_terms import seen_over_gap
+from .depth_terms import charbonnier, penetration_depths, seen_over_gap
 from .evidence import hand_targets_at_scale, per_landmark
 from .indices import ARM_SLOTS, ARM_TREE_JOINTS, ARM_TREE_PARENTS, ELBOW_BODY_ROWS, SHOULDER_BODY_ROWS
 from .solvers import banded_step, next_damping
@@ -94,6 +95,7 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
                            stencils: dict[int, np.ndarray] | None = None,
                            depth_rays: tuple[torch.Tensor, torch.Tensor] | None = None,
                            contact: dict[str, torch.Tensor] | None = None,
+                           penetration: dict[str, torch.Tensor] | None = None,
                            ) -> tuple[torch.Tensor, torch.Tensor]:
     """Re-fit the shoulders' and elbows' local rotations of all frames to the 2D evidence (module docstring).
 
@@ -112,7 +114,8 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
     `difference_stencils`: the same temporal terms in Hz at every frame rate, and across dropped frames).
     depth_rays: optional (target, row) (N, 2, 3) of the wrists' depth targets (`depth_terms.ray_targets` at the
     run's focal length; row 0 where a frame has none): each adds its whitened ray residual to the objective;
-    contact: the touching hands' samples (`ArmPassProblem.contact`), each touch a whitened gap residual.
+    contact: the touching hands' samples (`ArmPassProblem.contact`), each touch a whitened gap residual;
+    penetration: the non-penetration samples (`ArmPassProblem.penetration`).
     Returns (body_pose (N, 21, 3) float64 with new shoulder and elbow rotations, wrist_glob (N, 2, 3, 3) float64:
     the wrists' global rotations after the pass, = the input unless fit_wrists); the forearm re-solve for them is
     the caller's.
@@ -125,7 +128,7 @@ def image_consistency_pass(global_orient: torch.Tensor, body_pose: torch.Tensor,
     problem = arm_pass_problem(global_orient, body_pose, rest_joints, transl, cam, keypoints_2d, conf, hand_targets,
                                hand_weights, wrist_glob, segment, lambdas, weight_hand_2d, temporal_scale, focal,
                                principal, camera, hand_offsets, fit_wrists, stencils=stencils,
-                               depth_rays=depth_rays, contact=contact)
+                               depth_rays=depth_rays, contact=contact, penetration=penetration)
     theta_sh, theta_el = problem.theta_sh0.clone(), problem.theta_el0.clone()
     turn = torch.zeros(n, 2, 3, dtype=torch.float64)
     theta_sh, theta_el, turn = solve_arm_pass(problem, theta_sh, theta_el, turn, iterations)
@@ -146,7 +149,8 @@ def arm_pass_problem(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_
                      camera: CameraModel = "weak_perspective", hand_offsets: np.ndarray | None = None,
                      fit_wrists: bool = False, stencils: dict[int, np.ndarray] | None = None,
                      depth_rays: tuple[torch.Tensor, torch.Tensor] | None = None,
-                     contact: dict[str, torch.Tensor] | None = None) -> ArmPassProblem:
+                     contact: dict[str, torch.Tensor] | None = None,
+                     penetration: dict[str, torch.Tensor] | None = None) -> ArmPassProblem:
     """The pass's fixed inputs (`ArmPassProblem`) from `image_consistency_pass`'s arguments, float64."""
     f64 = torch.float64
     n = body_pose.shape[0]
@@ -183,7 +187,9 @@ def arm_pass_problem(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_
         fit_wrists=fit_wrists, depth_target=None if depth_rays is None else depth_rays[0].to(f64),
         depth_row=None if depth_rays is None else depth_rays[1].to(f64),
         contact=None if contact is None else {k: v.to(f64) if v.is_floating_point() else v
-                                              for k, v in contact.items()})
+                                              for k, v in contact.items()},
+        penetration=None if penetration is None else {k: v.to(f64) if v.is_floating_point() else v
+                                                      for k, v in penetration.items()})
 
 
 def solve_arm_pass(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: torch.Tensor, turn: torch.Tensor,
@@ -233,7 +239,11 @@ class ArmPassProblem:
     (w - target) . row; row 0 where a frame has no estimate), or None; contact: the touching hands' samples
     (`depth_terms.ContactSurfaces` as tensors: "hand" (N, 2, P, 3) offsets from the wrist, "surface" (N, 2, S, 3)
     camera-frame points, or offsets from the other wrist where "other" (N, 2) is True, "inv_std" (N, 2) 1 / the
-    gap's std, 0 where a hand touches nothing, "radius" () the finger radius), or None."""
+    touching surfaces' std (`[depth] finger_radius_m`), 0 where a hand touches nothing, "core" (N, 2) the robust
+    core in those standard deviations (`depth_terms.charbonnier`), "radius" () the finger radius), or None;
+    penetration: the non-penetration samples (`depth_terms.PenetrationSamples` as tensors: "hand" (N, 2, P, 3)
+    offsets from the wrist, "surface" (N, 2, S, 3) camera-frame points, or offsets from the other wrist where
+    "other" (N, 2, S) is True, "normals" (N, 2, S, 3), "std" () m), or None."""
     collar_glob: torch.Tensor
     shoulder_pos: torch.Tensor
     upper_arm: torch.Tensor
@@ -259,6 +269,7 @@ class ArmPassProblem:
     depth_target: torch.Tensor | None = None
     depth_row: torch.Tensor | None = None
     contact: dict[str, torch.Tensor] | None = None
+    penetration: dict[str, torch.Tensor] | None = None
 
     @property
     def unknowns(self) -> int:
@@ -305,15 +316,20 @@ def image_pass_cost(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: t
     reg = IMAGE_PASS_REG * (((theta_sh - problem.theta_sh0) ** 2).sum() + ((theta_el - problem.theta_el0) ** 2).sum())
     if problem.fit_wrists:
         reg = reg + WRIST_TURN_REG * (turn ** 2).sum()
-    for r, _ in depth_rows(problem, chain):
-        data = data + (r ** 2).sum()
+    for _, _, cost in depth_rows(problem, chain):
+        data = data + cost
     return float(data + temporal + reg)
 
 
-def depth_rows(problem: ArmPassProblem, chain: dict[str, torch.Tensor]) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """The 3D rows on the wrists (depth_terms module docstring): per term (r (N, 2), v (N, 2, 3)), the residual and
-    its derivative by the wrist's position (the contact samples ride on the wrist: the wrist turn is left out of
-    them, in the objective and its derivative alike).
+def depth_rows(problem: ArmPassProblem, chain: dict[str, torch.Tensor]
+               ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """The 3D rows on the wrists (depth_terms module docstring): per term (r (N, 2, R), v (N, 2, R, 3), cost ()),
+    the Gauss-Newton residuals, their derivatives by the wrist's position and the term's cost: the wrists' ray
+    targets (R = 1), the contact gaps (R = 1; robust: r and v carry the square root of the Charbonnier's
+    reweighting, the cost is the Charbonnier itself) and the penetration depths of the non-penetration samples
+    (R = P). The samples ride on the wrist: the wrist turn is left out of them, in the objective and its
+    derivative alike; a sample on the other hand is held where that hand is in each linearisation (the sides'
+    normal equations stay uncoupled), while the objective moves it with that hand.
 
     In the pass's own units: its 2D rows are squared pixels over s^2 (metres at the signer), i.e. residuals
     whitened at one pixel, so a whitened 3D residual enters over s as well (one standard deviation costs what one
@@ -324,14 +340,25 @@ def depth_rows(problem: ArmPassProblem, chain: dict[str, torch.Tensor]) -> list[
     unit = 1.0 / problem.cam[:, :1].clamp_min(1e-6)                                       # (N, 1) m per px
     if problem.depth_row is not None:
         row = problem.depth_row * unit[..., None]
-        out.append((((wrist - problem.depth_target) * row).sum(-1), row))
+        r = ((wrist - problem.depth_target) * row).sum(-1)
+        out.append((r[..., None], row[:, :, None], (r ** 2).sum()))
     c = problem.contact
     if c is not None:
         anchor = torch.where(c["other"][..., None], wrist.flip(1), torch.zeros((), dtype=wrist.dtype))
         gap, direction = seen_over_gap(wrist[:, :, None] + c["hand"], anchor[:, :, None] + c["surface"],
                                        float(c["radius"]))
-        inv = c["inv_std"] * unit
-        out.append((torch.nan_to_num(gap) * inv, direction * inv[..., None]))
+        whitened = torch.nan_to_num(gap) * c["inv_std"]
+        robust, irls = charbonnier(whitened, c["core"])
+        scale = torch.sqrt(irls) * unit
+        out.append(((whitened * scale)[..., None], (direction * (c["inv_std"] * scale)[..., None])[:, :, None],
+                    2.0 * (robust * unit ** 2).sum()))
+    p = problem.penetration
+    if p is not None:
+        anchor = torch.where(p["other"][..., None], wrist.flip(1)[:, :, None], torch.zeros((), dtype=wrist.dtype))
+        depth, normal, _ = penetration_depths(wrist[:, :, None] + p["hand"], anchor + p["surface"], p["normals"])
+        inv = unit[..., None] / p["std"]
+        r = depth * inv
+        out.append((r, -normal * inv[..., None], (r ** 2).sum()))
     return out
 
 
@@ -389,10 +416,10 @@ def normal_equations(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: 
     blocks = np.zeros((4, n, 2, q, q))
     blocks[0] = (rows_w.transpose(-1, -2) @ rows).numpy()
     g = (rows_w.transpose(-1, -2) @ (uv - target).reshape(n, 2, -1, 1))[..., 0].numpy()   # (N, 2, q)
-    for r, v in depth_rows(problem, chain):       # the wrists' whitened 3D rows (depth_terms module docstring)
-        row = (v[..., None] * jac[:, :, 1]).sum(-2)                                    # (N, 2, q)
-        blocks[0] += (row[..., :, None] * row[..., None, :]).numpy()
-        g += (row * r[..., None]).numpy()
+    for r, v, _ in depth_rows(problem, chain):    # the wrists' whitened 3D rows (depth_terms module docstring)
+        row = (v[..., None] * jac[:, :, 1, None]).sum(-2)                              # (N, 2, R, q)
+        blocks[0] += (row.transpose(-1, -2) @ row).numpy()
+        g += (row * r[..., None]).sum(-2).numpy()
     # The temporal terms sum_k l_k |D_k M|^2 on the moving points M (the elbow and the followed hand points) are
     # M^T (P x I) M with P = sum_k l_k D_k^T D_k, the smoother's banded penalty (`temporal.penalty_bands`, windows
     # inside one segment): linearised, H[t + d, t] += P[t + d, t] A_{t+d}^T A_t with A_t = d M_t / d x_t, and

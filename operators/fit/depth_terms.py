@@ -17,16 +17,32 @@ takes it at the exchange its 2D rows make (one standard deviation costs what one
 Contact. Where the table classifies a hand as touching (`face`, `hand`, `body`), the hand is brought onto the
 surface it is seen over (the head, the other hand, the torso): the residual is the depth gap, along the viewing
 ray of the hand's point nearest to touching, between that point and the surface point seen behind it
-(`seen_over_gap`), over the gap's standard deviation (`*_contact_gap_std_m`, times k). Along the ray only, as
-the depth evidence it comes from: where the hand is in the image is the 2D rows' to say. The gap is signed, so
-the same row pushes the touching point back out where it went in. Both surfaces are sampled by mesh vertices,
-so the touch is at gap 0 (the finger's radius is in the mesh; `[depth] finger_radius_m` is the reach across the
-ray within which a hand point counts as seen over the surface).
+(`seen_over_gap`), over the SURFACES' standard deviation, `[depth] finger_radius_m`. The depth operator's test
+(the gap within `contact_z_score` gap standard deviations plus a finger radius) decides whether the hand
+touches; given that it does, the gap is 0 up to how well the two meshes model the skin (a finger's radius),
+whatever the decision's evidence weighed. The table's `*_contact_gap_std_m` gates the row and sets its robust
+core (`charbonnier`): quadratic while the avatar's gap is within the decision's tolerance, `[depth]
+contact_z_score` gap standard deviations plus a finger radius (a gap the evidence could have called a touch),
+linear beyond it (a bounded force: a gap that the evidence would have called "in front" means the samples or
+the class are wrong, and such a row must not tear the arm off its 2D evidence). Along the ray only, as the
+depth evidence it comes from: where the hand is in the image is the 2D rows' to say. The gap is signed, so the
+same row pushes the touching point back out where it went in. Both surfaces are sampled by mesh vertices, so
+the touch is at gap 0 (the finger's radius is in the mesh; the same radius is the reach across the ray within
+which a hand point counts as seen over the surface).
+
+Non-penetration. On every frame, each sampled hand vertex inside the head, the torso or the other hand costs
+relu(-d)^2 / sigma^2, d its signed distance from the nearest surface sample along that sample's normal
+(`penetration_depths`, the sign test of `kinematics.surface.signed_distances`), sigma = `[depth]
+finger_radius_m` (how well the meshes model the skin, as for the contact). The samples (`penetration_surfaces`)
+are the hand's vertices and the parts' vertices within PENETRATION_REACH_M of each other on the avatar where the
+fit starts (and, on contact frames, the contact's samples, where the contact takes the hand), found only on the
+frames where a hand's joints come within reach of a part's (`near_parts`), so the mesh is posed only there.
 The samples are offsets from the point they move with in the fits (the hand's from its wrist, whose global
 rotation the fits keep; the head's and torso's from the root; the other hand's from its wrist), fixed per frame.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -52,7 +68,7 @@ class DepthTargets:
     hand_position_m (N, 2, 3) and head_position_m (N, 3) m camera frame at the focal length focal_px (N,) they were
     solved with; hand_ray_std_m (N, 2), head_ray_std_m (N,) m along their rays; NaN where there is no estimate.
     head_offset_m (N, 3) m: the avatar's head joint minus its root translation (camera frame; the arm fit moves the
-    head rigidly with the root). size_std: `[depth] size_std`. contact: the touching hands' surfaces, or None.
+    head rigidly with the root). size_std: `[depth] size_std`. contact: the touching hands' surfaces, or None;
     weight (N,): a frame's share of the evidence (1; the arm fit's shape pass lets a frame stand for several)."""
     hand_position_m: np.ndarray
     hand_ray_std_m: np.ndarray
@@ -63,45 +79,76 @@ class DepthTargets:
     size_std: float
     contact: ContactSurfaces | None = None
     weight: np.ndarray | None = None
+    penetration: PenetrationSamples | None = None
 
     def take(self, rows: np.ndarray) -> DepthTargets:
         """The targets of frames `rows` (an index array)."""
         return DepthTargets(self.hand_position_m[rows], self.hand_ray_std_m[rows], self.head_position_m[rows],
                             self.head_ray_std_m[rows], self.head_offset_m[rows], self.focal_px[rows], self.size_std,
                             None if self.contact is None else self.contact.take(rows),
-                            None if self.weight is None else self.weight[rows])
+                            None if self.weight is None else self.weight[rows],
+                            None if self.penetration is None else self.penetration.take(rows))
 
     def weighted(self, weight: np.ndarray) -> DepthTargets:
         """The same targets with each frame standing for `weight` (N,) frames."""
         return replace(self, weight=np.asarray(weight, np.float64))
+
+    def without_surfaces(self) -> DepthTargets:
+        """The ray targets alone: no contact and no non-penetration rows (the arm fit's shape pass)."""
+        return replace(self, contact=None, penetration=None)
 
 
 @dataclass(frozen=True)
 class ContactSurfaces:
     """Per frame and side (N, 2): the touching hand's sample points hand_points (N, 2, P, 3), offsets from its
     own wrist; the touched surface's sample surface_points (N, 2, S, 3), offsets from its anchor (N, 2)
-    (ANCHOR_ROOT: head or torso; ANCHOR_OTHER_WRIST: the other hand); gap_std_m (N, 2) the gap's standard
-    deviation at the table's focal length, NaN where the hand touches nothing; radius_m: the finger radius
-    (`seen_over_gap`). Camera frame, m."""
+    (ANCHOR_ROOT: head or torso; ANCHOR_OTHER_WRIST: the other hand), and their unit normals surface_normals
+    (N, 2, S, 3); gap_std_m (N, 2) the decision's gap standard deviation (finite: the hand touches; NaN: it
+    touches nothing); radius_m: the finger radius, the row's standard deviation and reach (`seen_over_gap`);
+    tolerance_m (N, 2): the largest gap the decision calls a touch (z-score x gap std + radius), the row's robust
+    core. Camera frame, m."""
     hand_points: np.ndarray
     surface_points: np.ndarray
     anchor: np.ndarray
     gap_std_m: np.ndarray
     radius_m: float
+    surface_normals: np.ndarray | None = None
+    tolerance_m: np.ndarray | None = None
 
     def take(self, rows: np.ndarray) -> ContactSurfaces:
         return ContactSurfaces(self.hand_points[rows], self.surface_points[rows], self.anchor[rows],
-                               self.gap_std_m[rows], self.radius_m)
+                               self.gap_std_m[rows], self.radius_m,
+                               None if self.surface_normals is None else self.surface_normals[rows],
+                               None if self.tolerance_m is None else self.tolerance_m[rows])
+
+
+@dataclass(frozen=True)
+class PenetrationSamples:
+    """Per frame and side (N, 2): the hand's sample vertices hand_points (N, 2, P, 3), offsets from its own
+    wrist; the surfaces it may enter, surface_points (N, 2, S, 3) offsets from their anchor (the root for the
+    head and torso, the other wrist where other (N, 2, S) is True) with unit outward normals surface_normals
+    (N, 2, S, 3); NaN where absent. std_m: the penetration depth's standard deviation (`[depth]
+    finger_radius_m`). Camera frame, m."""
+    hand_points: np.ndarray
+    surface_points: np.ndarray
+    surface_normals: np.ndarray
+    other: np.ndarray
+    std_m: float
+
+    def take(self, rows: np.ndarray) -> PenetrationSamples:
+        return PenetrationSamples(self.hand_points[rows], self.surface_points[rows], self.surface_normals[rows],
+                                  self.other[rows], self.std_m)
 
 
 def read_depth_targets(hand_depth: pa.Table, head_offset_m: np.ndarray, size_std: float,
-                       contact: ContactSurfaces | None = None) -> DepthTargets:
+                       contact: ContactSurfaces | None = None,
+                       penetration: PenetrationSamples | None = None) -> DepthTargets:
     """`DepthTargets` from a hand_depth table (rows in the fit's order; schemas/hand_depth.py)."""
     col = lambda name: schemas.column_to_numpy(hand_depth, name, np.float64)                   # noqa: E731
     return DepthTargets(np.stack([col(f"{s}_hand_position_m") for s in SIDES], axis=1),
                         np.stack([col(f"{s}_hand_ray_std_m") for s in SIDES], axis=1),
                         col("head_position_m"), col("head_ray_std_m"), np.asarray(head_offset_m, np.float64),
-                        col("camera_focal_px")[:, 0], float(size_std), contact)
+                        col("camera_focal_px")[:, 0], float(size_std), contact, None, penetration)
 
 
 def contact_codes(hand_depth: pa.Table) -> np.ndarray:
@@ -160,7 +207,8 @@ def wrist_targets(hand_m: torch.Tensor, hand_ray_std_m: torch.Tensor, head_m: to
 
 def seen_over_gap(hand: torch.Tensor, surface: torch.Tensor, radius_m: float) -> tuple[torch.Tensor, torch.Tensor]:
     """(gap (...) m, direction (..., 3)): how far behind the hand's nearest-to-touching point the surface it is
-    seen over lies, along that point's viewing ray, and the gap's derivative by that point (minus its ray).
+    seen over lies, along that point's viewing ray, and the gap's derivative by that point (minus its ray, plus
+    the turn of the ray: the surface point's offset across it over the point's distance).
 
     hand (..., P, 3), surface (..., S, 3) m camera frame (NaN: absent). Each hand point is seen over the surface
     point nearest its ray; its gap is that surface point's depth along the ray minus its own (> 0: the hand is in
@@ -200,7 +248,13 @@ def _gap_of_rows(hand: torch.Tensor, surface: torch.Tensor, radius_m: float) -> 
     score = torch.where(candidates & torch.isfinite(gap), gap, inf)
     best = score.argmin(-1, keepdim=True)
     out = torch.take_along_dim(score, best, -1)[..., 0]
-    direction = -torch.take_along_dim(u, best[..., None], -2)[..., 0, :]
+    # d gap / d h for gap = u . (s - h), u = h / |h|: -u + (I - u u^T) (s - h) / |h| (the ray turns with h).
+    u_best = torch.take_along_dim(u, best[..., None], -2)[..., 0, :]                      # (R, 3)
+    h_best = torch.take_along_dim(hand, best[..., None], -2)[..., 0, :]
+    s_best = torch.take_along_dim(surface, torch.take_along_dim(near, best[..., None], -2), -2)[..., 0, :]
+    offset = s_best - h_best
+    lateral_offset = offset - (offset * u_best).sum(-1, keepdim=True) * u_best
+    direction = -u_best + lateral_offset / torch.linalg.vector_norm(h_best, dim=-1, keepdim=True).clamp_min(1e-9)
     out = torch.where(torch.isfinite(out), out, torch.full((), float("nan"), dtype=out.dtype))
     return out, torch.nan_to_num(direction)
 
@@ -239,11 +293,12 @@ def contact_surfaces(vertices: np.ndarray, joints: np.ndarray, transl: np.ndarra
     principal (N, 2) px; wrist_joints: the left and right wrist joints' indices; radius_m: the finger radius.
     Frames and sides that touch
     nothing get NaN. The touched surface's sample keeps only vertices that face the camera (the side of it the
-    hand is seen over)."""
+    hand is seen over), with their unit normals."""
     n = len(vertices)
     hp, sp = CONTACT_HAND_POINTS, CONTACT_SURFACE_POINTS
     out = ContactSurfaces(np.full((n, 2, hp, 3), np.nan), np.full((n, 2, sp, 3), np.nan),
-                          np.zeros((n, 2), np.int64), np.full((n, 2), np.nan), radius_m)
+                          np.zeros((n, 2), np.int64), np.full((n, 2), np.nan), radius_m,
+                          np.full((n, 2, sp, 3), np.nan))
     if n == 0:
         return out
     normals = vertex_normals(torch.from_numpy(np.asarray(vertices, np.float64)), faces).numpy()
@@ -269,6 +324,7 @@ def contact_surfaces(vertices: np.ndarray, joints: np.ndarray, transl: np.ndarra
                 near_h = hand_ids[np.argsort(to_surface)[:hp]]
                 anchor = joints[row, wrist_joints[1 - k]] if part is None else transl[row]
                 out.surface_points[row, k, :len(near_s)] = v[near_s] - anchor
+                out.surface_normals[row, k, :len(near_s)] = nrm[near_s]
                 out.hand_points[row, k, :len(near_h)] = v[near_h] - joints[row, wrist_joints[k]]
                 out.anchor[row, k] = ANCHOR_ROOT if part is not None else ANCHOR_OTHER_WRIST
                 out.gap_std_m[row, k] = gap_std_m[row, k]
@@ -276,11 +332,11 @@ def contact_surfaces(vertices: np.ndarray, joints: np.ndarray, transl: np.ndarra
 
 
 def touching_surfaces(body_model: Any, params: dict[str, np.ndarray], hand_depth: pa.Table, focal: np.ndarray,
-                      principal: np.ndarray, radius_m: float) -> ContactSurfaces | None:
+                      principal: np.ndarray, radius_m: float, z_score: float) -> ContactSurfaces | None:
     """`contact_surfaces` of the avatar `params` (SMPL-X parameters in the table layout, N rows, transl included)
     on the frames the hand_depth table classifies as touching; the mesh forward only there. None where no hand
     touches anything. body_model: a `kinematics.body_model.BodyModel`; focal, principal (N, 2) px; radius_m:
-    `[depth] finger_radius_m`."""
+    `[depth] finger_radius_m`; z_score: `[depth] contact_z_score` (tolerance_m = z_score x gap std + radius)."""
     codes = contact_codes(hand_depth)
     gap_std = np.stack([schemas.column_to_numpy(hand_depth, f"{s}_contact_gap_std_m", np.float64) for s in SIDES], 1)
     touching = np.flatnonzero(((codes > 0) & np.isfinite(gap_std)).any(1))
@@ -293,7 +349,157 @@ def touching_surfaces(body_model: Any, params: dict[str, np.ndarray], hand_depth
                             principal[touching], (L_WRIST, R_WRIST), radius_m)
     n = len(codes)
     full = ContactSurfaces(*(np.full((n,) + a.shape[1:], np.nan) for a in (part.hand_points, part.surface_points)),
-                           np.zeros((n, 2), np.int64), np.full((n, 2), np.nan), radius_m)
-    for name in ("hand_points", "surface_points", "anchor", "gap_std_m"):
+                           np.zeros((n, 2), np.int64), np.full((n, 2), np.nan), radius_m,
+                           np.full((n,) + part.surface_normals.shape[1:], np.nan))
+    for name in ("hand_points", "surface_points", "anchor", "gap_std_m", "surface_normals"):
         getattr(full, name)[touching] = getattr(part, name)
-    return full
+    return replace(full, tolerance_m=z_score * full.gap_std_m + radius_m)
+
+
+def charbonnier(whitened: torch.Tensor, core: torch.Tensor | float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """(cost (...), irls_weight (...)) of whitened residuals r (...) with a Charbonnier core of `core` (...)
+    standard deviations: c^2 (sqrt(1 + (r / c)^2) - 1), r^2 / 2 within the core and c |r| beyond it (a bounded
+    force), and the iteratively-reweighted least-squares weight 1 / sqrt(1 + (r / c)^2), with which a
+    Gauss-Newton step on w r^2 / 2 has this cost's gradient."""
+    root = torch.sqrt(1.0 + (whitened / core) ** 2)
+    return core * core * (root - 1.0), 1.0 / root
+
+
+#: Non-penetration samples (`penetration_surfaces`): the parts' vertices within this distance of the hand's
+#: vertices (and those of the hand within it of the parts) on the avatar where a fit starts. A cost bound on how
+#: far a fit may move a hand into a part that it did not start near (the fits move a hand that touches nothing
+#: by millimetres to a few centimetres), not fitted to any clip; contact frames add the contact's samples.
+PENETRATION_REACH_M = 0.03
+#: Sample sizes per frame and side (`penetration_surfaces`): cost bounds, the hand's and the parts' vertices
+#: nearest each other.
+PENETRATION_HAND_POINTS = 64
+PENETRATION_SURFACE_POINTS = 128
+
+
+def penetration_depths(hand: torch.Tensor, surface: torch.Tensor, normals: torch.Tensor
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(depth (..., P) m >= 0, normal (..., P, 3), nearest (..., P) int): how deep each hand point lies inside
+    the surface sampled by surface (..., S, 3) with unit outward normals (..., S, 3): minus its offset from its
+    nearest surface sample along that sample's normal where that is negative, else 0 (the sign test of
+    `kinematics.surface.signed_distances`); the nearest sample's normal (zero where the point is outside, so
+    that depth's derivative by the hand point is minus it) and index. hand (..., P, 3) m; NaN points (hand or
+    surface) are absent: depth 0. Only the batch rows with a finite hand point and a finite surface point are
+    computed."""
+    batch = hand.shape[:-2]
+    p, s = hand.shape[-2], surface.shape[-2]
+    h_rows, s_rows = hand.reshape(-1, p, 3), surface.reshape(-1, s, 3)
+    n_rows = normals.reshape(-1, s, 3)
+    active = torch.isfinite(h_rows).all(-1).any(-1) & torch.isfinite(s_rows).all(-1).any(-1)
+    depth = torch.zeros(h_rows.shape[:2], dtype=hand.dtype)
+    normal = torch.zeros(h_rows.shape, dtype=hand.dtype)
+    nearest = torch.zeros(h_rows.shape[:2], dtype=torch.int64)
+    if bool(active.any()):
+        h, sf, nr = h_rows[active], s_rows[active], n_rows[active]
+        dist2 = (sf * sf).sum(-1)[:, None, :] + (h * h).sum(-1, keepdim=True) - 2.0 * (h @ sf.transpose(-1, -2))
+        dist2 = torch.where(torch.isfinite(dist2), dist2, torch.full((), float("inf"), dtype=hand.dtype))
+        near = dist2.argmin(-1)                                                           # (R, P)
+        v = torch.take_along_dim(sf, near[..., None], -2)
+        n = torch.take_along_dim(nr, near[..., None], -2)
+        along = ((h - v) * n).sum(-1)
+        inside = torch.isfinite(along) & (along < 0)
+        depth[active] = torch.where(inside, -along, torch.zeros((), dtype=hand.dtype))
+        normal[active] = torch.where(inside[..., None], n, torch.zeros((), dtype=hand.dtype))
+        nearest[active] = near
+    return depth.reshape(*batch, p), normal.reshape(*batch, p, 3), nearest.reshape(*batch, p)
+
+
+@functools.lru_cache(maxsize=4)
+def _parts_patch(body_model: Any) -> tuple[Any, dict[str, np.ndarray], dict[str, float]]:
+    """(mesh patch of the hands, head and torso (`operators.depth.mesh_patch`), each part's vertices as indices
+    into the patch, each part's reach from its joints in the rest pose (m): the farthest of its vertices from the
+    nearest of its `PART_JOINTS`), per body model."""
+    from tamaththul3d.kinematics.surface import PART_JOINTS
+
+    from ..depth import mesh_patch
+
+    ids = part_vertex_ids(body_model)
+    parts = ("head", "torso", "left_hand", "right_hand")
+    patch = mesh_patch(body_model, np.unique(np.concatenate([ids[p] for p in parts])))
+    local = {p: np.searchsorted(patch.vertex_ids, ids[p]) for p in parts}
+    template, joints = np.asarray(body_model.v_template), np.asarray(body_model.J_template)
+    radius = {p: float(np.linalg.norm(template[ids[p]][:, None] - joints[list(PART_JOINTS[p])][None], axis=-1)
+                       .min(1).max()) for p in parts}
+    return patch, local, radius
+
+
+def near_parts(joints: np.ndarray, radius: dict[str, float], reach: float) -> np.ndarray:
+    """(N, 2, 3) bool: per frame and side (left, right), whether the hand may come within `reach` of the head,
+    the torso, the other hand: some joint of the hand within the two parts' radii plus reach of some joint of
+    the part (a vertex lies within its part's radius of that part's joints). joints (N, 55, 3) m; radius: per
+    part (`_parts_patch`)."""
+    from tamaththul3d.kinematics.surface import PART_JOINTS
+
+    out = np.zeros((len(joints), 2, 3), bool)
+    for k, side in enumerate(SIDES):
+        own = joints[:, list(PART_JOINTS[f"{side}_hand"])]
+        for j, part in enumerate(("head", "torso", f"{SIDES[1 - k]}_hand")):
+            other = joints[:, list(PART_JOINTS[part])]
+            gap = np.linalg.norm(own[:, :, None] - other[:, None], axis=-1).min((1, 2))
+            out[:, k, j] = gap <= radius[f"{side}_hand"] + radius[part] + reach
+    return out
+
+
+def penetration_surfaces(body_model: Any, params: dict[str, np.ndarray], joints: np.ndarray,
+                         std_m: float, contact: ContactSurfaces | None = None) -> PenetrationSamples | None:
+    """The non-penetration samples (`PenetrationSamples`) of the avatar `params` (SMPL-X parameters in the
+    table layout, N rows, transl included; joints (N, 55, 3) m its posed joints with transl): per frame and side
+    the hand's vertices and the head's, torso's and other hand's within PENETRATION_REACH_M of each other, the
+    mesh posed only on frames where a hand's joints come that near a part's (`near_parts`); on contact frames
+    the contact's samples too. std_m: `[depth] finger_radius_m`. None where no frame has a sample."""
+    from scipy.spatial import cKDTree
+
+    from ..depth import patch_forward, vertex_normals as mesh_normals
+
+    patch, local, radius = _parts_patch(body_model)
+    near = near_parts(joints, radius, PENETRATION_REACH_M)
+    n, hp, sp = len(joints), PENETRATION_HAND_POINTS, PENETRATION_SURFACE_POINTS
+    hand = np.full((n, 2, hp, 3), np.nan)
+    surface, normals = np.full((n, 2, sp, 3), np.nan), np.full((n, 2, sp, 3), np.nan)
+    other = np.zeros((n, 2, sp), bool)
+    rows = np.flatnonzero(near.any((1, 2)))
+    if rows.size:
+        sub = {k: np.asarray(v)[rows].reshape(len(rows), -1) for k, v in params.items()}
+        for name in ("jaw_pose", "left_hand_pose", "right_hand_pose", "expression"):
+            sub.setdefault(name, np.zeros((len(rows), {"jaw_pose": 3, "expression": 10}.get(name, 45))))
+        verts, posed = (a.numpy() for a in patch_forward(body_model, patch, sub))
+        nrm = mesh_normals(verts, patch.faces)
+        for i, row in enumerate(rows):
+            for k, side in enumerate(SIDES):
+                parts = [p for j, p in enumerate(("head", "torso", f"{SIDES[1 - k]}_hand")) if near[row, k, j]]
+                if not parts:
+                    continue
+                h_ids = local[f"{side}_hand"]
+                tree = cKDTree(verts[i, h_ids])
+                cand = np.concatenate([local[p] for p in parts])
+                dist = tree.query(verts[i, cand], distance_upper_bound=PENETRATION_REACH_M)[0]
+                keep = np.isfinite(dist)
+                if not keep.any():
+                    continue
+                order = np.argsort(dist[keep])[:sp]
+                s_ids = cand[keep][order]
+                on_other = np.isin(s_ids, local[f"{SIDES[1 - k]}_hand"])
+                h_dist = cKDTree(verts[i, s_ids]).query(verts[i, h_ids])[0]
+                chosen = h_ids[np.argsort(h_dist)[:hp]]
+                wrist = posed[i, (L_WRIST, R_WRIST)]
+                hand[row, k, :len(chosen)] = verts[i, chosen] - wrist[k]
+                surface[row, k, :len(s_ids)] = verts[i, s_ids] - np.where(on_other[:, None], wrist[1 - k],
+                                                                           np.asarray(sub["transl"][i]))
+                normals[row, k, :len(s_ids)] = nrm[i, s_ids]
+                other[row, k, :len(s_ids)] = on_other
+    samples = PenetrationSamples(hand, surface, normals, other, float(std_m))
+    if contact is not None and contact.surface_normals is not None:
+        samples = PenetrationSamples(np.concatenate([samples.hand_points, contact.hand_points], 2),
+                                     np.concatenate([samples.surface_points, contact.surface_points], 2),
+                                     np.concatenate([samples.surface_normals, contact.surface_normals], 2),
+                                     np.concatenate([samples.other, np.broadcast_to(
+                                         (contact.anchor == ANCHOR_OTHER_WRIST)[..., None],
+                                         contact.surface_points.shape[:3])], 2), samples.std_m)
+    if not (np.isfinite(samples.hand_points).all(-1).any(-1) & np.isfinite(samples.surface_points).all(-1)
+            .any(-1)).any():
+        return None
+    return samples

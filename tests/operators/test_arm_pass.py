@@ -8,17 +8,18 @@ import torch
 from tamaththul3d.kinematics.rotations import rotvec_to_rotmat
 from tamaththul3d.operators.fit import temporal as tp
 from tamaththul3d.operators.fit import arm_pass as si
+from tamaththul3d.operators.fit import depth_terms as dt
 
 CAMERAS = ("perspective", "weak_perspective")
 
 
 def make_problem(n: int, camera: str, fit_wrists: bool, k_hand: int = 16, seed: int = 0,
                  lambdas=(0.0, 2.0, 10.0), segments: int = 2, noise_px: float = 0.0, stencils=None,
-                 depth: bool = False):
+                 depth: bool = False, surfaces: bool = False):
     """A signer 2.5 m from an 800 px pinhole (or the weak camera of the same scale, 320 px/m), both arms moving;
     the targets are the truth's projections (+ noise), each hand landmark with its own weight; with `depth`, each
-    wrist also a ray target 5 cm off its truth (ray std 2 cm; frame 0 without). Returns (problem at the start,
-    truth (sh, el, turn))."""
+    wrist also a ray target 5 cm off its truth (ray std 2 cm; frame 0 without); with `surfaces`, a contact and
+    non-penetration samples (below). Returns (problem at the start, truth (sh, el, turn))."""
     rng = np.random.default_rng(seed)
     t = np.arange(n) / 30.0
     f64 = torch.float64
@@ -67,6 +68,26 @@ def make_problem(n: int, camera: str, fit_wrists: bool, k_hand: int = 16, seed: 
         position[0] = float("nan")
         target, row = ray_targets(position, torch.full((n, 2), 0.02, dtype=f64), focal[:, :1], focal[:, :1], 0.05)
         problem = replace(problem, depth_target=target, depth_row=row)
+    if surfaces:
+        from dataclasses import replace
+
+        # A touched surface 3 cm behind each wrist's truth (frames 1 on, both sides) and a surface 1 cm in front
+        # of it that the hand's points enter (normals towards the camera), both fixed in the camera frame.
+        grid = torch.from_numpy(np.stack(np.meshgrid(np.linspace(-0.05, 0.05, 6), np.linspace(-0.05, 0.05, 6)),
+                                         -1).reshape(-1, 2))
+        def plane(dz):
+            w = chain["wrist"][:, :, None]
+            return torch.cat((w[..., :2] + grid, w[..., 2:] + dz + 0.0 * grid[..., :1]), -1)  # (N, 2, 36, 3)
+        hand_pts = torch.from_numpy(rng.normal(size=(n, 2, 8, 3)) * 0.02)
+        contact = {"hand": hand_pts, "surface": plane(0.03), "other": torch.zeros(n, 2, dtype=torch.bool),
+                   "inv_std": torch.full((n, 2), 1.0 / 0.008, dtype=f64), "core": torch.full((n, 2), 3.0, dtype=f64),
+                   "radius": torch.tensor(0.008, dtype=f64)}
+        contact["inv_std"][0] = 0.0
+        normals = torch.zeros(n, 2, 36, 3, dtype=f64)
+        normals[..., 2] = -1.0
+        penetration = {"hand": hand_pts, "surface": plane(-0.01), "other": torch.zeros(n, 2, 36, dtype=torch.bool),
+                       "normals": normals, "std": torch.tensor(0.008, dtype=f64)}
+        problem = replace(problem, contact=contact, penetration=penetration)
     return problem, (truth_sh, truth_el, truth_turn)
 
 
@@ -100,6 +121,19 @@ def stacked_residuals(problem, x: torch.Tensor) -> torch.Tensor:
         # whitened, then over s: one standard deviation costs what one pixel does
         parts.append((((chain["wrist"] - problem.depth_target) * problem.depth_row).sum(-1)
                       / problem.cam[:, :1]).reshape(-1))
+    unit = 1.0 / problem.cam[:, :1]
+    if problem.contact is not None:
+        # Robust: the Gauss-Newton residual is the whitened gap times the square root of the Charbonnier's
+        # reweighting, held fixed (iteratively reweighted least squares), so J^T J and J^T r are its surrogate's.
+        c = problem.contact
+        gap = dt.seen_over_gap(chain["wrist"][:, :, None] + c["hand"], c["surface"], float(c["radius"]))[0]
+        whitened = torch.nan_to_num(gap) * c["inv_std"]
+        irls = dt.charbonnier(whitened.detach(), c["core"])[1]
+        parts.append((whitened * irls.sqrt() * unit).reshape(-1))
+    if problem.penetration is not None:
+        p = problem.penetration
+        depth = dt.penetration_depths(chain["wrist"][:, :, None] + p["hand"], p["surface"], p["normals"])[0]
+        parts.append((depth / p["std"] * unit[..., None]).reshape(-1))
     stencils = problem.stencils or {}
     for k, lam in enumerate(problem.lambdas):
         if lam > 0:
@@ -111,18 +145,37 @@ def stacked_residuals(problem, x: torch.Tensor) -> torch.Tensor:
     return torch.cat(parts)
 
 
+def robust_contact_correction(problem, x: torch.Tensor) -> torch.Tensor:
+    """The contact's Charbonnier cost (2 rho(r) over s^2) minus its reweighted square in `stacked_residuals`:
+    their sum is the pass's objective."""
+    if problem.contact is None:
+        return torch.zeros((), dtype=x.dtype)
+    n = x.shape[0]
+    sh, el = problem.theta_sh0 + x[..., 0:3], problem.theta_el0 + x[..., 3:6]
+    turn = x[..., 6:9] if problem.fit_wrists else torch.zeros(n, 2, 3, dtype=x.dtype)
+    chain = si.arm_chain(problem, sh, el, turn)
+    c = problem.contact
+    gap = dt.seen_over_gap(chain["wrist"][:, :, None] + c["hand"], c["surface"], float(c["radius"]))[0]
+    whitened = torch.nan_to_num(gap) * c["inv_std"]
+    robust, irls = dt.charbonnier(whitened, c["core"])
+    unit2 = 1.0 / problem.cam[:, :1] ** 2
+    return ((2.0 * robust - irls.detach() * whitened ** 2) * unit2).sum()
+
+
 @pytest.mark.parametrize("camera", CAMERAS)
 @pytest.mark.parametrize("fit_wrists", (False, True))
 @pytest.mark.parametrize("timed", (False, True))
 def test_normal_equations_match_autograd_of_the_objective(camera, fit_wrists, timed):
     """timed: the differences at real frame times (smooth.difference_stencils): the first segment at 15 fps, the
-    second at 60 fps with a dropped frame; timed runs also carry the wrists' depth rows."""
+    second at 60 fps with a dropped frame; timed runs also carry the wrists' depth rows, a contact (robust: the
+    gradient is the Charbonnier cost's, the Hessian its reweighted surrogate's) and non-penetration rows."""
     from tamaththul3d.operators.smooth import difference_stencils
 
     n = 9
     times = np.r_[np.arange(5) / 15.0, 1.0 + np.array([0, 1, 3, 4]) / 60.0]
     problem, _ = make_problem(n, camera, fit_wrists, k_hand=16 if fit_wrists else 5, lambdas=(0.5, 2.0, 10.0),
-                              stencils=difference_stencils(times) if timed else None, depth=timed)
+                              stencils=difference_stencils(times) if timed else None, depth=timed,
+                              surfaces=timed)
     q = problem.unknowns
     # A state away from the start, so that the priors and every rotation-vector Jacobian are exercised.
     x0 = torch.from_numpy(np.random.default_rng(3).normal(size=(n, 2, q)) * 0.1)
@@ -130,10 +183,15 @@ def test_normal_equations_match_autograd_of_the_objective(camera, fit_wrists, ti
     turn = x0[..., 6:9] if fit_wrists else torch.zeros(n, 2, 3, dtype=torch.float64)
     blocks, g = si.normal_equations(problem, sh, el, turn)
     r = stacked_residuals(problem, x0)
-    # The cost twin and the residual vector agree.
-    assert si.image_pass_cost(problem, sh, el, turn) == pytest.approx(float((r ** 2).sum()) + float(
+    # The cost twin and the objective agree (the robust contact enters the objective as its Charbonnier), and
+    # the normal equations' gradient is the objective's (halved).
+    x = x0.clone().requires_grad_(True)
+    objective = (stacked_residuals(problem, x) ** 2).sum() + robust_contact_correction(problem, x)
+    assert si.image_pass_cost(problem, sh, el, turn) == pytest.approx(float(objective.detach()) + float(
         (problem.pose_w[..., 0] * ((si._project(problem, problem.shoulder_pos[:, :, None])[:, :, 0]
                                     - problem.shoulder_uv) ** 2).sum(-1)).sum()), rel=1e-10)
+    grad = torch.autograd.grad(objective, x)[0].permute(1, 0, 2).reshape(-1).numpy()
+    np.testing.assert_allclose(g.transpose(1, 0, 2).reshape(-1), 0.5 * grad, rtol=1e-7, atol=1e-12)
     jac = torch.autograd.functional.jacobian(lambda x: stacked_residuals(problem, x), x0)   # (R, N, 2, q)
     jac = jac.permute(0, 2, 1, 3).reshape(r.shape[0], 2 * n * q).numpy()                # side-major columns
     np.testing.assert_allclose(dense_from_blocks(blocks), jac.T @ jac, rtol=1e-7, atol=1e-10)

@@ -99,41 +99,153 @@ def test_wrist_targets_are_relative_to_the_head_where_there_is_one():
     np.testing.assert_allclose(target[1].numpy(), absolute.numpy())
 
 
-def test_contact_brings_the_hand_to_the_surface_it_touches(body_model):
-    """A flat surface 6 cm behind the right wrist (moving with the root, facing the camera), classified as
-    touched at a gap std of 2 mm: the contact row brings the wrist to it; without the contact the wrist stays."""
-    params, rest, joints = _scene(body_model, n=6, depth=0.9)
-    focal, n = 600.0, 6
-    pose_uv, hand_uv = _targets(joints, "perspective", focal / params["transl"][:, 2], focal, CENTRE)
-    wrist = joints[:, R_WRIST]
+def _plane_contact(params, wrist, behind_m, gap_std_m):
+    """A flat surface behind_m behind the right wrist (moving with the root, facing the camera), classified as
+    touched with the decision's gap std gap_std_m (tolerance: contact_z_score 2 x std + the finger radius)."""
+    n = len(wrist)
     grid = np.stack(np.meshgrid(np.linspace(-0.1, 0.1, 11), np.linspace(-0.1, 0.1, 11)), -1).reshape(-1, 2)
-    plane = np.concatenate([wrist[:, None, :2] + grid[None], np.repeat(wrist[:, None, 2:] + 0.06, len(grid), 1)], -1)
+    plane = np.concatenate([wrist[:, None, :2] + grid[None], np.repeat(wrist[:, None, 2:] + behind_m, len(grid), 1)],
+                           -1)
     surface = np.full((n, 2, len(grid), 3), np.nan)
     surface[:, 1] = plane - params["transl"][:, None]
     hand_points = np.full((n, 2, 1, 3), np.nan)
     hand_points[:, 1] = 0.0
     gap_std = np.full((n, 2), np.nan)
-    gap_std[:, 1] = 0.002
-    contact = dt.ContactSurfaces(hand_points, surface, np.zeros((n, 2), np.int64), gap_std, 0.008)
-    fit = _fit(params, rest, joints, pose_uv, hand_uv, focal, _depth(n, contact=contact))
+    gap_std[:, 1] = gap_std_m
+    return plane, dt.ContactSurfaces(hand_points, surface, np.zeros((n, 2), np.int64), gap_std, 0.008,
+                                     tolerance_m=2.0 * gap_std + 0.008)
+
+
+def test_contact_brings_the_hand_to_the_surface_it_touches(body_model):
+    """The pose keypoints alone leave the wrist's depth open; a surface 6 cm behind the wrist, decided as touched
+    (its gap within the decision's tolerance), pulls the wrist towards it, on the median more than a third of the way
+    (here, 0.9 m from a 600 px camera, a finger radius is 5 px: against the arm's priors, 0.1 rad per centimetre of
+    2D residual, the rest of the way costs more than it gains). Without the contact the wrist stays."""
+    params, rest, joints = _scene(body_model, n=6, depth=0.9)
+    focal = 600.0
+    pose_uv, hand_uv = _targets(joints, "perspective", focal / params["transl"][:, 2], focal, CENTRE)
+    wrist = joints[:, R_WRIST]
+    plane, contact = _plane_contact(params, wrist, 0.06, 0.03)
+    fit = _fit(params, rest, joints, pose_uv, hand_uv, focal, _depth(6, contact=contact), hand_weight=0.0)
     moved_plane = plane[:, 0, 2] + fit["transl"][:, 2] - params["transl"][:, 2]           # it moves with the root
     gap = moved_plane - _wrists(params, rest, fit)[:, 2]
-    assert (np.abs(gap) < 0.02).all(), gap
-    still = _fit(params, rest, joints, pose_uv, hand_uv, focal, _depth(n))
+    assert np.median(gap) < 0.04 and (gap < 0.055).all() and (gap > -0.01).all(), gap
+    still = _fit(params, rest, joints, pose_uv, hand_uv, focal, _depth(6), hand_weight=0.0)
     assert (plane[:, 0, 2] + still["transl"][:, 2] - params["transl"][:, 2] - _wrists(params, rest, still)[:, 2]
             > 0.05).all()
 
 
+def test_a_contact_far_beyond_its_tolerance_does_not_tear_the_arm_off_its_2d_evidence(body_model):
+    """A surface 40 cm behind the wrist with a 2 cm tolerance (a wrong sample or class): the row pulls with a
+    bounded force, so the 2D evidence keeps the wrist near its truth; the same row without its robust core (a
+    tolerance covering the gap) drags the wrist much farther."""
+    params, rest, joints = _scene(body_model, n=6, depth=0.9)
+    focal = 600.0
+    pose_uv, hand_uv = _targets(joints, "perspective", focal / params["transl"][:, 2], focal, CENTRE)
+    wrist = joints[:, R_WRIST]
+    moved = {}
+    for name, gap_std in (("robust", 0.006), ("quadratic", 0.25)):
+        _, contact = _plane_contact(params, wrist, 0.40, gap_std)
+        fit = _fit(params, rest, joints, pose_uv, hand_uv, focal, _depth(6, contact=contact))
+        moved[name] = np.linalg.norm(_wrists(params, rest, fit) - wrist, axis=-1)
+    assert np.median(moved["robust"]) < 0.02, moved
+    assert np.median(moved["quadratic"]) > 2 * np.median(moved["robust"]) + 0.01, moved
+
+
+def test_charbonnier_is_quadratic_in_its_core_and_linear_beyond():
+    r = torch.tensor([0.01, 0.1, 100.0, -1000.0], dtype=torch.float64)
+    cost, w = dt.charbonnier(r, torch.tensor(2.0, dtype=torch.float64))
+    np.testing.assert_allclose(cost[:2].numpy(), 0.5 * r[:2].numpy() ** 2, rtol=2e-3)
+    np.testing.assert_allclose(cost[2:].numpy(), 2.0 * np.abs(r[2:].numpy()) - 4.0, rtol=2e-2)
+    # The reweighting gives the cost's gradient: d cost / d r = w r.
+    x = r.clone().requires_grad_(True)
+    grad = torch.autograd.grad(dt.charbonnier(x, 2.0)[0].sum(), x)[0]
+    np.testing.assert_allclose(grad.numpy(), (w * r).numpy(), rtol=1e-12)
+
+
+def _penetration_twin(hand, surface, normals):
+    """Slow, obvious: per point, the nearest surface sample by a loop; its offset along that sample's normal."""
+    depth = np.zeros(hand.shape[:-1])
+    for idx in np.ndindex(*hand.shape[:-1]):
+        h = hand[idx]
+        rows = idx[:-1]
+        best, best_d = None, np.inf
+        for k in range(surface.shape[-2]):
+            v = surface[rows + (k,)]
+            if not (np.isfinite(h).all() and np.isfinite(v).all()):
+                continue
+            d = np.linalg.norm(h - v)
+            if d < best_d:
+                best, best_d = k, d
+        if best is not None:
+            along = float(np.dot(h - surface[rows + (best,)], normals[rows + (best,)]))
+            depth[idx] = max(-along, 0.0)
+    return depth
+
+
+def test_penetration_depths_match_their_obvious_twin():
+    """A sphere's samples (outward normals) and hand points inside, outside and absent, batched (2, 3)."""
+    rng = np.random.default_rng(4)
+    dirs = rng.normal(size=(2, 3, 200, 3))
+    dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+    surface, normals = 0.1 * dirs + [0.0, 0.0, 1.0], dirs
+    hand = rng.normal(size=(2, 3, 40, 3)) * 0.08 + [0.0, 0.0, 1.0]
+    hand[0, 1, :5] = np.nan
+    surface[1, 2, :50] = np.nan
+    surface[0, 0] = np.nan                                                                 # a row without surface
+    depth, normal, _ = dt.penetration_depths(*(torch.from_numpy(a) for a in (hand, surface, normals)))
+    np.testing.assert_allclose(depth.numpy(), _penetration_twin(hand, surface, normals), atol=1e-12)
+    inside = np.linalg.norm(hand[1, 0] - [0.0, 0.0, 1.0], axis=-1) < 0.07
+    assert inside.any() and (depth.numpy()[1, 0][inside] > 0).all() and (depth.numpy()[1, 0][~inside] < 0.04).all()
+    assert (depth.numpy()[0, 0] == 0).all() and torch.equal(normal[0, 0], torch.zeros_like(normal[0, 0]))
+
+
+def test_non_penetration_pushes_a_hand_out_of_a_surface(body_model):
+    """A plane 3 cm in FRONT of the right wrist (the wrist 3 cm inside it, normals towards the camera), the
+    pose keypoints leaving the depth open: the non-penetration rows push the wrist out by more than a quarter of
+    its depth on the median (at this resolution, 0.9 m from a 600 px camera, one finger radius of depth costs
+    what one pixel does, against the arm's priors); without them it stays inside."""
+    params, rest, joints = _scene(body_model, n=6, depth=0.9)
+    focal, n = 600.0, 6
+    pose_uv, hand_uv = _targets(joints, "perspective", focal / params["transl"][:, 2], focal, CENTRE)
+    wrist = joints[:, R_WRIST]
+    grid = np.stack(np.meshgrid(np.linspace(-0.1, 0.1, 21), np.linspace(-0.1, 0.1, 21)), -1).reshape(-1, 2)
+    plane = np.concatenate([wrist[:, None, :2] + grid[None], np.repeat(wrist[:, None, 2:] - 0.03, len(grid), 1)], -1)
+    surface = np.full((n, 2, len(grid), 3), np.nan)
+    surface[:, 1] = plane - params["transl"][:, None]
+    normals = np.zeros_like(surface)
+    normals[:, 1, :, 2] = -1.0
+    hand_points = np.full((n, 2, 1, 3), np.nan)
+    hand_points[:, 1] = 0.0
+    samples = dt.PenetrationSamples(hand_points, surface, normals, np.zeros(surface.shape[:3], bool), 0.008)
+    pushed = _fit(params, rest, joints, pose_uv, hand_uv, focal, replace_penetration(_depth(n), samples),
+                  hand_weight=0.0)
+    inside = _wrists(params, rest, pushed)[:, 2] - (plane[:, 0, 2] + pushed["transl"][:, 2] - params["transl"][:, 2])
+    assert (inside < 0.027).all() and np.median(inside) < 0.0225 and (inside > -0.005).all(), inside
+    still = _fit(params, rest, joints, pose_uv, hand_uv, focal, _depth(n), hand_weight=0.0)
+    assert (_wrists(params, rest, still)[:, 2] - (plane[:, 0, 2] + still["transl"][:, 2] - params["transl"][:, 2])
+            > 0.025).all()
+
+
+def replace_penetration(depth, samples):
+    from dataclasses import replace
+    return replace(depth, penetration=samples)
+
+
 def test_seen_over_gap_is_the_depth_behind_the_point_nearest_to_touching():
     """Two hand points on rays through two surface points: the gap is the smaller depth difference along the
-    ray, negative where the point is behind the surface, and its derivative is minus that point's ray."""
+    ray, negative where the point is behind the surface, and its derivative is autograd's (minus that point's
+    ray, turned with it)."""
     surface = torch.tensor([[[0.0, 0.0, 1.0], [0.1, 0.0, 1.0]]], dtype=torch.float64)
     hand = torch.tensor([[[0.0, 0.0, 0.9], [0.103, 0.0, 1.03]]], dtype=torch.float64)
     gap, direction = dt.seen_over_gap(hand, surface, 0.008)
     u = hand[0, 1] / torch.linalg.vector_norm(hand[0, 1])
     np.testing.assert_allclose(gap.numpy(), [float(((surface[0, 1] - hand[0, 1]) * u).sum())], rtol=1e-6)
     assert gap.item() < 0
-    np.testing.assert_allclose(direction[0].numpy(), -u.numpy())
+    point = hand.clone().requires_grad_(True)
+    grad = torch.autograd.grad(dt.seen_over_gap(point, surface, 0.008)[0].sum(), point)[0]
+    np.testing.assert_allclose(direction[0].numpy(), grad[0, 1].numpy(), atol=1e-12)
+    assert float((direction[0] * u).sum()) == pytest.approx(-1.0, abs=1e-3)
     far = torch.tensor([[[0.5, 0.0, 0.9]]], dtype=torch.float64)   # seen over nothing: the nearest ray still
     assert torch.isfinite(dt.seen_over_gap(far, surface, 0.008)[0]).all()
 
@@ -154,13 +266,12 @@ def _seen_over_gap_by_differences(hand, surface, radius_m):
     score = torch.where(candidates & torch.isfinite(gap), gap, inf)
     best = score.argmin(-1, keepdim=True)
     out = torch.take_along_dim(score, best, -1)[..., 0]
-    direction = -torch.take_along_dim(u, best[..., None], -2)[..., 0, :]
-    return torch.where(torch.isfinite(out), out, torch.full((), float("nan"), dtype=out.dtype)), direction
+    return torch.where(torch.isfinite(out), out, torch.full((), float("nan"), dtype=out.dtype))
 
 
 def test_seen_over_gap_matches_its_obvious_twin():
     """Random hands in front of, behind and beside random surfaces (some samples absent): the same gap and ray as
-    the twin that forms every difference."""
+    the twin that forms every difference, and the twin's derivative by autograd."""
     g = torch.Generator().manual_seed(0)
     surface = torch.rand((6, 2, 40, 3), generator=g, dtype=torch.float64) * 0.2 + torch.tensor([0.0, 0.0, 1.0],
                                                                                                 dtype=torch.float64)
@@ -171,10 +282,14 @@ def test_seen_over_gap_matches_its_obvious_twin():
     surface[2, 0] = float("nan")                     # a frame with no surface: NaN gap
     for radius in (0.002, 0.008, 0.05):
         gap, direction = dt.seen_over_gap(hand, surface, radius)
-        gap_twin, dir_twin = _seen_over_gap_by_differences(hand, surface, radius)
-        np.testing.assert_allclose(gap.numpy(), gap_twin.numpy(), atol=1e-12)
+        point = hand.clone().requires_grad_(True)
+        # Absent samples far away instead of NaN, so that autograd's zeros through them stay zeros (never nearest).
+        gap_twin = _seen_over_gap_by_differences(point, torch.nan_to_num(surface, nan=1e3), radius)
+        gap_twin = torch.where(torch.isfinite(surface).all(-1).any(-1), gap_twin, float("nan"))
         finite = torch.isfinite(gap_twin)
-        np.testing.assert_allclose(direction[finite].numpy(), dir_twin[finite].numpy(), atol=1e-12)
+        grad = torch.autograd.grad(gap_twin[finite].sum(), point)[0].nan_to_num().sum(-2)   # the best point's
+        np.testing.assert_allclose(gap.numpy(), gap_twin.detach().numpy(), atol=1e-12)
+        np.testing.assert_allclose(direction[finite].numpy(), grad[finite].numpy(), atol=1e-12)
         assert not torch.isfinite(gap[2, 0])
 
 
