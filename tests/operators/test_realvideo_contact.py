@@ -44,9 +44,10 @@ def test_penetration_p95_within_5_mm_on_every_clip(contact):
     assert all(v <= 5.0 for v in p95.values()), p95
 
 
-@pytest.mark.xfail(strict=True, reason="the avatar's hand floats in front of the face: median 187 mm on the "
-                                       "labelled chin frames after smoothing, with the depth targets at the 2D "
-                                       "rows' exchange (docs/depth_and_contact.md, part 2)")
+@pytest.mark.xfail(strict=True, reason="the avatar's hand floats in front of the face: median 130 mm on the "
+                                       "labelled chin frames after smoothing with the contact at the finger "
+                                       "radius; the arm's bones cannot shorten along the ray and the head's "
+                                       "depth is not free in the arm fit (docs/depth_and_contact.md)")
 def test_hand_head_distance_on_the_labelled_chin_frames_within_30_mm(contact, default_runs_on_shared_clips):
     clip, side, first, last = LABELLED
     frames = default_runs_on_shared_clips[clip]["smoothed"].column("frame_index").to_numpy()
