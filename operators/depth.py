@@ -23,6 +23,7 @@ With `[depth] enabled = false`, or without a hands table, every hand is NaN / `n
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -34,7 +35,8 @@ from tamaththul3d import schemas
 from tamaththul3d.kinematics.face_fit import contour_view, face_landmarks_local, face_model_from_body_model
 from tamaththul3d.kinematics.face_landmarks import NUM_CONTOUR, mediapipe_to_ibug68
 from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
-from tamaththul3d.kinematics.skeleton import HEAD, PELVIS, SPINE1, SPINE2, SPINE3
+from tamaththul3d.kinematics.skeleton import HEAD, L_WRIST, PELVIS, R_WRIST, SPINE1, SPINE2, SPINE3
+from tamaththul3d.kinematics.surface import PART_JOINTS, part_vertex_ids
 from tamaththul3d.kinematics.surface import vertex_normals as surface_vertex_normals
 from tamaththul3d.schemas.hand_depth import CONTACT_CLASSES
 from tamaththul3d.settings import opt
@@ -43,6 +45,8 @@ from . import contact
 from .align import SIDES, convert_hands, read_params
 from .base import GeometryOperator, OperatorContext
 from .fit.camera import table_camera
+from .fit.depth_terms import (ANCHOR_OTHER_WRIST, PENETRATION_HAND_POINTS, PENETRATION_REACH_M,
+                              PENETRATION_SURFACE_POINTS, ContactSurfaces, PenetrationSamples, near_parts)
 from .face_align import per_video_median
 from .hand_depth import CONTACT_LANDMARKS, DepthEstimate, hand_depth, head_depth, landmarks_in_frame
 
@@ -463,3 +467,77 @@ def _head_columns(head: DepthEstimate | None, n: int) -> dict[str, np.ndarray]:
             "face_depth_m": head.centroid_depth_m.numpy().astype(np.float32),
             "face_size_px": np.where(valid, head.size_px.numpy(), np.nan).astype(np.float32),
             "face_reprojection_px": head.rms_px.numpy().astype(np.float32)}
+
+
+@functools.lru_cache(maxsize=4)
+def parts_patch(body_model: Any) -> tuple[Any, dict[str, np.ndarray], dict[str, float]]:
+    """(mesh patch of the hands, head and torso (`mesh_patch`), each part's vertices as indices
+    into the patch, each part's reach from its joints in the rest pose (m): the farthest of its vertices from the
+    nearest of its `PART_JOINTS`), per body model."""
+    ids = part_vertex_ids(body_model)
+    parts = ("head", "torso", "left_hand", "right_hand")
+    patch = mesh_patch(body_model, np.unique(np.concatenate([ids[p] for p in parts])))
+    local = {p: np.searchsorted(patch.vertex_ids, ids[p]) for p in parts}
+    template, joints = np.asarray(body_model.v_template), np.asarray(body_model.J_template)
+    radius = {p: float(np.linalg.norm(template[ids[p]][:, None] - joints[list(PART_JOINTS[p])][None], axis=-1)
+                       .min(1).max()) for p in parts}
+    return patch, local, radius
+
+
+def penetration_surfaces(body_model: Any, params: dict[str, np.ndarray], joints: np.ndarray,
+                         std_m: float, contact: ContactSurfaces | None = None) -> PenetrationSamples | None:
+    """The non-penetration samples (`PenetrationSamples`) of the avatar `params` (SMPL-X parameters in the
+    table layout, N rows, transl included; joints (N, 55, 3) m its posed joints with transl): per frame and side
+    the hand's vertices and the head's, torso's and other hand's within PENETRATION_REACH_M of each other, the
+    mesh posed only on frames where a hand's joints come that near a part's (`near_parts`); on contact frames
+    the contact's samples too. std_m: `[depth] finger_radius_m`. None where no frame has a sample."""
+    from scipy.spatial import cKDTree
+
+    patch, local, radius = parts_patch(body_model)
+    near = near_parts(joints, radius, PENETRATION_REACH_M)
+    n, hp, sp = len(joints), PENETRATION_HAND_POINTS, PENETRATION_SURFACE_POINTS
+    hand = np.full((n, 2, hp, 3), np.nan)
+    surface, normals = np.full((n, 2, sp, 3), np.nan), np.full((n, 2, sp, 3), np.nan)
+    other = np.zeros((n, 2, sp), bool)
+    rows = np.flatnonzero(near.any((1, 2)))
+    if rows.size:
+        sub = {k: np.asarray(v)[rows].reshape(len(rows), -1) for k, v in params.items()}
+        for name in ("jaw_pose", "left_hand_pose", "right_hand_pose", "expression"):
+            sub.setdefault(name, np.zeros((len(rows), {"jaw_pose": 3, "expression": 10}.get(name, 45))))
+        verts, posed = (a.numpy() for a in patch_forward(body_model, patch, sub))
+        nrm = vertex_normals(verts, patch.faces)
+        for i, row in enumerate(rows):
+            for k, side in enumerate(SIDES):
+                parts = [p for j, p in enumerate(("head", "torso", f"{SIDES[1 - k]}_hand")) if near[row, k, j]]
+                if not parts:
+                    continue
+                h_ids = local[f"{side}_hand"]
+                tree = cKDTree(verts[i, h_ids])
+                cand = np.concatenate([local[p] for p in parts])
+                dist = tree.query(verts[i, cand], distance_upper_bound=PENETRATION_REACH_M)[0]
+                keep = np.isfinite(dist)
+                if not keep.any():
+                    continue
+                order = np.argsort(dist[keep])[:sp]
+                s_ids = cand[keep][order]
+                on_other = np.isin(s_ids, local[f"{SIDES[1 - k]}_hand"])
+                h_dist = cKDTree(verts[i, s_ids]).query(verts[i, h_ids])[0]
+                chosen = h_ids[np.argsort(h_dist)[:hp]]
+                wrist = posed[i, (L_WRIST, R_WRIST)]
+                hand[row, k, :len(chosen)] = verts[i, chosen] - wrist[k]
+                surface[row, k, :len(s_ids)] = verts[i, s_ids] - np.where(on_other[:, None], wrist[1 - k],
+                                                                           np.asarray(sub["transl"][i]))
+                normals[row, k, :len(s_ids)] = nrm[i, s_ids]
+                other[row, k, :len(s_ids)] = on_other
+    samples = PenetrationSamples(hand, surface, normals, other, float(std_m))
+    if contact is not None and contact.surface_normals is not None:
+        samples = PenetrationSamples(np.concatenate([samples.hand_points, contact.hand_points], 2),
+                                     np.concatenate([samples.surface_points, contact.surface_points], 2),
+                                     np.concatenate([samples.surface_normals, contact.surface_normals], 2),
+                                     np.concatenate([samples.other, np.broadcast_to(
+                                         (contact.anchor == ANCHOR_OTHER_WRIST)[..., None],
+                                         contact.surface_points.shape[:3])], 2), samples.std_m)
+    if not (np.isfinite(samples.hand_points).all(-1).any(-1) & np.isfinite(samples.surface_points).all(-1)
+            .any(-1)).any():
+        return None
+    return samples

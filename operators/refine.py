@@ -59,11 +59,11 @@ from .align import (
     rest_joints_of,
 )
 from .base import GeometryOperator, OperatorContext
-from .depth import DepthConfig
+from .depth import DepthConfig, penetration_surfaces
 from .fit.arm_chain import arm_points, arm_rest_bones, hand_offsets, hand_offsets_shape_jacobian, wrist_glob_rotmats
 from .fit.arm_fit import ArmFitWeights, fit_arm_chains
 from .fit.camera import DEFAULT_CAMERA, CameraModel, table_camera
-from .fit.depth_terms import DepthTargets, penetration_surfaces, read_depth_targets, touching_surfaces
+from .fit.depth_terms import DepthTargets, read_depth_targets, touching_surfaces
 from .fit.evidence import hand_supervision, hand_targets, pose_targets
 from .fit.indices import SIDES, SUPERVISED_MEDIAPIPE
 from .fit.shoulder_fit import PosePrior, refine_shoulders, refine_shoulders_elbows, reprojection_error_px

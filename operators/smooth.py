@@ -69,10 +69,9 @@ from .backends.hand_ik import hand_skeleton
 from .base import GeometryOperator, OperatorContext
 from .fit.arm_chain import arm_rest_bones, hand_offsets, wrist_glob_rotmats
 from .fit.arm_pass import image_consistency_pass
-from .depth import DepthConfig
+from .depth import DepthConfig, penetration_surfaces
 from .fit.camera import DEFAULT_CAMERA, table_camera
-from .fit.depth_terms import (ANCHOR_OTHER_WRIST, penetration_surfaces, read_depth_targets, touching_surfaces,
-                              wrist_targets)
+from .fit.depth_terms import ANCHOR_OTHER_WRIST, read_depth_targets, touching_surfaces, wrist_targets
 from .fit.evidence import hand_supervision, hand_targets, hand_targets_at_scale, landmark_targets
 from .fit.finger_pass import finger_image_pass, hand_points
 from .fit.indices import HAND21_FROM_MEDIAPIPE, HAND_JOINTS, SIDES

@@ -33,16 +33,16 @@ which a hand point counts as seen over the surface).
 Non-penetration. On every frame, each sampled hand vertex inside the head, the torso or the other hand costs
 relu(-d)^2 / sigma^2, d its signed distance from the nearest surface sample along that sample's normal
 (`penetration_depths`, the sign test of `kinematics.surface.signed_distances`), sigma = `[depth]
-finger_radius_m` (how well the meshes model the skin, as for the contact). The samples (`penetration_surfaces`)
+finger_radius_m` (how well the meshes model the skin, as for the contact). The samples
 are the hand's vertices and the parts' vertices within PENETRATION_REACH_M of each other on the avatar where the
 fit starts (and, on contact frames, the contact's samples, where the contact takes the hand), found only on the
-frames where a hand's joints come within reach of a part's (`near_parts`), so the mesh is posed only there.
+frames where a hand's joints come within reach of a part's (`near_parts`), so the mesh is posed only there
+(`operators.depth.penetration_surfaces`, which poses the mesh patch).
 The samples are offsets from the point they move with in the fits (the hand's from its wrist, whose global
 rotation the fits keep; the head's and torso's from the root; the other hand's from its wrist), fixed per frame.
 """
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -52,7 +52,7 @@ import torch
 
 from tamaththul3d import schemas
 from tamaththul3d.kinematics.skeleton import L_WRIST, R_WRIST
-from tamaththul3d.kinematics.surface import part_vertex_ids, vertex_normals
+from tamaththul3d.kinematics.surface import PART_JOINTS, part_vertex_ids, vertex_normals
 from tamaththul3d.schemas.hand_depth import CONTACT_CLASSES
 
 from .indices import SIDES
@@ -408,32 +408,11 @@ def penetration_depths(hand: torch.Tensor, surface: torch.Tensor, normals: torch
     return depth.reshape(*batch, p), normal.reshape(*batch, p, 3), nearest.reshape(*batch, p)
 
 
-@functools.lru_cache(maxsize=4)
-def _parts_patch(body_model: Any) -> tuple[Any, dict[str, np.ndarray], dict[str, float]]:
-    """(mesh patch of the hands, head and torso (`operators.depth.mesh_patch`), each part's vertices as indices
-    into the patch, each part's reach from its joints in the rest pose (m): the farthest of its vertices from the
-    nearest of its `PART_JOINTS`), per body model."""
-    from tamaththul3d.kinematics.surface import PART_JOINTS
-
-    from ..depth import mesh_patch
-
-    ids = part_vertex_ids(body_model)
-    parts = ("head", "torso", "left_hand", "right_hand")
-    patch = mesh_patch(body_model, np.unique(np.concatenate([ids[p] for p in parts])))
-    local = {p: np.searchsorted(patch.vertex_ids, ids[p]) for p in parts}
-    template, joints = np.asarray(body_model.v_template), np.asarray(body_model.J_template)
-    radius = {p: float(np.linalg.norm(template[ids[p]][:, None] - joints[list(PART_JOINTS[p])][None], axis=-1)
-                       .min(1).max()) for p in parts}
-    return patch, local, radius
-
-
 def near_parts(joints: np.ndarray, radius: dict[str, float], reach: float) -> np.ndarray:
     """(N, 2, 3) bool: per frame and side (left, right), whether the hand may come within `reach` of the head,
     the torso, the other hand: some joint of the hand within the two parts' radii plus reach of some joint of
     the part (a vertex lies within its part's radius of that part's joints). joints (N, 55, 3) m; radius: per
-    part (`_parts_patch`)."""
-    from tamaththul3d.kinematics.surface import PART_JOINTS
-
+    part, m (`operators.depth.parts_patch`)."""
     out = np.zeros((len(joints), 2, 3), bool)
     for k, side in enumerate(SIDES):
         own = joints[:, list(PART_JOINTS[f"{side}_hand"])]
@@ -442,64 +421,3 @@ def near_parts(joints: np.ndarray, radius: dict[str, float], reach: float) -> np
             gap = np.linalg.norm(own[:, :, None] - other[:, None], axis=-1).min((1, 2))
             out[:, k, j] = gap <= radius[f"{side}_hand"] + radius[part] + reach
     return out
-
-
-def penetration_surfaces(body_model: Any, params: dict[str, np.ndarray], joints: np.ndarray,
-                         std_m: float, contact: ContactSurfaces | None = None) -> PenetrationSamples | None:
-    """The non-penetration samples (`PenetrationSamples`) of the avatar `params` (SMPL-X parameters in the
-    table layout, N rows, transl included; joints (N, 55, 3) m its posed joints with transl): per frame and side
-    the hand's vertices and the head's, torso's and other hand's within PENETRATION_REACH_M of each other, the
-    mesh posed only on frames where a hand's joints come that near a part's (`near_parts`); on contact frames
-    the contact's samples too. std_m: `[depth] finger_radius_m`. None where no frame has a sample."""
-    from scipy.spatial import cKDTree
-
-    from ..depth import patch_forward, vertex_normals as mesh_normals
-
-    patch, local, radius = _parts_patch(body_model)
-    near = near_parts(joints, radius, PENETRATION_REACH_M)
-    n, hp, sp = len(joints), PENETRATION_HAND_POINTS, PENETRATION_SURFACE_POINTS
-    hand = np.full((n, 2, hp, 3), np.nan)
-    surface, normals = np.full((n, 2, sp, 3), np.nan), np.full((n, 2, sp, 3), np.nan)
-    other = np.zeros((n, 2, sp), bool)
-    rows = np.flatnonzero(near.any((1, 2)))
-    if rows.size:
-        sub = {k: np.asarray(v)[rows].reshape(len(rows), -1) for k, v in params.items()}
-        for name in ("jaw_pose", "left_hand_pose", "right_hand_pose", "expression"):
-            sub.setdefault(name, np.zeros((len(rows), {"jaw_pose": 3, "expression": 10}.get(name, 45))))
-        verts, posed = (a.numpy() for a in patch_forward(body_model, patch, sub))
-        nrm = mesh_normals(verts, patch.faces)
-        for i, row in enumerate(rows):
-            for k, side in enumerate(SIDES):
-                parts = [p for j, p in enumerate(("head", "torso", f"{SIDES[1 - k]}_hand")) if near[row, k, j]]
-                if not parts:
-                    continue
-                h_ids = local[f"{side}_hand"]
-                tree = cKDTree(verts[i, h_ids])
-                cand = np.concatenate([local[p] for p in parts])
-                dist = tree.query(verts[i, cand], distance_upper_bound=PENETRATION_REACH_M)[0]
-                keep = np.isfinite(dist)
-                if not keep.any():
-                    continue
-                order = np.argsort(dist[keep])[:sp]
-                s_ids = cand[keep][order]
-                on_other = np.isin(s_ids, local[f"{SIDES[1 - k]}_hand"])
-                h_dist = cKDTree(verts[i, s_ids]).query(verts[i, h_ids])[0]
-                chosen = h_ids[np.argsort(h_dist)[:hp]]
-                wrist = posed[i, (L_WRIST, R_WRIST)]
-                hand[row, k, :len(chosen)] = verts[i, chosen] - wrist[k]
-                surface[row, k, :len(s_ids)] = verts[i, s_ids] - np.where(on_other[:, None], wrist[1 - k],
-                                                                           np.asarray(sub["transl"][i]))
-                normals[row, k, :len(s_ids)] = nrm[i, s_ids]
-                other[row, k, :len(s_ids)] = on_other
-    samples = PenetrationSamples(hand, surface, normals, other, float(std_m))
-    if contact is not None and contact.surface_normals is not None:
-        samples = PenetrationSamples(np.concatenate([samples.hand_points, contact.hand_points], 2),
-                                     np.concatenate([samples.surface_points, contact.surface_points], 2),
-                                     np.concatenate([samples.surface_normals, contact.surface_normals], 2),
-                                     np.concatenate([samples.other, np.broadcast_to(
-                                         (contact.anchor == ANCHOR_OTHER_WRIST)[..., None],
-                                         contact.surface_points.shape[:3])], 2), samples.std_m)
-    if not (np.isfinite(samples.hand_points).all(-1).any(-1) & np.isfinite(samples.surface_points).all(-1)
-            .any(-1)).any():
-        return None
-    return samples
