@@ -370,3 +370,36 @@ def test_the_arm_fit_with_per_landmark_weights_equal_to_the_hands_is_the_same_fi
         arm_weights(iterations=5)) for w in (np.full((n, 2), 0.7), np.full((n, 2, 16), 0.7))]
     for key in ("body_pose", "transl", "focal"):
         np.testing.assert_array_equal(fits[0][key], fits[1][key])
+
+
+def test_penetration_samples_are_the_parts_within_reach_of_the_hand(body_model):
+    """Arms out (T-pose): no frame has a sample. Right arm down along the body: the right hand's samples are its
+    mesh vertices (as offsets from its wrist) and the torso's and other parts' vertices within
+    PENETRATION_REACH_M of them (offsets from the root), with the mesh's unit normals."""
+    from tamaththul3d.kinematics.skeleton import R_SHOULDER
+    from tamaththul3d.kinematics.surface import part_vertex_ids
+    from tamaththul3d.operators.depth import penetration_surfaces
+
+    n = 2
+    params = {"global_orient": np.zeros((n, 3)), "body_pose": np.zeros((n, 63)), "betas": np.zeros((n, 10)),
+              "transl": np.tile([0.0, 0.2, 2.5], (n, 1))}
+    vertices, joints = (a.numpy() for a in body_model.mesh_forward(params, dtype=torch.float64))
+    assert penetration_surfaces(body_model, params, joints, 0.008) is None
+    params["body_pose"][1, 3 * (R_SHOULDER - 1) + 2] = 1.65                          # the right arm down
+    vertices, joints = (a.numpy() for a in body_model.mesh_forward(params, dtype=torch.float64))
+    samples = penetration_surfaces(body_model, params, joints, 0.008)
+    assert samples is not None
+    hand = samples.hand_points[1, 1][np.isfinite(samples.hand_points[1, 1]).all(-1)] + joints[1, R_WRIST]
+    surface = samples.surface_points[1, 1][np.isfinite(samples.surface_points[1, 1]).all(-1)]
+    assert len(hand) and len(surface)
+    assert not samples.other[1, 1][:len(surface)].any()                             # the left hand is far
+    surface = surface + params["transl"][1]
+    ids = part_vertex_ids(body_model)
+    hand_mesh, parts = vertices[1, ids["right_hand"]], vertices[1, np.concatenate([ids["head"], ids["torso"]])]
+    # Every sample is a mesh vertex of its part, and within reach of the other side.
+    assert np.linalg.norm(hand[:, None] - hand_mesh[None], axis=-1).min(1).max() < 1e-6
+    assert np.linalg.norm(surface[:, None] - parts[None], axis=-1).min(1).max() < 1e-6
+    assert np.linalg.norm(surface[:, None] - hand_mesh[None], axis=-1).min(1).max() <= dt.PENETRATION_REACH_M
+    normals = samples.surface_normals[1, 1][:len(surface)]
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=-1), 1.0, atol=1e-9)
+    assert not np.isfinite(samples.hand_points[1, 0]).any() and not np.isfinite(samples.hand_points[0]).any()
