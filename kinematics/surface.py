@@ -54,6 +54,38 @@ def vertex_normals(vertices: torch.Tensor, faces: np.ndarray | torch.Tensor) -> 
     return torch.where(length > 0, normals / length.clamp_min(1e-30), torch.zeros_like(normals))
 
 
+def incident_faces(faces: np.ndarray, num_vertices: int) -> np.ndarray:
+    """(V, D) int64: the faces (rows of faces (F, 3)) each vertex is a corner of, padded with -1 (D: the largest
+    number of faces at one vertex). The adjacency `vertex_normals_at` reads."""
+    f = np.asarray(faces, np.int64)
+    corner_vertex = f.ravel()
+    corner_face = np.repeat(np.arange(len(f)), 3)
+    order = np.argsort(corner_vertex, kind="stable")
+    vertex, face = corner_vertex[order], corner_face[order]
+    count = np.bincount(vertex, minlength=num_vertices)
+    slot = np.arange(len(vertex)) - np.repeat(np.cumsum(count) - count, count)
+    out = np.full((num_vertices, max(int(count.max(initial=0)), 1)), -1, np.int64)
+    out[vertex, slot] = face
+    return out
+
+
+def vertex_normals_at(vertices: torch.Tensor, faces: np.ndarray | torch.Tensor, incident: np.ndarray,
+                      ids: torch.Tensor | np.ndarray) -> torch.Tensor:
+    """`vertex_normals` (..., K, 3) of the vertices ids (..., K) alone, from their incident faces (`incident_faces`
+    of faces): the same sums, without the normals of the rest of the mesh. vertices (..., V, 3), faces (F, 3)."""
+    f = torch.from_numpy(np.array(faces, np.int64)).to(vertices.device)
+    ids = torch.as_tensor(np.asarray(ids), dtype=torch.int64, device=vertices.device)
+    around = torch.from_numpy(np.asarray(incident, np.int64)).to(vertices.device)[ids]        # (..., K, D)
+    corners = f[around.clamp_min(0)]                                                          # (..., K, D, 3)
+    batch = vertices.shape[:-2]
+    flat = corners.reshape(*batch, -1)
+    points = torch.take_along_dim(vertices, flat[..., None], -2).reshape(*corners.shape, 3)  # (..., K, D, 3, 3)
+    cross = torch.linalg.cross(points[..., 1, :] - points[..., 0, :], points[..., 2, :] - points[..., 0, :], dim=-1)
+    normals = torch.where((around >= 0)[..., None], cross, torch.zeros_like(cross)).sum(-2)
+    length = torch.linalg.norm(normals, dim=-1, keepdim=True)
+    return torch.where(length > 0, normals / length.clamp_min(1e-30), torch.zeros_like(normals))
+
+
 def part_vertex_ids(body_model: Any) -> dict[str, np.ndarray]:
     """{part: (K,) int64 sorted vertex indices} for the parts of `PART_JOINTS` (module docstring).
 

@@ -36,7 +36,7 @@ from tamaththul3d.kinematics.face_fit import contour_view, face_landmarks_local,
 from tamaththul3d.kinematics.face_landmarks import NUM_CONTOUR, mediapipe_to_ibug68
 from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
 from tamaththul3d.kinematics.skeleton import HEAD, L_WRIST, PELVIS, R_WRIST, SPINE1, SPINE2, SPINE3
-from tamaththul3d.kinematics.surface import PART_JOINTS, part_vertex_ids
+from tamaththul3d.kinematics.surface import PART_JOINTS, incident_faces, part_vertex_ids, vertex_normals_at
 from tamaththul3d.kinematics.surface import vertex_normals as surface_vertex_normals
 from tamaththul3d.schemas.hand_depth import CONTACT_CLASSES
 from tamaththul3d.settings import opt
@@ -470,10 +470,11 @@ def _head_columns(head: DepthEstimate | None, n: int) -> dict[str, np.ndarray]:
 
 
 @functools.lru_cache(maxsize=4)
-def parts_patch(body_model: Any) -> tuple[Any, dict[str, np.ndarray], dict[str, float]]:
+def parts_patch(body_model: Any) -> tuple[Any, dict[str, np.ndarray], dict[str, float], np.ndarray]:
     """(mesh patch of the hands, head and torso (`mesh_patch`), each part's vertices as indices
     into the patch, each part's reach from its joints in the rest pose (m): the farthest of its vertices from the
-    nearest of its `PART_JOINTS`), per body model."""
+    nearest of its `PART_JOINTS`, the patch's faces around each of its vertices (`incident_faces`)), per body
+    model."""
     ids = part_vertex_ids(body_model)
     parts = ("head", "torso", "left_hand", "right_hand")
     patch = mesh_patch(body_model, np.unique(np.concatenate([ids[p] for p in parts])))
@@ -481,7 +482,76 @@ def parts_patch(body_model: Any) -> tuple[Any, dict[str, np.ndarray], dict[str, 
     template, joints = np.asarray(body_model.v_template), np.asarray(body_model.J_template)
     radius = {p: float(np.linalg.norm(template[ids[p]][:, None] - joints[list(PART_JOINTS[p])][None], axis=-1)
                        .min(1).max()) for p in parts}
-    return patch, local, radius
+    return patch, local, radius, incident_faces(patch.faces, len(patch.vertex_ids))
+
+
+#: Apart from each other by this much (m) along x, the frames' points share one KD-tree (`nearest_each_other`): far
+#: beyond any distance within a frame (a body is a few metres across), so a point's nearest neighbour and its
+#: neighbours within reach are always in its own frame.
+FRAME_SPACING_M = 100.0
+
+
+def nearest_each_other(vertices: np.ndarray, hand_ids: np.ndarray, cand_ids: np.ndarray, cand_on: np.ndarray,
+                       max_surface: int, max_hand: int
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Per frame, the candidate surface vertices within PENETRATION_REACH_M of the hand (the max_surface nearest
+    to it), and the hand's vertices nearest those (the max_hand nearest), for every frame at once: one KD-tree over
+    all frames' points, the frames FRAME_SPACING_M apart.
+
+    vertices (R, V, 3) m; hand_ids (H,) and cand_ids (C,) vertex indices; cand_on (R, C) bool, the candidates that
+    count per frame. Returns (frames (F,) of the R that have a sample, surface ids (F, max_surface), their
+    validity (F, max_surface) bool, hand ids (F, max_hand), validity (F, max_hand)), ids padded with 0 where
+    invalid, nearest first; None where no frame has a sample."""
+    from scipy.spatial import cKDTree
+
+    r = len(vertices)
+    shift = np.zeros((r, 1, 3))
+    shift[:, 0, 0] = FRAME_SPACING_M * np.arange(r)
+    hand = (vertices[:, hand_ids] + shift).reshape(-1, 3)                                   # (R H, 3)
+    # A candidate within reach of a hand vertex lies within reach of the ball about the hand's centroid that holds
+    # the hand: only those go to the tree (an exact screen, and most of the candidates fail it).
+    hand_frames = vertices[:, hand_ids]
+    centre = hand_frames.mean(1)                                                           # (R, 3)
+    ball = np.linalg.norm(hand_frames - centre[:, None], axis=-1).max(1) + PENETRATION_REACH_M
+    cand_on = cand_on & (np.linalg.norm(vertices[:, cand_ids] - centre[:, None], axis=-1) <= ball[:, None])
+    c_frame, c_index = np.nonzero(cand_on)
+    if not len(c_frame):
+        return None
+    c_points = vertices[c_frame, cand_ids[c_index]] + shift[c_frame, 0]
+    dist = cKDTree(hand).query(c_points, distance_upper_bound=PENETRATION_REACH_M)[0]
+    within = np.isfinite(dist)
+    if not within.any():
+        return None
+    s_frame, s_rank, s_order = _nearest_per_frame(c_frame[within], dist[within], max_surface)
+    frames, s_row = np.unique(s_frame, return_inverse=True)
+    s_ids = np.zeros((len(frames), max_surface), np.int64)
+    s_valid = np.zeros((len(frames), max_surface), bool)
+    s_ids[s_row, s_rank] = cand_ids[c_index[within]][s_order]
+    s_valid[s_row, s_rank] = True
+    # The hand's vertices nearest the chosen samples, in the frames that have them.
+    samples = vertices[frames[s_row], s_ids[s_row, s_rank]] + shift[frames[s_row], 0]
+    h = len(hand_ids)
+    h_frame = np.repeat(frames, h)
+    h_dist = cKDTree(samples).query(hand.reshape(r, h, 3)[frames].reshape(-1, 3))[0]
+    h_frame_row = np.repeat(np.arange(len(frames)), h)
+    _, h_rank, h_order = _nearest_per_frame(h_frame, h_dist, max_hand)
+    h_ids = np.zeros((len(frames), max_hand), np.int64)
+    h_valid = np.zeros((len(frames), max_hand), bool)
+    h_ids[h_frame_row[h_order], h_rank] = np.tile(hand_ids, len(frames))[h_order]
+    h_valid[h_frame_row[h_order], h_rank] = True
+    return frames, s_ids, s_valid, h_ids, h_valid
+
+
+def _nearest_per_frame(frame: np.ndarray, dist: np.ndarray, keep: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Of points (frame (M,), dist (M,)), the `keep` nearest of each frame: (their frames, their rank within the
+    frame, nearest first, and their indices into the M), in that order."""
+    order = np.lexsort((dist, frame))
+    f = frame[order]
+    start = np.r_[True, f[1:] != f[:-1]]
+    first = np.maximum.accumulate(np.where(start, np.arange(len(f)), 0))
+    rank = np.arange(len(f)) - first
+    kept = rank < keep
+    return f[kept], rank[kept], order[kept]
 
 
 def penetration_surfaces(body_model: Any, params: dict[str, np.ndarray], joints: np.ndarray,
@@ -491,9 +561,7 @@ def penetration_surfaces(body_model: Any, params: dict[str, np.ndarray], joints:
     the hand's vertices and the head's, torso's and other hand's within PENETRATION_REACH_M of each other, the
     mesh posed only on frames where a hand's joints come that near a part's (`near_parts`); on contact frames
     the contact's samples too. std_m: `[depth] finger_radius_m`. None where no frame has a sample."""
-    from scipy.spatial import cKDTree
-
-    patch, local, radius = parts_patch(body_model)
+    patch, local, radius, incident = parts_patch(body_model)
     near = near_parts(joints, radius, PENETRATION_REACH_M)
     n, hp, sp = len(joints), PENETRATION_HAND_POINTS, PENETRATION_SURFACE_POINTS
     hand = np.full((n, 2, hp, 3), np.nan)
@@ -504,31 +572,27 @@ def penetration_surfaces(body_model: Any, params: dict[str, np.ndarray], joints:
         sub = {k: np.asarray(v)[rows].reshape(len(rows), -1) for k, v in params.items()}
         for name in ("jaw_pose", "left_hand_pose", "right_hand_pose", "expression"):
             sub.setdefault(name, np.zeros((len(rows), {"jaw_pose": 3, "expression": 10}.get(name, 45))))
-        verts, posed = (a.numpy() for a in patch_forward(body_model, patch, sub))
-        nrm = vertex_normals(verts, patch.faces)
-        for i, row in enumerate(rows):
-            for k, side in enumerate(SIDES):
-                parts = [p for j, p in enumerate(("head", "torso", f"{SIDES[1 - k]}_hand")) if near[row, k, j]]
-                if not parts:
-                    continue
-                h_ids = local[f"{side}_hand"]
-                tree = cKDTree(verts[i, h_ids])
-                cand = np.concatenate([local[p] for p in parts])
-                dist = tree.query(verts[i, cand], distance_upper_bound=PENETRATION_REACH_M)[0]
-                keep = np.isfinite(dist)
-                if not keep.any():
-                    continue
-                order = np.argsort(dist[keep])[:sp]
-                s_ids = cand[keep][order]
-                on_other = np.isin(s_ids, local[f"{SIDES[1 - k]}_hand"])
-                h_dist = cKDTree(verts[i, s_ids]).query(verts[i, h_ids])[0]
-                chosen = h_ids[np.argsort(h_dist)[:hp]]
-                wrist = posed[i, (L_WRIST, R_WRIST)]
-                hand[row, k, :len(chosen)] = verts[i, chosen] - wrist[k]
-                surface[row, k, :len(s_ids)] = verts[i, s_ids] - np.where(on_other[:, None], wrist[1 - k],
-                                                                           np.asarray(sub["transl"][i]))
-                normals[row, k, :len(s_ids)] = nrm[i, s_ids]
-                other[row, k, :len(s_ids)] = on_other
+        verts_t, posed = patch_forward(body_model, patch, sub)
+        verts, posed = verts_t.numpy(), posed.numpy()
+        wrists = posed[:, (L_WRIST, R_WRIST)]                                                # (R, 2, 3)
+        for k, side in enumerate(SIDES):  # the two sides; every frame of a side at once
+            other_hand = f"{SIDES[1 - k]}_hand"
+            parts = ("head", "torso", other_hand)
+            cand = np.concatenate([local[p] for p in parts])                                 # (C,)
+            cand_part = np.concatenate([np.full(len(local[p]), j) for j, p in enumerate(parts)])
+            found = nearest_each_other(verts, local[f"{side}_hand"], cand, near[rows, k][:, cand_part], sp, hp)
+            if found is None:
+                continue
+            frame, s_ids, s_valid, h_ids, h_valid = found
+            at = rows[frame]
+            on_other = np.isin(s_ids, local[other_hand]) & s_valid
+            anchor = np.where(on_other[..., None], wrists[frame, 1 - k][:, None], sub["transl"][frame][:, None])
+            pick = lambda a, ids: np.take_along_axis(a[frame], ids[..., None], 1)  # noqa: E731
+            hand[at, k, :hp] = np.where(h_valid[..., None], pick(verts, h_ids) - wrists[frame, k][:, None], np.nan)
+            surface[at, k, :sp] = np.where(s_valid[..., None], pick(verts, s_ids) - anchor, np.nan)
+            nrm = vertex_normals_at(verts_t[frame], patch.faces, incident, s_ids).numpy()
+            normals[at, k, :sp] = np.where(s_valid[..., None], nrm, np.nan)
+            other[at, k, :sp] = on_other
     samples = PenetrationSamples(hand, surface, normals, other, float(std_m))
     if contact is not None and contact.surface_normals is not None:
         samples = PenetrationSamples(np.concatenate([samples.hand_points, contact.hand_points], 2),

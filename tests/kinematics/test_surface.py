@@ -119,3 +119,21 @@ def test_part_vertex_ids_of_the_standin(tmp_path):
         assert np.isin(owner[parts[name]], PART_JOINTS[name]).all() and len(parts[name]) > 500
     assert not np.intersect1d(parts["head"], parts["torso"]).size
     assert not np.intersect1d(parts["left_hand"], parts["head"]).size
+
+
+def test_vertex_normals_at_some_vertices_are_the_whole_mesh_normals_there():
+    """`vertex_normals_at` against its slow twin, `vertex_normals` of the whole mesh, on a random closed mesh
+    (the convex hull of points on a sphere, jittered per frame) in a batch of frames, at random vertices (repeats
+    included)."""
+    from tamaththul3d.kinematics.surface import incident_faces, vertex_normals, vertex_normals_at
+
+    rng = np.random.default_rng(7)
+    points = rng.normal(size=(80, 3))
+    points /= np.linalg.norm(points, axis=1, keepdims=True)
+    faces = ConvexHull(points).simplices
+    verts = torch.from_numpy(points[None] * rng.uniform(0.8, 1.2, (3, len(points), 1)))
+    ids = rng.integers(0, len(points), (3, 17))
+    incident = incident_faces(faces, len(points))
+    assert (incident >= 0).sum() == 3 * len(faces)
+    want = torch.take_along_dim(vertex_normals(verts, faces), torch.from_numpy(ids)[..., None], 1)
+    torch.testing.assert_close(vertex_normals_at(verts, faces, incident, ids), want)
