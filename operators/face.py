@@ -27,6 +27,7 @@ import pyarrow as pa
 
 from tamaththul3d.settings import opt
 
+from .backends.litert_runtime import RuntimeChoice, landmark_runtime_opt
 from .base import FrameBatch, ImageOperator, OperatorContext, OperatorStats
 from .face_features import REQUIRED_POINTS, nmm_features
 from .keypoints import frame_key_columns
@@ -44,10 +45,7 @@ class FaceConfig:
     backend: Literal["mediapipe", "litert", "pose_file", "synthetic"] = opt(
         "mediapipe", "face landmark backend: `mediapipe` (Face Mesh with the iris, the solution), `litert` (the "
                      "wheel's face_landmark + iris_landmark networks under LiteRT, tracked; no face detector)")
-    landmark_runtime: Literal["auto", "litert", "onnxruntime"] = opt(
-        "auto", "litert backend: what runs the face and iris networks; `litert` (LiteRT, CPU), `onnxruntime` "
-                "(converted to ONNX once, cached, run with `providers`: the GPU path), `auto`: onnxruntime where it "
-                "offers CUDA, else litert")
+    landmark_runtime: RuntimeChoice = landmark_runtime_opt("the face and iris networks")
     providers: list[str] = opt([], "litert backend, onnxruntime runtime: ONNX Runtime providers in order; empty: "
                                    "CUDA if present, else CPU")
     pose_dir: str | None = opt(None, "pose_file backend: folder with <video_id>.pose files (MediaPipe Holistic "

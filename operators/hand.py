@@ -28,6 +28,7 @@ import pyarrow as pa
 from tamaththul3d import schemas
 from tamaththul3d.settings import opt
 
+from .backends.litert_runtime import RuntimeChoice, landmark_runtime_opt
 from .base import FrameBatch, ImageOperator
 
 
@@ -50,10 +51,7 @@ class HandConfig:
                                        "handshape and wrist do not pop (0: a hard switch)", min=0, max=1)
     mediapipe_crop_fallback: bool = opt(True, "mediapipe backend: search a side the full frame missed again in a "
                                               "crop around its hand box (finds more hands, ~2x the time)")
-    landmark_runtime: Literal["auto", "litert", "onnxruntime"] = opt(
-        "auto", "litert backend: what runs the wheel's hand networks; `litert` (LiteRT, CPU), `onnxruntime` (converted "
-                "to ONNX once, cached, run with `providers`: the GPU path), `auto`: onnxruntime where it offers CUDA, "
-                "else litert")
+    landmark_runtime: RuntimeChoice = landmark_runtime_opt("the wheel's hand networks")
     landmark_model: Literal["full", "lite"] = opt("full", "litert backend: the wheel's hand landmark network, "
                                                           "hand_landmark_full or the smaller hand_landmark_lite")
     landmark_tracking: bool = opt(True, "litert backend: look at a hand found in the frame before in the region of its "

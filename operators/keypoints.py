@@ -38,6 +38,7 @@ from tamaththul3d import schemas
 from tamaththul3d.schemas.keypoints import NUM_LANDMARKS
 from tamaththul3d.settings import opt
 
+from .backends.litert_runtime import RuntimeChoice, landmark_runtime_opt
 from .base import FrameBatch, ImageOperator
 from .fit.evidence import landmarks_in_image  # noqa: F401  (re-exported: the one in-frame rule)
 
@@ -49,10 +50,8 @@ class KeypointsConfig:
     pose_dir: str | None = opt(None, "pose_file backend: folder with <video_id>.pose files (pose-format v0.x)")
     min_detection_confidence: float = opt(0.5, "MediaPipe Pose detection threshold (mediapipe, litert)", min=0, max=1)
     min_tracking_confidence: float = opt(0.5, "MediaPipe Pose tracking threshold (mediapipe, litert)", min=0, max=1)
-    landmark_runtime: Literal["auto", "litert", "onnxruntime"] = opt(
-        "auto", "litert backend: what runs the pose landmark network; `litert` (LiteRT, CPU), `onnxruntime` "
-                "(converted to ONNX once, cached, run with `providers`: the GPU path; the detector stays on LiteRT), "
-                "`auto`: onnxruntime where it offers CUDA, else litert")
+    landmark_runtime: RuntimeChoice = landmark_runtime_opt("the pose landmark network",
+                                                           "; the detector stays on LiteRT")
     providers: list[str] = opt([], "litert backend, onnxruntime runtime: ONNX Runtime providers in order; empty: "
                                    "CUDA if present, else CPU")
 

@@ -41,6 +41,8 @@ __all__ = ["LandmarkModel", "wheel_model_path", "convert_to_onnx", "rotated_squa
            "rects_from_alignment_points", "rects_from_hand_landmarks", "onnx_cache_dir", "Runtime"]
 
 Runtime = Literal["litert", "onnxruntime"]
+#: What a litert backend's `landmark_runtime` option may say (`resolve_runtime`).
+RuntimeChoice = Literal["auto", "litert", "onnxruntime"]
 #: Most interpreters one LiteRT model keeps (one per input batch size seen; the last batch of a video is smaller).
 MAX_INTERPRETERS = 4
 #: Largest absolute difference allowed between the converted ONNX graph and LiteRT on the check input, relative to
@@ -406,6 +408,16 @@ def fix_tflite2onnx_low_rank_layouts() -> None:
     tensor.Tensor.transform = transform
 
 
+def landmark_runtime_opt(networks: str, note: str = "") -> Any:
+    """The `landmark_runtime` option of a litert backend's config section (one default and one text for the pose,
+    hand and face backends): what runs `networks`, with `note` after the onnxruntime choice."""
+    from tamaththul3d.settings import opt
+
+    return opt("auto", f"litert backend: what runs {networks}; `litert` (LiteRT, CPU), `onnxruntime` (converted "
+                       f"to ONNX once, cached, run with `providers`: the GPU path{note}), `auto`: onnxruntime where "
+                       "it offers CUDA, else litert")
+
+
 def resolve_runtime(runtime: str, providers: Sequence[str]) -> Runtime:
     """The runtime a litert backend's `landmark_runtime` option names: `litert` or `onnxruntime` as given; `auto`:
     onnxruntime where ONNX Runtime offers CUDA and `providers` (empty: "CUDA if present") allow it, else litert."""
@@ -432,4 +444,5 @@ def onnx_output_as_tflite(value: np.ndarray) -> np.ndarray:
 
 
 __all__ += ["fix_tflite2onnx_shared_pads", "fix_tflite2onnx_low_rank_layouts", "onnx_output_as_tflite",
-            "free_onnx_batch", "resolve_runtime", "runtime_resources"]
+            "free_onnx_batch", "resolve_runtime", "runtime_resources", "landmark_runtime_opt",
+            "RuntimeChoice"]
