@@ -251,22 +251,28 @@ def test_seen_over_gap_is_the_depth_behind_the_point_nearest_to_touching():
 
 
 def _seen_over_gap_by_differences(hand, surface, radius_m):
-    """The obvious twin of `seen_over_gap`: every hand-surface difference formed, lateral distances by norms."""
-    u = hand / torch.linalg.vector_norm(hand, dim=-1, keepdim=True).clamp_min(1e-9)
-    rel = surface[..., None, :, :] - hand[..., :, None, :]
-    along = (rel * u[..., :, None, :]).sum(-1)
-    lateral = torch.linalg.vector_norm(rel - along[..., None] * u[..., :, None, :], dim=-1)
-    inf = torch.full((), float("inf"), dtype=hand.dtype)
-    lateral = torch.where(torch.isfinite(lateral), lateral, inf)
-    near = lateral.argmin(-1, keepdim=True)
-    lat = torch.take_along_dim(lateral, near, -1)[..., 0]
-    gap = torch.take_along_dim(along, near, -1)[..., 0]
-    seen = lat <= radius_m
-    candidates = torch.where(seen.any(-1, keepdim=True), seen, torch.isfinite(lat))
-    score = torch.where(candidates & torch.isfinite(gap), gap, inf)
-    best = score.argmin(-1, keepdim=True)
-    out = torch.take_along_dim(score, best, -1)[..., 0]
-    return torch.where(torch.isfinite(out), out, torch.full((), float("nan"), dtype=out.dtype))
+    """The obvious twin of `seen_over_gap`: every hand-surface difference formed, lateral distances by norms, and
+    the choice made row by row in plain Python: each hand point's surface sample is the one nearest its ray; the
+    points whose ray passes within radius_m of a sample compete (all points where none does), and the smallest
+    gap along the ray wins."""
+    rows_h, rows_s = hand.reshape(-1, *hand.shape[-2:]), surface.reshape(-1, *surface.shape[-2:])
+    gaps = []
+    for h, sf in zip(rows_h, rows_s):
+        u = h / torch.linalg.vector_norm(h, dim=-1, keepdim=True).clamp_min(1e-9)
+        found = []                                          # (lateral, gap) of each hand point's nearest sample
+        for p in range(len(h)):
+            rel = sf - h[p]
+            along = rel @ u[p]
+            lateral = torch.linalg.vector_norm(rel - along[:, None] * u[p], dim=-1)
+            ok = torch.isfinite(lateral)
+            if not bool(ok.any()):
+                continue
+            q = int(torch.where(ok, lateral, float("inf")).argmin())
+            found.append((float(lateral[q].detach()), along[q]))
+        seen = [g for lat, g in found if lat <= radius_m] or [g for _, g in found]
+        seen = [g for g in seen if bool(torch.isfinite(g))]
+        gaps.append(min(seen, key=lambda g: float(g.detach())) if seen else torch.tensor(float("nan"), dtype=hand.dtype))
+    return torch.stack(gaps).reshape(hand.shape[:-2])
 
 
 def test_seen_over_gap_matches_its_obvious_twin():
