@@ -258,6 +258,8 @@ class LandmarkModel:
             options.intra_op_num_threads = max(self.num_threads, 1)
             session = ort.InferenceSession(str(path), options, providers=providers)
             self._heavy["session"] = session
+            # Whether the graph takes a batch (`free_onnx_batch`), read once with the session.
+            self._heavy["batch_free"] = session.get_modelmeta().custom_metadata_map.get(BATCH_MARK_KEY) == BATCH_FREE
         return session
 
     def _run_onnx(self, images: np.ndarray) -> dict[str, np.ndarray]:
@@ -265,8 +267,7 @@ class LandmarkModel:
         name = session.get_inputs()[0].name
         names = [o.name for o in session.get_outputs()]
         nchw = np.ascontiguousarray(images.transpose(0, 3, 1, 2))
-        batch_free = session.get_modelmeta().custom_metadata_map.get(BATCH_MARK_KEY) == BATCH_FREE
-        step = len(nchw) if self.batchable and batch_free else 1
+        step = len(nchw) if self.batchable and self._heavy["batch_free"] else 1
         parts = [session.run(names, {name: nchw[i:i + step]}) for i in range(0, len(nchw), max(step, 1))]
         return {k: np.concatenate([onnx_output_as_tflite(p[j]).reshape(len(p[j]), -1) for p in parts])
                 for j, k in enumerate(names)}
