@@ -9,7 +9,7 @@ align -> depth -> refine -> smooth), with torch and OpenCV on one thread each (o
 models first (`setup`, timed apart); then each pass hands the videos out, longest first, to whichever worker is
 free, and its wall time runs from handing out the first video to receiving the last result.
 
-Passes: `320x240` (the clips of that size: the floor of issue 4), `all` (every video found) and `shard` (every video
+Passes: `320x240` (the clips of that size), `all` (every video found) and `shard` (every video
 `--shard-repeats` times, default 4, each copy a video of its own). With a handful of videos of unequal length the
 `all` pass mostly measures load imbalance (two workers, three clips: one worker idles while the other finishes the
 last clip); a shard of a real corpus holds hundreds of videos, so `shard` is the throughput a cluster worker pair
