@@ -97,6 +97,12 @@ class RefineConfig:
                                     "further from the body estimator's. Chosen by benchmarks/shape_prior.py: the "
                                     "lowest held-out elbow error within 1 % of the best synthetic PA-MPVPE "
                                     "(docs/decisions.md)", min=0)
+    depth_flips: bool = opt(True, "arms + perspective: on the frames where the depth operator finds a hand touching "
+                                  "the face, the other hand or the body, also fit the arm from its other depth "
+                                  "configurations (the forearm, the upper arm or both turned to the other point of "
+                                  "their far joint's viewing ray: the same image) and keep the one with the lowest "
+                                  "objective, each with the body estimator's pose flipped the same way as its prior "
+                                  "(operators/fit/arm_fit.py)")
     weight_hand_2d: float = opt(1.0, "shoulders_elbows and arms: weight of each hand-estimator target (wrist and 4 "
                                      "knuckles, or the 16 hand joints; times the hand score) relative to a pose "
                                      "keypoint", min=0)
@@ -146,6 +152,7 @@ class RefineSettings:
     estimate_focal: bool
     estimate_shape: bool
     weight_shape: float
+    depth_flips: bool
     arms_iterations: int
     depth_size_std: float
     depth_finger_radius_m: float
@@ -170,7 +177,7 @@ class RefineSettings:
                    forearm_twist_limit_deg=align.forearm_twist_limit_deg, joints=r.joints,
                    weight_hand_2d=r.weight_hand_2d, min_hand_score=align.min_hand_score, camera=camera,
                    estimate_focal=r.estimate_focal, estimate_shape=r.estimate_shape,
-                   weight_shape=r.weight_shape, arms_iterations=r.arms_iterations, depth_size_std=depth.size_std,
+                   weight_shape=r.weight_shape, depth_flips=r.depth_flips, arms_iterations=r.arms_iterations, depth_size_std=depth.size_std,
                    depth_finger_radius_m=depth.finger_radius_m, depth_contact_z_score=depth.contact_z_score)
 
 
@@ -273,7 +280,7 @@ def arm_fit_weights(settings: RefineSettings) -> ArmFitWeights:
                          shoulder_twist_limit_deg=settings.shoulder_twist_limit_deg,
                          iterations=settings.arms_iterations,
                          estimate_focal=settings.estimate_focal, estimate_shape=settings.estimate_shape,
-                         shape=settings.weight_shape)
+                         shape=settings.weight_shape, depth_flips=settings.depth_flips)
 
 
 def _refine_arms(aligned: pa.Table, hands: pa.Table | None, params: dict[str, np.ndarray], rest: np.ndarray,
@@ -368,7 +375,7 @@ class RefineOperator(GeometryOperator):
                 "camera": self.settings.camera,
                 "weight_hand_2d": self.settings.weight_hand_2d, "iterations": self.settings.iterations,
                 "arms_iterations": self.settings.arms_iterations, "estimate_focal": self.settings.estimate_focal,
-                "estimate_shape": self.settings.estimate_shape,
+                "estimate_shape": self.settings.estimate_shape, "depth_flips": self.settings.depth_flips,
                 "off_image_keypoints": self.settings.off_image_keypoints,
                 "learning_rate": self.settings.learning_rate, "vposer": self.vposer_checkpoint or None,
                 "depth_size_std": self.settings.depth_size_std,

@@ -1,5 +1,6 @@
 """Arm kinematics shared by align, refine and smooth: the arm sub-tree's local rotations and rest bones, the hand
-points' offsets from the wrist (and their derivative by the shape), the shoulders' swing and twist."""
+points' offsets from the wrist (and their derivative by the shape), the shoulders' swing and twist, and the arm's
+depth flips (the configurations one view cannot tell apart)."""
 from __future__ import annotations
 
 import math
@@ -132,3 +133,30 @@ def knuckle_offsets(rest_joints: torch.Tensor, wrist_glob: torch.Tensor) -> torc
     offsets = torch.stack([rest_joints[:, list(HAND_TARGET_JOINTS[s])] - rest_joints[:, HAND_TARGET_JOINTS[s][0], None]
                            for s in SIDES], dim=1)                                   # (N, 2, 5, 3) wrist frame
     return torch.einsum("nsij,nsmj->nsmi", wrist_glob, offsets)
+
+
+def depth_flipped_arm(shoulder: torch.Tensor, elbow: torch.Tensor, wrist: torch.Tensor, flip_upper: torch.Tensor,
+                      flip_forearm: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(elbow, wrist) (..., 3) m, camera frame (pinhole at the origin): the arm's other depth configurations.
+
+    Seen through a pinhole, a bone of known length whose near joint is placed can put its far joint at two points of
+    that joint's viewing ray: its depth is two-fold. With flip_upper (...,) bool the elbow moves to the other point
+    of its ray at the upper arm's length from the shoulder; the wrist then goes to the point of its own ray at the
+    forearm's length from the (moved) elbow on the same side of the elbow in depth as before, or (flip_forearm) on
+    the other side. The pixels of all three joints and both bone lengths are kept; where a moved elbow leaves the
+    wrist's ray out of the forearm's reach, the wrist goes to the ray's point nearest the elbow (the forearm then
+    shorter, the pixel still kept). shoulder, elbow, wrist: (..., 3) m, camera frame, in front of the camera."""
+    def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        return (a * b).sum(-1)
+
+    u_elbow = elbow / torch.linalg.vector_norm(elbow, dim=-1, keepdim=True)
+    # The two points of a ray t u at distance L from c have t1 + t2 = 2 u.c: the other one without a square root.
+    far_elbow = (2 * dot(u_elbow, shoulder) - torch.linalg.vector_norm(elbow, dim=-1))[..., None] * u_elbow
+    elbow_new = torch.where(flip_upper[..., None], far_elbow, elbow)
+    u_wrist = wrist / torch.linalg.vector_norm(wrist, dim=-1, keepdim=True)
+    away = torch.sign(torch.linalg.vector_norm(wrist, dim=-1) - dot(u_wrist, elbow))   # +1: beyond the elbow's depth
+    along = dot(u_wrist, elbow_new)
+    reach2 = dot(wrist - elbow, wrist - elbow) - (dot(elbow_new, elbow_new) - along ** 2)
+    side = torch.where(flip_forearm, -away, away)
+    wrist_new = (along + side * torch.sqrt(reach2.clamp_min(0)))[..., None] * u_wrist
+    return elbow_new, wrist_new

@@ -78,15 +78,16 @@ kept per video where it lowers the objective (`solvers.next_damping`); at most `
 """
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from tamaththul3d.kinematics.fk import forward_kinematics
-from tamaththul3d.kinematics.rotations import cross_rows, rotmat_to_rotvec, rotvec_to_rotmat
+from tamaththul3d.kinematics.rotations import cross_rows, rotmat_between, rotmat_to_rotvec, rotvec_to_rotmat
 
-from .arm_chain import arm_rest_bones, local_arm_rotmats, shoulder_swing_twist_angles
+from .arm_chain import arm_rest_bones, depth_flipped_arm, local_arm_rotmats, shoulder_swing_twist_angles
 from .camera import CameraModel, pixel_jacobian, project
 from .depth_terms import (ANCHOR_OTHER_WRIST, DepthTargets, charbonnier, penetration_depths, seen_over_gap,
                           wrist_targets)
@@ -119,7 +120,7 @@ FOCAL_WEIGHT = 1.0
 
 @dataclass(frozen=True)
 class ArmFitWeights:
-    """The fit's weights. The first nine come from the [refine] section (refine builds them: `arm_fit_weights`),
+    """The fit's weights and switches. The first ten come from the [refine] section (refine builds them: `arm_fit_weights`),
     so they have no default here; the last five are the fit's own constants."""
     hand: float
     reg: float
@@ -130,6 +131,7 @@ class ArmFitWeights:
     estimate_focal: bool
     estimate_shape: bool
     shape: float
+    depth_flips: bool
     collar: float = COLLAR_WEIGHT
     scale: float = SCALE_WEIGHT
     focal: float = FOCAL_WEIGHT
@@ -304,6 +306,8 @@ def _fit_pass(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints:
                             torch.cat((theta_c0, theta_s0, theta_e0), dim=1), log_s0, log_f0, weights, shape_terms,
                             _depth_tensors(depth, idx.numpy(), loop) if camera == "perspective" else None)
     state = problem.solve(state, num_groups)
+    if weights.depth_flips and problem.depth is not None and "c_std" in problem.depth and not fit_shape:
+        state = problem.best_of_depth_flips(state, torch.isfinite(problem.depth["c_std"]))
     rotvecs = rotmat_to_rotvec(state.local)                                             # (m, 6, 3)
     theta_c, theta_s, theta_e = rotvecs[:, 0:2], rotvecs[:, 2:4], rotvecs[:, 4:6]
     log_s, shift, log_f = state.log_s, state.shift, state.log_f
@@ -385,6 +389,16 @@ class _ChainState:
     log_s: torch.Tensor
     log_f: torch.Tensor
     shape: torch.Tensor
+
+    def take(self, rows: torch.Tensor) -> _ChainState:
+        """The frames `rows` (index tensor); the per-video variables whole."""
+        return _ChainState(self.local[rows], self.shift[rows], self.log_s[rows], self.log_f, self.shape)
+
+    def where(self, use: torch.Tensor, other: _ChainState) -> _ChainState:
+        """Per frame (use (m,) bool) this state's frame variables, else other's; the per-video ones this state's."""
+        return _ChainState(torch.where(use[:, None, None, None], self.local, other.local),
+                           torch.where(use[:, None], self.shift, other.shift), torch.where(use, self.log_s, other.log_s),
+                           self.log_f, self.shape)
 
 
 class _ChainProblem:
@@ -712,6 +726,75 @@ class _ChainProblem:
             b0, lim = self.shape_terms["betas0"], self.weights.shape_limit
             shape = torch.clamp(b0 + shape + delta_v[:, int(self.estimate_focal):], -lim, lim) - b0
         return _ChainState(local, shift, log_s, log_f, shape)
+
+    # ---- the depth flips ------------------------------------------------------------------------------------
+    #: Per-frame attributes (first axis: the frames), indexed by `frames`.
+    FRAME_FIELDS = ("spine3", "collar_pos", "collar_bone", "upper_arm", "forearm", "upper_axis", "hand_off", "root_xy",
+                    "centre", "groups", "targets", "data_weights", "theta0", "log_s0", "root0")
+
+    def frames(self, rows: torch.Tensor) -> _ChainProblem:
+        """The same objective on the frames `rows` alone, with each video's focal length held where the state has
+        it (no per-video variable: every frame is its own Levenberg-Marquardt problem)."""
+        if self.num_shape:
+            raise ValueError("the frames of a fit with a shape step share it; take frames of a fit without one")
+        sub = copy.copy(self)
+        m = self.targets.shape[0]
+        for name in self.FRAME_FIELDS:
+            setattr(sub, name, getattr(self, name)[rows])
+        if self.depth is not None:
+            sub.depth = {k: v[rows] if torch.is_tensor(v) and v.ndim and v.shape[0] == m else v
+                         for k, v in self.depth.items()}
+        sub.estimate_focal, sub.num_video = False, 0
+        return sub
+
+    def flipped(self, st: _ChainState, flip_upper: torch.Tensor, flip_forearm: torch.Tensor) -> _ChainState:
+        """The state with each side's upper arm (flip_upper (m, 2) bool) and/or forearm (flip_forearm) turned to
+        its other depth configuration (`arm_chain.depth_flipped_arm`: every joint keeps its pixel); the collars,
+        the root and the camera as they are. Perspective camera (a weak camera's flip is a mirror in depth)."""
+        out = self.forward(st)
+        shoulder, elbow, wrist = (out["points"][:, :, j] for j in range(3))                 # (m, 2, 3) camera
+        elbow_new, wrist_new = depth_flipped_arm(shoulder, elbow, wrist, flip_upper, flip_forearm)
+        turn_upper = rotmat_between(elbow - shoulder, elbow_new - shoulder)                  # (m, 2, 3, 3)
+        turn_forearm = rotmat_between((turn_upper @ (wrist - elbow)[..., None])[..., 0], wrist_new - elbow_new)
+        shoulder_g = turn_upper @ out["shoulder_g"]
+        elbow_g = turn_forearm @ turn_upper @ out["elbow_g"]
+        local = torch.cat((st.local[:, 0:2], out["collar_g"].transpose(-1, -2) @ shoulder_g,
+                           shoulder_g.transpose(-1, -2) @ elbow_g), dim=1)
+        return _ChainState(local, st.shift, st.log_s, st.log_f, st.shape)
+
+    def best_of_depth_flips(self, st: _ChainState, sides: torch.Tensor) -> _ChainState:
+        """The fitted state `st`, where on the frames with a side in `sides` (m, 2) bool (the touching hands) one of
+        the arm's other depth configurations ends lower: the forearm, the upper arm or both flipped (`flipped`),
+        each fitted from there at the state's focal length.
+
+        The image cannot tell these apart (each projects the same), and a local fit cannot cross from one to
+        another (a bone passes through the image plane's parallel on the way, moving its far joint in the image),
+        so an arm that the body estimator reached towards the camera stays there however much the contact row pulls.
+        The body estimator's depth is least sure in exactly that direction, so each configuration is scored with its
+        prior flipped the same way (the estimator's pose up to the flips, as a mixture of equal weights); the 2D
+        rows, the joint limits and the depth, contact and non-penetration rows decide. Frames without a touching
+        hand keep the configuration they were fitted in: there the depth evidence is too weak (its standard
+        deviation is several centimetres) to choose between configurations 10-30 cm apart."""
+        rows = torch.nonzero(sides.any(-1))[:, 0]
+        if not len(rows):
+            return st
+        sub, mask = self.frames(rows), sides[rows]
+        best = st.take(rows)
+        best_cost = sub.frame_costs(best)[0]
+        start = best
+        prior_state = _ChainState(rotvec_to_rotmat(sub.theta0.reshape(-1, 6, 3)), torch.zeros_like(best.shift),
+                                  sub.log_s0, best.log_f, best.shape)
+        for flip_upper, flip_forearm in ((False, True), (True, False), (True, True)):
+            flips = (mask & flip_upper, mask & flip_forearm)
+            hyp = copy.copy(sub)
+            hyp.theta0 = hyp.rotvecs(sub.flipped(prior_state, *flips))
+            cand = hyp.solve(hyp.flipped(start, *flips), len(rows))
+            cost = hyp.frame_costs(cand)[0]
+            better = cost < best_cost
+            best, best_cost = cand.where(better, best), torch.where(better, cost, best_cost)
+        local, shift, log_s = st.local.clone(), st.shift.clone(), st.log_s.clone()
+        local[rows], shift[rows], log_s[rows] = best.local, best.shift, best.log_s
+        return _ChainState(local, shift, log_s, st.log_f, st.shape)
 
     def solve(self, st: _ChainState, num_groups: int) -> _ChainState:
         w = self.weights
