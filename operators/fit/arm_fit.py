@@ -90,7 +90,7 @@ from tamaththul3d.kinematics.rotations import cross_rows, rotmat_between, rotmat
 from .arm_chain import arm_rest_bones, depth_flipped_arm, local_arm_rotmats, shoulder_swing_twist_angles
 from .camera import CameraModel, pixel_jacobian, project
 from .depth_terms import (ANCHOR_OTHER_WRIST, DepthTargets, charbonnier, penetration_depths, seen_over_gap,
-                          wrist_targets)
+                          touch_episodes, wrist_targets)
 from .evidence import hand_targets_at_scale, per_landmark
 from .indices import ARM_SLOTS, ARM_TREE_JOINTS, ARM_TREE_PARENTS, COLLAR_BODY_ROWS, ELBOW_BODY_ROWS, SHOULDER_BODY_ROWS
 from .solvers import marquardt, next_damping, solve_shared
@@ -109,6 +109,8 @@ SHAPE_BETA_LIMIT = 3.0
 #: about double a frame's normal equations), not an accuracy one (tests/operators/test_arm_fit.py recovers the bone
 #: lengths from 16 frames).
 SHAPE_FRAMES_PER_VIDEO = 16
+#: The arm's other depth configurations (`_ChainProblem.flipped`): (upper arm flipped, forearm flipped).
+DEPTH_FLIPS = ((False, True), (True, False), (True, True))
 
 
 #: The fit's own prior weights (module docstring: chosen from units): the collars' rotations, the camera's log
@@ -307,7 +309,8 @@ def _fit_pass(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints:
                             _depth_tensors(depth, idx.numpy(), loop) if camera == "perspective" else None)
     state = problem.solve(state, num_groups)
     if weights.depth_flips and problem.depth is not None and "c_std" in problem.depth and not fit_shape:
-        state = problem.best_of_depth_flips(state, torch.isfinite(problem.depth["c_std"]))
+        touching = torch.isfinite(problem.depth["c_std"])
+        state = problem.best_of_depth_flips(state, touching, problem.depth.get("seen", touching))
     rotvecs = rotmat_to_rotvec(state.local)                                             # (m, 6, 3)
     theta_c, theta_s, theta_e = rotvecs[:, 0:2], rotvecs[:, 2:4], rotvecs[:, 4:6]
     log_s, shift, log_f = state.log_s, state.shift, state.log_f
@@ -336,6 +339,8 @@ def _depth_tensors(depth: DepthTargets | None, rows: np.ndarray, dtype: torch.dt
     out = {"hand": t(d.hand_position_m), "hand_std": t(d.hand_ray_std_m), "head": t(d.head_position_m),
            "head_std": t(d.head_ray_std_m), "head_off": t(d.head_offset_m), "focal0": t(d.focal_px),
            "weight": t(np.ones(len(rows)) if d.weight is None else d.weight), "size_std": d.size_std}
+    if d.contact_seen is not None:
+        out["seen"] = torch.from_numpy(np.asarray(d.contact_seen, bool))
     c = d.contact
     if c is not None and np.isfinite(c.gap_std_m).any():
         out.update(c_hand=t(c.hand_points), c_surface=t(c.surface_points), c_radius=c.radius_m,
@@ -762,36 +767,64 @@ class _ChainProblem:
                            shoulder_g.transpose(-1, -2) @ elbow_g), dim=1)
         return _ChainState(local, st.shift, st.log_s, st.log_f, st.shape)
 
-    def best_of_depth_flips(self, st: _ChainState, sides: torch.Tensor) -> _ChainState:
-        """The fitted state `st`, where on the frames with a side in `sides` (m, 2) bool (the touching hands) one of
-        the arm's other depth configurations ends lower: the forearm, the upper arm or both flipped (`flipped`),
-        each fitted from there at the state's focal length.
+    def best_of_depth_flips(self, st: _ChainState, touching: torch.Tensor, seen: torch.Tensor) -> _ChainState:
+        """The fitted state `st`, where a touch episode (`depth_terms.touch_episodes` of touching, seen (m, 2) bool)
+        ends lower in one of the arm's other depth configurations: the forearm, the upper arm or both flipped
+        (`flipped`) on the episode's touching sides, each fitted from there at the state's focal length.
 
         The image cannot tell these apart (each projects the same), and a local fit cannot cross from one to
         another (a bone passes through the image plane's parallel on the way, moving its far joint in the image),
-        so an arm that the body estimator reached towards the camera stays there however much the contact row pulls.
-        The body estimator's depth is least sure in exactly that direction, so each configuration is scored with its
-        prior flipped the same way (the estimator's pose up to the flips, as a mixture of equal weights); the 2D
-        rows, the joint limits and the depth, contact and non-penetration rows decide. Frames without a touching
-        hand keep the configuration they were fitted in: there the depth evidence is too weak (its standard
-        deviation is several centimetres) to choose between configurations 10-30 cm apart."""
-        rows = torch.nonzero(sides.any(-1))[:, 0]
+        so an arm that the body estimator reached towards the camera stays there however much the contact row
+        pulls. The body estimator's depth is least sure in exactly that direction, so each configuration is scored
+        with its prior flipped the same way (the estimator's pose up to the flips, as a mixture of equal weights);
+        the 2D rows, the joint limits and the depth, contact and non-penetration rows decide. One configuration per
+        episode: a real arm changes configuration only by passing through the parallel, not between two frames of
+        one touch, and an episode's frames where the depth test missed the touch follow its decided ones. The
+        episode's score is the sum of its frames' objectives plus the jumps its configuration makes against the
+        frames just before and after it (elbows and wrists, metres, at the 2D rows' exchange: a metre costs what a
+        metre of 2D residual at the signer does). Frames outside every episode keep the configuration they were
+        fitted in: there the depth evidence (its standard deviation several centimetres) is too weak to choose
+        between configurations 10-30 cm apart."""
+        episode = touch_episodes(touching, seen, self.groups)
+        rows = torch.nonzero(episode >= 0)[:, 0]
         if not len(rows):
             return st
-        sub, mask = self.frames(rows), sides[rows]
-        best = st.take(rows)
-        best_cost = sub.frame_costs(best)[0]
-        start = best
-        prior_state = _ChainState(rotvec_to_rotmat(sub.theta0.reshape(-1, 6, 3)), torch.zeros_like(best.shift),
-                                  sub.log_s0, best.log_f, best.shape)
-        for flip_upper, flip_forearm in ((False, True), (True, False), (True, True)):
-            flips = (mask & flip_upper, mask & flip_forearm)
-            hyp = copy.copy(sub)
-            hyp.theta0 = hyp.rotvecs(sub.flipped(prior_state, *flips))
-            cand = hyp.solve(hyp.flipped(start, *flips), len(rows))
-            cost = hyp.frame_costs(cand)[0]
-            better = cost < best_cost
-            best, best_cost = cand.where(better, best), torch.where(better, cost, best_cost)
+        ep = episode[rows]
+        # The sides that flip: those shown on a surface on the episode's frames and decided touching on one of them.
+        decided = torch.zeros(int(ep.max()) + 1, 2, dtype=torch.bool).index_put_((ep,), touching[rows], accumulate=True)
+        sub, mask = self.frames(rows), (touching | seen)[rows] & decided[ep]
+        configs = [st.take(rows)]
+        costs = [sub.frame_costs(configs[0])[0]]
+        # The three other configurations fitted in one batch (their frames stacked), each from the fitted state
+        # flipped and with its prior flipped the same way.
+        r = len(rows)
+        hyp = self.frames(rows.repeat(len(DEPTH_FLIPS)))
+        flip_upper = torch.cat([mask & upper for upper, _ in DEPTH_FLIPS])
+        flip_forearm = torch.cat([mask & forearm for _, forearm in DEPTH_FLIPS])
+        prior_state = _ChainState(rotvec_to_rotmat(hyp.theta0.reshape(-1, 6, 3)), torch.zeros_like(hyp.root_xy),
+                                  hyp.log_s0, st.log_f, st.shape)
+        hyp.theta0 = hyp.rotvecs(hyp.flipped(prior_state, flip_upper, flip_forearm))
+        start = st.take(rows.repeat(len(DEPTH_FLIPS)))
+        fitted = hyp.solve(hyp.flipped(start, flip_upper, flip_forearm), len(rows) * len(DEPTH_FLIPS))
+        fitted_costs = hyp.frame_costs(fitted)[0]
+        for k in range(len(DEPTH_FLIPS)):
+            configs.append(fitted.take(torch.arange(k * r, (k + 1) * r)))
+            costs.append(fitted_costs[k * r:(k + 1) * r])
+        score = torch.zeros(len(decided), len(configs), dtype=costs[0].dtype).index_add_(0, ep, torch.stack(costs, 1))
+        # The jumps each configuration makes at its episode's ends against the frames just outside (same video).
+        joints = self.forward(st)["points"][:, :, 1:3]                                      # (m, 2, 2, 3) elbows, wrists
+        ends = torch.stack([sub.forward(c)["points"][:, :, 1:3] for c in configs], 1)      # (R, K, 2, 2, 3)
+        m = len(episode)
+        for step in (-1, 1):
+            neighbour = (rows + step).clamp(0, m - 1)
+            edge = ((rows + step >= 0) & (rows + step < m) & (episode[neighbour] != ep)
+                    & (self.groups[neighbour] == self.groups[rows]))
+            jump = torch.linalg.vector_norm(ends - joints[neighbour][:, None], dim=-1).sum((-1, -2))   # (R, K)
+            score.index_add_(0, ep[edge], jump[edge])
+        choice = torch.argmin(score, dim=1)[ep]                                           # (R,)
+        best = configs[0]
+        for k in range(1, len(configs)):
+            best = configs[k].where(choice == k, best)
         local, shift, log_s = st.local.clone(), st.shift.clone(), st.log_s.clone()
         local[rows], shift[rows], log_s[rows] = best.local, best.shift, best.log_s
         return _ChainState(local, shift, log_s, st.log_f, st.shape)
