@@ -58,6 +58,15 @@ image shows move. The shape is fitted in a first pass on SHAPE_FRAMES_PER_VIDEO 
 frame is fitted on that shape: a per-video quantity needs a few views, and its K columns would double every frame's
 normal equations.
 
+The depth flips (`depth_flips`, perspective). One view fixes each bone's far joint up to two points of its viewing
+ray, so an arm has four depth configurations with the same image (forearm, upper arm or both flipped:
+`arm_chain.depth_flipped_arm`), and a local fit stays in the one it starts in: the body estimator's. On a touch
+episode (`depth_terms.touch_episodes`: the frames from the first to the last decided touch of a run the image shows
+on a surface) the other three are fitted too, from the fitted state flipped, each with the body estimator's pose
+flipped the same way as its prior, and the episode keeps the configuration of lowest objective summed over its
+frames plus the jumps it makes at the episode's ends (`_ChainProblem.best_of_depth_flips`). No weight of its own:
+the jumps are metres at the signer, as the 2D rows are.
+
 Constants (chosen from anatomy and units, not on the shared clips):
 - w_hand = 1: each detected 2D point counts once, by its detector's confidence (a pose keypoint by its
   visibility, a hand landmark by the hand score); the hand then decides where the hand is (16 points on a crop
