@@ -16,7 +16,13 @@ Per frame and hand, vectorised over any batch shape (numpy, float64):
    exceeds `resolved_gap_m` (a small hand far from the camera: its depth cannot tell a touch from a hand that far
    in front), contact is not decided: none.
 3. class: the first of face, hand, body that some touching fingertip supports (a sign's location on the face is
-   the linguistically informative one), else none.
+   the linguistically informative one), else none;
+4. a touch held (`held_touches`): a frame between two frames of one video that touch the face (or both the other
+   hand), on which and on every frame between them the fingers stay on a surface in the image, touches it too:
+   the depth test, taken frame by frame at its 95 % margin, misses some frames of one held touch, and a hand does
+   not leave a face and come back without its fingers leaving the face's outline. Touches of the body are not
+   held: the torso's outline covers the signing space in front of the chest, where the hands are for most signs,
+   so fingers inside it in the image say little about where they are in depth.
 """
 from __future__ import annotations
 
@@ -137,3 +143,31 @@ def nearest_gap(overlap: np.ndarray, gap_m: np.ndarray, gap_std_m: np.ndarray) -
     gap = np.where(found, np.take_along_axis(gap_m, best, -1)[..., 0], np.nan)
     std = np.where(found, np.take_along_axis(gap_std_m, best, -1)[..., 0], np.nan)
     return gap, std
+
+
+#: The contact classes a touch is held through missed frames in (`held_touches`, module docstring).
+HELD_CLASSES = (FACE, HAND)
+
+
+def held_touches(codes: np.ndarray, shown: np.ndarray, video: np.ndarray) -> np.ndarray:
+    """(N,) int8: `codes` (N,) with each frame between two frames touching with one of HELD_CLASSES set to that class,
+    where that frame and every frame between them are `shown` (N,) bool (a finger on a surface in the image) and
+    no other touch lies between them; frames of one `video` (N,) (any labels) in frame order (module docstring)."""
+    codes = np.asarray(codes, np.int8)
+    n = len(codes)
+    if n == 0:
+        return codes.copy()
+    video = np.asarray(video)
+    shown = np.asarray(shown, bool) | (codes != NONE)
+    # A run: consecutive shown frames of one video; touches are held within a run only.
+    start = shown & ~np.r_[False, shown[:-1] & (video[1:] == video[:-1])]
+    run = np.where(shown, np.cumsum(start) - 1, -1)
+    frame = np.arange(n)
+    touch = codes != NONE
+    before = np.maximum.accumulate(np.where(touch, frame, -1))                          # last touch at or before
+    after = np.minimum.accumulate(np.where(touch, frame, n)[::-1])[::-1]                # first touch at or after
+    prev_code = np.where(before >= 0, codes[before.clip(0)], NONE)
+    next_code = np.where(after < n, codes[after.clip(max=n - 1)], NONE)
+    same_run = (before >= 0) & (after < n) & (run[before.clip(0)] == run) & (run[after.clip(max=n - 1)] == run)
+    held = shown & ~touch & same_run & (prev_code == next_code) & np.isin(prev_code, HELD_CLASSES)
+    return np.where(held, prev_code, codes).astype(np.int8)

@@ -81,6 +81,10 @@ class DepthConfig:
                                       "far in front of the surface (m; z-score x gap std + radius must stay within "
                                       "it), else the hand is `none`: 10 cm, the nearest a hand held in front of the "
                                       "face in signing space comes (not fitted to any clip)", min=0)
+    hold_touches: bool = opt(True, "a frame between two frames touching the same surface, with the fingers on a "
+                                   "surface in the image on every frame between, touches it too (operators/"
+                                   "contact.py `held_touches`: the frame-by-frame depth test misses some frames of "
+                                   "one held touch)")
     surface_neighbours: int = opt(3, "a surface's depth at a finger landmark's pixel is the inverse-square-distance "
                                      "mean "
                                      "of this many of its fitted points nearest in the image", min=1, max=16)
@@ -152,6 +156,9 @@ class DepthOperator(GeometryOperator):
         gaps = {side: (np.full(n, np.nan), np.full(n, np.nan)) for side in SIDES}
         if hands:
             codes, gaps = self._contacts(aligned, inputs, hands, head, face_surface, focal, principal, body_model)
+            if self.config.hold_touches:
+                video = aligned.column("video_id").to_numpy(zero_copy_only=False)
+                codes = {side: contact.held_touches(codes[side], np.isfinite(gaps[side][0]), video) for side in SIDES}
         for side in SIDES:
             cols[f"{side}_hand_contact"] = [CONTACT_CLASSES[c] for c in codes[side]]
             cols[f"{side}_contact_gap_m"] = gaps[side][0].astype(np.float32)

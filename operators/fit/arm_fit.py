@@ -61,8 +61,7 @@ normal equations.
 The depth flips (`depth_flips`, perspective). One view fixes each bone's far joint up to two points of its viewing
 ray, so an arm has four depth configurations with the same image (forearm, upper arm or both flipped:
 `arm_chain.depth_flipped_arm`), and a local fit stays in the one it starts in: the body estimator's. On a touch
-episode (`depth_terms.touch_episodes`: the frames from the first to the last decided touch of a run the image shows
-on a surface) the other three are fitted too, from the fitted state flipped, each with the body estimator's pose
+episode (`depth_terms.touch_episodes`: a run of frames on which a hand touches) the other three are fitted too, from the fitted state flipped, each with the body estimator's pose
 flipped the same way as its prior, and the episode keeps the configuration of lowest objective summed over its
 frames plus the jumps it makes at the episode's ends (`_ChainProblem.best_of_depth_flips`). No weight of its own:
 the jumps are metres at the signer, as the 2D rows are.
@@ -318,8 +317,7 @@ def _fit_pass(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints:
                             _depth_tensors(depth, idx.numpy(), loop) if camera == "perspective" else None)
     state = problem.solve(state, num_groups)
     if weights.depth_flips and problem.depth is not None and "c_std" in problem.depth and not fit_shape:
-        touching = torch.isfinite(problem.depth["c_std"])
-        state = problem.best_of_depth_flips(state, touching, problem.depth.get("seen", touching))
+        state = problem.best_of_depth_flips(state, torch.isfinite(problem.depth["c_std"]))
     rotvecs = rotmat_to_rotvec(state.local)                                             # (m, 6, 3)
     theta_c, theta_s, theta_e = rotvecs[:, 0:2], rotvecs[:, 2:4], rotvecs[:, 4:6]
     log_s, shift, log_f = state.log_s, state.shift, state.log_f
@@ -348,8 +346,6 @@ def _depth_tensors(depth: DepthTargets | None, rows: np.ndarray, dtype: torch.dt
     out = {"hand": t(d.hand_position_m), "hand_std": t(d.hand_ray_std_m), "head": t(d.head_position_m),
            "head_std": t(d.head_ray_std_m), "head_off": t(d.head_offset_m), "focal0": t(d.focal_px),
            "weight": t(np.ones(len(rows)) if d.weight is None else d.weight), "size_std": d.size_std}
-    if d.contact_seen is not None:
-        out["seen"] = torch.from_numpy(np.asarray(d.contact_seen, bool))
     c = d.contact
     if c is not None and np.isfinite(c.gap_std_m).any():
         out.update(c_hand=t(c.hand_points), c_surface=t(c.surface_points), c_radius=c.radius_m,
@@ -776,8 +772,8 @@ class _ChainProblem:
                            shoulder_g.transpose(-1, -2) @ elbow_g), dim=1)
         return _ChainState(local, st.shift, st.log_s, st.log_f, st.shape)
 
-    def best_of_depth_flips(self, st: _ChainState, touching: torch.Tensor, seen: torch.Tensor) -> _ChainState:
-        """The fitted state `st`, where a touch episode (`depth_terms.touch_episodes` of touching, seen (m, 2) bool)
+    def best_of_depth_flips(self, st: _ChainState, touching: torch.Tensor) -> _ChainState:
+        """The fitted state `st`, where a touch episode (`depth_terms.touch_episodes` of touching (m, 2) bool)
         ends lower in one of the arm's other depth configurations: the forearm, the upper arm or both flipped
         (`flipped`) on the episode's touching sides, each fitted from there at the state's focal length.
 
@@ -788,20 +784,20 @@ class _ChainProblem:
         with its prior flipped the same way (the estimator's pose up to the flips, as a mixture of equal weights);
         the 2D rows, the joint limits and the depth, contact and non-penetration rows decide. One configuration per
         episode: a real arm changes configuration only by passing through the parallel, not between two frames of
-        one touch, and an episode's frames where the depth test missed the touch follow its decided ones. The
+        one touch. The
         episode's score is the sum of its frames' objectives plus the jumps its configuration makes against the
         frames just before and after it (elbows and wrists, metres, at the 2D rows' exchange: a metre costs what a
         metre of 2D residual at the signer does). Frames outside every episode keep the configuration they were
         fitted in: there the depth evidence (its standard deviation several centimetres) is too weak to choose
         between configurations 10-30 cm apart."""
-        episode = touch_episodes(touching, seen, self.groups)
+        episode = touch_episodes(touching, self.groups)
         rows = torch.nonzero(episode >= 0)[:, 0]
         if not len(rows):
             return st
         ep = episode[rows]
-        # The sides that flip: those shown on a surface on the episode's frames and decided touching on one of them.
+        # The sides that flip: those touching on some frame of the episode, on all of its frames.
         decided = torch.zeros(int(ep.max()) + 1, 2, dtype=torch.bool).index_put_((ep,), touching[rows], accumulate=True)
-        sub, mask = self.frames(rows), (touching | seen)[rows] & decided[ep]
+        sub, mask = self.frames(rows), decided[ep]
         configs = [st.take(rows)]
         costs = [sub.frame_costs(configs[0])[0]]
         # The three other configurations fitted in one batch (their frames stacked), each from the fitted state

@@ -69,9 +69,7 @@ class DepthTargets:
     solved with; hand_ray_std_m (N, 2), head_ray_std_m (N,) m along their rays; NaN where there is no estimate.
     head_offset_m (N, 3) m: the avatar's head joint minus its root translation (camera frame; the arm fit moves the
     head rigidly with the root). size_std: `[depth] size_std`. contact: the touching hands' surfaces, or None;
-    weight (N,): a frame's share of the evidence (1; the arm fit's shape pass lets a frame stand for several).
-    contact_seen (N, 2) bool: the frames where the image shows the hand's fingers on a surface (the depth operator
-    measured a contact gap), whether or not the depths decided a touch; None: not known."""
+    weight (N,): a frame's share of the evidence (1; the arm fit's shape pass lets a frame stand for several)."""
     hand_position_m: np.ndarray
     hand_ray_std_m: np.ndarray
     head_position_m: np.ndarray
@@ -82,7 +80,6 @@ class DepthTargets:
     contact: ContactSurfaces | None = None
     weight: np.ndarray | None = None
     penetration: PenetrationSamples | None = None
-    contact_seen: np.ndarray | None = None
 
     def take(self, rows: np.ndarray) -> DepthTargets:
         """The targets of frames `rows` (an index array)."""
@@ -90,8 +87,7 @@ class DepthTargets:
                             self.head_ray_std_m[rows], self.head_offset_m[rows], self.focal_px[rows], self.size_std,
                             None if self.contact is None else self.contact.take(rows),
                             None if self.weight is None else self.weight[rows],
-                            None if self.penetration is None else self.penetration.take(rows),
-                            None if self.contact_seen is None else self.contact_seen[rows])
+                            None if self.penetration is None else self.penetration.take(rows))
 
     def weighted(self, weight: np.ndarray) -> DepthTargets:
         """The same targets with each frame standing for `weight` (N,) frames."""
@@ -152,39 +148,24 @@ def read_depth_targets(hand_depth: pa.Table, head_offset_m: np.ndarray, size_std
     return DepthTargets(np.stack([col(f"{s}_hand_position_m") for s in SIDES], axis=1),
                         np.stack([col(f"{s}_hand_ray_std_m") for s in SIDES], axis=1),
                         col("head_position_m"), col("head_ray_std_m"), np.asarray(head_offset_m, np.float64),
-                        col("camera_focal_px")[:, 0], float(size_std), contact, None, penetration,
-                        np.stack([np.isfinite(col(f"{s}_contact_gap_m")) for s in SIDES], axis=1))
+                        col("camera_focal_px")[:, 0], float(size_std), contact, None, penetration)
 
 
-def touch_episodes(touching: torch.Tensor, seen: torch.Tensor, groups: torch.Tensor) -> torch.Tensor:
-    """(m,) int64: each frame's touch episode, -1 outside any. Within a maximal run of consecutive frames of one video
-    on which the image shows a hand on a surface (seen, or touching), an episode spans the frames from the first to
-    the last on which the depth evidence decided a touch: one touch held through, the frames the depth test missed
-    in between included. The run's frames before the first and after the last decided touch (the hand arriving and
-    leaving) are in no episode.
+def touch_episodes(touching: torch.Tensor, groups: torch.Tensor) -> torch.Tensor:
+    """(m,) int64: each frame's touch episode, -1 outside any: a maximal run of consecutive frames of one video on
+    which a hand touches something (the depth operator's contact classes, its held touches included: operators/
+    contact.py `held_touches`).
 
-    touching, seen: (m, 2) bool per frame and side; groups: (m,) int64 video of each frame; frames in video and frame
+    touching: (m, 2) bool per frame and side; groups: (m,) int64 video of each frame; frames in video and frame
     order."""
     m = len(groups)
-    shown = (touching | seen).any(-1)
+    hit = touching.any(-1)
     same_video = torch.ones(m, dtype=torch.bool)
     same_video[1:] = groups[1:] == groups[:-1]
     previous = torch.zeros(m, dtype=torch.bool)
-    previous[1:] = shown[:-1]
-    start = shown & ~(previous & same_video)
-    run = torch.where(shown, torch.cumsum(start.to(torch.int64), 0) - 1, torch.full((m,), -1, dtype=torch.int64))
-    num_runs = int(start.sum())
-    hit = touching.any(-1) & shown
-    if not bool(hit.any()):
-        return torch.full((m,), -1, dtype=torch.int64)
-    frame = torch.arange(m)
-    first = torch.full((num_runs,), m, dtype=torch.int64).scatter_reduce(0, run[hit], frame[hit], "amin")
-    last = torch.full((num_runs,), -1, dtype=torch.int64).scatter_reduce(0, run[hit], frame[hit], "amax")
-    safe = run.clamp_min(0)
-    inside = (run >= 0) & (frame >= first[safe]) & (frame <= last[safe])
-    touched = last >= 0
-    episode_of_run = torch.cumsum(touched.to(torch.int64), 0) - 1
-    return torch.where(inside, episode_of_run[safe], torch.full((m,), -1, dtype=torch.int64))
+    previous[1:] = hit[:-1]
+    start = hit & ~(previous & same_video)
+    return torch.where(hit, torch.cumsum(start.to(torch.int64), 0) - 1, torch.full((m,), -1, dtype=torch.int64))
 
 
 def contact_codes(hand_depth: pa.Table) -> np.ndarray:

@@ -122,24 +122,16 @@ def test_a_touch_the_start_cannot_reach_is_reached_from_the_flipped_forearm(body
     assert (np.abs(gaps[True]) < 0.01).all() and px[True] < 0.5, (gaps, px)
 
 
-def _episodes_twin(touching, seen, groups):
-    """touch_episodes frame by frame: walk each run of shown frames, then mark its first..last touching frames."""
-    m = len(groups)
-    out, episode, i = [-1] * m, 0, 0
-    shown = [bool((touching[k] | seen[k]).any()) for k in range(m)]
-    while i < m:
-        if not shown[i]:
-            i += 1
+def _episodes_twin(touching, groups):
+    """touch_episodes frame by frame: a new episode wherever a touching frame does not follow one of its video."""
+    out, episode = [], -1
+    for k in range(len(groups)):
+        if not touching[k].any():
+            out.append(-1)
             continue
-        j = i
-        while j + 1 < m and shown[j + 1] and groups[j + 1] == groups[i]:
-            j += 1
-        hits = [k for k in range(i, j + 1) if touching[k].any()]
-        if hits:
-            for k in range(hits[0], hits[-1] + 1):
-                out[k] = episode
+        if k == 0 or not touching[k - 1].any() or groups[k - 1] != groups[k]:
             episode += 1
-        i = j + 1
+        out.append(episode)
     return out
 
 
@@ -147,23 +139,7 @@ def test_touch_episodes_match_their_obvious_twin():
     rng = np.random.default_rng(5)
     for _ in range(50):
         m = int(rng.integers(1, 60))
-        seen = rng.random((m, 2)) < 0.5
-        touching = seen & (rng.random((m, 2)) < 0.3)
+        touching = rng.random((m, 2)) < 0.3
         groups = np.sort(rng.integers(0, 3, m))
-        got = dt.touch_episodes(torch.from_numpy(touching), torch.from_numpy(seen), torch.from_numpy(groups))
-        assert got.tolist() == _episodes_twin(touching, seen, groups)
-
-
-def test_a_touch_episode_spans_the_missed_frames_between_its_decided_ones_and_stops_at_a_new_video():
-    seen = np.zeros((10, 2), bool)
-    seen[1:9, 1] = True
-    touching = np.zeros((10, 2), bool)
-    touching[[3, 6], 1] = True
-    groups = np.array([0] * 5 + [1] * 5)
-    got = dt.touch_episodes(torch.from_numpy(touching), torch.from_numpy(seen), torch.from_numpy(groups)).tolist()
-    # Video 0: frames 1-4 shown, touched at 3 only; video 1: frames 5-8 shown, touched at 6 only.
-    assert got == [-1, -1, -1, 0, -1, -1, 1, -1, -1, -1]
-    touching[4, 1] = True
-    touching[8, 1] = True
-    got = dt.touch_episodes(torch.from_numpy(touching), torch.from_numpy(seen), torch.from_numpy(groups)).tolist()
-    assert got == [-1, -1, -1, 0, 0, -1, 1, 1, 1, -1]
+        got = dt.touch_episodes(torch.from_numpy(touching), torch.from_numpy(groups))
+        assert got.tolist() == _episodes_twin(touching, groups)

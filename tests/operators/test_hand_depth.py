@@ -398,3 +398,45 @@ def test_torso_patch_poses_as_the_full_mesh(body_model):
     normals = vertex_normals(vertices.numpy(), patch.faces)[:, patch.surface]
     full_normals = vertex_normals(full_vertices.numpy(), np.asarray(body_model.faces))[:, ids]
     np.testing.assert_allclose(normals, full_normals, atol=1e-4)
+
+
+def _held_twin(codes, shown, video):
+    """held_touches frame by frame: for each non-touching shown frame, walk left and right to the nearest touches
+    within its run of shown frames of one video, and take their class where both exist and agree (face or hand)."""
+    n = len(codes)
+    shown = [bool(shown[k]) or codes[k] != contact.NONE for k in range(n)]
+    out = list(codes)
+    for k in range(n):
+        if codes[k] != contact.NONE or not shown[k]:
+            continue
+        found = []
+        for step in (-1, 1):
+            j = k + step
+            while 0 <= j < n and shown[j] and video[j] == video[k] and codes[j] == contact.NONE:
+                j += step
+            found.append(codes[j] if 0 <= j < n and shown[j] and video[j] == video[k] else contact.NONE)
+        if found[0] == found[1] and found[0] in (contact.FACE, contact.HAND):
+            out[k] = found[0]
+    return out
+
+
+def test_held_touches_match_their_obvious_twin():
+    rng = np.random.default_rng(11)
+    for _ in range(60):
+        n = int(rng.integers(1, 50))
+        codes = np.where(rng.random(n) < 0.3, rng.integers(1, 4, n), contact.NONE).astype(np.int8)
+        shown = rng.random(n) < 0.7
+        video = np.sort(rng.integers(0, 3, n)).astype(str)
+        assert contact.held_touches(codes, shown, video).tolist() == _held_twin(codes, shown, video)
+
+
+def test_a_touch_is_held_only_through_frames_that_show_the_fingers_on_a_surface():
+    F, N, B = contact.FACE, contact.NONE, contact.BODY
+    codes = np.array([N, F, N, N, F, N, F, N, B, N, B])
+    shown = np.array([1, 1, 1, 1, 1, 1, 0, 1, 1, 1, 1], bool)
+    video = np.array(["a"] * 11)
+    # 2-3 lie between two face touches of one run; 5 is followed by frame 6, whose fingers leave the outline but
+    # which touches (a touch is shown); 7 lies between a face and a body touch, 9 between two body touches: not held.
+    assert contact.held_touches(codes, shown, video).tolist() == [N, F, F, F, F, F, F, N, B, N, B]
+    video[3:] = "b"
+    assert contact.held_touches(codes, shown, video).tolist()[1:4] == [F, N, N]
