@@ -2,9 +2,8 @@
 
 - the 2D contact evidence finds the frames where the right hand is at the chin in asl_wrong_what (38-71, labelled
   by looking at them) and no face contact for the left hand, which stays low;
-- penetration p95 <= 5 mm on every clip and side (the issue's floor; it holds today);
-- the hand-head floor (median <= 30 mm on the labelled frames) is not met yet: a strict xfail, which fails as
-  XPASS the day it holds and must then become a plain test.
+- penetration p95 <= 5 mm on every clip and side;
+- the hand on the chin touches it: the hand-head surface distance on the labelled frames has a median <= 30 mm.
 """
 from __future__ import annotations
 
@@ -44,10 +43,6 @@ def test_penetration_p95_within_5_mm_on_every_clip(contact):
     assert all(v <= 5.0 for v in p95.values()), p95
 
 
-@pytest.mark.xfail(strict=True, reason="the avatar's hand floats in front of the face: median 130 mm on the "
-                                       "labelled chin frames after smoothing with the contact at the finger "
-                                       "radius; the arm's bones cannot shorten along the ray and the head's "
-                                       "depth is not free in the arm fit (docs/depth_and_contact.md)")
 def test_hand_head_distance_on_the_labelled_chin_frames_within_30_mm(contact, default_runs_on_shared_clips):
     clip, side, first, last = LABELLED
     frames = default_runs_on_shared_clips[clip]["smoothed"].column("frame_index").to_numpy()
