@@ -20,7 +20,9 @@ CONTACT_CLASSES = ("none", "face", "hand", "body")
 CONTACT_DOC = ("what the hand touches: `face` (a finger landmark, tip or knuckle, seen on the face whose depth "
                "agrees with the face's within their uncertainty), `hand` (on the other hand), `body` (on the "
                "torso), or `none` (no finger landmark on any of them in the image, the hand clearly nearer the "
-               "camera than the surface it is seen over, or depths too uncertain to tell)")
+               "camera than the surface it is seen over, or depths too uncertain to tell); a face or hand touch "
+               "also covers the frames between two of its frames on which the fingers stay on a surface in the image "
+               "(`[depth] hold_touches`)")
 
 
 def _side(side: str) -> list[pa.Field]:
