@@ -23,7 +23,6 @@ With `[depth] enabled = false`, or without a hands table, every hand is NaN / `n
 """
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -36,7 +35,9 @@ from tamaththul3d.kinematics.face_fit import contour_view, face_landmarks_local,
 from tamaththul3d.kinematics.face_landmarks import NUM_CONTOUR, mediapipe_to_ibug68
 from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
 from tamaththul3d.kinematics.skeleton import HEAD, L_WRIST, PELVIS, R_WRIST, SPINE1, SPINE2, SPINE3
-from tamaththul3d.kinematics.surface import PART_JOINTS, incident_faces, part_vertex_ids, vertex_normals_at
+from tamaththul3d.kinematics.mesh_patch import (PartsPatch, PosedPatch, mesh_patch, parts_patch, patch_forward,
+                                                 pose_frames)
+from tamaththul3d.kinematics.surface import vertex_normals_at
 from tamaththul3d.kinematics.surface import vertex_normals as surface_vertex_normals
 from tamaththul3d.schemas.hand_depth import CONTACT_CLASSES
 from tamaththul3d.settings import opt
@@ -46,7 +47,8 @@ from .align import SIDES, convert_hands, read_params
 from .base import GeometryOperator, OperatorContext
 from .fit.camera import table_camera
 from .fit.depth_terms import (ANCHOR_OTHER_WRIST, PENETRATION_HAND_POINTS, PENETRATION_REACH_M,
-                              PENETRATION_SURFACE_POINTS, ContactSurfaces, PenetrationSamples, near_parts)
+                              PENETRATION_SURFACE_POINTS, ContactSurfaces, PenetrationSamples, near_parts,
+                              touching_frames, touching_surfaces)
 from .face_align import per_video_median
 from .hand_depth import CONTACT_LANDMARKS, DepthEstimate, hand_depth, head_depth, landmarks_in_frame
 
@@ -310,74 +312,6 @@ def torso_vertex_ids(body_model: Any) -> np.ndarray:
     return np.flatnonzero(np.isin(owner, TORSO_JOINTS))
 
 
-@dataclass(frozen=True)
-class MeshPatch:
-    """A part of the body model's mesh that can be posed without the rest of it (`patch_forward`).
-
-    vertex_ids (P,) int64: the mesh vertices posed: the part's, those of the triangles touching it (its normals need
-    them) and those the joint regressor reads (the joints need them); surface (S,) int64: the part's vertices as
-    indices into vertex_ids; faces (F, 3) int64: the triangles touching the part, as indices into vertex_ids. Each
-    part vertex's normal from these triangles is its normal on the whole mesh. The rest are the body model's
-    arrays restricted to vertex_ids, as `smplx.lbs.lbs` takes them (float64): v_template (P, 3), shapedirs (P, 3, B)
-    and exprdirs (P, 3, E), posedirs (486, 3 P), J_regressor (55, P), lbs_weights (P, 55)."""
-    vertex_ids: np.ndarray
-    surface: np.ndarray
-    faces: np.ndarray
-    v_template: torch.Tensor
-    shapedirs: torch.Tensor
-    exprdirs: torch.Tensor
-    posedirs: torch.Tensor
-    J_regressor: torch.Tensor
-    lbs_weights: torch.Tensor
-
-
-def mesh_patch(body_model: Any, part_ids: np.ndarray) -> MeshPatch:
-    """The MeshPatch of the body model's vertices part_ids (S,) (class docstring)."""
-    faces = np.asarray(body_model.faces, np.int64)
-    touching = faces[np.isin(faces, part_ids).any(-1)]
-    regressed = np.flatnonzero(np.abs(np.asarray(body_model.J_regressor)).sum(0) > 0)
-    ids = np.union1d(np.union1d(part_ids, touching.ravel()), regressed)
-    f64 = lambda a: torch.from_numpy(np.array(a, np.float64))  # noqa: E731
-    posedirs = np.asarray(body_model.posedirs)[ids]
-    return MeshPatch(vertex_ids=ids, surface=np.searchsorted(ids, part_ids), faces=np.searchsorted(ids, touching),
-                     v_template=f64(np.asarray(body_model.v_template)[ids]),
-                     shapedirs=f64(np.asarray(body_model.shapedirs)[ids]),
-                     exprdirs=f64(np.asarray(body_model.exprdirs)[ids]),
-                     posedirs=f64(posedirs.reshape(-1, posedirs.shape[-1]).T),
-                     J_regressor=f64(np.asarray(body_model.J_regressor)[:, ids]),
-                     lbs_weights=f64(np.asarray(body_model.lbs_weights)[ids]))
-
-
-#: Frames posed at once by `patch_forward` (its skinning transforms take ~4 KB per vertex and 256 frames).
-PATCH_CHUNK_FRAMES = 256
-
-
-def patch_forward(body_model: Any, patch: MeshPatch, params: dict[str, np.ndarray],
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(vertices (N, P, 3) of patch.vertex_ids, joints (N, 55, 3)) m, float64: the body model's mesh forward
-    (smplx's linear blend skinning, `smplx.lbs.lbs`, as `BodyModel.mesh_forward` runs it) on the patch alone.
-
-    params: `operators.align.read_params` arrays with N rows (global_orient (N, 3), body_pose (N, 21, 3) or (N, 63),
-    hand poses in the stored convention, jaw_pose, betas (N, B), expression (N, E), transl (N, 3)); eyes at rest."""
-    from smplx.lbs import lbs
-
-    t = {k: torch.from_numpy(np.asarray(v, np.float64).reshape(len(v), -1)) for k, v in params.items()}
-    pose = body_model.full_pose_rotvecs(t["global_orient"], t["body_pose"], t["jaw_pose"], t["left_hand_pose"],
-                                        t["right_hand_pose"]).flatten(1)
-    nb, ne = t["betas"].shape[1], t["expression"].shape[1]
-    shapedirs = torch.cat([patch.shapedirs[..., :nb], patch.exprdirs[..., :ne]], -1)
-    components = torch.cat([t["betas"], t["expression"]], -1)
-    parents = torch.from_numpy(np.array(body_model.parents, np.int64))
-    vertices, joints = [], []
-    for a in range(0, len(pose), PATCH_CHUNK_FRAMES):  # chunks of frames bound the memory, not a loop per frame
-        b = slice(a, a + PATCH_CHUNK_FRAMES)
-        v, j = lbs(components[b], pose[b], patch.v_template, shapedirs, patch.posedirs, patch.J_regressor, parents,
-                   patch.lbs_weights)
-        vertices.append(v + t["transl"][b, None])
-        joints.append(j + t["transl"][b, None])
-    return torch.cat(vertices), torch.cat(joints)
-
-
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(N, V, 3) unit area-weighted vertex normals of meshes (N, V, 3) with triangles (F, 3) (outward for the
     body model's counter-clockwise faces): `kinematics.surface.vertex_normals` on numpy arrays."""
@@ -469,22 +403,6 @@ def _head_columns(head: DepthEstimate | None, n: int) -> dict[str, np.ndarray]:
             "face_reprojection_px": head.rms_px.numpy().astype(np.float32)}
 
 
-@functools.lru_cache(maxsize=4)
-def parts_patch(body_model: Any) -> tuple[Any, dict[str, np.ndarray], dict[str, float], np.ndarray]:
-    """(mesh patch of the hands, head and torso (`mesh_patch`), each part's vertices as indices
-    into the patch, each part's reach from its joints in the rest pose (m): the farthest of its vertices from the
-    nearest of its `PART_JOINTS`, the patch's faces around each of its vertices (`incident_faces`)), per body
-    model."""
-    ids = part_vertex_ids(body_model)
-    parts = ("head", "torso", "left_hand", "right_hand")
-    patch = mesh_patch(body_model, np.unique(np.concatenate([ids[p] for p in parts])))
-    local = {p: np.searchsorted(patch.vertex_ids, ids[p]) for p in parts}
-    template, joints = np.asarray(body_model.v_template), np.asarray(body_model.J_template)
-    radius = {p: float(np.linalg.norm(template[ids[p]][:, None] - joints[list(PART_JOINTS[p])][None], axis=-1)
-                       .min(1).max()) for p in parts}
-    return patch, local, radius, incident_faces(patch.faces, len(patch.vertex_ids))
-
-
 #: Apart from each other by this much (m) along x, the frames' points share one KD-tree (`nearest_each_other`): far
 #: beyond any distance within a frame (a body is a few metres across), so a point's nearest neighbour and its
 #: neighbours within reach are always in its own frame.
@@ -554,45 +472,67 @@ def _nearest_per_frame(frame: np.ndarray, dist: np.ndarray, keep: int) -> tuple[
     return f[kept], rank[kept], order[kept]
 
 
-def penetration_surfaces(body_model: Any, params: dict[str, np.ndarray], joints: np.ndarray,
-                         std_m: float, contact: ContactSurfaces | None = None) -> PenetrationSamples | None:
-    """The non-penetration samples (`PenetrationSamples`) of the avatar `params` (SMPL-X parameters in the
-    table layout, N rows, transl included; joints (N, 55, 3) m its posed joints with transl): per frame and side
-    the hand's vertices and the head's, torso's and other hand's within PENETRATION_REACH_M of each other, the
-    mesh posed only on frames where a hand's joints come that near a part's (`near_parts`); on contact frames
-    the contact's samples too. std_m: `[depth] finger_radius_m`. None where no frame has a sample."""
-    patch, local, radius, incident = parts_patch(body_model)
-    near = near_parts(joints, radius, PENETRATION_REACH_M)
-    n, hp, sp = len(joints), PENETRATION_HAND_POINTS, PENETRATION_SURFACE_POINTS
+def surface_samples(body_model: Any, params: dict[str, np.ndarray], joints: np.ndarray, hand_depth: pa.Table | None,
+                    focal: np.ndarray | None, principal: np.ndarray | None, radius_m: float, z_score: float,
+                    ) -> tuple[ContactSurfaces | None, PenetrationSamples | None]:
+    """(the contact samples (`touching_surfaces`), the non-penetration samples (`penetration_surfaces`)) of the
+    avatar `params`, each None where no frame has one, from one posing of the hands', head's and torso's mesh
+    patch (`kinematics.mesh_patch.parts_patch`) on the frames either needs: those the hand_depth table classifies
+    as touching and those where a hand's joints come within PENETRATION_REACH_M of a part's (`near_parts`).
+
+    params: SMPL-X parameters in the table layout (N rows, transl (N, 3) m camera frame included; see
+    `kinematics.mesh_patch.patch_forward`); joints (N, 55, 3) m camera frame: its posed joints with transl;
+    hand_depth: the depth operator's table (N rows in the same order), or None (no contact samples); focal,
+    principal (N, 2) px the camera (needed with a hand_depth table); radius_m: `[depth] finger_radius_m` (the
+    contact's radius and the penetration depth's std); z_score: `[depth] contact_z_score`."""
+    parts = parts_patch(body_model)
+    near = near_parts(joints, parts.radius_m, PENETRATION_REACH_M)
+    touching = np.zeros(0, np.int64) if hand_depth is None else touching_frames(hand_depth)
+    posed = pose_frames(body_model, parts.mesh, params, np.union1d(touching, np.flatnonzero(near.any((1, 2)))))
+    transl = np.asarray(params["transl"], np.float64).reshape(len(joints), 3)
+    contact = None if hand_depth is None else touching_surfaces(parts, posed, transl, hand_depth, focal, principal,
+                                                                radius_m, z_score)
+    return contact, penetration_surfaces(parts, posed, near, transl, radius_m, contact)
+
+
+def penetration_surfaces(parts: PartsPatch, posed: PosedPatch, near: np.ndarray, transl: np.ndarray, std_m: float,
+                         contact: ContactSurfaces | None = None) -> PenetrationSamples | None:
+    """The non-penetration samples (`PenetrationSamples`) of an avatar: per frame and side the hand's vertices and
+    the head's, torso's and other hand's within PENETRATION_REACH_M of each other, on the frames where a hand's
+    joints come that near a part's; on contact frames the contact's samples too. None where no frame has a sample.
+
+    parts: the body model's `parts_patch`; posed: it posed on (at least) every frame where near has a part; near
+    (N, 2, 3) bool: `near_parts` of the avatar's joints; transl (N, 3) m camera frame: its root translations (the
+    head's and torso's samples are offsets from them); std_m: `[depth] finger_radius_m`."""
+    local = parts.local
+    n, hp, sp = len(near), PENETRATION_HAND_POINTS, PENETRATION_SURFACE_POINTS
     hand = np.full((n, 2, hp, 3), np.nan)
     surface, normals = np.full((n, 2, sp, 3), np.nan), np.full((n, 2, sp, 3), np.nan)
     other = np.zeros((n, 2, sp), bool)
     rows = np.flatnonzero(near.any((1, 2)))
     if rows.size:
-        sub = {k: np.asarray(v)[rows].reshape(len(rows), -1) for k, v in params.items()}
-        for name in ("jaw_pose", "left_hand_pose", "right_hand_pose", "expression"):
-            sub.setdefault(name, np.zeros((len(rows), {"jaw_pose": 3, "expression": 10}.get(name, 45))))
-        verts_t, posed = patch_forward(body_model, patch, sub)
-        verts, posed = verts_t.numpy(), posed.numpy()
-        wrists = posed[:, (L_WRIST, R_WRIST)]                                                # (R, 2, 3)
+        at = posed.at(rows)
+        verts_t, verts, posed_joints = at.vertices, at.vertices.numpy(), at.joints.numpy()
+        wrists = posed_joints[:, (L_WRIST, R_WRIST)]                                         # (R, 2, 3)
         for k, side in enumerate(SIDES):  # the two sides; every frame of a side at once
             other_hand = f"{SIDES[1 - k]}_hand"
-            parts = ("head", "torso", other_hand)
-            cand = np.concatenate([local[p] for p in parts])                                 # (C,)
-            cand_part = np.concatenate([np.full(len(local[p]), j) for j, p in enumerate(parts)])
+            part_names = ("head", "torso", other_hand)
+            cand = np.concatenate([local[p] for p in part_names])                           # (C,)
+            cand_part = np.concatenate([np.full(len(local[p]), j) for j, p in enumerate(part_names)])
             found = nearest_each_other(verts, local[f"{side}_hand"], cand, near[rows, k][:, cand_part], sp, hp)
             if found is None:
                 continue
             frame, s_ids, s_valid, h_ids, h_valid = found
-            at = rows[frame]
+            at_rows = rows[frame]
             on_other = np.isin(s_ids, local[other_hand]) & s_valid
-            anchor = np.where(on_other[..., None], wrists[frame, 1 - k][:, None], sub["transl"][frame][:, None])
+            anchor = np.where(on_other[..., None], wrists[frame, 1 - k][:, None], transl[at_rows][:, None])
             pick = lambda a, ids: np.take_along_axis(a[frame], ids[..., None], 1)  # noqa: E731
-            hand[at, k, :hp] = np.where(h_valid[..., None], pick(verts, h_ids) - wrists[frame, k][:, None], np.nan)
-            surface[at, k, :sp] = np.where(s_valid[..., None], pick(verts, s_ids) - anchor, np.nan)
-            nrm = vertex_normals_at(verts_t[frame], patch.faces, incident, s_ids).numpy()
-            normals[at, k, :sp] = np.where(s_valid[..., None], nrm, np.nan)
-            other[at, k, :sp] = on_other
+            hand[at_rows, k, :hp] = np.where(h_valid[..., None], pick(verts, h_ids) - wrists[frame, k][:, None],
+                                             np.nan)
+            surface[at_rows, k, :sp] = np.where(s_valid[..., None], pick(verts, s_ids) - anchor, np.nan)
+            nrm = vertex_normals_at(verts_t[frame], parts.mesh.faces, parts.incident, s_ids).numpy()
+            normals[at_rows, k, :sp] = np.where(s_valid[..., None], nrm, np.nan)
+            other[at_rows, k, :sp] = on_other
     samples = PenetrationSamples(hand, surface, normals, other, float(std_m))
     if contact is not None and contact.surface_normals is not None:
         samples = PenetrationSamples(np.concatenate([samples.hand_points, contact.hand_points], 2),

@@ -59,11 +59,11 @@ from .align import (
     rest_joints_of,
 )
 from .base import GeometryOperator, OperatorContext
-from .depth import DepthConfig, penetration_surfaces
+from .depth import DepthConfig, surface_samples
 from .fit.arm_chain import arm_points, arm_rest_bones, hand_offsets, hand_offsets_shape_jacobian, wrist_glob_rotmats
 from .fit.arm_fit import ArmFitWeights, fit_arm_chains
 from .fit.camera import DEFAULT_CAMERA, CameraModel, table_camera
-from .fit.depth_terms import DepthTargets, read_depth_targets, touching_surfaces
+from .fit.depth_terms import DepthTargets, read_depth_targets
 from .fit.evidence import hand_supervision, hand_targets, pose_targets
 from .fit.indices import SIDES, SUPERVISED_MEDIAPIPE
 from .fit.shoulder_fit import PosePrior, refine_shoulders, refine_shoulders_elbows, reprojection_error_px
@@ -325,10 +325,9 @@ def fit_depth_targets(hand_depth: pa.Table | None, params: dict[str, np.ndarray]
     focal, principal (N, 2) px."""
     if hand_depth is None:
         return None
-    contact = touching_surfaces(body_model, params, hand_depth, focal, principal, settings.depth_finger_radius_m,
-                                settings.depth_contact_z_score)
-    penetration = penetration_surfaces(body_model, params, joints + np.asarray(params["transl"])[:, None],
-                                       settings.depth_finger_radius_m, contact)
+    contact, penetration = surface_samples(body_model, params, joints + np.asarray(params["transl"])[:, None],
+                                           hand_depth, focal, principal, settings.depth_finger_radius_m,
+                                           settings.depth_contact_z_score)
     return read_depth_targets(hand_depth, joints[:, HEAD], settings.depth_size_std, contact, penetration)
 
 

@@ -73,9 +73,9 @@ from .backends.hand_ik import hand_skeleton
 from .base import GeometryOperator, OperatorContext
 from .fit.arm_chain import arm_rest_bones, hand_offsets, wrist_glob_rotmats
 from .fit.arm_pass import image_consistency_pass
-from .depth import DepthConfig, penetration_surfaces
+from .depth import DepthConfig, surface_samples
 from .fit.camera import DEFAULT_CAMERA, table_camera
-from .fit.depth_terms import ANCHOR_OTHER_WRIST, read_depth_targets, touching_surfaces, wrist_targets
+from .fit.depth_terms import ANCHOR_OTHER_WRIST, read_depth_targets, wrist_targets
 from .fit.evidence import hand_supervision, hand_targets, hand_targets_at_scale, landmark_targets
 from .fit.finger_pass import finger_image_pass, hand_points
 from .fit.indices import HAND21_FROM_MEDIAPIPE, HAND_JOINTS, SIDES
@@ -606,10 +606,8 @@ def arm_pass_depth(shard: Shard) -> tuple[tuple[torch.Tensor, torch.Tensor], dic
     target, row = wrist_targets(t(d.hand_position_m), t(d.hand_ray_std_m), t(d.head_position_m)[:, None],
                                    t(d.head_ray_std_m)[:, None], head_z[:, None], t(d.focal_px)[:, None],
                                    t(focal[:, :1]), settings.depth_size_std)
-    surfaces = touching_surfaces(shard.body_model, params, shard.hand_depth, focal, principal,
-                                 settings.depth_finger_radius_m, settings.depth_contact_z_score)
-    samples = penetration_surfaces(shard.body_model, params, joints.numpy(), settings.depth_finger_radius_m,
-                                   surfaces)
+    surfaces, samples = surface_samples(shard.body_model, params, joints.numpy(), shard.hand_depth, focal, principal,
+                                        settings.depth_finger_radius_m, settings.depth_contact_z_score)
     penetration = None
     if samples is not None:
         # Head and torso samples are offsets from the root, which the pass keeps: camera-frame points.

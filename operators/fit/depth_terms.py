@@ -37,7 +37,8 @@ finger_radius_m` (how well the meshes model the skin, as for the contact). The s
 are the hand's vertices and the parts' vertices within PENETRATION_REACH_M of each other on the avatar where the
 fit starts (and, on contact frames, the contact's samples, where the contact takes the hand), found only on the
 frames where a hand's joints come within reach of a part's (`near_parts`), so the mesh is posed only there
-(`operators.depth.penetration_surfaces`, which poses the mesh patch).
+(`operators.depth.penetration_surfaces`). Both samples come from one posing of the hands', head's and torso's
+mesh patch on the frames that need either (`kinematics.mesh_patch`, `operators.depth.surface_samples`).
 The samples are offsets from the point they move with in the fits (the hand's from its wrist, whose global
 rotation the fits keep; the head's and torso's from the root; the other hand's from its wrist), fixed per frame.
 """
@@ -51,8 +52,9 @@ import pyarrow as pa
 import torch
 
 from tamaththul3d import schemas
+from tamaththul3d.kinematics.mesh_patch import PartsPatch, PosedPatch
 from tamaththul3d.kinematics.skeleton import L_WRIST, R_WRIST
-from tamaththul3d.kinematics.surface import PART_JOINTS, part_vertex_ids, vertex_normals
+from tamaththul3d.kinematics.surface import PART_JOINTS, vertex_normals
 from tamaththul3d.schemas.hand_depth import CONTACT_CLASSES
 
 from .indices import SIDES
@@ -266,20 +268,9 @@ CONTACT_HAND_POINTS = 64
 CONTACT_SURFACE_POINTS = 128
 
 
-def nearest_pixel_distances(a_px: np.ndarray, b_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(b_to_a (B,), a_to_b (A,)) px: each point of b's image distance to the nearest finite point of a, and each
-    point of a's to the nearest finite point of b (inf for a non-finite point, or where the other set has none).
-    a_px (A, 2), b_px (B, 2) px. KD-trees, so the A x B distances are never formed."""
-    from scipy.spatial import cKDTree
-
-    def nearest(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
-        out = np.full(len(queries), np.inf)
-        ok_p, ok_q = np.isfinite(points).all(-1), np.isfinite(queries).all(-1)
-        if ok_p.any() and ok_q.any():
-            out[ok_q] = cKDTree(points[ok_p]).query(queries[ok_q])[0]
-        return out
-
-    return nearest(a_px, b_px), nearest(b_px, a_px)
+#: The surface each contact class (`CONTACT_CLASSES`: 1 face, 2 hand, 3 body) touches: a part of
+#: `kinematics.surface.PART_JOINTS`, or None for the other hand.
+CONTACT_PARTS = {1: "head", 2: None, 3: "torso"}
 
 
 def contact_surfaces(vertices: np.ndarray, joints: np.ndarray, transl: np.ndarray, faces: np.ndarray,
@@ -287,13 +278,17 @@ def contact_surfaces(vertices: np.ndarray, joints: np.ndarray, transl: np.ndarra
                      principal: np.ndarray, wrist_joints: tuple[int, int], radius_m: float) -> ContactSurfaces:
     """The contact samples (`ContactSurfaces`) of frames whose hands touch something.
 
-    vertices (N, V, 3), joints (N, 55, 3) m camera frame: the avatar's mesh and joints (transl (N, 3) included);
-    faces (F, 3); part_ids: `kinematics.surface.part_vertex_ids` (head, torso, left_hand, right_hand); codes
-    (N, 2) int into CONTACT_CLASSES (none, face, hand, body); gap_std_m (N, 2) the table's gap std; focal,
-    principal (N, 2) px; wrist_joints: the left and right wrist joints' indices; radius_m: the finger radius.
-    Frames and sides that touch
-    nothing get NaN. The touched surface's sample keeps only vertices that face the camera (the side of it the
-    hand is seen over), with their unit normals."""
+    vertices (N, V, 3), joints (N, 55, 3) m camera frame: the avatar's mesh (the whole mesh, or a patch of it that
+    holds the parts and the triangles touching them: `kinematics.mesh_patch.parts_patch`) and joints; transl (N, 3)
+    m camera frame its root translations (included in vertices and joints); faces (F, 3) the mesh's triangles and
+    part_ids {head, torso, left_hand, right_hand: (K,) int} the parts' vertices, both as indices into vertices'
+    V (`kinematics.surface.part_vertex_ids` for the whole mesh); codes (N, 2) int into CONTACT_CLASSES (none,
+    face, hand, body); gap_std_m (N, 2) m the table's gap std; focal, principal (N, 2) px; wrist_joints: the left
+    and right wrist joints' indices; radius_m: the finger radius (m). Frames and sides that touch nothing get NaN.
+    The touched surface's sample keeps only vertices that face the camera (the side of it the hand is seen over),
+    with their unit normals: the CONTACT_SURFACE_POINTS of them seen nearest the hand in the image (nearest
+    first), and the hand's sample the CONTACT_HAND_POINTS hand vertices seen nearest them (`nearest_in_image`),
+    for every frame of a side and surface at once."""
     n = len(vertices)
     hp, sp = CONTACT_HAND_POINTS, CONTACT_SURFACE_POINTS
     out = ContactSurfaces(np.full((n, 2, hp, 3), np.nan), np.full((n, 2, sp, 3), np.nan),
@@ -304,49 +299,99 @@ def contact_surfaces(vertices: np.ndarray, joints: np.ndarray, transl: np.ndarra
     normals = vertex_normals(torch.from_numpy(np.asarray(vertices, np.float64)), faces).numpy()
     with np.errstate(invalid="ignore", divide="ignore"):
         pixels = focal[:, None] * vertices[..., :2] / vertices[..., 2:] + principal[:, None]          # (N, V, 2)
-    surfaces = {1: "head", 2: None, 3: "torso"}
     for k, side in enumerate(SIDES):
-        other = SIDES[1 - k]
         hand_ids = part_ids[f"{side}_hand"]
-        for code, part in surfaces.items():
+        for code, part in CONTACT_PARTS.items():
             rows = np.flatnonzero((codes[:, k] == code) & np.isfinite(gap_std_m[:, k]))
             if not rows.size:
                 continue
-            ids = part_ids[f"{other}_hand"] if part is None else part_ids[part]
-            for row in rows:          # one frame at a time: a KD-tree per frame and part
-                v, nrm = vertices[row], normals[row]
-                facing = np.ones(len(ids), bool) if part is None else (nrm[ids] * v[ids]).sum(-1) < 0
-                if not facing.any():
-                    continue
-                surf_ids = ids[facing]
-                to_hand, to_surface = nearest_pixel_distances(pixels[row][hand_ids], pixels[row][surf_ids])
-                near_s = surf_ids[np.argsort(to_hand)[:sp]]
-                near_h = hand_ids[np.argsort(to_surface)[:hp]]
-                anchor = joints[row, wrist_joints[1 - k]] if part is None else transl[row]
-                out.surface_points[row, k, :len(near_s)] = v[near_s] - anchor
-                out.surface_normals[row, k, :len(near_s)] = nrm[near_s]
-                out.hand_points[row, k, :len(near_h)] = v[near_h] - joints[row, wrist_joints[k]]
-                out.anchor[row, k] = ANCHOR_ROOT if part is not None else ANCHOR_OTHER_WRIST
-                out.gap_std_m[row, k] = gap_std_m[row, k]
+            ids = part_ids[f"{SIDES[1 - k]}_hand"] if part is None else part_ids[part]
+            v, nrm = vertices[rows][:, ids], normals[rows][:, ids]                                   # (R, C, 3)
+            facing = np.ones(v.shape[:2], bool) if part is None else (nrm * v).sum(-1) < 0
+            to_hand, to_surface = nearest_in_image(pixels[rows][:, hand_ids], pixels[rows][:, ids], facing)
+            # Nearest first, ties in vertex order (stable sorts); the facing vertices before the others.
+            s_order = np.lexsort((to_hand, ~facing), axis=-1)[:, :sp]                               # (R, <=S)
+            h_order = np.argsort(to_surface, axis=-1, kind="stable")[:, :hp]                        # (R, <=P)
+            s_valid = np.arange(s_order.shape[1]) < facing.sum(-1, keepdims=True)
+            has = facing.any(-1)
+            at, s_order, s_valid, h_order = rows[has], s_order[has], s_valid[has], h_order[has]
+            anchor = joints[at, wrist_joints[1 - k]] if part is None else transl[at]                # (R', 3)
+            take = lambda a, order: np.take_along_axis(a[has], order[..., None], 1)  # noqa: E731
+            out.surface_points[at, k, :s_order.shape[1]] = np.where(s_valid[..., None],
+                                                                    take(v, s_order) - anchor[:, None], np.nan)
+            out.surface_normals[at, k, :s_order.shape[1]] = np.where(s_valid[..., None], take(nrm, s_order), np.nan)
+            hand = vertices[at][:, hand_ids]
+            out.hand_points[at, k, :h_order.shape[1]] = (np.take_along_axis(hand, h_order[..., None], 1)
+                                                         - joints[at, wrist_joints[k]][:, None])
+            out.anchor[at, k] = ANCHOR_ROOT if part is not None else ANCHOR_OTHER_WRIST
+            out.gap_std_m[at, k] = gap_std_m[at, k]
     return out
 
 
-def touching_surfaces(body_model: Any, params: dict[str, np.ndarray], hand_depth: pa.Table, focal: np.ndarray,
-                      principal: np.ndarray, radius_m: float, z_score: float) -> ContactSurfaces | None:
-    """`contact_surfaces` of the avatar `params` (SMPL-X parameters in the table layout, N rows, transl included)
-    on the frames the hand_depth table classifies as touching; the mesh forward only there. None where no hand
-    touches anything. body_model: a `kinematics.body_model.BodyModel`; focal, principal (N, 2) px; radius_m:
-    `[depth] finger_radius_m`; z_score: `[depth] contact_z_score` (tolerance_m = z_score x gap std + radius)."""
-    codes = contact_codes(hand_depth)
-    gap_std = np.stack([schemas.column_to_numpy(hand_depth, f"{s}_contact_gap_std_m", np.float64) for s in SIDES], 1)
-    touching = np.flatnonzero(((codes > 0) & np.isfinite(gap_std)).any(1))
+def nearest_in_image(hand_px: np.ndarray, surface_px: np.ndarray, surface_on: np.ndarray,
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """(to_hand (R, C), to_surface (R, H)) px, per frame: each counted surface point's image distance to the
+    nearest finite hand point, and each hand point's to the nearest finite counted surface point; inf for a
+    non-finite or uncounted point, or where the frame's other set has none. hand_px (R, H, 2), surface_px (R, C, 2)
+    px; surface_on (R, C) bool the surface points that count.
+
+    Every frame at once: one KD-tree per direction over all frames' points, each frame's lifted to its own plane
+    (a third coordinate: the frame's index times a spacing, a power of two beyond four times the points' extent),
+    so that the neighbours within half the spacing of a point are those of its own frame; a frame's points share
+    their third coordinate exactly, so their distances are those of the 2D points, bit for bit. KD-trees, so the
+    H x C distances are never formed."""
+    from scipy.spatial import cKDTree
+
+    r = len(hand_px)
+    hand_ok = np.isfinite(hand_px).all(-1)
+    surface_ok = np.isfinite(surface_px).all(-1) & surface_on
+    finite = np.concatenate([hand_px[hand_ok], surface_px[surface_ok]])
+    to_hand, to_surface = np.full(surface_ok.shape, np.inf), np.full(hand_ok.shape, np.inf)
+    if not hand_ok.any() or not surface_ok.any():
+        return to_hand, to_surface
+    extent = float(np.ptp(finite, axis=0).max())
+    spacing = 2.0 ** np.ceil(np.log2(4.0 * extent + 4.0))
+    plane = spacing * np.arange(r, dtype=np.float64)
+
+    def lifted(px: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        return np.concatenate([px[ok], np.broadcast_to(plane[:, None], ok.shape)[ok][:, None]], -1)
+
+    hand_points, surface_points = lifted(hand_px, hand_ok), lifted(surface_px, surface_ok)
+    to_hand[surface_ok] = cKDTree(hand_points).query(surface_points, distance_upper_bound=spacing / 2)[0]
+    to_surface[hand_ok] = cKDTree(surface_points).query(hand_points, distance_upper_bound=spacing / 2)[0]
+    return to_hand, to_surface
+
+
+def touching_frames(hand_depth: pa.Table) -> np.ndarray:
+    """(T,) int64 sorted: the rows of the hand_depth table where a hand touches something (a contact class other
+    than none, with a finite gap std)."""
+    codes, gap_std = contact_codes(hand_depth), _gap_stds(hand_depth)
+    return np.flatnonzero(((codes > 0) & np.isfinite(gap_std)).any(1))
+
+
+def _gap_stds(hand_depth: pa.Table) -> np.ndarray:
+    """(N, 2) m: each side's `*_contact_gap_std_m`."""
+    return np.stack([schemas.column_to_numpy(hand_depth, f"{s}_contact_gap_std_m", np.float64) for s in SIDES], 1)
+
+
+def touching_surfaces(parts: PartsPatch, posed: PosedPatch, transl: np.ndarray, hand_depth: pa.Table,
+                      focal: np.ndarray, principal: np.ndarray, radius_m: float, z_score: float,
+                      ) -> ContactSurfaces | None:
+    """`contact_surfaces` of an avatar on the frames the hand_depth table classifies as touching
+    (`touching_frames`), from its parts' mesh patch posed there. None where no hand touches anything.
+
+    parts: the body model's `kinematics.mesh_patch.parts_patch`; posed: its mesh posed on (at least) the touching
+    frames (`kinematics.mesh_patch.pose_frames`); transl (N, 3) m camera frame: the avatar's root translations;
+    focal, principal (N, 2) px; radius_m: `[depth] finger_radius_m`; z_score: `[depth] contact_z_score`
+    (tolerance_m = z_score x gap std + radius)."""
+    codes, gap_std = contact_codes(hand_depth), _gap_stds(hand_depth)
+    touching = touching_frames(hand_depth)
     if not touching.size:
         return None
-    rows = {k: np.asarray(v)[touching].reshape(len(touching), -1) for k, v in params.items()}
-    vertices, joints = body_model.mesh_forward(rows, dtype=torch.float64)
-    part = contact_surfaces(vertices.numpy(), joints.numpy(), rows["transl"], np.asarray(body_model.faces),
-                            part_vertex_ids(body_model), codes[touching], gap_std[touching], focal[touching],
-                            principal[touching], (L_WRIST, R_WRIST), radius_m)
+    at = posed.at(touching)
+    part = contact_surfaces(at.vertices.numpy(), at.joints.numpy(), transl[touching], parts.mesh.faces, parts.local,
+                            codes[touching], gap_std[touching], focal[touching], principal[touching],
+                            (L_WRIST, R_WRIST), radius_m)
     n = len(codes)
     full = ContactSurfaces(*(np.full((n,) + a.shape[1:], np.nan) for a in (part.hand_points, part.surface_points)),
                            np.zeros((n, 2), np.int64), np.full((n, 2), np.nan), radius_m,
@@ -412,7 +457,7 @@ def near_parts(joints: np.ndarray, radius: dict[str, float], reach: float) -> np
     """(N, 2, 3) bool: per frame and side (left, right), whether the hand may come within `reach` of the head,
     the torso, the other hand: some joint of the hand within the two parts' radii plus reach of some joint of
     the part (a vertex lies within its part's radius of that part's joints). joints (N, 55, 3) m; radius: per
-    part, m (`operators.depth.parts_patch`)."""
+    part, m (`kinematics.mesh_patch.PartsPatch.radius_m`)."""
     out = np.zeros((len(joints), 2, 3), bool)
     for k, side in enumerate(SIDES):
         own = joints[:, list(PART_JOINTS[f"{side}_hand"])]

@@ -299,17 +299,124 @@ def test_seen_over_gap_matches_its_obvious_twin():
         assert not torch.isfinite(gap[2, 0])
 
 
-def test_nearest_pixel_distances_match_the_full_distance_matrix():
+def test_nearest_in_image_matches_the_full_distance_matrices():
+    """Per frame, each counted surface point's distance to the nearest finite hand point and each hand point's to
+    the nearest finite counted surface point, against the frame's full distance matrix: frames far apart and
+    overlapping in the image, non-finite and uncounted points, a frame without a finite hand point and one
+    without a counted surface point."""
     rng = np.random.default_rng(0)
-    a, b = rng.uniform(0, 300, (200, 2)), rng.uniform(0, 300, (90, 2))
-    a[:7] = np.nan
-    b[3] = np.nan
-    full = np.nan_to_num(np.linalg.norm(a[:, None] - b[None], axis=-1), nan=np.inf)
-    b_to_a, a_to_b = dt.nearest_pixel_distances(a, b)
-    np.testing.assert_allclose(b_to_a, full.min(0))
-    np.testing.assert_allclose(a_to_b, full.min(1))
-    none = dt.nearest_pixel_distances(np.full((4, 2), np.nan), b)
-    assert np.isinf(none[0]).all() and np.isinf(none[1]).all()
+    r = 6
+    hand, surface = rng.uniform(0, 300, (r, 50, 2)), rng.uniform(0, 300, (r, 90, 2))
+    hand[1] += 5000.0                                                       # far from the others in the image
+    hand[0, :7] = np.nan
+    surface[0, 3] = np.inf
+    hand[2] = np.nan                                                        # no finite hand point
+    on = rng.random((r, 90)) < 0.7
+    on[3] = False                                                           # no counted surface point
+    to_hand, to_surface = dt.nearest_in_image(hand, surface, on)
+    for f in range(r):
+        full = np.nan_to_num(np.linalg.norm(hand[f][:, None] - surface[f][None], axis=-1), nan=np.inf)
+        full[:, ~on[f] | ~np.isfinite(surface[f]).all(-1)] = np.inf
+        np.testing.assert_allclose(to_hand[f][on[f]], full.min(0)[on[f]], rtol=1e-12)
+        assert np.isinf(to_hand[f][~on[f]]).all()
+        np.testing.assert_allclose(to_surface[f], full.min(1), rtol=1e-12)
+    assert np.isinf(to_hand[2]).all() and np.isinf(to_surface[3]).all() and np.isfinite(to_surface[4]).all()
+
+
+def _contact_surfaces_per_frame(vertices, joints, transl, faces, part_ids, codes, gap_std_m, focal, principal,
+                                wrist_joints, radius_m):
+    """`contact_surfaces`' slow twin: frame by frame, a 2D KD-tree per frame, side and surface, stable sorts."""
+    from scipy.spatial import cKDTree
+
+    def nearest(points, queries):
+        out = np.full(len(queries), np.inf)
+        ok_p, ok_q = np.isfinite(points).all(-1), np.isfinite(queries).all(-1)
+        if ok_p.any() and ok_q.any():
+            out[ok_q] = cKDTree(points[ok_p]).query(queries[ok_q])[0]
+        return out
+
+    n, hp, sp = len(vertices), dt.CONTACT_HAND_POINTS, dt.CONTACT_SURFACE_POINTS
+    out = dt.ContactSurfaces(np.full((n, 2, hp, 3), np.nan), np.full((n, 2, sp, 3), np.nan),
+                             np.zeros((n, 2), np.int64), np.full((n, 2), np.nan), radius_m,
+                             np.full((n, 2, sp, 3), np.nan))
+    normals = dt.vertex_normals(torch.from_numpy(vertices), faces).numpy()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        pixels = focal[:, None] * vertices[..., :2] / vertices[..., 2:] + principal[:, None]
+    for k, side in enumerate(ix.SIDES):
+        hand_ids = part_ids[f"{side}_hand"]
+        for code, part in {1: "head", 2: None, 3: "torso"}.items():
+            ids = part_ids[f"{ix.SIDES[1 - k]}_hand"] if part is None else part_ids[part]
+            for row in np.flatnonzero((codes[:, k] == code) & np.isfinite(gap_std_m[:, k])):
+                v, nrm = vertices[row], normals[row]
+                facing = np.ones(len(ids), bool) if part is None else (nrm[ids] * v[ids]).sum(-1) < 0
+                if not facing.any():
+                    continue
+                surf_ids = ids[facing]
+                to_hand = nearest(pixels[row][hand_ids], pixels[row][surf_ids])
+                to_surface = nearest(pixels[row][surf_ids], pixels[row][hand_ids])
+                near_s = surf_ids[np.argsort(to_hand, kind="stable")[:sp]]
+                near_h = hand_ids[np.argsort(to_surface, kind="stable")[:hp]]
+                anchor = joints[row, wrist_joints[1 - k]] if part is None else transl[row]
+                out.surface_points[row, k, :len(near_s)] = v[near_s] - anchor
+                out.surface_normals[row, k, :len(near_s)] = nrm[near_s]
+                out.hand_points[row, k, :len(near_h)] = v[near_h] - joints[row, wrist_joints[k]]
+                out.anchor[row, k] = dt.ANCHOR_ROOT if part is not None else dt.ANCHOR_OTHER_WRIST
+                out.gap_std_m[row, k] = gap_std_m[row, k]
+    return out
+
+
+def _contact_scene(seed, n=12):
+    """Random contact inputs: a closed mesh (a sphere per part: head, torso and two hands, jittered), seen from a
+    camera in front, each frame and side a random contact class; some vertices non-finite, one part small enough
+    that a surface has fewer vertices than a sample, a frame whose head faces away entirely, frames without a finite
+    right hand (every surface vertex equally far: ties)."""
+    from scipy.spatial import ConvexHull
+
+    rng = np.random.default_rng(seed)
+    sizes = {"head": 200, "torso": 500, "left_hand": 200, "right_hand": 60}
+    centres = {"head": (0.0, -0.5, 2.0), "torso": (0.0, 0.0, 2.2), "left_hand": (0.2, -0.1, 1.9),
+               "right_hand": (-0.2, -0.1, 1.9)}
+    vertices, faces, part_ids, start = [], [], {}, 0
+    for part, m in sizes.items():
+        unit = rng.normal(size=(m, 3))
+        unit /= np.linalg.norm(unit, axis=-1, keepdims=True)
+        f = ConvexHull(unit).simplices.copy()
+        nrm = np.cross(unit[f[:, 1]] - unit[f[:, 0]], unit[f[:, 2]] - unit[f[:, 0]])
+        flip = (nrm * unit[f].mean(1)).sum(-1) < 0
+        f[flip] = f[flip][:, ::-1]
+        vertices.append(0.1 * unit)
+        faces.append(f + start)
+        part_ids[part] = np.arange(start, start + m)
+        start += m
+    base, faces = np.concatenate(vertices), np.concatenate(faces)
+    offsets = np.concatenate([np.repeat(np.asarray(centres[p])[None], m, 0) for p, m in sizes.items()])
+    verts = base[None] + offsets[None] + rng.normal(0, 0.05, (n, 1, 3)) + rng.normal(0, 0.002, (n, len(base), 3))
+    verts[2, part_ids["head"]] = 0.0                                  # degenerate: no normal faces the camera
+    verts[3, part_ids["left_hand"][:5]] = np.nan
+    verts[4:6, part_ids["right_hand"]] = np.nan                    # no hand point to be near: the first facing
+    joints = rng.normal(0, 0.3, (n, 55, 3)) + np.array([0.0, 0.0, 2.0])
+    transl = rng.normal(0, 0.3, (n, 3))
+    codes = rng.integers(0, 4, (n, 2))
+    codes[4:6, 1] = (1, 3)
+    gap_std = np.where(rng.random((n, 2)) < 0.85, rng.uniform(0.005, 0.03, (n, 2)), np.nan)
+    gap_std[4:6, 1] = 0.01
+    focal = np.full((n, 2), 600.0) + rng.normal(0, 5, (n, 2))
+    principal = np.full((n, 2), 320.0) + rng.normal(0, 5, (n, 2))
+    return verts, joints, transl, faces, part_ids, codes, gap_std, focal, principal
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_contact_surfaces_pick_what_the_per_frame_twin_picks(seed):
+    """All contact frames at once pick the same samples, in the same order, as the frame-by-frame twin."""
+    args = _contact_scene(seed)
+    fast = dt.contact_surfaces(*args, (20, 21), 0.008)
+    slow = _contact_surfaces_per_frame(*args, (20, 21), 0.008)
+    for name in ("hand_points", "surface_points", "surface_normals", "anchor", "gap_std_m"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name), err_msg=name)
+    touched = np.isfinite(fast.surface_points).all(-1).any(-1)
+    assert touched.sum() >= 6 and (fast.anchor[touched] == dt.ANCHOR_OTHER_WRIST).any()
+    assert (np.isfinite(fast.surface_points).all(-1).sum(-1) == dt.CONTACT_SURFACE_POINTS).any()
+    assert (np.isfinite(fast.surface_points).all(-1).sum(-1)[touched] < dt.CONTACT_SURFACE_POINTS).any()
 
 
 def _hand_tables(points, width=100, height=80, score=0.9):
@@ -384,16 +491,17 @@ def test_penetration_samples_are_the_parts_within_reach_of_the_hand(body_model):
     PENETRATION_REACH_M of them (offsets from the root), with the mesh's unit normals."""
     from tamaththul3d.kinematics.skeleton import R_SHOULDER
     from tamaththul3d.kinematics.surface import part_vertex_ids
-    from tamaththul3d.operators.depth import penetration_surfaces
+    from tamaththul3d.operators.depth import surface_samples
 
     n = 2
     params = {"global_orient": np.zeros((n, 3)), "body_pose": np.zeros((n, 63)), "betas": np.zeros((n, 10)),
               "transl": np.tile([0.0, 0.2, 2.5], (n, 1))}
     vertices, joints = (a.numpy() for a in body_model.mesh_forward(params, dtype=torch.float64))
-    assert penetration_surfaces(body_model, params, joints, 0.008) is None
+    assert surface_samples(body_model, params, joints, None, None, None, 0.008, 2.0) == (None, None)
     params["body_pose"][1, 3 * (R_SHOULDER - 1) + 2] = 1.65                          # the right arm down
     vertices, joints = (a.numpy() for a in body_model.mesh_forward(params, dtype=torch.float64))
-    samples = penetration_surfaces(body_model, params, joints, 0.008)
+    contact, samples = surface_samples(body_model, params, joints, None, None, None, 0.008, 2.0)
+    assert contact is None
     assert samples is not None
     hand = samples.hand_points[1, 1][np.isfinite(samples.hand_points[1, 1]).all(-1)] + joints[1, R_WRIST]
     surface = samples.surface_points[1, 1][np.isfinite(samples.surface_points[1, 1]).all(-1)]
@@ -409,3 +517,41 @@ def test_penetration_samples_are_the_parts_within_reach_of_the_hand(body_model):
     normals = samples.surface_normals[1, 1][:len(surface)]
     np.testing.assert_allclose(np.linalg.norm(normals, axis=-1), 1.0, atol=1e-9)
     assert not np.isfinite(samples.hand_points[1, 0]).any() and not np.isfinite(samples.hand_points[0]).any()
+
+
+def test_the_contact_samples_of_the_shared_posing_are_those_of_the_full_mesh(body_model):
+    """The contact samples from the parts' mesh patch, posed once with the non-penetration samples
+    (`surface_samples`), against the full mesh's (smplx's forward) through the per-frame twin: the same vertices
+    in the same order (to the float32 rounding of the model arrays in smplx, < 1e-6 m)."""
+    from tamaththul3d.kinematics.skeleton import L_WRIST, R_SHOULDER
+    from tamaththul3d.kinematics.surface import part_vertex_ids
+    from tamaththul3d.operators.depth import surface_samples
+
+    rng = np.random.default_rng(4)
+    n = 4
+    params = {"global_orient": np.tile([np.pi, 0.0, 0.0], (n, 1)) + rng.normal(0, 0.1, (n, 3)),
+              "body_pose": rng.normal(0, 0.2, (n, 63)), "betas": rng.normal(0, 1, (n, 10)),
+              "left_hand_pose": rng.normal(0, 0.3, (n, 45)), "right_hand_pose": rng.normal(0, 0.3, (n, 45)),
+              "jaw_pose": rng.normal(0, 0.1, (n, 3)), "leye_pose": rng.normal(0, 0.2, (n, 3)),
+              "reye_pose": rng.normal(0, 0.2, (n, 3)), "expression": rng.normal(0, 1, (n, 10)),
+              "transl": np.tile([0.0, 0.2, 2.5], (n, 1))}
+    params["body_pose"][:, 3 * (R_SHOULDER - 1) + 2] = 1.65                          # the right arm down
+    contact = {"left": ["face", "none", "hand", "body"], "right": ["body", "face", "none", "hand"]}
+    hand_depth = pa.table({f"{s}_hand_contact": contact[s] for s in ix.SIDES}
+                          | {f"{s}_contact_gap_std_m": np.full(n, 0.01) for s in ix.SIDES})
+    focal, principal = np.full((n, 2), 600.0), np.full((n, 2), 320.0)
+    vertices, joints = (a.numpy() for a in body_model.mesh_forward(params, dtype=torch.float64))
+    shared, _ = surface_samples(body_model, params, joints, hand_depth, focal, principal, 0.008, 2.0)
+    codes = dt.contact_codes(hand_depth)
+    gap_std = np.full((n, 2), 0.01)
+    full = _contact_surfaces_per_frame(vertices, joints, params["transl"], np.asarray(body_model.faces),
+                                       part_vertex_ids(body_model), codes, gap_std, focal, principal,
+                                       (L_WRIST, R_WRIST), 0.008)
+    for name in ("hand_points", "surface_points", "surface_normals"):
+        a, b = getattr(shared, name), getattr(full, name)
+        np.testing.assert_array_equal(np.isfinite(a), np.isfinite(b), err_msg=name)
+        np.testing.assert_allclose(a, b, atol=1e-5 if name == "surface_normals" else 1e-6, err_msg=name)
+    np.testing.assert_array_equal(shared.anchor, full.anchor)
+    np.testing.assert_array_equal(shared.gap_std_m, full.gap_std_m)
+    np.testing.assert_allclose(shared.tolerance_m, 2.0 * full.gap_std_m + 0.008)
+    assert np.isfinite(shared.surface_points).all(-1).any(-1).sum() == 6

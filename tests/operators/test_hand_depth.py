@@ -380,7 +380,8 @@ def test_depth_operator_disabled_writes_nan_and_none(synthetic_depth_run):
 def test_torso_patch_poses_as_the_full_mesh(body_model):
     """The depth operator's torso patch (its vertices alone through smplx's skinning) against the full-mesh forward
     (the slow twin): the same vertices, joints and vertex normals for random poses, shapes and expressions."""
-    from tamaththul3d.operators.depth import mesh_patch, patch_forward, torso_vertex_ids, vertex_normals
+    from tamaththul3d.kinematics.mesh_patch import mesh_patch, patch_forward
+    from tamaththul3d.operators.depth import torso_vertex_ids, vertex_normals
     rng = np.random.default_rng(3)
     n = 6
     params = {"global_orient": rng.normal(0, 0.5, (n, 3)), "body_pose": rng.normal(0, 0.3, (n, 21, 3)),
