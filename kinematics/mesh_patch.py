@@ -73,36 +73,63 @@ def mesh_patch(body_model: Any, part_ids: np.ndarray) -> MeshPatch:
 def patch_forward(body_model: Any, patch: MeshPatch, params: dict[str, np.ndarray],
                   ) -> tuple[torch.Tensor, torch.Tensor]:
     """(vertices (N, P, 3) of patch.vertex_ids, joints (N, 55, 3)) m, float64, in the frame of params' transl
-    (camera frame for the tables): the body model's mesh forward (smplx's linear blend skinning, `smplx.lbs.lbs`,
-    as `BodyModel.mesh_forward` runs it) on the patch alone.
+    (camera frame for the tables): the body model's mesh forward (smplx's linear blend skinning, as
+    `BodyModel.mesh_forward` runs it through `smplx.lbs.lbs`) on the patch alone (`skin`).
 
     params: SMPL-X parameters in the table layout with N rows (axis-angle radians, m): global_orient (N, 3),
     body_pose (N, 21, 3) or (N, 63), betas (N, B), transl (N, 3), and optionally expression (N, E), jaw_pose,
     leye_pose, reye_pose (N, 3) and the hand poses (N, 15, 3) or (N, 45) in the stored convention (relative to
     the mean hand); a pose left out is 0, as in `BodyModel.mesh_forward`."""
-    from smplx.lbs import lbs
-
     t = {k: torch.from_numpy(np.asarray(v, np.float64).reshape(len(v), int(np.prod(np.shape(v)[1:]))))
          for k, v in params.items()}
     pose = body_model.full_pose_rotvecs(t["global_orient"], t["body_pose"], t.get("jaw_pose"),
                                         t.get("left_hand_pose"), t.get("right_hand_pose"), t.get("leye_pose"),
-                                        t.get("reye_pose")).flatten(1)
+                                        t.get("reye_pose"))
     expression = t.get("expression", torch.zeros((len(pose), 0), dtype=torch.float64))
     nb, ne = t["betas"].shape[1], expression.shape[1]
-    shapedirs = torch.cat([patch.shapedirs[..., :nb], patch.exprdirs[..., :ne]], -1)
+    # (P 3, L): the shape and expression directions of the coefficients given, one row per vertex coordinate.
+    directions = torch.cat([patch.shapedirs[..., :nb], patch.exprdirs[..., :ne]], -1).flatten(0, 1)
     components = torch.cat([t["betas"], expression], -1)
     parents = torch.from_numpy(np.array(body_model.parents, np.int64))
     vertices, joints = [], []
     for a in range(0, len(pose), PATCH_CHUNK_FRAMES):  # chunks of frames bound the memory, not a loop per frame
         b = slice(a, a + PATCH_CHUNK_FRAMES)
-        v, j = lbs(components[b], pose[b], patch.v_template, shapedirs, patch.posedirs, patch.J_regressor, parents,
-                   patch.lbs_weights)
+        v, j = skin(patch, components[b], directions, pose[b], parents)
         vertices.append(v + t["transl"][b, None])
         joints.append(j + t["transl"][b, None])
     if not vertices:
         return (torch.zeros((0, len(patch.vertex_ids), 3), dtype=torch.float64),
                 torch.zeros((0, len(body_model.parents), 3), dtype=torch.float64))
     return torch.cat(vertices), torch.cat(joints)
+
+
+def skin(patch: MeshPatch, components: torch.Tensor, directions: torch.Tensor, pose_rotvecs: torch.Tensor,
+         parents: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(vertices (N, P, 3), joints (N, 55, 3)) m model frame (no transl): `smplx.lbs.lbs` on the patch's arrays,
+    with smplx's own rotations, pose feature and kinematic chain, and each product over all N frames as one
+    matrix product (smplx multiplies the skinning weights frame by frame).
+
+    components (N, L) the shape and expression coefficients, directions (P 3, L) m per unit coefficient (the
+    patch's shapedirs and exprdirs of those coefficients, flattened over the vertex coordinates), pose_rotvecs
+    (N, 55, 3) radians the local joint rotations, parents (55,) int64."""
+    from smplx.lbs import batch_rigid_transform, batch_rodrigues
+
+    n, p = len(components), len(patch.v_template)
+    # v_shaped[n, p, c] = v_template[p, c] + sum_l components[n, l] * directions[p c, l]
+    v_shaped = patch.v_template + (components @ directions.T).view(n, p, 3)
+    # rest_joints[n, j, c] = sum_p J_regressor[j, p] * v_shaped[n, p, c]
+    rest_joints = torch.einsum("jp,npc->njc", patch.J_regressor, v_shaped)
+    rotmats = batch_rodrigues(pose_rotvecs.reshape(-1, 3)).view(n, -1, 3, 3)
+    pose_feature = (rotmats[:, 1:] - torch.eye(3, dtype=rotmats.dtype)).view(n, -1)
+    v_posed = v_shaped + (pose_feature @ patch.posedirs).view(n, p, 3)
+    posed_joints, transforms = batch_rigid_transform(rotmats, rest_joints, parents, dtype=rotmats.dtype)
+    # skinning[p, n, r, c] = sum_j lbs_weights[p, j] * transforms[n, j, r, c] (rows r < 3 of the 4 x 4)
+    joint_count = transforms.shape[1]
+    rows = transforms[:, :, :3].permute(1, 0, 2, 3).reshape(joint_count, n * 12)
+    skinning = (patch.lbs_weights @ rows).view(p, n, 3, 4)                                  # (P, N, 3, 4)
+    # vertices[p, n, r] = sum_c skinning[p, n, r, c] * v_posed[n, p, c] + skinning[p, n, r, 3]
+    vertices = torch.einsum("pnrc,pnc->pnr", skinning[..., :3], v_posed.transpose(0, 1)) + skinning[..., 3]
+    return vertices.transpose(0, 1).contiguous(), posed_joints
 
 
 @dataclass(frozen=True)

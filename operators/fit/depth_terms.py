@@ -357,8 +357,11 @@ def nearest_in_image(hand_px: np.ndarray, surface_px: np.ndarray, surface_on: np
         return np.concatenate([px[ok], np.broadcast_to(plane[:, None], ok.shape)[ok][:, None]], -1)
 
     hand_points, surface_points = lifted(hand_px, hand_ok), lifted(surface_px, surface_ok)
-    to_hand[surface_ok] = cKDTree(hand_points).query(surface_points, distance_upper_bound=spacing / 2)[0]
-    to_surface[hand_ok] = cKDTree(surface_points).query(hand_points, distance_upper_bound=spacing / 2)[0]
+    # Sliding-midpoint trees (not median-balanced): the frames' planes split first, each frame's points then as in
+    # a 2D tree of its own.
+    tree = lambda points: cKDTree(points, balanced_tree=False)  # noqa: E731
+    to_hand[surface_ok] = tree(hand_points).query(surface_points, distance_upper_bound=spacing / 2)[0]
+    to_surface[hand_ok] = tree(surface_points).query(hand_points, distance_upper_bound=spacing / 2)[0]
     return to_hand, to_surface
 
 
