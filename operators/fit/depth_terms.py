@@ -268,9 +268,10 @@ CONTACT_HAND_POINTS = 64
 CONTACT_SURFACE_POINTS = 128
 
 
-#: The surface each contact class (`CONTACT_CLASSES`: 1 face, 2 hand, 3 body) touches: a part of
+#: The surface each contact class touches, by its index into `CONTACT_CLASSES`: a part of
 #: `kinematics.surface.PART_JOINTS`, or None for the other hand.
-CONTACT_PARTS = {1: "head", 2: None, 3: "torso"}
+CONTACT_PARTS = {CONTACT_CLASSES.index("face"): "head", CONTACT_CLASSES.index("hand"): None,
+                 CONTACT_CLASSES.index("body"): "torso"}
 
 
 def contact_surfaces(vertices: np.ndarray, joints: np.ndarray, transl: np.ndarray, faces: np.ndarray,
