@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field, fields, replace
-from typing import Literal, Sequence
+from typing import Callable, Literal, Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -144,8 +144,14 @@ ARM_RANGES = np.array([
     [-0.55, 0.55],             # wrist flexion/extension
     [-0.25, 0.25],             # wrist deviation
 ])
-#: Arm parameters of the rest between sentences: hands low, in front of the belly.
-REST_ARM = np.array([1.22, 0.42, 0.55, 1.35, 0.0, 0.1, 0.0])
+#: Arm parameters of the rest between sentences: hands low, in front of the belly, apart. Chosen on the stand-in
+#: mesh so that neither hand touches the belly or the other hand for any of 200 signers (`make_signer`, seeds
+#: 0-39): with the internal rotation at 0.55 and the arm at 1.22 the rest hands lay up to 15 mm inside them.
+REST_ARM = np.array([1.10, 0.42, 0.25, 1.35, 0.0, 0.1, 0.0])
+#: (elevation, forward, internal, elbow flexion) of the passive arm of a "base" two-handed sign: the hand held in
+#: front of the chest for the other to act on. Chosen as REST_ARM was, on 100 signers with any forearm twist in
+#: +-0.6 rad: at (1.0, 0.55, 0.6, 1.7) the base hand lay up to 35 mm inside the chest, here nowhere.
+BASE_HAND_ARM = (1.0, 0.55, 0.4, 1.5)
 #: Amplitude of the per-sign repeated movement, per arm parameter (radians); the key poses are drawn at least this
 #: far inside ARM_RANGES so that key pose + movement + tremor never leaves the range.
 SIGN_MOVEMENT_AMPLITUDE = np.array([0.08, 0.08, 0.10, 0.12, 0.20, 0.20, 0.05])
@@ -318,7 +324,7 @@ def make_lexicon(seed: int, num_signs: int = 48) -> tuple[Sign, ...]:
         if kind == "symmetric":
             passive = start.copy()
         elif kind == "base":
-            passive = np.array([1.0, 0.55, 0.6, 1.7, rng.uniform(-0.6, 0.6), 0.0, 0.0])
+            passive = np.array([*BASE_HAND_ARM, rng.uniform(-0.6, 0.6), 0.0, 0.0])
         else:
             passive = REST_ARM + rng.normal(0.0, 0.04, 7)
         dom_shape = int(rng.integers(len(_SHAPE_NAMES)))
@@ -507,9 +513,10 @@ def _arm_local_rotations(params: np.ndarray, wrist_twist_share: float = 0.0,
     return shoulder, elbow, wrist
 
 
-def _segment_motion(rng: np.random.Generator, times: np.ndarray, signer: Signer,
-                    lexicon: Sequence[Sign]) -> dict[str, np.ndarray]:
-    """All pose arrays of one segment (one signer), times (T,) in seconds from the segment start."""
+def _segment_motion(rng: np.random.Generator, times: np.ndarray, signer: Signer, lexicon: Sequence[Sign],
+                    body_model=None, fps: float = 30.0) -> dict[str, np.ndarray]:
+    """All pose arrays of one segment (one signer), times (T,) in seconds from the segment start; with a
+    body_model, its arms turned so that the hands stay out of the body on that model's mesh (`_keep_hands_out`)."""
     n = times.size
     tl = _build_timeline(rng, float(times[-1]) + 1e-6, signer, lexicon)
     key_times = np.asarray(tl.key_times)
@@ -569,10 +576,53 @@ def _segment_motion(rng: np.random.Generator, times: np.ndarray, signer: Signer,
     # Signed twist about each side's own rest forearm axis: the right elbow turns by +twist about -x; mirroring
     # keeps a rotvec's x component, so the left elbow turns by +twist about -x too, i.e. -twist about its axis +x.
     forearm_twist = np.stack([-arms[:, 0, 4], arms[:, 1, 4]], axis=1)
-    return dict(global_orient=global_orient, body_pose=body_pose.reshape(n, 63),
-                left_hand_pose=_mirror_rotvecs(hands[:, 0].reshape(n, 15, 3)).reshape(n, 45),
-                right_hand_pose=hands[:, 1].copy(), jaw_pose=jaw_pose, betas=np.tile(signer.betas, (n, 1)),
-                expression=expression, transl=transl, sign_ids=sign_ids, forearm_twist_rad=forearm_twist)
+    out = dict(global_orient=global_orient, body_pose=body_pose.reshape(n, 63),
+               left_hand_pose=_mirror_rotvecs(hands[:, 0].reshape(n, 15, 3)).reshape(n, 45),
+               right_hand_pose=hands[:, 1].copy(), jaw_pose=jaw_pose, betas=np.tile(signer.betas, (n, 1)),
+               expression=expression, transl=transl, sign_ids=sign_ids, forearm_twist_rad=forearm_twist)
+    if body_model is not None:
+        out["body_pose"] = _keep_hands_out(out, arms, signer.wrist_twist_share, body_model, fps)
+    return out
+
+
+def _arm_rotmats(wrist_twist_share: float) -> Callable[[np.ndarray, int], tuple[np.ndarray, np.ndarray]]:
+    """The map (arm parameters (M, 7), side 0 left / 1 right) -> (shoulder, elbow) local rotation matrices
+    (M, 3, 3) of `_arm_local_rotations`, the left arm mirrored about the YZ plane (M R M, M = diag(-1, 1, 1), the
+    matrix form of `_mirror_rotvecs`)."""
+    mirror = np.diag([-1.0, 1.0, 1.0])
+
+    def rotmats(params: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
+        shoulder, elbow, _ = _arm_local_rotations(np.asarray(params, np.float64), wrist_twist_share)
+        pair = shoulder.as_matrix(), elbow.as_matrix()
+        return pair if side == 1 else tuple(mirror @ r @ mirror for r in pair)
+    return rotmats
+
+
+def _keep_hands_out(arrays: dict[str, np.ndarray], arms: np.ndarray, wrist_twist_share: float, body_model,
+                    fps: float) -> np.ndarray:
+    """(T, 63) body_pose of a segment whose shoulders and elbows are turned by `clearance.keep_hands_out` (the
+    hands kept out of the head, torso and other hand on body_model's mesh); the rows it leaves alone are the
+    input's, bit for bit. arrays: `_segment_motion`'s pose arrays; arms (T, 2, 7) their arm parameters."""
+    import torch
+
+    from .clearance import ARM_JOINTS, keep_hands_out
+
+    t = {k: torch.from_numpy(np.asarray(arrays[k], np.float64)) for k in
+         ("global_orient", "body_pose", "jaw_pose", "left_hand_pose", "right_hand_pose")}
+    rel = body_model.full_pose_rotmats(t["global_orient"], t["body_pose"], t["jaw_pose"], t["left_hand_pose"],
+                                       t["right_hand_pose"]).numpy()
+    turned = keep_hands_out(rel, arms, _arm_rotmats(wrist_twist_share), arrays["betas"], arrays["expression"],
+                            body_model, fps)
+    body_pose = arrays["body_pose"].reshape(len(arms), 21, 3).copy()
+    for side, joints in enumerate(ARM_JOINTS):
+        rows = np.flatnonzero((turned[:, side] != arms[:, side]).any(-1))
+        if not len(rows):
+            continue
+        shoulder, elbow, _ = _arm_local_rotations(turned[rows, side], wrist_twist_share)
+        for joint, rotation in zip(joints, (shoulder, elbow)):
+            rv = rotation.as_rotvec()
+            body_pose[rows, joint - 1] = _mirror_rotvecs(rv) if side == 0 else rv
+    return body_pose.reshape(len(arms), 63)
 
 
 def _segment_lengths(rng: np.random.Generator, num_frames: int, cuts: int, min_frames: int) -> np.ndarray:
@@ -588,7 +638,7 @@ def _segment_lengths(rng: np.random.Generator, num_frames: int, cuts: int, min_f
 def generate_sequence(seed: int, num_frames: int, fps: float = 30.0, *, signer: Signer | int | None = None,
                       cuts: int = 0, image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE,
                       lexicon: Sequence[Sign] | None = None, cut_signers: Sequence[Signer] | None = None,
-                      video_id: str | None = None) -> SyntheticSequence:
+                      video_id: str | None = None, body_model=None, clearance: bool = True) -> SyntheticSequence:
     """A seeded synthetic signing video of `num_frames` frames at `fps`.
 
     seed: drives the motion (sentences, timings, sway) and, unless given, the signer and the lexicon.
@@ -597,6 +647,9 @@ def generate_sequence(seed: int, num_frames: int, fps: float = 30.0, *, signer: 
     signer ids of the population of `seed`), each from its own position, with its motion restarting.
     image_size: (width, height) px of the nominal camera. lexicon: the signs (default `make_lexicon(seed)`).
     video_id: the id the tables will carry (default f"synthetic-{seed}"); it also keys the motion's random stream.
+    clearance: keep the hands out of the head, torso and other hand (synthetic/clearance.py) on the mesh of
+    body_model (a kinematics.body_model.BodyModel; default `load_body_model_or_standin()`, the model every
+    benchmark and synthetic backend poses with unless told otherwise); false: the arms as drawn.
     Same arguments -> identical arrays.
     """
     if num_frames < 1:
@@ -617,6 +670,9 @@ def generate_sequence(seed: int, num_frames: int, fps: float = 30.0, *, signer: 
     if len(cut_signers) != cuts:
         raise ValueError(f"{cuts} cut(s) need {cuts} cut_signers, got {len(cut_signers)}")
     signers = (first, *cut_signers)
+    if clearance and body_model is None:
+        from tamaththul3d.kinematics.body_model import load_body_model_or_standin
+        body_model = load_body_model_or_standin()
 
     rng = rng_for(seed, "sequence", video_id)
     # A segment lasts at least a second: a signer change is a scene, not a glitch (and the smoother needs frames).
@@ -624,7 +680,8 @@ def generate_sequence(seed: int, num_frames: int, fps: float = 30.0, *, signer: 
     parts, segment_ids, signer_ids = [], [], []
     for k, (length, who) in enumerate(zip(lengths, signers)):
         seg_rng = rng_for(seed, "sequence", video_id, "segment", k)
-        parts.append(_segment_motion(seg_rng, np.arange(length) / fps, who, lexicon))
+        parts.append(_segment_motion(seg_rng, np.arange(length) / fps, who, lexicon,
+                                     body_model if clearance else None, fps))
         segment_ids.append(np.full(length, k, dtype=np.int32))
         signer_ids.append(np.full(length, who.signer_id, dtype=np.int32))
     arrays = {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
@@ -676,12 +733,13 @@ def corpus_video_ids(seed: int, num_videos: int) -> list[str]:
 
 
 def corpus_video(seed: int, video_id: str, settings: CorpusSettings = CorpusSettings(),
-                 num_frames: int | None = None) -> SyntheticSequence:
+                 num_frames: int | None = None, body_model=None) -> SyntheticSequence:
     """The video `video_id` of corpus `seed`: its length, signer(s), cut and motion depend on (seed, video_id,
     settings) only, so any worker regenerates it alone. Any string works as a video id.
 
     num_frames: overrides the length drawn from settings.frames_per_video (a frame source that declares its
     length, e.g. a synthetic:// URI); every other draw stays the same.
+    body_model: the mesh the hands are kept out of (`generate_sequence`; default the process's default model).
     """
     rng = rng_for(seed, "corpus-video", video_id)
     lo, hi = settings.frames_per_video
@@ -704,13 +762,13 @@ def corpus_video(seed: int, video_id: str, settings: CorpusSettings = CorpusSett
                         for sign in lexicon)
     return generate_sequence(motion_seed, num_frames, settings.fps, signer=signers[0], cuts=cut,
                              cut_signers=signers[1:], image_size=settings.image_size,
-                             lexicon=lexicon, video_id=video_id)
+                             lexicon=lexicon, video_id=video_id, body_model=body_model)
 
 
 def generate_corpus(seed: int, num_videos: int, frames_per_video: tuple[int, int] = (90, 150), *,
                     num_signers: int = 5, cut_probability: float = 0.2, fps: float = 30.0,
                     image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE, wrist_range_scale: float = 1.0,
-                    ) -> list[tuple[str, SyntheticSequence]]:
+                    body_model=None) -> list[tuple[str, SyntheticSequence]]:
     """`num_videos` videos of corpus `seed`: signers from a shared population, sentences from a shared lexicon.
 
     Video i is `corpus_video(seed, corpus_video_ids(seed, n)[i], settings)`, independent of `num_videos`.
@@ -719,7 +777,8 @@ def generate_corpus(seed: int, num_videos: int, frames_per_video: tuple[int, int
         raise ValueError(f"num_videos must be >= 0, got {num_videos}")
     settings = CorpusSettings(tuple(frames_per_video), num_signers, cut_probability, fps, tuple(image_size),
                               wrist_range_scale)
-    return [(vid, corpus_video(seed, vid, settings)) for vid in corpus_video_ids(seed, num_videos)]
+    return [(vid, corpus_video(seed, vid, settings, body_model=body_model))
+            for vid in corpus_video_ids(seed, num_videos)]
 
 
 def corpus_settings(config: "SyntheticConfig", *, fps: float = 30.0,
@@ -745,9 +804,17 @@ CONTACT_KINDS = ("face", "hand")
 CONTACT_ARM_JOINTS = (R_COLLAR, R_SHOULDER, R_ELBOW)
 #: Frames over which the reach blends in before the contact span and out after it (minimum jerk).
 CONTACT_RAMP_FRAMES = 10
-#: How far off the target surface, along its normal, the fingertip vertex is aimed (metres): the fingertip vertex
-#: is the finger's end, and its pad reaches a few mm further round; this keeps the truth's penetration small.
+#: Where the aim starts: the fingertip vertex this far off the target vertex, along its normal (metres): the
+#: fingertip vertex is the finger's end, and its pad reaches a few mm further round.
 CONTACT_STANDOFF_M = 0.006
+#: Rounds of aim -> measure the whole hand -> move the aim point: each round moves each frame's aim point along
+#: the target's normal by the hand's smallest signed distance to the target part, so the deepest (or nearest)
+#: hand vertex ends on that surface; the rounds stop early where every contact frame is within
+#: CONTACT_GAP_TOLERANCE_M (a bound on the cost: the synthetic scenes' median gap is within 1.5 mm after four).
+CONTACT_AIM_ROUNDS = 4
+#: |smallest hand-to-target signed distance| (m) accepted on a contact frame: the ground truth's tolerance for
+#: penetration (synthetic/clearance.py), so a contact touches and does not go in.
+CONTACT_GAP_TOLERANCE_M = 0.002
 
 
 def contact_vertices(body_model) -> dict[str, int]:
@@ -769,10 +836,11 @@ def contact_vertices(body_model) -> dict[str, int]:
             "palm": int(palm[np.argmin(np.linalg.norm(v[palm] - palm_point, axis=-1))])}
 
 
-def _rigid_vertex_frame(body_model, betas, rest_joints, vertex: int, standoff_m: float = 0.0):
+def _rigid_vertex_frame(body_model, betas, rest_joints, vertex: int, standoff_m=0.0):
     """(main skinning joint j, (T, 3) the vertex's rest offset from joint j for the frames' betas, plus standoff_m
-    along its rest normal): a vertex moved rigidly with joint j is glob_j @ offset + joint_j (no pose blend
-    shapes), what `contact_sequence` aims with. betas (T, B), rest_joints (T, 55, 3) torch float64."""
+    (a scalar or (T,) per frame) along its rest normal): a vertex moved rigidly with joint j is
+    glob_j @ offset + joint_j (no pose blend shapes), what `contact_sequence` aims with. betas (T, B),
+    rest_joints (T, 55, 3) torch float64."""
     import torch
 
     from tamaththul3d.kinematics.surface import vertex_normals
@@ -781,21 +849,50 @@ def _rigid_vertex_frame(body_model, betas, rest_joints, vertex: int, standoff_m:
     dirs = torch.from_numpy(np.array(body_model.shapedirs[vertex], np.float64)[:, :betas.shape[-1]])
     rest = torch.from_numpy(np.array(body_model.v_template[vertex], np.float64)) + betas @ dirs.T
     normal = vertex_normals(torch.from_numpy(np.array(body_model.v_template, np.float64)), body_model.faces)[vertex]
-    return j, rest - rest_joints[:, j] + standoff_m * normal
+    standoff = torch.as_tensor(np.asarray(standoff_m, np.float64)).reshape(-1, 1)
+    return j, rest - rest_joints[:, j] + standoff * normal
+
+
+def _contact_gap(body_model, kind: str, rel_rotmats: np.ndarray, betas: np.ndarray, expression: np.ndarray,
+                 ) -> np.ndarray:
+    """(T,) m: the smallest signed distance of the right hand's vertices to the contact's part (the head for
+    "face", the left hand for "hand"; negative inside), posed with local rotations rel_rotmats (T, 55, 3, 3),
+    betas (T, B), expression (T, E): the rule of the contact metrics (synthetic/clearance.py `hand_depths`).
+    The torso is not in it: with it, the aim point moved along the chin's normal does not take the palm out of
+    the neck below the chin, and the fingers left the chin (median 45 mm on one scene)."""
+    from .clearance import CANDIDATE_GAP_M, PARTS, clearance_mesh, hand_depths, pose_clearance_mesh
+
+    mesh = clearance_mesh(body_model)
+    vertices, _ = pose_clearance_mesh(mesh, body_model, rel_rotmats, betas, expression)
+    gaps = hand_depths(mesh, vertices)
+    part = PARTS.index("head" if kind == "face" else "other_hand")
+    gap = gaps.distance[:, 1, :, part].min(-1)
+    # A hand beyond the measure's reach (CANDIDATE_GAP_M) from its target: the aim point moves by that reach.
+    return np.where(np.isfinite(gap), gap, CANDIDATE_GAP_M)
+
+
+#: Height (m) of the head joint above the pelvis joint on the stand-in (a 1.70 m adult): where a near signer's
+#: pelvis is placed below the optical axis so that the face is in the middle of the image.
+HEAD_ABOVE_PELVIS_M = 0.6
 
 
 def contact_sequence(seed: int, body_model, kind: str = "face", num_frames: int = 90, fps: float = 30.0,
-                     contact_span: tuple[int, int] = (35, 65), iterations: int = 100) -> SyntheticSequence:
+                     contact_span: tuple[int, int] = (35, 65), iterations: int = 100,
+                     signer_depth_m: float | None = None) -> SyntheticSequence:
     """A synthetic video (`generate_sequence(seed, num_frames, fps)`, no cuts) whose right index fingertip touches
     the chin (kind "face") or the left palm (kind "hand") on the frames of `contact_span` (first, last), reaching
     there and back over CONTACT_RAMP_FRAMES frames.
 
     The reach turns the right collar, shoulder and elbow (`CONTACT_ARM_JOINTS`) by the smallest rotations (Adam,
-    `iterations` steps, a small ridge on the turn) that put the fingertip vertex on the target vertex
-    (`contact_vertices`; CONTACT_STANDOFF_M off its surface), both moved rigidly with their main joint; the full
-    mesh, with its blend shapes, can
-    differ by a few mm, which the ground truth's own contact distance shows. body_model: the model whose mesh
-    the contact is made on. Same arguments -> identical arrays.
+    `iterations` steps, a small ridge on the turn) that put the fingertip vertex on an aim point off the target
+    vertex (`contact_vertices`) along its normal, both moved rigidly with their main joint. The aim point starts
+    CONTACT_STANDOFF_M off and is then moved per frame until the whole hand touches (`CONTACT_AIM_ROUNDS`): its
+    smallest signed distance to the target part, on the posed mesh, within CONTACT_GAP_TOLERANCE_M of 0, so no
+    finger goes into the jaw or the palm. body_model: the model whose mesh the contact is made on.
+    signer_depth_m: place the signer (`make_signer(seed, 0)`) this far from the camera, face in the middle of
+    the image, as a selfie video frames it (default: where the population puts them, 2-3 m; the depth operator
+    decides contact only for hands within about 0.6 m, where apparent size resolves 10 cm of depth).
+    Same arguments -> identical arrays.
     """
     import torch
 
@@ -807,7 +904,11 @@ def contact_sequence(seed: int, body_model, kind: str = "face", num_frames: int 
     if not (CONTACT_RAMP_FRAMES <= first <= last < num_frames - CONTACT_RAMP_FRAMES):
         raise ValueError(f"contact_span {contact_span} must lie inside the {num_frames} frames with "
                          f"{CONTACT_RAMP_FRAMES} frames to spare at each end")
-    seq = generate_sequence(seed, num_frames, fps, video_id=f"synthetic-contact-{kind}-{seed}")
+    signer = make_signer(seed, 0)
+    if signer_depth_m is not None:
+        signer = replace(signer, pelvis_camera_m=np.array([0.0, HEAD_ABOVE_PELVIS_M, float(signer_depth_m)]))
+    seq = generate_sequence(seed, num_frames, fps, video_id=f"synthetic-contact-{kind}-{seed}",
+                            body_model=body_model, signer=signer)
     marks = contact_vertices(body_model)
     rows = np.arange(first, last + 1)
     t = lambda a: torch.as_tensor(np.asarray(a, np.float64)[rows])  # noqa: E731
@@ -818,19 +919,28 @@ def contact_sequence(seed: int, body_model, kind: str = "face", num_frames: int 
     arm = list(CONTACT_ARM_JOINTS)
     delta = torch.zeros(len(rows), len(arm), 3, dtype=torch.float64, requires_grad=True)
     tip_joint, tip_offset = _rigid_vertex_frame(body_model, betas, rest_joints, marks["fingertip"])
-    target_joint, target_offset = _rigid_vertex_frame(body_model, betas, rest_joints,
-                                                      marks["chin" if kind == "face" else "palm"], CONTACT_STANDOFF_M)
-    optimiser = torch.optim.Adam([delta], lr=0.04)
-    for _ in range(iterations):
-        rotmats = base.clone()
-        rotmats[:, arm] = base[:, arm] @ rotvec_to_rotmat(delta)
-        glob, joints = body_model.joints_forward(rotmats, rest_joints)
-        tip = torch.einsum("tij,tj->ti", glob[:, tip_joint], tip_offset) + joints[:, tip_joint]
-        target = torch.einsum("tij,tj->ti", glob[:, target_joint], target_offset) + joints[:, target_joint]
-        loss = ((tip - target) ** 2).sum() + 1e-4 * (delta ** 2).sum()
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
+    target = marks["chin" if kind == "face" else "palm"]
+    standoff = np.full(len(rows), CONTACT_STANDOFF_M)
+    for _ in range(CONTACT_AIM_ROUNDS):
+        target_joint, target_offset = _rigid_vertex_frame(body_model, betas, rest_joints, target, standoff)
+        optimiser = torch.optim.Adam([delta], lr=0.04)
+        for _ in range(iterations):
+            rotmats = base.clone()
+            rotmats[:, arm] = base[:, arm] @ rotvec_to_rotmat(delta)
+            glob, joints = body_model.joints_forward(rotmats, rest_joints)
+            tip = torch.einsum("tij,tj->ti", glob[:, tip_joint], tip_offset) + joints[:, tip_joint]
+            aim = torch.einsum("tij,tj->ti", glob[:, target_joint], target_offset) + joints[:, target_joint]
+            loss = ((tip - aim) ** 2).sum() + 1e-4 * (delta ** 2).sum()
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+        with torch.no_grad():
+            rotmats = base.clone()
+            rotmats[:, arm] = base[:, arm] @ rotvec_to_rotmat(delta)
+        gap = _contact_gap(body_model, kind, rotmats.numpy(), betas.numpy(), t(seq.expression).numpy())
+        if (np.abs(gap) <= CONTACT_GAP_TOLERANCE_M).all():
+            break
+        standoff = standoff - gap
     # Blend: the span's turns in full, ramped in and out with minimum jerk from the span's end frames.
     turns = np.zeros((num_frames, len(arm), 3))
     turns[rows] = delta.detach().numpy()

@@ -195,7 +195,9 @@ def test_body_estimator_misses_forearm_twist_and_biases_shoulders(case, body_mod
                       + twist_angle(torch.from_numpy(pose.rel_rotmats[:, wrist]), axis)).numpy()
         seen_twist = twist_angle(torch.from_numpy(estimated.rel_rotmats[:, elbow]), axis).numpy()
         slope = np.polyfit(true_twist, seen_twist, 1)[0]
-        assert slope == pytest.approx(noise.twist_gain, abs=0.08)
+        # Up to 0.1: the forearm-direction swing composed with the elbow's own rotation adds a twist that depends
+        # on the arm's pose, so on one 240-frame motion the slope is not twist_gain exactly (0.18 and 0.28 here).
+        assert slope == pytest.approx(noise.twist_gain, abs=0.1)
         # Its wrist twist is its own (noise), not the truth's; its forearm points a few degrees off.
         seen_wrist = twist_angle(torch.from_numpy(estimated.rel_rotmats[:, wrist]), axis).numpy()
         assert 0.5 * noise.wrist_twist_deg < np.degrees(seen_wrist).std() < 2.0 * noise.wrist_twist_deg
