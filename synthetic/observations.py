@@ -43,6 +43,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from tamaththul3d import schemas
+from tamaththul3d.schemas.faces import NUM_POINTS as FACE_MESH_POINTS
 from tamaththul3d.kinematics.rotations import project_perspective, rotmat_to_rotvec, rotvec_to_rotmat, twist_angle
 from tamaththul3d.kinematics.skeleton import (
     HEAD, L_ELBOW, L_EYE, L_HIP, L_SHOULDER, L_WRIST, LEFT_HAND_JOINTS, R_ELBOW, R_EYE, R_HIP, R_SHOULDER, R_WRIST,
@@ -54,7 +55,7 @@ from .motion import SyntheticSequence, rng_for
 __all__ = [
     "BodyNoise", "HandNoise", "KeypointNoise", "BODY_QUALITIES", "HANDS_METADATA", "PosedJoints", "observe",
     "ground_truth_table", "pose_parameters", "pose_ground_truth", "hand_keypoints_21", "mediapipe_points",
-    "resolve_body_noise", "MEDIAPIPE_LIKE_DEPTH", "depth_errors",
+    "resolve_body_noise", "MEDIAPIPE_LIKE_DEPTH", "depth_errors", "face_mesh_observation", "ibug_to_face_mesh",
 ]
 
 TABLES = ("keypoints", "detections", "body", "hands")
@@ -576,8 +577,10 @@ def observe(seq: SyntheticSequence, body_model, seed: int = 0, *,
             body_quality: Literal["good", "poor"] | float | BodyNoise = "good", hand_miss_rate: float = 0.05,
             hand_noise: HandNoise = HandNoise(), keypoint_noise: KeypointNoise = KeypointNoise(),
             hand_convention: Literal["flat", "mean_relative"] = "flat", left_hand_mirrored: bool = True,
-            ) -> dict[str, pa.Table]:
-    """The four estimator tables of `seq`: {"keypoints", "detections", "body", "hands"} -> pa.Table (validated).
+            faces: bool = False) -> dict[str, pa.Table]:
+    """The four estimator tables of `seq`: {"keypoints", "detections", "body", "hands"} -> pa.Table (validated),
+    and with `faces` a fifth, "faces" (Face-Mesh-like landmarks, `face_mesh_observation`). Off by default: a
+    pipeline given a faces table fits the face in align, which moves every later stage's figures.
 
     body_model: a kinematics.body_model.BodyModel (its hands_mean, rest joints and tree).
     seed: the observation noise stream (independent of the motion's seed).
@@ -604,7 +607,114 @@ def observe(seq: SyntheticSequence, body_model, seed: int = 0, *,
         "body": _body(seq, pose, body_model, rng_stream, body_noise),
         "hands": _hands(seq, pose, body_model, missing, rng_stream, hand_noise, hand_convention, left_hand_mirrored),
     }
+    if faces:
+        tables["faces"] = _faces_table(seq, face_mesh_observation(seq, pose, body_model, rng_stream("faces")))
     return {name: schemas.with_provenance(table, provenance) for name, table in tables.items()}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Face Mesh
+# ---------------------------------------------------------------------------------------------------------------
+
+#: Face Mesh jitter per coordinate, as a fraction of the face width (FACE_WIDTH_M at the head's depth): the
+#: synthetic face backend's figure (operators/backends/synthetic_face.py NOISE_REL), ~0.3 px for the synthetic
+#: signers' ~70 px faces; a modelling choice, not fitted to any clip.
+FACE_NOISE_REL = 0.004
+#: The face width (m) the jitter scales with: the canonical face's contour width (kinematics.face_landmarks).
+FACE_WIDTH_M = 0.14
+#: Face Mesh points of the face oval that no iBUG landmark gives (kinematics.face_landmarks.IBUG68_FROM_MEDIAPIPE):
+#: the forehead arc from the left contour top (iBUG 16, MediaPipe 356) over the forehead top (10) to the right
+#: one (iBUG 0, MediaPipe 127), in that order, and the chin points between two iBUG contour points.
+OVAL_FOREHEAD_ARC = (389, 251, 284, 332, 297, 338, 10, 109, 67, 103, 54, 21, 162)
+OVAL_CHIN_MIDPOINTS = {378: (379, 400), 377: (400, 152), 148: (152, 176), 149: (176, 150)}
+#: How far above the brows' midpoint the forehead top sits, in multiples of the brows-to-nose-tip vector: the
+#: canonical face's hairline point 10 lies about 0.6 of that distance above its brows.
+FOREHEAD_RISE = 0.6
+
+
+def ibug_to_face_mesh(ibug: np.ndarray) -> np.ndarray:
+    """(N, 68, D) iBUG points -> (N, 478, D) Face Mesh layout with `mediapipe_to_ibug68(out) == ibug`; NaN elsewhere
+    (a point shared by two iBUG landmarks is set so that both means come out right)."""
+    from tamaththul3d.kinematics.face_landmarks import IBUG68_PAIRS
+
+    out = np.full((ibug.shape[0], FACE_MESH_POINTS, ibug.shape[-1]), np.nan)
+    for i, (a, b) in enumerate(IBUG68_PAIRS):
+        if a == b:
+            out[:, a] = ibug[:, i]
+    for i, (a, b) in enumerate(IBUG68_PAIRS):  # pairs: fill the free point so that the mean is the iBUG point
+        if a == b:
+            continue
+        if np.isnan(out[0, a, 0]) and np.isnan(out[0, b, 0]):
+            out[:, a] = out[:, b] = ibug[:, i]
+        elif np.isnan(out[0, a, 0]):
+            out[:, a] = 2 * ibug[:, i] - out[:, b]
+        elif np.isnan(out[0, b, 0]):
+            out[:, b] = 2 * ibug[:, i] - out[:, a]
+    return out
+
+
+def _forehead_arc(local: np.ndarray) -> np.ndarray:
+    """(N, 13, 3) head-frame points of OVAL_FOREHEAD_ARC from the 68 iBUG points `local` (N, 68, 3): a half
+    ellipse from iBUG 16 over the forehead top (the brows' midpoint raised by FOREHEAD_RISE x brows - nose tip)
+    to iBUG 0, at evenly spaced angles."""
+    left, right = local[:, 16], local[:, 0]
+    centre = 0.5 * (left + right)
+    brows = local[:, 17:27].mean(1)
+    top = brows + FOREHEAD_RISE * (brows - local[:, 30])
+    angle = np.pi * np.arange(1, len(OVAL_FOREHEAD_ARC) + 1) / (len(OVAL_FOREHEAD_ARC) + 1)
+    return (centre[:, None] + np.cos(angle)[None, :, None] * (left - centre)[:, None]
+            + np.sin(angle)[None, :, None] * (top - centre)[:, None])
+
+
+def face_mesh_observation(seq: SyntheticSequence, pose: PosedJoints, body_model,
+                          rng: np.random.Generator) -> np.ndarray:
+    """(T, 478, 3) Face-Mesh-like landmarks of the ground truth's face, px (face_landmarks_3d's layout).
+
+    The body model's 68 iBUG landmarks (`kinematics.face_fit`: the truth's betas, expression, jaw and the head's
+    posed rotation and position; contour by the head's yaw), projected with the nominal PERSPECTIVE camera as
+    the other observations are, depth as MediaPipe gives it (focal / head depth x (z - z_head), px), plus
+    Gaussian jitter of FACE_NOISE_REL x the face width. They fill the 478-point layout at the points the iBUG
+    correspondence reads (`ibug_to_face_mesh`), the face oval is closed
+    (OVAL_FOREHEAD_ARC, OVAL_CHIN_MIDPOINTS: the contact tests read the whole oval), the iris centres sit at
+    the eye-corner midpoints (gaze straight ahead); every other point is NaN. Every frame has a face."""
+    from tamaththul3d.kinematics.face_fit import contour_view, face_landmarks_local, face_model_from_body_model
+
+    t = lambda a: torch.as_tensor(np.asarray(a, np.float64))  # noqa: E731
+    head_rot, head_pos = pose.glob_rotmats[:, HEAD], pose.joints[:, HEAD]
+    fm = face_model_from_body_model(body_model)
+    local = face_landmarks_local(fm, t(seq.betas), t(seq.expression), rotvec_to_rotmat(t(seq.jaw_pose)),
+                                 contour_view(t(head_rot))).numpy()                              # (T, 68, 3)
+    local = np.concatenate([local, _forehead_arc(local)], 1)
+    world = np.einsum("tij,tlj->tli", head_rot, local) + head_pos[:, None]                     # (T, 81, 3) camera
+    scale = seq.camera_focal_px.mean(-1) / head_pos[:, 2]                                      # (T,) px per m
+    px = np.concatenate([_project(world, seq), (scale[:, None] * (world[..., 2] - head_pos[:, None, 2]))[..., None]],
+                        -1)
+    px += rng.normal(0.0, 1.0, px.shape) * (FACE_NOISE_REL * FACE_WIDTH_M * scale)[:, None, None]
+    mesh = ibug_to_face_mesh(px[:, :68])
+    mesh[:, list(OVAL_FOREHEAD_ARC)] = px[:, 68:]
+    for point, (a, b) in OVAL_CHIN_MIDPOINTS.items():
+        mesh[:, point] = 0.5 * (mesh[:, a] + mesh[:, b])
+    for iris, corners in ((468, (36, 39)), (473, (42, 45))):
+        mesh[:, iris] = px[:, list(corners)].mean(axis=1)
+    return mesh
+
+
+def _faces_table(seq: SyntheticSequence, landmarks_3d: np.ndarray) -> pa.Table:
+    """The `faces` table of Face Mesh landmarks (T, 478, 3) px, every frame found: as the face operator writes it
+    (operators/face.py: score 1 where found, as MediaPipe's legacy Face Mesh gives none; the box of the 468 mesh
+    points), but the non-manual features NaN (the face operator computes them; no synthetic test reads them)."""
+    from tamaththul3d.schemas.faces import nmm_fields
+
+    n = seq.num_frames
+    box = np.concatenate([np.nanmin(landmarks_3d[:, :468, :2], 1), np.nanmax(landmarks_3d[:, :468, :2], 1)], -1)
+    nmm = {}
+    for f in nmm_fields():
+        size = f.type.list_size if pa.types.is_fixed_size_list(f.type) else None
+        nmm[f.name] = np.full((n, size) if size else n, np.nan, np.float32)
+    return schemas.build_table("faces", {
+        **_keys(seq), **_image_size(seq), "face_detected": np.ones(n, bool), "face_score": np.ones(n, np.float32),
+        "face_landmarks_2d": landmarks_3d[..., :2].astype(np.float32),
+        "face_landmarks_3d": landmarks_3d.astype(np.float32), "face_box": box.astype(np.float32), **nmm})
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -18,6 +18,8 @@ import numpy as np
 import torch
 
 from ..base import FrameBatch, ModelTimer, OperatorStats
+from tamaththul3d.synthetic.observations import ibug_to_face_mesh
+
 from .synthetic import SyntheticVideoError, SyntheticBackend
 
 if TYPE_CHECKING:
@@ -25,25 +27,8 @@ if TYPE_CHECKING:
 
 NUM_POINTS = 478
 NOISE_REL = 0.004
-
-
-def ibug_to_mesh_layout(ibug: np.ndarray) -> np.ndarray:
-    """(N, 68, D) iBUG points -> (N, 478, D) MediaPipe layout with `mediapipe_to_ibug68(out) == ibug`; NaN elsewhere."""
-    from tamaththul3d.kinematics.face_landmarks import IBUG68_PAIRS
-    out = np.full((ibug.shape[0], NUM_POINTS, ibug.shape[-1]), np.nan)
-    for i, (a, b) in enumerate(IBUG68_PAIRS):
-        if a == b:
-            out[:, a] = ibug[:, i]
-    for i, (a, b) in enumerate(IBUG68_PAIRS):  # pairs: fill the free point so that the mean is the iBUG point
-        if a == b:
-            continue
-        if np.isnan(out[0, a, 0]) and np.isnan(out[0, b, 0]):
-            out[:, a] = out[:, b] = ibug[:, i]
-        elif np.isnan(out[0, a, 0]):
-            out[:, a] = 2 * ibug[:, i] - out[:, b]
-        elif np.isnan(out[0, b, 0]):
-            out[:, b] = 2 * ibug[:, i] - out[:, a]
-    return out
+#: The iBUG -> Face Mesh layout, one source with the synthetic observations' faces table.
+ibug_to_mesh_layout = ibug_to_face_mesh
 
 
 class SyntheticFaceBackend(SyntheticBackend):

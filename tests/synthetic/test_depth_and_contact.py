@@ -10,7 +10,9 @@ from tamaththul3d import schemas
 from tamaththul3d.kinematics.surface import part_vertex_ids
 from tamaththul3d.operators.contact_metrics import surface_gaps, table_vertices
 from tamaththul3d.synthetic import generate_sequence
-from tamaththul3d.synthetic.motion import CONTACT_RAMP_FRAMES, contact_sequence, contact_vertices
+from tamaththul3d.synthetic.motion import (
+    CONTACT_GAP_TOLERANCE_M, CONTACT_RAMP_FRAMES, contact_sequence, contact_vertices,
+)
 from tamaththul3d.synthetic.observations import (
     MEDIAPIPE_LIKE_DEPTH, TORSO_PLANE_LANDMARKS, KeypointNoise, depth_errors, ground_truth_table, observe,
 )
@@ -76,7 +78,11 @@ def test_contact_scene_touches_on_its_span_and_keeps_the_rest_of_the_motion(body
     gaps = surface_gaps(table_vertices(gt, body_model, rows), np.asarray(body_model.faces), part_vertex_ids(body_model))
     gap_mm = 1000.0 * gaps["head" if kind == "face" else "hand"][:, 1]
     on = gap_mm[span[0]:span[1] + 1]
-    assert np.abs(np.median(on)) < 10.0, on                 # the surfaces meet (to the rigid aim's few mm)
+    # The surfaces meet: the whole hand is aimed, so its nearest vertex is near the target's surface, neither
+    # floating nor (as the fingertip aim alone left it) with the other fingers 11-16 mm in the jaw or palm. The
+    # aim's rounds end within a few tolerances of 0 on a short scene (2.3 mm median on this one).
+    assert np.abs(np.median(on)) <= 2.5 * 1000.0 * CONTACT_GAP_TOLERANCE_M, on
+    assert np.percentile(-on, 90) < 10.0, on                 # the deepest frames: within a finger's radius
     if kind == "face":                                      # (the base motion's hands may meet at rest)
         base_gaps = surface_gaps(table_vertices(ground_truth_table(base, body_model), body_model, rows),
                                  np.asarray(body_model.faces), part_vertex_ids(body_model))
@@ -90,3 +96,52 @@ def test_contact_vertices_lie_on_their_parts(body_model):
     parts = part_vertex_ids(body_model)
     assert marks["fingertip"] in parts["right_hand"] and marks["palm"] in parts["left_hand"]
     assert marks["chin"] in parts["head"]
+
+
+def _operators(body_model):
+    from tamaththul3d.operators import align, depth
+    from tamaththul3d.workflow.config import Config
+
+    config = Config()
+    ops = {"align": align.AlignOperator.from_run_config(config), "depth": depth.DepthOperator.from_run_config(config)}
+    for op in ops.values():
+        op._heavy_body_model, op._heavy_vposer, op._identity, op._ready = body_model, None, op.identity(), True
+    return ops
+
+
+def test_faces_observation_is_a_face_mesh_layout_with_a_closed_oval(body_model):
+    from tamaththul3d.operators.contact import FACE_OVAL
+
+    seq = generate_sequence(2, 20)
+    tables = observe(seq, body_model, 1, faces=True)
+    assert set(observe(seq, body_model, 1)) == {"keypoints", "detections", "body", "hands"}
+    faces = tables["faces"]
+    assert faces.schema.metadata[schemas.TABLE_KEY] == b"faces" and faces.num_rows == 20
+    lm = schemas.column_to_numpy(faces, "face_landmarks_2d", np.float64)
+    assert np.isfinite(lm[:, list(FACE_OVAL)]).all() and faces.column("face_detected").to_numpy().all()
+    # The face lies where the pose keypoints put it: the nose tip (Face Mesh 4) near MediaPipe Pose's nose (0),
+    # both from the same camera (the pose keypoints' nose is a head-frame offset of the head joint, ~1 cm off).
+    nose = schemas.column_to_numpy(tables["keypoints"], "keypoints_2d", np.float64)[:, 0]
+    face_px = np.linalg.norm(lm[:, 234] - lm[:, 454], axis=-1)          # ear-to-ear contour width, px
+    assert np.median(np.linalg.norm(lm[:, 4] - nose, axis=-1) / face_px) < 0.15
+
+
+def test_depth_operator_classifies_face_contact_on_the_synthetic_chin_scene(body_model):
+    span = (20, 34)
+    # A selfie-like distance: at the corpus's 2-3 m, apparent size cannot tell 10 cm of depth apart and the
+    # operator decides no contact at all (DepthConfig.resolved_gap_m).
+    seq = contact_sequence(1, body_model, "face", num_frames=span[1] + CONTACT_RAMP_FRAMES + 12,
+                           contact_span=span, signer_depth_m=0.5)
+    tables = observe(seq, body_model, 1, faces=True, hand_miss_rate=0.0)
+    ops = _operators(body_model)
+    aligned = ops["align"]({k: tables[k] for k in ("body", "hands", "keypoints", "faces")})
+    depth = ops["depth"]({"aligned": aligned, **{k: tables[k] for k in ("hands", "faces", "keypoints")}})
+    code = np.asarray(depth.column("right_hand_contact").to_pylist())
+    on = code[span[0]:span[1] + 1]
+    away = np.concatenate([code[:span[0] - CONTACT_RAMP_FRAMES], code[span[1] + CONTACT_RAMP_FRAMES + 1:]])
+    assert (on == "face").mean() > 0.5, on
+    assert not (away == "face").any(), away
+    # Without the faces table the operator has no face to put the finger on.
+    plain = ops["depth"]({"aligned": ops["align"]({k: tables[k] for k in ("body", "hands", "keypoints")}),
+                          **{k: tables[k] for k in ("hands", "keypoints")}})
+    assert "face" not in set(plain.column("right_hand_contact").to_pylist())
