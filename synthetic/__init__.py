@@ -2,8 +2,10 @@
 
 - `synthetic.motion`: procedural signing-like SMPL-X motion (`generate_sequence`, `generate_corpus`,
   `corpus_video`), deterministic per (seed, video id);
+- `synthetic.clearance`: the arm correction that keeps every sequence's hands out of the head, torso and other
+  hand on the body model's mesh;
 - `synthetic.observations`: what the estimators would say about it (`observe` -> keypoints, detections, body,
-  hands tables) and the ground truth as a `smoothed` table (`ground_truth_table`).
+  hands tables, and optionally faces) and the ground truth as a `smoothed` table (`ground_truth_table`).
 
 The synthetic backends (operators/backends/synthetic.py) regenerate a video from `[synthetic]` in the config and
 its id, so a manifest of `synthetic://<video_id>?frames=N&width=W&height=H&fps=F` URIs (`video_uri`) runs the

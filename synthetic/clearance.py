@@ -219,9 +219,9 @@ def hand_depths(mesh: ClearanceMesh, vertices: np.ndarray) -> HandGaps:
     size = len(hands[0])
     dist = np.full((n, 2, size, len(PARTS)), np.inf)
     nearest = np.zeros((n, 2, size, len(PARTS)), np.int64)
-    box = lambda ids: (vertices[:, ids].min(1) - CANDIDATE_GAP_M, vertices[:, ids].max(1) + CANDIDATE_GAP_M)  # noqa: E731
     surfaces = {p: mesh.parts[p] for p in ("head", "torso", "left_hand", "right_hand")}
-    boxes = {p: box(ids) for p, ids in surfaces.items()}
+    boxes = {p: (vertices[:, ids].min(1) - CANDIDATE_GAP_M, vertices[:, ids].max(1) + CANDIDATE_GAP_M)
+             for p, ids in surfaces.items()}
     part_of = lambda side, k: PARTS[k] if PARTS[k] != "other_hand" else f"{SIDES[1 - side]}_hand"  # noqa: E731
     near = np.zeros((n, 2, len(PARTS)), bool)
     for side in range(2):

@@ -20,16 +20,21 @@ What a sequence looks like
 - The torso, neck and head sway a few degrees; the legs stay still.
 - `cuts` splits the stream into segments with different signers (new betas, position, scale): a discontinuity
   that the temporal smoother must not smooth across.
+- The hands stay out of the body: after a segment's arms are drawn, synthetic/clearance.py turns the shoulders
+  and elbows, smoothly and only near the frames that need it, so that no hand vertex lies more than
+  `clearance.PENETRATION_TOLERANCE_M` inside the head, torso or other hand of the body model's mesh (the one
+  mesh-dependent step; `generate_sequence(clearance=False)` gives the arms as drawn).
 
 Layout: the arrays of `SyntheticSequence` are exactly the columns of the `smoothed` table (schemas/_fields.py):
 axis-angle radians, hand poses in the STORED SMPL-X convention (relative to hands_mean, flat_hand_mean=False).
 The motion is generated in the stored convention directly - a stored pose of zero is the model's relaxed mean
-hand - so it needs no body model and stays plausible for any model's hands_mean.
+hand - so it stays plausible for any model's hands_mean; only the clearance step poses a body model.
 
 Determinism: every random draw comes from a numpy Generator seeded by a SeedSequence of integers derived from
 (seed, names) with SHA-256 (`rng_for`), never from Python's salted `hash()`, so any process regenerates the same
-arrays. Video i of a corpus depends only on (corpus seed, its video_id and the corpus settings), which is how the
-synthetic estimator backends (operators/backends/synthetic.py) work without pixels.
+arrays. Video i of a corpus depends only on (corpus seed, its video_id, the corpus settings and the body model
+the hands are kept out of), which is how the synthetic estimator backends (operators/backends/synthetic.py) work
+without pixels.
 """
 from __future__ import annotations
 

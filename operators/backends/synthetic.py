@@ -109,7 +109,7 @@ class SyntheticBackend:
                 _OBSERVATIONS.move_to_end(key)
                 return _OBSERVATIONS[key]
         settings = corpus_settings(s, fps=fps, image_size=(width, height))
-        seq = corpus_video(s.seed, video_id, settings, num_frames=num_frames)
+        seq = corpus_video(s.seed, video_id, settings, num_frames=num_frames, body_model=self._heavy_model)
         tables = observe(seq, self._heavy_model, s.seed, body_quality=s.body_quality,
                          hand_miss_rate=s.hand_miss_rate)
         with _LOCK:

@@ -71,7 +71,7 @@ class SyntheticFaceBackend(SyntheticBackend):
         bm = self._heavy_model
         seq = corpus_video(self.settings.seed, video_id, corpus_settings(self.settings, fps=fps,
                                                                         image_size=(width, height)),
-                           num_frames=num_frames)
+                           num_frames=num_frames, body_model=bm)
         t = lambda a: torch.as_tensor(np.asarray(a, np.float64))  # noqa: E731
         n = len(seq.frame_indices)
         rot = bm.full_pose_rotmats(t(seq.global_orient), t(seq.body_pose).reshape(n, 63), t(seq.jaw_pose))
