@@ -51,7 +51,14 @@ Prints one JSON object. Everything runs on one thread (torch.set_num_threads(1))
   the chin, "face", or on the left palm, "hand", frames 35-65 of 90), observed with the MediaPipe-like depth
   errors, through the chain: the median right-hand surface distance to the head / the left hand over the contact
   frames (mm, 0 where they overlap; operators.contact_metrics.surface_gaps) and the penetration p95 over all
-  frames (mm), for the ground truth itself and per stage.
+  frames (mm), for the ground truth itself and per stage. The scenes' observations carry a faces table
+  (synthetic.observations.observe(faces=True)), which align's face fit and the depth operator read;
+  `depth_classified_as_<kind>`: the share of the contact frames (and of the other frames) on which the depth
+  operator classifies the right hand's contact as that kind.
+  `contact_selfie_distance`: the same scenes with the signer 0.5 m from the camera, face in the middle of the
+  image (contact_sequence's signer_depth_m), where the depth operator can decide contact.
+  `ground_truth_penetration_mm`: the depth corpus's truth itself (full mesh, contact_metrics.surface_gaps):
+  p95 and max over frames and hands, and the share of frame-sides deeper than 5 mm.
 """
 from __future__ import annotations
 
@@ -90,6 +97,9 @@ from tamaththul3d.synthetic.observations import ground_truth_table, observe  # n
 from tamaththul3d.workflow.config import Config  # noqa: E402
 
 SIDES = ix.SIDES
+#: Signer distance (m) of the `contact_selfie_distance` scenes: a selfie video's, near enough for the depth
+#: operator to decide contact from apparent size (it does so for hands within ~0.6 m; DepthConfig.resolved_gap_m).
+SELFIE_SIGNER_DEPTH_M = 0.5
 ARM_JOINTS = [L_ELBOW, R_ELBOW, L_WRIST, R_WRIST]
 
 
@@ -130,10 +140,17 @@ def depth_figures(body_model, ops, seed: int, videos: int, frames: int) -> dict[
     """`wrist_depth_error_mm` of the module docstring: per observation model, per stage."""
     from tamaththul3d.synthetic.observations import MEDIAPIPE_LIKE_DEPTH, KeypointNoise
 
-    corpus = generate_corpus(seed, videos, (frames, frames))
+    from tamaththul3d.kinematics.surface import part_vertex_ids
+    from tamaththul3d.operators.contact_metrics import surface_gaps
+
+    corpus = generate_corpus(seed, videos, (frames, frames), body_model=body_model)
     gt = pa.concat_tables([ground_truth_table(seq, body_model) for _, seq in corpus])
     gt_joints = m.posed_joints(m.table_params(gt), body_model)
-    out: dict[str, Any] = {}
+    penetration = surface_gaps(m.posed_vertices(m.table_params(gt), body_model), np.asarray(body_model.faces),
+                               part_vertex_ids(body_model))["penetration"] * 1000.0
+    out: dict[str, Any] = {"ground_truth_penetration_mm": {
+        "p95": float(np.percentile(penetration, 95)), "max": float(penetration.max()),
+        "share_over_5mm": float((penetration > 5.0).mean())}}
     for name, noise in (("default", KeypointNoise()), ("mediapipe_like_depth", KeypointNoise(**MEDIAPIPE_LIKE_DEPTH))):
         obs = [observe(seq, body_model, seed, keypoint_noise=noise) for _, seq in corpus]
         tables = {k: pa.concat_tables([o[k] for o in obs]) for k in obs[0]}
@@ -146,7 +163,7 @@ def depth_figures(body_model, ops, seed: int, videos: int, frames: int) -> dict[
     return out
 
 
-def contact_figures(body_model, ops, seed: int, scenes: int) -> dict[str, Any]:
+def contact_figures(body_model, ops, seed: int, scenes: int, signer_depth_m: float | None = None) -> dict[str, Any]:
     """`contact` of the module docstring: per kind, the truth's and each stage's contact distance and penetration."""
     from tamaththul3d.kinematics.surface import part_vertex_ids
     from tamaththul3d.operators.contact_metrics import surface_gaps
@@ -158,10 +175,16 @@ def contact_figures(body_model, ops, seed: int, scenes: int) -> dict[str, Any]:
     out: dict[str, Any] = {"contact_frames": list(span), "scenes_per_kind": scenes}
     for kind in CONTACT_KINDS:
         per_stage: dict[str, dict[str, list[np.ndarray]]] = {}
+        classified: dict[str, list[np.ndarray]] = {}
         for i in range(scenes):
-            seq = contact_sequence(seed + i, body_model, kind, contact_span=span)
-            tables = observe(seq, body_model, seed, keypoint_noise=KeypointNoise(**MEDIAPIPE_LIKE_DEPTH))
+            seq = contact_sequence(seed + i, body_model, kind, contact_span=span, signer_depth_m=signer_depth_m)
+            tables = observe(seq, body_model, seed, keypoint_noise=KeypointNoise(**MEDIAPIPE_LIKE_DEPTH),
+                             faces=True)
             chain = run_chain(ops, tables)
+            code = np.asarray(chain["hand_depth"].column("right_hand_contact").to_pylist())
+            classified.setdefault("contact_frames", []).append(code[span[0]:span[1] + 1] == kind)
+            classified.setdefault("other_frames", []).append(np.delete(code, np.arange(span[0], span[1] + 1))
+                                                             == kind)
             for stage, table in (("ground_truth", ground_truth_table(seq, body_model)),
                                  ("body", body_as_table(tables)), ("refined", chain["refined"]),
                                  ("smoothed", chain["smoothed"])):
@@ -173,6 +196,7 @@ def contact_figures(body_model, ops, seed: int, scenes: int) -> dict[str, Any]:
         out[kind] = {stage: {"distance_mm": float(np.median(np.concatenate(v["distance"])) * 1000.0),
                              "penetration_p95_mm": float(np.percentile(np.concatenate(v["penetration"]), 95) * 1000.0)}
                      for stage, v in per_stage.items()}
+        out[kind]["depth_classified_as_" + kind] = {k: float(np.concatenate(v).mean()) for k, v in classified.items()}
     return out
 
 
@@ -188,10 +212,13 @@ def make_operators(config: Config, body_model) -> dict[str, Any]:
 
 
 def run_chain(ops, tables) -> dict[str, pa.Table]:
-    aligned = ops["align"]({"body": tables["body"], "hands": tables["hands"], "keypoints": tables["keypoints"]})
-    # The depth operator as the pipeline runs it (after align, before refine); the observations have no faces
-    # table, so it gives the hands' depths and hand-hand contacts only.
-    hand_depth = ops["depth"]({"aligned": aligned, "hands": tables["hands"], "keypoints": tables["keypoints"]})
+    faces = {"faces": tables["faces"]} if "faces" in tables else {}
+    aligned = ops["align"]({"body": tables["body"], "hands": tables["hands"], "keypoints": tables["keypoints"],
+                            **faces})
+    # The depth operator as the pipeline runs it (after align, before refine); without a faces table (the
+    # corpus's observations) it gives the hands' depths and hand-hand contacts only.
+    hand_depth = ops["depth"]({"aligned": aligned, "hands": tables["hands"], "keypoints": tables["keypoints"],
+                               **faces})
     refined = ops["refine"]({"aligned": aligned, "keypoints": tables["keypoints"], "hands": tables["hands"],
                              "hand_depth": hand_depth})
     smoothed = ops["smooth"]({**smooth_inputs(refined, tables), "hand_depth": hand_depth})
@@ -615,6 +642,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "wrist_depth_error_mm": depth_figures(body_model, ops, args.seed + 1000, args.depth_videos, args.frames)
             if args.depth_videos > 0 else None,
             "contact": contact_figures(body_model, ops, args.seed, args.contact_scenes)
+            if args.contact_scenes > 0 else None,
+            "contact_selfie_distance": contact_figures(body_model, ops, args.seed, args.contact_scenes,
+                                                       SELFIE_SIGNER_DEPTH_M)
             if args.contact_scenes > 0 else None},
     }
     floors = {
