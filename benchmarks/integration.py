@@ -105,7 +105,8 @@ ARM_JOINTS = [L_ELBOW, R_ELBOW, L_WRIST, R_WRIST]
 
 def build_shard(body_model, seed: int, videos: int, frames: int, body_quality: str,
                 wrist_range_scale: float = 1.0) -> dict[str, pa.Table]:
-    corpus = generate_corpus(seed, videos, (frames, frames), wrist_range_scale=wrist_range_scale)
+    corpus = generate_corpus(seed, videos, (frames, frames), wrist_range_scale=wrist_range_scale,
+                             body_model=body_model)
     obs = [observe(seq, body_model, seed, body_quality=body_quality) for _, seq in corpus]
     tables = {k: pa.concat_tables([o[k] for o in obs]) for k in obs[0]}
     tables["gt"] = pa.concat_tables([ground_truth_table(seq, body_model) for _, seq in corpus])
