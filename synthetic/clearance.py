@@ -16,8 +16,8 @@ keeps its hands out of the body. `keep_hands_out` moves the arms out, by constru
    by finite differences of the skinning).
 3. The per-frame turns are spread in time: each frame takes the largest turn within `RAMP_S` (by its norm), and
    that is averaged with a Hann window of the same half-width, so a correction fades in and out over about
-   2 x RAMP_S, as a minimum-jerk move would, and a frame farther than that from every corrected frame keeps its
-   parameters bit for bit.
+   2 x RAMP_S, as a minimum-jerk move would, and a frame farther than that from every frame a round corrected
+   keeps its parameters bit for bit.
 4. Repeat from 1 on the corrected arms, for the frames a round changed (`MAX_ROUNDS`): a frame the spread
    under-corrected, or a hand a turn moved into another part, is solved again.
 
@@ -55,9 +55,10 @@ TARGET_GAP_M = 0.25 * PENETRATION_TOLERANCE_M
 #: was outside into it: the depth of the deepest penetrations the generator's arms make (~30 mm), since a turn
 #: that undoes one moves the rest of the hand by about as much.
 CANDIDATE_GAP_M = 0.03
-#: Half-width (s) of the spread of a correction in time: a minimum-jerk move over D rad peaks at 1.875 D / T
-#: (motion.ARM_PEAK_SPEED = 5 rad/s), so the corrections this solve makes (up to ~0.25 rad) fade in over
-#: 2 x RAMP_S = 0.2 s at no more than the generator's own peak speed.
+#: Half-width (s) of the spread of a correction in time. A correction fades in over about 2 x RAMP_S = 0.4 s; a
+#: minimum-jerk move over D rad in T s peaks at 1.875 D / T, so the largest turns this solve makes (~0.5-1 rad)
+#: stay near the generator's own peak speed (motion.ARM_PEAK_SPEED, 5 rad/s). At 0.1 s a corrected joint turned
+#: 22 degrees in one frame on a 450-frame motion, against 12 for the arms as drawn.
 RAMP_S = 0.2
 #: Rounds of pose -> measure -> solve -> spread (each round solves what the spread of the last left in).
 MAX_ROUNDS = 8
