@@ -30,6 +30,8 @@ import numpy as np
 
 from tamaththul3d.schemas.hand_depth import CONTACT_CLASSES  # noqa: F401  (re-exported) the classes, in precedence
 
+from .fit.temporal import flagged_runs
+
 #: Codes: indices into CONTACT_CLASSES.
 NONE, FACE, HAND, BODY = (CONTACT_CLASSES.index(c) for c in ("none", "face", "hand", "body"))
 
@@ -157,11 +159,8 @@ def held_touches(codes: np.ndarray, shown: np.ndarray, video: np.ndarray) -> np.
     n = len(codes)
     if n == 0:
         return codes.copy()
-    video = np.asarray(video)
     shown = np.asarray(shown, bool) | (codes != NONE)
-    # A run: consecutive shown frames of one video; touches are held within a run only.
-    start = shown & ~np.r_[False, shown[:-1] & (video[1:] == video[:-1])]
-    run = np.where(shown, np.cumsum(start) - 1, -1)
+    run = flagged_runs(shown, video)                 # touches are held within a run of shown frames only
     frame = np.arange(n)
     touch = codes != NONE
     before = np.maximum.accumulate(np.where(touch, frame, -1))                          # last touch at or before

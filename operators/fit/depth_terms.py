@@ -58,6 +58,7 @@ from tamaththul3d.kinematics.surface import PART_JOINTS, vertex_normals
 from tamaththul3d.schemas.hand_depth import CONTACT_CLASSES
 
 from .indices import SIDES
+from .temporal import flagged_runs
 
 #: Contact surfaces of `ContactSurfaces.anchor`: what a surface's sample moves with.
 ANCHOR_ROOT, ANCHOR_OTHER_WRIST = 0, 1
@@ -160,14 +161,7 @@ def touch_episodes(touching: torch.Tensor, groups: torch.Tensor) -> torch.Tensor
 
     touching: (m, 2) bool per frame and side; groups: (m,) int64 video of each frame; frames in video and frame
     order."""
-    m = len(groups)
-    hit = touching.any(-1)
-    same_video = torch.ones(m, dtype=torch.bool)
-    same_video[1:] = groups[1:] == groups[:-1]
-    previous = torch.zeros(m, dtype=torch.bool)
-    previous[1:] = hit[:-1]
-    start = hit & ~(previous & same_video)
-    return torch.where(hit, torch.cumsum(start.to(torch.int64), 0) - 1, torch.full((m,), -1, dtype=torch.int64))
+    return torch.from_numpy(flagged_runs(touching.any(-1).numpy(), groups.numpy()))
 
 
 def contact_codes(hand_depth: pa.Table) -> np.ndarray:

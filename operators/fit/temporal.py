@@ -1,5 +1,5 @@
-"""Time in the fits: sampling times, difference stencils, the banded penalty sum_k l_k D_k^T D_k, banded products
-and the exact multi-order Whittaker-Henderson smoother.
+"""Time in the fits: sampling times, difference stencils, the banded penalty sum_k l_k D_k^T D_k, banded products,
+the exact multi-order Whittaker-Henderson smoother, and runs of flagged frames (`flagged_runs`).
 
 For each channel y (T,) of a segment the smoother minimises
     sum_t w_t (x_t - y_t)^2 + l1 |D1 x|^2 + l2 |D2 x|^2 + l3 |D3 x|^2
@@ -79,6 +79,18 @@ def frame_rate_scale(fps: np.ndarray) -> np.ndarray:
     smoother uses those, which also hold where the steps are not equal."""
     ratio = np.asarray(fps, np.float64)[:, None] / REFERENCE_FPS
     return ratio ** (2.0 * np.arange(1, 4))
+
+
+def flagged_runs(flags: np.ndarray, video_ids: np.ndarray) -> np.ndarray:
+    """(N,) int64: each flagged frame's run, numbered 0, 1, ... in order; -1 on frames not flagged. A run is a maximal
+    stretch of consecutive flagged frames of one video. flags (N,) bool; video_ids (N,) any labels; frames in video
+    and frame order."""
+    flags = np.asarray(flags, bool)
+    video_ids = np.asarray(video_ids)
+    if not len(flags):
+        return np.zeros(0, np.int64)
+    start = flags & ~np.r_[False, flags[:-1] & (video_ids[1:] == video_ids[:-1])]
+    return np.where(flags, np.cumsum(start) - 1, -1).astype(np.int64)
 
 
 def sampling_times(video_ids: np.ndarray, timestamps_s: np.ndarray) -> np.ndarray:
