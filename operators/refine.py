@@ -97,12 +97,12 @@ class RefineConfig:
                                     "further from the body estimator's. Chosen by benchmarks/shape_prior.py: the "
                                     "lowest held-out elbow error within 1 % of the best synthetic PA-MPVPE "
                                     "(docs/decisions.md)", min=0)
-    depth_flips: bool = opt(True, "arms + perspective: on the frames where the depth operator finds a hand touching "
-                                  "the face, the other hand or the body, also fit the arm from its other depth "
-                                  "configurations (the forearm, the upper arm or both turned to the other point of "
-                                  "their far joint's viewing ray: the same image) and keep the one with the lowest "
-                                  "objective, each with the body estimator's pose flipped the same way as its prior "
-                                  "(operators/fit/arm_fit.py)")
+    depth_flips: bool = opt(True, "arms + perspective: on each run of frames where the depth operator finds a hand "
+                                  "touching the face, the other hand or the body, also fit the arm from its other "
+                                  "depth configurations (the forearm, the upper arm or both turned to the other point "
+                                  "of their far joint's viewing ray: the same image), each with the body estimator's "
+                                  "pose flipped the same way as its prior, and keep for the run the one with the "
+                                  "lowest objective (operators/fit/arm_fit.py)")
     weight_hand_2d: float = opt(1.0, "shoulders_elbows and arms: weight of each hand-estimator target (wrist and 4 "
                                      "knuckles, or the 16 hand joints; times the hand score) relative to a pose "
                                      "keypoint", min=0)
@@ -177,8 +177,9 @@ class RefineSettings:
                    forearm_twist_limit_deg=align.forearm_twist_limit_deg, joints=r.joints,
                    weight_hand_2d=r.weight_hand_2d, min_hand_score=align.min_hand_score, camera=camera,
                    estimate_focal=r.estimate_focal, estimate_shape=r.estimate_shape,
-                   weight_shape=r.weight_shape, depth_flips=r.depth_flips, arms_iterations=r.arms_iterations, depth_size_std=depth.size_std,
-                   depth_finger_radius_m=depth.finger_radius_m, depth_contact_z_score=depth.contact_z_score)
+                   weight_shape=r.weight_shape, depth_flips=r.depth_flips, arms_iterations=r.arms_iterations,
+                   depth_size_std=depth.size_std, depth_finger_radius_m=depth.finger_radius_m,
+                   depth_contact_z_score=depth.contact_z_score)
 
 
 def supervision(keypoints: pa.Table, body_valid: np.ndarray, cam: np.ndarray, min_conf: float,

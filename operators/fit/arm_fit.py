@@ -61,10 +61,11 @@ normal equations.
 The depth flips (`depth_flips`, perspective). One view fixes each bone's far joint up to two points of its viewing
 ray, so an arm has four depth configurations with the same image (forearm, upper arm or both flipped:
 `arm_chain.depth_flipped_arm`), and a local fit stays in the one it starts in: the body estimator's. On a touch
-episode (`depth_terms.touch_episodes`: a run of frames on which a hand touches) the other three are fitted too, from the fitted state flipped, each with the body estimator's pose
-flipped the same way as its prior, and the episode keeps the configuration of lowest objective summed over its
-frames plus the jumps it makes at the episode's ends (`_ChainProblem.best_of_depth_flips`). No weight of its own:
-the jumps are metres at the signer, as the 2D rows are.
+episode (`depth_terms.touch_episodes`: a run of frames on which a hand touches) the other three are fitted too,
+from the fitted state flipped, each with the body estimator's pose flipped the same way as its prior, and the
+episode keeps the configuration of lowest objective summed over its frames plus the jumps it makes at the
+episode's ends (`_ChainProblem.best_of_depth_flips`). No weight of its own: the jumps are metres at the signer, as
+the 2D rows are.
 
 Constants (chosen from anatomy and units, not on the shared clips):
 - w_hand = 1: each detected 2D point counts once, by its detector's confidence (a pose keypoint by its
@@ -130,8 +131,8 @@ FOCAL_WEIGHT = 1.0
 
 @dataclass(frozen=True)
 class ArmFitWeights:
-    """The fit's weights and switches. The first ten come from the [refine] section (refine builds them: `arm_fit_weights`),
-    so they have no default here; the last five are the fit's own constants."""
+    """The fit's weights and switches. The first ten come from the [refine] section (refine builds them:
+    `arm_fit_weights`), so they have no default here; the last five are the fit's own constants."""
     hand: float
     reg: float
     joint_limits: float
@@ -407,7 +408,8 @@ class _ChainState:
     def where(self, use: torch.Tensor, other: _ChainState) -> _ChainState:
         """Per frame (use (m,) bool) this state's frame variables, else other's; the per-video ones this state's."""
         return _ChainState(torch.where(use[:, None, None, None], self.local, other.local),
-                           torch.where(use[:, None], self.shift, other.shift), torch.where(use, self.log_s, other.log_s),
+                           torch.where(use[:, None], self.shift, other.shift),
+                           torch.where(use, self.log_s, other.log_s),
                            self.log_f, self.shape)
 
 
@@ -784,12 +786,11 @@ class _ChainProblem:
         with its prior flipped the same way (the estimator's pose up to the flips, as a mixture of equal weights);
         the 2D rows, the joint limits and the depth, contact and non-penetration rows decide. One configuration per
         episode: a real arm changes configuration only by passing through the parallel, not between two frames of
-        one touch. The
-        episode's score is the sum of its frames' objectives plus the jumps its configuration makes against the
-        frames just before and after it (elbows and wrists, metres, at the 2D rows' exchange: a metre costs what a
-        metre of 2D residual at the signer does). Frames outside every episode keep the configuration they were
-        fitted in: there the depth evidence (its standard deviation several centimetres) is too weak to choose
-        between configurations 10-30 cm apart."""
+        one touch. The episode's score is the sum of its frames' objectives plus the jumps its configuration makes
+        against the frames just before and after it (elbows and wrists, metres, at the 2D rows' exchange: a metre
+        costs what a metre of 2D residual at the signer does). Frames outside every episode keep the configuration
+        they were fitted in: there the depth evidence (its standard deviation several centimetres) is too weak to
+        choose between configurations 10-30 cm apart."""
         episode = touch_episodes(touching, self.groups)
         rows = torch.nonzero(episode >= 0)[:, 0]
         if not len(rows):
@@ -817,7 +818,7 @@ class _ChainProblem:
             costs.append(fitted_costs[k * r:(k + 1) * r])
         score = torch.zeros(len(decided), len(configs), dtype=costs[0].dtype).index_add_(0, ep, torch.stack(costs, 1))
         # The jumps each configuration makes at its episode's ends against the frames just outside (same video).
-        joints = self.forward(st)["points"][:, :, 1:3]                                      # (m, 2, 2, 3) elbows, wrists
+        joints = self.forward(st)["points"][:, :, 1:3]                          # (m, 2, 2, 3) elbows, wrists
         ends = torch.stack([sub.forward(c)["points"][:, :, 1:3] for c in configs], 1)      # (R, K, 2, 2, 3)
         m = len(episode)
         for step in (-1, 1):
