@@ -44,9 +44,13 @@ Prints one JSON object. Everything runs on one thread (torch.set_num_threads(1))
 - depth_and_contact (new scenes and observations: the figures above do not change):
   `wrist_depth_error_mm`: mean |error| of each wrist's depth (camera z) relative to the pelvis and relative to the
   head joint, per stage (body, aligned, refined, smoothed) and for the observed MediaPipe world landmarks (hip-
-  relative wrist depth), on `--depth-videos` corpus videos observed as the corpus is (`default`) and with
-  MediaPipe-like world-landmark depth errors (`mediapipe_like_depth`: synthetic.observations.MEDIAPIPE_LIKE_DEPTH,
-  depth pulled halfway to the torso plane, noise a quarter of the distance from it);
+  relative wrist depth), on `--depth-videos` corpus videos observed as the corpus is, with a faces table as the
+  pipeline's face operator gives one (`default`), the same with MediaPipe-like world-landmark depth errors
+  (`mediapipe_like_depth`: synthetic.observations.MEDIAPIPE_LIKE_DEPTH, depth pulled halfway to the torso plane,
+  noise a quarter of the distance from it), and without the faces table (`without_faces`: no head estimate, so no
+  head row and the wrists' targets absolute); per stage also `head_depth_profile_percent`: the standard deviation
+  over each video's frames of log(head depth / true head depth), x 100, averaged over the videos (how far the
+  avatar's distance from the camera wanders from frame to frame; a constant factor per video is not counted);
   `contact`: `--contact-scenes` scenes per kind (synthetic.motion.contact_sequence: the right index fingertip on
   the chin, "face", or on the left palm, "hand", frames 35-65 of 90), observed with the MediaPipe-like depth
   errors, through the chain: the median right-hand surface distance to the head / the left hand over the contact
@@ -114,7 +118,8 @@ def build_shard(body_model, seed: int, videos: int, frames: int, body_quality: s
 
 
 def wrist_depth_errors_mm(table: pa.Table, gt_joints: np.ndarray, body_model) -> dict[str, float]:
-    """Mean |error| (mm) of the wrists' camera depth relative to the pelvis and to the head joint, both sides."""
+    """Mean |error| (mm) of the wrists' camera depth relative to the pelvis and to the head joint, both sides, and
+    `head_depth_profile_percent` (module docstring)."""
     from tamaththul3d.kinematics.skeleton import HEAD
 
     joints = m.posed_joints(m.table_params(table), body_model)
@@ -123,6 +128,10 @@ def wrist_depth_errors_mm(table: pa.Table, gt_joints: np.ndarray, body_model) ->
         pred = joints[:, [L_WRIST, R_WRIST], 2] - joints[:, [ref], 2]
         true = gt_joints[:, [L_WRIST, R_WRIST], 2] - gt_joints[:, [ref], 2]
         out[name] = float(np.abs(pred - true).mean() * 1000.0)
+    videos = table.column("video_id").to_numpy(zero_copy_only=False)
+    log_ratio = np.log(joints[:, HEAD, 2] / gt_joints[:, HEAD, 2])
+    out["head_depth_profile_percent"] = float(np.mean([log_ratio[videos == v].std() for v in np.unique(videos)])
+                                              * 100.0)
     return out
 
 
@@ -152,8 +161,10 @@ def depth_figures(body_model, ops, seed: int, videos: int, frames: int) -> dict[
     out: dict[str, Any] = {"ground_truth_penetration_mm": {
         "p95": float(np.percentile(penetration, 95)), "max": float(penetration.max()),
         "share_over_5mm": float((penetration > 5.0).mean())}}
-    for name, noise in (("default", KeypointNoise()), ("mediapipe_like_depth", KeypointNoise(**MEDIAPIPE_LIKE_DEPTH))):
-        obs = [observe(seq, body_model, seed, keypoint_noise=noise) for _, seq in corpus]
+    for name, noise, faces in (("default", KeypointNoise(), True),
+                               ("mediapipe_like_depth", KeypointNoise(**MEDIAPIPE_LIKE_DEPTH), True),
+                               ("without_faces", KeypointNoise(), False)):
+        obs = [observe(seq, body_model, seed, keypoint_noise=noise, faces=faces) for _, seq in corpus]
         tables = {k: pa.concat_tables([o[k] for o in obs]) for k in obs[0]}
         chain = run_chain(ops, tables)
         out[name] = {"observed_world_landmarks": observed_wrist_depth_error_mm(tables["keypoints"], gt_joints),

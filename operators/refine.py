@@ -103,6 +103,10 @@ class RefineConfig:
                                   "of their far joint's viewing ray: the same image), each with the body estimator's "
                                   "pose flipped the same way as its prior, and keep for the run the one with the "
                                   "lowest objective (operators/fit/arm_fit.py)")
+    head_depth: bool = opt(True, "arms + perspective: the avatar's head follows, from frame to frame, the depth the "
+                                 "face's 2D size gives it (the depth operator's head, at the face fit's own "
+                                 "uncertainty), moving the camera's scale; each video's depth level stays the torso's "
+                                 "(operators/fit/depth_terms.py `head_depth_targets`)")
     weight_hand_2d: float = opt(1.0, "shoulders_elbows and arms: weight of each hand-estimator target (wrist and 4 "
                                      "knuckles, or the 16 hand joints; times the hand score) relative to a pose "
                                      "keypoint", min=0)
@@ -153,6 +157,7 @@ class RefineSettings:
     estimate_shape: bool
     weight_shape: float
     depth_flips: bool
+    head_depth: bool
     arms_iterations: int
     depth_size_std: float
     depth_finger_radius_m: float
@@ -177,7 +182,8 @@ class RefineSettings:
                    forearm_twist_limit_deg=align.forearm_twist_limit_deg, joints=r.joints,
                    weight_hand_2d=r.weight_hand_2d, min_hand_score=align.min_hand_score, camera=camera,
                    estimate_focal=r.estimate_focal, estimate_shape=r.estimate_shape,
-                   weight_shape=r.weight_shape, depth_flips=r.depth_flips, arms_iterations=r.arms_iterations,
+                   weight_shape=r.weight_shape, depth_flips=r.depth_flips, head_depth=r.head_depth,
+                   arms_iterations=r.arms_iterations,
                    depth_size_std=depth.size_std, depth_finger_radius_m=depth.finger_radius_m,
                    depth_contact_z_score=depth.contact_z_score)
 
@@ -281,7 +287,8 @@ def arm_fit_weights(settings: RefineSettings) -> ArmFitWeights:
                          shoulder_twist_limit_deg=settings.shoulder_twist_limit_deg,
                          iterations=settings.arms_iterations,
                          estimate_focal=settings.estimate_focal, estimate_shape=settings.estimate_shape,
-                         shape=settings.weight_shape, depth_flips=settings.depth_flips)
+                         shape=settings.weight_shape, depth_flips=settings.depth_flips,
+                         head_depth=settings.head_depth)
 
 
 def _refine_arms(aligned: pa.Table, hands: pa.Table | None, params: dict[str, np.ndarray], rest: np.ndarray,
@@ -376,6 +383,7 @@ class RefineOperator(GeometryOperator):
                 "weight_hand_2d": self.settings.weight_hand_2d, "iterations": self.settings.iterations,
                 "arms_iterations": self.settings.arms_iterations, "estimate_focal": self.settings.estimate_focal,
                 "estimate_shape": self.settings.estimate_shape, "depth_flips": self.settings.depth_flips,
+                "head_depth": self.settings.head_depth,
                 "off_image_keypoints": self.settings.off_image_keypoints,
                 "learning_rate": self.settings.learning_rate, "vposer": self.vposer_checkpoint or None,
                 "depth_size_std": self.settings.depth_size_std,

@@ -13,6 +13,8 @@ figures are in docs/decisions.md). This fit frees what those errors need, for al
                                                                nearer points grow (the hands)
     `estimate_shape`: a step on the betas, one per video    -> the lengths of the collar bones, upper arms,
                                                                forearms and hands (and where the collars sit)
+    `head_depth` (perspective, with head estimates): the     -> how far the video's frames sit from the camera
+    head's depth level, one per video                          on the whole, which the face cannot say
 
     L = sum_j c_j rho(pi(p_j) - k_j) / s                    pose shoulders, elbows, wrists (confidence c_j)
       + w_hand sum_side c_side sum_m rho(pi(q_m) - h_m) / s  the hand estimator's 16 hand landmarks (wrist + 15
@@ -22,6 +24,7 @@ figures are in docs/decisions.md). This fit frees what those errors need, for al
       + w_shape |d beta / sigma_beta|^2                        (per video)
       + sum_side (r_ray^2 / 2 + rho_1(r_contact) + |r_pen|^2 / 2) / s   the depth operator's evidence (`depth`,
                                                                        perspective) and non-penetration
+      + r_head^2 / (2 s)                                       the head's depth against the face's (`head_depth`)
 
 rho(e) = sqrt(|e|^2 + eps^2) - eps (Charbonnier, eps = 1 px): the paper's L1 beyond a pixel, smooth at 0; rho_1
 the same in standard deviations (`depth_terms.charbonnier`, core one standard deviation).
@@ -36,6 +39,14 @@ every frame with samples. All are in standard deviations, with no weight of thei
 the 2D rows make in their core (one standard deviation costs what one pixel does: / s); all are taken with the
 root and the focal length where the fit started: they move the arms (the rays also the shape; the contact and
 non-penetration rows are left out of the shape pass), and the torso's placement stays the 2D evidence's.
+r_head: the avatar's head depth over the focal length, log(z_head / f) = log(1 / s + o_z / f) (o_z the head's depth
+offset from the root), against the face's, log(z_face / f_table) (`depth_terms.head_depth_targets`), plus the
+video's head level: the face's 2D size gives the head's depth on every frame to its fit's own precision (about
+0.5 % on the shared clips) but only up to the face's metric size, one unknown factor per video. So the level is
+a free variable of each video (no prior: the torso's 2D and the focal length decide it, as without the row), and
+the row, whitened by the face fit's relative standard deviation, moves each frame's camera scale to the face's
+profile: a body estimator's per-frame scale, or a pose model's shoulders widening with the arms' pose, no longer
+moves the signer towards the camera and back.
 q_m = wrist + o_m: the hand's joints hang from the wrist with the camera-frame offsets o_m of the aligned table
 (its wrist GLOBAL rotation and finger pose, both kept: the forearm is re-solved for that rotation afterwards), so
 the hand moves rigidly with the wrist and the fit places it. Under `perspective` its 2D size is its depth: the
@@ -98,14 +109,17 @@ from tamaththul3d.kinematics.rotations import cross_rows, rotmat_between, rotmat
 
 from .arm_chain import arm_rest_bones, depth_flipped_arm, local_arm_rotmats, shoulder_swing_twist_angles
 from .camera import CameraModel, pixel_jacobian, project
-from .depth_terms import (ANCHOR_OTHER_WRIST, DepthTargets, charbonnier, penetration_depths, seen_over_gap,
-                          touch_episodes, wrist_targets)
+from .depth_terms import (ANCHOR_OTHER_WRIST, DepthTargets, charbonnier, head_depth_targets, penetration_depths,
+                          seen_over_gap, touch_episodes, wrist_targets)
 from .evidence import hand_targets_at_scale, per_landmark
 from .indices import ARM_SLOTS, ARM_TREE_JOINTS, ARM_TREE_PARENTS, COLLAR_BODY_ROWS, ELBOW_BODY_ROWS, SHOULDER_BODY_ROWS
 from .solvers import marquardt, next_damping, solve_shared
 
 FOCAL_LOG_SIGMA = 0.5
 MIN_FIT_DEPTH_M = 0.15
+#: The head's depth level per video has no prior (the torso's 2D decides it); this precision only keeps its
+#: normal equation regular in a video without a head estimate.
+HEAD_LEVEL_PRECISION = 1e-9
 #: The data term's smooth core (px): below it the residual counts quadratically (`_robust_px`).
 ROBUST_EPS_PX = 1.0
 #: The per-video shape step's prior (`estimate_shape`): a Gaussian of this many shape-space standard deviations per
@@ -131,7 +145,7 @@ FOCAL_WEIGHT = 1.0
 
 @dataclass(frozen=True)
 class ArmFitWeights:
-    """The fit's weights and switches. The first ten come from the [refine] section (refine builds them:
+    """The fit's weights and switches. The first twelve come from the [refine] section (refine builds them:
     `arm_fit_weights`), so they have no default here; the last five are the fit's own constants."""
     hand: float
     reg: float
@@ -143,6 +157,7 @@ class ArmFitWeights:
     estimate_shape: bool
     shape: float
     depth_flips: bool
+    head_depth: bool
     collar: float = COLLAR_WEIGHT
     scale: float = SCALE_WEIGHT
     focal: float = FOCAL_WEIGHT
@@ -308,7 +323,7 @@ def _fit_pass(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints:
                                    num_shape, loop)
     state = _ChainState(rotvec_to_rotmat(torch.cat((theta_c0, theta_s0, theta_e0), dim=1)).contiguous(),
                         torch.zeros(m, 2, dtype=loop), log_s0.clone(), log_f.clone(),
-                        torch.zeros(num_groups, num_shape, dtype=loop))
+                        torch.zeros(num_groups, num_shape, dtype=loop), torch.zeros(num_groups, dtype=loop))
     problem = _ChainProblem(spine3_glob[:, 0], collar_pos, collar_bone, upper_arm, forearm, upper_axis, hand_off_t,
                             tr_xy0, centre, grp, camera, estimate_focal,
                             torch.cat((pose_uv_t.reshape(m, 3, 2, 2).transpose(1, 2), hand_uv_t), dim=2),
@@ -394,23 +409,26 @@ def _shape_terms(local: torch.Tensor, idx: torch.Tensor, dtype: torch.dtype, sha
 class _ChainState:
     """The free variables: local rotations (m, 6, 3, 3) of (collar L, R, shoulder L, R, elbow L, R); the root's
     shift (m, 2) m, log s (m,) (perspective only); log f (G,) per video (perspective + estimate_focal only); the
-    shape step (G, K) per video (estimate_shape only; K = 0 otherwise)."""
+    shape step (G, K) per video (estimate_shape only; K = 0 otherwise); the head's depth level (G,) per video,
+    log(z_head / f) above where the fit starts (the head row's only; 0 without it)."""
     local: torch.Tensor
     shift: torch.Tensor
     log_s: torch.Tensor
     log_f: torch.Tensor
     shape: torch.Tensor
+    head_level: torch.Tensor
 
     def take(self, rows: torch.Tensor) -> _ChainState:
         """The frames `rows` (index tensor); the per-video variables whole."""
-        return _ChainState(self.local[rows], self.shift[rows], self.log_s[rows], self.log_f, self.shape)
+        return _ChainState(self.local[rows], self.shift[rows], self.log_s[rows], self.log_f, self.shape,
+                           self.head_level)
 
     def where(self, use: torch.Tensor, other: _ChainState) -> _ChainState:
         """Per frame (use (m,) bool) this state's frame variables, else other's; the per-video ones this state's."""
         return _ChainState(torch.where(use[:, None, None, None], self.local, other.local),
                            torch.where(use[:, None], self.shift, other.shift),
                            torch.where(use, self.log_s, other.log_s),
-                           self.log_f, self.shape)
+                           self.log_f, self.shape, self.head_level)
 
 
 class _ChainProblem:
@@ -446,9 +464,20 @@ class _ChainProblem:
         self.num_free = 18 + (3 if self.persp else 0)
         self.shape_terms = shape_terms
         self.num_shape = int(shape_terms["collar_bone"].shape[-1]) if shape_terms is not None else 0
-        # Per-video variables (eliminated by their Schur complement): log f, then the K shape coefficients.
-        self.num_video = int(estimate_focal) + self.num_shape
         self.level_masks = [(self.LEVEL >= j).to(theta0.dtype)[None, None, :, None, None] for j in range(3)]
+        self.num_head_level = 0
+        if depth is not None and weights.head_depth and self.persp:
+            # The head's depth profile from the face (`depth_terms.head_depth_targets`), levelled per video where
+            # the fit starts: log(z_head / f) = log(1 / s + head_off_z / f).
+            start = torch.log((1.0 / torch.exp(log_s0) + depth["head_off"][:, 2] / torch.exp(log_f0)[groups])
+                              .clamp_min(1e-9))
+            target, inv_std = head_depth_targets(depth["head"], depth["head_std"], depth["focal0"], start,
+                                                 depth["weight"], groups)
+            self.depth = {**depth, "h_target": target, "h_inv_std": inv_std}
+            self.num_head_level = 1
+        # Per-video variables (eliminated by their Schur complement): log f, the K shape coefficients, the head's
+        # depth level.
+        self.num_video = int(estimate_focal) + self.num_shape + self.num_head_level
 
     # ---- forward --------------------------------------------------------------------------------------------
     def skeleton(self, st: _ChainState) -> tuple[torch.Tensor, ...]:
@@ -486,7 +515,8 @@ class _ChainProblem:
                      self.camera).reshape(m, 2, 19, 2)
         pivots = torch.stack((collar_pos, shoulder, elbow), dim=1)                           # (m, 3, 2, 3)
         return {"collar_g": collar_g, "shoulder_g": shoulder_g, "elbow_g": elbow_g, "pivots": pivots,
-                "anchors": anchors, "points": points, "uv": uv, "s": s, "f": f, "root": root}
+                "anchors": anchors, "points": points, "uv": uv, "s": s, "f": f, "root": root,
+                "head_level": st.head_level[self.groups]}
 
     def shape_jacobian(self, out: dict[str, torch.Tensor]) -> torch.Tensor:
         """(m, 2, 19, 3, K): d points / d shape step at the current rotations (module docstring's points)."""
@@ -535,8 +565,8 @@ class _ChainProblem:
         """(m, 2, 3, P): the wrist joints' derivatives by all of a frame's parameters (side-major rotations, then
         the shared ones, `normal_equations`' order) at a fixed root: the rotations' and the shape step's only."""
         m, dtype = out["s"].shape[0], out["s"].dtype
-        nc = (3 if self.persp else 0) + int(self.estimate_focal) + self.num_shape
-        wrist_j = torch.zeros(m, 2, 3, 18 + nc, dtype=dtype)
+        shape_at = 18 + (3 if self.persp else 0) + int(self.estimate_focal)
+        wrist_j = torch.zeros(m, 2, 3, shape_at + self.num_shape + self.num_head_level, dtype=dtype)
         eye = torch.eye(3, dtype=dtype).expand(m, 2, 3, 3)
         for joint in range(3):
             lever = out["anchors"][:, :, 2] - out["pivots"][:, joint]                        # (m, 2, 3)
@@ -544,7 +574,7 @@ class _ChainProblem:
             for side in range(2):
                 wrist_j[:, side, :, 9 * side + 3 * joint:9 * side + 3 * joint + 3] = block[:, side]
         if self.num_shape:
-            wrist_j[..., 18 + nc - self.num_shape:] = self.shape_jacobian(out)[:, :, 2]
+            wrist_j[..., shape_at:shape_at + self.num_shape] = self.shape_jacobian(out)[:, :, 2]
         return wrist_j
 
     def depth_rows(self, out: dict[str, torch.Tensor], jacobian: bool = False
@@ -552,12 +582,15 @@ class _ChainProblem:
         """The depth targets' whitened rows (depth_terms module docstring): (J (m, R, P) or None, r (m, R), cost
         (m,)): rows left and right wrist along their rays (`depth_terms.wrist_targets`), each side's contact
         (robust: J and r carry the square root of its reweighting, the cost its Charbonnier), then each side's
-        penetration depths (`depth_terms.penetration_depths`); 0 where a term is absent.
+        penetration depths (`depth_terms.penetration_depths`), then the head's depth (`head_depth`); 0 where a
+        term is absent.
 
-        The rows place the arms, not the torso: they are taken with the root and the focal length where the fit
-        started (the wrist as the arm chain puts it from the starting root), so the root's position, the camera's
-        scale and the focal length stay the 2D torso's and hands' to decide, and the depth evidence, which says
-        where a hand is relative to the head, moves the arms."""
+        The hand rows place the arms, not the torso: they are taken with the root and the focal length where the
+        fit started (the wrist as the arm chain puts it from the starting root), so the root's position, the
+        camera's scale and the focal length stay the 2D torso's and hands' to decide, and the depth evidence, which
+        says where a hand is relative to the head, moves the arms. The head row places the root in depth: log(z_head
+        / f) = log(1 / s + head_off_z / f) against the face's profile (`depth_terms.head_depth_targets`), on the
+        camera's scale s and the focal length f."""
         d, root0 = self.depth, self.root0
         wrist = out["points"][:, :, 2] - out["root"][:, None] + root0[:, None]               # (m, 2, 3)
         head_z = root0[:, 2] + d["head_off"][:, 2]
@@ -592,6 +625,13 @@ class _ChainProblem:
             pen = depth / d["p_std"]                                                          # (m, 2, P)
             cost = cost + 0.5 * w2 * (pen ** 2).sum((-1, -2))
             res.append(pen.reshape(len(pen), -1))
+        head = "h_target" in d
+        if head:
+            s, f = out["s"], out["f"]
+            per_focal = (1.0 / s + d["head_off"][:, 2] / f).clamp_min(1e-9)                  # z_head / f
+            r_head = (torch.log(per_focal) - d["h_target"] - out["head_level"]) * d["h_inv_std"]
+            cost = cost + 0.5 * w2 * r_head ** 2
+            res.append(r_head[:, None])
         w = torch.sqrt(w2)[:, None]
         r = torch.cat(res, dim=1) * w
         if not jacobian:
@@ -607,6 +647,15 @@ class _ChainProblem:
             own = -(normal[..., None] * wrist_j[:, :, None]).sum(-2)                          # (m, 2, P, Q)
             oth = (normal[..., None] * wrist_j.flip(1)[:, :, None]).sum(-2) * rides[..., None]
             rows.append(((own + oth) / d["p_std"]).reshape(len(pen), -1, wrist_j.shape[-1]))
+        if head:
+            # d log(1 / s + o / f) / d log s = -(1 / s) / (z_head / f); by log f: -(o / f) / (z_head / f).
+            jh = torch.zeros(len(r_head), 1, wrist_j.shape[-1], dtype=r.dtype)
+            jh[:, 0, 20] = -(1.0 / s) / per_focal * d["h_inv_std"]
+            if self.estimate_focal:
+                jh[:, 0, 21] = -(d["head_off"][:, 2] / f) / per_focal * d["h_inv_std"]
+            if self.num_head_level:
+                jh[:, 0, -1] = -d["h_inv_std"]
+            rows.append(jh)
         return torch.cat(rows, dim=1) * w[..., None], r, cost
 
     # ---- linearisation --------------------------------------------------------------------------------------
@@ -638,6 +687,8 @@ class _ChainProblem:
         shape_jac = self.shape_jacobian(out) if self.num_shape else None
         if shape_jac is not None:
             cols.append((rows[..., None] * shape_jac[..., None, :, :]).sum(-2))           # (m, 2, 19, 2, K)
+        if self.num_head_level:
+            cols.append(torch.zeros(m, 2, 19, 2, self.num_head_level, dtype=dtype))        # the head row's only
         jac = torch.cat(cols, dim=-1).reshape(m, 2, 38, -1)                              # (m, side, 2K, 9 + c)
         nc = jac.shape[-1] - 9
         jw = jac * irls.repeat_interleave(2, dim=2)[..., None]
@@ -695,6 +746,8 @@ class _ChainProblem:
                     jz.append((f / s)[:, None, None, None].expand(m, 2, 19, 1))
                 if shape_jac is not None:
                     jz.append(shape_jac[..., 2, :])
+                if self.num_head_level:
+                    jz.append(torch.zeros(m, 2, 19, self.num_head_level, dtype=dtype))
                 jz = torch.cat(jz, dim=-1) * (-self.GUARD * active.to(dtype))[..., None]   # (m, 2, 19, 9 + c)
                 rz = self.GUARD * torch.relu(MIN_FIT_DEPTH_M - depth)
                 hz = jz.transpose(-1, -2) @ jz                                            # (m, 2, 9 + c, 9 + c)
@@ -730,14 +783,17 @@ class _ChainProblem:
         shift, log_s = st.shift, st.log_s
         if self.persp:
             shift, log_s = shift + delta[:, 18:20], log_s + delta[:, 20]
-        log_f, shape = st.log_f, st.shape
+        log_f, shape, head_level = st.log_f, st.shape, st.head_level
+        ef = int(self.estimate_focal)
         if self.estimate_focal:
             log_f = log_f + delta_v[:, 0]
         if self.num_shape:
             # Projected onto the betas' box: the video's betas (mean) + the step within +- shape_limit.
             b0, lim = self.shape_terms["betas0"], self.weights.shape_limit
-            shape = torch.clamp(b0 + shape + delta_v[:, int(self.estimate_focal):], -lim, lim) - b0
-        return _ChainState(local, shift, log_s, log_f, shape)
+            shape = torch.clamp(b0 + shape + delta_v[:, ef:ef + self.num_shape], -lim, lim) - b0
+        if self.num_head_level:
+            head_level = head_level + delta_v[:, ef + self.num_shape]
+        return _ChainState(local, shift, log_s, log_f, shape, head_level)
 
     # ---- the depth flips ------------------------------------------------------------------------------------
     #: Per-frame attributes (first axis: the frames), indexed by `frames`.
@@ -756,7 +812,7 @@ class _ChainProblem:
         if self.depth is not None:
             sub.depth = {k: v[rows] if torch.is_tensor(v) and v.ndim and v.shape[0] == m else v
                          for k, v in self.depth.items()}
-        sub.estimate_focal, sub.num_video = False, 0
+        sub.estimate_focal, sub.num_video, sub.num_head_level = False, 0, 0
         return sub
 
     def flipped(self, st: _ChainState, flip_upper: torch.Tensor, flip_forearm: torch.Tensor) -> _ChainState:
@@ -772,7 +828,7 @@ class _ChainProblem:
         elbow_g = turn_forearm @ turn_upper @ out["elbow_g"]
         local = torch.cat((st.local[:, 0:2], out["collar_g"].transpose(-1, -2) @ shoulder_g,
                            shoulder_g.transpose(-1, -2) @ elbow_g), dim=1)
-        return _ChainState(local, st.shift, st.log_s, st.log_f, st.shape)
+        return _ChainState(local, st.shift, st.log_s, st.log_f, st.shape, st.head_level)
 
     def best_of_depth_flips(self, st: _ChainState, touching: torch.Tensor) -> _ChainState:
         """The fitted state `st`, where a touch episode (`depth_terms.touch_episodes` of touching (m, 2) bool)
@@ -808,7 +864,7 @@ class _ChainProblem:
         flip_upper = torch.cat([mask & upper for upper, _ in DEPTH_FLIPS])
         flip_forearm = torch.cat([mask & forearm for _, forearm in DEPTH_FLIPS])
         prior_state = _ChainState(rotvec_to_rotmat(hyp.theta0.reshape(-1, 6, 3)), torch.zeros_like(hyp.root_xy),
-                                  hyp.log_s0, st.log_f, st.shape)
+                                  hyp.log_s0, st.log_f, st.shape, st.head_level)
         hyp.theta0 = hyp.rotvecs(hyp.flipped(prior_state, flip_upper, flip_forearm))
         start = st.take(rows.repeat(len(DEPTH_FLIPS)))
         fitted = hyp.solve(hyp.flipped(start, flip_upper, flip_forearm), len(rows) * len(DEPTH_FLIPS))
@@ -833,7 +889,7 @@ class _ChainProblem:
             best = configs[k].where(choice == k, best)
         local, shift, log_s = st.local.clone(), st.shift.clone(), st.log_s.clone()
         local[rows], shift[rows], log_s[rows] = best.local, best.shift, best.log_s
-        return _ChainState(local, shift, log_s, st.log_f, st.shape)
+        return _ChainState(local, shift, log_s, st.log_f, st.shape, st.head_level)
 
     def solve(self, st: _ChainState, num_groups: int) -> _ChainState:
         w = self.weights
@@ -845,10 +901,12 @@ class _ChainProblem:
         # Priors of the per-video variables, 0.5 prior (v - v0)^2: the focal length's (log f0, sigma_f) and the
         # shape step's (0, shape_sigma), as precisions (Q,).
         prior = torch.tensor([2.0 * w.focal / FOCAL_LOG_SIGMA ** 2] * int(self.estimate_focal)
-                             + [2.0 * w.shape / w.shape_sigma ** 2] * self.num_shape, dtype=dtype)
+                             + [2.0 * w.shape / w.shape_sigma ** 2] * self.num_shape
+                             + [HEAD_LEVEL_PRECISION] * self.num_head_level, dtype=dtype)
 
         def video_offset(state: _ChainState) -> torch.Tensor:
             parts = ([(state.log_f - self.log_f0)[:, None]] if self.estimate_focal else []) + [state.shape]
+            parts += [state.head_level[:, None]] if self.num_head_level else []
             return torch.cat(parts, dim=1)                                                # (G, Q)
 
         def totals(state: _ChainState, costs: torch.Tensor) -> torch.Tensor:
@@ -877,7 +935,9 @@ class _ChainProblem:
                              torch.where(keep[:, None], cand.shift, st.shift),
                              torch.where(keep, cand.log_s, st.log_s),
                              torch.where(better, cand.log_f, st.log_f) if self.estimate_focal else st.log_f,
-                             torch.where(better[:, None], cand.shape, st.shape) if self.num_shape else st.shape)
+                             torch.where(better[:, None], cand.shape, st.shape) if self.num_shape else st.shape,
+                             torch.where(better, cand.head_level, st.head_level) if self.num_head_level
+                             else st.head_level)
             costs = torch.where(keep, cand_costs, costs)
             out = {k: torch.where(keep.reshape((m,) + (1,) * (v.ndim - 1)), cand_out[k], v) for k, v in out.items()}
             total = torch.where(better, cand_total, total)

@@ -190,6 +190,37 @@ def ray_targets(position_m: torch.Tensor, ray_std_m: torch.Tensor, focal0_px: to
     return target, row
 
 
+def head_depth_targets(head_m: torch.Tensor, head_ray_std_m: torch.Tensor, table_focal_px: torch.Tensor,
+                       start_log_depth_per_focal: torch.Tensor, weight: torch.Tensor, groups: torch.Tensor,
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(target (m,), inverse std (m,)): where the face puts the avatar's head in depth, frame by frame, as
+    log(z_head / f) (z_head the head joint's depth, f the fit's focal length); 0 and 0 where a frame has no head
+    estimate.
+
+    The face's 2D size says the head's depth at the table's focal length f_t up to its metric size, which is the
+    same on every frame of a video: log(z_face / f_t) + log c_v. The size factor c_v is not known (its error is
+    `[depth] size_std`); it is the one value per video that puts the targets' weighted mean where the fit starts,
+    so the targets move the avatar's head from frame to frame as the face moves, and the video's depth level
+    stays the torso's. The standard deviation is the face fit's own, relative (ray_std / depth): the size
+    factor, its only other error, is the per-video c_v. Each target is invariant to the focal length: the image
+    of a head at depth z under f is the image of the head at k z under k f.
+    head_m (m, 3) m and head_ray_std_m (m,) m: the table's head, solved at table_focal_px (m,) px, NaN where
+    none; start_log_depth_per_focal (m,): log(z_head / f) of the fit's starting state; weight (m,): a frame's
+    share of the evidence; groups (m,) int64: the frames' videos."""
+    z = head_m[..., 2]
+    ok = torch.isfinite(z) & (z > 0) & torch.isfinite(head_ray_std_m) & (head_ray_std_m > 0) \
+        & torch.isfinite(start_log_depth_per_focal) & (weight > 0)
+    zero = torch.zeros((), dtype=z.dtype)
+    seen = torch.where(ok, torch.log(torch.where(ok, z, 1.0) / table_focal_px), zero)
+    inv_std = torch.where(ok, torch.where(ok, z, 1.0) / torch.where(ok, head_ray_std_m, 1.0), zero)
+    w = torch.where(ok, weight, zero) * inv_std ** 2
+    num_groups = int(groups.max()) + 1 if len(groups) else 0
+    total = torch.zeros(num_groups, dtype=z.dtype).index_add_(0, groups, w)
+    level = torch.zeros(num_groups, dtype=z.dtype).index_add_(
+        0, groups, w * torch.where(ok, start_log_depth_per_focal - seen, zero)) / total.clamp_min(1e-30)
+    return torch.where(ok, seen + level[groups], zero), inv_std
+
+
 def wrist_targets(hand_m: torch.Tensor, hand_ray_std_m: torch.Tensor, head_m: torch.Tensor,
                   head_ray_std_m: torch.Tensor, avatar_head_depth_m: torch.Tensor, focal0_px: torch.Tensor,
                   focal_px: torch.Tensor, size_std: float) -> tuple[torch.Tensor, torch.Tensor]:

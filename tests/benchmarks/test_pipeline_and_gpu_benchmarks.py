@@ -142,6 +142,9 @@ def test_integration_quick_mode_figures_that_are_not_timings(standin_model_dir, 
     # The depth-error model makes MediaPipe's world wrists worse; the chain does not read them (yet).
     assert depth["mediapipe_like_depth"]["observed_world_landmarks"] > depth["default"]["observed_world_landmarks"]
     assert depth["default"]["smoothed"]["pelvis_relative"] > 0
+    # The face's depth holds the avatar's distance from the camera steady from frame to frame (the head row).
+    profile = {name: depth[name]["refined"]["head_depth_profile_percent"] for name in ("default", "without_faces")}
+    assert profile["default"] < 0.5 * profile["without_faces"], profile
 
 
 @pytest.mark.slow

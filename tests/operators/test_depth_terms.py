@@ -555,3 +555,72 @@ def test_the_contact_samples_of_the_shared_posing_are_those_of_the_full_mesh(bod
     np.testing.assert_array_equal(shared.gap_std_m, full.gap_std_m)
     np.testing.assert_allclose(shared.tolerance_m, 2.0 * full.gap_std_m + 0.008)
     assert np.isfinite(shared.surface_points).all(-1).any(-1).sum() == 6
+
+
+def _head_targets_twin(head, std, focal, start, weight, groups):
+    """Video by video, frame by frame: log(z / f) plus the weighted mean of (start - log(z / f)) over the video's
+    frames with a head (weights weight z^2 / std^2), and z / std; 0 where a frame has no head."""
+    target, inv = np.zeros(len(head)), np.zeros(len(head))
+    for g in np.unique(groups):
+        num = den = 0.0
+        for i in np.flatnonzero(groups == g):
+            z = head[i, 2]
+            if np.isfinite(z) and z > 0 and np.isfinite(std[i]) and std[i] > 0 and weight[i] > 0:
+                w = weight[i] * (z / std[i]) ** 2
+                num, den = num + w * (start[i] - np.log(z / focal[i])), den + w
+        for i in np.flatnonzero(groups == g):
+            z = head[i, 2]
+            if np.isfinite(z) and z > 0 and np.isfinite(std[i]) and std[i] > 0 and weight[i] > 0:
+                target[i], inv[i] = np.log(z / focal[i]) + num / den, z / std[i]
+    return target, inv
+
+
+def test_head_depth_targets_match_their_obvious_twin():
+    rng = np.random.default_rng(5)
+    n = 40
+    head = np.column_stack([rng.normal(0, 0.1, n), rng.normal(-0.2, 0.1, n), rng.uniform(0.5, 3.0, n)])
+    head[[3, 17]] = np.nan                                                   # no face on two frames
+    std = rng.uniform(0.002, 0.02, n)
+    std[9] = np.nan
+    focal, start = rng.uniform(400, 900, n), rng.normal(-7.0, 0.3, n)
+    weight = rng.uniform(0.5, 3.0, n)
+    weight[25] = 0.0                                                         # a frame that stands for none
+    groups = np.sort(rng.integers(0, 4, n))
+    t = lambda a: torch.from_numpy(np.asarray(a))                                          # noqa: E731
+    target, inv = dt.head_depth_targets(t(head), t(std), t(focal), t(start), t(weight), t(groups))
+    twin_target, twin_inv = _head_targets_twin(head, std, focal, start, weight, groups)
+    np.testing.assert_allclose(target.numpy(), twin_target, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(inv.numpy(), twin_inv, rtol=1e-12)
+    # Invariant to the face's metric size (one factor per video) and to the table's focal length.
+    scaled, _ = dt.head_depth_targets(t(head * 1.3), t(std * 1.3), t(focal), t(start), t(weight), t(groups))
+    np.testing.assert_allclose(scaled.numpy(), target.numpy(), atol=1e-12)
+    refocused, _ = dt.head_depth_targets(t(head), t(std), t(focal * 2.0), t(start), t(weight), t(groups))
+    np.testing.assert_allclose(refocused.numpy(), target.numpy(), atol=1e-12)
+
+
+def test_the_head_follows_the_faces_depth_from_frame_to_frame_at_the_torsos_level(body_model):
+    """The arms' 2D evidence is drawn up to 5 % larger or smaller about the image centre on each frame (as the pose
+    model's shoulders widen and narrow with the arms' pose), and the fit starts from a camera scale off by up to 8 %
+    (a body estimator's per-frame depth); the face's table has the true head depths times 1.1 (its metric size off
+    by 10 %). With the head row the avatar's head depth follows the face from frame to frame, and the 10 % does not
+    move the video's level: that stays where the 2D evidence puts it (the same level as without the row)."""
+    from tamaththul3d.kinematics.skeleton import HEAD
+
+    params, rest, joints = _scene(body_model, n=16, depth=1.2, seed=2)
+    n, focal = len(rest), 600.0
+    pose_uv, hand_uv = _targets(joints, "perspective", focal / params["transl"][:, 2], focal, CENTRE)
+    rng = np.random.default_rng(11)
+    drawn = rng.uniform(0.95, 1.05, n)[:, None, None]
+    pose_uv, hand_uv = CENTRE + (pose_uv - CENTRE) * drawn, CENTRE + (hand_uv - CENTRE) * drawn[..., None]
+    start = {**params, "transl": params["transl"] * np.column_stack([np.ones((n, 2)), rng.uniform(0.92, 1.08, n)])}
+    head = joints[:, HEAD]
+    depth = _depth(n, head=head * 1.1, head_off=head - params["transl"], std=0.002)
+
+    def head_log_ratio(fit):
+        fitted = head - params["transl"] + fit["transl"]
+        return np.log(fitted[:, 2] / head[:, 2])
+
+    with_row = head_log_ratio(_fit(start, rest, joints, pose_uv, hand_uv, focal, depth))
+    without = head_log_ratio(_fit(start, rest, joints, pose_uv, hand_uv, focal, depth, head_depth=False))
+    assert with_row.std() < 0.004 < without.std(), (with_row.std(), without.std())
+    assert abs(with_row.mean() - without.mean()) < 0.02 < np.log(1.1) - 0.02, (with_row.mean(), without.mean())
