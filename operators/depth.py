@@ -16,9 +16,10 @@ Per frame, every frame of a shard at once:
    the face oval, the other hand or the torso outline whose depth agrees with that surface's within
    `[depth] contact_z_score` standard deviations plus a finger's radius. Each depth's standard deviation there is
    its fit's (residuals through the Jacobian) and `[depth] size_std` x its depth: the fit cannot see an error of
-   the model's metric size, which moves the depth in proportion without leaving a residual. The torso's surface
-   is the aligned body's mesh, scaled about the camera centre (which leaves its image unchanged) so that its head
-   joint has the face's depth.
+   the model's metric size, which moves the depth in proportion without leaving a residual. Against the other
+   hand the size error is one for both (one shape, both hands) and scales the gap itself (`finger_contact`). The
+   torso's surface is the aligned body's mesh, scaled about the camera centre (which leaves its image unchanged)
+   so that its head joint has the face's depth.
 With `[depth] enabled = false`, or without a hands table, every hand is NaN / `none`.
 """
 from __future__ import annotations
@@ -266,16 +267,18 @@ class DepthOperator(GeometryOperator):
             tip_z, tip_std = est.points_m[:, tips, 2].numpy(), est.points_ray_std_m[:, tips].numpy()
             r = radius[side]
             no_face = face_oval is None
+            # (overlap, surface, slack, whether the surface's metric size is the hand's own: the other hand's is,
+            # one shape for both hands).
             surfaces = (
                 (None if no_face else contact.polygon_overlap(tip_px, face_oval, r),
-                 fitted_surface(head, focal, principal), cfg.finger_radius_m),
+                 fitted_surface(head, focal, principal), cfg.finger_radius_m, False),
                 (contact.hand_overlap(tip_px, other_lm, r), fitted_surface(other_est, focal, principal),
-                 2 * cfg.finger_radius_m),
-                (None, None, cfg.finger_radius_m) if torso is None else
-                (contact.polygon_overlap(tip_px, torso[0], r), torso[1], cfg.finger_radius_m),
+                 2 * cfg.finger_radius_m, True),
+                (None, None, cfg.finger_radius_m, False) if torso is None else
+                (contact.polygon_overlap(tip_px, torso[0], r), torso[1], cfg.finger_radius_m, False),
             )
-            decided = [finger_contact(overlap, tip_px, tip_z, tip_std, surface, slack, cfg)
-                       for overlap, surface, slack in surfaces]
+            decided = [finger_contact(overlap, tip_px, tip_z, tip_std, surface, slack, cfg, shared_size)
+                       for overlap, surface, slack, shared_size in surfaces]
             codes[side] = contact.contact_class(*(d[0] for d in decided))
             gap, gap_std = np.full(len(tip_z), np.nan), np.full(len(tip_z), np.nan)
             for k in (2, 1, 0):  # the contact's surface; without contact the first surface (in precedence) with a gap
@@ -356,9 +359,14 @@ def fitted_surface(est: DepthEstimate | None, focal: np.ndarray, principal: np.n
 
 def finger_contact(overlap: np.ndarray | None, tip_px: np.ndarray, tip_z: np.ndarray, tip_std: np.ndarray,
            surface: tuple[np.ndarray, np.ndarray, np.ndarray] | None, slack: float, cfg: DepthConfig,
-           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+           shared_size: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(touching (N,) bool, the deciding gap (N,) m, its std (N,) m) of the finger landmarks (N, Q) against one surface:
-    the touching tip nearest to the surface where one touches, else the overlapping tip nearest to touching."""
+    the touching tip nearest to the surface where one touches, else the overlapping tip nearest to touching.
+
+    The gap's std: both fits' own (along their rays) and the metric sizes' error (`[depth] size_std`). The face
+    and the torso have sizes of their own, each off independently of the hand's: size_std x each depth. With
+    shared_size (the surface is the other hand: one shape for both hands) one size error scales both depths by
+    the same factor, which moves the gap by size_std x the gap, not by either depth."""
     n = len(tip_z)
     if overlap is None or surface is None:
         return np.zeros(n, bool), np.full(n, np.nan), np.full(n, np.nan)
@@ -369,7 +377,8 @@ def finger_contact(overlap: np.ndarray | None, tip_px: np.ndarray, tip_z: np.nda
         depth[rows], std[rows] = contact.surface_depth_at(tip_px[rows], *(a[rows] for a in surface),
                                                           neighbours=cfg.surface_neighbours)
     gap = tip_z - depth
-    gap_std = np.sqrt(tip_std ** 2 + std ** 2 + (cfg.size_std * tip_z) ** 2 + (cfg.size_std * depth) ** 2)
+    size = (cfg.size_std * gap) ** 2 if shared_size else (cfg.size_std * tip_z) ** 2 + (cfg.size_std * depth) ** 2
+    gap_std = np.sqrt(tip_std ** 2 + std ** 2 + size)
     touch = overlap & contact.touching(gap, gap_std, slack, cfg.contact_z_score, cfg.resolved_gap_m)
     g_touch, s_touch = contact.nearest_gap(touch, gap, gap_std)
     g_any, s_any = contact.nearest_gap(overlap, gap, gap_std)

@@ -894,9 +894,11 @@ def contact_sequence(seed: int, body_model, kind: str = "face", num_frames: int 
     CONTACT_STANDOFF_M off and is then moved per frame until the whole hand touches (`CONTACT_AIM_ROUNDS`): its
     smallest signed distance to the target part, on the posed mesh, within CONTACT_GAP_TOLERANCE_M of 0, so no
     finger goes into the jaw or the palm. body_model: the model whose mesh the contact is made on.
-    signer_depth_m: place the signer (`make_signer(seed, 0)`) this far from the camera, face in the middle of
-    the image, as a selfie video frames it (default: where the population puts them, 2-3 m; the depth operator
-    decides contact only for hands within about 0.6 m, where apparent size resolves 10 cm of depth).
+    signer_depth_m: place the signer (`make_signer(seed, 0)`) this far from the camera, as a selfie video frames
+    it: the face in the middle of the image (kind "face"), or the touching hands (kind "hand": the left palm's
+    mean position over the contact frames on the optical axis at that depth; at arm's length a phone cannot frame
+    both the head and hands at the chest, and hands in front of the body are nearer than the face). Default: where the population puts them, 2-3 m; the depth operator decides
+    contact only for hands within about 0.6 m, where apparent size resolves 10 cm of depth.
     Same arguments -> identical arrays.
     """
     import torch
@@ -955,4 +957,11 @@ def contact_sequence(seed: int, body_model, kind: str = "face", num_frames: int 
     body_pose = seq.body_pose.reshape(num_frames, -1, 3).copy()
     local = rotvec_to_rotmat(torch.as_tensor(body_pose[:, [j - 1 for j in arm]]))
     body_pose[:, [j - 1 for j in arm]] = rotmat_to_rotvec(local @ rotvec_to_rotmat(torch.as_tensor(turns))).numpy()
-    return replace(seq, body_pose=body_pose.reshape(num_frames, -1))
+    transl = seq.transl
+    if signer_depth_m is not None and kind == "hand":
+        # The whole sequence moved rigidly (the truth's contacts and clearances are unchanged) so that the palm's
+        # mean camera position lies on the optical axis at signer_depth_m.
+        palm = aim.detach().numpy().mean(0) + np.asarray(seq.transl, np.float64)[rows].mean(0)
+        shift = np.array([palm[0], palm[1], palm[2] - float(signer_depth_m)])
+        transl = (np.asarray(seq.transl, np.float64) - shift).astype(np.asarray(seq.transl).dtype)
+    return replace(seq, body_pose=body_pose.reshape(num_frames, -1), transl=transl)

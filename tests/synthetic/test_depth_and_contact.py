@@ -145,3 +145,25 @@ def test_depth_operator_classifies_face_contact_on_the_synthetic_chin_scene(body
     plain = ops["depth"]({"aligned": ops["align"]({k: tables[k] for k in ("body", "hands", "keypoints")}),
                           **{k: tables[k] for k in ("hands", "keypoints")}})
     assert "face" not in set(plain.column("right_hand_contact").to_pylist())
+
+
+def test_depth_operator_classifies_hand_contact_on_the_synthetic_palm_scene(body_model):
+    """At a selfie distance the hand scene frames the touching hands (the left palm on the optical axis): on most
+    contact frames nearly all of both hands' landmarks are inside the image, and the operator classifies most contact frames as hand-hand and no frame far from
+    the contact."""
+    span = (20, 34)
+    seq = contact_sequence(1, body_model, "hand", num_frames=span[1] + CONTACT_RAMP_FRAMES + 12,
+                           contact_span=span, signer_depth_m=0.5)
+    tables = observe(seq, body_model, 1, faces=True, hand_miss_rate=0.0)
+    for side in ("left", "right"):
+        lm = schemas.column_to_numpy(tables["hands"], f"{side}_keypoints_2d", np.float64)[span[0]:span[1] + 1]
+        inside = (lm[..., 0] >= 0) & (lm[..., 0] < seq.image_width) & (lm[..., 1] >= 0) & (lm[..., 1] < seq.image_height)
+        assert np.median(inside.mean(-1)) > 0.9, (side, inside.mean(-1))
+    ops = _operators(body_model)
+    aligned = ops["align"]({k: tables[k] for k in ("body", "hands", "keypoints", "faces")})
+    depth = ops["depth"]({"aligned": aligned, **{k: tables[k] for k in ("hands", "faces", "keypoints")}})
+    code = np.asarray(depth.column("right_hand_contact").to_pylist())
+    on = code[span[0]:span[1] + 1]
+    away = np.concatenate([code[:span[0] - CONTACT_RAMP_FRAMES], code[span[1] + CONTACT_RAMP_FRAMES + 1:]])
+    assert (on == "hand").mean() > 0.5, on
+    assert not (away == "hand").any(), away
