@@ -59,8 +59,9 @@ Prints one JSON object. Everything runs on one thread (torch.set_num_threads(1))
   (synthetic.observations.observe(faces=True)), which align's face fit and the depth operator read;
   `depth_classified_as_<kind>`: the share of the contact frames (and of the other frames) on which the depth
   operator classifies the right hand's contact as that kind.
-  `contact_selfie_distance`: the same scenes with the signer 0.5 m from the camera, face in the middle of the
-  image (contact_sequence's signer_depth_m), where the depth operator can decide contact.
+  `contact_selfie_distance`: the same scenes at a selfie's 0.5 m (contact_sequence's signer_depth_m: the signer
+  that far with the face in the middle of the image, or, for the hand scenes, the touching palm on the optical
+  axis that far), where the depth operator can decide contact.
   `ground_truth_penetration_mm`: the depth corpus's truth itself (full mesh, contact_metrics.surface_gaps):
   p95 and max over frames and hands, and the share of frame-sides deeper than 5 mm.
 """

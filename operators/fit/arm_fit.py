@@ -468,8 +468,8 @@ class _ChainProblem:
         self.num_head_level = 0
         if depth is not None and weights.head_depth and self.persp:
             # The head's depth profile from the face (`depth_terms.head_depth_targets`), levelled per video where
-            # the fit starts: log(z_head / f) = log(1 / s + head_off_z / f).
-            start = torch.log((1.0 / torch.exp(log_s0) + depth["head_off"][:, 2] / torch.exp(log_f0)[groups])
+            # the fit starts: log(z_head / f) with z_head = the starting root's depth + head_off_z.
+            start = torch.log(((self.root0[:, 2] + depth["head_off"][:, 2]) / torch.exp(log_f0)[groups])
                               .clamp_min(1e-9))
             target, inv_std = head_depth_targets(depth["head"], depth["head_std"], depth["focal0"], start,
                                                  depth["weight"], groups)

@@ -126,11 +126,12 @@ def test_faces_observation_is_a_face_mesh_layout_with_a_closed_oval(body_model):
     assert np.median(np.linalg.norm(lm[:, 4] - nose, axis=-1) / face_px) < 0.15
 
 
-def test_depth_operator_classifies_face_contact_on_the_synthetic_chin_scene(body_model):
-    span = (20, 34)
-    # A selfie-like distance: at the corpus's 2-3 m, apparent size cannot tell 10 cm of depth apart and the
-    # operator decides no contact at all (DepthConfig.resolved_gap_m).
-    seq = contact_sequence(1, body_model, "face", num_frames=span[1] + CONTACT_RAMP_FRAMES + 12,
+def _selfie_contact_scene(body_model, kind, span=(20, 34)):
+    """A contact scene of `kind` at a selfie-like distance (at the corpus's 2-3 m, apparent size cannot tell 10 cm
+    of depth apart and the operator decides no contact at all: DepthConfig.resolved_gap_m), observed with a faces
+    table, through align and depth: (seq, tables, operators, the right hand's contact codes on the frames of the
+    span, those on the frames away from it beyond the ramps)."""
+    seq = contact_sequence(1, body_model, kind, num_frames=span[1] + CONTACT_RAMP_FRAMES + 12,
                            contact_span=span, signer_depth_m=0.5)
     tables = observe(seq, body_model, 1, faces=True, hand_miss_rate=0.0)
     ops = _operators(body_model)
@@ -139,6 +140,11 @@ def test_depth_operator_classifies_face_contact_on_the_synthetic_chin_scene(body
     code = np.asarray(depth.column("right_hand_contact").to_pylist())
     on = code[span[0]:span[1] + 1]
     away = np.concatenate([code[:span[0] - CONTACT_RAMP_FRAMES], code[span[1] + CONTACT_RAMP_FRAMES + 1:]])
+    return seq, tables, ops, on, away
+
+
+def test_depth_operator_classifies_face_contact_on_the_synthetic_chin_scene(body_model):
+    _, tables, ops, on, away = _selfie_contact_scene(body_model, "face")
     assert (on == "face").mean() > 0.5, on
     assert not (away == "face").any(), away
     # Without the faces table the operator has no face to put the finger on.
@@ -149,21 +155,16 @@ def test_depth_operator_classifies_face_contact_on_the_synthetic_chin_scene(body
 
 def test_depth_operator_classifies_hand_contact_on_the_synthetic_palm_scene(body_model):
     """At a selfie distance the hand scene frames the touching hands (the left palm on the optical axis): on most
-    contact frames nearly all of both hands' landmarks are inside the image, and the operator classifies most contact frames as hand-hand and no frame far from
-    the contact."""
+    contact frames nearly all of both hands' landmarks are inside the image, and the operator classifies most
+    contact frames as hand-hand and no frame far from the contact."""
+    from tamaththul3d.operators.fit.evidence import landmarks_in_image
+
     span = (20, 34)
-    seq = contact_sequence(1, body_model, "hand", num_frames=span[1] + CONTACT_RAMP_FRAMES + 12,
-                           contact_span=span, signer_depth_m=0.5)
-    tables = observe(seq, body_model, 1, faces=True, hand_miss_rate=0.0)
+    seq, tables, _, on, away = _selfie_contact_scene(body_model, "hand", span)
+    n = span[1] + 1 - span[0]
     for side in ("left", "right"):
         lm = schemas.column_to_numpy(tables["hands"], f"{side}_keypoints_2d", np.float64)[span[0]:span[1] + 1]
-        inside = (lm[..., 0] >= 0) & (lm[..., 0] < seq.image_width) & (lm[..., 1] >= 0) & (lm[..., 1] < seq.image_height)
+        inside = landmarks_in_image(lm, np.full(n, seq.image_width), np.full(n, seq.image_height))
         assert np.median(inside.mean(-1)) > 0.9, (side, inside.mean(-1))
-    ops = _operators(body_model)
-    aligned = ops["align"]({k: tables[k] for k in ("body", "hands", "keypoints", "faces")})
-    depth = ops["depth"]({"aligned": aligned, **{k: tables[k] for k in ("hands", "faces", "keypoints")}})
-    code = np.asarray(depth.column("right_hand_contact").to_pylist())
-    on = code[span[0]:span[1] + 1]
-    away = np.concatenate([code[:span[0] - CONTACT_RAMP_FRAMES], code[span[1] + CONTACT_RAMP_FRAMES + 1:]])
     assert (on == "hand").mean() > 0.5, on
     assert not (away == "hand").any(), away
