@@ -41,12 +41,12 @@ root and the focal length where the fit started: they move the arms (the rays al
 non-penetration rows are left out of the shape pass), and the torso's placement stays the 2D evidence's.
 r_head: the avatar's head depth over the focal length, log(z_head / f) = log(1 / s + o_z / f) (o_z the head's depth
 offset from the root), against the face's, log(z_face / f_table) (`depth_terms.head_depth_targets`), plus the
-video's head level: the face's 2D size gives the head's depth on every frame to its fit's own precision (about
-0.5 % on the shared clips) but only up to the face's metric size, one unknown factor per video. So the level is
-a free variable of each video (no prior: the torso's 2D and the focal length decide it, as without the row), and
-the row, whitened by the face fit's relative standard deviation, moves each frame's camera scale to the face's
-profile: a body estimator's per-frame scale, or a pose model's shoulders widening with the arms' pose, no longer
-moves the signer towards the camera and back.
+video's head level: the face's 2D size gives the head's depth on every frame to its fit's own precision
+(docs/depth_and_contact.md has it measured) but only up to the face's metric size, one unknown factor per video. So
+the level is a free variable of each video (no prior: the torso's 2D and the focal length decide it, as without the
+row), and the row, whitened by the face fit's relative standard deviation, moves each frame's camera scale to the
+face's profile: a body estimator's per-frame scale, or a pose model's shoulders widening with the arms' pose, no
+longer moves the signer towards the camera and back.
 q_m = wrist + o_m: the hand's joints hang from the wrist with the camera-frame offsets o_m of the aligned table
 (its wrist GLOBAL rotation and finger pose, both kept: the forearm is re-solved for that rotation afterwards), so
 the hand moves rigidly with the wrist and the fit places it. Under `perspective` its 2D size is its depth: the
