@@ -50,7 +50,9 @@ Prints one JSON object. Everything runs on one thread (torch.set_num_threads(1))
   noise a quarter of the distance from it), and without the faces table (`without_faces`: no head estimate, so no
   head row and the wrists' targets absolute); per stage also `head_depth_profile_percent`: the standard deviation
   over each video's frames of log(head depth / true head depth), x 100, averaged over the videos (how far the
-  avatar's distance from the camera wanders from frame to frame; a constant factor per video is not counted);
+  avatar's distance from the camera wanders from frame to frame; a constant factor per video is not counted) and
+  `head_rotation_error_deg`: the mean angle between the avatar's and the truth's global head rotation (camera
+  frame);
   `contact`: `--contact-scenes` scenes per kind (synthetic.motion.contact_sequence: the right index fingertip on
   the chin, "face", or on the left palm, "hand", frames 35-65 of 90), observed with the MediaPipe-like depth
   errors, through the chain: the median right-hand surface distance to the head / the left hand over the contact
@@ -118,10 +120,13 @@ def build_shard(body_model, seed: int, videos: int, frames: int, body_quality: s
     return tables
 
 
-def wrist_depth_errors_mm(table: pa.Table, gt_joints: np.ndarray, body_model) -> dict[str, float]:
-    """Mean |error| (mm) of the wrists' camera depth relative to the pelvis and to the head joint, both sides, and
-    `head_depth_profile_percent` (module docstring)."""
+def wrist_depth_errors_mm(table: pa.Table, gt_joints: np.ndarray, gt_head_rotmats: np.ndarray, body_model,
+                          ) -> dict[str, float]:
+    """Mean |error| (mm) of the wrists' camera depth relative to the pelvis and to the head joint, both sides,
+    `head_depth_profile_percent` and `head_rotation_error_deg` (module docstring)."""
+    from tamaththul3d.kinematics.rotations import geodesic_distance
     from tamaththul3d.kinematics.skeleton import HEAD
+    from tamaththul3d.operators.face_align import head_rotmats
 
     joints = m.posed_joints(m.table_params(table), body_model)
     out = {}
@@ -133,6 +138,10 @@ def wrist_depth_errors_mm(table: pa.Table, gt_joints: np.ndarray, body_model) ->
     log_ratio = np.log(joints[:, HEAD, 2] / gt_joints[:, HEAD, 2])
     out["head_depth_profile_percent"] = float(np.mean([log_ratio[videos == v].std() for v in np.unique(videos)])
                                               * 100.0)
+    head = head_rotmats(torch.from_numpy(np.asarray(schemas.column_to_numpy(table, "global_orient", np.float64))),
+                        torch.from_numpy(schemas.column_to_numpy(table, "body_pose", np.float64).reshape(-1, 21, 3)))
+    out["head_rotation_error_deg"] = float(torch.rad2deg(geodesic_distance(head[:, 5], torch.from_numpy(
+        gt_head_rotmats))).mean())
     return out
 
 
@@ -153,10 +162,14 @@ def depth_figures(body_model, ops, seed: int, videos: int, frames: int) -> dict[
 
     from tamaththul3d.kinematics.surface import part_vertex_ids
     from tamaththul3d.operators.contact_metrics import surface_gaps
+    from tamaththul3d.operators.face_align import head_rotmats
 
     corpus = generate_corpus(seed, videos, (frames, frames), body_model=body_model)
     gt = pa.concat_tables([ground_truth_table(seq, body_model) for _, seq in corpus])
     gt_joints = m.posed_joints(m.table_params(gt), body_model)
+    gt_head = head_rotmats(torch.from_numpy(schemas.column_to_numpy(gt, "global_orient", np.float64)),
+                           torch.from_numpy(schemas.column_to_numpy(gt, "body_pose", np.float64).reshape(-1, 21, 3))
+                           )[:, 5].numpy()
     penetration = surface_gaps(m.posed_vertices(m.table_params(gt), body_model), np.asarray(body_model.faces),
                                part_vertex_ids(body_model))["penetration"] * 1000.0
     out: dict[str, Any] = {"ground_truth_penetration_mm": {
@@ -169,7 +182,7 @@ def depth_figures(body_model, ops, seed: int, videos: int, frames: int) -> dict[
         tables = {k: pa.concat_tables([o[k] for o in obs]) for k in obs[0]}
         chain = run_chain(ops, tables)
         out[name] = {"observed_world_landmarks": observed_wrist_depth_error_mm(tables["keypoints"], gt_joints),
-                     **{stage: wrist_depth_errors_mm(t, gt_joints, body_model) for stage, t in (
+                     **{stage: wrist_depth_errors_mm(t, gt_joints, gt_head, body_model) for stage, t in (
                          ("body", body_as_table(tables)), ("aligned", chain["aligned"]),
                          ("refined", chain["refined"]), ("smoothed", chain["smoothed"]))}}
     out["videos"], out["frames_per_video"] = videos, frames

@@ -38,6 +38,7 @@ __all__ = [
     "sixd_to_rotmat",
     "swing_twist",
     "twist_angle",
+    "viewing_ray_rotmats",
 ]
 
 
@@ -483,6 +484,28 @@ def project_perspective(points: torch.Tensor, focal: torch.Tensor, principal: to
     depth = points[..., 2:].clamp_min(min_depth)
     return focal[..., None, :] * points[..., :2] / depth + principal[..., None, :]
 
+
+
+def viewing_ray_rotmats(pixels: torch.Tensor, focal: torch.Tensor, principal: torch.Tensor) -> torch.Tensor:
+    """The minimal rotation (..., 3, 3) taking the optical axis (0, 0, 1) onto the viewing ray of `pixels`.
+
+    pixels: (..., 2) px; focal (fx, fy), principal (cx, cy): (..., 2) px of the pinhole, broadcastable. The ray
+    is ((u - cx) / fx, (v - cy) / fy, 1), camera frame (OpenCV axes).
+
+    Why: a small object off the optical axis is seen, to first order, as a weak-perspective (orthographic) camera
+    looking ALONG ITS RAY would see it. A weak-perspective fit of its orientation therefore returns the rotation
+    relative to that ray, R_fit = R_ray^T R; the camera-frame rotation is R = R_ray R_fit. Without it a face 8
+    degrees above the optical axis comes out pitched by 8 degrees (CLIFF, Li et al. 2022, makes the same point for
+    crop-based body estimators).
+    """
+    _check("pixels", pixels, (2,))
+    _check("focal", focal, (2,))
+    _check("principal", principal, (2,))
+    xy = (pixels - principal) / focal
+    ray = torch.cat([xy, torch.ones_like(xy[..., :1])], -1)
+    axis = torch.zeros_like(ray)
+    axis[..., 2] = 1.0
+    return rotmat_between(axis, ray)
 
 # ---------------------------------------------------------------------------------------------------------------
 # Procrustes

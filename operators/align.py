@@ -58,6 +58,7 @@ from tamaththul3d.settings import opt
 
 from .base import GeometryOperator, OperatorContext
 from .fit.arm_chain import arm_rest_bones, local_arm_rotmats, wrist_glob_rotmats
+from .fit.camera import table_camera
 from .fit.indices import ARM_SLOTS, ARM_TREE_PARENTS, SIDE_JOINTS, SIDES
 from .tables import TableKeyError, check_same_keys  # noqa: F401  (refine, smooth and tests import them here)
 
@@ -427,7 +428,9 @@ def align_tables(body: pa.Table, hands: pa.Table, body_model: Any, *, method: Fo
     # The face: jaw, expression, eyes from the face operator; head and neck made consistent with it.
     from .face import FaceConfig
     from .face_align import align_face
-    params, face_columns = align_face(params, body_valid, faces, body_model, face_config or FaceConfig())
+    _, focal, principal = table_camera(body)
+    params, face_columns = align_face(params, body_valid, faces, body_model, face_config or FaceConfig(),
+                                      camera=(focal, principal))
     hand = convert_hands(hands, body_model.hands_mean_left, body_model.hands_mean_right)
     detected = np.stack([hand[s]["present"] & hand[s]["finite"] & (hand[s]["score"] >= min_hand_score) & body_valid
                          for s in SIDES], axis=1)  # (N, 2)

@@ -34,11 +34,11 @@ import torch
 from tamaththul3d import schemas
 from tamaththul3d.kinematics.face_fit import contour_view, face_landmarks_local, face_model_from_body_model
 from tamaththul3d.kinematics.face_landmarks import NUM_CONTOUR, mediapipe_to_ibug68
-from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
+from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat, viewing_ray_rotmats
 from tamaththul3d.kinematics.skeleton import HEAD, L_WRIST, PELVIS, R_WRIST, SPINE1, SPINE2, SPINE3
 from tamaththul3d.kinematics.mesh_patch import (PartsPatch, PosedPatch, mesh_patch, parts_patch, patch_forward,
                                                  pose_frames)
-from tamaththul3d.kinematics.surface import vertex_normals_at
+from tamaththul3d.kinematics.surface import PART_JOINTS, vertex_normals_at
 from tamaththul3d.kinematics.surface import vertex_normals as surface_vertex_normals
 from tamaththul3d.schemas.hand_depth import CONTACT_CLASSES
 from tamaththul3d.settings import opt
@@ -49,7 +49,7 @@ from .base import GeometryOperator, OperatorContext
 from .fit.camera import table_camera
 from .fit.depth_terms import (ANCHOR_OTHER_WRIST, PENETRATION_HAND_POINTS, PENETRATION_REACH_M,
                               PENETRATION_SURFACE_POINTS, ContactSurfaces, PenetrationSamples, near_parts,
-                              touching_frames, touching_surfaces)
+                              seen_over_gap, touching_frames, touching_surfaces)
 from .face_align import per_video_median
 from .hand_depth import CONTACT_LANDMARKS, DepthEstimate, hand_depth, head_depth, landmarks_in_frame
 
@@ -233,7 +233,11 @@ class DepthOperator(GeometryOperator):
         inner = torch.from_numpy(np.where(valid, np.clip(score, 0, 1), 0.0)[:, None].repeat(observed.shape[1], 1))
         inner[:, :NUM_CONTOUR] = 0.0          # the contour is the silhouette, which moves with the view
         head_rotmats = rotvec_to_rotmat(torch.from_numpy(np.where(valid[:, None], head_rotvecs, 0.0)))
-        views = contour_view(head_rotmats) if fm.has_contour else torch.zeros(len(valid), dtype=torch.int64)
+        # The silhouette the contour traces is the one seen along the head's viewing ray.
+        ray = viewing_ray_rotmats(torch.from_numpy(np.where(valid[:, None], transl, 0.0)), torch.from_numpy(focal),
+                                  torch.from_numpy(principal))
+        views = (contour_view(ray.transpose(-1, -2) @ head_rotmats) if fm.has_contour
+                 else torch.zeros(len(valid), dtype=torch.int64))
         jaw = rotvec_to_rotmat(torch.from_numpy(schemas.column_to_numpy(aligned, "jaw_pose", np.float64)))
         expression = torch.from_numpy(schemas.column_to_numpy(aligned, "expression", np.float64))
         local = face_landmarks_local(fm, torch.from_numpy(self._video_betas(aligned)), expression, jaw, views)
@@ -508,18 +512,44 @@ def surface_samples(body_model: Any, params: dict[str, np.ndarray], joints: np.n
     transl = np.asarray(params["transl"], np.float64).reshape(len(joints), 3)
     contact = None if hand_depth is None else touching_surfaces(parts, posed, transl, hand_depth, focal, principal,
                                                                 radius_m, z_score)
-    return contact, penetration_surfaces(parts, posed, near, transl, radius_m, contact)
+    shift = None
+    if contact is not None:
+        # A touching hand is searched for where its contact takes it: a hand seen 15 cm in front of the chin ends
+        # at the chin, next to the neck and chest, which it was nowhere near where the fit starts.
+        shift = contact_shift(contact, joints[:, (L_WRIST, R_WRIST)], transl)
+        moved = np.array(joints, np.float64, copy=True)
+        for k, side in enumerate(SIDES):
+            moved[:, list(PART_JOINTS[f"{side}_hand"])] += shift[:, k, None]
+        near = near | near_parts(moved, parts.radius_m, PENETRATION_REACH_M)
+    return contact, penetration_surfaces(parts, posed, near, transl, radius_m, contact, shift)
+
+
+def contact_shift(contact: ContactSurfaces, wrists: np.ndarray, transl: np.ndarray) -> np.ndarray:
+    """(N, 2, 3) m: per frame and side, the move of the hand that closes its contact's gap (`seen_over_gap`) along
+    the gap's gradient, the hand taken as rigid; 0 where the side touches nothing. wrists (N, 2, 3) m and transl
+    (N, 3) m camera frame: the avatar's wrists and root (the contact samples' anchors)."""
+    anchor = np.where((contact.anchor == ANCHOR_OTHER_WRIST)[..., None], wrists[:, ::-1], transl[:, None])
+    gap, direction = seen_over_gap(torch.from_numpy(wrists[:, :, None] + contact.hand_points),
+                                   torch.from_numpy(anchor[:, :, None] + contact.surface_points), contact.radius_m)
+    gap, direction = gap.numpy(), direction.numpy()
+    norm2 = (direction * direction).sum(-1)
+    use = np.isfinite(gap) & np.isfinite(contact.gap_std_m) & (norm2 > 0)
+    return np.where(use[..., None], -np.nan_to_num(gap)[..., None] * direction / np.where(use, norm2, 1.0)[..., None],
+                    0.0)
 
 
 def penetration_surfaces(parts: PartsPatch, posed: PosedPatch, near: np.ndarray, transl: np.ndarray, std_m: float,
-                         contact: ContactSurfaces | None = None) -> PenetrationSamples | None:
+                         contact: ContactSurfaces | None = None, hand_shift: np.ndarray | None = None,
+                         ) -> PenetrationSamples | None:
     """The non-penetration samples (`PenetrationSamples`) of an avatar: per frame and side the hand's vertices and
     the head's, torso's and other hand's within PENETRATION_REACH_M of each other, on the frames where a hand's
     joints come that near a part's; on contact frames the contact's samples too. None where no frame has a sample.
 
     parts: the body model's `parts_patch`; posed: it posed on (at least) every frame where near has a part; near
     (N, 2, 3) bool: `near_parts` of the avatar's joints; transl (N, 3) m camera frame: its root translations (the
-    head's and torso's samples are offsets from them); std_m: `[depth] finger_radius_m`."""
+    head's and torso's samples are offsets from them); std_m: `[depth] finger_radius_m`; hand_shift (N, 2, 3) m
+    or None: each hand is searched for moved by it (`contact_shift`: where a contact takes it). The samples are
+    offsets from what they move with, so the move changes which vertices are paired, not the offsets."""
     local = parts.local
     n, hp, sp = len(near), PENETRATION_HAND_POINTS, PENETRATION_SURFACE_POINTS
     hand = np.full((n, 2, hp, 3), np.nan)
@@ -530,12 +560,17 @@ def penetration_surfaces(parts: PartsPatch, posed: PosedPatch, near: np.ndarray,
         at = posed.at(rows)
         verts_t, verts, posed_joints = at.vertices, at.vertices.numpy(), at.joints.numpy()
         wrists = posed_joints[:, (L_WRIST, R_WRIST)]                                         # (R, 2, 3)
+        search = verts
+        if hand_shift is not None:
+            search = verts.copy()
+            for k, side in enumerate(SIDES):
+                search[:, local[f"{side}_hand"]] += hand_shift[rows, k, None]
         for k, side in enumerate(SIDES):  # the two sides; every frame of a side at once
             other_hand = f"{SIDES[1 - k]}_hand"
             part_names = ("head", "torso", other_hand)
             cand = np.concatenate([local[p] for p in part_names])                           # (C,)
             cand_part = np.concatenate([np.full(len(local[p]), j) for j, p in enumerate(part_names)])
-            found = nearest_each_other(verts, local[f"{side}_hand"], cand, near[rows, k][:, cand_part], sp, hp)
+            found = nearest_each_other(search, local[f"{side}_hand"], cand, near[rows, k][:, cand_part], sp, hp)
             if found is None:
                 continue
             frame, s_ids, s_valid, h_ids, h_valid = found

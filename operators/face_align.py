@@ -8,13 +8,18 @@ For every frame of a shard at once (`align_face`):
    face_source says why ("missing", "poor_fit", or "disabled" with `[face] enabled = false`), never noise;
 3. eye poses from the iris: the non-manual gaze angles (face_features.py) as rotations of the eye joints
    (`kinematics.face_fit.eye_rotvecs`), zero where no iris was seen;
-4. the head and neck are made consistent with the face: the correction C = R_face G_head^T is split between the neck
+4. the fit's head rotation, which a weak-perspective camera measures relative to the head's viewing ray, is turned
+   into the camera frame (`kinematics.rotations.viewing_ray_rotmats` at the fitted head joint's pixel, with the
+   body table's pinhole; a weak-only body camera stands for the pinhole at the pelvis's depth,
+   `operators.fit.camera.table_camera`);
+5. the head and neck are made consistent with the face: the correction C = R_face G_head^T is split between the neck
    (C^a, a = `[face] neck_share`, applied to the neck's global rotation) and the head (the rest), so that the head's
    global rotation equals the face fit's exactly while the torso stays where the body estimator put it.
 With `[face] source = "body"` the body estimator's own jaw and expression are kept (face_source "body_estimator").
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -28,7 +33,7 @@ from tamaththul3d.kinematics.face_fit import (
 )
 from tamaththul3d.kinematics.face_landmarks import mediapipe_to_ibug68
 from tamaththul3d.kinematics.fk import local_to_global
-from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
+from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat, viewing_ray_rotmats
 from tamaththul3d.kinematics.skeleton import HEAD, NECK, PELVIS, SPINE1, SPINE2, SPINE3
 
 from .face_features import NMM_SCALARS, NMM_VECTORS
@@ -72,12 +77,15 @@ def match_head(global_orient: torch.Tensor, body_pose: torch.Tensor, target: tor
 
 
 def align_face(params: dict[str, np.ndarray], body_valid: np.ndarray, faces: pa.Table | None, body_model: Any,
-               face: "FaceConfig") -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+               face: "FaceConfig", camera: tuple[np.ndarray, np.ndarray] | None = None,
+               ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """The face part of align (module docstring).
 
     params: `operators.align.read_params` arrays (float64; global_orient (N, 3), body_pose (N, 21, 3), jaw_pose (N, 3),
     betas (N, 10), expression (N, 10), ...); body_valid (N,); faces: the face operator's table for the same frames
     (None: no face operator ran; the body estimator's face is kept, as before the face operator existed).
+    camera: (focal (N, 2), principal (N, 2)) px of the frames' pinhole; None, or a row that is not finite, keeps
+    the fit's rotation as the camera's (a face on the optical axis).
     Returns (params with jaw_pose, expression and body_pose replaced, the face columns of the aligned table).
     """
     n = len(body_valid)
@@ -102,6 +110,8 @@ def align_face(params: dict[str, np.ndarray], body_valid: np.ndarray, faces: pa.
     betas = per_video_median(params["betas"], faces.column("video_id").to_numpy(zero_copy_only=False),
                              np.asarray(body_valid, bool))
     fit = fit_face_in_chunks(fm, observed, conf, torch.from_numpy(betas), fit_settings(face))
+    if camera is not None:
+        fit = dataclasses.replace(fit, head_rotmats=camera_frame_head(fit, *camera))
     box = schemas.column_to_numpy(faces, "face_box", np.float64)
     box_size = np.sqrt(np.clip(box[:, 2] - box[:, 0], 0, None) * np.clip(box[:, 3] - box[:, 1], 0, None))
     error = reprojection_error(fit.landmarks_2d, observed[..., :2], conf, torch.from_numpy(box_size)).numpy()
@@ -135,6 +145,21 @@ def align_face(params: dict[str, np.ndarray], body_valid: np.ndarray, faces: pa.
                                       mask=~(detected & finite))
     cols.update(face_fit_columns(fit, detected & finite))
     return params, cols
+
+
+def camera_frame_head(fit: FaceFit, focal: np.ndarray, principal: np.ndarray) -> torch.Tensor:
+    """(N, 3, 3) the fit's head rotations in the camera frame: R_ray R_fit, R_ray the rotation onto the viewing ray
+    of the fitted head joint's pixel (fit.transl x, y) under the pinhole focal, principal (N, 2) px; R_fit where
+    the pixel or the camera is not finite."""
+    focal_t, principal_t = torch.from_numpy(np.asarray(focal, np.float64)), torch.from_numpy(np.asarray(principal,
+                                                                                                   np.float64))
+    pixel = fit.transl[:, :2].to(torch.float64)
+    ok = torch.isfinite(pixel).all(-1) & torch.isfinite(focal_t).all(-1) & torch.isfinite(principal_t).all(-1) \
+        & (focal_t > 0).all(-1)
+    ray = viewing_ray_rotmats(torch.where(ok[:, None], pixel, 0.0), torch.where(ok[:, None], focal_t, 1.0),
+                              torch.where(ok[:, None], principal_t, 0.0))
+    rot = fit.head_rotmats.to(torch.float64)
+    return torch.where(ok[:, None, None], ray @ rot, rot).to(fit.head_rotmats.dtype)
 
 
 def face_fit_columns(fit: FaceFit | None, keep: np.ndarray) -> dict[str, np.ndarray]:

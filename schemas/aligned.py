@@ -15,10 +15,13 @@ FIELDS = (key_fields() + image_size_fields() + smplx_param_fields() + camera_fie
 #: Only in this table: refine and smooth do not carry them.
 FACE_FIT_FIELDS = [
     vec("face_fit_head_orient", (3,), unit="rad", frame="camera", convention=AXIS_ANGLE,
-        doc="the face fit's head rotation (head frame, SMPL-X model axes -> camera); NaN where the fit did not run "
+        doc="the face fit's head rotation (head frame, SMPL-X model axes -> camera): the weak fit's rotation, which "
+            "is relative to the head's viewing ray, turned onto that ray "
+            "(`kinematics.rotations.viewing_ray_rotmats` at face_fit_transl_px); NaN where the fit did not run "
             "or is not finite (face_fit_error null)"),
     scalar("face_fit_scale", pa.float32(), unit="px/m",
-           doc="the face fit's weak-perspective scale s: pixels per metre on the face (a pinhole at depth f / s); "
+           doc="the face fit's weak-perspective scale s: pixels per metre on the face, its camera looking along the "
+               "head's viewing ray (s R_ray^T R L + t; a pinhole at depth f / s); "
                "NaN where face_fit_head_orient is"),
     vec("face_fit_transl_px", (2,), unit="px", frame=IMAGE_FRAME,
         doc="the face fit's translation t (x, y): where its weak camera puts the head joint in the image; NaN where "

@@ -44,7 +44,8 @@ from scipy.spatial.transform import Rotation
 
 from tamaththul3d import schemas
 from tamaththul3d.schemas.faces import NUM_POINTS as FACE_MESH_POINTS
-from tamaththul3d.kinematics.rotations import project_perspective, rotmat_to_rotvec, rotvec_to_rotmat, twist_angle
+from tamaththul3d.kinematics.rotations import (project_perspective, rotmat_to_rotvec, rotvec_to_rotmat, twist_angle,
+                                               viewing_ray_rotmats)
 from tamaththul3d.kinematics.skeleton import (
     HEAD, L_ELBOW, L_EYE, L_HIP, L_SHOULDER, L_WRIST, LEFT_HAND_JOINTS, R_ELBOW, R_EYE, R_HIP, R_SHOULDER, R_WRIST,
     RIGHT_HAND_JOINTS,
@@ -616,9 +617,9 @@ def observe(seq: SyntheticSequence, body_model, seed: int = 0, *,
 # Face Mesh
 # ---------------------------------------------------------------------------------------------------------------
 
-#: Face Mesh jitter per coordinate, as a fraction of the face width (FACE_WIDTH_M at the head's depth): the
-#: synthetic face backend's figure (operators/backends/synthetic_face.py NOISE_REL), ~0.3 px for the synthetic
-#: signers' ~70 px faces; a modelling choice, not fitted to any clip.
+#: Face Mesh jitter per coordinate, as a fraction of the face width (FACE_WIDTH_M at the head's depth), here and in
+#: the synthetic face backend: ~0.3 px for the synthetic signers' ~70 px faces; a modelling choice, not fitted to
+#: any clip.
 FACE_NOISE_REL = 0.004
 #: The face width (m) the jitter scales with: the canonical face's contour width (kinematics.face_landmarks).
 FACE_WIDTH_M = 0.14
@@ -682,8 +683,11 @@ def face_mesh_observation(seq: SyntheticSequence, pose: PosedJoints, body_model,
     t = lambda a: torch.as_tensor(np.asarray(a, np.float64))  # noqa: E731
     head_rot, head_pos = pose.glob_rotmats[:, HEAD], pose.joints[:, HEAD]
     fm = face_model_from_body_model(body_model)
+    # The contour is the silhouette seen along the head's viewing ray.
+    ray = viewing_ray_rotmats(t(_project(head_pos[:, None], seq)[:, 0]), t(seq.camera_focal_px),
+                              t(seq.camera_principal_px))
     local = face_landmarks_local(fm, t(seq.betas), t(seq.expression), rotvec_to_rotmat(t(seq.jaw_pose)),
-                                 contour_view(t(head_rot))).numpy()                              # (T, 68, 3)
+                                 contour_view(ray.transpose(-1, -2) @ t(head_rot))).numpy()      # (T, 68, 3)
     local = np.concatenate([local, _forehead_arc(local)], 1)
     world = np.einsum("tij,tlj->tli", head_rot, local) + head_pos[:, None]                     # (T, 81, 3) camera
     scale = seq.camera_focal_px.mean(-1) / head_pos[:, 2]                                      # (T,) px per m

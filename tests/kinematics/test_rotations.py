@@ -354,6 +354,59 @@ def test_perspective_clamps_depth():
         rot.project_perspective(points, torch.ones(2), torch.ones(2), min_depth=0.0)
 
 
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_viewing_ray_rotation_takes_the_optical_axis_onto_the_pixels_ray(dtype):
+    g = generator(23)
+    pixels = (torch.rand(3, 4, 2, generator=g, dtype=torch.float64) * torch.tensor([1920.0, 1080.0])).to(dtype)
+    focal = (900.0 + 400.0 * torch.rand(3, 4, 2, generator=g, dtype=torch.float64)).to(dtype)
+    principal = torch.tensor([960.0, 540.0], dtype=dtype)
+    ray = rot.viewing_ray_rotmats(pixels, focal, principal)
+    assert ray.dtype == dtype and ray.shape == (3, 4, 3, 3)
+    assert bool(rot.is_rotation_matrix(ray).all())
+    # the rotated optical axis, at any depth, projects onto the pixel
+    axis_points = (ray[..., :, 2] * 2.5)[..., None, :]
+    close(rot.project_perspective(axis_points, focal, principal)[..., 0, :], pixels.double(), dtype, scale=1e3)
+    # minimal: no turn about the ray itself, i.e. the rotation axis is orthogonal to the optical axis
+    close(rot.rotmat_to_rotvec(ray)[..., 2], np.zeros((3, 4)), dtype)
+    close(rot.viewing_ray_rotmats(principal.expand(2, 2), focal[0, :2], principal), np.broadcast_to(np.eye(3),
+          (2, 3, 3)), dtype)
+
+
+def test_weak_fit_of_an_off_axis_object_is_its_rotation_relative_to_the_ray():
+    """Why `viewing_ray_rotmats` exists: an object seen off the optical axis through a pinhole, fitted with a weak
+    (orthographic) camera, gives R_ray^T R, not R. 15-25 degrees off axis (a head or hand near the edge of a phone's
+    frame), the weak fit alone is off by about the ray's angle; R_ray R_fit is as close to R as the same fit of the
+    same object on the optical axis is (what is left there is the pinhole's distortion of a 10 cm object at 1.5 m)."""
+    g = generator(29)
+    n = 64
+    model = torch.randn(n, 30, 3, generator=g, dtype=torch.float64) * torch.tensor([0.07, 0.09, 0.05])  # a face
+    true = rot.rotvec_to_rotmat(0.4 * torch.randn(n, 3, generator=g, dtype=torch.float64))
+    focal = torch.tensor([1000.0, 1000.0], dtype=torch.float64)
+    principal = torch.tensor([640.0, 360.0], dtype=torch.float64)
+
+    def weak_fit(centre):
+        """The weak camera's rotation: the affine camera of least squares, then its nearest scaled rotation rows
+        (exact on data that a weak camera made)."""
+        pixels = rot.project_perspective(torch.einsum("nij,nkj->nki", true, model) + centre[:, None], focal, principal)
+        centred = pixels - pixels.mean(1, keepdim=True)
+        m = model - model.mean(1, keepdim=True)
+        affine = centred.transpose(1, 2) @ m @ torch.linalg.inv(m.transpose(1, 2) @ m)          # (n, 2, 3)
+        u, _, vt = torch.linalg.svd(affine, full_matrices=False)
+        rows = u @ vt
+        return torch.cat([rows, torch.linalg.cross(rows[:, 0], rows[:, 1])[:, None]], 1)
+
+    angle = math.radians(15.0) + math.radians(10.0) * torch.rand(n, generator=g, dtype=torch.float64)
+    heading = 2 * math.pi * torch.rand(n, generator=g, dtype=torch.float64)
+    centre = torch.stack([torch.tan(angle) * torch.cos(heading), torch.tan(angle) * torch.sin(heading),
+                          torch.ones(n, dtype=torch.float64)], -1) * 1.5
+    on_axis = torch.linalg.vector_norm(centre, dim=-1)[:, None] * torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    fit = weak_fit(centre)
+    ray = rot.viewing_ray_rotmats(rot.project_perspective(centre[:, None], focal, principal)[:, 0], focal, principal)
+    error = lambda r: torch.rad2deg(rot.geodesic_distance(r, true))  # noqa: E731
+    assert error(fit).mean() > 12.0, error(fit).mean()
+    left = (error(ray @ fit) - error(weak_fit(on_axis))).abs()          # degrees, frame by frame
+    assert left.mean() < 0.5 and left.max() < 1.5, (left.mean(), left.max())
+
 # ------------------------------------------------------------------------------------------------------------
 # Procrustes
 # ------------------------------------------------------------------------------------------------------------

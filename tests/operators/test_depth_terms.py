@@ -519,6 +519,70 @@ def test_penetration_samples_are_the_parts_within_reach_of_the_hand(body_model):
     assert not np.isfinite(samples.hand_points[1, 0]).any() and not np.isfinite(samples.hand_points[0]).any()
 
 
+def test_the_contact_shift_closes_each_touching_hands_gap():
+    """`contact_shift` moves each touching hand, rigidly, to where its contact's gap (`seen_over_gap`) is closed;
+    a side that touches nothing does not move."""
+    from tamaththul3d.operators.depth import contact_shift
+
+    verts, joints, transl, *rest = _contact_scene(0)
+    contact = dt.contact_surfaces(verts, joints, transl, *rest, (20, 21), 0.008)
+    wrists = joints[:, (20, 21)]
+
+    def gaps(w):
+        anchor = np.where((contact.anchor == dt.ANCHOR_OTHER_WRIST)[..., None], w[:, ::-1], transl[:, None])
+        return dt.seen_over_gap(torch.from_numpy(w[:, :, None] + contact.hand_points),
+                                torch.from_numpy(anchor[:, :, None] + contact.surface_points), 0.008)[0].numpy()
+
+    shift = contact_shift(contact, wrists, transl)
+    before = gaps(wrists)
+    own = np.isfinite(before) & np.isfinite(contact.gap_std_m) & (contact.anchor != dt.ANCHOR_OTHER_WRIST)
+    assert own.sum() >= 3 and (np.abs(before[own]) > 0.02).any()
+    # the hand alone moves (a surface on the other wrist would move with it: that pair is left out here)
+    after = dt.seen_over_gap(torch.from_numpy((wrists + shift)[:, :, None] + contact.hand_points),
+                             torch.from_numpy(transl[:, None, None] + contact.surface_points), 0.008)[0].numpy()
+    assert (np.abs(after[own]) <= 0.1 * np.abs(before[own]) + 1e-4).all(), (before[own], after[own])
+    np.testing.assert_array_equal(shift[~np.isfinite(contact.gap_std_m)], 0.0)
+
+
+def test_a_touching_hand_gets_the_samples_of_where_its_contact_takes_it(body_model):
+    """Arms out (T-pose), the right hand far from every part: no samples. Searched for moved onto the chest (a
+    `hand_shift`, as `contact_shift` gives on a contact frame), it gets the torso's vertices within reach of the
+    moved hand, with the same offsets (hand from its wrist, torso from the root) that a hand posed there has."""
+    from tamaththul3d.kinematics.mesh_patch import parts_patch, pose_frames
+    from tamaththul3d.kinematics.skeleton import SPINE3
+    from tamaththul3d.kinematics.surface import PART_JOINTS, part_vertex_ids
+    from tamaththul3d.operators.depth import penetration_surfaces
+
+    params = {"global_orient": np.zeros((1, 3)), "body_pose": np.zeros((1, 63)), "betas": np.zeros((1, 10)),
+              "transl": np.array([[0.0, 0.2, 2.5]])}
+    vertices, joints = (a.numpy() for a in body_model.mesh_forward(params, dtype=torch.float64))
+    parts = parts_patch(body_model)
+    posed = pose_frames(body_model, parts.mesh, params, np.arange(1))
+    near = dt.near_parts(joints, parts.radius_m, dt.PENETRATION_REACH_M)
+    assert penetration_surfaces(parts, posed, near, params["transl"], 0.008) is None
+    ids = part_vertex_ids(body_model)
+    hand = vertices[0, ids["right_hand"]]
+    chest = joints[0, SPINE3] + np.array([0.0, 0.0, 0.12])       # in front of the chest, the hand's centre there
+    shift = np.zeros((1, 2, 3))
+    shift[0, 1] = chest - hand.mean(0)
+    moved = joints.copy()
+    moved[:, list(PART_JOINTS["right_hand"])] += shift[:, 1, None]
+    near = dt.near_parts(moved, parts.radius_m, dt.PENETRATION_REACH_M)
+    samples = penetration_surfaces(parts, posed, near, params["transl"], 0.008, hand_shift=shift)
+    assert samples is not None
+    ok_h = np.isfinite(samples.hand_points[0, 1]).all(-1)
+    ok_s = np.isfinite(samples.surface_points[0, 1]).all(-1)
+    assert ok_h.any() and ok_s.any() and not np.isfinite(samples.hand_points[0, 0]).any()
+    # offsets as posed: each hand sample is a hand vertex minus the wrist, each surface sample a torso vertex minus
+    # the root; and they are within reach of each other once the hand is moved
+    h = samples.hand_points[0, 1][ok_h] + joints[0, R_WRIST]
+    sfc = samples.surface_points[0, 1][ok_s] + params["transl"][0]
+    assert np.linalg.norm(h[:, None] - hand[None], axis=-1).min(1).max() < 1e-6
+    torso = vertices[0, ids["torso"]]
+    assert np.linalg.norm(sfc[:, None] - torso[None], axis=-1).min(1).max() < 1e-6
+    assert np.linalg.norm(sfc[:, None] - (hand + shift[0, 1])[None], axis=-1).min(1).max() <= dt.PENETRATION_REACH_M
+
+
 def test_the_contact_samples_of_the_shared_posing_are_those_of_the_full_mesh(body_model):
     """The contact samples from the parts' mesh patch, posed once with the non-penetration samples
     (`surface_samples`), against the full mesh's (smplx's forward) through the per-frame twin: the same vertices

@@ -144,23 +144,26 @@ def test_face_through_align_and_smooth_recovers_the_ground_truth(synthetic_run, 
         corr = [np.corrcoef(expr[:, k], seq.expression[:, k])[0, 1] for k in range(10)
                 if seq.expression[:, k].std() > 0.05]
         assert np.median(corr) >= 0.7, np.round(corr, 2)
-    # the head now follows the face: the head's global rotation equals the face fit's (checked in align)
+    # the head follows the face: the head's global rotation equals the face fit's (checked in align)
     from tamaththul3d.operators.face_align import head_rotmats
     from tamaththul3d.kinematics.rotations import geodesic_distance
     p = {c: torch.from_numpy(schemas.column_to_numpy(aligned, c, np.float64)) for c in ("global_orient", "body_pose")}
     truth = head_rotmats(torch.from_numpy(seq.global_orient), torch.from_numpy(seq.body_pose).reshape(-1, 21, 3))
     got = head_rotmats(p["global_orient"], p["body_pose"])
-    assert torch.rad2deg(geodesic_distance(got[:, 5], truth[:, 5])).mean() < 3.0
+    # in the camera frame: the synthetic head is seen some 8 degrees off the optical axis, which the weak fit alone
+    # would carry into the head's rotation (face_align turns it onto the viewing ray)
+    assert torch.rad2deg(geodesic_distance(got[:, 5], truth[:, 5])).mean() < 1.5
 
 
 def test_aligned_keeps_the_face_fit_and_depth_starts_from_it(synthetic_run, body_model):
-    """The aligned table's face_fit_* columns are align's fit: its weak camera s R L + t reprojects the stored jaw
-    and expression to the face_fit_error align measured, and the head's global rotation is the stored one. The
-    depth operator's head from them is the head from a fresh face fit (the path it replaces), to float32 rounding."""
+    """The aligned table's face_fit_* columns are align's fit: the head's global rotation is the stored one (camera
+    frame), and its weak camera, looking along the head's viewing ray, s R_ray^T R L + t, reprojects the stored jaw
+    and expression to the face_fit_error align measured. The depth operator's head from them is the head from a
+    fresh face fit (the path it replaces), to float32 rounding."""
     from tamaththul3d.kinematics.face_fit import (contour_view, face_landmarks_local, face_model_from_body_model,
                                                   fit_face_in_chunks, reprojection_error)
-    from tamaththul3d.kinematics.rotations import geodesic_distance
-    from tamaththul3d.operators.face_align import fit_settings, head_rotmats, per_video_median
+    from tamaththul3d.kinematics.rotations import geodesic_distance, viewing_ray_rotmats
+    from tamaththul3d.operators.face_align import camera_frame_head, fit_settings, head_rotmats, per_video_median
     from tamaththul3d.operators.fit.camera import table_camera
     from tamaththul3d.operators.hand_depth import head_depth
     config, geo, image = synthetic_run()
@@ -172,12 +175,14 @@ def test_aligned_keeps_the_face_fit_and_depth_starts_from_it(synthetic_run, body
     scale, transl = col(aligned, "face_fit_scale"), col(aligned, "face_fit_transl_px")
     head = head_rotmats(col(aligned, "global_orient"), col(aligned, "body_pose"))[:, 5]
     assert torch.rad2deg(geodesic_distance(head, rot)).max() < 1e-3
+    _, focal, principal = table_camera(aligned)
+    seen = viewing_ray_rotmats(transl, torch.from_numpy(focal), torch.from_numpy(principal)).transpose(-1, -2) @ rot
     fm = face_model_from_body_model(body_model, num_expression=config.face.num_expression)
     betas = torch.from_numpy(per_video_median(schemas.column_to_numpy(aligned, "betas", np.float64),
                                               aligned.column("video_id").to_numpy(zero_copy_only=False), valid))
     local = face_landmarks_local(fm, betas, col(aligned, "expression"), rotvec_to_rotmat(col(aligned, "jaw_pose")),
-                                 contour_view(rot))
-    q = scale[:, None, None] * torch.einsum("nij,nlj->nli", rot, local)[..., :2] + transl[:, None]
+                                 contour_view(seen))
+    q = scale[:, None, None] * torch.einsum("nij,nlj->nli", seen, local)[..., :2] + transl[:, None]
     observed = torch.from_numpy(mediapipe_to_ibug68(schemas.column_to_numpy(faces, "face_landmarks_3d", np.float64)))
     conf = col(faces, "face_score")[:, None].clamp(0, 1).expand(-1, 68)
     box = schemas.column_to_numpy(faces, "face_box", np.float64)
@@ -185,11 +190,10 @@ def test_aligned_keeps_the_face_fit_and_depth_starts_from_it(synthetic_run, body
     np.testing.assert_allclose(reprojection_error(q, observed[..., :2], conf, size).numpy(),
                                aligned.column("face_fit_error").to_numpy(), rtol=1e-3, atol=1e-6)
     fit = fit_face_in_chunks(fm, observed, conf, betas, fit_settings(config.face))
-    _, focal, principal = table_camera(aligned)
     inner = conf.clone()
     inner[:, :17] = 0.0
     fresh = head_depth(face_landmarks_local(fm, betas, fit.expression, rotvec_to_rotmat(fit.jaw_rotvecs), fit.views),
-                       fit.head_rotmats, observed[..., :2], inner, fit.scale, fit.transl,
+                       camera_frame_head(fit, focal, principal), observed[..., :2], inner, fit.scale, fit.transl,
                        torch.from_numpy(focal), torch.from_numpy(principal), size)
     np.testing.assert_allclose(col(depth, "head_position_m").numpy(), fresh.position_m.numpy(), atol=2e-5)
     np.testing.assert_allclose(depth.column("head_ray_std_m").to_numpy(), fresh.ray_std_m.numpy(), rtol=1e-3)
