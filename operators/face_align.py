@@ -162,6 +162,19 @@ def camera_frame_head(fit: FaceFit, focal: np.ndarray, principal: np.ndarray) ->
     return torch.where(ok[:, None, None], ray @ rot, rot).to(fit.head_rotmats.dtype)
 
 
+def head_onto_focal(global_orient: torch.Tensor, body_pose: torch.Tensor, head_px: torch.Tensor,
+                    focal_from: torch.Tensor, focal_to: torch.Tensor, principal: torch.Tensor, use: torch.Tensor,
+                    neck_share: float) -> torch.Tensor:
+    """body_pose (N, 21, 3) with the head's global rotation carried from one pinhole to another where `use` (N,):
+    R_ray(focal_to) R_ray(focal_from)^T G_head, the viewing rays at head_px (N, 2) px (the face fit's head joint,
+    `camera_frame_head`), split between neck and head as `match_head` splits it. focal_from, focal_to,
+    principal (N, 2) px. A fit that re-estimates the focal length keeps the head where the face fit saw it."""
+    turn = viewing_ray_rotmats(head_px, focal_to, principal) @ viewing_ray_rotmats(head_px, focal_from,
+                                                                                   principal).transpose(-1, -2)
+    head = head_rotmats(global_orient, body_pose)[:, 5]
+    return match_head(global_orient, body_pose, turn @ head, use, neck_share)
+
+
 def face_fit_columns(fit: FaceFit | None, keep: np.ndarray) -> dict[str, np.ndarray]:
     """The aligned table's face-fit columns (schemas/aligned.py FACE_FIT_FIELDS): the fit's head rotation (N, 3)
     rad, scale (N,) px/m and image translation (N, 2) px where `keep` (N,) bool, NaN elsewhere (and everywhere

@@ -32,8 +32,11 @@ length per video, solved by batched Levenberg-Marquardt; with `refine.estimate_s
 because no rotation makes a bone the length the image shows. The wrist's global rotation and the zero wrist twist are
 kept exactly in all three (the forearm re-solve). With the depth operator's `hand_depth` table (an optional
 input) and the perspective camera, `arms` also takes each wrist's depth along its viewing ray and each touching
-hand's contact as whitened rows (operators/fit/depth_terms.py, docs/depth_and_contact.md). The measurements that
-chose these defaults are in docs/decisions.md (benchmarks/integration.py, benchmarks/realvideo.py).
+hand's contact as whitened rows (operators/fit/depth_terms.py, docs/depth_and_contact.md). Where `arms` fits the
+focal length, the head that align turned onto the face's viewing ray under the body table's focal length is turned
+onto it under the fitted one (`face_align.head_onto_focal`; neck and head only, split by `[face] neck_share`). The
+measurements that chose these defaults are in docs/decisions.md (benchmarks/integration.py,
+benchmarks/realvideo.py).
 """
 from __future__ import annotations
 
@@ -60,6 +63,8 @@ from .align import (
 )
 from .base import GeometryOperator, OperatorContext
 from .depth import DepthConfig, surface_samples
+from .face import FaceConfig
+from .face_align import head_onto_focal
 from .fit.arm_chain import arm_points, arm_rest_bones, hand_offsets, hand_offsets_shape_jacobian, wrist_glob_rotmats
 from .fit.arm_fit import ArmFitWeights, fit_arm_chains
 from .fit.camera import DEFAULT_CAMERA, CameraModel, table_camera
@@ -162,18 +167,21 @@ class RefineSettings:
     depth_size_std: float
     depth_finger_radius_m: float
     depth_contact_z_score: float
+    face_neck_share: float
 
     @classmethod
     def from_config(cls, r: RefineConfig | None = None, align: AlignConfig | None = None,
-                    camera: CameraModel | None = None, depth: DepthConfig | None = None) -> RefineSettings:
+                    camera: CameraModel | None = None, depth: DepthConfig | None = None,
+                    face: FaceConfig | None = None) -> RefineSettings:
         """The [refine] section, plus align's forearm method, twist limit and hand score threshold (the re-solve
-        and the hand targets use them), the run's camera model ([body] camera) and the [depth] section's size
-        std, finger radius and contact z-score (the depth, contact and non-penetration rows); each one's default
-        when None."""
+        and the hand targets use them), the run's camera model ([body] camera), the [depth] section's size
+        std, finger radius and contact z-score (the depth, contact and non-penetration rows) and the [face]
+        section's neck share (the head under the fitted focal length); each one's default when None."""
         r = r if r is not None else RefineConfig()
         align = align if align is not None else AlignConfig()
         camera = camera if camera is not None else DEFAULT_CAMERA
         depth = depth if depth is not None else DepthConfig()
+        face = face if face is not None else FaceConfig()
         return cls(iterations=r.iterations, learning_rate=r.learning_rate, weight_reg=r.weight_reg,
                    weight_2d=r.weight_2d, weight_pose_prior=r.weight_pose_prior,
                    weight_joint_limits=r.weight_joint_limits, min_keypoint_confidence=r.min_keypoint_confidence,
@@ -185,7 +193,7 @@ class RefineSettings:
                    weight_shape=r.weight_shape, depth_flips=r.depth_flips, head_depth=r.head_depth,
                    arms_iterations=r.arms_iterations,
                    depth_size_std=depth.size_std, depth_finger_radius_m=depth.finger_radius_m,
-                   depth_contact_z_score=depth.contact_z_score)
+                   depth_contact_z_score=depth.contact_z_score, face_neck_share=face.neck_share)
 
 
 def supervision(keypoints: pa.Table, body_valid: np.ndarray, cam: np.ndarray, min_conf: float,
@@ -244,8 +252,11 @@ def refine_tables(aligned: pa.Table, keypoints: pa.Table, body_model: Any, setti
     if settings.joints == "shoulders":
         body_pose = refine_shoulders(params, rest, cam, kp, conf, settings, vposer_prior(vposer), focal, principal)
     elif settings.joints == "arms":
+        focal_aligned = focal
         body_pose, cam, focal = _refine_arms(aligned, hands, params, rest, cam, focal, principal, kp, conf,
                                              body_model, settings, hand_depth)
+        body_pose = _head_onto_fitted_focal(aligned, go, body_pose, focal_aligned, focal, principal, body_valid,
+                                            settings)
         if settings.estimate_shape:                               # the video's fitted shape
             rest = rest_joints_of(body_model, params["betas"])
             rest_t = torch.from_numpy(rest)
@@ -277,6 +288,27 @@ def refine_tables(aligned: pa.Table, keypoints: pa.Table, body_model: Any, setti
         e = err.numpy()
         out[name] = pa.array(e.astype(np.float32), type=pa.float32(), mask=~np.isfinite(e))
     return out
+
+
+def _head_onto_fitted_focal(aligned: pa.Table, global_orient: torch.Tensor, body_pose: np.ndarray,
+                            focal_from: np.ndarray, focal_to: np.ndarray, principal: np.ndarray,
+                            body_valid: np.ndarray, settings: RefineSettings) -> np.ndarray:
+    """body_pose (N, 21, 3) rad with the head that align turned onto the face's viewing ray under the body table's
+    focal length turned again for the fitted one (`face_align.head_onto_focal`), on the frames with a face fit;
+    unchanged without a focal estimate or a face fit (the aligned table's face_fit_transl_px)."""
+    if settings.camera != "perspective" or not settings.estimate_focal \
+            or "face_fit_transl_px" not in aligned.column_names:
+        return body_pose
+    head_px = schemas.column_to_numpy(aligned, "face_fit_transl_px", np.float64)
+    use = (aligned.column("face_valid").to_numpy(zero_copy_only=False).astype(bool) & body_valid
+           & np.isfinite(head_px).all(-1))
+    if not use.any():
+        return body_pose
+    out = head_onto_focal(global_orient, torch.from_numpy(np.asarray(body_pose, np.float64).reshape(-1, 21, 3)),
+                          torch.from_numpy(np.where(use[:, None], head_px, 0.0)), torch.from_numpy(focal_from),
+                          torch.from_numpy(focal_to), torch.from_numpy(principal), torch.from_numpy(use),
+                          settings.face_neck_share)
+    return out.numpy().reshape(np.shape(body_pose))
 
 
 def arm_fit_weights(settings: RefineSettings) -> ArmFitWeights:
@@ -359,16 +391,16 @@ class RefineOperator(GeometryOperator):
     config_section = "refine"
 
     def __init__(self, config: RefineConfig, context: OperatorContext | None = None, *,
-                 align: AlignConfig | None = None, depth: DepthConfig | None = None):
+                 align: AlignConfig | None = None, depth: DepthConfig | None = None, face: FaceConfig | None = None):
         super().__init__(config, context)
-        self.settings = RefineSettings.from_config(config, align, self.context.camera, depth)
+        self.settings = RefineSettings.from_config(config, align, self.context.camera, depth, face)
         self.enabled = bool(config.enabled)
         self.vposer_checkpoint = config.vposer_checkpoint
 
     @classmethod
     def from_run_config(cls, run_config: Any) -> RefineOperator:
         return cls(run_config.refine, OperatorContext.of(run_config), align=run_config.align,
-                   depth=run_config.depth)
+                   depth=run_config.depth, face=run_config.face)
 
     def setup(self) -> None:
         super().setup()
@@ -388,7 +420,8 @@ class RefineOperator(GeometryOperator):
                 "learning_rate": self.settings.learning_rate, "vposer": self.vposer_checkpoint or None,
                 "depth_size_std": self.settings.depth_size_std,
                 "depth_finger_radius_m": self.settings.depth_finger_radius_m,
-                "depth_contact_z_score": self.settings.depth_contact_z_score}
+                "depth_contact_z_score": self.settings.depth_contact_z_score,
+                "face_neck_share": self.settings.face_neck_share}
 
     def compute(self, inputs: dict[str, pa.Table]) -> dict[str, Any]:
         settings = self.settings if self.enabled else RefineSettings(**{**self.settings.__dict__, "iterations": 0,

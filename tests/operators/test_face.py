@@ -300,6 +300,33 @@ def test_match_head_gives_the_face_rotation_and_keeps_the_torso():
     assert changed == [11, 14]                                                 # only neck (12) and head (15)
 
 
+def test_the_refined_head_is_the_face_fits_under_the_fitted_focal_length(synthetic_run):
+    """align turns the weak face fit's head onto its viewing ray under the body table's focal length; refine,
+    which fits the focal length per video, turns it again onto the ray under the fitted one (neck and head only).
+    Under the same focal length the head does not move."""
+    from tamaththul3d.kinematics.rotations import geodesic_distance, viewing_ray_rotmats
+    from tamaththul3d.operators.face_align import head_onto_focal, head_rotmats
+    from tamaththul3d.operators.fit.camera import table_camera
+
+    _, geo, _ = synthetic_run()
+    aligned, refined = geo["aligned"], geo["refined"]
+    col = lambda t, c: torch.from_numpy(schemas.column_to_numpy(t, c, np.float64))  # noqa: E731
+    _, focal_a, principal = table_camera(aligned)
+    _, focal_r, _ = table_camera(refined)
+    assert np.abs(focal_r / focal_a - 1).max() > 0.005                   # refine did move the focal length
+    px = col(aligned, "face_fit_transl_px")
+    turn = viewing_ray_rotmats(px, torch.from_numpy(focal_r), torch.from_numpy(principal)) \
+        @ viewing_ray_rotmats(px, torch.from_numpy(focal_a), torch.from_numpy(principal)).transpose(-1, -2)
+    head_a = head_rotmats(col(aligned, "global_orient"), col(aligned, "body_pose").reshape(-1, 21, 3))
+    head_r = head_rotmats(col(refined, "global_orient"), col(refined, "body_pose").reshape(-1, 21, 3))
+    assert torch.rad2deg(geodesic_distance(head_r[:, 5], turn @ head_a[:, 5])).max() < 1e-3
+    assert torch.allclose(head_r[:, :4], head_a[:, :4], atol=1e-6)               # pelvis .. spine3 as aligned
+    same = head_onto_focal(col(aligned, "global_orient"), col(aligned, "body_pose").reshape(-1, 21, 3), px,
+                           torch.from_numpy(focal_a), torch.from_numpy(focal_a), torch.from_numpy(principal),
+                           torch.ones(len(px), dtype=torch.bool), 0.5)
+    torch.testing.assert_close(same, col(aligned, "body_pose").reshape(-1, 21, 3), atol=1e-9, rtol=0)
+
+
 def test_eye_poses_follow_the_iris(body_model):
     """An iris moved towards the subject's left in both eyes turns both eye joints about +y (gaze towards +x)."""
     from tamaththul3d.operators.face_align import align_face
