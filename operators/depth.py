@@ -520,8 +520,9 @@ def surface_samples(body_model: Any, params: dict[str, np.ndarray], joints: np.n
         moved = np.array(joints, np.float64, copy=True)
         for k, side in enumerate(SIDES):
             moved[:, list(PART_JOINTS[f"{side}_hand"])] += shift[:, k, None]
-        near = near | near_parts(moved, parts.radius_m, PENETRATION_REACH_M)
-    return contact, penetration_surfaces(parts, posed, near, transl, radius_m, contact, shift)
+        near_moved = near_parts(moved, parts.radius_m, PENETRATION_REACH_M) & (shift != 0).any((1, 2))[:, None, None]
+        return contact, penetration_surfaces(parts, posed, near, transl, radius_m, contact, (shift, near_moved))
+    return contact, penetration_surfaces(parts, posed, near, transl, radius_m, contact)
 
 
 def contact_shift(contact: ContactSurfaces, wrists: np.ndarray, transl: np.ndarray) -> np.ndarray:
@@ -539,60 +540,70 @@ def contact_shift(contact: ContactSurfaces, wrists: np.ndarray, transl: np.ndarr
 
 
 def penetration_surfaces(parts: PartsPatch, posed: PosedPatch, near: np.ndarray, transl: np.ndarray, std_m: float,
-                         contact: ContactSurfaces | None = None, hand_shift: np.ndarray | None = None,
-                         ) -> PenetrationSamples | None:
+                         contact: ContactSurfaces | None = None,
+                         moved: tuple[np.ndarray, np.ndarray] | None = None) -> PenetrationSamples | None:
     """The non-penetration samples (`PenetrationSamples`) of an avatar: per frame and side the hand's vertices and
     the head's, torso's and other hand's within PENETRATION_REACH_M of each other, on the frames where a hand's
     joints come that near a part's; on contact frames the contact's samples too. None where no frame has a sample.
 
     parts: the body model's `parts_patch`; posed: it posed on (at least) every frame where near has a part; near
     (N, 2, 3) bool: `near_parts` of the avatar's joints; transl (N, 3) m camera frame: its root translations (the
-    head's and torso's samples are offsets from them); std_m: `[depth] finger_radius_m`; hand_shift (N, 2, 3) m
-    or None: each hand is searched for moved by it (`contact_shift`: where a contact takes it). The samples are
-    offsets from what they move with, so the move changes which vertices are paired, not the offsets."""
+    head's and torso's samples are offsets from them); std_m: `[depth] finger_radius_m`. moved: (hand_shift
+    (N, 2, 3) m, near (N, 2, 3) bool) or None: the same samples once more with each hand moved by hand_shift
+    (`contact_shift`: where a contact takes it), on the frames where that near has a part. The samples are
+    offsets from what they move with, so a move changes which vertices are paired, not the offsets; a fit that
+    stops short of the move still has the pairs of where it started."""
+    sets = [_nearest_samples(parts, posed, near, transl, None)]
+    if moved is not None:
+        sets.append(_nearest_samples(parts, posed, moved[1], transl, moved[0]))
+    if contact is not None and contact.surface_normals is not None:
+        sets.append((contact.hand_points, contact.surface_points, contact.surface_normals,
+                     np.broadcast_to((contact.anchor == ANCHOR_OTHER_WRIST)[..., None],
+                                     contact.surface_points.shape[:3])))
+    samples = PenetrationSamples(*(np.concatenate([part[i] for part in sets], 2) for i in range(4)), float(std_m))
+    if not (np.isfinite(samples.hand_points).all(-1).any(-1) & np.isfinite(samples.surface_points).all(-1)
+            .any(-1)).any():
+        return None
+    return samples
+
+
+def _nearest_samples(parts: PartsPatch, posed: PosedPatch, near: np.ndarray, transl: np.ndarray,
+                     hand_shift: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(hand (N, 2, PENETRATION_HAND_POINTS, 3), surface (N, 2, PENETRATION_SURFACE_POINTS, 3), normals (same),
+    other (N, 2, PENETRATION_SURFACE_POINTS) bool) of `penetration_surfaces`, NaN where absent: the vertices
+    nearest each other with each hand moved by hand_shift (N, 2, 3) m (None: where it is)."""
     local = parts.local
     n, hp, sp = len(near), PENETRATION_HAND_POINTS, PENETRATION_SURFACE_POINTS
     hand = np.full((n, 2, hp, 3), np.nan)
     surface, normals = np.full((n, 2, sp, 3), np.nan), np.full((n, 2, sp, 3), np.nan)
     other = np.zeros((n, 2, sp), bool)
     rows = np.flatnonzero(near.any((1, 2)))
-    if rows.size:
-        at = posed.at(rows)
-        verts_t, verts, posed_joints = at.vertices, at.vertices.numpy(), at.joints.numpy()
-        wrists = posed_joints[:, (L_WRIST, R_WRIST)]                                         # (R, 2, 3)
-        search = verts
-        if hand_shift is not None:
-            search = verts.copy()
-            for k, side in enumerate(SIDES):
-                search[:, local[f"{side}_hand"]] += hand_shift[rows, k, None]
-        for k, side in enumerate(SIDES):  # the two sides; every frame of a side at once
-            other_hand = f"{SIDES[1 - k]}_hand"
-            part_names = ("head", "torso", other_hand)
-            cand = np.concatenate([local[p] for p in part_names])                           # (C,)
-            cand_part = np.concatenate([np.full(len(local[p]), j) for j, p in enumerate(part_names)])
-            found = nearest_each_other(search, local[f"{side}_hand"], cand, near[rows, k][:, cand_part], sp, hp)
-            if found is None:
-                continue
-            frame, s_ids, s_valid, h_ids, h_valid = found
-            at_rows = rows[frame]
-            on_other = np.isin(s_ids, local[other_hand]) & s_valid
-            anchor = np.where(on_other[..., None], wrists[frame, 1 - k][:, None], transl[at_rows][:, None])
-            pick = lambda a, ids: np.take_along_axis(a[frame], ids[..., None], 1)  # noqa: E731
-            hand[at_rows, k, :hp] = np.where(h_valid[..., None], pick(verts, h_ids) - wrists[frame, k][:, None],
-                                             np.nan)
-            surface[at_rows, k, :sp] = np.where(s_valid[..., None], pick(verts, s_ids) - anchor, np.nan)
-            nrm = vertex_normals_at(verts_t[frame], parts.mesh.faces, parts.incident, s_ids).numpy()
-            normals[at_rows, k, :sp] = np.where(s_valid[..., None], nrm, np.nan)
-            other[at_rows, k, :sp] = on_other
-    samples = PenetrationSamples(hand, surface, normals, other, float(std_m))
-    if contact is not None and contact.surface_normals is not None:
-        samples = PenetrationSamples(np.concatenate([samples.hand_points, contact.hand_points], 2),
-                                     np.concatenate([samples.surface_points, contact.surface_points], 2),
-                                     np.concatenate([samples.surface_normals, contact.surface_normals], 2),
-                                     np.concatenate([samples.other, np.broadcast_to(
-                                         (contact.anchor == ANCHOR_OTHER_WRIST)[..., None],
-                                         contact.surface_points.shape[:3])], 2), samples.std_m)
-    if not (np.isfinite(samples.hand_points).all(-1).any(-1) & np.isfinite(samples.surface_points).all(-1)
-            .any(-1)).any():
-        return None
-    return samples
+    if not rows.size:
+        return hand, surface, normals, other
+    at = posed.at(rows)
+    verts_t, verts, posed_joints = at.vertices, at.vertices.numpy(), at.joints.numpy()
+    wrists = posed_joints[:, (L_WRIST, R_WRIST)]                                             # (R, 2, 3)
+    search = verts
+    if hand_shift is not None:
+        search = verts.copy()
+        for k, side in enumerate(SIDES):
+            search[:, local[f"{side}_hand"]] += hand_shift[rows, k, None]
+    for k, side in enumerate(SIDES):  # the two sides; every frame of a side at once
+        other_hand = f"{SIDES[1 - k]}_hand"
+        part_names = ("head", "torso", other_hand)
+        cand = np.concatenate([local[p] for p in part_names])                               # (C,)
+        cand_part = np.concatenate([np.full(len(local[p]), j) for j, p in enumerate(part_names)])
+        found = nearest_each_other(search, local[f"{side}_hand"], cand, near[rows, k][:, cand_part], sp, hp)
+        if found is None:
+            continue
+        frame, s_ids, s_valid, h_ids, h_valid = found
+        at_rows = rows[frame]
+        on_other = np.isin(s_ids, local[other_hand]) & s_valid
+        anchor = np.where(on_other[..., None], wrists[frame, 1 - k][:, None], transl[at_rows][:, None])
+        pick = lambda a, ids: np.take_along_axis(a[frame], ids[..., None], 1)  # noqa: E731
+        hand[at_rows, k] = np.where(h_valid[..., None], pick(verts, h_ids) - wrists[frame, k][:, None], np.nan)
+        surface[at_rows, k] = np.where(s_valid[..., None], pick(verts, s_ids) - anchor, np.nan)
+        nrm = vertex_normals_at(verts_t[frame], parts.mesh.faces, parts.incident, s_ids).numpy()
+        normals[at_rows, k] = np.where(s_valid[..., None], nrm, np.nan)
+        other[at_rows, k] = on_other
+    return hand, surface, normals, other

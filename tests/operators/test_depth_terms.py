@@ -568,7 +568,8 @@ def test_a_touching_hand_gets_the_samples_of_where_its_contact_takes_it(body_mod
     moved = joints.copy()
     moved[:, list(PART_JOINTS["right_hand"])] += shift[:, 1, None]
     near = dt.near_parts(moved, parts.radius_m, dt.PENETRATION_REACH_M)
-    samples = penetration_surfaces(parts, posed, near, params["transl"], 0.008, hand_shift=shift)
+    samples = penetration_surfaces(parts, posed, dt.near_parts(joints, parts.radius_m, dt.PENETRATION_REACH_M),
+                                   params["transl"], 0.008, moved=(shift, near))
     assert samples is not None
     ok_h = np.isfinite(samples.hand_points[0, 1]).all(-1)
     ok_s = np.isfinite(samples.surface_points[0, 1]).all(-1)
