@@ -549,13 +549,21 @@ def penetration_surfaces(parts: PartsPatch, posed: PosedPatch, near: np.ndarray,
     parts: the body model's `parts_patch`; posed: it posed on (at least) every frame where near has a part; near
     (N, 2, 3) bool: `near_parts` of the avatar's joints; transl (N, 3) m camera frame: its root translations (the
     head's and torso's samples are offsets from them); std_m: `[depth] finger_radius_m`. moved: (hand_shift
-    (N, 2, 3) m, near (N, 2, 3) bool) or None: the same samples once more with each hand moved by hand_shift
-    (`contact_shift`: where a contact takes it), on the frames where that near has a part. The samples are
-    offsets from what they move with, so a move changes which vertices are paired, not the offsets; a fit that
-    stops short of the move still has the pairs of where it started."""
-    sets = [_nearest_samples(parts, posed, near, transl, None)]
+    (N, 2, 3) m, near (N, 2, 3) bool) or None: samples also with each hand moved by hand_shift (`contact_shift`:
+    where a contact takes it), on the frames where that near has a part, in the places of the farther half of
+    the starting ones. The samples are offsets from what they move with, so a move changes which vertices are
+    paired, not the offsets; a fit that stops short of the move still has the nearest pairs of where it started."""
+    hp, sp = PENETRATION_HAND_POINTS, PENETRATION_SURFACE_POINTS
+    found = _nearest_samples(parts, posed, near, transl, None, hp, sp)
     if moved is not None:
-        sets.append(_nearest_samples(parts, posed, moved[1], transl, moved[0]))
+        # Where the moved hand has samples, they take the farther half of the starting ones' places: the same
+        # sample budget per frame, so a fit's cost does not grow with the move.
+        extra = _nearest_samples(parts, posed, moved[1], transl, moved[0], hp - hp // 2, sp - sp // 2)
+        use = np.isfinite(extra[0]).all(-1).any(-1) & np.isfinite(extra[1]).all(-1).any(-1)       # (N, 2)
+        found = tuple(a.copy() for a in found)
+        for a, b, keep in zip(found, extra, (hp // 2, sp // 2, sp // 2, sp // 2)):
+            a[use, keep:] = b[use]
+    sets = [found]
     if contact is not None and contact.surface_normals is not None:
         sets.append((contact.hand_points, contact.surface_points, contact.surface_normals,
                      np.broadcast_to((contact.anchor == ANCHOR_OTHER_WRIST)[..., None],
@@ -568,12 +576,13 @@ def penetration_surfaces(parts: PartsPatch, posed: PosedPatch, near: np.ndarray,
 
 
 def _nearest_samples(parts: PartsPatch, posed: PosedPatch, near: np.ndarray, transl: np.ndarray,
-                     hand_shift: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(hand (N, 2, PENETRATION_HAND_POINTS, 3), surface (N, 2, PENETRATION_SURFACE_POINTS, 3), normals (same),
-    other (N, 2, PENETRATION_SURFACE_POINTS) bool) of `penetration_surfaces`, NaN where absent: the vertices
-    nearest each other with each hand moved by hand_shift (N, 2, 3) m (None: where it is)."""
+                     hand_shift: np.ndarray | None, hp: int, sp: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(hand (N, 2, hp, 3), surface (N, 2, sp, 3), normals (same), other (N, 2, sp) bool) of
+    `penetration_surfaces`, NaN where absent, nearest first: the hp hand and sp part vertices nearest each other
+    with each hand moved by hand_shift (N, 2, 3) m (None: where it is)."""
     local = parts.local
-    n, hp, sp = len(near), PENETRATION_HAND_POINTS, PENETRATION_SURFACE_POINTS
+    n = len(near)
     hand = np.full((n, 2, hp, 3), np.nan)
     surface, normals = np.full((n, 2, sp, 3), np.nan), np.full((n, 2, sp, 3), np.nan)
     other = np.zeros((n, 2, sp), bool)
