@@ -24,7 +24,9 @@ import pyarrow.compute as pc
 #:        the hand_depth table; release gains left_hand_contact / right_hand_contact.
 #: 1.4.0: aligned gains the face fit's weak camera (face_fit_head_orient, face_fit_scale, face_fit_transl_px), which
 #:        the depth operator starts the head's perspective fit from; refined, smoothed and the release do not carry it.
-SCHEMA_VERSION = "1.4.0"
+#: 1.5.0: the head's global rotation (aligned and after) and aligned's face_fit_head_orient are in the camera frame:
+#:        the weak face fit's rotation turned onto the face's viewing ray (it was the rotation relative to that ray).
+SCHEMA_VERSION = "1.5.0"
 TABLE_KEY = b"tamaththul3d.table"
 VERSION_KEY = b"tamaththul3d.schema_version"
 PROVENANCE_KEY = b"tamaththul3d.provenance"

@@ -35,7 +35,8 @@ relu(-d)^2 / sigma^2, d its signed distance from the nearest surface sample alon
 (`penetration_depths`, the sign test of `kinematics.surface.signed_distances`), sigma = `[depth]
 finger_radius_m` (how well the meshes model the skin, as for the contact). The samples
 are the hand's vertices and the parts' vertices within PENETRATION_REACH_M of each other on the avatar where the
-fit starts (and, on contact frames, the contact's samples, where the contact takes the hand), found only on the
+fit starts (and, on contact frames, the contact's samples and the vertices nearest each other with the hand moved
+where the contact takes it: `operators.depth.contact_shift`), found only on the
 frames where a hand's joints come within reach of a part's (`near_parts`), so the mesh is posed only there
 (`operators.depth.penetration_surfaces`). Both samples come from one posing of the hands', head's and torso's
 mesh patch on the frames that need either (`kinematics.mesh_patch`, `operators.depth.surface_samples`).
@@ -459,7 +460,8 @@ def charbonnier(whitened: torch.Tensor, core: torch.Tensor | float = 1.0) -> tup
 #: Non-penetration samples (`penetration_surfaces`): the parts' vertices within this distance of the hand's
 #: vertices (and those of the hand within it of the parts) on the avatar where a fit starts. A cost bound on how
 #: far a fit may move a hand into a part that it did not start near (the fits move a hand that touches nothing
-#: by millimetres to a few centimetres), not fitted to any clip; contact frames add the contact's samples.
+#: by millimetres to a few centimetres), not fitted to any clip; contact frames add the contact's samples and
+#: those of the hand moved where the contact takes it.
 PENETRATION_REACH_M = 0.03
 #: Sample sizes per frame and side (`penetration_surfaces`): cost bounds, the hand's and the parts' vertices
 #: nearest each other.
