@@ -560,7 +560,6 @@ def penetration_surfaces(parts: PartsPatch, posed: PosedPatch, near: np.ndarray,
         # sample budget per frame, so a fit's cost does not grow with the move.
         extra = _nearest_samples(parts, posed, moved[1], transl, moved[0], hp - hp // 2, sp - sp // 2)
         use = np.isfinite(extra[0]).all(-1).any(-1) & np.isfinite(extra[1]).all(-1).any(-1)       # (N, 2)
-        found = tuple(a.copy() for a in found)
         for a, b, keep in zip(found, extra, (hp // 2, sp // 2, sp // 2, sp // 2)):
             a[use, keep:] = b[use]
     sets = [found]
