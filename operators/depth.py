@@ -8,7 +8,8 @@ before refine, whose arm fit and smoother take the positions as 3D targets (docs
 Per frame, every frame of a shard at once:
 1. hands (operators/hand_depth.py `hand_depth`): the body model's hand with the video's shape (per-video median
    betas of the aligned table), posed with the hands table's finger rotations, fitted by perspective-n-point to
-   the 21 landmarks inside the frame, started at the hand estimator's wrist rotation;
+   the 21 landmarks inside the frame, started at the hand estimator's wrist rotation, then refitted with each
+   landmark weighted by its precision (pixel noise and the articulation's error, measured per video and side);
 2. head (`head_depth`): align's SMPL-X face fit (kinematics/face_fit.py; its jaw, expression and weak camera are
    in the aligned table), refitted by perspective-n-point on its 51 inner landmarks, started at the fit's head
    rotation and at depth f / s; only where align accepted the face fit (face_valid);
@@ -65,6 +66,13 @@ class DepthConfig:
                               "hand_depth table is NaN and every contact `none`")
     iterations: int = opt(12, "Levenberg-Marquardt iterations of each perspective fit (the synthetic tests "
                               "converge in 5-8 from the estimator's rotation)", min=1, max=100)
+    precision_passes: int = opt(2, "refits of each hand with its landmarks weighted by their precision, pixel "
+                                   "noise plus articulation error, both measured per video and side from the fit "
+                                   "before (operators/hand_depth.py `landmark_precisions`); 0: equal weights. 2: "
+                                   "on the synthetic depth corpus (seed 1000) the hand's mean depth bias against "
+                                   "the head fell from +1.59 % (0) to +0.59 % (1) and +0.25 % (2), +0.15 % with a "
+                                   "third, and its per-frame spread from 4.8 % to 3.6 %",
+                           min=0, max=5)
     contact_z_score: float = opt(2.0, "a finger landmark touches the surface it is seen over unless its depth is "
                                       "nearer the camera by more than this many standard deviations of the gap "
                                       "(plus the finger radius); 2: a two-sided 95 % test of a normal gap", min=0)
@@ -180,6 +188,7 @@ class DepthOperator(GeometryOperator):
         converted = convert_hands(hands, body_model.hands_mean_left, body_model.hands_mean_right)
         betas = self._video_betas(aligned)
         video_ids = aligned.column("video_id").to_numpy(zero_copy_only=False)
+        groups = torch.from_numpy(np.unique(video_ids, return_inverse=True)[1].astype(np.int64).reshape(-1))
         width = torch.from_numpy(aligned.column("image_width").to_numpy().astype(np.float64))
         height = torch.from_numpy(aligned.column("image_height").to_numpy().astype(np.float64))
         out = {}
@@ -202,7 +211,8 @@ class DepthOperator(GeometryOperator):
             lm_t = torch.from_numpy(np.where(use[:, None, None], lm, np.nan))
             in_frame = landmarks_in_frame(lm_t, width, height)
             est = hand_depth(points, wrist, lm_t, in_frame, torch.from_numpy(focal), torch.from_numpy(principal),
-                             iterations=self.config.iterations)
+                             iterations=self.config.iterations, groups=groups,
+                             precision_passes=self.config.precision_passes)
             out[side] = (est, lm_t.numpy())
         return out
 

@@ -16,6 +16,16 @@ residuals):
 Both use the same focal length, so the ratio of their depths does not depend on it (to first order in the
 objects' depth extent over their distance: the fitted depth of an object's landmarks scales with f).
 
+A hand's model points are not exact: its articulation is the hand estimator's, off by some degrees per finger
+joint, so a fingertip's model position is off by that angle times its distance from the joints that move it
+(`articulation_levers_m2`). Fitting a rigid model with such errors to the image biases the depth FARTHER (the
+errors-in-variables bias of a scale fit: a model with random shape errors is "larger" than the object it fits, by
+their variance over its spread; a few percent of the depth for a hand). So the hand is fitted with each landmark
+weighted by its precision, pixel noise a plus model error b (s L_k)^2 (s px per metre at the hand, L_k^2 the
+landmark's levers), both per video and side from the residuals of the fit before (`landmark_precisions`):
+the palm's points (no articulation between them and the wrist) carry the depth, the fingertips the rotation
+only as far as they agree.
+
 Every function is vectorised over any leading batch shape `...` (float64 torch); the slow per-frame twin (OpenCV's
 solvePnP per frame) is in the tests.
 """
@@ -23,12 +33,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
-from tamaththul3d.kinematics.pnp import PnPFit, ray_std, solve_pnp
+from tamaththul3d.kinematics.pnp import PnPFit, project_points, ray_std, solve_pnp
 from tamaththul3d.kinematics.rotations import cross_rows
+from tamaththul3d.kinematics.skeleton import descendant_mask
 
 from .fit.camera import fit_translation
+from .fit.indices import HAND21_PARENTS, MEDIAPIPE_FROM_HAND21
 
 #: The hand's 2D size: wrist (MediaPipe 0) to middle-finger knuckle (9), the project's hand-size unit.
 HAND_SIZE_LANDMARKS = (0, 9)
@@ -37,6 +50,23 @@ FINGERTIPS = (4, 8, 12, 16, 20)
 #: The hand landmarks that can touch a surface: every finger landmark (tips, and the knuckles a sign may touch
 #: with, e.g. the back of bent fingers on the chin), not the wrist.
 CONTACT_LANDMARKS = tuple(range(1, 21))
+
+
+def _articulated_ancestors() -> np.ndarray:
+    """(21, 21) 0/1, MediaPipe order: [k, j] = 1 where the rotation of finger joint j moves landmark k (j an
+    ancestor of k in the hand tree; neither the wrist, whose rotation the fit solves, nor k itself)."""
+    moves = descendant_mask(HAND21_PARENTS)                       # [k, j]: k hangs below j (k included), hand21
+    moves[:, 0] = 0.0                                             # the wrist's rotation is the fit's own
+    np.fill_diagonal(moves, 0.0)                                  # a joint's rotation does not move the joint
+    order = list(MEDIAPIPE_FROM_HAND21)
+    return moves[np.ix_(order, order)]
+
+
+#: MediaPipe hand landmark k is moved by the rotations of the finger joints j with ARTICULATED_ANCESTORS[k, j] = 1.
+ARTICULATED_ANCESTORS = _articulated_ancestors()
+#: A video's side needs this many frames with all 21 landmarks in the frame for its own landmark precisions;
+#: with fewer it takes those of the whole batch (and with fewer there too, equal weights).
+PRECISION_MIN_FRAMES = 10
 
 
 @dataclass
@@ -121,20 +151,91 @@ def landmarks_in_frame(landmarks_2d: torch.Tensor, width: torch.Tensor, height: 
             & (y <= height[..., None]))
 
 
+def articulation_levers_m2(hand_points: torch.Tensor) -> torch.Tensor:
+    """(..., 21) m^2: for each landmark of posed hands (..., 21, 3) m (MediaPipe order), the sum of its squared
+    distances from the finger joints whose rotation moves it (`ARTICULATED_ANCESTORS`): a rotation error of
+    sigma rad at each of those joints moves it by about sigma * sqrt(that sum)."""
+    ancestors = torch.as_tensor(ARTICULATED_ANCESTORS, dtype=hand_points.dtype)
+    d2 = ((hand_points[..., :, None, :] - hand_points[..., None, :, :]) ** 2).sum(-1)      # (..., 21, 21)
+    return (d2 * ancestors).sum(-1)
+
+
+def landmark_precisions(fit: DepthEstimate, pixels: torch.Tensor, in_frame: torch.Tensor,
+                        levers_m2: torch.Tensor, focal: torch.Tensor, principal: torch.Tensor,
+                        groups: torch.Tensor) -> torch.Tensor:
+    """(N, K) relative precisions of each frame's landmarks: a / (a + b (s L_k)^2), 1 for a landmark the
+    articulation does not move.
+
+    fit: the last fit of N frames' K landmarks; pixels (N, K, 2) px; in_frame (N, K) bool; levers_m2 (N, K) m^2
+    (`articulation_levers_m2`); focal, principal (N, 2) px; groups (N,) int64 (a video's side: one hand, one
+    estimator, one articulation error level). s = f / z px per metre at the fitted hand. Per group, a (px^2, the
+    landmarks' own noise) and b (rad^2, the articulation's) are the least-squares line through the K points
+    (median over frames of (s L_k)^2, median over frames of the squared residual per coordinate) of the frames
+    whose fit is valid with every landmark in the frame; a group with fewer than PRECISION_MIN_FRAMES such frames
+    takes the line of all groups together. The medians make a frame whose palm was fitted the wrong way round
+    (a hand estimator's flip) count as one frame. The residuals of a fit understate its model errors (the fit
+    absorbs part of them), so the line is drawn again from the refit (`hand_depth`'s passes)."""
+    dtype = pixels.dtype
+    res2 = ((project_points(fit.points_m, focal, principal) - pixels) ** 2).sum(-1) / 2      # (N, K) px^2
+    lever_px2 = (focal.mean(-1) / fit.position_m[..., 2])[..., None] ** 2 * levers_m2       # (N, K) px^2 / rad^2
+    usable = fit.valid & in_frame.all(-1) & torch.isfinite(res2).all(-1) & torch.isfinite(lever_px2).all(-1)
+
+    def line(rows: torch.Tensor) -> tuple[float, float] | None:
+        if int(rows.sum()) < PRECISION_MIN_FRAMES:
+            return None
+        y, x = res2[rows].median(0).values, lever_px2[rows].median(0).values
+        design = torch.stack([torch.ones_like(x), x], -1)
+        a, b = torch.linalg.lstsq(design, y[:, None]).solution[:, 0].tolist()
+        if b <= 0.0:                              # no articulation error the residuals show: equal precisions
+            return 1.0, 0.0
+        if a <= 0.0:                              # the landmarks' own noise below what the line resolves
+            a = 1e-3 * float(y.mean())
+        return a, b
+
+    pooled = line(usable)
+    precision = torch.ones_like(res2)
+    for g in torch.unique(groups).tolist():      # one line per video's side, not per frame
+        members = groups == g
+        coef = line(usable & members) or pooled
+        if coef is not None:
+            a, b = coef
+            precision[members] = a / (a + b * torch.nan_to_num(lever_px2[members], nan=0.0))
+    return precision.to(dtype)
+
+
 def hand_depth(hand_points: torch.Tensor, wrist_rotmats: torch.Tensor, landmarks_2d: torch.Tensor,
                in_frame: torch.Tensor, focal: torch.Tensor, principal: torch.Tensor,
-               iterations: int = 12) -> DepthEstimate:
+               iterations: int = 12, groups: torch.Tensor | None = None, precision_passes: int = 2,
+               ) -> DepthEstimate:
     """The hand's depth estimate from its 21 landmarks.
 
-    hand_points: (..., 21, 3) m, MediaPipe order, wrist at the origin, the posed metric hand in its own frame (the
+    hand_points: (N, 21, 3) m, MediaPipe order, wrist at the origin, the posed metric hand in its own frame (the
     articulation with the wrist's rotation left out: `backends.hand_ik.hand_keypoints_fk` with a zero global
-    orientation); wrist_rotmats (..., 3, 3) the hand estimator's wrist rotation (hand frame -> camera) that
-    starts the fit; landmarks_2d (..., 21, 2) px; in_frame (..., 21) bool (landmarks outside the frame get weight
-    0); focal, principal (..., 2) px. The position is the wrist's.
+    orientation); wrist_rotmats (N, 3, 3) the hand estimator's wrist rotation (hand frame -> camera) that
+    starts the fit; landmarks_2d (N, 21, 2) px; in_frame (N, 21) bool (landmarks outside the frame get weight
+    0); focal, principal (N, 2) px; groups (N,) int64 the frames' videos (None: one video); precision_passes:
+    refits with the landmarks weighted by `landmark_precisions` of the fit before (0: equal weights). The
+    position is the wrist's.
     """
-    weights = in_frame.to(torch.float64)
-    return object_depth(hand_points, landmarks_2d, weights, focal, principal, wrist_rotmats,
-                        hand_size_px(landmarks_2d.to(torch.float64)), iterations=iterations)
+    f64 = torch.float64
+    hand_points, landmarks_2d, focal, principal = (a.to(f64) for a in (hand_points, landmarks_2d, focal, principal))
+    seen = in_frame.to(f64)
+    size = hand_size_px(landmarks_2d)
+    est = object_depth(hand_points, landmarks_2d, seen, focal, principal, wrist_rotmats, size, iterations=iterations)
+    if precision_passes <= 0:
+        return est
+    groups = torch.zeros(hand_points.shape[0], dtype=torch.int64) if groups is None else groups
+    levers = articulation_levers_m2(hand_points)
+    wrist_rotmats = wrist_rotmats.to(f64)
+    first_transl = fit_translation(torch.nan_to_num(hand_points) @ torch.nan_to_num(wrist_rotmats).transpose(-1, -2),
+                                   landmarks_2d, seen, focal, principal)
+    for _ in range(precision_passes):            # each pass draws the precision line from the refit before
+        weights = seen * landmark_precisions(est, landmarks_2d, in_frame, levers, focal, principal, groups)
+        ok = est.valid
+        est = object_depth(hand_points, landmarks_2d, weights, focal, principal,
+                           torch.where(ok[:, None, None], est.rotmats, wrist_rotmats), size,
+                           init_transl=torch.where(ok[:, None], est.position_m, first_transl), iterations=iterations)
+    return est
 
 
 def head_start(face_scale: torch.Tensor, face_transl_px: torch.Tensor, focal: torch.Tensor,

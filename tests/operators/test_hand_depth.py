@@ -10,7 +10,9 @@ from scipy.spatial.transform import Rotation
 
 from tamaththul3d.kinematics.pnp import solve_pnp
 from tamaththul3d.operators import contact
-from tamaththul3d.operators.hand_depth import FINGERTIPS, hand_depth, head_depth, object_depth
+from tamaththul3d.operators.hand_depth import (ARTICULATED_ANCESTORS, FINGERTIPS, PRECISION_MIN_FRAMES,
+                                               articulation_levers_m2, hand_depth, head_depth, landmark_precisions,
+                                               object_depth)
 
 FOCAL = 1000.0
 PRINCIPAL = (640.0, 360.0)
@@ -146,6 +148,101 @@ def test_foreshortened_palm_is_not_taken_for_a_far_one(hand_scene):
     pixels = _project(cam, focal, principal)
     est = hand_depth(points, _perturbed(rot, 10.0, 2), pixels, torch.ones(50, 21, dtype=torch.bool), focal, principal)
     np.testing.assert_allclose(est.position_m[:, 2].numpy(), transl[:, 2].numpy(), atol=2e-3)
+
+
+def test_articulation_levers_equal_their_obvious_twin_and_the_fk_spread(body_model, hand_scene):
+    """The levers against a loop over the tree, and against the spread of the keypoints when every finger joint
+    turns by a small random rotation: E |dx_k|^2 = 2 sigma^2 L_k^2 (two components of the turn move a point)."""
+    from tamaththul3d.operators.backends.hand_ik import hand_keypoints_fk, hand_skeleton
+    from tamaththul3d.operators.fit.indices import HAND21_PARENTS, MEDIAPIPE_FROM_HAND21
+
+    points, _, _ = hand_scene(3, seed=8)
+    levers = articulation_levers_m2(points)
+    hand21 = {mp: h for mp, h in enumerate(MEDIAPIPE_FROM_HAND21)}
+    mp_of = {h: mp for mp, h in hand21.items()}
+    for k in range(21):  # the slow twin: walk up the tree from each landmark
+        joint, expected = HAND21_PARENTS[hand21[k]], torch.zeros(3, dtype=torch.float64)
+        while joint > 0:                                  # finger joints only: not the wrist (0)
+            expected += ((points[:, k] - points[:, mp_of[joint]]) ** 2).sum(-1)
+            joint = HAND21_PARENTS[joint]
+        np.testing.assert_allclose(levers[:, k].numpy(), expected.numpy(), rtol=1e-12, atol=1e-15)
+    assert ARTICULATED_ANCESTORS[[0, 1, 5, 9, 13, 17]].sum() == 0          # the palm: nothing moves it
+    assert ARTICULATED_ANCESTORS[[4, 8, 12, 16, 20]].sum(1).tolist() == [3] * 5
+
+    rng = np.random.default_rng(3)
+    sigma, n = 0.01, 4000
+    skeleton = hand_skeleton(body_model, "right")
+    pose = np.asarray(body_model.hands_mean_right, np.float64).reshape(15, 3) + rng.normal(0, 0.3, (15, 3))
+    base = hand_keypoints_fk(torch.zeros(1, 3, dtype=torch.float64), torch.from_numpy(pose)[None], skeleton)
+    turned = hand_keypoints_fk(torch.zeros(n, 3, dtype=torch.float64),
+                               torch.from_numpy(pose + rng.normal(0, sigma, (n, 15, 3))), skeleton)
+    spread = ((turned - base) ** 2).sum(-1).mean(0)
+    lever = articulation_levers_m2(base)[0]
+    moved = lever > 0
+    np.testing.assert_allclose(spread[moved].numpy(), 2 * sigma ** 2 * lever[moved].numpy(), rtol=0.1)
+    assert float(spread[~moved].max()) < 1e-20
+
+
+def _articulation_trials(body_model, hand_scene, n: int, seed: int, articulation_deg: float, noise_px: float = 1.5):
+    """Hands seen at 0.4-0.9 m whose model (what the fit is given) has the true articulation plus a hand
+    estimator's error of `articulation_deg` per rotation-vector component and finger joint."""
+    from tamaththul3d.operators.backends.hand_ik import hand_keypoints_fk, hand_skeleton
+
+    rng = np.random.default_rng(seed)
+    skeleton = hand_skeleton(body_model, "right")
+    pose = np.asarray(body_model.hands_mean_right, np.float64).reshape(15, 3) + rng.normal(0, 0.15, (n, 15, 3))
+    truth = hand_keypoints_fk(torch.zeros(n, 3, dtype=torch.float64), torch.from_numpy(pose), skeleton)
+    model = hand_keypoints_fk(torch.zeros(n, 3, dtype=torch.float64), torch.from_numpy(
+        pose + rng.normal(0, np.deg2rad(articulation_deg), (n, 15, 3))), skeleton)
+    _, rot, transl = hand_scene(n, seed, (0.4, 0.9))
+    focal, principal = _camera(n)
+    pixels = _project(torch.einsum("nij,nkj->nki", rot, truth) + transl[:, None], focal, principal)
+    pixels = pixels + torch.from_numpy(rng.normal(0, noise_px, pixels.shape))
+    return model, _perturbed(rot, 10.0, seed), pixels, focal, principal, transl
+
+
+def test_precision_weights_take_out_the_articulation_errors_far_bias(body_model, hand_scene):
+    """A model hand with articulation errors fitted with equal weights sits FARTHER than the hand (the errors-in-
+    variables bias of a scale fit); weighted by the landmarks' measured precisions the bias is a fraction of it,
+    and the spread is smaller too."""
+    model, start, pixels, focal, principal, transl = _articulation_trials(body_model, hand_scene, 400, 31, 10.0)
+    seen = torch.ones(400, 21, dtype=torch.bool)
+    rel = {}
+    for passes in (0, 2):
+        est = hand_depth(model, start, pixels, seen, focal, principal, precision_passes=passes)
+        assert bool(est.valid.all())
+        rel[passes] = (est.position_m[:, 2] / transl[:, 2] - 1).numpy()
+    # Equal weights: +1.8 % (its standard error 0.3 %); weighted: +0.6 %, and half the spread.
+    assert rel[0].mean() > 0.01, rel[0].mean()                      # the bias is there, and it is far
+    assert abs(rel[2].mean()) < 0.5 * rel[0].mean(), (rel[0].mean(), rel[2].mean())
+    assert rel[2].std() < 0.7 * rel[0].std(), (rel[0].std(), rel[2].std())
+
+
+def test_landmark_precisions_palm_one_tips_down_exact_model_equal(body_model, hand_scene):
+    """The palm's landmarks (nothing between them and the wrist) keep precision 1 and the fingertips fall below
+    it where the model's articulation is off; with an exact model, noise alone, every landmark stays near 1.
+    Two groups in one batch get their own lines; a group too short for its own takes the pooled one."""
+    n = 200
+    model, start, pixels, focal, principal, _ = _articulation_trials(body_model, hand_scene, n, 41, 7.0)
+    exact, start_e, pixels_e, _, _, _ = _articulation_trials(body_model, hand_scene, n, 42, 0.0)
+    cat = lambda a, b: torch.cat([a, b])  # noqa: E731
+    points, starts, px = cat(model, exact), cat(start, start_e), cat(pixels, pixels_e)
+    f2, c2 = cat(focal, focal), cat(principal, principal)
+    seen = torch.ones(2 * n, 21, dtype=torch.bool)
+    groups = torch.cat([torch.zeros(n, dtype=torch.int64), torch.ones(n, dtype=torch.int64)])
+    fit = hand_depth(points, starts, px, seen, f2, c2, precision_passes=0)
+    levers = articulation_levers_m2(points)
+    prec = landmark_precisions(fit, px, seen, levers, f2, c2, groups)
+    palm, tips = [0, 1, 5, 9, 13, 17], list(FINGERTIPS)
+    assert torch.all(prec[:, palm] == 1.0)
+    assert float(prec[:n, tips].median()) < 0.5
+    assert float(prec[n:, tips].median()) > 0.8
+    # A third group of a few frames (too few for a line of its own) takes the line of the whole batch.
+    groups_short = groups.clone()
+    groups_short[:PRECISION_MIN_FRAMES - 1] = 2
+    pooled = landmark_precisions(fit, px, seen, levers, f2, c2, groups_short)
+    alone = landmark_precisions(fit, px, seen, levers, f2, c2, torch.zeros(2 * n, dtype=torch.int64))
+    torch.testing.assert_close(pooled[:PRECISION_MIN_FRAMES - 1], alone[:PRECISION_MIN_FRAMES - 1])
 
 
 @pytest.fixture(scope="module")
