@@ -86,7 +86,8 @@ from .fit.noise import (
     landmark_noise_hand_sizes,
     noise_lambda_scale,
 )
-from .fit.temporal import difference_stencils, sampling_times, smooth_rotations, take_stencils, whittaker_smooth
+from .fit.temporal import (BETAS_CUT_THRESHOLD, CUT_THRESHOLD, difference_stencils, sampling_times, segment_ids,
+                           smooth_rotations, take_stencils, whittaker_smooth)
 from .refine import RefineConfig, supervision
 from .tables import check_same_keys
 
@@ -147,10 +148,10 @@ class SmoothConfig:
                                 "as it is; a shorter one inside a segment is filled by the smoother from both sides "
                                 "(1.0 s: 30 frames at 30 fps; a signer missing longer has most likely moved)",
                            min=0, max=60)
-    cut_threshold: float = opt(0.35, "a cut is declared where the signer box jumps by more than this fraction of "
-                                     "its height, or the shape changes abruptly", min=0)
-    betas_cut_threshold: float = opt(1.5, "a cut is declared where the 10 betas change by more than this (L2) "
-                                          "between consecutive frames", min=0)
+    cut_threshold: float = opt(CUT_THRESHOLD, "a cut is declared where the signer box jumps by more than this "
+                                              "fraction of its height, or the shape changes abruptly", min=0)
+    betas_cut_threshold: float = opt(BETAS_CUT_THRESHOLD, "a cut is declared where the 10 betas change by more than "
+                                                          "this (L2) between consecutive frames", min=0)
     image_pass: bool = opt(True, "after smoothing, re-fit the shoulders and elbows of all frames to the 2D evidence "
                                  "the refinement used, with the smoother's temporal weights on the joint positions "
                                  "(operators/fit/arm_pass.py), so that smoothing does not undo the image fit")
@@ -277,46 +278,6 @@ GROUPS = ("body", "jaw", "left_hand", "right_hand", "left_wrist", "right_wrist",
 # ---------------------------------------------------------------------------------------------------------------
 # Segments and weights
 # ---------------------------------------------------------------------------------------------------------------
-
-def _last_valid_index(valid: np.ndarray) -> np.ndarray:
-    """For each t, the index of the latest valid frame <= t (-1 if none): a vectorised forward fill."""
-    idx = np.where(valid, np.arange(len(valid)), -1)
-    return np.maximum.accumulate(idx)
-
-
-def segment_ids(video_ids: np.ndarray, person_boxes: np.ndarray, track_ids: np.ndarray, betas: np.ndarray,
-                body_valid: np.ndarray, cut_threshold: float, betas_cut_threshold: float) -> np.ndarray:
-    """(T,) int32 segment id within each video (0 at a video's first frame, +1 at each detected cut).
-
-    video_ids (T,) str; person_boxes (T, 4) px (x1, y1, x2, y2), NaN where no signer; track_ids (T,) int (-1: none);
-    betas (T, 10); body_valid (T,) bool. Frames without a signer are compared to the last frame that had one.
-    """
-    n = len(video_ids)
-    if n == 0:
-        return np.zeros(0, np.int32)
-    new_video = np.r_[True, video_ids[1:] != video_ids[:-1]]
-    cut = new_video.copy()
-    box_ok = finite_rows(person_boxes) & (person_boxes[:, 3] > person_boxes[:, 1])
-    prev = _last_valid_index(box_ok)
-    prev_before = np.r_[-1, prev[:-1]]                      # the last box strictly before t
-    has = box_ok & (prev_before >= 0)
-    j = np.where(has, prev_before, 0)
-    centre = 0.5 * (person_boxes[:, :2] + person_boxes[:, 2:])
-    height = person_boxes[:, 3] - person_boxes[:, 1]
-    with np.errstate(invalid="ignore"):
-        jump = np.linalg.norm(centre - centre[j], axis=1) > cut_threshold * height[j]
-        resize = np.abs(height - height[j]) > cut_threshold * height[j]
-    track_change = (track_ids >= 0) & (track_ids[j] >= 0) & (track_ids != track_ids[j])
-    cut |= has & (jump | resize | track_change)
-    prev_body = np.r_[-1, _last_valid_index(body_valid)[:-1]]
-    has_b = body_valid & (prev_body >= 0)
-    jb = np.where(has_b, prev_body, 0)
-    cut |= has_b & (np.linalg.norm(betas - betas[jb], axis=1) > betas_cut_threshold)
-    # Cuts never reach back across a video boundary: a previous frame of another video is a new video anyway.
-    global_ids = np.cumsum(cut) - 1
-    first_of_video = np.maximum.accumulate(np.where(new_video, global_ids, 0))
-    return (global_ids - first_of_video).astype(np.int32)
-
 
 def frame_weights(table: pa.Table, settings: SmoothSettings) -> dict[str, np.ndarray]:
     """Per-frame data weights (T,) >= 0 of every channel group (GROUPS); 0 where a frame has no evidence.

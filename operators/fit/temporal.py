@@ -1,5 +1,6 @@
 """Time in the fits: sampling times, difference stencils, the banded penalty sum_k l_k D_k^T D_k, banded products,
-the exact multi-order Whittaker-Henderson smoother, and runs of flagged frames (`flagged_runs`).
+the exact multi-order Whittaker-Henderson smoother, runs of flagged frames (`flagged_runs`) and the cuts that split a
+video into segments (`segment_ids`).
 
 For each channel y (T,) of a segment the smoother minimises
     sum_t w_t (x_t - y_t)^2 + l1 |D1 x|^2 + l2 |D2 x|^2 + l3 |D3 x|^2
@@ -277,3 +278,53 @@ def point_differences(points: torch.Tensor, segment: torch.Tensor, order: int,
     return d * same.reshape((-1,) + (1,) * (points.ndim - 1))
 
 
+# ---------------------------------------------------------------------------------------------------------------
+# Cuts: where a video changes signer or shot
+# ---------------------------------------------------------------------------------------------------------------
+
+#: The defaults of [smooth] cut_threshold (a signer box jump or resize, in box heights) and betas_cut_threshold (a
+#: jump of the 10 betas, L2) that declare a cut; align's signer segments and the smoother read the same section.
+CUT_THRESHOLD, BETAS_CUT_THRESHOLD = 0.35, 1.5
+
+
+def _last_valid_index(valid: np.ndarray) -> np.ndarray:
+    """For each t, the index of the latest valid frame <= t (-1 if none): a vectorised forward fill."""
+    idx = np.where(valid, np.arange(len(valid)), -1)
+    return np.maximum.accumulate(idx)
+
+
+def segment_ids(video_ids: np.ndarray, person_boxes: np.ndarray, track_ids: np.ndarray, betas: np.ndarray,
+                body_valid: np.ndarray, cut_threshold: float, betas_cut_threshold: float) -> np.ndarray:
+    """(T,) int32 segment id within each video (0 at a video's first frame, +1 at each detected cut).
+
+    A cut is a new shot or a new signer: the signer box jumps or changes size by more than cut_threshold x its
+    height, the tracker's id changes, or the body estimator's betas jump by more than betas_cut_threshold (L2).
+    The smoother does not smooth across one, and align and depth take one shape per segment.
+    video_ids (T,) str; person_boxes (T, 4) px (x1, y1, x2, y2), NaN where no signer; track_ids (T,) int (-1: none);
+    betas (T, 10); body_valid (T,) bool. Frames without a signer are compared to the last frame that had one.
+    """
+    n = len(video_ids)
+    if n == 0:
+        return np.zeros(0, np.int32)
+    new_video = np.r_[True, video_ids[1:] != video_ids[:-1]]
+    cut = new_video.copy()
+    box_ok = np.isfinite(person_boxes).all(-1) & (person_boxes[:, 3] > person_boxes[:, 1])
+    prev = _last_valid_index(box_ok)
+    prev_before = np.r_[-1, prev[:-1]]                      # the last box strictly before t
+    has = box_ok & (prev_before >= 0)
+    j = np.where(has, prev_before, 0)
+    centre = 0.5 * (person_boxes[:, :2] + person_boxes[:, 2:])
+    height = person_boxes[:, 3] - person_boxes[:, 1]
+    with np.errstate(invalid="ignore"):
+        jump = np.linalg.norm(centre - centre[j], axis=1) > cut_threshold * height[j]
+        resize = np.abs(height - height[j]) > cut_threshold * height[j]
+    track_change = (track_ids >= 0) & (track_ids[j] >= 0) & (track_ids != track_ids[j])
+    cut |= has & (jump | resize | track_change)
+    prev_body = np.r_[-1, _last_valid_index(body_valid)[:-1]]
+    has_b = body_valid & (prev_body >= 0)
+    jb = np.where(has_b, prev_body, 0)
+    cut |= has_b & (np.linalg.norm(betas - betas[jb], axis=1) > betas_cut_threshold)
+    # Cuts never reach back across a video boundary: a previous frame of another video is a new video anyway.
+    global_ids = np.cumsum(cut) - 1
+    first_of_video = np.maximum.accumulate(np.where(new_video, global_ids, 0))
+    return (global_ids - first_of_video).astype(np.int32)
