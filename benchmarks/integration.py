@@ -240,7 +240,7 @@ def make_operators(config: Config, body_model) -> dict[str, Any]:
 def run_chain(ops, tables) -> dict[str, pa.Table]:
     faces = {"faces": tables["faces"]} if "faces" in tables else {}
     aligned = ops["align"]({"body": tables["body"], "hands": tables["hands"], "keypoints": tables["keypoints"],
-                            **faces})
+                            "detections": tables["detections"], **faces})
     # The depth operator as the pipeline runs it (after align, before refine); without a faces table (the
     # corpus's observations) it gives the hands' depths and hand-hand contacts only.
     hand_depth = ops["depth"]({"aligned": aligned, "hands": tables["hands"], "keypoints": tables["keypoints"],
@@ -269,7 +269,8 @@ def timed_chain(ops, tables, warmup_rows: int = 150) -> tuple[dict[str, pa.Table
     run_chain(ops, warm)
     seconds = {}
     t = time.perf_counter()
-    aligned = ops["align"]({"body": tables["body"], "hands": tables["hands"], "keypoints": tables["keypoints"]})
+    aligned = ops["align"]({"body": tables["body"], "hands": tables["hands"], "keypoints": tables["keypoints"],
+                            "detections": tables["detections"]})
     seconds["align"] = time.perf_counter() - t
     t = time.perf_counter()
     refined = ops["refine"]({"aligned": aligned, "keypoints": tables["keypoints"], "hands": tables["hands"]})

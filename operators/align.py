@@ -9,6 +9,8 @@ For every frame of a shard at once (no frame loop), in float64:
    global wrist rotation R_target exactly (`solve_forearm`);
 3. where a hand is missing, not finite, or below `align.min_hand_score`, the body estimator's own hand pose and
    wrist are kept (`*_hand_source = body_fallback`).
+Each video is split at its cuts (a new shot or signer; `signer_segments`, the smoother's rule and [smooth]
+thresholds) into `signer_segment`s, and the face fit, like the depth operator after it, takes one shape per segment.
 
 Two forearm methods (config `align.forearm`; both in `solve_forearm`, which writes out the steps):
 - both: Eq. 4 solves the elbow that gives the wrist the hand estimator's rotation R_target; from it the wrist's
@@ -328,18 +330,21 @@ class AlignOperator(GeometryOperator):
 
     name = "align"
     inputs = ("body", "hands")
-    #: The face operator's table (operators/face_align.py; without it the body's face is kept) and the pose
-    #: keypoints (they say whether the legs were seen: `lower_body_observed`).
-    optional_inputs = ("faces", "keypoints")
+    #: The face operator's table (operators/face_align.py; without it the body's face is kept), the pose
+    #: keypoints (they say whether the legs were seen: `lower_body_observed`) and the detections (the signer box and
+    #: track, which with the body's shape say where a video cuts to another shot or signer: `signer_segment`).
+    optional_inputs = ("faces", "keypoints", "detections")
     output = "aligned"
     config_section = "align"
 
     def __init__(self, config: AlignConfig, context: OperatorContext | None = None, *,
                  max_gap_s: float | None = None, fallback_blend_s: float | None = None,
-                 face: "FaceConfig | None" = None):
+                 face: "FaceConfig | None" = None, cut_thresholds: tuple[float, float] | None = None):
         """max_gap_s / fallback_blend_s: the hand gap settings of the run's [hand] section (its defaults when
         None): holes up to max_gap_s are interpolated, fallback runs are blended in and out over fallback_blend_s.
-        face: the run's [face] section (how the SMPL-X face is fitted to the faces table; its defaults when None)."""
+        face: the run's [face] section (how the SMPL-X face is fitted to the faces table; its defaults when None).
+        cut_thresholds: the run's [smooth] (cut_threshold, betas_cut_threshold), where a video cuts
+        (`signer_segment`; its defaults when None)."""
         super().__init__(config, context)
         from .face import FaceConfig
         from .hand import HandConfig
@@ -350,26 +355,62 @@ class AlignOperator(GeometryOperator):
         self.blend_s = float(HandConfig().fallback_blend_s if fallback_blend_s is None else fallback_blend_s)
         self.face = face if face is not None else FaceConfig()
         self.unseen_legs = config.unseen_legs
+        self.cut_thresholds = default_cut_thresholds() if cut_thresholds is None else tuple(map(float, cut_thresholds))
 
     @classmethod
     def from_run_config(cls, run_config: Any) -> "AlignOperator":
         return cls(run_config.align, OperatorContext.of(run_config), max_gap_s=run_config.hand.max_gap_s,
-                   fallback_blend_s=run_config.hand.fallback_blend_s, face=run_config.face)
+                   fallback_blend_s=run_config.hand.fallback_blend_s, face=run_config.face,
+                   cut_thresholds=(run_config.smooth.cut_threshold, run_config.smooth.betas_cut_threshold))
 
     def identity(self) -> dict[str, Any]:
         return {"operator": self.name, "forearm": self.method, "forearm_twist_limit_rad": self.twist_limit_rad,
                 "min_hand_score": self.min_hand_score, "max_gap_s": self.max_gap_s, "fallback_blend_s": self.blend_s,
-                "face": {"source": self.face.source, "enabled": self.face.enabled}, "unseen_legs": self.unseen_legs}
+                "face": {"source": self.face.source, "enabled": self.face.enabled}, "unseen_legs": self.unseen_legs,
+                "cut_thresholds": list(self.cut_thresholds)}
 
     def compute(self, inputs: dict[str, pa.Table]) -> dict[str, Any]:
-        faces, keypoints = inputs.get("faces"), inputs.get("keypoints")
-        for name, table in (("faces", faces), ("keypoints", keypoints)):
+        faces, keypoints, detections = inputs.get("faces"), inputs.get("keypoints"), inputs.get("detections")
+        for name, table in (("faces", faces), ("keypoints", keypoints), ("detections", detections)):
             if table is not None:
                 check_same_keys(inputs["body"], table, "body", name)
         return align_tables(inputs["body"], inputs["hands"], self._heavy_body_model, method=self.method,
                             twist_limit_rad=self.twist_limit_rad, min_hand_score=self.min_hand_score,
                             max_gap_s=self.max_gap_s, blend_s=self.blend_s, faces=faces, face_config=self.face,
-                            keypoints=keypoints, unseen_legs=self.unseen_legs)
+                            keypoints=keypoints, unseen_legs=self.unseen_legs, detections=detections,
+                            cut_thresholds=self.cut_thresholds)
+
+
+def default_cut_thresholds() -> tuple[float, float]:
+    """The [smooth] section's defaults of (cut_threshold, betas_cut_threshold) (`fit.temporal`, their one source)."""
+    from .fit.temporal import BETAS_CUT_THRESHOLD, CUT_THRESHOLD
+    return float(CUT_THRESHOLD), float(BETAS_CUT_THRESHOLD)
+
+
+def signer_segments(body: pa.Table, detections: pa.Table | None, betas: np.ndarray, body_valid: np.ndarray,
+                    cut_thresholds: tuple[float, float]) -> np.ndarray:
+    """(N,) int32: each frame's segment within its video (`fit.temporal.segment_ids`): the detections' signer box
+    and track where there is a detections table, and the body estimator's shape (betas (N, 10), body_valid (N,))."""
+    from .fit.temporal import segment_ids
+
+    n = body.num_rows
+    if detections is None:
+        boxes, tracks = np.full((n, 4), np.nan), np.full(n, -1, np.int64)
+    else:
+        boxes = schemas.column_to_numpy(detections, "person_box", np.float64)
+        tracks = detections.column("track_id").to_numpy(zero_copy_only=False).astype(np.int64)
+    return segment_ids(body.column("video_id").to_numpy(zero_copy_only=False), boxes, tracks, betas,
+                       np.asarray(body_valid, bool), *cut_thresholds)
+
+
+def signer_groups(aligned: pa.Table) -> np.ndarray:
+    """(N,) int64: one id per (video, signer segment) of the aligned table's frames (0, 1, ... in sorted order):
+    the groups that take one body shape (the depth operator's hand and face models)."""
+    videos = aligned.column("video_id").to_numpy(zero_copy_only=False).astype(str)
+    segments = aligned.column("signer_segment").to_numpy(zero_copy_only=False).astype(np.int64)
+    _, video_index = np.unique(videos, return_inverse=True)
+    keys = video_index.reshape(-1).astype(np.int64) * (int(segments.max(initial=0)) + 1) + segments
+    return np.unique(keys, return_inverse=True)[1].reshape(-1).astype(np.int64)
 
 
 #: MediaPipe Pose hips, knees, ankles (both sides) and the visibility at which they count as seen.
@@ -397,14 +438,17 @@ def align_tables(body: pa.Table, hands: pa.Table, body_model: Any, *, method: Fo
                  twist_limit_rad: float = math.radians(90.0), min_hand_score: float = 0.3,
                  max_gap_s: float = 0.3, blend_s: float = 0.1, align_forearm: bool = True,
                  faces: pa.Table | None = None, face_config: Any = None, keypoints: pa.Table | None = None,
-                 unseen_legs: str = "keep") -> dict[str, Any]:
+                 unseen_legs: str = "keep", detections: pa.Table | None = None,
+                 cut_thresholds: tuple[float, float] | None = None) -> dict[str, Any]:
     """The columns of the `aligned` table (the operator's work, callable without an operator).
 
     align_forearm=False only converts and substitutes the finger poses (the ablation's `coord_conversion` row):
     the wrist keeps the body estimator's rotation. faces / face_config: the face operator's table and the [face]
     section (operators/face_align.py); without a faces table the body estimator's jaw and expression are kept.
     keypoints: the pose keypoints, for `lower_body_observed`; unseen_legs: "keep" the body estimator's legs where
-    they were not observed, or "rest" (zero rotations).
+    they were not observed, or "rest" (zero rotations). detections / cut_thresholds: the detect operator's table
+    (None: cuts from the shape alone) and [smooth] (cut_threshold, betas_cut_threshold) (None: their defaults),
+    which split each video into signer segments (`signer_segments`; the face fit takes one shape per segment).
 
     Hand gaps (`hand_gap_plan`) are handled here because this is where the hand source is chosen per frame and
     where the hand is in one convention (mirrored back, mean-relative, wrist in the camera frame): a filled frame
@@ -429,8 +473,10 @@ def align_tables(body: pa.Table, hands: pa.Table, body_model: Any, *, method: Fo
     from .face import FaceConfig
     from .face_align import align_face
     _, focal, principal = table_camera(body)
+    segments = signer_segments(body, detections, params["betas"], body_valid,
+                               default_cut_thresholds() if cut_thresholds is None else cut_thresholds)
     params, face_columns = align_face(params, body_valid, faces, body_model, face_config or FaceConfig(),
-                                      camera=(focal, principal))
+                                      camera=(focal, principal), segments=segments)
     hand = convert_hands(hands, body_model.hands_mean_left, body_model.hands_mean_right)
     detected = np.stack([hand[s]["present"] & hand[s]["finite"] & (hand[s]["score"] >= min_hand_score) & body_valid
                          for s in SIDES], axis=1)  # (N, 2)
@@ -506,4 +552,5 @@ def align_tables(body: pa.Table, hands: pa.Table, body_model: Any, *, method: Fo
     out["body_valid"] = body_valid
     out["body_score"] = body_score
     out.update(face_columns)
+    out["signer_segment"] = segments
     return out

@@ -1,15 +1,16 @@
 """depth: each hand's and the head's 3D position from apparent size, and each hand's contact, per frame.
 
-Reads `aligned` (the camera, the video's shape, the face's validity and the body for the torso) and, where the
-pipeline has them, `hands` (the hand estimator's 2D landmarks and articulation), `faces` (the face landmarks) and
-`keypoints` (the pose's torso outline); writes `hand_depth` (schemas/hand_depth.py). It runs after align and
-before refine, whose arm fit and smoother take the positions as 3D targets (docs/depth_and_contact.md).
+Reads `aligned` (the camera, the signer's shape per segment, the face's validity and the body for the torso)
+and, where the pipeline has them, `hands` (the hand estimator's 2D landmarks and articulation), `faces` (the face
+landmarks) and `keypoints` (the pose's torso outline); writes `hand_depth` (schemas/hand_depth.py). It runs after
+align and before refine, whose arm fit and smoother take the positions as 3D targets (docs/depth_and_contact.md).
 
 Per frame, every frame of a shard at once:
-1. hands (operators/hand_depth.py `hand_depth`): the body model's hand with the video's shape (per-video median
-   betas of the aligned table), posed with the hands table's finger rotations, fitted by perspective-n-point to
-   the 21 landmarks inside the frame, started at the hand estimator's wrist rotation, then refitted with each
-   landmark weighted by its precision (pixel noise and the articulation's error, measured per video and side);
+1. hands (operators/hand_depth.py `hand_depth`): the body model's hand with the signer's shape (the median betas
+   of the aligned table over the frame's signer segment, aligned's signer_segment), posed with the hands table's
+   finger rotations, fitted by perspective-n-point to the 21 landmarks inside the frame, started at the hand
+   estimator's wrist rotation, then refitted with each landmark weighted by its precision (pixel noise and the
+   articulation's error, measured per segment and side);
 2. head (`head_depth`): align's SMPL-X face fit (kinematics/face_fit.py; its jaw, expression and weak camera are
    in the aligned table), refitted by perspective-n-point on its 51 inner landmarks, started at the fit's head
    rotation and at depth f / s; only where align accepted the face fit (face_valid);
@@ -45,13 +46,13 @@ from tamaththul3d.schemas.hand_depth import CONTACT_CLASSES
 from tamaththul3d.settings import opt
 
 from . import contact
-from .align import SIDES, convert_hands, read_params
+from .align import SIDES, convert_hands, read_params, signer_groups
 from .base import GeometryOperator, OperatorContext
 from .fit.camera import table_camera
 from .fit.depth_terms import (ANCHOR_OTHER_WRIST, PENETRATION_HAND_POINTS, PENETRATION_REACH_M,
                               PENETRATION_SURFACE_POINTS, ContactSurfaces, PenetrationSamples, near_parts,
                               seen_over_gap, touching_frames, touching_surfaces)
-from .face_align import per_video_median
+from .face_align import per_segment_median
 from .hand_depth import CONTACT_LANDMARKS, DepthEstimate, hand_depth, head_depth, landmarks_in_frame
 
 if TYPE_CHECKING:
@@ -67,11 +68,11 @@ class DepthConfig:
     iterations: int = opt(12, "Levenberg-Marquardt iterations of each perspective fit (the synthetic tests "
                               "converge in 5-8 from the estimator's rotation)", min=1, max=100)
     precision_passes: int = opt(2, "refits of each hand with its landmarks weighted by their precision, pixel "
-                                   "noise plus articulation error, both measured per video and side from the fit "
-                                   "before (operators/hand_depth.py `landmark_precisions`); 0: equal weights. 2: "
-                                   "on the synthetic depth corpus (seed 1000) the hand's mean depth bias against "
-                                   "the head fell from +1.59 % (0) to +0.59 % (1) and +0.25 % (2), +0.15 % with a "
-                                   "third, and its per-frame spread from 4.8 % to 3.6 %",
+                                   "noise plus articulation error, both measured per signer segment and side from "
+                                   "the fit before (operators/hand_depth.py `landmark_precisions`); 0: equal "
+                                   "weights. 2: on the synthetic depth corpus (seed 1000) the hand's mean depth "
+                                   "bias against the head fell from +1.59 % (0) to +0.59 % (1) and +0.25 % (2), "
+                                   "+0.15 % with a third, and its per-frame spread from 4.8 % to 3.6 %",
                            min=0, max=5)
     contact_z_score: float = opt(2.0, "a finger landmark touches the surface it is seen over unless its depth is "
                                       "nearer the camera by more than this many standard deviations of the gap "
@@ -187,17 +188,17 @@ class DepthOperator(GeometryOperator):
         body_model = self._heavy_body_model
         converted = convert_hands(hands, body_model.hands_mean_left, body_model.hands_mean_right)
         betas = self._video_betas(aligned)
-        video_ids = aligned.column("video_id").to_numpy(zero_copy_only=False)
-        groups = torch.from_numpy(np.unique(video_ids, return_inverse=True)[1].astype(np.int64).reshape(-1))
+        groups_np = signer_groups(aligned)
+        groups = torch.from_numpy(groups_np)
         width = torch.from_numpy(aligned.column("image_width").to_numpy().astype(np.float64))
         height = torch.from_numpy(aligned.column("image_height").to_numpy().astype(np.float64))
         out = {}
         for side in SIDES:
             rest = np.zeros((aligned.num_rows, 21, 3))
             axes = None
-            for vid in np.unique(video_ids):  # one skeleton per video (its shape), not per frame
-                skeleton = hand_skeleton(body_model, side, betas[np.flatnonzero(video_ids == vid)[0]])
-                rest[video_ids == vid] = skeleton.rest_joints.numpy()
+            for g in np.unique(groups_np):  # one skeleton per signer segment (its shape), not per frame
+                skeleton = hand_skeleton(body_model, side, betas[np.flatnonzero(groups_np == g)[0]])
+                rest[groups_np == g] = skeleton.rest_joints.numpy()
                 axes = skeleton.flexion_axes
             skeleton = HandSkeleton(side, torch.from_numpy(rest), axes)
             c = converted[side]
@@ -217,9 +218,11 @@ class DepthOperator(GeometryOperator):
         return out
 
     def _video_betas(self, aligned: pa.Table) -> np.ndarray:
+        """(N, 10): the median betas of each frame's signer segment (one shape per signer, as align's face fit)."""
         params = read_params(aligned)
         valid = aligned.column("body_valid").to_numpy(zero_copy_only=False).astype(bool)
-        return per_video_median(params["betas"], aligned.column("video_id").to_numpy(zero_copy_only=False), valid)
+        return per_segment_median(params["betas"], aligned.column("video_id").to_numpy(zero_copy_only=False), valid,
+                                  aligned.column("signer_segment").to_numpy(zero_copy_only=False))
 
     def _head_estimate(self, aligned: pa.Table, faces: pa.Table | None, focal: np.ndarray, principal: np.ndarray,
                        ) -> tuple[DepthEstimate | None, np.ndarray | None]:

@@ -78,14 +78,15 @@ def match_head(global_orient: torch.Tensor, body_pose: torch.Tensor, target: tor
 
 def align_face(params: dict[str, np.ndarray], body_valid: np.ndarray, faces: pa.Table | None, body_model: Any,
                face: "FaceConfig", camera: tuple[np.ndarray, np.ndarray] | None = None,
-               ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+               segments: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """The face part of align (module docstring).
 
     params: `operators.align.read_params` arrays (float64; global_orient (N, 3), body_pose (N, 21, 3), jaw_pose (N, 3),
     betas (N, 10), expression (N, 10), ...); body_valid (N,); faces: the face operator's table for the same frames
     (None: no face operator ran; the body estimator's face is kept, as before the face operator existed).
     camera: (focal (N, 2), principal (N, 2)) px of the frames' pinhole; None, or a row that is not finite, keeps
-    the fit's rotation as the camera's (a face on the optical axis).
+    the fit's rotation as the camera's (a face on the optical axis). segments (N,) int: the signer segment within
+    each video (one face shape per segment; None: one per video).
     Returns (params with jaw_pose, expression and body_pose replaced, the face columns of the aligned table).
     """
     n = len(body_valid)
@@ -107,8 +108,8 @@ def align_face(params: dict[str, np.ndarray], body_valid: np.ndarray, faces: pa.
     observed = torch.from_numpy(mediapipe_to_ibug68(lm))
     conf = torch.from_numpy(np.where(detected, np.clip(score, 0, 1), 0.0)[:, None].repeat(68, 1))
     fm = face_model_from_body_model(body_model, num_expression=face.num_expression)
-    betas = per_video_median(params["betas"], faces.column("video_id").to_numpy(zero_copy_only=False),
-                             np.asarray(body_valid, bool))
+    betas = per_segment_median(params["betas"], faces.column("video_id").to_numpy(zero_copy_only=False),
+                             np.asarray(body_valid, bool), segments)
     fit = fit_face_in_chunks(fm, observed, conf, torch.from_numpy(betas), fit_settings(face))
     if camera is not None:
         fit = dataclasses.replace(fit, head_rotmats=camera_frame_head(fit, *camera))
@@ -192,14 +193,20 @@ def face_fit_columns(fit: FaceFit | None, keep: np.ndarray) -> dict[str, np.ndar
             "face_fit_transl_px": np.where(ok[:, None], fit.transl[:, :2].numpy(), np.nan).astype(np.float32)}
 
 
-def per_video_median(betas: np.ndarray, video_ids: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """(N, B) betas replaced by their median over each video's valid frames (all frames where none is valid).
+def per_segment_median(betas: np.ndarray, video_ids: np.ndarray, valid: np.ndarray,
+                     segments: np.ndarray | None = None) -> np.ndarray:
+    """(N, B) betas replaced by their median over the valid frames of each video's segment (all its frames where
+    none is valid); segments (N,) int the signer segment within each video (aligned's signer_segment; None: one
+    per video).
 
     The face's geometry (jaw length, face size) depends on the shape, and a body estimator's per-frame betas jitter;
-    one shape per video is what the smoother ends with too. The loop is over videos, not frames."""
+    one shape per signer is what the smoother ends with too. The loop is over segments, not frames."""
     out = np.array(betas, np.float64)
-    for vid in np.unique(video_ids):
-        rows = video_ids == vid
+    keys = np.asarray(video_ids).astype(str)
+    if segments is not None:
+        keys = np.char.add(np.char.add(keys, "\x00"), np.asarray(segments).astype(str))
+    for key in np.unique(keys):
+        rows = keys == key
         use = rows & valid if (rows & valid).any() else rows
         out[rows] = np.median(betas[use], axis=0)
     return out

@@ -4,7 +4,7 @@ Under the perspective camera (docs/contracts.md), how large a rigid object of kn
 far it is. Both objects here are metric models fitted to their landmarks by perspective-n-point
 (`kinematics.pnp.solve_pnp`: rotation AND translation, Levenberg-Marquardt, covariance from the Jacobian and the
 residuals):
-- a hand: the body model's hand (its hand chain with the video's shape, fingertips on the distal bone lines;
+- a hand: the body model's hand (its hand chain with the signer's shape, fingertips on the distal bone lines;
   `backends.hand_ik.hand_skeleton`) posed with the hand estimator's articulation (the hands table's finger
   rotations), its 21 points against the hand estimator's 21 2D landmarks; the estimator's wrist rotation starts the
   rotation. The object's origin is the wrist joint. Solving the rotation matters: the ratio of a palm's 2D size to
@@ -22,7 +22,7 @@ joint, so a fingertip's model position is off by that angle times its distance f
 errors-in-variables bias of a scale fit: a model with random shape errors is "larger" than the object it fits, by
 their variance over its spread; a few percent of the depth for a hand). So the hand is fitted with each landmark
 weighted by its precision, pixel noise a plus model error b (s L_k)^2 (s px per metre at the hand, L_k^2 the
-landmark's levers), both per video and side from the residuals of the fit before (`landmark_precisions`):
+landmark's levers), both per signer segment and side from the residuals of the fit before (`landmark_precisions`):
 the palm's points (no articulation between them and the wrist) carry the depth, the fingertips the rotation
 only as far as they agree.
 
@@ -167,7 +167,7 @@ def landmark_precisions(fit: DepthEstimate, pixels: torch.Tensor, in_frame: torc
     articulation does not move.
 
     fit: the last fit of N frames' K landmarks; pixels (N, K, 2) px; in_frame (N, K) bool; levers_m2 (N, K) m^2
-    (`articulation_levers_m2`); focal, principal (N, 2) px; groups (N,) int64 (a video's side: one hand, one
+    (`articulation_levers_m2`); focal, principal (N, 2) px; groups (N,) int64 (a signer segment's side: one hand, one
     estimator, one articulation error level). s = f / z px per metre at the fitted hand. Per group, a (px^2, the
     landmarks' own noise) and b (rad^2, the articulation's) are the least-squares line through the K points
     (median over frames of (s L_k)^2, median over frames of the squared residual per coordinate) of the frames
@@ -194,7 +194,7 @@ def landmark_precisions(fit: DepthEstimate, pixels: torch.Tensor, in_frame: torc
 
     pooled = line(usable)
     precision = torch.ones_like(res2)
-    for g in torch.unique(groups).tolist():      # one line per video's side, not per frame
+    for g in torch.unique(groups).tolist():      # one line per segment's side, not per frame
         members = groups == g
         coef = line(usable & members) or pooled
         if coef is not None:
@@ -213,7 +213,7 @@ def hand_depth(hand_points: torch.Tensor, wrist_rotmats: torch.Tensor, landmarks
     articulation with the wrist's rotation left out: `backends.hand_ik.hand_keypoints_fk` with a zero global
     orientation); wrist_rotmats (N, 3, 3) the hand estimator's wrist rotation (hand frame -> camera) that
     starts the fit; landmarks_2d (N, 21, 2) px; in_frame (N, 21) bool (landmarks outside the frame get weight
-    0); focal, principal (N, 2) px; groups (N,) int64 the frames' videos (None: one video); precision_passes:
+    0); focal, principal (N, 2) px; groups (N,) int64 the frames' signer segments (None: one); precision_passes:
     refits with the landmarks weighted by `landmark_precisions` of the fit before (0: equal weights). The
     position is the wrist's.
     """

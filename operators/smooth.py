@@ -149,7 +149,8 @@ class SmoothConfig:
                                 "(1.0 s: 30 frames at 30 fps; a signer missing longer has most likely moved)",
                            min=0, max=60)
     cut_threshold: float = opt(CUT_THRESHOLD, "a cut is declared where the signer box jumps by more than this "
-                                              "fraction of its height, or the shape changes abruptly", min=0)
+                                              "fraction of its height, or the shape changes abruptly (align's "
+                                              "signer segments use the same cuts)", min=0)
     betas_cut_threshold: float = opt(BETAS_CUT_THRESHOLD, "a cut is declared where the 10 betas change by more than "
                                                           "this (L2) between consecutive frames", min=0)
     image_pass: bool = opt(True, "after smoothing, re-fit the shoulders and elbows of all frames to the 2D evidence "

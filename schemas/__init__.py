@@ -26,7 +26,9 @@ import pyarrow.compute as pc
 #:        the depth operator starts the head's perspective fit from; refined, smoothed and the release do not carry it.
 #: 1.5.0: the head's global rotation (aligned and after) and aligned's face_fit_head_orient are in the camera frame:
 #:        the weak face fit's rotation turned onto the face's viewing ray (it was the rotation relative to that ray).
-SCHEMA_VERSION = "1.5.0"
+#: 1.6.0: aligned gains signer_segment (the cuts of a video; one body shape per segment for the face fit and the
+#:        depth operator's hand and face models, where a video that changes signer had one shape for both).
+SCHEMA_VERSION = "1.6.0"
 TABLE_KEY = b"tamaththul3d.table"
 VERSION_KEY = b"tamaththul3d.schema_version"
 PROVENANCE_KEY = b"tamaththul3d.provenance"

@@ -27,4 +27,12 @@ FACE_FIT_FIELDS = [
         doc="the face fit's translation t (x, y): where its weak camera puts the head joint in the image; NaN where "
             "face_fit_head_orient is"),
 ]
-SCHEMA = declare(NAME, FIELDS + FACE_FIT_FIELDS)
+#: Which signer each frame shows: align's face fit and the depth operator take one body shape per segment.
+#: Only in this table (the smoother finds the same cuts again from its own inputs).
+SEGMENT_FIELDS = [
+    scalar("signer_segment", pa.int32(),
+           doc="segment within the video: 0 from its first frame, +1 at each cut (a new shot or signer: the signer "
+               "box jumps, the track changes or the body estimator's shape jumps; operators/fit/temporal.py "
+               "`segment_ids`, with [smooth] cut_threshold and betas_cut_threshold). One shape per segment"),
+]
+SCHEMA = declare(NAME, FIELDS + FACE_FIT_FIELDS + SEGMENT_FIELDS)

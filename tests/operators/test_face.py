@@ -163,7 +163,7 @@ def test_aligned_keeps_the_face_fit_and_depth_starts_from_it(synthetic_run, body
     from tamaththul3d.kinematics.face_fit import (contour_view, face_landmarks_local, face_model_from_body_model,
                                                   fit_face_in_chunks, reprojection_error)
     from tamaththul3d.kinematics.rotations import geodesic_distance, viewing_ray_rotmats
-    from tamaththul3d.operators.face_align import camera_frame_head, fit_settings, head_rotmats, per_video_median
+    from tamaththul3d.operators.face_align import camera_frame_head, fit_settings, head_rotmats, per_segment_median
     from tamaththul3d.operators.fit.camera import table_camera
     from tamaththul3d.operators.hand_depth import head_depth
     config, geo, image = synthetic_run()
@@ -178,8 +178,9 @@ def test_aligned_keeps_the_face_fit_and_depth_starts_from_it(synthetic_run, body
     _, focal, principal = table_camera(aligned)
     seen = viewing_ray_rotmats(transl, torch.from_numpy(focal), torch.from_numpy(principal)).transpose(-1, -2) @ rot
     fm = face_model_from_body_model(body_model, num_expression=config.face.num_expression)
-    betas = torch.from_numpy(per_video_median(schemas.column_to_numpy(aligned, "betas", np.float64),
-                                              aligned.column("video_id").to_numpy(zero_copy_only=False), valid))
+    betas = torch.from_numpy(per_segment_median(schemas.column_to_numpy(aligned, "betas", np.float64),
+                                                aligned.column("video_id").to_numpy(zero_copy_only=False), valid,
+                                                aligned.column("signer_segment").to_numpy()))
     local = face_landmarks_local(fm, betas, col(aligned, "expression"), rotvec_to_rotmat(col(aligned, "jaw_pose")),
                                  contour_view(seen))
     q = scale[:, None, None] * torch.einsum("nij,nlj->nli", seen, local)[..., :2] + transl[:, None]
@@ -394,3 +395,16 @@ def test_face_operator_is_cheap_and_picklable():
         op = FaceOperator.from_run_config(Config().replace(face={"backend": backend}))
         clone = pickle.loads(pickle.dumps(op))
         assert clone.backend_name == backend and not clone._ready
+
+
+def test_per_segment_median_takes_each_signers_own_shape():
+    """Medians per (video, segment), over the valid frames (all frames of a segment where none is valid)."""
+    from tamaththul3d.operators.face_align import per_segment_median
+
+    betas = np.array([[1.0], [3.0], [2.0], [10.0], [12.0], [-1.0], [-5.0]])
+    videos = np.array(["a", "a", "a", "a", "a", "b", "b"])
+    segments = np.array([0, 0, 0, 1, 1, 0, 0])
+    valid = np.array([True, True, True, True, True, False, False])
+    out = per_segment_median(betas, videos, valid, segments)[:, 0]
+    np.testing.assert_array_equal(out, [2.0, 2.0, 2.0, 11.0, 11.0, -3.0, -3.0])
+    np.testing.assert_array_equal(per_segment_median(betas, videos, valid)[:, 0], [3.0] * 5 + [-3.0] * 2)

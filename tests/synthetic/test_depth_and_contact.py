@@ -168,3 +168,49 @@ def test_depth_operator_classifies_hand_contact_on_the_synthetic_palm_scene(body
         assert np.median(inside.mean(-1)) > 0.9, (side, inside.mean(-1))
     assert (on == "hand").mean() > 0.5, on
     assert not (away == "hand").any(), away
+
+
+def test_a_video_that_changes_signer_gets_one_shape_per_signer(body_model):
+    """A cut to another signer inside one video: align finds it (signer_segment), and the face fit and the depth
+    operator's head take each signer's own shape, so the head's depth from the face is right on both sides of the
+    cut. With one shape for the whole video (no cut declared) one signer's head is far off."""
+    from tamaththul3d.kinematics.skeleton import HEAD
+    from tamaththul3d.operators import align
+    from tamaththul3d.synthetic.observations import pose_ground_truth
+    from tamaththul3d.workflow.config import Config
+
+    from dataclasses import replace
+
+    from tamaththul3d.synthetic.motion import make_signer
+
+    first = make_signer(1003, 0)
+    shape = np.zeros_like(first.betas)
+    shape[:2] = 1.5                                          # two signers 3 shape standard deviations apart
+    seq = generate_sequence(1003, 150, signer=replace(first, betas=shape), cuts=1,
+                            cut_signers=[replace(make_signer(1003, 1), betas=-shape)], video_id="cut",
+                            body_model=body_model)
+    truth_segment = np.asarray(seq.segment_ids)
+    assert len(np.unique(truth_segment)) == 2
+    tables = observe(seq, body_model, 1003, faces=True)
+    ops = _operators(body_model)
+    inputs = {k: tables[k] for k in ("body", "hands", "keypoints", "faces", "detections")}
+    aligned = ops["align"](inputs)
+    found = aligned.column("signer_segment").to_numpy()
+    np.testing.assert_array_equal(found, truth_segment)
+    true_head_z = pose_ground_truth(seq, body_model).joints[:, HEAD, 2]
+
+    def head_errors(aligned_table):
+        depth = ops["depth"]({"aligned": aligned_table, **{k: tables[k] for k in ("hands", "faces", "keypoints")}})
+        z = schemas.column_to_numpy(depth, "head_position_m", np.float64)[:, 2]
+        return [float(np.nanmedian(np.abs(z[truth_segment == k] / true_head_z[truth_segment == k] - 1)))
+                for k in (0, 1)]
+
+    no_cuts = align.AlignOperator.from_run_config(
+        Config().replace(smooth={"cut_threshold": 1e9, "betas_cut_threshold": 1e9}))
+    no_cuts._heavy_body_model, no_cuts._heavy_vposer, no_cuts._identity, no_cuts._ready = (
+        body_model, None, no_cuts.identity(), True)
+    one_shape_table = no_cuts({k: v for k, v in inputs.items() if k != "detections"})   # no track change either
+    assert (one_shape_table.column("signer_segment").to_numpy() == 0).all()
+    per_signer, one_shape = head_errors(aligned), head_errors(one_shape_table)
+    assert max(per_signer) < 0.05, per_signer          # the body estimator's own shape error: ~3 %
+    assert max(one_shape) > 2 * max(per_signer), (one_shape, per_signer)
