@@ -31,8 +31,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.integration import (  # noqa: E402
-    generate_corpus, ground_truth_table, load_body_model_or_standin, m, make_operators, observe, parse_sets,
-    run_chain, wrist_depth_errors_mm,
+    depth_corpus_truth, load_body_model_or_standin, make_operators, observe, parse_sets, run_chain,
+    wrist_depth_errors_mm,
 )
 
 
@@ -58,19 +58,12 @@ def ratio_bias(hand_depth: Any, gt_joints: np.ndarray) -> dict[str, float]:
 
 def seed_figures(body_model, seed: int, videos: int, frames: int, variants: dict[str, dict]) -> dict[str, Any]:
     import pyarrow as pa
-    import torch
 
     from tamaththul3d import schemas
     from tamaththul3d.kinematics.skeleton import HEAD
-    from tamaththul3d.operators.face_align import head_rotmats
     from tamaththul3d.workflow.config import Config
 
-    corpus = generate_corpus(seed, videos, (frames, frames), body_model=body_model)
-    gt = pa.concat_tables([ground_truth_table(seq, body_model) for _, seq in corpus])
-    gt_joints = m.posed_joints(m.table_params(gt), body_model)
-    gt_head = head_rotmats(torch.from_numpy(schemas.column_to_numpy(gt, "global_orient", np.float64)),
-                           torch.from_numpy(schemas.column_to_numpy(gt, "body_pose", np.float64).reshape(-1, 21, 3))
-                           )[:, 5].numpy()
+    corpus, _, gt_joints, gt_head = depth_corpus_truth(body_model, seed, videos, frames)
     obs = [observe(seq, body_model, seed, faces=True) for _, seq in corpus]
     tables = {k: pa.concat_tables([o[k] for o in obs]) for k in obs[0]}
     true_focal = {name: float(np.mean(seq.camera_focal_px[:, 0])) for name, seq in corpus}

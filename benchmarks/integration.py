@@ -156,12 +156,10 @@ def observed_wrist_depth_error_mm(keypoints: pa.Table, gt_joints: np.ndarray) ->
     return float(np.nanmean(np.abs(observed - true)) * 1000.0)
 
 
-def depth_figures(body_model, ops, seed: int, videos: int, frames: int) -> dict[str, Any]:
-    """`wrist_depth_error_mm` of the module docstring: per observation model, per stage."""
-    from tamaththul3d.synthetic.observations import MEDIAPIPE_LIKE_DEPTH, KeypointNoise
-
-    from tamaththul3d.kinematics.surface import part_vertex_ids
-    from tamaththul3d.operators.contact_metrics import surface_gaps
+def depth_corpus_truth(body_model, seed: int, videos: int, frames: int) -> tuple[list, pa.Table, np.ndarray,
+                                                                                np.ndarray]:
+    """The depth corpus (`generate_corpus`, every video `frames` long) and its truth: (corpus, the ground-truth
+    table, its posed joints (N, J, 3) m camera frame, the head's global rotations (N, 3, 3))."""
     from tamaththul3d.operators.face_align import head_rotmats
 
     corpus = generate_corpus(seed, videos, (frames, frames), body_model=body_model)
@@ -170,6 +168,17 @@ def depth_figures(body_model, ops, seed: int, videos: int, frames: int) -> dict[
     gt_head = head_rotmats(torch.from_numpy(schemas.column_to_numpy(gt, "global_orient", np.float64)),
                            torch.from_numpy(schemas.column_to_numpy(gt, "body_pose", np.float64).reshape(-1, 21, 3))
                            )[:, 5].numpy()
+    return corpus, gt, gt_joints, gt_head
+
+
+def depth_figures(body_model, ops, seed: int, videos: int, frames: int) -> dict[str, Any]:
+    """`wrist_depth_error_mm` of the module docstring: per observation model, per stage."""
+    from tamaththul3d.synthetic.observations import MEDIAPIPE_LIKE_DEPTH, KeypointNoise
+
+    from tamaththul3d.kinematics.surface import part_vertex_ids
+    from tamaththul3d.operators.contact_metrics import surface_gaps
+
+    corpus, gt, gt_joints, gt_head = depth_corpus_truth(body_model, seed, videos, frames)
     penetration = surface_gaps(m.posed_vertices(m.table_params(gt), body_model), np.asarray(body_model.faces),
                                part_vertex_ids(body_model))["penetration"] * 1000.0
     out: dict[str, Any] = {"ground_truth_penetration_mm": {
