@@ -187,7 +187,7 @@ class DepthOperator(GeometryOperator):
 
         body_model = self._heavy_body_model
         converted = convert_hands(hands, body_model.hands_mean_left, body_model.hands_mean_right)
-        betas = self._video_betas(aligned)
+        betas = self._signer_betas(aligned)
         groups_np = signer_groups(aligned)
         groups = torch.from_numpy(groups_np)
         width = torch.from_numpy(aligned.column("image_width").to_numpy().astype(np.float64))
@@ -217,7 +217,7 @@ class DepthOperator(GeometryOperator):
             out[side] = (est, lm_t.numpy())
         return out
 
-    def _video_betas(self, aligned: pa.Table) -> np.ndarray:
+    def _signer_betas(self, aligned: pa.Table) -> np.ndarray:
         """(N, 10): the median betas of each frame's signer segment (one shape per signer, as align's face fit)."""
         params = read_params(aligned)
         valid = aligned.column("body_valid").to_numpy(zero_copy_only=False).astype(bool)
@@ -253,7 +253,7 @@ class DepthOperator(GeometryOperator):
                  else torch.zeros(len(valid), dtype=torch.int64))
         jaw = rotvec_to_rotmat(torch.from_numpy(schemas.column_to_numpy(aligned, "jaw_pose", np.float64)))
         expression = torch.from_numpy(schemas.column_to_numpy(aligned, "expression", np.float64))
-        local = face_landmarks_local(fm, torch.from_numpy(self._video_betas(aligned)), expression, jaw, views)
+        local = face_landmarks_local(fm, torch.from_numpy(self._signer_betas(aligned)), expression, jaw, views)
         box = schemas.column_to_numpy(faces, "face_box", np.float64)
         size = np.sqrt(np.clip(box[:, 2] - box[:, 0], 0, None) * np.clip(box[:, 3] - box[:, 1], 0, None))
         est = head_depth(local, head_rotmats, observed[..., :2], inner, torch.from_numpy(np.where(valid, scale, 1.0)),
