@@ -62,6 +62,7 @@ from .base import GeometryOperator, OperatorContext
 from .fit.arm_chain import arm_rest_bones, local_arm_rotmats, wrist_glob_rotmats
 from .fit.camera import table_camera
 from .fit.indices import ARM_SLOTS, ARM_TREE_PARENTS, SIDE_JOINTS, SIDES
+from .fit.temporal import BETAS_CUT_THRESHOLD, CUT_THRESHOLD, segment_groups, segment_ids
 from .tables import TableKeyError, check_same_keys  # noqa: F401  (refine, smooth and tests import them here)
 
 if TYPE_CHECKING:
@@ -383,7 +384,6 @@ class AlignOperator(GeometryOperator):
 
 def default_cut_thresholds() -> tuple[float, float]:
     """The [smooth] section's defaults of (cut_threshold, betas_cut_threshold) (`fit.temporal`, their one source)."""
-    from .fit.temporal import BETAS_CUT_THRESHOLD, CUT_THRESHOLD
     return float(CUT_THRESHOLD), float(BETAS_CUT_THRESHOLD)
 
 
@@ -391,8 +391,6 @@ def signer_segments(body: pa.Table, detections: pa.Table | None, betas: np.ndarr
                     cut_thresholds: tuple[float, float]) -> np.ndarray:
     """(N,) int32: each frame's segment within its video (`fit.temporal.segment_ids`): the detections' signer box
     and track where there is a detections table, and the body estimator's shape (betas (N, 10), body_valid (N,))."""
-    from .fit.temporal import segment_ids
-
     n = body.num_rows
     if detections is None:
         boxes, tracks = np.full((n, 4), np.nan), np.full(n, -1, np.int64)
@@ -406,11 +404,8 @@ def signer_segments(body: pa.Table, detections: pa.Table | None, betas: np.ndarr
 def signer_groups(aligned: pa.Table) -> np.ndarray:
     """(N,) int64: one id per (video, signer segment) of the aligned table's frames (0, 1, ... in sorted order):
     the groups that take one body shape (the depth operator's hand and face models)."""
-    videos = aligned.column("video_id").to_numpy(zero_copy_only=False).astype(str)
-    segments = aligned.column("signer_segment").to_numpy(zero_copy_only=False).astype(np.int64)
-    _, video_index = np.unique(videos, return_inverse=True)
-    keys = video_index.reshape(-1).astype(np.int64) * (int(segments.max(initial=0)) + 1) + segments
-    return np.unique(keys, return_inverse=True)[1].reshape(-1).astype(np.int64)
+    return segment_groups(aligned.column("video_id").to_numpy(zero_copy_only=False),
+                          aligned.column("signer_segment").to_numpy(zero_copy_only=False))
 
 
 #: MediaPipe Pose hips, knees, ankles (both sides) and the visibility at which they count as seen.

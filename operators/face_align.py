@@ -37,6 +37,7 @@ from tamaththul3d.kinematics.rotations import rotmat_to_rotvec, rotvec_to_rotmat
 from tamaththul3d.kinematics.skeleton import HEAD, NECK, PELVIS, SPINE1, SPINE2, SPINE3
 
 from .face_features import NMM_SCALARS, NMM_VECTORS
+from .fit.temporal import segment_groups
 
 if TYPE_CHECKING:
     from .face import FaceConfig
@@ -109,7 +110,7 @@ def align_face(params: dict[str, np.ndarray], body_valid: np.ndarray, faces: pa.
     conf = torch.from_numpy(np.where(detected, np.clip(score, 0, 1), 0.0)[:, None].repeat(68, 1))
     fm = face_model_from_body_model(body_model, num_expression=face.num_expression)
     betas = per_segment_median(params["betas"], faces.column("video_id").to_numpy(zero_copy_only=False),
-                             np.asarray(body_valid, bool), segments)
+                               np.asarray(body_valid, bool), segments)
     fit = fit_face_in_chunks(fm, observed, conf, torch.from_numpy(betas), fit_settings(face))
     if camera is not None:
         fit = dataclasses.replace(fit, head_rotmats=camera_frame_head(fit, *camera))
@@ -194,7 +195,7 @@ def face_fit_columns(fit: FaceFit | None, keep: np.ndarray) -> dict[str, np.ndar
 
 
 def per_segment_median(betas: np.ndarray, video_ids: np.ndarray, valid: np.ndarray,
-                     segments: np.ndarray | None = None) -> np.ndarray:
+                       segments: np.ndarray | None = None) -> np.ndarray:
     """(N, B) betas replaced by their median over the valid frames of each video's segment (all its frames where
     none is valid); segments (N,) int the signer segment within each video (aligned's signer_segment; None: one
     per video).
@@ -202,11 +203,9 @@ def per_segment_median(betas: np.ndarray, video_ids: np.ndarray, valid: np.ndarr
     The face's geometry (jaw length, face size) depends on the shape, and a body estimator's per-frame betas jitter;
     one shape per signer is what the smoother ends with too. The loop is over segments, not frames."""
     out = np.array(betas, np.float64)
-    keys = np.asarray(video_ids).astype(str)
-    if segments is not None:
-        keys = np.char.add(np.char.add(keys, "\x00"), np.asarray(segments).astype(str))
-    for key in np.unique(keys):
-        rows = keys == key
+    groups = segment_groups(video_ids, segments)
+    for g in np.unique(groups):
+        rows = groups == g
         use = rows & valid if (rows & valid).any() else rows
         out[rows] = np.median(betas[use], axis=0)
     return out

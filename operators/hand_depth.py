@@ -219,22 +219,25 @@ def hand_depth(hand_points: torch.Tensor, wrist_rotmats: torch.Tensor, landmarks
     """
     f64 = torch.float64
     hand_points, landmarks_2d, focal, principal = (a.to(f64) for a in (hand_points, landmarks_2d, focal, principal))
+    wrist_rotmats = wrist_rotmats.to(f64)
     seen = in_frame.to(f64)
     size = hand_size_px(landmarks_2d)
-    est = object_depth(hand_points, landmarks_2d, seen, focal, principal, wrist_rotmats, size, iterations=iterations)
+    # The closed-form translation at the estimator's rotation starts the first fit, and every refit of a frame
+    # whose fit before failed.
+    start_transl = fit_translation(torch.nan_to_num(hand_points) @ torch.nan_to_num(wrist_rotmats).transpose(-1, -2),
+                                   landmarks_2d, seen, focal, principal)
+    est = object_depth(hand_points, landmarks_2d, seen, focal, principal, wrist_rotmats, size,
+                       init_transl=start_transl, iterations=iterations)
     if precision_passes <= 0:
         return est
     groups = torch.zeros(hand_points.shape[0], dtype=torch.int64) if groups is None else groups
     levers = articulation_levers_m2(hand_points)
-    wrist_rotmats = wrist_rotmats.to(f64)
-    first_transl = fit_translation(torch.nan_to_num(hand_points) @ torch.nan_to_num(wrist_rotmats).transpose(-1, -2),
-                                   landmarks_2d, seen, focal, principal)
     for _ in range(precision_passes):            # each pass draws the precision line from the refit before
         weights = seen * landmark_precisions(est, landmarks_2d, in_frame, levers, focal, principal, groups)
         ok = est.valid
         est = object_depth(hand_points, landmarks_2d, weights, focal, principal,
                            torch.where(ok[:, None, None], est.rotmats, wrist_rotmats), size,
-                           init_transl=torch.where(ok[:, None], est.position_m, first_transl), iterations=iterations)
+                           init_transl=torch.where(ok[:, None], est.position_m, start_transl), iterations=iterations)
     return est
 
 

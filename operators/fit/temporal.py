@@ -328,3 +328,15 @@ def segment_ids(video_ids: np.ndarray, person_boxes: np.ndarray, track_ids: np.n
     global_ids = np.cumsum(cut) - 1
     first_of_video = np.maximum.accumulate(np.where(new_video, global_ids, 0))
     return (global_ids - first_of_video).astype(np.int32)
+
+
+def segment_groups(video_ids: np.ndarray, segments: np.ndarray | None = None) -> np.ndarray:
+    """(T,) int64: one id per (video, segment) of the frames (0, 1, ... in sorted order; the frames of a group
+    need not be contiguous). video_ids (T,); segments (T,) int `segment_ids` or None (one group per video)."""
+    _, video_index = np.unique(np.asarray(video_ids).astype(str), return_inverse=True)
+    video_index = video_index.reshape(-1).astype(np.int64)
+    if segments is None:
+        return video_index
+    segments = np.asarray(segments, np.int64).reshape(-1)
+    keys = video_index * (int(segments.max(initial=0)) + 1) + segments
+    return np.unique(keys, return_inverse=True)[1].reshape(-1).astype(np.int64)
