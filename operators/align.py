@@ -94,6 +94,10 @@ FOREARM_METHODS: tuple[str, ...] = ("swing_twist", "paper")
 DEFAULT_FOREARM: ForearmMethod = "swing_twist"
 
 
+#: The body table's columns aligned carries as they are: keys, image size, the camera's intrinsics and the body
+#: estimator's shape uncertainty.
+_BODY_COLUMNS_KEPT = ("video_id", "frame_index", "timestamp_s", "image_width", "image_height", "camera_focal_px",
+                      "camera_principal_px", "betas_std")
 _PARAM_COLUMNS = ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "jaw_pose", "betas",
                   "expression", "transl")
 
@@ -521,8 +525,7 @@ def align_tables(body: pa.Table, hands: pa.Table, body_model: Any, *, method: Fo
         _, twist = realign_forearms(global_orient, body_pose, target, axes, torch.zeros_like(use_t), method,
                                     twist_limit_rad)
 
-    out: dict[str, Any] = {c: body.column(c) for c in ("video_id", "frame_index", "timestamp_s", "image_width",
-                                                       "image_height", "camera_focal_px", "camera_principal_px")}
+    out: dict[str, Any] = {c: body.column(c) for c in _BODY_COLUMNS_KEPT}
     for c in ("global_orient", "jaw_pose", "betas", "expression", "transl"):
         out[c] = params[c].astype(np.float32)
     out["body_pose"] = body_pose.numpy().astype(np.float32)

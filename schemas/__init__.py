@@ -28,7 +28,9 @@ import pyarrow.compute as pc
 #:        the weak face fit's rotation turned onto the face's viewing ray (it was the rotation relative to that ray).
 #: 1.6.0: aligned gains signer_segment (the cuts of a video; one body shape per segment for the face fit and the
 #:        depth operator's hand and face models, where a video that changes signer had one shape for both).
-SCHEMA_VERSION = "1.6.0"
+#: 1.7.0: body gains betas_std (the body estimator's own uncertainty of its betas), which aligned carries for the
+#:        arms' shape step: its prior's width per video.
+SCHEMA_VERSION = "1.7.0"
 TABLE_KEY = b"tamaththul3d.table"
 VERSION_KEY = b"tamaththul3d.schema_version"
 PROVENANCE_KEY = b"tamaththul3d.provenance"

@@ -4,6 +4,7 @@ import pyarrow as pa
 from . import declare
 from ._fields import (AXIS_ANGLE, IMAGE_FRAME, camera_fields, hand_source_fields, image_size_fields, key_fields,
                       quality_fields, scalar, smplx_param_fields, vec)
+from .body import SHAPE_UNCERTAINTY_FIELDS
 from .faces import face_param_fields
 
 NAME = "aligned"
@@ -28,11 +29,12 @@ FACE_FIT_FIELDS = [
             "face_fit_head_orient is"),
 ]
 #: Which signer each frame shows: align's face fit and the depth operator take one body shape per segment.
-#: Only in this table (the smoother finds the same cuts again from its own inputs).
+#: Only in this table (the smoother finds the same cuts again from its own inputs), as is the body estimator's
+#: `betas_std` (schemas/body.py), which the arms' shape step reads.
 SEGMENT_FIELDS = [
     scalar("signer_segment", pa.int32(),
            doc="segment within the video: 0 from its first frame, +1 at each cut (a new shot or signer: the signer "
                "box jumps, the track changes or the body estimator's shape jumps; operators/fit/temporal.py "
                "`segment_ids`, with [smooth] cut_threshold and betas_cut_threshold). One shape per segment"),
 ]
-SCHEMA = declare(NAME, FIELDS + FACE_FIT_FIELDS + SEGMENT_FIELDS)
+SCHEMA = declare(NAME, FIELDS + FACE_FIT_FIELDS + SEGMENT_FIELDS + SHAPE_UNCERTAINTY_FIELDS)

@@ -571,7 +571,9 @@ def _body(seq: SyntheticSequence, pose: PosedJoints, body_model, rng_stream, noi
     return schemas.build_table("body", {
         **_keys(seq), **_image_size(seq), **params, "camera_weak_perspective": camera,
         "camera_focal_px": seq.camera_focal_px, "camera_principal_px": seq.camera_principal_px,
-        "body_valid": np.ones(n, bool), "body_score": rng.uniform(0.85, 0.98, n).astype(np.float32)})
+        "body_valid": np.ones(n, bool), "body_score": rng.uniform(0.85, 0.98, n).astype(np.float32),
+        # A calibrated estimator: its declared shape uncertainty is the error it draws (bias and noise together).
+        "betas_std": np.full(n, np.hypot(noise.betas_bias, noise.betas_std), np.float32)})
 
 
 def observe(seq: SyntheticSequence, body_model, seed: int = 0, *,

@@ -88,6 +88,7 @@ from tamaththul3d.kinematics.skeleton import (HEAD, L_COLLAR, L_ELBOW, L_HIP, L_
                                  R_SHOULDER, R_WRIST, SMPLX_PARENTS, SPINE1, SPINE2, SPINE3)
 
 from ..base import FrameBatch, ModelTimer, OperatorContext, OperatorStats
+from ..body import EMBEDDED_BETAS_STD
 from ..fit.camera import fit_translation, fit_weak_perspective, focal_from_fov
 from ..keypoints import rows_for_frames
 from .body_shape import NUM_SHAPE_BETAS, SHAPE_BONES, fit_betas_to_bone_lengths, observed_bone_lengths
@@ -302,6 +303,8 @@ def _lift_legs(world: torch.Tensor, seen: torch.Tensor, rest: torch.Tensor, rel:
 
 class MediapipeBodyBackend:
     name = "mediapipe"
+    #: The body table's betas_std for this backend's shape (operators/body.py).
+    betas_std = EMBEDDED_BETAS_STD
 
     def __init__(self, config: "BodyConfig", context: OperatorContext):
         self.config = config

@@ -6,6 +6,8 @@ the worker's environment). The class implements the same small protocol as the b
     class MyHandEstimator:
         hand_pose_convention = "flat"        # hand plugins only: "flat" | "mean_relative"
         left_hand_mirrored = "true"          # hand plugins only: "true" | "false"
+        betas_std = 0.5                      # body plugins, optional: the shape's error per beta (shape-space
+                                             #   std; the body table's betas_std, the arms' shape-step prior)
 
         def __init__(self, config, context): # its [body] / [hand] section and the run context (body model
             ...                              #   config: context.body_model_instance()); cheap and picklable
@@ -112,9 +114,19 @@ class _PythonBackend:
 
 
 class PythonBodyBackend(_PythonBackend):
-    """[body] backend = "python": delegates to [body] plugin."""
+    """[body] backend = "python": delegates to [body] plugin, which may declare its shape uncertainty `betas_std`
+    (the body table's column; operators/body.py)."""
     name = "python"
     section = "body"
+
+    def __init__(self, config: Any, context: OperatorContext):
+        super().__init__(config, context)
+        declared = getattr(self.plugin, "betas_std", None)
+        if declared is not None:
+            if not (isinstance(declared, (int, float)) and declared > 0):
+                raise PluginError(f"[body] plugin = {self.plugin_spec!r}: betas_std = {declared!r} must be a number "
+                                  f"> 0 (shape-space standard deviations per beta), or left undeclared")
+            self.betas_std = float(declared)
 
 
 class PythonHandBackend(_PythonBackend):

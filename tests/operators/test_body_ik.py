@@ -17,7 +17,7 @@ from tamaththul3d.operators.backends.body_shape import (SHAPE_BETA_LIMIT, SHAPE_
 from tamaththul3d.operators.backends.pose_landmarks import MP
 from tamaththul3d.operators.fit.camera import fit_weak_perspective
 from tamaththul3d.operators.base import FrameBatch
-from tamaththul3d.operators.body import BodyOperator
+from tamaththul3d.operators.body import EMBEDDED_BETAS_STD, BodyOperator
 from tamaththul3d.operators.keypoints import frame_key_columns
 from tamaththul3d.workflow.config import Config
 
@@ -217,6 +217,11 @@ def test_operator_end_to_end_camera_and_invalid_frames(body_model, standin_model
     assert (schemas.column_to_numpy(table, "left_hand_pose") == 0).all()  # zeros = the model's mean hand
     assert schemas.provenance(table)["body"]["body_model"].startswith("standin")
     assert pickle.loads(pickle.dumps(op)).backend._heavy_model is None
+    # The embedded backend declares its shape uncertainty; `[body] betas_std` overrides it.
+    np.testing.assert_array_equal(table.column("betas_std").to_numpy(), EMBEDDED_BETAS_STD)
+    override = BodyOperator.from_run_config(cfg.replace(body={"camera": "weak_perspective", "betas_std": 0.3}))
+    np.testing.assert_allclose(override({"keypoints": kp, "detections": detections_table(frames)}, frames)
+                               .column("betas_std").to_numpy(), 0.3)
 
 
 def test_allow_standin_false_without_model_is_an_error(tmp_path):

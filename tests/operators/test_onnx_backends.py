@@ -256,9 +256,14 @@ def test_vit_architectures_export_and_run_tiny(tmp_path, standin_path):
 
 def run_body(cfg: Config, frames: FrameBatch, inputs: dict[str, pa.Table]) -> pa.Table:
     """The body backend on its own (the body operator's other backends are tested with it)."""
+    from tamaththul3d.operators.body import UNDECLARED_BETAS_STD
+
     backend = OnnxBodyBackend(cfg.body, OperatorContext.of(cfg))
     backend.setup()
-    return schemas.build_table("body", backend.predict(frames, inputs, OperatorStats()))
+    columns = backend.predict(frames, inputs, OperatorStats())
+    # A SMPLer-X export says nothing of its shape's error: the body operator writes the undeclared width.
+    assert "betas_std" not in columns and not hasattr(backend, "betas_std")
+    return schemas.build_table("body", {**columns, "betas_std": np.full(len(frames), UNDECLARED_BETAS_STD)})
 
 
 def test_body_crop_camera_and_mapping(body_onnx, standin_path):
@@ -369,3 +374,43 @@ def test_python_plugin_errors(plugin_module, plugin, message):
 def test_python_body_plugin_bad_path():
     with pytest.raises(PluginError, match=r"\[body\] plugin = 'nope_pkg:Body'"):
         PythonBodyBackend(BodyConfig(backend="python", plugin="nope_pkg:Body"), OperatorContext())
+
+
+BODY_PLUGIN_SOURCE = '''
+class SureBody:
+    betas_std = 0.2
+
+    def __init__(self, config, context):
+        pass
+
+    def predict(self, frames, inputs, stats):
+        raise AssertionError("not called")
+
+
+class BadBody(SureBody):
+    betas_std = -1.0
+
+
+class QuietBody:
+    def __init__(self, config, context):
+        pass
+
+    def predict(self, frames, inputs, stats):
+        raise AssertionError("not called")
+'''
+
+
+def test_python_body_plugin_declares_its_shape_uncertainty(tmp_path, monkeypatch):
+    """A body plugin's `betas_std` goes to the body operator (its table's column); a negative one is an error; none
+    declared leaves the operator's undeclared width."""
+    (tmp_path / "my_body_plugin.py").write_text(BODY_PLUGIN_SOURCE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    try:
+        make = lambda name: PythonBodyBackend(BodyConfig(backend="python", plugin=f"my_body_plugin:{name}"),  # noqa
+                                              OperatorContext())
+        assert make("SureBody").betas_std == 0.2
+        assert not hasattr(make("QuietBody"), "betas_std")
+        with pytest.raises(PluginError, match="betas_std = -1.0 must be a number > 0"):
+            make("BadBody")
+    finally:
+        sys.modules.pop("my_body_plugin", None)
