@@ -1,26 +1,32 @@
-"""The arms' shape-prior weight (`[refine] weight_shape`) on synthetic ground truth and on held-out detections.
+"""The arms' shape prior (`[refine] weight_shape` x each body estimator's own `betas_std`) on synthetic ground truth
+and on held-out detections.
 
-    python benchmarks/shape_prior.py --json [--weights 0.1,0.25,0.5,1,2] [--videos 6 --frames 150 --seed 0
+    python benchmarks/shape_prior.py --json [--weights 0.4,1,2,4,8] [--videos 6 --frames 150 --seed 0
                                      --mesh-stride 4] [--clips ../shared/data/videos] [--cache DIR]
                                      [--no-synthetic] [--no-real]
 
-For each weight, everything else the default:
+The shape step's prior is w / betas_std^2 per beta (operators/fit/arm_fit.py): w = `refine.weight_shape`, betas_std
+the body estimator's declared shape uncertainty (schemas/body.py). For each weight w, everything else the default:
 - `synthetic`: benchmarks/integration.py's seeded corpus (`--videos` x `--frames`, the good synthetic body
-  estimator, the stand-in body model unless the official one is installed) through its chain (`run_chain`): body and
-  per-hand PA-MPVPE of the final table (every `--mesh-stride`-th frame), MPJPE of the final table, and the arm-joint
-  error (elbows and wrists, pelvis-relative) after refine and after smoothing, mm;
+  estimator, which declares the shape error it draws; the stand-in body model unless the official one is installed)
+  through its chain (`run_chain`): body and per-hand PA-MPVPE of the final table (every `--mesh-stride`-th frame),
+  MPJPE of the final table, and the arm-joint error (elbows and wrists, pelvis-relative) after refine and after
+  smoothing, mm. Here w = 1 is the calibrated prior;
 - `real`: each shared clip through the embedded default (its image tables once, `--cache` keeps them), its geometry
   with this weight, and the avatar scored (benchmarks/detector_consistency.py `held_out`) against the detections of
   the horizontally mirrored video (`held_out`: detections the avatar was not fitted to) and against its own run's
   (`own`), per stage (refine, smooth) and side: shoulder, elbow, wrist in % of the signer box, hand in hand sizes.
+  Here w stands for the embedded backend's betas_std at EMBEDDED_BETAS_STD / sqrt(w).
 
-The rule that picks the default, stated before the sweep (`choice`):
-1. synthetic gate: the weights whose final body PA-MPVPE is within 1 % of the sweep's lowest, and whose left and
-   right hand PA-MPVPE are each within 1 % of theirs;
-2. among them, the lowest held-out elbow error: the mean over the clips and sides of the final (smooth) table's
-   elbow against the mirrored run's keypoints (% of the signer box);
-3. `held_out_best_overall` names the weight the held-out figure alone would pick; where it is not the chosen one,
-   the held-out and synthetic data disagree and the gate (the conservative side) decides.
+What `choice` reports:
+1. `synthetic_gate`: the weights whose final body PA-MPVPE is within 1 % of the sweep's lowest, and whose left and
+   right hand PA-MPVPE are each within 1 % of theirs; `calibrated_weight_in_gate`: whether w = 1 (the synthetic
+   estimator taken at its word) is among them;
+2. the held-out elbow error per weight: the mean over the clips and sides of the final (smooth) table's elbow
+   against the mirrored run's keypoints (% of the signer box), the weight with the lowest
+   (`held_out_best_overall`) and the embedded backend's betas_std it stands for.
+The embedded backend's betas_std is not re-chosen from (2) alone: over the sweep the held-out elbows fall steadily
+as the prior weakens (docs/decisions.md), so the figure by itself runs to the end of any range.
 The clips' own detections (`own`) are printed for comparison only: the avatar was fitted to them, so a weight that
 follows their noise scores better there without being nearer the signer.
 """
@@ -38,7 +44,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))         # the other benchmarks, imported by module name
 
-DEFAULT_WEIGHTS = (0.1, 0.25, 0.5, 1.0, 2.0)
+DEFAULT_WEIGHTS = (0.4, 1.0, 2.0, 4.0, 8.0)
 SIDES = ("left", "right")
 #: The synthetic gate of the rule (module docstring): 1 % of the lowest PA-MPVPE.
 GATE = 0.01
@@ -126,24 +132,24 @@ def elbow_mean(per_clip: dict[str, Any], evidence: str, stage: str = "smooth") -
 
 
 def choose(synthetic: dict[str, Any] | None, real: dict[str, Any] | None) -> dict[str, Any]:
-    """The weight the rule of the module docstring picks, and the figures it read."""
+    """What the module docstring's `choice` reports, from the figures it read."""
+    from tamaththul3d.operators.body import EMBEDDED_BETAS_STD
+
     weights = list((synthetic or real)["per_weight"])
-    gate = weights
+    out: dict[str, Any] = {}
     if synthetic is not None:
         figures = synthetic["per_weight"]
         keys = ("pa_mpvpe_body_mm", "pa_mpvpe_lhand_mm", "pa_mpvpe_rhand_mm")
         best = {k: min(figures[w][k] for w in weights) for k in keys}
         gate = [w for w in weights if all(figures[w][k] <= (1 + GATE) * best[k] for k in keys)]
-    out: dict[str, Any] = {"synthetic_gate": gate}
-    if real is None:
-        out["chosen"] = None
-        return out
-    held = {w: elbow_mean(real["per_weight"][w], "held_out") for w in weights}
-    own = {w: elbow_mean(real["per_weight"][w], "own") for w in weights}
-    out.update(held_out_elbow_mean_box_percent=held, own_elbow_mean_box_percent=own,
-               held_out_best_overall=min(weights, key=lambda w: held[w]),
-               chosen=min(gate, key=lambda w: held[w]) if gate else None)
-    out["held_out_and_synthetic_agree"] = out["chosen"] == out["held_out_best_overall"]
+        out.update(synthetic_gate=gate, calibrated_weight_in_gate=_key(1.0) in gate if _key(1.0) in weights else None)
+    if real is not None:
+        held = {w: elbow_mean(real["per_weight"][w], "held_out") for w in weights}
+        own = {w: elbow_mean(real["per_weight"][w], "own") for w in weights}
+        best_w = min(weights, key=lambda w: held[w])
+        out.update(held_out_elbow_mean_box_percent=held, own_elbow_mean_box_percent=own,
+                   held_out_best_overall=best_w,
+                   embedded_betas_std_at_held_out_best=_r(EMBEDDED_BETAS_STD / float(best_w) ** 0.5))
     return out
 
 
@@ -181,7 +187,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     real = None if args.no_real else real_figures(weights, args.clips, args.cache)
     if synthetic is None and real is None:
         raise SystemExit("nothing to measure: drop --no-synthetic or --no-real")
-    out = {"benchmark": "refine.weight_shape on synthetic ground truth and against held-out (mirrored-run) detections",
+    out = {"benchmark": "refine.weight_shape x the body estimator's betas_std, on synthetic ground truth and against "
+                        "held-out (mirrored-run) detections",
            "synthetic": synthetic, "real": real, "choice": choose(synthetic, real)}
     print(json.dumps(out, indent=None if args.json else 1))
     return out

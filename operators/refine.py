@@ -92,16 +92,17 @@ class RefineConfig:
                                   "synthetic round trip; operators/fit/arm_fit.py)", min=0, max=1000)
     estimate_focal: bool = opt(True, "arms + body.camera = perspective: estimate one focal length per video (prior: "
                                      "the body table's, from body.fov_deg)")
-    estimate_shape: bool = opt(True, "arms: fit one body shape per video (a step on its 10 betas, prior 1 shape-space "
-                                     "standard deviation around the body estimator's, clamped to +-3) to the 2D "
+    estimate_shape: bool = opt(True, "arms: fit one body shape per video (a step on its 10 betas, its prior as wide "
+                                     "as the body estimator's own shape uncertainty, the body table's betas_std, "
+                                     "around its betas, clamped to +-3) to the 2D "
                                      "evidence, so that the avatar's upper arms, forearms and hands have the lengths "
                                      "the image shows (operators/fit/arm_fit.py)")
-    weight_shape: float = opt(0.25, "arms + estimate_shape: weight of the shape step's prior |d beta|^2 (per video, "
-                                    "betas in shape-space standard deviations) against the 2D terms (metres at the "
-                                    "signer, summed over the video's frames); lower lets the image move the shape "
-                                    "further from the body estimator's. Chosen by benchmarks/shape_prior.py: the "
-                                    "lowest held-out elbow error within 1 % of the best synthetic PA-MPVPE "
-                                    "(docs/decisions.md)", min=0)
+    weight_shape: float = opt(1.0, "arms + estimate_shape: weight of the shape step's prior |d beta / betas_std|^2 "
+                                   "(per video; betas_std the body estimator's shape uncertainty, schemas/body.py) "
+                                   "against the 2D terms (metres at the signer, summed over the video's frames); "
+                                   "lower lets the image move the shape further from the body estimator's. 1 takes "
+                                   "the estimator at its word; the embedded backend's betas_std was chosen by "
+                                   "benchmarks/shape_prior.py (docs/decisions.md)", min=0)
     depth_flips: bool = opt(True, "arms + perspective: on each run of frames where the depth operator finds a hand "
                                   "touching the face, the other hand or the body, also fit the arm from its other "
                                   "depth configurations (the forearm, the upper arm or both turned to the other point "
@@ -354,7 +355,8 @@ def _refine_arms(aligned: pa.Table, hands: pa.Table | None, params: dict[str, np
                          torch.from_numpy(f), settings.camera, kp, conf, hand_uv, hand_w, offsets, groups, focal0,
                          weights, shape_dirs, offsets_shape, params["betas"],
                          fit_depth_targets(hand_depth, params, joints.numpy(), body_model, focal, principal,
-                                           settings) if settings.camera == "perspective" else None)
+                                           settings) if settings.camera == "perspective" else None,
+                         schemas.column_to_numpy(aligned, "betas_std", np.float64))
     params["transl"] = fit["transl"]
     if settings.estimate_shape:
         params["betas"] = params["betas"] + fit["betas_delta"]

@@ -58,16 +58,18 @@ have. Every term is in metres at the signer (pixels / s), so no weight depends o
 
 The shape step. The body estimator's shape need not be the one the image shows: the embedded body backend fits its
 betas to MediaPipe's metric world landmarks, and the avatar's elbow can then fall short of its keypoint ALONG the
-upper arm: no rotation makes a bone longer. So the betas of each video get one step d
-beta (all K = 10 by default), with a Gaussian prior of SHAPE_DELTA_SIGMA shape-space standard deviations around the
-estimator's and the betas clamped to +-SHAPE_BETA_LIMIT. It is exact, not linearised: the rest joints are linear in
-the betas (J_shapedirs) and FK at fixed rotations is linear in the rest skeleton, so every bone and the collars' posed
-positions move linearly with d beta, and the hands' camera-frame offsets by `hand_offsets_shape_jacobian`. Overall
-size is not observable from one view (a larger signer farther away looks the same); the prior keeps it, the ratios the
-image shows move. The shape is fitted in a first pass on SHAPE_FRAMES_PER_VIDEO frames spread over each video
-(`spread_frames`; each standing for its share of the video's frames), with their arms and camera free too, then every
-frame is fitted on that shape: a per-video quantity needs a few views, and its K columns would double every frame's
-normal equations.
+upper arm: no rotation makes a bone longer. So the betas of each video get one step d beta (all K = 10 by default),
+with a Gaussian prior around the estimator's as wide as the estimator says its shape is uncertain (the body table's
+`betas_std`, shape-space standard deviations per beta, the median over the video), and the betas clamped to
++-SHAPE_BETA_LIMIT. The width is the estimator's: betas that are known to be close move only where the image says
+much, those from MediaPipe's bone lengths on a real signer (the embedded backend) more readily. The step is exact, not
+linearised: the rest joints are linear in the betas (J_shapedirs) and FK at fixed rotations is linear in the rest
+skeleton, so every bone and the collars' posed positions move linearly with d beta, and the hands' camera-frame
+offsets by `hand_offsets_shape_jacobian`. Overall size is not observable from one view (a larger signer farther away
+looks the same); the prior keeps it, the ratios the image shows move. The shape is fitted in a first pass on
+SHAPE_FRAMES_PER_VIDEO frames spread over each video (`spread_frames`; each standing for its share of the video's
+frames), with their arms and camera free too, then every frame is fitted on that shape: a per-video quantity needs a
+few views, and its K columns would double every frame's normal equations.
 
 The depth flips (`depth_flips`, perspective). One view fixes each bone's far joint up to two points of its viewing
 ray, so an arm has four depth configurations with the same image (forearm, upper arm or both flipped:
@@ -88,10 +90,10 @@ Constants (chosen from anatomy and units, not on the shared clips):
 - the focal prior: log f0 from `body.fov_deg` (a phone's 69.4 degrees), sigma_f = FOCAL_LOG_SIGMA = 0.5 (a factor
   of 1.65: 46-98 degrees at 1 sigma), w_focal = 1;
 - the depth guard keeps every arm joint at least MIN_FIT_DEPTH_M = 0.15 m in front of the camera;
-- the shape prior: w_shape = 1, SHAPE_DELTA_SIGMA = 1 (the betas are unit-variance over the model's training
-  population: the estimator may be off by one population spread), the clamp SHAPE_BETA_LIMIT = 3 (the embedded body
-  backend's); SHAPE_FRAMES_PER_VIDEO = 16 is a cost bound (the synthetic round trip recovers the bone lengths to
-  4 mm from 16 frames).
+- the shape prior: w_shape = 1 (`refine.weight_shape`) at the body estimator's own `betas_std` (the betas are
+  unit-variance over the model's training population; operators/body.py has each backend's), the clamp
+  SHAPE_BETA_LIMIT = 3 (the embedded body backend's); SHAPE_FRAMES_PER_VIDEO = 16 is a cost bound (the synthetic
+  round trip recovers the bone lengths to 4 mm from 16 frames).
 Solved by batched Levenberg-Marquardt (`_ChainProblem`): closed-form Jacobians, one small normal-equation block per
 frame, the per-video focal length and shape eliminated by their Schur complement (`solvers.solve_shared`), a step
 kept per video where it lowers the objective (`solvers.next_damping`); at most `iterations` steps.
@@ -122,11 +124,8 @@ MIN_FIT_DEPTH_M = 0.15
 HEAD_LEVEL_PRECISION = 1e-9
 #: The data term's smooth core (px): below it the residual counts quadratically (`_robust_px`).
 ROBUST_EPS_PX = 1.0
-#: The per-video shape step's prior (`estimate_shape`): a Gaussian of this many shape-space standard deviations per
-#: beta around the body estimator's betas (the betas are unit-variance over the training population, so 1 says "the
-#: estimator may be off by about one population spread"), and the clamp of the betas themselves (as the embedded
-#: body backend's: 3 standard deviations, no observation makes a monster).
-SHAPE_DELTA_SIGMA = 1.0
+#: The clamp of the betas the per-video shape step (`estimate_shape`) makes (as the embedded body backend's: 3
+#: standard deviations, no observation makes a monster). Its prior's width is the body estimator's `betas_std`.
 SHAPE_BETA_LIMIT = 3.0
 #: Frames per video of the shape pass (`fit_arm_chains`), spread over the video: a cost bound (the shape's columns
 #: about double a frame's normal equations), not an accuracy one (tests/operators/test_arm_fit.py recovers the bone
@@ -161,7 +160,6 @@ class ArmFitWeights:
     collar: float = COLLAR_WEIGHT
     scale: float = SCALE_WEIGHT
     focal: float = FOCAL_WEIGHT
-    shape_sigma: float = SHAPE_DELTA_SIGMA
     shape_limit: float = SHAPE_BETA_LIMIT
 
 
@@ -200,7 +198,7 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
                    hand_w: np.ndarray, hand_off: np.ndarray, groups: np.ndarray, focal0: np.ndarray,
                    weights: ArmFitWeights, shape_dirs: torch.Tensor | None = None,
                    hand_off_shape: np.ndarray | None = None, betas0: np.ndarray | None = None,
-                   depth: DepthTargets | None = None) -> dict[str, np.ndarray]:
+                   depth: DepthTargets | None = None, betas_std: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Fit collars, shoulders, elbows, camera scale and root shift of every frame (module docstring).
 
     global_orient (N, 3), body_pose (N, 21, 3) radians; rest_joints (N, 55, 3) m; transl (N, 3) m; scale (N,) px/m
@@ -212,7 +210,10 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     With `weights.estimate_shape` and shape_dirs given, each group also gets one shape step: shape_dirs (55, 3, K)
     m per unit beta, the rest joints' shape directions (`BodyModel.J_shapedirs[..., :K]`); hand_off_shape
     (N, 2, 16, 3, K) m, the derivative of hand_off by the betas (`hand_offsets_shape_jacobian`);
-    betas0 (N, K), the frames' betas (for the clamp +- weights.shape_limit on betas0 + the step).
+    betas0 (N, K), the frames' betas (for the clamp +- weights.shape_limit on betas0 + the step); betas_std (N,)
+    the body estimator's shape uncertainty on each frame (shape-space standard deviations per beta; the body
+    table's `betas_std`): each group's step has the prior N(0, sigma^2) per beta at weight weights.shape, sigma
+    the median over the group's frames.
     depth: the depth operator's targets (`depth_terms.DepthTargets`; perspective only): each wrist and the head
     along their rays, and the touching hands' contacts, as whitened rows beside the 2D rows.
     Returns arrays in the inputs' dtype: body_pose (N, 21, 3), transl (N, 3) (transl_z = f / s), scale (N,),
@@ -232,6 +233,11 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
     if fit_shape and (betas0 is None or np.shape(betas0)[0] != n or np.shape(betas0)[1] < num_shape):
         raise ValueError(f"the shape step needs betas0 (N={n}, >= {num_shape}) with shape_dirs; got "
                          f"{None if betas0 is None else np.shape(betas0)}")
+    if fit_shape and (betas_std is None or np.shape(betas_std) != (n,)
+                      or not bool(np.all(np.asarray(betas_std) > 0))):
+        raise ValueError(f"the shape step needs betas_std (N={n},), the body estimator's shape uncertainty (> 0 "
+                         f"shape-space standard deviations; the body table's betas_std), with shape_dirs; got "
+                         f"{None if betas_std is None else np.asarray(betas_std)[:5]}")
     if weights.iterations == 0 or not bool(active.any()):
         return {"body_pose": body_pose.clone().numpy(), "transl": transl.clone().numpy(),
                 "scale": scale.clone().numpy(), "focal": focal.clone().numpy(),
@@ -252,7 +258,7 @@ def fit_arm_chains(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_jo
         first = _fit_pass(global_orient, body_pose, rest_joints, transl, scale, principal, focal, camera,
                           pose_uv, pose_w * stand_for, hand_uv, hand_w * stand_for[..., None], hand_off, groups, focal0,
                           weights, shape_dirs, hand_off_shape, betas0,
-                          None if depth is None else depth.weighted(stand_for[:, 0]).without_surfaces())
+                          None if depth is None else depth.weighted(stand_for[:, 0]).without_surfaces(), betas_std)
         d = torch.from_numpy(first["betas_delta"]).to(rest_joints.dtype)                  # (N, K)
         dirs = shape_dirs.to(rest_joints.dtype)
         rest_shaped = rest_joints + (dirs[None] * d[:, None, None, :]).sum(-1)
@@ -272,9 +278,9 @@ def _fit_pass(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints:
               hand_w: np.ndarray, hand_off: np.ndarray, groups: np.ndarray, focal0: np.ndarray,
               weights: ArmFitWeights, shape_dirs: torch.Tensor | None = None,
               hand_off_shape: np.ndarray | None = None, betas0: np.ndarray | None = None,
-              depth: DepthTargets | None = None) -> dict[str, np.ndarray]:
+              depth: DepthTargets | None = None, betas_std: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """One Levenberg-Marquardt fit of every active frame (`fit_arm_chains`' arguments and result); with
-    shape_dirs, hand_off_shape and betas0 (and weights.estimate_shape) one shape step per group too."""
+    shape_dirs, hand_off_shape, betas0 and betas_std (and weights.estimate_shape) one shape step per group too."""
     n = body_pose.shape[0]
     groups = np.asarray(groups, dtype=np.int64)
     num_groups = int(groups.max()) + 1 if n else 0
@@ -319,8 +325,8 @@ def _fit_pass(global_orient: torch.Tensor, body_pose: torch.Tensor, rest_joints:
     m = len(idx)
     shape_terms = None
     if fit_shape:
-        shape_terms = _shape_terms(local, idx, glob.dtype, shape_dirs, hand_off_shape, betas0, groups, num_groups,
-                                   num_shape, loop)
+        shape_terms = _shape_terms(local, idx, glob.dtype, shape_dirs, hand_off_shape, betas0, betas_std, groups,
+                                   num_groups, num_shape, loop)
     state = _ChainState(rotvec_to_rotmat(torch.cat((theta_c0, theta_s0, theta_e0), dim=1)).contiguous(),
                         torch.zeros(m, 2, dtype=loop), log_s0.clone(), log_f.clone(),
                         torch.zeros(num_groups, num_shape, dtype=loop), torch.zeros(num_groups, dtype=loop))
@@ -375,12 +381,13 @@ def _depth_tensors(depth: DepthTargets | None, rows: np.ndarray, dtype: torch.dt
 
 
 def _shape_terms(local: torch.Tensor, idx: torch.Tensor, dtype: torch.dtype, shape_dirs: torch.Tensor,
-                 hand_off_shape: np.ndarray, betas0: np.ndarray, groups: np.ndarray, num_groups: int, num_shape: int,
-                 loop: torch.dtype) -> dict[str, torch.Tensor]:
+                 hand_off_shape: np.ndarray, betas0: np.ndarray, betas_std: np.ndarray, groups: np.ndarray,
+                 num_groups: int, num_shape: int, loop: torch.dtype) -> dict[str, torch.Tensor]:
     """How the fit's fixed skeleton moves with the shape step (d / d beta, K = num_shape betas), in `loop` dtype:
     the collars' posed positions (m, 2, 3, K), the collar bones, upper arms and forearms (2, 3, K), the hand offsets
-    (m, 2, 16, 3, K), and each group's mean betas "betas0" (G, K). local: (m, 12, 3, 3) the active frames' arm-tree
-    rotations; idx: (m,) their rows; dtype: the rest joints' dtype."""
+    (m, 2, 16, 3, K), each group's mean betas "betas0" (G, K) and its prior's width "prior_std" (G,) (the median of
+    betas_std (N,) over its frames). local: (m, 12, 3, 3) the active frames' arm-tree rotations; idx: (m,) their
+    rows; dtype: the rest joints' dtype."""
     n = len(groups)
     collar_slots, shoulder_slots = list(ARM_SLOTS["collar"]), list(ARM_SLOTS["shoulder"])
     # The rest skeleton is linear in the betas and FK is linear in the rest skeleton at fixed rotations, so the
@@ -402,6 +409,9 @@ def _shape_terms(local: torch.Tensor, idx: torch.Tensor, dtype: torch.dtype, sha
                                                                      torch.ones(n, dtype=torch.float64))
     terms["betas0"] = (torch.zeros(num_groups, num_shape, dtype=torch.float64).index_add_(
         0, torch.from_numpy(groups), b0) / counts.clamp_min(1)[:, None]).to(loop)         # (G, K) video means
+    std = np.asarray(betas_std, np.float64)
+    terms["prior_std"] = torch.tensor([np.median(std[groups == g]) if np.any(groups == g) else 1.0
+                                       for g in range(num_groups)], dtype=loop)            # (G,)
     return terms
 
 
@@ -898,11 +908,15 @@ class _ChainProblem:
         lm_groups = self.groups if per_video else torch.arange(m)
         num_lm = num_groups if per_video else m
         dtype = st.local.dtype
-        # Priors of the per-video variables, 0.5 prior (v - v0)^2: the focal length's (log f0, sigma_f) and the
-        # shape step's (0, shape_sigma), as precisions (Q,).
+        # Priors of the per-video variables, 0.5 prior (v - v0)^2: the focal length's (log f0, sigma_f), the shape
+        # step's (0, the video's betas_std) and the head level's, as precisions (G, Q).
+        num_videos = st.log_f.shape[0]
         prior = torch.tensor([2.0 * w.focal / FOCAL_LOG_SIGMA ** 2] * int(self.estimate_focal)
-                             + [2.0 * w.shape / w.shape_sigma ** 2] * self.num_shape
-                             + [HEAD_LEVEL_PRECISION] * self.num_head_level, dtype=dtype)
+                             + [0.0] * self.num_shape + [HEAD_LEVEL_PRECISION] * self.num_head_level,
+                             dtype=dtype).repeat(num_videos, 1)
+        if self.num_shape:
+            at = int(self.estimate_focal)
+            prior[:, at:at + self.num_shape] = (2.0 * w.shape / self.shape_terms["prior_std"].to(dtype) ** 2)[:, None]
 
         def video_offset(state: _ChainState) -> torch.Tensor:
             parts = ([(state.log_f - self.log_f0)[:, None]] if self.estimate_focal else []) + [state.shape]

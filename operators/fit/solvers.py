@@ -62,20 +62,20 @@ def solve_shared(frame_hessian: torch.Tensor, frame_grad: torch.Tensor, cross_he
                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """The step of a least-squares problem whose frames share parameters within groups, without forming it whole.
 
-    Per frame m: its own P parameters and its group's Q shared ones, normal equations
-    [[frame_hessian (m, P, P) (already damped), cross_hessian (m, P, Q)], [cross^T, shared_hessian (m, Q, Q)]] and
-    gradients frame_grad (m, P), shared_grad (m, Q); groups (m,) int in [0, num_groups). The shared parameters
-    have a Gaussian prior of precisions shared_prior (Q,) about shared_offset (G, Q) = their distance to the prior
-    mean, and their own Marquardt damping shared_damping (G,). The frame blocks are eliminated by their Schur
-    complement (bundle adjustment; smplfitter's lstsq_partial_share), so the cost is m small P x P solves and one
-    Q x Q solve per group. Returns (frame step (m, P), shared step (G, Q)).
+    Per frame m: its own P parameters and its group's Q shared ones, normal equations [[frame_hessian (m, P, P)
+    (already damped), cross_hessian (m, P, Q)], [cross^T, shared_hessian (m, Q, Q)]] and gradients frame_grad (m, P),
+    shared_grad (m, Q); groups (m,) int in [0, num_groups). The shared parameters have a Gaussian prior of precisions
+    shared_prior (Q,), or (G, Q) per group, about shared_offset (G, Q) = their distance to the prior mean, and their
+    own Marquardt damping shared_damping (G,). The frame blocks are eliminated by their Schur complement (bundle
+    adjustment; smplfitter's lstsq_partial_share), so the cost is m small P x P solves and one Q x Q solve per group.
+    Returns (frame step (m, P), shared step (G, Q)).
     """
     def group_sum(values: torch.Tensor) -> torch.Tensor:
         return torch.zeros((num_groups,) + values.shape[1:], dtype=values.dtype).index_add_(0, groups, values)
 
     solved = torch.linalg.solve(frame_hessian, torch.cat((frame_grad[..., None], cross_hessian), -1))
     a_g, a_b = solved[..., 0], solved[..., 1:]                                        # (m, P), (m, P, Q)
-    schur = group_sum(shared_hessian - cross_hessian.transpose(-1, -2) @ a_b) + torch.diag(shared_prior)
+    schur = group_sum(shared_hessian - cross_hessian.transpose(-1, -2) @ a_b) + torch.diag_embed(shared_prior)
     rhs = group_sum(shared_grad - (cross_hessian.transpose(-1, -2) @ a_g[..., None])[..., 0]) \
         + shared_prior * shared_offset
     shared_step = -torch.linalg.solve(marquardt(schur, shared_damping), rhs[..., None])[..., 0]   # (G, Q)

@@ -280,7 +280,7 @@ def test_shape_step_gives_the_arms_the_lengths_the_image_shows(body_model, camer
             np.full((n, 6), 0.9), hand_uv, np.full((n, 2), 0.9), ac.hand_offsets(joints0), np.zeros(n, np.int64),
             np.array([focal]), arm_weights(iterations=60, reg=0.01, collar=0.04, shape=1e-3,
                                         estimate_focal=False, estimate_shape=shape),
-            torch.from_numpy(dirs), ac.hand_offsets_shape_jacobian(glob0, dirs), betas0)
+            torch.from_numpy(dirs), ac.hand_offsets_shape_jacobian(glob0, dirs), betas0, betas_std=np.ones(n))
 
     def reprojection(out):
         betas = betas0 + out["betas_delta"] if out["betas_delta"].size else betas0
@@ -305,3 +305,45 @@ def test_shape_step_gives_the_arms_the_lengths_the_image_shows(body_model, camer
         assert hand_with < 0.3 * hand_without and hand_with < 1.0, (hand_without, hand_with)
     else:
         assert hand_with < hand_without, (hand_without, hand_with)
+
+
+def test_each_video_gets_the_shape_prior_of_its_own_estimators_uncertainty(body_model):
+    """Two videos of the same signer, arms and hands longer than the estimator's shape says, fitted together: the
+    one whose body table says its shape is sure (betas_std 0.02) keeps its betas, the unsure one (10) moves them,
+    and each is the fit it gets alone (the prior is per video)."""
+    n = 20
+    params, _, _ = _scene(body_model, n=n, depth=0.9)
+    true_betas = np.zeros((n, 10))
+    true_betas[:, 3], true_betas[:, 8] = 1.0, -0.7
+    joints = _posed(body_model, params, true_betas, transl=params["transl"])[1]
+    focal = 540.0
+    scale = focal / params["transl"][:, 2]
+    pose_uv, hand_uv = _targets(joints, "perspective", scale, focal, np.array([320.0, 240.0]))
+    betas0 = np.zeros((n, 10))
+    glob0, joints0 = _posed(body_model, params, betas0)
+    dirs = np.array(body_model.J_shapedirs[..., :10], np.float64)
+    rest0 = al.rest_joints_of(body_model, betas0)
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a))                               # noqa: E731
+    twice = lambda a: np.concatenate([a, a])                                              # noqa: E731
+
+    def fit(videos: int, betas_std: np.ndarray):
+        k = videos
+        rep = (lambda a: twice(a)) if k == 2 else (lambda a: a)
+        transl = params["transl"].copy()
+        transl[:, 2] = focal / scale
+        return af.fit_arm_chains(
+            t(rep(params["global_orient"])), t(rep(params["body_pose"])), t(rep(rest0)), t(rep(transl)),
+            t(rep(scale)), t(np.tile([320.0, 240.0], (k * n, 1))), t(np.full(k * n, focal)), "perspective",
+            rep(pose_uv), np.full((k * n, 6), 0.9), rep(hand_uv), np.full((k * n, 2), 0.9),
+            rep(ac.hand_offsets(joints0)), np.repeat(np.arange(k), n), np.full(k, focal),
+            arm_weights(iterations=40, estimate_focal=False, shape=1.0),
+            torch.from_numpy(dirs), rep(ac.hand_offsets_shape_jacobian(glob0, dirs)), rep(betas0),
+            betas_std=betas_std)
+
+    both = fit(2, np.repeat([0.02, 10.0], n))
+    sure, unsure = both["betas_delta"][0], both["betas_delta"][n]
+    assert np.abs(sure).max() < 0.01 and np.abs(unsure).max() > 0.3, (sure, unsure)
+    for rows, std in ((slice(0, n), 0.02), (slice(n, 2 * n), 10.0)):
+        alone = fit(1, np.full(n, std))
+        np.testing.assert_allclose(both["betas_delta"][rows], alone["betas_delta"], atol=2e-4)
+        np.testing.assert_allclose(both["body_pose"][rows], alone["body_pose"], atol=2e-4)

@@ -194,3 +194,30 @@ def test_arms_shape_prior_weight_sets_how_far_the_image_moves_the_shape(body_mod
     # Measured: steps 0.0006 and 1.49 shape-space standard deviations, errors 5.1 and 0.08 px.
     assert step[1e3] < 0.02 and step[1e-2] > 0.5, step
     assert err[1e-2] < 0.2 * err[1e3], err
+
+
+def test_the_body_estimators_shape_uncertainty_is_the_shape_priors_width(body_model):
+    """The body table's `betas_std` (carried by aligned): an estimator sure of its shape keeps its betas against arms
+    the image shows 8 % longer, an unsure one lets the image lengthen them; only weight_shape / betas_std^2 counts
+    (weight 4 at betas_std 2 is the fit of weight 1 at betas_std 1)."""
+    from tamaththul3d.operators.refine import SUPERVISED_MEDIAPIPE
+
+    aligned, truth = aligned_case(body_model, n=30, seed=5)
+    keypoints = make_keypoints(truth)
+    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)
+    sh, el, wr = (list(SUPERVISED_MEDIAPIPE[i:i + 2]) for i in (0, 2, 4))
+    longer_el = kp[:, sh] + 1.08 * (kp[:, el] - kp[:, sh])
+    kp[:, wr] = longer_el + 1.08 * (kp[:, wr] - kp[:, el])
+    kp[:, el] = longer_el
+    keypoints = set_column(keypoints, "keypoints_2d", kp.astype(np.float32))
+    betas0 = schemas.column_to_numpy(aligned, "betas", np.float64)
+
+    def betas(std: float, weight: float = 1.0) -> np.ndarray:
+        case = set_column(aligned, "betas_std", np.full(aligned.num_rows, std, np.float32))
+        out = run_operator(rf.RefineOperator, body_model, {"aligned": case, "keypoints": keypoints},
+                           refine={"joints": "arms", "weight_shape": weight})
+        return schemas.column_to_numpy(out, "betas", np.float64)
+
+    step = {std: float(np.abs(betas(std) - betas0).max()) for std in (0.03, 10.0)}
+    assert step[0.03] < 0.02 and step[10.0] > 0.5, step
+    np.testing.assert_allclose(betas(2.0, weight=4.0), betas(1.0), atol=1e-6)
