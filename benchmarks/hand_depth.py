@@ -43,12 +43,33 @@ LABELLED = {"asl_wrong_what": {"right": (38, 71)}}
 SIDES = ("left", "right")
 
 
+def cached_tables(folder: Path | None) -> dict[str, Any] | None:
+    """The tables cached in `folder` by `image_tables`, or None where there are none or they were written at another
+    schema version than this code's (a stale cache is annotated again, not read)."""
+    import pyarrow.parquet as pq
+
+    from tamaththul3d import schemas
+
+    if folder is None or not folder.is_dir():
+        return None
+    cached = {p.stem: pq.read_table(p) for p in folder.glob("*.parquet")}
+    versions = {(t.schema.metadata or {}).get(schemas.VERSION_KEY, b"").decode() for t in cached.values()}
+    if versions == {schemas.SCHEMA_VERSION}:
+        return cached
+    print(f"{folder}: cached at schema {', '.join(sorted(versions)) or 'none'}, this code writes "
+          f"{schemas.SCHEMA_VERSION}: annotating the clip again", file=sys.stderr)
+    return None
+
+
 def image_tables(worker: Any, path: Path, cache: Path | None) -> dict[str, Any]:
+    """The clip's image tables (`worker.annotate_video`), kept under cache / the clip's name when a cache is given
+    and read from there while they are current (`cached_tables`)."""
     import pyarrow.parquet as pq
 
     folder = None if cache is None else cache / path.stem
-    if folder is not None and folder.is_dir():
-        return {p.stem: pq.read_table(p) for p in folder.glob("*.parquet")}
+    cached = cached_tables(folder)
+    if cached is not None:
+        return cached
     tables = dict(worker.annotate_video(path.stem, str(path)).tables)
     if folder is not None:
         folder.mkdir(parents=True, exist_ok=True)

@@ -85,12 +85,12 @@ def synthetic_figures(weights: tuple[float, ...], videos: int, frames: int, seed
 def clip_tables(worker: Any, path: Path, cache: Path | None, tmp: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     """(the clip's image tables, its mirrored copy's), each annotated once (cached under `cache` when given)."""
     from detector_consistency import mirror_video
-    from hand_depth import image_tables
+    from hand_depth import cached_tables, image_tables
 
     original = image_tables(worker, path, cache)
     mirrored_cache = None if cache is None else cache / "mirrored"
     flipped = tmp / path.name
-    if mirrored_cache is None or not (mirrored_cache / path.stem).is_dir():
+    if cached_tables(None if mirrored_cache is None else mirrored_cache / path.stem) is None:
         mirror_video(path, flipped)
     return original, image_tables(worker, flipped, mirrored_cache)
 

@@ -82,7 +82,11 @@ def validate(table: pa.Table, name: str, *, check_keys: bool = True) -> pa.Table
     actual = {f.name: f for f in table.schema}
     missing = [f.name for f in schema if f.name not in actual]
     if missing:
-        raise SchemaError(f"table {name!r}: missing field(s) {missing}; expected fields {schema.names}")
+        written = (table.schema.metadata or {}).get(VERSION_KEY, b"").decode()
+        hint = (f" (the table was written at schema {written}, this code reads {SCHEMA_VERSION}: annotate the video "
+                f"again, or read the table with the code that wrote it)" if written and written != SCHEMA_VERSION
+                else "")
+        raise SchemaError(f"table {name!r}: missing field(s) {missing}; expected fields {schema.names}{hint}")
     extra = [n for n in actual if schema.get_field_index(n) < 0]
     if extra:
         raise SchemaError(f"table {name!r}: unexpected field(s) {extra}; declared fields are {schema.names}")

@@ -252,13 +252,10 @@ def test_spread_frames_picks_evenly_within_each_video():
     assert picked[0] == 0 and np.diff(picked).min() >= 4   # spread, not clustered
 
 
-@pytest.mark.parametrize("camera", ["perspective", "weak_perspective"])
-def test_shape_step_gives_the_arms_the_lengths_the_image_shows(body_model, camera):
-    """The signer's arms 5 % longer and hands 4 % smaller than the estimator's shape says (the stand-in's betas 3
-    and 8), everything else known: without the shape step no rotation can reach the elbows and the hands; with it
-    (and a weak prior, as the other round trips weaken theirs) the arms land on the image and the fitted rest
-    skeleton has the true bone lengths (shape from 16 of the 40 frames)."""
-    n = 40
+def _shaped_scene(body_model, n: int, camera: str):
+    """A signer whose arms are 5 % longer and hands 4 % smaller than the estimator's shape (betas 0) says (the
+    stand-in's betas 3 and 8): (params, true betas, camera scale, focal, pose and hand targets of the true shape,
+    betas0, the estimator's global rotations and joints, the shape directions (55, 3, 10))."""
     params, _, _ = _scene(body_model, n=n, depth=0.9)
     true_betas = np.zeros((n, 10))
     true_betas[:, 3], true_betas[:, 8] = 1.0, -0.7
@@ -268,7 +265,19 @@ def test_shape_step_gives_the_arms_the_lengths_the_image_shows(body_model, camer
     pose_uv, hand_uv = _targets(joints, camera, scale, focal, np.array([320.0, 240.0]))
     betas0 = np.zeros((n, 10))
     glob0, joints0 = _posed(body_model, params, betas0)
-    dirs = np.array(body_model.J_shapedirs[..., :10], np.float64)
+    return (params, true_betas, scale, focal, pose_uv, hand_uv, betas0, glob0, joints0,
+            np.array(body_model.J_shapedirs[..., :10], np.float64))
+
+
+@pytest.mark.parametrize("camera", ["perspective", "weak_perspective"])
+def test_shape_step_gives_the_arms_the_lengths_the_image_shows(body_model, camera):
+    """The signer's arms 5 % longer and hands 4 % smaller than the estimator's shape says (the stand-in's betas 3
+    and 8), everything else known: without the shape step no rotation can reach the elbows and the hands; with it
+    (and a weak prior, as the other round trips weaken theirs) the arms land on the image and the fitted rest
+    skeleton has the true bone lengths (shape from 16 of the 40 frames)."""
+    n = 40
+    params, true_betas, scale, focal, pose_uv, hand_uv, betas0, glob0, joints0, dirs = _shaped_scene(
+        body_model, n, camera)
     t = lambda a: torch.from_numpy(np.ascontiguousarray(a))
     transl = params["transl"].copy()
     transl[:, 2] = focal / scale
@@ -312,16 +321,8 @@ def test_each_video_gets_the_shape_prior_of_its_own_estimators_uncertainty(body_
     one whose body table says its shape is sure (betas_std 0.02) keeps its betas, the unsure one (10) moves them,
     and each is the fit it gets alone (the prior is per video)."""
     n = 20
-    params, _, _ = _scene(body_model, n=n, depth=0.9)
-    true_betas = np.zeros((n, 10))
-    true_betas[:, 3], true_betas[:, 8] = 1.0, -0.7
-    joints = _posed(body_model, params, true_betas, transl=params["transl"])[1]
-    focal = 540.0
-    scale = focal / params["transl"][:, 2]
-    pose_uv, hand_uv = _targets(joints, "perspective", scale, focal, np.array([320.0, 240.0]))
-    betas0 = np.zeros((n, 10))
-    glob0, joints0 = _posed(body_model, params, betas0)
-    dirs = np.array(body_model.J_shapedirs[..., :10], np.float64)
+    params, _, scale, focal, pose_uv, hand_uv, betas0, glob0, joints0, dirs = _shaped_scene(body_model, n,
+                                                                                           "perspective")
     rest0 = al.rest_joints_of(body_model, betas0)
     t = lambda a: torch.from_numpy(np.ascontiguousarray(a))                               # noqa: E731
     twice = lambda a: np.concatenate([a, a])                                              # noqa: E731

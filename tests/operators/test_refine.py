@@ -172,10 +172,9 @@ def test_swing_twist_angles_from_rotvecs_match_the_matrix_split():
     assert torch.isfinite(theta.grad).all()
 
 
-def test_arms_shape_prior_weight_sets_how_far_the_image_moves_the_shape(body_model):
-    """`refine.weight_shape`: the image shows arms 8 % longer than the aligned shape's (elbow and wrist keypoints
-    pushed out along the upper arm and forearm). A heavy prior keeps the betas; a light one lets the shape step
-    lengthen the arms, and the arm keypoints are then met better."""
+def _longer_arms_case(body_model):
+    """(aligned, keypoints, aligned betas) of a case whose image shows arms 8 % longer than the aligned shape's:
+    the elbow and wrist keypoints pushed out along the upper arm and forearm."""
     from tamaththul3d.operators.refine import SUPERVISED_MEDIAPIPE
 
     aligned, truth = aligned_case(body_model, n=30, seed=5)
@@ -185,8 +184,15 @@ def test_arms_shape_prior_weight_sets_how_far_the_image_moves_the_shape(body_mod
     longer_el = kp[:, sh] + 1.08 * (kp[:, el] - kp[:, sh])
     kp[:, wr] = longer_el + 1.08 * (kp[:, wr] - kp[:, el])
     kp[:, el] = longer_el
-    keypoints = set_column(keypoints, "keypoints_2d", kp.astype(np.float32))
-    betas0 = schemas.column_to_numpy(aligned, "betas", np.float64)
+    return (aligned, set_column(keypoints, "keypoints_2d", kp.astype(np.float32)),
+            schemas.column_to_numpy(aligned, "betas", np.float64))
+
+
+def test_arms_shape_prior_weight_sets_how_far_the_image_moves_the_shape(body_model):
+    """`refine.weight_shape`: the image shows arms 8 % longer than the aligned shape's (`_longer_arms_case`). A heavy
+    prior keeps the betas; a light one lets the shape step lengthen the arms, and the arm keypoints are then met
+    better."""
+    aligned, keypoints, betas0 = _longer_arms_case(body_model)
     outs = {w: run_operator(rf.RefineOperator, body_model, {"aligned": aligned, "keypoints": keypoints},
                             refine={"joints": "arms", "weight_shape": w}) for w in (1e3, 1e-2)}
     step = {w: float(np.abs(schemas.column_to_numpy(o, "betas", np.float64) - betas0).max()) for w, o in outs.items()}
@@ -200,17 +206,7 @@ def test_the_body_estimators_shape_uncertainty_is_the_shape_priors_width(body_mo
     """The body table's `betas_std` (carried by aligned): an estimator sure of its shape keeps its betas against arms
     the image shows 8 % longer, an unsure one lets the image lengthen them; only weight_shape / betas_std^2 counts
     (weight 4 at betas_std 2 is the fit of weight 1 at betas_std 1)."""
-    from tamaththul3d.operators.refine import SUPERVISED_MEDIAPIPE
-
-    aligned, truth = aligned_case(body_model, n=30, seed=5)
-    keypoints = make_keypoints(truth)
-    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)
-    sh, el, wr = (list(SUPERVISED_MEDIAPIPE[i:i + 2]) for i in (0, 2, 4))
-    longer_el = kp[:, sh] + 1.08 * (kp[:, el] - kp[:, sh])
-    kp[:, wr] = longer_el + 1.08 * (kp[:, wr] - kp[:, el])
-    kp[:, el] = longer_el
-    keypoints = set_column(keypoints, "keypoints_2d", kp.astype(np.float32))
-    betas0 = schemas.column_to_numpy(aligned, "betas", np.float64)
+    aligned, keypoints, betas0 = _longer_arms_case(body_model)
 
     def betas(std: float, weight: float = 1.0) -> np.ndarray:
         case = set_column(aligned, "betas_std", np.full(aligned.num_rows, std, np.float32))

@@ -74,6 +74,12 @@ def test_validate_names_table_field_expected_and_actual():
         schemas.validate(bad, "aligned")
     with pytest.raises(SchemaError, match=r"missing field\(s\) \['betas'\]"):
         schemas.validate(table.drop_columns(["betas"]), "aligned")
+    # A table an older schema wrote says so, and what to do.
+    older = table.drop_columns(["betas_std"])
+    older = older.replace_schema_metadata({**older.schema.metadata, schemas.VERSION_KEY: b"1.6.0"})
+    with pytest.raises(SchemaError, match=r"\['betas_std'\].*written at schema 1\.6\.0, this code reads .*annotate the "
+                                          r"video again"):
+        schemas.validate(older, "aligned")
     with pytest.raises(SchemaError, match=r"unexpected field\(s\) \['extra'\]"):
         schemas.validate(table.append_column("extra", pa.array([1, 2, 3])), "aligned")
 
