@@ -61,13 +61,14 @@ def cached_tables(folder: Path | None) -> dict[str, Any] | None:
     return None
 
 
-def image_tables(worker: Any, path: Path, cache: Path | None) -> dict[str, Any]:
+def image_tables(worker: Any, path: Path, cache: Path | None, read_cache: bool = True) -> dict[str, Any]:
     """The clip's image tables (`worker.annotate_video`), kept under cache / the clip's name when a cache is given
-    and read from there while they are current (`cached_tables`)."""
+    and read from there while they are current (`cached_tables`; not with read_cache False: the caller found the
+    cache stale)."""
     import pyarrow.parquet as pq
 
     folder = None if cache is None else cache / path.stem
-    cached = cached_tables(folder)
+    cached = cached_tables(folder) if read_cache else None
     if cached is not None:
         return cached
     tables = dict(worker.annotate_video(path.stem, str(path)).tables)

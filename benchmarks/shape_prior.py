@@ -89,10 +89,12 @@ def clip_tables(worker: Any, path: Path, cache: Path | None, tmp: Path) -> tuple
 
     original = image_tables(worker, path, cache)
     mirrored_cache = None if cache is None else cache / "mirrored"
-    flipped = tmp / path.name
-    if cached_tables(None if mirrored_cache is None else mirrored_cache / path.stem) is None:
+    mirrored = cached_tables(None if mirrored_cache is None else mirrored_cache / path.stem)
+    if mirrored is None:
+        flipped = tmp / path.name
         mirror_video(path, flipped)
-    return original, image_tables(worker, flipped, mirrored_cache)
+        mirrored = image_tables(worker, flipped, mirrored_cache, read_cache=False)
+    return original, mirrored
 
 
 def real_figures(weights: tuple[float, ...], clips: Path, cache: Path | None) -> dict[str, Any]:
