@@ -2,25 +2,12 @@
 cache written at another version is annotated again."""
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from benchmark_modules import load_benchmark
+
 from tamaththul3d import schemas
-
-BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
-
-
-def _load():
-    sys.path.insert(0, str(BENCHMARKS.parent))
-    spec = importlib.util.spec_from_file_location("bench_hand_depth", BENCHMARKS / "hand_depth.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
 
 class _Worker:
     """Stands for the embedded worker: counts its annotations and returns one tiny table of this code's version."""
@@ -35,7 +22,7 @@ class _Worker:
 
 
 def test_a_cache_of_another_schema_version_is_annotated_again(tmp_path, capsys):
-    bench, worker, clip = _load(), _Worker(), tmp_path / "clip.mp4"
+    bench, worker, clip = load_benchmark("hand_depth"), _Worker(), tmp_path / "clip.mp4"
     assert bench.cached_tables(tmp_path / "none") is None
     first = bench.image_tables(worker, clip, tmp_path / "cache")
     again = bench.image_tables(worker, clip, tmp_path / "cache")

@@ -2,14 +2,12 @@
 goes through the worker, and the figures it prints are there and consistent."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 
 import pytest
 
+from benchmark_modules import load_benchmark
 from shared_data import clip_path, realvideo_marks
 
-BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
 SOURCE = clip_path("selfie_signing")
 
 pytestmark = realvideo_marks(("selfie_signing",))
@@ -17,9 +15,7 @@ pytestmark = realvideo_marks(("selfie_signing",))
 
 def test_decode_4k_benchmark_small(tmp_path):
     pytest.importorskip("imageio_ffmpeg", reason="pip install -e '.[dev]': its ffmpeg makes the clip")
-    spec = importlib.util.spec_from_file_location("bench_decode_4k", BENCHMARKS / "decode_4k.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_benchmark("decode_4k")
     out = bench.main(["--width", "216", "--height", "288", "--loops", "1", "--out", str(tmp_path), "--json"])
     assert out["video"] == "216x288 hevc yuv420p10le, 58 frames" and out["frames"] == 58 and not out["failures"]
     assert out["processed_size"] == "216x288"  # smaller than frames.max_side: not resized

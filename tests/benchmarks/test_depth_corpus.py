@@ -1,23 +1,11 @@
 """benchmarks/depth_corpus.py: the depth table's ratio bias against a known truth, and one tiny seed end to end."""
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 
-BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
-
-
-def _load():
-    sys.path.insert(0, str(BENCHMARKS.parent))
-    spec = importlib.util.spec_from_file_location("bench_depth_corpus", BENCHMARKS / "depth_corpus.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
+from benchmark_modules import load_benchmark
 
 def _vec3(values: np.ndarray) -> pa.Array:
     return pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1), pa.float32()), 3)
@@ -27,7 +15,7 @@ def test_ratio_bias_is_the_hand_over_head_ratio_against_the_truths():
     """Hands 2 % farther relative to the head than the truth on one video side, exact elsewhere."""
     from tamaththul3d.kinematics.skeleton import HEAD, L_WRIST, R_WRIST
 
-    bench = _load()
+    bench = load_benchmark("depth_corpus")
     rng = np.random.default_rng(0)
     n = 20
     joints = np.zeros((n, 55, 3))
@@ -44,7 +32,7 @@ def test_ratio_bias_is_the_hand_over_head_ratio_against_the_truths():
 
 
 def test_one_small_seed_end_to_end(body_model):
-    bench = _load()
+    bench = load_benchmark("depth_corpus")
     out = bench.seed_figures(body_model, 3, 1, 40, {"default": {}, "no_passes": {"depth": {"precision_passes": 0}}})
     assert out["videos_with_cuts"] in (0, 1)
     for label in ("default", "no_passes"):

@@ -2,24 +2,12 @@
 and the torso height's two definitions."""
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
-
-
-def _load():
-    sys.path.insert(0, str(BENCHMARKS))
-    spec = importlib.util.spec_from_file_location("bench_openpose_reference", BENCHMARKS / "openpose_reference.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
+from benchmark_modules import load_benchmark
 
 def _person(scale: float, hips: bool) -> dict:
     body = np.zeros((25, 3))
@@ -37,7 +25,7 @@ def _person(scale: float, hips: bool) -> dict:
 
 @pytest.mark.parametrize("hips", [True, False])
 def test_read_openpose_takes_the_larger_person_and_the_torso_height(tmp_path, body_model, hips):
-    op = _load()
+    op = load_benchmark("openpose_reference")
     for t in range(3):
         people = [_person(20.0, hips), _person(100.0, hips)] if t == 1 else [_person(100.0, hips)]
         (tmp_path / f"clip_{t:012d}_keypoints.json").write_text(json.dumps({"version": 1.3, "people": people}))
@@ -57,13 +45,13 @@ def test_read_openpose_takes_the_larger_person_and_the_torso_height(tmp_path, bo
 
 def test_read_openpose_says_what_to_pass_without_files(tmp_path):
     with pytest.raises(SystemExit, match="--clip"):
-        _load().read_openpose(tmp_path)
+        load_benchmark("openpose_reference").read_openpose(tmp_path)
 
 
 def test_avatar_is_scored_on_mediapipe_frames_only_where_asked():
     """`_on_frames` keeps the chosen frames of a (T, 2) or (T, J, 2) track and blanks the others, so `_score` then
     rests on exactly those frames."""
-    bench = _load()
+    bench = load_benchmark("openpose_reference")
     rng = np.random.default_rng(3)
     track, hand = rng.normal(size=(6, 2)), rng.normal(size=(6, 16, 2))
     frames = np.array([True, False, True, True, False, False])

@@ -2,21 +2,12 @@
 the CPU provider (the real sizes need a CUDA machine)."""
 from __future__ import annotations
 
-import importlib.util
 import os
 from pathlib import Path
 
 import pytest
 
-BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
-
-
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", BENCHMARKS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
+from benchmark_modules import load_benchmark
 
 def _video(pid, video_id, frames, start, end, model_share):
     names = ("keypoints", "detect", "body", "hand", "face", "align", "depth", "refine", "smooth")
@@ -31,7 +22,7 @@ def _video(pid, video_id, frames, start, end, model_share):
 
 
 def test_pipeline_summary_figures():
-    pipeline = _load("pipeline")
+    pipeline = load_benchmark("pipeline")
     done = [_video(1, "a", 100, 0.0, 4.0, 0.9), _video(2, "b", 60, 0.0, 3.0, 0.8), _video(2, "c", 20, 3.0, 4.0, 0.9)]
     out = pipeline.summarise(done, wall=4.0)
     assert out["frames"] == 180 and out["workers_used"] == 2
@@ -58,7 +49,7 @@ def test_gpu_onnx_tiny_runs_and_refuses_to_time_cpu_as_gpu(capsys, tmp_path):
     pytest.importorskip("onnx", reason="exporting needs the onnx package (dev extra)")
     ort = pytest.importorskip("onnxruntime")
     os.environ.setdefault("XDG_CACHE_HOME", str(tmp_path / "cache"))
-    gpu = _load("gpu_onnx")
+    gpu = load_benchmark("gpu_onnx")
     result = gpu.main(["--tiny", "--iters", "1", "--warmup", "1", "--frames", "2", "--out-dir", str(tmp_path)])
     assert result["tiny"]
     for name in ("body", "hand"):
@@ -106,7 +97,7 @@ def test_scale_quick_mode_counts_every_video_once_across_a_killed_driver(tmp_pat
 
 
 def test_face_benchmark_synthetic_section(body_model):
-    face = _load("face")
+    face = load_benchmark("face")
     out = face.synthetic_recovery(body_model, frames=60, seed=3)
     assert out["frames"] == 60 and len(out["expression_correlation"]) == 10
     assert out["floors"]["jaw_mean_le_2deg"] and out["floors"]["expression_corr_ge_0.95"], out
@@ -115,7 +106,7 @@ def test_face_benchmark_synthetic_section(body_model):
 @pytest.mark.slow
 def test_preview_benchmark_figures():
     """benchmarks/preview.py end to end on a tiny clip: every frame written, the figures present and consistent."""
-    out = _load("preview").run(frames=4, width=160, height=120)
+    out = load_benchmark("preview").run(frames=4, width=160, height=120)
     assert out["frames_written"] == 4 and out["frames"] == 4
     assert out["seconds"] > 0 and out["frames_per_s"] == pytest.approx(4 / out["seconds"], rel=0.01)
     assert out["faces"] > 10_000 and out["covered_px"] > 100 and out["rasterize_ms"] > 0
@@ -126,7 +117,7 @@ def test_integration_quick_mode_figures_that_are_not_timings(standin_model_dir, 
     """benchmarks/integration.py on a small synthetic shard: every floor that is not a timing holds (the exact
     wrist alignment, no broken wrists after alignment, >= 80% jitter reduction, the ablation's hand ordering,
     modularity, refinement under perturbed shoulders). Timings stay in the benchmark itself."""
-    integration = _load("integration")
+    integration = load_benchmark("integration")
     out = integration.main(["--json", "--videos", "4", "--frames", "60", "--reference-frames", "2",
                             "--batched-reference-frames", "20", "--mesh-stride", "10",
                             "--depth-videos", "1", "--contact-scenes", "0", "--model", str(standin_model_dir)])
@@ -152,7 +143,7 @@ def test_long_video_streams_its_frames(tmp_path, capsys):
     """benchmarks/long_video.py on a one-minute 320x240 video (1500 frames) through run_shard: the video is done,
     every frame annotated, decoded frames stream one batch at a time and the workflow's own per-frame state (the
     stage tables) stays a few KB per frame. (The 20-minute figure is the benchmark's; see the closing note.)"""
-    long_video = _load("long_video")
+    long_video = load_benchmark("long_video")
     out = long_video.main(["--minutes", "1", "--out", str(tmp_path / "work"), "--json"])
     capsys.readouterr()
     assert out["videos_done"] == 1 and not out["failures"] and out["frames"] == 1500
@@ -180,7 +171,7 @@ def test_realvideo_splits_the_detectors_wrist_offset_along_and_across_the_hand()
     and frames without a hand are left out, and a side with fewer than 3 frames is None."""
     import numpy as np
 
-    realvideo = _load("realvideo")
+    realvideo = load_benchmark("realvideo")
     rng = np.random.default_rng(0)
     n = 400
     angle = rng.uniform(-np.pi, np.pi, n)
@@ -228,7 +219,7 @@ def test_detector_consistency_maps_the_mirrored_run_back_and_measures_what_diffe
     side; a low-confidence landmark and a hand only one run found are left out (and counted)."""
     import numpy as np
 
-    bench = _load("detector_consistency")
+    bench = load_benchmark("detector_consistency")
     rng = np.random.default_rng(1)
     n, width = 30, 640
     pose = rng.uniform(50.0, 590.0, (n, 33, 2))
@@ -280,7 +271,7 @@ def test_detector_consistency_held_out_evidence_is_the_mirrored_run_mapped_back(
     import numpy as np
     from tamaththul3d import schemas
 
-    bench = _load("detector_consistency")
+    bench = load_benchmark("detector_consistency")
     rng = np.random.default_rng(2)
     n, width = 12, 480
     pose = rng.uniform(10.0, 470.0, (n, 33, 2))
@@ -316,7 +307,7 @@ def test_dropped_frames_benchmark_parts():
     import numpy as np
     from tamaththul3d.operators.fit import temporal as tp
 
-    bench = _load("dropped_frames")
+    bench = load_benchmark("dropped_frames")
     keep = bench.drop_mask(40, 6, 3)
     assert keep[0] and keep[-1] and keep.sum() == 40 - 6 - 3
     assert not keep[[5, 11, 17, 20, 21, 22]].any()
