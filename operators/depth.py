@@ -158,9 +158,11 @@ class DepthOperator(GeometryOperator):
         _, focal, principal = table_camera(aligned)
         cols: dict[str, Any] = {k: aligned.column(k) for k in ("video_id", "frame_index", "timestamp_s")}
         cols["camera_focal_px"] = focal.astype(np.float32)
-        hands = self._hand_estimates(aligned, inputs.get("hands"), focal, principal) if self.config.enabled else {}
-        head, face_surface = (self._head_estimate(aligned, inputs.get("faces"), focal, principal)
-                              if self.config.enabled else (None, None))
+        hands, head, face_surface = {}, None, None
+        if self.config.enabled:
+            betas = self._signer_betas(aligned)          # one shape per signer, for the hands and the face
+            hands = self._hand_estimates(aligned, inputs.get("hands"), betas, focal, principal)
+            head, face_surface = self._head_estimate(aligned, inputs.get("faces"), betas, focal, principal)
         for side in SIDES:
             cols.update(_side_columns(side, hands.get(side), n))
         cols.update(_head_columns(head, n))
@@ -178,16 +180,16 @@ class DepthOperator(GeometryOperator):
         return cols
 
     # -- the three estimates ----------------------------------------------------------------------------------------
-    def _hand_estimates(self, aligned: pa.Table, hands: pa.Table | None, focal: np.ndarray, principal: np.ndarray,
-                        ) -> dict[str, tuple[DepthEstimate, np.ndarray]]:
-        """Per side: (the hand's DepthEstimate, its observed landmarks (N, 21, 2) px)."""
+    def _hand_estimates(self, aligned: pa.Table, hands: pa.Table | None, betas: np.ndarray, focal: np.ndarray,
+                        principal: np.ndarray) -> dict[str, tuple[DepthEstimate, np.ndarray]]:
+        """Per side: (the hand's DepthEstimate, its observed landmarks (N, 21, 2) px). betas (N, 10): each frame's
+        signer shape (`_signer_betas`)."""
         if hands is None:
             return {}
         from .backends.hand_ik import HandSkeleton, hand_keypoints_fk, hand_skeleton
 
         body_model = self._heavy_body_model
         converted = convert_hands(hands, body_model.hands_mean_left, body_model.hands_mean_right)
-        betas = self._signer_betas(aligned)
         groups_np = signer_groups(aligned)
         groups = torch.from_numpy(groups_np)
         width = torch.from_numpy(aligned.column("image_width").to_numpy().astype(np.float64))
@@ -224,9 +226,10 @@ class DepthOperator(GeometryOperator):
         return per_segment_median(params["betas"], aligned.column("video_id").to_numpy(zero_copy_only=False), valid,
                                   aligned.column("signer_segment").to_numpy(zero_copy_only=False))
 
-    def _head_estimate(self, aligned: pa.Table, faces: pa.Table | None, focal: np.ndarray, principal: np.ndarray,
-                       ) -> tuple[DepthEstimate | None, np.ndarray | None]:
+    def _head_estimate(self, aligned: pa.Table, faces: pa.Table | None, betas: np.ndarray, focal: np.ndarray,
+                       principal: np.ndarray) -> tuple[DepthEstimate | None, np.ndarray | None]:
         """(the head's DepthEstimate, the face oval's observed pixels (N, 36, 2)); (None, None) without faces.
+        betas (N, 10): each frame's signer shape (`_signer_betas`).
 
         The face is align's fit, read back from the aligned table: its jaw and expression (the face's shape),
         and its weak camera (face_fit_* columns: the head rotation and scale that start the perspective fit)."""
@@ -253,7 +256,7 @@ class DepthOperator(GeometryOperator):
                  else torch.zeros(len(valid), dtype=torch.int64))
         jaw = rotvec_to_rotmat(torch.from_numpy(schemas.column_to_numpy(aligned, "jaw_pose", np.float64)))
         expression = torch.from_numpy(schemas.column_to_numpy(aligned, "expression", np.float64))
-        local = face_landmarks_local(fm, torch.from_numpy(self._signer_betas(aligned)), expression, jaw, views)
+        local = face_landmarks_local(fm, torch.from_numpy(betas), expression, jaw, views)
         box = schemas.column_to_numpy(faces, "face_box", np.float64)
         size = np.sqrt(np.clip(box[:, 2] - box[:, 0], 0, None) * np.clip(box[:, 3] - box[:, 1], 0, None))
         est = head_depth(local, head_rotmats, observed[..., :2], inner, torch.from_numpy(np.where(valid, scale, 1.0)),
