@@ -410,7 +410,7 @@ def _shape_terms(local: torch.Tensor, idx: torch.Tensor, dtype: torch.dtype, sha
     terms["betas0"] = (torch.zeros(num_groups, num_shape, dtype=torch.float64).index_add_(
         0, torch.from_numpy(groups), b0) / counts.clamp_min(1)[:, None]).to(loop)         # (G, K) video means
     std = np.asarray(betas_std, np.float64)
-    terms["prior_std"] = torch.tensor([np.median(std[groups == g]) if np.any(groups == g) else 1.0
+    terms["prior_std"] = torch.tensor([np.median(std[groups == g]) if counts[g] else 1.0
                                        for g in range(num_groups)], dtype=loop)            # (G,)
     return terms
 
