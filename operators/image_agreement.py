@@ -98,6 +98,34 @@ def project_points(points: np.ndarray, table: pa.Table, camera: str = "weak_pers
     return project(torch.from_numpy(np.asarray(points, np.float64)), weak, focal, principal, camera).numpy()
 
 
+def reach_deficit_m(anchors_m: np.ndarray, lengths_m: np.ndarray, targets_px: np.ndarray, table: pa.Table,
+                    camera: str = "weak_perspective") -> np.ndarray:
+    """(N,) m: how far a bone hanging from a joint falls short of a 2D target's viewing ray: the joint's distance
+    from the ray minus the bone's length. <= 0 where some point of the ray is within the bone's reach (a rotation of
+    the bone alone can put its far end on the target); > 0 where no rotation can, because the bone is too short or
+    its joint sits too far from the ray (its depth, the camera). NaN where the target is not finite.
+
+    anchors_m (N, 3) m, camera frame (transl applied): the bone's proximal joint; lengths_m (N,) m: the bone's length;
+    targets_px (N, 2) px: the detection of its distal joint; table: the rows' cameras (`table_camera`); camera: the
+    run's model. Perspective: the ray from the camera centre through the pixel, direction ((u - cx) / fx,
+    (v - cy) / fy, 1), only in front of the camera; weak perspective: the line along the optical axis through
+    ((u - tx) / s, (v - ty) / s)."""
+    anchors = np.asarray(anchors_m, np.float64)
+    targets = np.asarray(targets_px, np.float64)
+    weak, focal, principal = table_camera(table)
+    if camera == "weak_perspective":
+        foot = (targets - weak[:, 1:]) / weak[:, :1]                                    # (N, 2) m in the x-y plane
+        distance = np.linalg.norm(anchors[:, :2] - foot, axis=-1)
+    elif camera == "perspective":
+        ray = np.concatenate(((targets - principal) / focal, np.ones((len(targets), 1))), axis=-1)
+        ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
+        along = np.maximum((anchors * ray).sum(-1), 0.0)                               # the ray starts at the camera
+        distance = np.linalg.norm(anchors - along[:, None] * ray, axis=-1)
+    else:
+        raise ValueError(f"unknown camera model {camera!r}; choose 'weak_perspective' or 'perspective'")
+    return np.where(np.isfinite(targets).all(-1), distance - np.asarray(lengths_m, np.float64), np.nan)
+
+
 def procrustes_2d(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """Similarity-aligned src (..., K, 2): s R src + t minimising |. - dst|^2 (R a proper 2D rotation).
 

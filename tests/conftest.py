@@ -85,6 +85,25 @@ def body_model(standin_model_dir):
 
 
 @pytest.fixture(scope="session")
+def camera_table():
+    """A factory of tables with only the camera columns `fit.camera.table_camera` reads: weak (N, 3) s px/m, tx,
+    ty; focal, principal (N, 2) px; z (N,) m the root's depth."""
+    import numpy as np
+    import pyarrow as pa
+
+    def fixed(values) -> pa.Array:
+        values = np.asarray(values, np.float32)
+        return pa.FixedSizeListArray.from_arrays(pa.array(values.ravel()), values.shape[1])
+
+    def make(weak, focal, principal, z) -> pa.Table:
+        z = np.asarray(z, np.float64)
+        transl = np.stack([np.zeros_like(z), np.zeros_like(z), z], -1)
+        return pa.table({"camera_weak_perspective": fixed(weak), "camera_focal_px": fixed(focal),
+                         "camera_principal_px": fixed(principal), "transl": fixed(transl)})
+    return make
+
+
+@pytest.fixture(scope="session")
 def default_runs_on_shared_clips(standin_model_dir, tmp_path_factory):
     """{clip: {table name: table}}: the embedded default workflow (defaults, stand-in model) through the shard
     worker's own code path on each shared clip, every stage's table, computed once per session for all the

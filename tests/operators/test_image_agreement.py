@@ -200,6 +200,46 @@ def test_landmark_noise_tells_fast_motion_from_noise():
                                                              "noise_only_error": None}
 
 
+@pytest.mark.parametrize("camera", ["perspective", "weak_perspective"])
+def test_reach_deficit_is_the_joint_distance_from_the_ray_beyond_the_bone(camera, camera_table):
+    """A bone's far end projected through the camera is always within reach (deficit <= 0); a joint put at a known
+    distance D from a pixel's ray falls short of it by exactly D - L; a target that is not finite gives NaN."""
+    rng = np.random.default_rng(11)
+    n = 200
+    focal = np.repeat(rng.uniform(400.0, 1500.0, (n, 1)), 2, axis=1)
+    principal = rng.uniform(200.0, 800.0, (n, 2))
+    weak = np.concatenate((rng.uniform(300.0, 900.0, (n, 1)), principal), axis=1)
+    table = camera_table(weak, focal, principal, np.ones(n))
+
+    def to_px(points):
+        if camera == "perspective":
+            return focal * points[:, :2] / points[:, 2:] + principal
+        return weak[:, :1] * points[:, :2] + weak[:, 1:]
+
+    anchors = np.concatenate((rng.uniform(-0.4, 0.4, (n, 2)), rng.uniform(0.6, 3.0, (n, 1))), axis=1)
+    lengths = rng.uniform(0.1, 0.4, n)
+    directions = rng.normal(size=(n, 3))
+    directions /= np.linalg.norm(directions, axis=-1, keepdims=True)
+    reached = ia.reach_deficit_m(anchors, lengths, to_px(anchors + lengths[:, None] * directions), table, camera)
+    assert np.all(reached <= 1e-6)
+
+    # A ray through a point P of the image, the joint at distance D from it, perpendicular to it.
+    points = np.concatenate((rng.uniform(-0.5, 0.5, (n, 2)), rng.uniform(0.6, 3.0, (n, 1))), axis=1)
+    ray = points / np.linalg.norm(points, axis=-1, keepdims=True) if camera == "perspective" \
+        else np.tile([0.0, 0.0, 1.0], (n, 1))
+    across = np.cross(ray, rng.normal(size=(n, 3)))
+    across /= np.linalg.norm(across, axis=-1, keepdims=True)
+    gaps = rng.uniform(0.0, 0.3, n)
+    short = ia.reach_deficit_m(points + gaps[:, None] * across, lengths, to_px(points), table, camera)
+    np.testing.assert_allclose(short, gaps - lengths, atol=2e-5)
+
+    missing = to_px(points)
+    missing[::3] = np.nan
+    assert np.isnan(ia.reach_deficit_m(anchors, lengths, missing, table, camera)[::3]).all()
+    with pytest.raises(ValueError, match="camera model"):
+        ia.reach_deficit_m(anchors, lengths, to_px(points), table, "fisheye")
+
+
 # ---- the hands' rotation from their 2D landmarks ------------------------------------------------------------------
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
