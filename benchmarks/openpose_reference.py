@@ -18,10 +18,11 @@ torso height, with the frames it rests on:
   the same joint counts (its keypoint confident and inside the frame; for `wrist` and `hand`, where the hand
   estimator found that hand). MediaPipe is scored on the frames where it sees the joint and the avatar on every
   frame OpenPose does, so `avatar` against `mediapipe` mixes frames; this pair compares like with like;
-- `elbow_reach`, per stage and side (`elbow_reach`): on how many frames the avatar's upper arm, hanging from its
-  shoulder joint, cannot reach the viewing ray of MediaPipe's elbow at any rotation, by how much, and both elbows'
-  distance from OpenPose's on those frames and on the others. It tells an elbow the fit could have put on its
-  keypoint from one that the arm's length and the shoulder's position and depth keep off it.
+- `elbow_reach`, per stage and side (`image_agreement.elbow_reach_deficit_m`, `reach_summary`): on how many
+  frames the avatar's upper arm, hanging from its shoulder joint, cannot reach the viewing ray of MediaPipe's elbow
+  at any rotation, by how much, and both elbows' distance from OpenPose's (% of the torso height) on those frames
+  and on the others. It tells an elbow the fit could have put on its keypoint from one that the arm's length and
+  the shoulder's position and depth keep off it.
 OpenPose points count where their confidence reaches OpenPose's own default render thresholds
 (`OPENPOSE_BODY_THRESHOLD` 0.05, `OPENPOSE_HAND_THRESHOLD` 0.2), the detector's documented defaults.
 
@@ -122,42 +123,6 @@ def _on_frames(points: np.ndarray, frames: np.ndarray) -> np.ndarray:
     return np.where(frames.reshape(shape), points, np.nan)
 
 
-def elbow_reach(joints: np.ndarray, uv: np.ndarray, keypoints: np.ndarray, openpose_arm: np.ndarray, table: Any,
-                camera: str, side: str, torso_px: float) -> dict[str, Any]:
-    """Whether the avatar's upper arm can reach MediaPipe's elbow at all, and the elbows on the frames it cannot.
-
-    joints (T, 55, 3) m and uv (T, 55, 2) px: the stage's joints and their projections; keypoints (T, 33, 2) px:
-    MediaPipe Pose, NaN where not seen; openpose_arm (T, 3, 2) px: OpenPose's shoulder, elbow, wrist. A frame is
-    `short` where the elbow keypoint's viewing ray passes farther from the avatar's shoulder joint than its upper arm
-    is long (`image_agreement.reach_deficit_m` > 0): no rotation of that upper arm puts its elbow on the keypoint,
-    only another shoulder position or depth, or another arm length. Printed: the frames, the deficits (mm and % of
-    the upper arm, median and 90th percentile), and the mean distance from OpenPose's elbow, in % of the torso
-    height, of the avatar's and of MediaPipe's elbows on the short frames and on the others."""
-    from tamaththul3d.operators import image_agreement as ia
-
-    shoulder, elbow, _ = ia.ARM_JOINTS[side]
-    elbow_kp = keypoints[:, ia.ARM_LANDMARKS[side][1]]
-    upper_arm = np.linalg.norm(joints[:, elbow] - joints[:, shoulder], axis=-1)
-    deficit = ia.reach_deficit_m(joints[:, shoulder], upper_arm, elbow_kp, table, camera)
-    seen = np.isfinite(deficit) & np.isfinite(openpose_arm[:, 1]).all(-1)
-    short = seen & (deficit > 0)
-
-    def percent(points: np.ndarray, frames: np.ndarray) -> float | None:
-        d = np.linalg.norm(points[frames] - openpose_arm[frames, 1], axis=-1)
-        return round(float(100.0 * d.mean() / torso_px), 3) if frames.any() else None
-
-    def stats(values: np.ndarray) -> list[float] | None:
-        return [round(float(v), 1) for v in np.percentile(values, [50, 90])] if values.size else None
-
-    return {"frames": int(seen.sum()), "short_frames": int(short.sum()),
-            "deficit_mm_p50_p90": stats(1000.0 * deficit[short]),
-            "deficit_upper_arm_percent_p50_p90": stats(100.0 * deficit[short] / upper_arm[short]),
-            "avatar_elbow_torso_percent": {"short": percent(uv[:, elbow], short),
-                                           "reachable": percent(uv[:, elbow], seen & ~short)},
-            "mediapipe_elbow_torso_percent": {"short": percent(elbow_kp, short),
-                                              "reachable": percent(elbow_kp, seen & ~short)}}
-
-
 def score_clip(tables: dict[str, Any], openpose: dict[str, np.ndarray], body_model: Any, camera: str,
                stages: tuple[str, ...]) -> dict[str, Any]:
     """The figures of the module docstring for one annotated clip (tables by name, as the shard worker returns)."""
@@ -203,9 +168,15 @@ def score_clip(tables: dict[str, Any], openpose: dict[str, np.ndarray], body_mod
         table = tables[TABLE_OF[stage]]
         joints = ia.table_joints(table, body_model)
         uv = ia.project_points(joints, table, camera)
-        out["elbow_reach"][stage] = {
-            side: elbow_reach(joints, uv, kp, openpose["body"][:, list(OPENPOSE_ARM[side]), :2], table, camera, side,
-                              torso["px"]) for side in ia.SIDES}
+        deficit, upper_arm = ia.elbow_reach_deficit_m(table, keypoints, joints, camera)
+        out["elbow_reach"][stage] = {}
+        for k, side in enumerate(ia.SIDES):
+            ref_elbow = openpose["body"][:, OPENPOSE_ARM[side][1], :2]
+            errors = {"avatar_elbow_torso_percent": np.linalg.norm(uv[:, ia.ARM_JOINTS[side][1]] - ref_elbow, axis=-1),
+                      "mediapipe_elbow_torso_percent": np.linalg.norm(kp[:, ia.ARM_LANDMARKS[side][1]] - ref_elbow,
+                                                                      axis=-1)}
+            out["elbow_reach"][stage][side] = ia.reach_summary(deficit[:, k], upper_arm[:, k], errors,
+                                                               100.0 / torso["px"])
         out["avatar"][stage], out["avatar_on_mediapipe_frames"][stage] = {}, {}
         for side in ia.SIDES:
             ref_arm = openpose["body"][:, list(OPENPOSE_ARM[side]), :2]

@@ -38,6 +38,10 @@ prints (operators/image_agreement.py):
   frames with fingertips on the other hand and the hand-hand distance on them, and the penetration depth of the
   hand into the head, torso or other hand (p95 and max over frames, mm), every frame's full mesh (stride 1);
   `contact_labelled`: the same over the frames `LABELLED_CONTACT` names (looked at: a hand on the face);
+- elbow_reach, per stage and side (`image_agreement.elbow_reach_deficit_m`, `reach_summary`): the frames on which
+  the avatar's upper arm, from its shoulder joint, cannot reach the viewing ray of MediaPipe's elbow at any
+  rotation (`short_frames`), by how much, and the elbow's error (% of the box) on those frames and on the others:
+  an elbow the arm's length or the shoulder's position keeps off its keypoint, told from one the fit left there;
 - detection_noise_px: per clip, side and joint group the white-noise estimate of the detections, px per coordinate
   (`image_agreement.detection_noise_px`), which the smoothing bound below uses.
 `floors` checks issue 9's: hand <= 0.15 hand sizes on every clip and side, every arm joint <= 2.5 % of the box
@@ -120,7 +124,10 @@ def clip_figures(tables: dict[str, Any], body_model: Any, camera: str = "weak_pe
         # The old definition, off-frame keypoints scored too (MediaPipe's guesses for joints the frame cuts off).
         with_off_image = ia.summarise(ia.image_agreement(table, keypoints, hands, detections, body_model,
                                                          joints=joints, camera=camera, in_image_only=False))
-        for side in ia.SIDES:
+        deficit, upper_arm = ia.elbow_reach_deficit_m(table, keypoints, joints, camera)
+        for k, side in enumerate(ia.SIDES):
+            figures[side]["elbow_reach"] = ia.reach_summary(
+                deficit[:, k], upper_arm[:, k], {"elbow_box_percent": agreement.arm_share[:, k, 1]}, 100.0)
             figures[side]["arm_including_off_image"] = with_off_image[side]["arm_pose"]
             figures[side]["arm_worst_box_percent_including_off_image"] = \
                 with_off_image[side]["arm_pose_worst_box_percent"]

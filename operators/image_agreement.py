@@ -126,6 +126,55 @@ def reach_deficit_m(anchors_m: np.ndarray, lengths_m: np.ndarray, targets_px: np
     return np.where(np.isfinite(targets).all(-1), distance - np.asarray(lengths_m, np.float64), np.nan)
 
 
+def elbow_reach_deficit_m(table: pa.Table, keypoints: pa.Table, joints: np.ndarray, camera: str = "weak_perspective",
+                          min_conf: float = MIN_KEYPOINT_CONF, in_image_only: bool = True
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """(deficit (N, 2) m, upper_arm (N, 2) m), (left, right): `reach_deficit_m` of each upper arm, from the table's
+    shoulder joint, to the pose keypoints' elbow, judged as `image_agreement` judges it (confidence >= min_conf,
+    inside the frame unless in_image_only is False; NaN elsewhere), and the upper arm's length. > 0: no rotation of
+    that upper arm puts the elbow on its keypoint, only another shoulder position or depth, or another arm length.
+
+    joints: (N, 55, 3) m, the table's `table_joints`; keypoints: the pose table of the same frames."""
+    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)
+    conf = schemas.column_to_numpy(keypoints, "keypoints_conf", np.float64)
+    seen = conf >= min_conf
+    if in_image_only:
+        seen &= landmarks_in_image(kp, keypoints.column("image_width").to_numpy(),
+                                   keypoints.column("image_height").to_numpy())
+    deficit, upper_arm = np.full((len(kp), 2), np.nan), np.full((len(kp), 2), np.nan)
+    for k, side in enumerate(SIDES):
+        shoulder, elbow, _ = ARM_JOINTS[side]
+        landmark = ARM_LANDMARKS[side][1]
+        upper_arm[:, k] = np.linalg.norm(joints[:, elbow] - joints[:, shoulder], axis=-1)
+        target = np.where(seen[:, landmark, None], kp[:, landmark], np.nan)
+        deficit[:, k] = reach_deficit_m(joints[:, shoulder], upper_arm[:, k], target, table, camera)
+    return deficit, upper_arm
+
+
+def reach_summary(deficit_m: np.ndarray, upper_arm_m: np.ndarray, errors: Mapping[str, np.ndarray],
+                  scale: float = 1.0) -> dict[str, Any]:
+    """One side's reach figures: the frames with a finite deficit, those out of reach (deficit > 0), the deficits
+    there (mm and % of the upper arm, median and 90th percentile), and each error's mean over the out-of-reach
+    frames and over the reachable ones, times `scale` (e.g. 100 / a reference length for a percentage).
+
+    deficit_m, upper_arm_m: (N,) m (`elbow_reach_deficit_m`, one side); errors: name -> (N,) per-frame errors of
+    the elbow (NaN where not judged)."""
+    judged = np.isfinite(deficit_m)
+    short = judged & (deficit_m > 0)
+
+    def percentiles(values: np.ndarray) -> list[float] | None:
+        return [round(float(v), 1) for v in np.percentile(values, [50, 90])] if values.size else None
+
+    def mean(values: np.ndarray, frames: np.ndarray) -> float | None:
+        return _round(_scale(_mean(np.where(frames, values, np.nan)), scale), 3)
+
+    return {"frames": int(judged.sum()), "short_frames": int(short.sum()),
+            "deficit_mm_p50_p90": percentiles(1000.0 * deficit_m[short]),
+            "deficit_upper_arm_percent_p50_p90": percentiles(100.0 * deficit_m[short] / upper_arm_m[short]),
+            **{name: {"short": mean(values, short), "reachable": mean(values, judged & ~short)}
+               for name, values in errors.items()}}
+
+
 def procrustes_2d(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """Similarity-aligned src (..., K, 2): s R src + t minimising |. - dst|^2 (R a proper 2D rotation).
 

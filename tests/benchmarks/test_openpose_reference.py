@@ -62,27 +62,3 @@ def test_avatar_is_scored_on_mediapipe_frames_only_where_asked():
     box = np.full(6, 100.0)
     assert bench._score(kept, np.zeros((6, 2)), 50.0, box)["frames"] == 3
 
-
-def test_elbow_reach_splits_the_frames_the_upper_arm_cannot_reach(camera_table):
-    """Weak perspective at 100 px/m: a 0.3 m upper arm from a shoulder at the origin reaches an elbow keypoint
-    20 px (0.2 m) away but not one 40 px (0.4 m) away, 0.1 m short; each group's elbows are scored against
-    OpenPose's on its own frames, and unseen keypoints count in neither."""
-    bench = load_benchmark("openpose_reference")
-    t = 4
-    table = camera_table(np.tile([100.0, 0.0, 0.0], (t, 1)), np.full((t, 2), 100.0), np.zeros((t, 2)), np.ones(t))
-    joints = np.zeros((t, 55, 3))
-    joints[:, 18] = (0.3, 0.0, 0.0)                               # left elbow: the upper arm is 0.3 m
-    uv = 100.0 * joints[..., :2]
-    keypoints = np.full((t, 33, 2), np.nan)
-    keypoints[:, 13] = [(20.0, 0.0), (40.0, 0.0), (0.0, 40.0), (np.nan, np.nan)]
-    openpose = np.zeros((t, 3, 2))
-    openpose[:, 1] = keypoints[:, 13]
-    openpose[3, 1] = (30.0, 0.0)
-    out = bench.elbow_reach(joints, uv, keypoints, openpose, table, "weak_perspective", "left", torso_px=100.0)
-    assert out["frames"] == 3 and out["short_frames"] == 2
-    assert out["deficit_mm_p50_p90"][0] == pytest.approx(100.0, abs=0.1)
-    assert out["deficit_upper_arm_percent_p50_p90"][0] == pytest.approx(100.0 / 3.0, abs=0.1)
-    # The avatar's elbow (30, 0) px: 10 px from the reachable keypoint, 10 and sqrt(30^2 + 40^2) = 50 px from the
-    # two out of reach; MediaPipe's keypoints are OpenPose's there.
-    assert out["avatar_elbow_torso_percent"] == {"short": pytest.approx(30.0), "reachable": pytest.approx(10.0)}
-    assert out["mediapipe_elbow_torso_percent"] == {"short": 0.0, "reachable": 0.0}

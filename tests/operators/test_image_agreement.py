@@ -240,6 +240,22 @@ def test_reach_deficit_is_the_joint_distance_from_the_ray_beyond_the_bone(camera
         ia.reach_deficit_m(anchors, lengths, to_px(points), table, "fisheye")
 
 
+def test_reach_summary_splits_the_frames_out_of_reach():
+    """Deficits of 0.1 and 0.05 m on a 0.3 m upper arm, two reachable frames and one not judged: the counts, the
+    deficits' percentiles, and each error's mean over its own frames (scaled)."""
+    deficit = np.array([0.1, -0.2, 0.05, -0.01, np.nan])
+    upper_arm = np.full(5, 0.3)
+    errors = {"avatar": np.array([50.0, 10.0, 30.0, np.nan, 99.0]), "detector": np.array([1.0, 2.0, 3.0, 4.0, 5.0])}
+    out = ia.reach_summary(deficit, upper_arm, errors, scale=0.5)
+    assert out["frames"] == 4 and out["short_frames"] == 2
+    np.testing.assert_allclose(out["deficit_mm_p50_p90"], [75.0, 95.0])
+    np.testing.assert_allclose(out["deficit_upper_arm_percent_p50_p90"], [25.0, 31.7], atol=0.05)
+    assert out["avatar"] == {"short": 20.0, "reachable": 5.0}          # the NaN frame is not judged
+    assert out["detector"] == {"short": 1.0, "reachable": 1.5}
+    none = ia.reach_summary(np.full(3, -1.0), np.ones(3), {"avatar": np.ones(3)})
+    assert none["short_frames"] == 0 and none["deficit_mm_p50_p90"] is None and none["avatar"]["short"] is None
+
+
 # ---- the hands' rotation from their 2D landmarks ------------------------------------------------------------------
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
