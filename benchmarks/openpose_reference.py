@@ -130,7 +130,6 @@ def score_clip(tables: dict[str, Any], openpose: dict[str, np.ndarray], body_mod
 
     from tamaththul3d import schemas
     from tamaththul3d.operators import image_agreement as ia
-    from tamaththul3d.operators.keypoints import landmarks_in_image
 
     keypoints, hands, detections = ia.stage_inputs(tables)
     n = keypoints.num_rows
@@ -140,10 +139,7 @@ def score_clip(tables: dict[str, Any], openpose: dict[str, np.ndarray], body_mod
     torso = torso_height_px(openpose, body_model)
     box = schemas.column_to_numpy(detections, "person_box", np.float64)
     box_px = np.where(box[:, 3] > box[:, 1], box[:, 3] - box[:, 1], np.nan)
-    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)
-    seen = (schemas.column_to_numpy(keypoints, "keypoints_conf", np.float64) >= ia.MIN_KEYPOINT_CONF) \
-        & landmarks_in_image(kp, keypoints.column("image_width").to_numpy(), keypoints.column("image_height").to_numpy())
-    kp = np.where(seen[..., None], kp, np.nan)
+    kp = ia.judged_keypoints(keypoints)
     mano = list(ia.MANO_FROM_MEDIAPIPE)
     out: dict[str, Any] = {"frames": n, "torso_height": torso, "avatar": {}, "mediapipe": {},
                            "avatar_on_mediapipe_frames": {}}

@@ -49,7 +49,7 @@ from .fit.camera import project, table_camera
 from .fit.indices import HAND_JOINTS, HAND_SIZE_LANDMARKS, MANO_FROM_MEDIAPIPE, SIDES
 from .fit.noise import MIN_NOISE_WINDOWS, hand_landmark_noise, third_difference_noise
 from .fit.temporal import sampling_times
-from .keypoints import landmarks_in_image
+from .keypoints import landmarks_in_image, table_landmarks_in_image
 
 #: SMPL-X arm joints and their MediaPipe Pose landmarks, per side: (shoulder, elbow, wrist).
 ARM_JOINTS = {"left": (L_SHOULDER, L_ELBOW, L_WRIST), "right": (R_SHOULDER, R_ELBOW, R_WRIST)}
@@ -98,6 +98,17 @@ def project_points(points: np.ndarray, table: pa.Table, camera: str = "weak_pers
     return project(torch.from_numpy(np.asarray(points, np.float64)), weak, focal, principal, camera).numpy()
 
 
+def judged_keypoints(keypoints: pa.Table, min_conf: float = MIN_KEYPOINT_CONF, in_image_only: bool = True
+                     ) -> np.ndarray:
+    """(N, 33, 2) px: the pose keypoints the image agreement judges the avatar against, NaN elsewhere: confidence
+    >= min_conf and (in_image_only) inside the frame (`keypoints.table_landmarks_in_image`)."""
+    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)
+    seen = schemas.column_to_numpy(keypoints, "keypoints_conf", np.float64) >= min_conf
+    if in_image_only:
+        seen &= table_landmarks_in_image(keypoints)
+    return np.where(seen[..., None], kp, np.nan)
+
+
 def reach_deficit_m(anchors_m: np.ndarray, lengths_m: np.ndarray, targets_px: np.ndarray, table: pa.Table,
                     camera: str = "weak_perspective") -> np.ndarray:
     """(N,) m: how far a bone hanging from a joint falls short of a 2D target's viewing ray: the joint's distance
@@ -135,19 +146,13 @@ def elbow_reach_deficit_m(table: pa.Table, keypoints: pa.Table, joints: np.ndarr
     that upper arm puts the elbow on its keypoint, only another shoulder position or depth, or another arm length.
 
     joints: (N, 55, 3) m, the table's `table_joints`; keypoints: the pose table of the same frames."""
-    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)
-    conf = schemas.column_to_numpy(keypoints, "keypoints_conf", np.float64)
-    seen = conf >= min_conf
-    if in_image_only:
-        seen &= landmarks_in_image(kp, keypoints.column("image_width").to_numpy(),
-                                   keypoints.column("image_height").to_numpy())
+    kp = judged_keypoints(keypoints, min_conf, in_image_only)
     deficit, upper_arm = np.full((len(kp), 2), np.nan), np.full((len(kp), 2), np.nan)
     for k, side in enumerate(SIDES):
         shoulder, elbow, _ = ARM_JOINTS[side]
-        landmark = ARM_LANDMARKS[side][1]
         upper_arm[:, k] = np.linalg.norm(joints[:, elbow] - joints[:, shoulder], axis=-1)
-        target = np.where(seen[:, landmark, None], kp[:, landmark], np.nan)
-        deficit[:, k] = reach_deficit_m(joints[:, shoulder], upper_arm[:, k], target, table, camera)
+        deficit[:, k] = reach_deficit_m(joints[:, shoulder], upper_arm[:, k], kp[:, ARM_LANDMARKS[side][1]], table,
+                                        camera)
     return deficit, upper_arm
 
 
@@ -227,21 +232,14 @@ def image_agreement(table: pa.Table, keypoints: pa.Table, hands: pa.Table, detec
     if joints is None:
         joints = table_joints(table, body_model)
     uv = project_points(joints, table, camera)                                            # (N, 55, 2)
-    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)
-    conf = schemas.column_to_numpy(keypoints, "keypoints_conf", np.float64)
+    kp = judged_keypoints(keypoints, min_conf, in_image_only)
     box = schemas.column_to_numpy(detections, "person_box", np.float64)
     height = box[:, 3] - box[:, 1]
     height = np.where(np.isfinite(height) & (height > 0), height, np.nan)
     width, image_height = keypoints.column("image_width").to_numpy(), keypoints.column("image_height").to_numpy()
     arm_pose_px = np.full((n, 2, 3), np.nan)
-    inside = landmarks_in_image(kp, width, image_height) if in_image_only else None
     for k, side in enumerate(SIDES):
-        lm = list(ARM_LANDMARKS[side])
-        d = np.linalg.norm(uv[:, list(ARM_JOINTS[side])] - kp[:, lm], axis=-1)
-        seen = (conf[:, lm] >= min_conf) & np.isfinite(d)
-        if in_image_only:
-            seen &= inside[:, lm]
-        arm_pose_px[:, k] = np.where(seen, d, np.nan)
+        arm_pose_px[:, k] = np.linalg.norm(uv[:, list(ARM_JOINTS[side])] - kp[:, list(ARM_LANDMARKS[side])], axis=-1)
     arm_px = arm_pose_px.copy()
     wrist_on_hand = np.zeros((n, 2), bool)
     for k, side in enumerate(SIDES):
@@ -355,9 +353,8 @@ def detection_noise_px(keypoints: pa.Table, hands: pa.Table, min_conf: float = M
     n = keypoints.num_rows
     video = np.zeros(n, np.int64)
     times = sampling_times(video, keypoints.column("timestamp_s").to_numpy().astype(np.float64))
-    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)
-    seen = (schemas.column_to_numpy(keypoints, "keypoints_conf", np.float64) >= min_conf) & landmarks_in_image(
-        kp, keypoints.column("image_width").to_numpy(), keypoints.column("image_height").to_numpy())
+    kp = judged_keypoints(keypoints, min_conf)
+    seen = np.isfinite(kp).all(-1)
 
     def noise(values: np.ndarray, detected: np.ndarray) -> float | None:
         sigma, windows = third_difference_noise(np.where(detected[:, None], values, 0.0), detected, video,

@@ -61,4 +61,3 @@ def test_avatar_is_scored_on_mediapipe_frames_only_where_asked():
     assert np.isnan(kept[~frames]).all() and np.isnan(kept_hand[~frames]).all()
     box = np.full(6, 100.0)
     assert bench._score(kept, np.zeros((6, 2)), 50.0, box)["frames"] == 3
-
