@@ -23,6 +23,13 @@ torso height, with the frames it rests on:
   at any rotation, by how much, and both elbows' distance from OpenPose's (% of the torso height) on those frames
   and on the others. It tells an elbow the fit could have put on its keypoint from one that the arm's length and
   the shoulder's position and depth keep off it.
+- `upper_arm`: where an elbow error comes from. `detectors`, per side: MediaPipe's shoulder and elbow minus
+  OpenPose's (median dx, dy px; median distance, % of the torso height), which says whether the two families put
+  the joint at the same place; `length_torso_percent`: the median 2D upper arm (shoulder -> elbow) of OpenPose, of
+  MediaPipe and of the avatar per stage; `elbow_error`, per stage and side, against each detector: the avatar's
+  elbow minus the detector's, split along that detector's upper arm (median, % of the torso height; negative: short
+  of the elbow, towards the shoulder) and across it (median of the absolute value). An error along the arm with
+  the lengths apart is the arm's length; with the lengths equal and the shoulders apart, the shoulder's.
 OpenPose points count where their confidence reaches OpenPose's own default render thresholds
 (`OPENPOSE_BODY_THRESHOLD` 0.05, `OPENPOSE_HAND_THRESHOLD` 0.2), the detector's documented defaults.
 
@@ -117,6 +124,57 @@ def _score(pred: np.ndarray, ref: np.ndarray, torso_px: float, box_px: np.ndarra
             "box_percent": round(float(100.0 * np.nanmean(d[ok] / box_px[ok])), 3), "frames": int(ok.sum())}
 
 
+def along_and_across(pred_elbow: np.ndarray, ref_shoulder: np.ndarray, ref_elbow: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """The elbow error pred - ref split along the reference upper arm and across it: (along (T,), across (T,)) px.
+
+    pred_elbow, ref_shoulder, ref_elbow: (T, 2) px. along: the error's component on the unit shoulder -> elbow
+    direction (negative: the predicted elbow falls short, towards the shoulder); across: the signed component
+    perpendicular to it (positive: clockwise from the bone as the image is seen, y down). NaN where a point is not
+    finite or the reference bone has no length."""
+    bone = ref_elbow - ref_shoulder
+    length = np.linalg.norm(bone, axis=-1, keepdims=True)
+    unit = np.where(length > 0, bone / np.where(length > 0, length, 1.0), np.nan)
+    error = pred_elbow - ref_elbow
+    return (error * unit).sum(-1), unit[:, 0] * error[:, 1] - unit[:, 1] * error[:, 0]
+
+
+def _median(values: np.ndarray, scale: float = 1.0) -> float | None:
+    ok = np.isfinite(values)
+    return round(float(np.median(values[ok]) * scale), 3) if ok.any() else None
+
+
+def upper_arm_figures(detected: dict[str, dict[str, np.ndarray]], avatar: dict[str, dict[str, np.ndarray]],
+                      torso_px: float) -> dict[str, Any]:
+    """The `upper_arm` figures of the module docstring.
+
+    detected: {"mediapipe" | "openpose": {side: (T, 2, 2) px shoulder, elbow (NaN where unseen)}}; avatar: {stage:
+    {side: (T, 2, 2) px}} the same joints projected; torso_px: the clip's torso height (the unit of the %)."""
+    pct = 100.0 / torso_px
+    mp, op = detected["mediapipe"], detected["openpose"]
+    out: dict[str, Any] = {"detectors": {}, "length_torso_percent": {}, "elbow_error": {}}
+    for side in op:
+        out["detectors"][side] = {}
+        for j, joint in enumerate(("shoulder", "elbow")):
+            d = mp[side][:, j] - op[side][:, j]
+            out["detectors"][side][joint] = {"mediapipe_minus_openpose_px": [_median(d[:, 0]), _median(d[:, 1])],
+                                             "distance_torso_percent": _median(np.linalg.norm(d, axis=-1), pct)}
+        lengths = {name: tracks[side] for name, tracks in detected.items()}
+        lengths.update({stage: tracks[side] for stage, tracks in avatar.items()})
+        out["length_torso_percent"][side] = {name: _median(np.linalg.norm(pts[:, 1] - pts[:, 0], axis=-1), pct)
+                                             for name, pts in lengths.items()}
+    for stage, tracks in avatar.items():
+        out["elbow_error"][stage] = {}
+        for side, pts in tracks.items():
+            out["elbow_error"][stage][side] = {}
+            for name, ref in detected.items():
+                along, across = along_and_across(pts[:, 1], ref[side][:, 0], ref[side][:, 1])
+                out["elbow_error"][stage][side][f"against_{name}"] = {
+                    "along_torso_percent": _median(along, pct),
+                    "abs_across_torso_percent": _median(np.abs(across), pct), "frames": int(np.isfinite(along).sum())}
+    return out
+
+
 def _on_frames(points: np.ndarray, frames: np.ndarray) -> np.ndarray:
     """points ((T, 2) or (T, J, 2) px) with the frames outside `frames` ((T,) bool) set to NaN."""
     shape = (len(frames),) + (1,) * (points.ndim - 1)
@@ -160,10 +218,14 @@ def score_clip(tables: dict[str, Any], openpose: dict[str, np.ndarray], body_mod
         mp_frames[side]["wrist"] = found
         mp_frames[side]["hand"] = found
     out["elbow_reach"] = {}
+    arm_tracks = {"mediapipe": {side: kp[:, list(ia.ARM_LANDMARKS[side][:2])] for side in ia.SIDES},
+                  "openpose": {side: openpose["body"][:, list(OPENPOSE_ARM[side][:2]), :2] for side in ia.SIDES}}
+    avatar_tracks: dict[str, dict[str, np.ndarray]] = {}
     for stage in stages:
         table = tables[TABLE_OF[stage]]
         joints = ia.table_joints(table, body_model)
         uv = ia.project_points(joints, table, camera)
+        avatar_tracks[stage] = {side: uv[:, list(ia.ARM_JOINTS[side][:2])] for side in ia.SIDES}
         deficit, upper_arm = ia.elbow_reach_deficit_m(table, keypoints, joints, camera)
         out["elbow_reach"][stage] = {}
         for k, side in enumerate(ia.SIDES):
@@ -185,6 +247,7 @@ def score_clip(tables: dict[str, Any], openpose: dict[str, np.ndarray], body_mod
             out["avatar_on_mediapipe_frames"][stage][side] = {
                 name: _score(_on_frames(points[name], mp_frames[side][name]), refs[name], torso["px"], box_px)
                 for name in points}
+    out["upper_arm"] = upper_arm_figures(arm_tracks, avatar_tracks, torso["px"])
     return out
 
 

@@ -61,3 +61,45 @@ def test_avatar_is_scored_on_mediapipe_frames_only_where_asked():
     assert np.isnan(kept[~frames]).all() and np.isnan(kept_hand[~frames]).all()
     box = np.full(6, 100.0)
     assert bench._score(kept, np.zeros((6, 2)), 50.0, box)["frames"] == 3
+
+
+def test_elbow_error_splits_along_and_across_the_reference_upper_arm():
+    bench = load_benchmark("openpose_reference")
+    rng = np.random.default_rng(5)
+    shoulder, elbow = rng.uniform(0, 500, (50, 2)), rng.uniform(0, 500, (50, 2))
+    pred = elbow + rng.normal(0, 20, (50, 2))
+    along, across = bench.along_and_across(pred, shoulder, elbow)
+    np.testing.assert_allclose(along ** 2 + across ** 2, np.sum((pred - elbow) ** 2, -1))
+    unit = (elbow - shoulder) / np.linalg.norm(elbow - shoulder, axis=-1, keepdims=True)
+    short = elbow - 7.0 * unit                                     # 7 px short of the elbow, on the bone
+    along, across = bench.along_and_across(short, shoulder, elbow)
+    np.testing.assert_allclose(along, -7.0)
+    np.testing.assert_allclose(across, 0.0, atol=1e-9)
+    # a bone pointing right in the image, the elbow seen 2 px lower (y down): clockwise on screen, across > 0
+    along, across = bench.along_and_across(np.array([[10.0, 2.0]]), np.zeros((1, 2)), np.array([[10.0, 0.0]]))
+    np.testing.assert_allclose((along[0], across[0]), (0.0, 2.0))
+    shoulder[3] = np.nan
+    elbow[4] = shoulder[4]                                         # a bone of no length
+    along, _ = bench.along_and_across(pred, shoulder, elbow)
+    assert np.isnan(along[[3, 4]]).all() and np.isfinite(np.delete(along, [3, 4])).all()
+
+
+def test_upper_arm_figures_tell_a_shoulder_offset_from_a_short_arm():
+    """The detectors agree on the elbow and MediaPipe's shoulder sits 10 px higher: its upper arm is 10 px longer.
+    An avatar on MediaPipe's shoulder with OpenPose's arm length falls 10 px short of both elbows, along the arm."""
+    bench = load_benchmark("openpose_reference")
+    t = 8
+    op_arm = np.tile(np.array([[100.0, 100.0], [100.0, 300.0]]), (t, 1, 1))       # shoulder, elbow; bone down
+    mp_arm = op_arm.copy()
+    mp_arm[:, 0, 1] -= 10.0
+    avatar = mp_arm.copy()
+    avatar[:, 1, 1] -= 10.0                                                          # 200 px long, like OpenPose's
+    detected = {"mediapipe": {"left": mp_arm}, "openpose": {"left": op_arm}}
+    out = bench.upper_arm_figures(detected, {"smooth": {"left": avatar}}, torso_px=200.0)
+    assert out["detectors"]["left"]["shoulder"]["mediapipe_minus_openpose_px"] == [0.0, -10.0]
+    assert out["detectors"]["left"]["elbow"]["distance_torso_percent"] == 0.0
+    assert out["length_torso_percent"]["left"] == {"mediapipe": 105.0, "openpose": 100.0, "smooth": 100.0}
+    for against in ("against_mediapipe", "against_openpose"):
+        figures = out["elbow_error"]["smooth"]["left"][against]
+        assert figures["along_torso_percent"] == -5.0 and figures["abs_across_torso_percent"] == 0.0
+        assert figures["frames"] == t
