@@ -14,7 +14,6 @@ from tamaththul3d.kinematics.rotations import (
 )
 from tamaththul3d.operators.fit import temporal as tp
 from tamaththul3d.operators.fit import noise as fn
-from tamaththul3d.operators import smooth as sm
 from tamaththul3d.operators.fit import finger_pass as sf
 from tamaththul3d.operators.fit.camera import pixel_jacobian, project
 
