@@ -509,7 +509,6 @@ def perturb_shoulders(table: pa.Table, deg: float, seed: int) -> pa.Table:
     for j in (L_SHOULDER, R_SHOULDER):
         r = rotvec_to_rotmat(torch.from_numpy(bp[:, j - 1]))
         noise = rotvec_to_rotmat(torch.from_numpy(rng.normal(0, math.radians(deg), (len(bp), 3))))
-        from tamaththul3d.kinematics.rotations import rotmat_to_rotvec
         bp[:, j - 1] = rotmat_to_rotvec(r @ noise).numpy()
     i = table.schema.get_field_index("body_pose")
     return table.set_column(i, table.schema.field(i), schemas.numpy_to_column(bp, table.schema.field(i)))

@@ -408,7 +408,6 @@ def normal_equations(problem: ArmPassProblem, theta_sh: torch.Tensor, theta_el: 
     points = torch.cat((chain["elbow"][:, :, None], chain["wrist"][:, :, None], chain["hand"]), dim=2)
     uv = _project(problem, points)                                                  # (N, 2, 2 + K, 2)
     target = torch.cat((problem.elbow_uv[:, :, None], problem.wrist_uv[:, :, None], problem.hand_uv), dim=2)
-    k_hand = problem.hand_off.shape[2]
     w = torch.cat((problem.pose_w[..., 1:], problem.hand_w), dim=2)
     rows = (pixel_jacobian(points, problem.cam[:, None], problem.focal[:, None], problem.camera) @ jac
             ).reshape(n, 2, -1, q)                                                  # (N, 2, 2 (2 + K), q)

@@ -46,7 +46,6 @@ rotation the fits keep; the head's and torso's from the root; the other hand's f
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Any
 
 import numpy as np
 import pyarrow as pa
