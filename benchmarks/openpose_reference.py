@@ -22,7 +22,14 @@ torso height, with the frames it rests on:
   frames the avatar's upper arm, hanging from its shoulder joint, cannot reach the viewing ray of MediaPipe's elbow
   at any rotation, by how much, and both elbows' distance from OpenPose's (% of the torso height) on those frames
   and on the others. It tells an elbow the fit could have put on its keypoint from one that the arm's length and
-  the shoulder's position and depth keep off it.
+  the shoulder's position and depth keep off it. The `circle_best_*` figures take the elbows that keep the
+  avatar's upper arm and forearm lengths with its shoulder and wrist where they are (`best_elbow_on_circle_px`,
+  the arm's swivel) and give the nearest of them to OpenPose's elbow (`circle_best_torso_percent`), the same with
+  the shoulder joint moved onto OpenPose's shoulder's viewing ray at its own depth
+  (`..._from_openpose_shoulder_...`), and to MediaPipe's, the fit's own evidence (`..._to_mediapipe_...`, beside
+  `avatar_elbow_to_mediapipe_torso_percent`). An avatar elbow at its circle's best is held by where the shoulder
+  and the wrist are and by the bones' lengths, not by the fit's optimiser or its priors; the moved shoulder says
+  how much of the rest the other family's shoulder would take.
 - `upper_arm`: where an elbow error comes from. `detectors`, per side: MediaPipe's shoulder and elbow minus
   OpenPose's (median dx, dy px; median distance, % of the torso height), which says whether the two families put
   the joint at the same place; `length_torso_percent`: the median 2D upper arm (shoulder -> elbow) of OpenPose, of
@@ -188,6 +195,7 @@ def score_clip(tables: dict[str, Any], openpose: dict[str, np.ndarray], body_mod
 
     from tamaththul3d import schemas
     from tamaththul3d.operators import image_agreement as ia
+    from tamaththul3d.operators.fit.camera import backproject, table_camera
 
     keypoints, hands, detections = ia.stage_inputs(tables)
     n = keypoints.num_rows
@@ -195,8 +203,7 @@ def score_clip(tables: dict[str, Any], openpose: dict[str, np.ndarray], body_mod
         raise SystemExit(f"the OpenPose folder has {len(openpose['body'])} frames, the video {n}; they must be "
                          "the same frames")
     torso = torso_height_px(openpose, body_model)
-    box = schemas.column_to_numpy(detections, "person_box", np.float64)
-    box_px = np.where(box[:, 3] > box[:, 1], box[:, 3] - box[:, 1], np.nan)
+    box_px = ia.signer_box_height_px(detections)
     kp = ia.judged_keypoints(keypoints)
     mano = list(ia.MANO_FROM_MEDIAPIPE)
     out: dict[str, Any] = {"frames": n, "torso_height": torso, "avatar": {}, "mediapipe": {},
@@ -228,11 +235,24 @@ def score_clip(tables: dict[str, Any], openpose: dict[str, np.ndarray], body_mod
         avatar_tracks[stage] = {side: uv[:, list(ia.ARM_JOINTS[side][:2])] for side in ia.SIDES}
         deficit, upper_arm = ia.elbow_reach_deficit_m(table, keypoints, joints, camera)
         out["elbow_reach"][stage] = {}
+        weak, focal, principal = table_camera(table)
         for k, side in enumerate(ia.SIDES):
-            ref_elbow = openpose["body"][:, OPENPOSE_ARM[side][1], :2]
+            ref_shoulder, ref_elbow = (openpose["body"][:, j, :2] for j in OPENPOSE_ARM[side][:2])
+            mp_elbow = kp[:, ia.ARM_LANDMARKS[side][1]]
+            shoulder, elbow, wrist = (joints[:, j] for j in ia.ARM_JOINTS[side])
+            forearm = np.linalg.norm(wrist - elbow, axis=-1)
+            moved = backproject(ref_shoulder, shoulder[:, 2], weak, focal, principal, camera)
+
+            def on_circle(anchor: np.ndarray, target: np.ndarray) -> np.ndarray:
+                return ia.best_elbow_on_circle_px(anchor, upper_arm[:, k], wrist, forearm, target, table, camera)
+
             errors = {"avatar_elbow_torso_percent": np.linalg.norm(uv[:, ia.ARM_JOINTS[side][1]] - ref_elbow, axis=-1),
-                      "mediapipe_elbow_torso_percent": np.linalg.norm(kp[:, ia.ARM_LANDMARKS[side][1]] - ref_elbow,
-                                                                      axis=-1)}
+                      "mediapipe_elbow_torso_percent": np.linalg.norm(mp_elbow - ref_elbow, axis=-1),
+                      "circle_best_torso_percent": on_circle(shoulder, ref_elbow),
+                      "circle_best_from_openpose_shoulder_torso_percent": on_circle(moved, ref_elbow),
+                      "avatar_elbow_to_mediapipe_torso_percent": np.linalg.norm(uv[:, ia.ARM_JOINTS[side][1]]
+                                                                                - mp_elbow, axis=-1),
+                      "circle_best_to_mediapipe_torso_percent": on_circle(shoulder, mp_elbow)}
             out["elbow_reach"][stage][side] = ia.reach_summary(deficit[:, k], upper_arm[:, k], errors,
                                                                100.0 / torso["px"])
         out["avatar"][stage], out["avatar_on_mediapipe_frames"][stage] = {}, {}

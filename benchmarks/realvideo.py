@@ -42,6 +42,9 @@ prints (operators/image_agreement.py):
   the avatar's upper arm, from its shoulder joint, cannot reach the viewing ray of MediaPipe's elbow at any
   rotation (`short_frames`), by how much, and the elbow's error (% of the box) on those frames and on the others:
   an elbow the arm's length or the shoulder's position keeps off its keypoint, told from one the fit left there;
+  `circle_best_box_percent`: the least elbow error the avatar's two bone lengths allow with its shoulder and wrist
+  where they are (`image_agreement.elbow_circle_best_px`): where it equals the elbow's own, the fit's elbow is the
+  best those three allow;
 - detection_noise_px: per clip, side and joint group the white-noise estimate of the detections, px per coordinate
   (`image_agreement.detection_noise_px`), which the smoothing bound below uses.
 `floors` checks issue 9's: hand <= 0.15 hand sizes on every clip and side, every arm joint <= 2.5 % of the box
@@ -113,6 +116,7 @@ def clip_figures(tables: dict[str, Any], body_model: Any, camera: str = "weak_pe
                            "pose_wrist_offset_in_hand_frame_hand_sizes": detector_wrist_offset(keypoints, hands),
                            "hand_landmark_noise_hand_sizes": hand_landmark_noise(hands),
                            "detection_noise_px": ia.detection_noise_px(keypoints, hands)}
+    box_px = ia.signer_box_height_px(detections)
     for stage in STAGES:
         table = tables[TABLE_OF[stage]]
         joints = ia.table_joints(table, body_model)
@@ -125,9 +129,11 @@ def clip_figures(tables: dict[str, Any], body_model: Any, camera: str = "weak_pe
         with_off_image = ia.summarise(ia.image_agreement(table, keypoints, hands, detections, body_model,
                                                          joints=joints, camera=camera, in_image_only=False))
         deficit, upper_arm = ia.elbow_reach_deficit_m(table, keypoints, joints, camera)
+        circle_best = ia.elbow_circle_best_px(table, keypoints, joints, camera) / box_px[:, None]
         for k, side in enumerate(ia.SIDES):
             figures[side]["elbow_reach"] = ia.reach_summary(
-                deficit[:, k], upper_arm[:, k], {"elbow_box_percent": agreement.arm_share[:, k, 1]}, 100.0)
+                deficit[:, k], upper_arm[:, k], {"elbow_box_percent": agreement.arm_share[:, k, 1],
+                                                 "circle_best_box_percent": circle_best[:, k]}, 100.0)
             figures[side]["arm_including_off_image"] = with_off_image[side]["arm_pose"]
             figures[side]["arm_worst_box_percent_including_off_image"] = \
                 with_off_image[side]["arm_pose_worst_box_percent"]

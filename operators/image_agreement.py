@@ -63,6 +63,8 @@ SMOOTH_RATIO = 1.1
 SMOOTH_SLACK_PX = 1.0
 #: Joint groups of the smoothing bound, each the arm joint index into ARM_NAMES, or "hand" (the 16 hand joints).
 BOUND_GROUPS = ("shoulder", "elbow", "wrist", "hand")
+#: Swivel angles `best_elbow_on_circle_px` tries at each of its two steps (coarse, then around the best).
+ELBOW_CIRCLE_SAMPLES = 360
 
 _PARAMS = ("global_orient", "body_pose", "jaw_pose", "left_hand_pose", "right_hand_pose", "betas", "expression",
            "transl")
@@ -156,6 +158,81 @@ def elbow_reach_deficit_m(table: pa.Table, keypoints: pa.Table, joints: np.ndarr
     return deficit, upper_arm
 
 
+def elbow_circle_best_px(table: pa.Table, keypoints: pa.Table, joints: np.ndarray, camera: str = "weak_perspective",
+                         min_conf: float = MIN_KEYPOINT_CONF, in_image_only: bool = True) -> np.ndarray:
+    """(N, 2) px, (left, right): `best_elbow_on_circle_px` of each arm of the table to the pose keypoints' elbow,
+    judged as `image_agreement` judges it (NaN elsewhere): the least elbow error the avatar's bone lengths allow with
+    its shoulder and wrist where they are. joints: (N, 55, 3) m, the table's `table_joints`; keypoints: the pose
+    table of the same frames."""
+    kp = judged_keypoints(keypoints, min_conf, in_image_only)
+    best = np.full((len(kp), 2), np.nan)
+    for k, side in enumerate(SIDES):
+        shoulder, elbow, wrist = (joints[:, j] for j in ARM_JOINTS[side])
+        best[:, k] = best_elbow_on_circle_px(shoulder, np.linalg.norm(elbow - shoulder, axis=-1), wrist,
+                                             np.linalg.norm(wrist - elbow, axis=-1), kp[:, ARM_LANDMARKS[side][1]],
+                                             table, camera)
+    return best
+
+
+def elbow_circle_m(shoulder_m: np.ndarray, upper_arm_m: np.ndarray, wrist_m: np.ndarray, forearm_m: np.ndarray,
+                   swivel_rad: np.ndarray) -> np.ndarray:
+    """(N, A, 3) m: elbows that keep both bones' lengths with the shoulder and the wrist where they are.
+
+    They form a circle about the shoulder -> wrist axis (the swivel of a two-bone chain); swivel_rad (A,) or (N, A)
+    picks points of it by angle about the axis, from a direction across it that depends only on the axis (so only
+    differences of angle mean something). Where the wrist is beyond the arm's reach, or nearer the shoulder than
+    the bones allow, no elbow keeps both lengths; the circle then shrinks to one point that keeps the upper arm's:
+    on the axis, towards the wrist (out of reach) or the side the forearm's sphere lies nearer (too near). NaN
+    where the shoulder and the wrist coincide.
+
+    shoulder_m, wrist_m: (N, 3) m, camera frame (transl applied); upper_arm_m, forearm_m: (N,) m, the bone lengths."""
+    shoulder, wrist = np.asarray(shoulder_m, np.float64), np.asarray(wrist_m, np.float64)
+    upper, fore = np.asarray(upper_arm_m, np.float64), np.asarray(forearm_m, np.float64)
+    axis = wrist - shoulder
+    span = np.linalg.norm(axis, axis=-1)
+    span = np.where(span > 0.0, span, np.nan)
+    axis = axis / span[:, None]
+    # The circle's centre along the axis; beyond +-upper where the spheres about the two joints do not meet.
+    along = np.clip((upper ** 2 - fore ** 2 + span ** 2) / (2.0 * span), -upper, upper)
+    radius = np.sqrt(np.clip(upper ** 2 - along ** 2, 0.0, None))
+    # Two unit vectors across the axis: its cross with whichever camera axis is least parallel to it, and a third.
+    helper = np.eye(3)[np.argmin(np.abs(np.nan_to_num(axis)), axis=-1)]
+    across_1 = np.cross(axis, helper)
+    across_1 /= np.linalg.norm(across_1, axis=-1, keepdims=True)
+    across_2 = np.cross(axis, across_1)
+    angle = np.broadcast_to(np.asarray(swivel_rad, np.float64), (len(shoulder), np.shape(swivel_rad)[-1]))
+    offset = np.cos(angle)[..., None] * across_1[:, None] + np.sin(angle)[..., None] * across_2[:, None]
+    return (shoulder + along[:, None] * axis)[:, None] + radius[:, None, None] * offset
+
+
+def best_elbow_on_circle_px(shoulder_m: np.ndarray, upper_arm_m: np.ndarray, wrist_m: np.ndarray,
+                            forearm_m: np.ndarray, targets_px: np.ndarray, table: pa.Table,
+                            camera: str = "weak_perspective") -> np.ndarray:
+    """(N,) px: how close to a 2D elbow detection any elbow of `elbow_circle_m` comes in the image: the least elbow
+    error an arm of these bone lengths can have with its shoulder and wrist where they are. Where it equals the
+    avatar's own elbow error, the fit's elbow is already the best these three allow, and only another shoulder,
+    wrist or bone length can bring it nearer. NaN where the target is not finite.
+
+    targets_px: (N, 2) px; table: the rows' cameras (`table_camera`); camera: the run's model; other arguments as
+    `elbow_circle_m`. The swivel is searched on ELBOW_CIRCLE_SAMPLES equal angles, then on as many again within one
+    step each side of the best (the angle found to within 2 pi / ELBOW_CIRCLE_SAMPLES^2 rad)."""
+    weak, focal, principal = (torch.from_numpy(a) for a in table_camera(table))
+    targets = np.asarray(targets_px, np.float64)
+
+    def distances(angles: np.ndarray) -> np.ndarray:
+        circle = elbow_circle_m(shoulder_m, upper_arm_m, wrist_m, forearm_m, angles)
+        uv = project(torch.from_numpy(circle), weak, focal, principal, camera).numpy()
+        d = np.linalg.norm(uv - targets[:, None], axis=-1)
+        return np.where(np.isfinite(d), d, np.inf)
+
+    step = 2.0 * math.pi / ELBOW_CIRCLE_SAMPLES
+    coarse = np.arange(ELBOW_CIRCLE_SAMPLES) * step
+    best_angle = coarse[np.argmin(distances(coarse), axis=-1)]
+    fine = best_angle[:, None] + np.linspace(-step, step, ELBOW_CIRCLE_SAMPLES + 1)
+    least = distances(fine).min(axis=-1)
+    return np.where(np.isfinite(targets).all(-1) & np.isfinite(least), least, np.nan)
+
+
 def reach_summary(deficit_m: np.ndarray, upper_arm_m: np.ndarray, errors: Mapping[str, np.ndarray],
                   scale: float = 1.0) -> dict[str, Any]:
     """One side's reach figures: the frames with a finite deficit, those out of reach (deficit > 0), the deficits
@@ -219,6 +296,14 @@ class Agreement:
     wrist_on_hand: np.ndarray
 
 
+def signer_box_height_px(detections: pa.Table) -> np.ndarray:
+    """(N,) px: the height of each frame's signer box (detections `person_box`), the unit of the arm figures' share;
+    NaN where the frame has no box."""
+    box = schemas.column_to_numpy(detections, "person_box", np.float64)
+    height = box[:, 3] - box[:, 1]
+    return np.where(np.isfinite(height) & (height > 0), height, np.nan)
+
+
 def image_agreement(table: pa.Table, keypoints: pa.Table, hands: pa.Table, detections: pa.Table, body_model: Any,
                     min_conf: float = MIN_KEYPOINT_CONF, joints: np.ndarray | None = None,
                     camera: str = "weak_perspective", in_image_only: bool = True) -> Agreement:
@@ -233,9 +318,7 @@ def image_agreement(table: pa.Table, keypoints: pa.Table, hands: pa.Table, detec
         joints = table_joints(table, body_model)
     uv = project_points(joints, table, camera)                                            # (N, 55, 2)
     kp = judged_keypoints(keypoints, min_conf, in_image_only)
-    box = schemas.column_to_numpy(detections, "person_box", np.float64)
-    height = box[:, 3] - box[:, 1]
-    height = np.where(np.isfinite(height) & (height > 0), height, np.nan)
+    height = signer_box_height_px(detections)
     width, image_height = keypoints.column("image_width").to_numpy(), keypoints.column("image_height").to_numpy()
     arm_pose_px = np.full((n, 2, 3), np.nan)
     for k, side in enumerate(SIDES):

@@ -90,6 +90,21 @@ def pixel_jacobian(points: torch.Tensor, cam: torch.Tensor, focal: torch.Tensor 
                         torch.stack([zero, fy, -fy * points[..., 1] / z * in_front], -1)], -2)
 
 
+def backproject(pixels: np.ndarray, depth_m: np.ndarray, weak: np.ndarray, focal: np.ndarray, principal: np.ndarray,
+                model: CameraModel) -> np.ndarray:
+    """(..., 3) m: the camera-frame points at depth `depth_m` (...,) that `project` draws at `pixels` (..., 2) px,
+    the inverse of `project` along each pixel's viewing ray. weak: (..., 3) (s px/m, tx, ty); focal, principal:
+    (..., 2) px (`perspective` only, which needs depth_m > 0)."""
+    pixels, depth_m = np.asarray(pixels, np.float64), np.asarray(depth_m, np.float64)
+    if model == "weak_perspective":
+        xy = (pixels - weak[..., 1:]) / weak[..., :1]
+    elif model == "perspective":
+        xy = (pixels - principal) / focal * depth_m[..., None]
+    else:
+        raise ValueError(f"unknown camera model {model!r}; choose one of {CAMERA_MODELS}")
+    return np.concatenate((xy, depth_m[..., None]), axis=-1)
+
+
 def table_camera(table: pa.Table) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(weak (N, 3), focal (N, 2), principal (N, 2)) float64 of a table; a null perspective camera becomes the
     weak camera's equivalent at the pelvis depth (f = s z, principal = (tx, ty))."""

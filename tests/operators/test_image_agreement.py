@@ -96,6 +96,27 @@ def test_metric_measures_known_offsets(body_model, offset):
     assert q["left_arm_image_error_box_share"] == pytest.approx(offset / box_h, abs=1e-5)
 
 
+def test_elbow_circle_best_is_zero_on_the_own_elbow_and_never_above_the_elbow_error(body_model):
+    """The avatar's own projected elbows as keypoints: the circle's best is 0; keypoints moved 6 px: the best is at
+    most the elbow's own error, and NaN where the elbow keypoint is not seen."""
+    aligned, hands, truth = _truth_table(body_model, n=8)
+    n = aligned.num_rows
+    joints = ia.table_joints(aligned, body_model)
+    keypoints = make_keypoints(truth)
+    best = ia.elbow_circle_best_px(aligned, keypoints, joints)
+    np.testing.assert_allclose(best, 0.0, atol=1e-2)
+    kp = schemas.column_to_numpy(keypoints, "keypoints_2d", np.float64)
+    kp[:, list(ix.SUPERVISED_MEDIAPIPE)] += np.array([6.0, -2.0])
+    conf = schemas.column_to_numpy(keypoints, "keypoints_conf", np.float64)
+    conf[0, ia.ARM_LANDMARKS["left"][1]] = 0.0
+    keypoints = set_column(set_column(keypoints, "keypoints_2d", kp.reshape(n, 66).astype(np.float32)),
+                           "keypoints_conf", conf.astype(np.float32))
+    moved = ia.elbow_circle_best_px(aligned, keypoints, joints)
+    own = ia.image_agreement(aligned, keypoints, hands, make_detections(n), body_model).arm_px[:, :, 1]
+    assert np.isnan(moved[0, 0]) and np.isnan(own[0, 0])
+    assert np.all(moved[1:] <= own[1:] + 1e-6) and np.all(moved[1:] < own[1:])
+
+
 def test_metric_ignores_unseen_keypoints_and_fallback_hands(body_model):
     aligned, hands, truth = _truth_table(body_model, n=6)
     keypoints = make_keypoints(truth, conf=0.3)                          # below the 0.5 threshold
@@ -254,6 +275,83 @@ def test_reach_summary_splits_the_frames_out_of_reach():
     assert out["detector"] == {"short": 1.0, "reachable": 1.5}
     none = ia.reach_summary(np.full(3, -1.0), np.ones(3), {"avatar": np.ones(3)})
     assert none["short_frames"] == 0 and none["deficit_mm_p50_p90"] is None and none["avatar"]["short"] is None
+
+
+def _random_arms(rng: np.random.Generator, n: int) -> tuple[np.ndarray, ...]:
+    """n arms in front of a camera: shoulder (n, 3) m, upper arm and forearm lengths (n,) m, elbow and wrist (n, 3)."""
+    shoulder = np.concatenate((rng.uniform(-0.3, 0.3, (n, 2)), rng.uniform(0.7, 2.5, (n, 1))), axis=1)
+    upper, fore = rng.uniform(0.2, 0.35, n), rng.uniform(0.18, 0.3, n)
+    d1, d2 = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    elbow = shoulder + upper[:, None] * d1 / np.linalg.norm(d1, axis=-1, keepdims=True)
+    wrist = elbow + fore[:, None] * d2 / np.linalg.norm(d2, axis=-1, keepdims=True)
+    return shoulder, upper, fore, elbow, wrist
+
+
+def test_elbow_circle_keeps_both_bone_lengths_and_holds_the_elbow():
+    """Every sample of the swivel circle is an upper arm from the shoulder and a forearm from the wrist; the arm's
+    own elbow lies on it (within the samples' spacing); a wrist out of reach shrinks it to one axis point."""
+    rng = np.random.default_rng(21)
+    shoulder, upper, fore, elbow, wrist = _random_arms(rng, 300)
+    samples = 720
+    circle = ia.elbow_circle_m(shoulder, upper, wrist, fore, np.linspace(0.0, 2 * math.pi, samples, endpoint=False))
+    assert circle.shape == (300, samples, 3)
+    np.testing.assert_allclose(np.linalg.norm(circle - shoulder[:, None], axis=-1),
+                               np.broadcast_to(upper[:, None], (300, samples)), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(circle - wrist[:, None], axis=-1),
+                               np.broadcast_to(fore[:, None], (300, samples)), atol=1e-9)
+    nearest = np.linalg.norm(circle - elbow[:, None], axis=-1).min(axis=1)
+    assert np.all(nearest <= upper * math.pi / samples + 1e-9)
+
+    far = shoulder + (upper + fore + 0.1)[:, None] * np.array([0.0, 1.0, 0.0])
+    collapsed = ia.elbow_circle_m(shoulder, upper, far, fore, np.linspace(0.0, 6.0, 7))
+    np.testing.assert_allclose(collapsed, np.broadcast_to(collapsed[:, :1], collapsed.shape), atol=1e-12)
+    np.testing.assert_allclose(collapsed[:, 0], shoulder + upper[:, None] * np.array([0.0, 1.0, 0.0]), atol=1e-12)
+    assert np.isnan(ia.elbow_circle_m(shoulder[:1], upper[:1], shoulder[:1], fore[:1], [0.0])).all()
+
+
+@pytest.mark.parametrize("camera", ["perspective", "weak_perspective"])
+def test_best_elbow_on_circle_matches_a_per_frame_search(camera, camera_table):
+    """The least image distance of a swivelled elbow from a target, against a per-frame scipy search over the swivel
+    angle (the elbow rotated about the shoulder -> wrist axis); 0 for the arm's own projected elbow; never more than
+    the arm's own elbow's distance; NaN for a missing target."""
+    from scipy.optimize import minimize_scalar
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(22)
+    n = 40
+    shoulder, upper, fore, elbow, wrist = _random_arms(rng, n)
+    focal = np.repeat(rng.uniform(400.0, 1500.0, (n, 1)), 2, axis=1)
+    principal = rng.uniform(200.0, 800.0, (n, 2))
+    weak = np.concatenate((rng.uniform(300.0, 900.0, (n, 1)), principal), axis=1)
+    table = camera_table(weak, focal, principal, np.ones(n))
+    weak_t, focal_t, principal_t = (a.astype(np.float64) for a in ia.table_camera(table))
+
+    def to_px(points, frames=slice(None)):
+        if camera == "perspective":
+            return focal_t[frames] * points[:, :2] / points[:, 2:] + principal_t[frames]
+        return weak_t[frames, :1] * points[:, :2] + weak_t[frames, 1:]
+
+    own = to_px(elbow)
+    assert np.all(ia.best_elbow_on_circle_px(shoulder, upper, wrist, fore, own, table, camera) < 0.05)
+
+    targets = own + rng.normal(0.0, 40.0, (n, 2))
+    best = ia.best_elbow_on_circle_px(shoulder, upper, wrist, fore, targets, table, camera)
+    assert np.all(best <= np.linalg.norm(own - targets, axis=-1) + 1e-9)
+    for t in range(n):
+        axis = (wrist[t] - shoulder[t]) / np.linalg.norm(wrist[t] - shoulder[t])
+
+        def distance(angle, t=t, axis=axis):
+            swivelled = shoulder[t] + Rotation.from_rotvec(angle * axis).apply(elbow[t] - shoulder[t])
+            return float(np.linalg.norm(to_px(swivelled[None], [t])[0] - targets[t]))
+
+        grid = np.linspace(-math.pi, math.pi, 73)
+        start = grid[np.argmin([distance(a) for a in grid])]
+        found = minimize_scalar(distance, bounds=(start - 0.1, start + 0.1), method="bounded",
+                                options={"xatol": 1e-8}).fun
+        assert found - 1e-6 <= best[t] <= found + 0.01, (t, best[t], found)
+
+    targets[::4] = np.nan
+    assert np.isnan(ia.best_elbow_on_circle_px(shoulder, upper, wrist, fore, targets, table, camera)[::4]).all()
 
 
 # ---- the hands' rotation from their 2D landmarks ------------------------------------------------------------------
