@@ -47,6 +47,9 @@ prints (operators/image_agreement.py):
   best those three allow;
 - detection_noise_px: per clip, side and joint group the white-noise estimate of the detections, px per coordinate
   (`image_agreement.detection_noise_px`), which the smoothing bound below uses.
+- export_shape_drift_mm: per clip, how far the animation exports (glTF, BVH, FBX, the npz's `betas` with its
+  `poses`), which bake one shape per video, put the wrists and the head from the final table's own joints (90th
+  percentile and max over frames, `workflow.release.rig.shape_drift_m`): 0 where the video has one shape.
 `floors` checks issue 9's: hand <= 0.15 hand sizes on every clip and side, every arm joint <= 2.5 % of the box
 (in-frame keypoints, and with the off-frame ones too), on the final (smooth) table; `smooth_vs_refine` (issue 10):
 every arm joint's and each hand's error after smoothing within 10 % of its value after refinement, and the
@@ -105,7 +108,10 @@ def clip_figures(tables: dict[str, Any], body_model: Any, camera: str = "weak_pe
     """The figures of one clip (module docstring); labelled: (side, first, last frame) of a labelled contact."""
     from tamaththul3d.operators import contact_metrics as cm
     from tamaththul3d.operators import image_agreement as ia
+    from tamaththul3d.kinematics.skeleton import HEAD, L_WRIST, R_WRIST
     from tamaththul3d.operators import metrics as m
+    from tamaththul3d.workflow.release.export import smplx_parameters
+    from tamaththul3d.workflow.release.rig import shape_drift_m
 
     keypoints, hands, detections = ia.stage_inputs(tables)
     vids = tables["body"].column("video_id").to_numpy(zero_copy_only=False)
@@ -156,6 +162,12 @@ def clip_figures(tables: dict[str, Any], body_model: Any, camera: str = "weak_pe
             twist = np.abs(np.stack([table.column(f"{s}_wrist_twist_rad").to_numpy() for s in ia.SIDES], 1))
             figures["broken_wrist_frames"] = int((twist > np.deg2rad(45.0)).any(1).sum())
         out["stages"][stage] = figures
+    # One video per clip: how far the animation exports' baked shape moves the wrists and the head from the
+    # release's own joints (0 with one shape per signer segment and no cut).
+    drift_mm = 1000.0 * shape_drift_m(body_model, smplx_parameters(tables[TABLE_OF[STAGES[-1]]], np.float64))
+    out["export_shape_drift_mm"] = {
+        name: [_r(float(np.percentile(drift_mm[:, joints_], 90))), _r(float(drift_mm[:, joints_].max()))]
+        for name, joints_ in (("wrists_p90_max", [L_WRIST, R_WRIST]), ("head_p90_max", [HEAD]))}
     return out
 
 

@@ -10,7 +10,12 @@ For every frame of a shard at once (no frame loop), in float64:
 3. where a hand is missing, not finite, or below `align.min_hand_score`, the body estimator's own hand pose and
    wrist are kept (`*_hand_source = body_fallback`).
 Each video is split at its cuts (a new shot or signer; `signer_segments`, the smoother's rule and [smooth]
-thresholds) into `signer_segment`s, and the face fit, like the depth operator after it, takes one shape per segment.
+thresholds) into `signer_segment`s, and every frame of a segment takes one body shape: the median of the body
+estimator's betas over the segment's valid frames (`[align] shape = "segment"`). One signer has one shape; a body
+estimator's per-frame betas move with its noise and, for the embedded one, firm up as a video streams in (its upper
+arm grows by 10 % over wlasl_30385), and the animation exports, which bake one shape per video, would put the
+hands centimetres from the release's joints on such frames (docs/decisions.md has the figures). `frame` keeps the
+estimator's per-frame betas; the face fit and the depth operator take one shape per segment either way.
 
 Two forearm methods (config `align.forearm`; both in `solve_forearm`, which writes out the steps):
 - both: Eq. 4 solves the elbow that gives the wrist the hand estimator's rotation R_target; from it the wrist's
@@ -87,11 +92,18 @@ class AlignConfig:
     unseen_legs: Literal["keep", "rest"] = opt(
         "keep", "legs of frames whose hips, knees and ankles were not all seen (lower_body_observed false): `keep` "
                 "the body estimator's (the embedded one already leaves unseen leg joints at rest) or `rest`")
+    shape: Literal["segment", "frame"] = opt(
+        "segment", "the body shape the avatar takes: `segment`, one per signer segment (the median of the body "
+                   "estimator's betas over the segment's valid frames: one signer has one shape, and the animation "
+                   "exports, which bake one shape per video, then reproduce the release's joints), or `frame`, the "
+                   "body estimator's own per frame")
 
 
 ForearmMethod = Literal["swing_twist", "paper"]
 FOREARM_METHODS: tuple[str, ...] = ("swing_twist", "paper")
 DEFAULT_FOREARM: ForearmMethod = "swing_twist"
+#: [align] shape: one body shape per signer segment, or the body estimator's per frame.
+SHAPE_MODES: tuple[str, ...] = ("segment", "frame")
 
 
 #: The body table's columns aligned carries as they are: keys, image size, the camera's intrinsics and the body
@@ -360,6 +372,7 @@ class AlignOperator(GeometryOperator):
         self.blend_s = float(HandConfig().fallback_blend_s if fallback_blend_s is None else fallback_blend_s)
         self.face = face if face is not None else FaceConfig()
         self.unseen_legs = config.unseen_legs
+        self.shape = config.shape
         self.cut_thresholds = default_cut_thresholds() if cut_thresholds is None else tuple(map(float, cut_thresholds))
 
     @classmethod
@@ -372,7 +385,7 @@ class AlignOperator(GeometryOperator):
         return {"operator": self.name, "forearm": self.method, "forearm_twist_limit_rad": self.twist_limit_rad,
                 "min_hand_score": self.min_hand_score, "max_gap_s": self.max_gap_s, "fallback_blend_s": self.blend_s,
                 "face": {"source": self.face.source, "enabled": self.face.enabled}, "unseen_legs": self.unseen_legs,
-                "cut_thresholds": list(self.cut_thresholds)}
+                "cut_thresholds": list(self.cut_thresholds), "shape": self.shape}
 
     def compute(self, inputs: dict[str, pa.Table]) -> dict[str, Any]:
         faces, keypoints, detections = inputs.get("faces"), inputs.get("keypoints"), inputs.get("detections")
@@ -383,7 +396,7 @@ class AlignOperator(GeometryOperator):
                             twist_limit_rad=self.twist_limit_rad, min_hand_score=self.min_hand_score,
                             max_gap_s=self.max_gap_s, blend_s=self.blend_s, faces=faces, face_config=self.face,
                             keypoints=keypoints, unseen_legs=self.unseen_legs, detections=detections,
-                            cut_thresholds=self.cut_thresholds)
+                            cut_thresholds=self.cut_thresholds, shape=self.shape)
 
 
 def default_cut_thresholds() -> tuple[float, float]:
@@ -438,7 +451,7 @@ def align_tables(body: pa.Table, hands: pa.Table, body_model: Any, *, method: Fo
                  max_gap_s: float = 0.3, blend_s: float = 0.1, align_forearm: bool = True,
                  faces: pa.Table | None = None, face_config: Any = None, keypoints: pa.Table | None = None,
                  unseen_legs: str = "keep", detections: pa.Table | None = None,
-                 cut_thresholds: tuple[float, float] | None = None) -> dict[str, Any]:
+                 cut_thresholds: tuple[float, float] | None = None, shape: str = "segment") -> dict[str, Any]:
     """The columns of the `aligned` table (the operator's work, callable without an operator).
 
     align_forearm=False only converts and substitutes the finger poses (the ablation's `coord_conversion` row):
@@ -447,7 +460,9 @@ def align_tables(body: pa.Table, hands: pa.Table, body_model: Any, *, method: Fo
     keypoints: the pose keypoints, for `lower_body_observed`; unseen_legs: "keep" the body estimator's legs where
     they were not observed, or "rest" (zero rotations). detections / cut_thresholds: the detect operator's table
     (None: cuts from the shape alone) and [smooth] (cut_threshold, betas_cut_threshold) (None: their defaults),
-    which split each video into signer segments (`signer_segments`; the face fit takes one shape per segment).
+    which split each video into signer segments (`signer_segments`). shape: [align] shape, "segment" (each
+    segment's frames take the median of the body estimator's betas over its valid frames) or "frame" (the
+    estimator's own per frame; the face fit still takes one shape per segment).
 
     Hand gaps (`hand_gap_plan`) are handled here because this is where the hand source is chosen per frame and
     where the hand is in one convention (mirrored back, mean-relative, wrist in the camera frame): a filled frame
@@ -470,10 +485,15 @@ def align_tables(body: pa.Table, hands: pa.Table, body_model: Any, *, method: Fo
         v[~finite_body] = 0.0
     # The face: jaw, expression, eyes from the face operator; head and neck made consistent with it.
     from .face import FaceConfig
-    from .face_align import align_face
+    from .face_align import align_face, per_segment_median
     _, focal, principal = table_camera(body)
     segments = signer_segments(body, detections, params["betas"], body_valid,
                                default_cut_thresholds() if cut_thresholds is None else cut_thresholds)
+    if shape == "segment":
+        params["betas"] = per_segment_median(params["betas"], body.column("video_id").to_numpy(zero_copy_only=False),
+                                             body_valid, segments)
+    elif shape != "frame":
+        raise ValueError(f"unknown align.shape {shape!r}; choose one of {SHAPE_MODES}")
     params, face_columns = align_face(params, body_valid, faces, body_model, face_config or FaceConfig(),
                                       camera=(focal, principal), segments=segments)
     hand = convert_hands(hands, body_model.hands_mean_left, body_model.hands_mean_right)

@@ -57,7 +57,8 @@ signer's still gets the signer's directions. Vectorised over frames; the only lo
    One shape per video: the backend keeps the per-frame lengths of the video seen so far and fits the median
    length of each bone, so the estimate only firms up as frames stream in (and the smooth stage's betas cut,
    1.5 in L2, is not triggered by batch-to-batch noise). Every rotation is then solved on that shape's rest
-   joints, and the camera is fitted on its posed joints.
+   joints, and the camera is fitted on its posed joints. align then gives each signer segment one shape, the
+   median of these (`[align] shape`).
 Not estimated: hand poses (zeros = the model's MEAN hand in the stored mean-relative convention; the hand operator
 supplies real ones), jaw, expression.
 

@@ -220,6 +220,33 @@ def test_non_finite_body_is_flagged_invalid_never_aligned(body_model):
     assert np.all(schemas.column_to_numpy(out, "body_pose")[2] == 0)
 
 
+def test_one_body_shape_per_signer_segment(body_model):
+    """Per-frame betas that jitter about one signer's shape, then a cut to another signer: every frame of a segment
+    takes the median over the segment's valid frames (the invalid ones, here most of the first segment, do not
+    count), so a file that bakes one shape per video reproduces each segment's joints; `frame` keeps the estimator's
+    betas; an unknown mode is refused."""
+    body, hands, _ = make_case(body_model, n=40, seed=5)
+    rng = np.random.default_rng(5)
+    signer_a, signer_b = np.zeros(10), np.zeros(10)
+    signer_b[0] = 3.0                                                     # a jump well beyond the cut threshold
+    betas = np.where(np.arange(40)[:, None] < 20, signer_a, signer_b) + rng.normal(0.0, 0.05, (40, 10))
+    betas[:12, 1] += 1.0                                                  # frames 0-11: invalid, another shape
+    valid = np.arange(40) >= 12
+    body = set_column(set_column(body, "betas", betas.astype(np.float32)), "body_valid", valid.tolist())
+    out = run_align(body_model, body, hands)
+    np.testing.assert_array_equal(out.column("signer_segment").to_numpy(), (np.arange(40) >= 20).astype(int))
+    got = schemas.column_to_numpy(out, "betas", np.float64)
+    stored = schemas.column_to_numpy(body, "betas", np.float64)
+    for rows, use in ((slice(0, 20), slice(12, 20)), (slice(20, 40), slice(20, 40))):
+        np.testing.assert_allclose(got[rows], np.broadcast_to(np.median(stored[use], axis=0), got[rows].shape),
+                                   atol=1e-7)
+    assert abs(got[0, 1]) < 0.1                                            # not pulled to the invalid frames' +1
+    per_frame = run_align(body_model, body, hands, shape="frame")
+    np.testing.assert_array_equal(schemas.column_to_numpy(per_frame, "betas"), schemas.column_to_numpy(body, "betas"))
+    with pytest.raises(ValueError, match="align.shape"):
+        al.align_tables(body, hands, body_model, shape="video")
+
+
 def test_bad_input_keys_conventions_empty_and_one_frame(body_model):
     body, hands, _ = make_case(body_model, n=5)
     with pytest.raises(al.TableKeyError, match="disagree at row 0"):

@@ -88,6 +88,22 @@ def video_shape(params: Mapping[str, np.ndarray]) -> np.ndarray:
     return np.median(np.asarray(params["betas"], np.float64), axis=0)
 
 
+def shape_drift_m(body_model: Any, params: Mapping[str, np.ndarray]) -> np.ndarray:
+    """(T, J) float64 metres: how far each joint of the rows, posed on their own per-frame `betas`, is from the same
+    pose on the video's shape (`video_shape`), the one the animation files bake. 0 where the frames share one shape
+    (`[align] shape = "segment"`, a video without cuts); the expression's small effect on the rest joints is left
+    out on both sides. params: `export.smplx_parameters` of one video's rows."""
+    import torch
+
+    p = {k: torch.as_tensor(np.asarray(v, np.float64)) for k, v in params.items()}
+    rotmats = body_model.full_pose_rotmats(p["global_orient"], p["body_pose"], p["jaw_pose"], p["left_hand_pose"],
+                                           p["right_hand_pose"], p.get("leye_pose"), p.get("reye_pose"))
+    shape = torch.from_numpy(video_shape(params)).expand_as(p["betas"])
+    _, own = body_model.joints_forward(rotmats, body_model.rest_joints(p["betas"]), p["transl"])
+    _, baked = body_model.joints_forward(rotmats, body_model.rest_joints(shape), p["transl"])
+    return torch.linalg.norm(own - baked, dim=-1).numpy()
+
+
 def video_rig(body_model: Any, video: pa.Table, params: Mapping[str, np.ndarray]) -> VideoRig:
     """The rig of one video's release rows. body_model: a `kinematics.body_model.BodyModel`; params:
     `export.smplx_parameters(video)` ((T, n) arrays, hand poses relative to hands_mean as stored)."""
