@@ -404,6 +404,19 @@ def default_cut_thresholds() -> tuple[float, float]:
     return float(CUT_THRESHOLD), float(BETAS_CUT_THRESHOLD)
 
 
+def signer_shapes(betas: np.ndarray, video_ids: np.ndarray, body_valid: np.ndarray, segments: np.ndarray,
+                  shape: str) -> np.ndarray:
+    """(N, B) the body shape each frame takes under [align] shape: "segment", the median of the body estimator's
+    betas (N, B) over the valid frames of the frame's signer segment (segments (N,) int within each video), or
+    "frame", the estimator's own."""
+    from .face_align import per_segment_median
+    if shape == "segment":
+        return per_segment_median(betas, video_ids, body_valid, segments)
+    if shape == "frame":
+        return betas
+    raise ValueError(f"unknown align.shape {shape!r}; choose one of {SHAPE_MODES}")
+
+
 def signer_segments(body: pa.Table, detections: pa.Table | None, betas: np.ndarray, body_valid: np.ndarray,
                     cut_thresholds: tuple[float, float]) -> np.ndarray:
     """(N,) int32: each frame's segment within its video (`fit.temporal.segment_ids`): the detections' signer box
@@ -460,9 +473,7 @@ def align_tables(body: pa.Table, hands: pa.Table, body_model: Any, *, method: Fo
     keypoints: the pose keypoints, for `lower_body_observed`; unseen_legs: "keep" the body estimator's legs where
     they were not observed, or "rest" (zero rotations). detections / cut_thresholds: the detect operator's table
     (None: cuts from the shape alone) and [smooth] (cut_threshold, betas_cut_threshold) (None: their defaults),
-    which split each video into signer segments (`signer_segments`). shape: [align] shape, "segment" (each
-    segment's frames take the median of the body estimator's betas over its valid frames) or "frame" (the
-    estimator's own per frame; the face fit still takes one shape per segment).
+    which split each video into signer segments (`signer_segments`); shape: [align] shape (`signer_shapes`).
 
     Hand gaps (`hand_gap_plan`) are handled here because this is where the hand source is chosen per frame and
     where the hand is in one convention (mirrored back, mean-relative, wrist in the camera frame): a filled frame
@@ -485,15 +496,12 @@ def align_tables(body: pa.Table, hands: pa.Table, body_model: Any, *, method: Fo
         v[~finite_body] = 0.0
     # The face: jaw, expression, eyes from the face operator; head and neck made consistent with it.
     from .face import FaceConfig
-    from .face_align import align_face, per_segment_median
+    from .face_align import align_face
     _, focal, principal = table_camera(body)
     segments = signer_segments(body, detections, params["betas"], body_valid,
                                default_cut_thresholds() if cut_thresholds is None else cut_thresholds)
-    if shape == "segment":
-        params["betas"] = per_segment_median(params["betas"], body.column("video_id").to_numpy(zero_copy_only=False),
-                                             body_valid, segments)
-    elif shape != "frame":
-        raise ValueError(f"unknown align.shape {shape!r}; choose one of {SHAPE_MODES}")
+    video_ids = body.column("video_id").to_numpy(zero_copy_only=False)
+    params["betas"] = signer_shapes(params["betas"], video_ids, body_valid, segments, shape)
     params, face_columns = align_face(params, body_valid, faces, body_model, face_config or FaceConfig(),
                                       camera=(focal, principal), segments=segments)
     hand = convert_hands(hands, body_model.hands_mean_left, body_model.hands_mean_right)
@@ -508,7 +516,6 @@ def align_tables(body: pa.Table, hands: pa.Table, body_model: Any, *, method: Fo
                                for k, s in enumerate(SIDES)], axis=1)
     target = rotvec_to_rotmat(torch.from_numpy(target_rotvecs))          # (N, 2, 3, 3) camera frame
     body_wrists = wrist_glob_rotmats(global_orient, body_pose)           # the fallback's own wrists
-    video_ids = body.column("video_id").to_numpy(zero_copy_only=False)
     timestamps = body.column("timestamp_s").to_numpy()
     means = {"left": np.asarray(body_model.hands_mean_left, np.float64).reshape(15, 3),
              "right": np.asarray(body_model.hands_mean_right, np.float64).reshape(15, 3)}

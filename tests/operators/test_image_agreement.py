@@ -58,9 +58,10 @@ def _truth_table(body_model, n=12, seed=0):
     table = set_column(body, "body_pose", truth["body_pose"].reshape(n, 63).astype(np.float32))
     for s in SIDES:
         table = set_column(table, f"{s}_hand_pose", truth["gt_hands"][s].reshape(n, 45).astype(np.float32))
-    # No twist limit: the constructed case's random forearm twists must reach the avatar as they are.
+    # No twist limit: the constructed case's random forearm twists must reach the avatar as they are; nor one shape
+    # per segment: its random per-frame shapes are the truth's.
     aligned = run_operator(al.AlignOperator, body_model, {"body": table, "hands": hands},
-                           align={"forearm_twist_limit_deg": 180.0})
+                           align={"forearm_twist_limit_deg": 180.0, "shape": "frame"})
     return aligned, hands, truth
 
 
