@@ -37,6 +37,9 @@ torso height, with the frames it rests on:
   elbow minus the detector's, split along that detector's upper arm (median, % of the torso height; negative: short
   of the elbow, towards the shoulder) and across it (median of the absolute value). An error along the arm with
   the lengths apart is the arm's length; with the lengths equal and the shoulders apart, the shoulder's.
+- `own_detections_box_percent`: the last stage's arm joints against the run's own detections, as
+  benchmarks/realvideo.py scores the shared clips (`image_agreement`: % of the signer box; the wrist against the
+  hand estimator's wrist landmark where it found the hand).
 OpenPose points count where their confidence reaches OpenPose's own default render thresholds
 (`OPENPOSE_BODY_THRESHOLD` 0.05, `OPENPOSE_HAND_THRESHOLD` 0.2), the detector's documented defaults.
 
@@ -268,6 +271,10 @@ def score_clip(tables: dict[str, Any], openpose: dict[str, np.ndarray], body_mod
                 name: _score(_on_frames(points[name], mp_frames[side][name]), refs[name], torso["px"], box_px)
                 for name in points}
     out["upper_arm"] = upper_arm_figures(arm_tracks, avatar_tracks, torso["px"])
+    own = ia.summarise(ia.image_agreement(tables[TABLE_OF[stages[-1]]], keypoints, hands, detections, body_model,
+                                          camera=camera))
+    out["own_detections_box_percent"] = {side: {name: (own[side]["arm"][name] or {}).get("box_percent")
+                                                for name in ia.ARM_NAMES} for side in ia.SIDES}
     return out
 
 
