@@ -23,7 +23,8 @@ NPZ_KEYS_DOC: tuple[tuple[str, str], ...] = (
     ("left_hand_pose, right_hand_pose", "(T, 45) float32 rad, as in the parquet: relative to hands_mean "
                                         "(flat_hand_mean=False)"),
     ("trans", "(T, 3) float32 m, camera frame (OpenCV axes)"),
-    ("betas", "(10,) float32, per-video median of the per-frame betas; `betas_per_frame` (T, 10) keeps them all"),
+    ("betas", "(10,) float32, per-video median of the per-frame betas; `betas_per_frame` (T, 10) keeps them all "
+              "(one shape per signer segment unless the run set [align] shape = \"frame\")"),
     ("expression", "(T, 10) float32 SMPL-X expression coefficients (Motion-X `face_expr`)"),
     ("camera_weak_perspective", "(T, 3) float32 (s px/m, tx px, ty px)"),
     ("frame_index, timestamp_s", "(T,) int32 / float64: source-video frame and time of each row"),
