@@ -237,6 +237,7 @@ def score_clip(tables: dict[str, Any], openpose: dict[str, np.ndarray], body_mod
         uv = ia.project_points(joints, table, camera)
         avatar_tracks[stage] = {side: uv[:, list(ia.ARM_JOINTS[side][:2])] for side in ia.SIDES}
         deficit, upper_arm = ia.elbow_reach_deficit_m(table, keypoints, joints, camera)
+        circle_best_mp = ia.elbow_circle_best_px(table, keypoints, joints, camera)
         out["elbow_reach"][stage] = {}
         weak, focal, principal = table_camera(table)
         for k, side in enumerate(ia.SIDES):
@@ -255,7 +256,7 @@ def score_clip(tables: dict[str, Any], openpose: dict[str, np.ndarray], body_mod
                       "circle_best_from_openpose_shoulder_torso_percent": on_circle(moved, ref_elbow),
                       "avatar_elbow_to_mediapipe_torso_percent": np.linalg.norm(uv[:, ia.ARM_JOINTS[side][1]]
                                                                                 - mp_elbow, axis=-1),
-                      "circle_best_to_mediapipe_torso_percent": on_circle(shoulder, mp_elbow)}
+                      "circle_best_to_mediapipe_torso_percent": circle_best_mp[:, k]}
             out["elbow_reach"][stage][side] = ia.reach_summary(deficit[:, k], upper_arm[:, k], errors,
                                                                100.0 / torso["px"])
         out["avatar"][stage], out["avatar_on_mediapipe_frames"][stage] = {}, {}
