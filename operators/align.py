@@ -12,10 +12,10 @@ For every frame of a shard at once (no frame loop), in float64:
 Each video is split at its cuts (a new shot or signer; `signer_segments`, the smoother's rule and [smooth]
 thresholds) into `signer_segment`s, and every frame of a segment takes one body shape: the median of the body
 estimator's betas over the segment's valid frames (`[align] shape = "segment"`). One signer has one shape; a body
-estimator's per-frame betas move with its noise and, for the embedded one, firm up as a video streams in (its upper
-arm grows by 10 % over wlasl_30385), and the animation exports, which bake one shape per video, would put the
-hands centimetres from the release's joints on such frames (docs/decisions.md has the figures). `frame` keeps the
-estimator's per-frame betas; the face fit and the depth operator take one shape per segment either way.
+estimator's per-frame betas move with its noise and, for the embedded one, firm up as a video streams in, and the
+animation exports, which bake one shape per video, would put the hands away from the release's joints on such
+frames (docs/decisions.md has the figures). `frame` keeps the estimator's per-frame betas; the face fit and the
+depth operator take one shape per segment either way.
 
 Two forearm methods (config `align.forearm`; both in `solve_forearm`, which writes out the steps):
 - both: Eq. 4 solves the elbow that gives the wrist the hand estimator's rotation R_target; from it the wrist's
